@@ -1,0 +1,1 @@
+//! MAVLink codec of the motor bridge, apart from any transport.

@@ -1,0 +1,200 @@
+//! Tether kinematics and the flatness map (paper Sec. II and V-A, SPEC §4).
+//!
+//! `p_R = p_A + l R_A d_A(q)` with q = [φ, δ]; `ṗ_R = R_A J_q q̇`;
+//! `p̈_R = R_A (J_q q̈ + J̇_q q̇)`; nominal tension from the flat output (eq. 18).
+
+use incline_runtime::model::{link_angles, link_dir_anchor, GRAVITY_MPS2};
+use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
+
+/// `J_q = l [∂d_A/∂φ, ∂d_A/∂δ]` (anchor frame).
+pub fn jacobian(q: &Vector2<f64>, length_m: f64) -> Matrix3x2<f64> {
+    let (sp, cp) = q.x.sin_cos();
+    let (sd, cd) = q.y.sin_cos();
+    length_m * Matrix3x2::new(-cd * sp, -sd * cp, 0.0, -cd, cd * cp, -sd * sp)
+}
+
+/// `J̇_q q̇` (anchor frame).
+pub fn jacobian_dot_times_rate(q: &Vector2<f64>, q_dot: &Vector2<f64>, length_m: f64) -> Vector3<f64> {
+    let (sp, cp) = q.x.sin_cos();
+    let (sd, cd) = q.y.sin_cos();
+    let (pd, dd) = (q_dot.x, q_dot.y);
+    let sq = pd * pd + dd * dd;
+    length_m
+        * Vector3::new(
+            -cd * cp * sq + 2.0 * sd * sp * pd * dd,
+            sd * dd * dd,
+            -cd * sp * sq - 2.0 * sd * cp * pd * dd,
+        )
+}
+
+/// The link seen from the anchor: generalized coordinates and their rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkState {
+    /// q = [φ, δ], rad.
+    pub q: Vector2<f64>,
+    /// q̇, rad/s (from the tangential velocity).
+    pub q_dot: Vector2<f64>,
+    /// Unit link direction d, world frame.
+    pub dir_world: Vector3<f64>,
+    /// |p_R − p_A|, m, and its rate, m/s.
+    pub radius_m: f64,
+    pub radius_rate_mps: f64,
+}
+
+/// Link state of a vehicle at `pos`, `vel` (world) tethered at `anchor`.
+pub fn link_state(
+    pos_world_m: &Vector3<f64>,
+    vel_world_mps: &Vector3<f64>,
+    anchor_world_m: &Vector3<f64>,
+    world_from_anchor: &Matrix3<f64>,
+    length_m: f64,
+) -> LinkState {
+    let r = pos_world_m - anchor_world_m;
+    let radius = r.norm().max(1e-9);
+    let dir = r / radius;
+    let d_a = world_from_anchor.transpose() * dir;
+    let (phi, delta) = link_angles(&d_a);
+    let q = Vector2::new(phi, delta);
+    let v_a = world_from_anchor.transpose() * vel_world_mps;
+    // The columns of J_q are orthogonal with norms l cos δ and l.
+    let j = jacobian(&q, length_m);
+    let c0 = j.column(0);
+    let c1 = j.column(1);
+    let n0 = c0.norm_squared().max(1e-12);
+    let q_dot = Vector2::new(c0.dot(&v_a) / n0, c1.dot(&v_a) / c1.norm_squared());
+    LinkState { q, q_dot, dir_world: dir, radius_m: radius, radius_rate_mps: dir.dot(vel_world_mps) }
+}
+
+/// Link direction in the world frame for generalized coordinates q.
+pub fn link_dir_world(q: &Vector2<f64>, world_from_anchor: &Matrix3<f64>) -> Vector3<f64> {
+    world_from_anchor * link_dir_anchor(q.x, q.y)
+}
+
+/// Nominal tension from the flat output (eq. 18): with `a = −m P_xz (p̈_R + g z_W)`,
+/// `T = [P_xz d, z̄]`, z̄ = −[sin ϑ_A, cos ϑ_A], solve `T [f_L, λ]^T = a`.
+/// Returns (f_L, λ) where λ = f_R |P_xz z_R|; None when d·z_R = 0 (T singular).
+pub fn nominal_tension(
+    q: &Vector2<f64>,
+    q_dot: &Vector2<f64>,
+    q_ddot: &Vector2<f64>,
+    theta_a_rad: f64,
+    mass_kg: f64,
+    length_m: f64,
+) -> Option<(f64, f64)> {
+    // Everything in F_A, where P_xz picks components x and z.
+    let d_a = link_dir_anchor(q.x, q.y);
+    let acc_a = jacobian(q, length_m) * q_ddot + jacobian_dot_times_rate(q, q_dot, length_m);
+    let a = -mass_kg * Vector2::new(acc_a.x, acc_a.z + GRAVITY_MPS2);
+    let (s, c) = theta_a_rad.sin_cos();
+    let t = Matrix2::new(d_a.x, -s, d_a.z, -c);
+    let det = t.determinant();
+    if det.abs() < 1e-9 {
+        return None;
+    }
+    let sol = t.try_inverse()? * a;
+    Some((sol.x, sol.y))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use incline_runtime::model::SlopeFrames;
+
+    fn pos_a(q: &Vector2<f64>) -> Vector3<f64> {
+        link_dir_anchor(q.x, q.y)
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        let l = 1.3;
+        for &(phi, delta) in &[(0.3, 0.1), (-0.37, -0.4), (1.2, 0.7), (0.0, 0.0)] {
+            let q = Vector2::new(phi, delta);
+            let j = jacobian(&q, l);
+            let h = 1e-6;
+            for k in 0..2 {
+                let mut qp = q;
+                let mut qm = q;
+                qp[k] += h;
+                qm[k] -= h;
+                let fd = l * (pos_a(&qp) - pos_a(&qm)) / (2.0 * h);
+                assert!((fd - j.column(k)).norm() < 1e-8, "column {k} at {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_derivative_term_matches_finite_differences() {
+        // p̈ along a trajectory q(t) = q0 + q̇ t + ½ q̈ t² versus J q̈ + J̇ q̇.
+        let l = 0.8;
+        let q0 = Vector2::new(0.4, -0.25);
+        let qd = Vector2::new(0.7, -1.1);
+        let qdd = Vector2::new(-0.3, 0.5);
+        let q_at = |t: f64| q0 + qd * t + qdd * (0.5 * t * t);
+        let h = 1e-4;
+        let fd = l * (pos_a(&q_at(h)) - 2.0 * pos_a(&q_at(0.0)) + pos_a(&q_at(-h))) / (h * h);
+        let an = jacobian(&q0, l) * qdd + jacobian_dot_times_rate(&q0, &qd, l);
+        assert!((fd - an).norm() < 1e-5, "fd {fd:?} analytic {an:?}");
+    }
+
+    #[test]
+    fn link_state_recovers_coordinates_and_rates() {
+        let frames = SlopeFrames::new(0.5, 0.8);
+        let ra = frames.world_from_anchor;
+        let anchor = Vector3::new(0.2, -0.1, 0.4);
+        let l = 1.1;
+        let q = Vector2::new(0.35, -0.2);
+        let qd = Vector2::new(-0.4, 0.3);
+        let pos = anchor + l * link_dir_world(&q, &ra);
+        let vel = ra * jacobian(&q, l) * qd;
+        let s = link_state(&pos, &vel, &anchor, &ra, l);
+        assert!((s.q - q).norm() < 1e-12);
+        assert!((s.q_dot - qd).norm() < 1e-12);
+        assert!((s.radius_m - l).abs() < 1e-12);
+        assert!(s.radius_rate_mps.abs() < 1e-12);
+    }
+
+    #[test]
+    fn nominal_tension_matches_a_direct_static_solve() {
+        // Static tethered hover at q with tension f: thrust = m g z_W + f d, so
+        // z_R = −thrust/|thrust|; eq. 18 with that ϑ_A and q̇ = q̈ = 0 must return f.
+        let m = 1.3;
+        for &(phi, f) in &[(0.6, 3.0), (-0.37, 4.96), (1.0, 0.7)] {
+            let q = Vector2::new(phi, 0.0);
+            let d = link_dir_anchor(phi, 0.0);
+            let thrust = m * GRAVITY_MPS2 * Vector3::z() + f * d;
+            let z_r = -thrust.normalize();
+            let theta = (-z_r.x).atan2(-z_r.z);
+            let (fl, lambda) =
+                nominal_tension(&q, &Vector2::zeros(), &Vector2::zeros(), theta, m, 1.0).unwrap();
+            assert!((fl - f).abs() < 1e-9, "f_L {fl} vs {f}");
+            assert!((lambda - thrust.norm()).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn nominal_tension_matches_newton_in_motion() {
+        // Moving state: build thrust from an arbitrary tension and acceleration, and
+        // check eq. 18 returns that tension.
+        let (m, l) = (0.9, 1.2);
+        let q = Vector2::new(0.2, 0.0);
+        let qd = Vector2::new(0.5, 0.0);
+        let qdd = Vector2::new(-0.8, 0.0);
+        let acc = jacobian(&q, l) * qdd + jacobian_dot_times_rate(&q, &qd, l);
+        let d = link_dir_anchor(q.x, q.y);
+        let f = 2.5;
+        // m p̈ = −m g z − f_R z_R − f d  ⇒  −f_R z_R = m p̈ + m g z + f d.
+        let thrust = m * (acc + GRAVITY_MPS2 * Vector3::z()) + f * d;
+        let z_r = -thrust.normalize();
+        let theta = (-z_r.x).atan2(-z_r.z);
+        let (fl, _) = nominal_tension(&q, &qd, &qdd, theta, m, l).unwrap();
+        assert!((fl - f).abs() < 1e-9);
+    }
+
+    #[test]
+    fn singular_when_thrust_is_along_the_link() {
+        // d·z_R = 0 ⇔ d parallel to z̄ in the xz plane... T's columns parallel.
+        let q = Vector2::new(0.0, 0.0); // d = x_A
+        let theta = -std::f64::consts::FRAC_PI_2; // z̄ = [1, 0]: parallel to P_xz d
+        assert!(nominal_tension(&q, &Vector2::zeros(), &Vector2::zeros(), theta, 1.0, 1.0).is_none());
+    }
+}

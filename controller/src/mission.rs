@@ -1,0 +1,552 @@
+//! The tethered mission: hover, land along the spline, settle, cut the motors
+//! (Cond.5), and the reverse: spin up, take off along the reverse spline, hover.
+//!
+//! [`Controller::step`] is the whole 500 Hz law: state estimate and time in, rotor
+//! speeds out. It owns the phase machine, plans and checks each spline from the
+//! current flat output (paper Sec. V-C), runs the outer loop (eq. 19), the SO(3)
+//! inner loop and the allocation, and rejects non-finite input and output.
+
+use crate::allocation::Allocator;
+use crate::analysis::{analyze, AnalysisError, LandingAnalysis};
+use crate::attitude::{attitude_control, AttitudeGains};
+use crate::kinematics::{link_dir_world, link_state};
+use crate::reference::{check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, Spline};
+use crate::tethered::{attitude_from_z_and_yaw, outer_loop, FlatReference, OuterGains, TetherModel};
+use incline_runtime::model::{theta_a, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
+use nalgebra::{Matrix3, Vector2, Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+/// The landing task: where, and from which tethered hover.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LandingParams {
+    /// p*_L, the desired landing point on the slope, world frame, m.
+    pub point_m: [f64; 3],
+    /// Elevation φ0 of the tethered hover the landing starts from (and the takeoff
+    /// ends in), degrees (-80..=80).
+    pub hover_elevation_deg: f64,
+    /// Tether tension in that hover, N (> 0).
+    pub hover_tension_n: f64,
+    /// Yaw of the vehicle relative to the downhill direction, degrees (the paper
+    /// turns the frame 45° from the link).
+    pub yaw_offset_deg: f64,
+    /// Duration of the landing spline, s (> 0).
+    pub duration_s: f64,
+    /// Duration of the takeoff spline, s (> 0).
+    pub takeoff_duration_s: f64,
+    /// The spline aims this far into the slope so that contact is certain, m (>= 0).
+    pub press_m: f64,
+}
+
+impl Default for LandingParams {
+    fn default() -> Self {
+        Self {
+            point_m: [0.0; 3],
+            hover_elevation_deg: 35.0,
+            hover_tension_n: 4.0,
+            yaw_offset_deg: 45.0,
+            duration_s: 8.0,
+            takeoff_duration_s: 8.0,
+            press_m: 0.003,
+        }
+    }
+}
+
+/// Gains, timings and limits of the controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerParams {
+    pub outer: OuterGains,
+    pub attitude: AttitudeGains,
+    /// Hover before the landing spline starts, s.
+    pub hover_before_s: f64,
+    /// Time all landers must be within `touchdown_gap_m` before the motors are cut, s.
+    pub settle_s: f64,
+    /// Lander-to-plane gap that counts as contact, m.
+    pub touchdown_gap_m: f64,
+    /// No contact this long after the spline ended: abort, s.
+    pub settle_timeout_s: f64,
+    /// Motors stay off this long before a takeoff spins up, s.
+    pub motors_off_before_takeoff_s: f64,
+    /// Thrust ramp from idle to the inclined-hover thrust before takeoff, s.
+    pub spin_up_s: f64,
+    /// f_L,min: smallest nominal tension a spline may need, N.
+    pub min_tension_n: f64,
+    /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
+    pub torque_margin: f64,
+    /// Tracking error of φ or δ that aborts the landing, degrees.
+    pub abort_error_deg: f64,
+    /// Duration of the spline that flies an abort back to the hover, s.
+    pub abort_duration_s: f64,
+}
+
+impl Default for ControllerParams {
+    fn default() -> Self {
+        Self {
+            outer: OuterGains::default(),
+            attitude: AttitudeGains::default(),
+            hover_before_s: 1.0,
+            settle_s: 0.3,
+            touchdown_gap_m: 0.003,
+            settle_timeout_s: 3.0,
+            motors_off_before_takeoff_s: 0.5,
+            spin_up_s: 1.5,
+            min_tension_n: 0.5,
+            torque_margin: 0.1,
+            abort_error_deg: 10.0,
+            abort_duration_s: 6.0,
+        }
+    }
+}
+
+/// Which maneuver to fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Scenario {
+    Landing,
+    Takeoff,
+}
+
+/// Mission phase; the numeric value goes into `MotorCommand::phase`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+#[repr(u8)]
+pub enum Phase {
+    Hover = 1,
+    Land = 2,
+    Settle = 3,
+    MotorsOff = 4,
+    SpinUp = 5,
+    Takeoff = 6,
+    TetheredHover = 7,
+    Abort = 8,
+}
+
+impl Phase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Hover => "hover",
+            Phase::Land => "land",
+            Phase::Settle => "settle",
+            Phase::MotorsOff => "motors_off",
+            Phase::SpinUp => "spin_up",
+            Phase::Takeoff => "takeoff",
+            Phase::TetheredHover => "tethered_hover",
+            Phase::Abort => "abort",
+        }
+    }
+}
+
+/// The state the controller acts on (an estimate, or the truth in tests).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleState {
+    /// Time of the sensor data this state derives from, s.
+    pub t_s: f64,
+    pub pos_world_m: Vector3<f64>,
+    pub vel_world_mps: Vector3<f64>,
+    pub world_from_body: Matrix3<f64>,
+    pub rate_body_radps: Vector3<f64>,
+}
+
+impl VehicleState {
+    fn is_finite(&self) -> bool {
+        self.t_s.is_finite()
+            && self.pos_world_m.iter().all(|v| v.is_finite())
+            && self.vel_world_mps.iter().all(|v| v.is_finite())
+            && self.world_from_body.iter().all(|v| v.is_finite())
+            && self.rate_body_radps.iter().all(|v| v.is_finite())
+    }
+}
+
+/// One step's output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlOutput {
+    pub rotor_speed_radps: [f64; 4],
+    pub armed: bool,
+    pub phase: Phase,
+    pub thrust_n: f64,
+    pub torque_body_nm: Vector3<f64>,
+    pub nominal_tension_n: f64,
+    pub reference: FlatReference,
+}
+
+/// Why the controller cannot be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControllerError {
+    #[error(transparent)]
+    Analysis(#[from] AnalysisError),
+    #[error("the tethered hover at φ0 = {0:.1}° has no positive tension solution")]
+    BadHover(f64),
+}
+
+/// A tethered hover at elevation `phi` (δ = 0) with tension `tension_n`:
+/// (flat output, CoM position, attitude, thrust).
+pub fn tethered_hover(
+    model: &TetherModel,
+    phi_rad: f64,
+    tension_n: f64,
+    yaw_rad: f64,
+) -> (FlatOutput, Vector3<f64>, Matrix3<f64>, f64) {
+    let q = Vector2::new(phi_rad, 0.0);
+    let d = link_dir_world(&q, &model.world_from_anchor);
+    let thrust_vec = model.mass_kg * GRAVITY_MPS2 * Vector3::z() + tension_n * d;
+    let z_r = -thrust_vec.normalize();
+    let r = attitude_from_z_and_yaw(&z_r, yaw_rad);
+    let y = Vector4::new(phi_rad, 0.0, theta_a(&model.world_from_anchor, &z_r), yaw_rad);
+    (y, model.anchor_world_m + model.length_m * d, r, thrust_vec.norm())
+}
+
+/// The 500 Hz tethered controller with its mission.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    params: ControllerParams,
+    analysis: LandingAnalysis,
+    model: TetherModel,
+    inertia: Matrix3<f64>,
+    allocator: Allocator,
+    feet_body_m: [Vector3<f64>; 4],
+    idle_thrust_n: f64,
+    max_rotor_thrust_n: f64,
+    scenario: Scenario,
+    landing_duration_s: f64,
+    takeoff_duration_s: f64,
+    /// y at the tethered hover, the pressed touchdown target, and their attitudes.
+    y_hover: FlatOutput,
+    y_land: FlatOutput,
+    land_attitude: Matrix3<f64>,
+    land_thrust_n: f64,
+    phase: Phase,
+    phase_start_s: f64,
+    spline: Spline,
+    spline_start_s: f64,
+    contact_since_s: Option<f64>,
+    started: bool,
+    last_output: Option<ControlOutput>,
+    rejected_nonfinite: u64,
+    abort_reason: Option<&'static str>,
+    last_plan: Option<FeasibilityReport>,
+}
+
+impl Controller {
+    /// Builds the controller for a vehicle model, slope and tether (what the
+    /// controller believes; the plant may differ) and plans the first phase.
+    pub fn new(
+        vehicle: &VehicleParams,
+        slope: &SlopeParams,
+        tether: &TetherParams,
+        landing: &LandingParams,
+        params: &ControllerParams,
+        scenario: Scenario,
+    ) -> Result<Self, ControllerError> {
+        let analysis = analyze(vehicle, slope, tether, Vector3::from(landing.point_m))?;
+        let model = TetherModel {
+            mass_kg: vehicle.mass_kg,
+            length_m: tether.length_m,
+            anchor_world_m: analysis.anchor_world_m,
+            world_from_anchor: analysis.frames.world_from_anchor,
+        };
+        let yaw = slope.azimuth_deg.to_radians() + landing.yaw_offset_deg.to_radians();
+        let (y_hover, _, _, _) =
+            tethered_hover(&model, landing.hover_elevation_deg.to_radians(), landing.hover_tension_n, yaw);
+        if !(landing.hover_tension_n > 0.0) {
+            return Err(ControllerError::BadHover(landing.hover_elevation_deg));
+        }
+        // Touchdown target pressed `press_m` into the slope: z_S·d = (h_R − h_A − press)/l.
+        let frames = analysis.frames;
+        let k = (vehicle.lander_height_m - tether.anchor_height_m - landing.press_m) / tether.length_m;
+        let d = (1.0 - k * k).max(0.0).sqrt() * frames.x_s() + k * frames.z_s();
+        let (phi, delta) = incline_runtime::model::link_angles(&(frames.world_from_anchor.transpose() * d));
+        let y_land = Vector4::new(phi, delta, analysis.theta_a_rad, yaw);
+        let land_attitude = attitude_from_z_and_yaw(&-frames.z_s(), yaw);
+        let land_thrust_n = crate::tethered::nominal_setpoint(
+            &model,
+            &FlatReference { q: Vector2::new(phi, delta), theta_a_rad: analysis.theta_a_rad, yaw_rad: yaw, ..Default::default() },
+        )
+        .map(|s| s.thrust_n)
+        .unwrap_or(analysis.thrust_n);
+        let phase = match scenario {
+            Scenario::Landing => Phase::Hover,
+            Scenario::Takeoff => Phase::MotorsOff,
+        };
+        let spline = match scenario {
+            Scenario::Landing => Spline::hold(y_hover),
+            Scenario::Takeoff => Spline::hold(y_land),
+        };
+        Ok(Self {
+            params: params.clone(),
+            analysis,
+            model,
+            inertia: vehicle.inertia(),
+            allocator: Allocator::new(vehicle),
+            feet_body_m: vehicle.lander_positions_body_m(),
+            idle_thrust_n: 4.0 * vehicle.idle_rotor_thrust_n(),
+            max_rotor_thrust_n: vehicle.max_rotor_thrust_n,
+            scenario,
+            landing_duration_s: landing.duration_s,
+            takeoff_duration_s: landing.takeoff_duration_s,
+            y_hover,
+            y_land,
+            land_attitude,
+            land_thrust_n,
+            phase,
+            phase_start_s: 0.0,
+            spline,
+            spline_start_s: 0.0,
+            contact_since_s: None,
+            started: false,
+            last_output: None,
+            rejected_nonfinite: 0,
+            abort_reason: None,
+            last_plan: None,
+        })
+    }
+
+    pub fn analysis(&self) -> &LandingAnalysis {
+        &self.analysis
+    }
+    pub fn model(&self) -> &TetherModel {
+        &self.model
+    }
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+    pub fn hover_output(&self) -> FlatOutput {
+        self.y_hover
+    }
+    pub fn landing_output(&self) -> FlatOutput {
+        self.y_land
+    }
+    /// The thrust the controller aims at during touchdown, N (below the Cond.5 bound).
+    pub fn touchdown_thrust_n(&self) -> f64 {
+        self.land_thrust_n
+    }
+    pub fn rejected_nonfinite(&self) -> u64 {
+        self.rejected_nonfinite
+    }
+    pub fn abort_reason(&self) -> Option<&'static str> {
+        self.abort_reason
+    }
+    /// Feasibility of the last planned spline.
+    pub fn last_plan(&self) -> Option<FeasibilityReport> {
+        self.last_plan
+    }
+
+    fn limits(&self, vehicle_min: f64, vehicle_max: f64) -> FeasibilityLimits {
+        FeasibilityLimits {
+            min_tension_n: self.params.min_tension_n,
+            min_rotor_thrust_n: vehicle_min,
+            max_rotor_thrust_n: vehicle_max,
+            torque_margin: self.params.torque_margin,
+        }
+    }
+
+    fn enter(&mut self, phase: Phase, t_s: f64) {
+        self.phase = phase;
+        self.phase_start_s = t_s;
+    }
+
+    /// Flat output of the current state.
+    fn measured_output(&self, s: &VehicleState) -> FlatOutput {
+        let link = link_state(
+            &s.pos_world_m,
+            &s.vel_world_mps,
+            &self.model.anchor_world_m,
+            &self.model.world_from_anchor,
+            self.model.length_m,
+        );
+        let z_r: Vector3<f64> = s.world_from_body.column(2).into();
+        let x_b: Vector3<f64> = s.world_from_body.column(0).into();
+        Vector4::new(link.q.x, link.q.y, theta_a(&self.model.world_from_anchor, &z_r), x_b.y.atan2(x_b.x))
+    }
+
+    /// Plans a spline from the current flat output; on an infeasible plan, aborts.
+    fn plan(&mut self, s: &VehicleState, target: FlatOutput, duration_s: f64) -> Result<(), Infeasible> {
+        let mut start = self.measured_output(s);
+        // Keep the planned yaw: it is free (Sec. V-C) and the measured one is noisy.
+        start[3] = self.spline.eval(s.t_s - self.spline_start_s).0[3];
+        let spline = Spline::new(start, target, duration_s);
+        let (fmin, fmax) = (self.idle_thrust_n / 4.0, self.max_rotor_thrust_n);
+        let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax))?;
+        self.last_plan = Some(report);
+        self.spline = spline;
+        self.spline_start_s = s.t_s;
+        Ok(())
+    }
+
+    fn abort(&mut self, s: &VehicleState, reason: &'static str) {
+        self.abort_reason = Some(reason);
+        self.enter(Phase::Abort, s.t_s);
+        let y = self.y_hover;
+        if self.plan(s, y, self.params.abort_duration_s).is_err() {
+            // Cannot plan a way back: hold where we are.
+            self.spline = Spline::hold(self.measured_output(s));
+            self.spline_start_s = s.t_s;
+        }
+    }
+
+    /// Largest gap between a lander foot and the slope plane, m.
+    fn lander_gap_m(&self, s: &VehicleState) -> f64 {
+        let n = self.analysis.frames.z_s();
+        let p_l = self.analysis.landing_point_world_m;
+        let mut gap = f64::NEG_INFINITY;
+        for foot in &self.feet_body_m {
+            gap = gap.max(n.dot(&(s.pos_world_m + s.world_from_body * foot - p_l)));
+        }
+        gap
+    }
+
+    /// Advances the phase machine.
+    fn update_phase(&mut self, s: &VehicleState) {
+        let t = s.t_s;
+        let in_phase = t - self.phase_start_s;
+        let p = &self.params;
+        match self.phase {
+            Phase::Hover if in_phase >= p.hover_before_s => {
+                let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
+                match self.plan(s, y, d) {
+                    Ok(()) => self.enter(Phase::Land, t),
+                    Err(_) => self.abort(s, "landing spline infeasible"),
+                }
+            }
+            Phase::Land => {
+                let err = self.measured_output(s) - self.spline.eval(t - self.spline_start_s).0;
+                if err[0].abs().max(err[1].abs()) > p.abort_error_deg.to_radians() {
+                    self.abort(s, "tracking error too large");
+                } else if t - self.spline_start_s >= self.spline.duration_s {
+                    self.enter(Phase::Settle, t);
+                    self.contact_since_s = None;
+                }
+            }
+            Phase::Settle => {
+                if self.lander_gap_m(s) < p.touchdown_gap_m {
+                    let since = *self.contact_since_s.get_or_insert(t);
+                    if t - since >= p.settle_s {
+                        self.enter(Phase::MotorsOff, t);
+                    }
+                } else {
+                    self.contact_since_s = None;
+                    if in_phase > p.settle_timeout_s {
+                        self.abort(s, "no touchdown after the landing spline");
+                    }
+                }
+            }
+            Phase::MotorsOff
+                if self.scenario == Scenario::Takeoff && in_phase >= p.motors_off_before_takeoff_s =>
+            {
+                self.enter(Phase::SpinUp, t);
+            }
+            Phase::SpinUp if in_phase >= p.spin_up_s => {
+                self.spline = Spline::hold(self.y_land);
+                self.spline_start_s = t;
+                let (y, d) = (self.y_hover, self.spline_duration(Phase::Takeoff));
+                match self.plan(s, y, d) {
+                    Ok(()) => self.enter(Phase::Takeoff, t),
+                    Err(_) => self.abort(s, "takeoff spline infeasible"),
+                }
+            }
+            Phase::Takeoff if t - self.spline_start_s >= self.spline.duration_s => {
+                self.enter(Phase::TetheredHover, t)
+            }
+            _ => {}
+        }
+    }
+
+    fn spline_duration(&self, phase: Phase) -> f64 {
+        match phase {
+            Phase::Takeoff => self.takeoff_duration_s,
+            _ => self.landing_duration_s,
+        }
+    }
+
+    /// One control step: the whole law, in a fixed order.
+    pub fn step(&mut self, s: &VehicleState) -> ControlOutput {
+        if !s.is_finite() {
+            self.rejected_nonfinite += 1;
+            return self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros()));
+        }
+        if !self.started {
+            self.started = true;
+            self.phase_start_s = s.t_s;
+            self.spline_start_s = s.t_s;
+        }
+        self.update_phase(s);
+        let reference = self.spline.sample(&self.model, s.t_s - self.spline_start_s);
+        let out = match self.phase {
+            Phase::MotorsOff => self.stopped(Vector3::zeros()),
+            Phase::SpinUp => {
+                let frac = ((s.t_s - self.phase_start_s) / self.params.spin_up_s).clamp(0.0, 1.0);
+                let thrust = self.idle_thrust_n + frac * (self.land_thrust_n - self.idle_thrust_n);
+                let att = self.land_attitude;
+                self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
+            }
+            _ => {
+                let link = link_state(
+                    &s.pos_world_m,
+                    &s.vel_world_mps,
+                    &self.model.anchor_world_m,
+                    &self.model.world_from_anchor,
+                    self.model.length_m,
+                );
+                match outer_loop(&self.model, &self.params.outer, &link, &reference) {
+                    Some(sp) => self.actuate(
+                        s,
+                        sp.thrust_n,
+                        &sp.world_from_body,
+                        &sp.rate_body_radps,
+                        sp.nominal_tension_n,
+                        reference,
+                    ),
+                    None => self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros())),
+                }
+            }
+        };
+        let finite = out.rotor_speed_radps.iter().all(|w| w.is_finite()) && out.thrust_n.is_finite();
+        if !finite {
+            self.rejected_nonfinite += 1;
+            return self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros()));
+        }
+        self.last_output = Some(out);
+        out
+    }
+
+    fn actuate(
+        &self,
+        s: &VehicleState,
+        thrust_n: f64,
+        attitude: &Matrix3<f64>,
+        rate_ff: &Vector3<f64>,
+        nominal_tension_n: f64,
+        reference: FlatReference,
+    ) -> ControlOutput {
+        let tau = attitude_control(
+            &s.world_from_body,
+            &s.rate_body_radps,
+            attitude,
+            rate_ff,
+            &self.inertia,
+            &self.params.attitude,
+        );
+        let alloc = self.allocator.allocate(thrust_n, &tau);
+        ControlOutput {
+            rotor_speed_radps: alloc.rotor_speed_radps,
+            armed: true,
+            phase: self.phase,
+            thrust_n,
+            torque_body_nm: tau,
+            nominal_tension_n,
+            reference,
+        }
+    }
+
+    fn stopped(&self, tau: Vector3<f64>) -> ControlOutput {
+        ControlOutput {
+            rotor_speed_radps: [0.0; 4],
+            armed: false,
+            phase: self.phase,
+            thrust_n: 0.0,
+            torque_body_nm: tau,
+            nominal_tension_n: 0.0,
+            reference: FlatReference::default(),
+        }
+    }
+}

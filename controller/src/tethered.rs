@@ -1,0 +1,203 @@
+//! Outer (translational) loop of the hierarchical controller (paper Sec. V-B, eq. 19).
+//!
+//! `q̈* = q̈_d + k_D (q̇_d − q̇) + k_P (q_d − q)`,
+//! `f* = −m g z_W − f_L,n(y_d) d − m R_A (J_q q̈* + J̇_q q̇)` (this is f_R z_R),
+//! `f_R = |f*|`, `z_R* = f*/|f*|`, and with the yaw ψ_d the full attitude R*.
+//!
+//! One addition to the paper: a radial PD `a_r d` on the link length. While the link
+//! is taut its error is the cable's stretch (sub-millimetre) and the term vanishes;
+//! when the link goes slack (zero nominal tension on a horizontal surface, or a
+//! disturbance) it keeps the vehicle on the sphere instead of letting it drift.
+
+use crate::kinematics::{jacobian, jacobian_dot_times_rate, nominal_tension, LinkState};
+use incline_runtime::model::GRAVITY_MPS2;
+use nalgebra::{Matrix3, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Gains of the outer loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OuterGains {
+    /// k_P on [φ, δ], 1/s² (> 0).
+    pub kp: [f64; 2],
+    /// k_D on [φ̇, δ̇], 1/s (> 0).
+    pub kd: [f64; 2],
+    /// Radial stiffness on the link length, 1/s² (>= 0).
+    pub radial_kp: f64,
+    /// Radial damping, 1/s (>= 0).
+    pub radial_kd: f64,
+}
+
+impl Default for OuterGains {
+    fn default() -> Self {
+        Self { kp: [16.0, 16.0], kd: [8.0, 8.0], radial_kp: 16.0, radial_kd: 8.0 }
+    }
+}
+
+/// What the controller believes about the tethered system.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TetherModel {
+    pub mass_kg: f64,
+    pub length_m: f64,
+    pub anchor_world_m: Vector3<f64>,
+    pub world_from_anchor: Matrix3<f64>,
+}
+
+/// One sample of the desired flat output y_d = [φ, δ, ϑ_A, ψ_R] and its derivatives.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FlatReference {
+    pub q: Vector2<f64>,
+    pub q_dot: Vector2<f64>,
+    pub q_ddot: Vector2<f64>,
+    pub theta_a_rad: f64,
+    pub yaw_rad: f64,
+    /// Feed-forward body rate of the nominal attitude, rad/s.
+    pub rate_body_radps: Vector3<f64>,
+}
+
+/// Output of the outer loop: what the inner loop tracks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSetpoint {
+    /// Collective thrust f_R, N.
+    pub thrust_n: f64,
+    /// R*: desired world_from_body.
+    pub world_from_body: Matrix3<f64>,
+    /// Feed-forward body rate, rad/s.
+    pub rate_body_radps: Vector3<f64>,
+    /// f_L,n(y_d): nominal tension of the reference, N.
+    pub nominal_tension_n: f64,
+}
+
+/// R* from a desired body z axis (z_R, opposite to thrust) and a yaw.
+pub fn attitude_from_z_and_yaw(z_r: &Vector3<f64>, yaw_rad: f64) -> Matrix3<f64> {
+    let x_c = Vector3::new(yaw_rad.cos(), yaw_rad.sin(), 0.0);
+    let mut y = z_r.cross(&x_c);
+    if y.norm() < 1e-9 {
+        // z_R horizontal along the yaw heading: pick any y normal to z_R.
+        y = z_r.cross(&Vector3::z());
+    }
+    let y = y.normalize();
+    let x = y.cross(z_r);
+    Matrix3::from_columns(&[x, y, *z_r])
+}
+
+/// Eq. 19. Returns None when the reference has no nominal tension (T singular) or
+/// the demanded force vanishes.
+pub fn outer_loop(
+    model: &TetherModel,
+    gains: &OuterGains,
+    link: &LinkState,
+    reference: &FlatReference,
+) -> Option<AttitudeSetpoint> {
+    let (f_ln, _) = nominal_tension(
+        &reference.q,
+        &reference.q_dot,
+        &reference.q_ddot,
+        reference.theta_a_rad,
+        model.mass_kg,
+        model.length_m,
+    )?;
+    let e = reference.q - link.q;
+    let e_dot = reference.q_dot - link.q_dot;
+    let q_ddot_star = reference.q_ddot
+        + Vector2::new(gains.kd[0] * e_dot.x, gains.kd[1] * e_dot.y)
+        + Vector2::new(gains.kp[0] * e.x, gains.kp[1] * e.y);
+    let l = model.length_m;
+    let acc_anchor = jacobian(&link.q, l) * q_ddot_star + jacobian_dot_times_rate(&link.q, &link.q_dot, l);
+    let a_radial = gains.radial_kp * (l - link.radius_m) - gains.radial_kd * link.radius_rate_mps;
+    let m = model.mass_kg;
+    let d = link.dir_world;
+    let f_star = -m * GRAVITY_MPS2 * Vector3::z()
+        - f_ln * d
+        - m * (model.world_from_anchor * acc_anchor + a_radial * d);
+    let thrust = f_star.norm();
+    if !(thrust > 1e-6) {
+        return None;
+    }
+    let z_r = f_star / thrust;
+    Some(AttitudeSetpoint {
+        thrust_n: thrust,
+        world_from_body: attitude_from_z_and_yaw(&z_r, reference.yaw_rad),
+        rate_body_radps: reference.rate_body_radps,
+        nominal_tension_n: f_ln,
+    })
+}
+
+/// The attitude and thrust the reference needs with zero tracking error.
+pub fn nominal_setpoint(model: &TetherModel, reference: &FlatReference) -> Option<AttitudeSetpoint> {
+    let l = model.length_m;
+    let dir = crate::kinematics::link_dir_world(&reference.q, &model.world_from_anchor);
+    let link = LinkState {
+        q: reference.q,
+        q_dot: reference.q_dot,
+        dir_world: dir,
+        radius_m: l,
+        radius_rate_mps: 0.0,
+    };
+    outer_loop(model, &OuterGains::default(), &link, reference)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::link_dir_world;
+    use incline_runtime::model::{theta_a, SlopeFrames};
+
+    #[test]
+    fn at_rest_on_reference_thrust_balances_gravity_and_nominal_tension() {
+        let frames = SlopeFrames::new(30f64.to_radians(), 0.0);
+        let model = TetherModel {
+            mass_kg: 1.0,
+            length_m: 1.0,
+            anchor_world_m: Vector3::zeros(),
+            world_from_anchor: frames.world_from_anchor,
+        };
+        let reference = FlatReference {
+            q: Vector2::new(-21.3f64.to_radians(), 0.0),
+            theta_a_rad: 30f64.to_radians(),
+            yaw_rad: 0.7,
+            ..Default::default()
+        };
+        let sp = nominal_setpoint(&model, &reference).unwrap();
+        // The achieved ϑ_A equals the reference's: the radial force sets the tilt.
+        let z_r = sp.world_from_body.column(2).into_owned();
+        assert!((theta_a(&frames.world_from_anchor, &z_r) - reference.theta_a_rad).abs() < 1e-9);
+        // Force balance: −f_R z_R − m g z − f_L d = 0.
+        let d = link_dir_world(&reference.q, &frames.world_from_anchor);
+        let residual: Vector3<f64> = -sp.thrust_n * z_r - 9.81 * Vector3::<f64>::z() - sp.nominal_tension_n * d;
+        assert!(residual.norm() < 1e-9);
+        // R* is a rotation with the requested yaw of its x axis.
+        let r = sp.world_from_body;
+        assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn level_hover_attitude_is_the_spec_convention() {
+        let r = attitude_from_z_and_yaw(&-Vector3::z(), 0.0);
+        assert!((r - Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0))).norm() < 1e-12);
+    }
+
+    #[test]
+    fn tracking_error_pushes_toward_the_reference() {
+        let frames = SlopeFrames::new(0.0, 0.0);
+        let model = TetherModel {
+            mass_kg: 1.0,
+            length_m: 1.0,
+            anchor_world_m: Vector3::zeros(),
+            world_from_anchor: frames.world_from_anchor,
+        };
+        let reference =
+            FlatReference { q: Vector2::new(0.6, 0.0), theta_a_rad: 0.3, ..Default::default() };
+        let behind = Vector2::new(0.5, 0.0);
+        let dir = link_dir_world(&behind, &frames.world_from_anchor);
+        let link = LinkState { q: behind, q_dot: Vector2::zeros(), dir_world: dir, radius_m: 1.0, radius_rate_mps: 0.0 };
+        let sp = outer_loop(&model, &OuterGains::default(), &link, &reference).unwrap();
+        let nominal = nominal_setpoint(&model, &reference).unwrap();
+        // Thrust vector (−f_R z_R) gains a component along +∂p/∂φ.
+        let thrust_vec = -sp.thrust_n * sp.world_from_body.column(2);
+        let thrust_nom = -nominal.thrust_n * nominal.world_from_body.column(2);
+        let tangent = frames.world_from_anchor * crate::kinematics::jacobian(&behind, 1.0).column(0);
+        assert!((thrust_vec - thrust_nom).dot(&tangent) > 0.0);
+    }
+}

@@ -1,0 +1,1 @@
+//! State estimation for incline: 120 Hz motion capture fused with the IMU.

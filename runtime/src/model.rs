@@ -1,0 +1,198 @@
+//! The physical model shared by the plant, the controller and the analysis: vehicle,
+//! slope and tether parameters (SPEC §2) and the frames built from them (SPEC §1).
+//!
+//! Conventions: world z up, gravity `-g z_W`; body z points opposite to the thrust.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Gravitational acceleration, m/s².
+pub const GRAVITY_MPS2: f64 = 9.81;
+
+/// Quadrotor parameters (× configuration, PX4 motor order).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleParams {
+    /// Mass, kg (0.05..=50).
+    pub mass_kg: f64,
+    /// Principal moments of inertia about the body axes, kg m² (each > 0).
+    pub inertia_kgm2: [f64; 3],
+    /// Distance from the centre of mass to each rotor, m (> 0).
+    pub arm_length_m: f64,
+    /// Thrust coefficient k_f: f_i = k_f w_i², N/(rad/s)² (> 0).
+    pub thrust_coeff: f64,
+    /// Drag-to-thrust ratio k_m/k_f, m (>= 0): rotor drag torque = ratio × f_i.
+    pub drag_ratio_m: f64,
+    /// Maximum thrust of one rotor, N (> 0); sets w_max = sqrt(f_max/k_f).
+    pub max_rotor_thrust_n: f64,
+    /// Idle rotor speed while armed, rad/s (>= 0, below w_max).
+    pub idle_speed_radps: f64,
+    /// First-order rotor speed time constant τ_m, s (>= 0).
+    pub motor_time_constant_s: f64,
+    /// h_R: distance from the centre of mass to the landers plane, m (> 0).
+    pub lander_height_m: f64,
+    /// Half side a of the square of landers at body [±a, ±a, h_R], m (> 0).
+    pub lander_half_span_m: f64,
+    /// Where the tether attaches, body frame, m (zero: at the centre of mass).
+    pub tether_attach_body_m: [f64; 3],
+}
+
+impl Default for VehicleParams {
+    fn default() -> Self {
+        Self {
+            mass_kg: 1.0,
+            inertia_kgm2: [0.015, 0.015, 0.025],
+            arm_length_m: 0.23,
+            thrust_coeff: 1.6465e-5,
+            drag_ratio_m: 0.0154,
+            max_rotor_thrust_n: 6.0,
+            idle_speed_radps: 100.0,
+            motor_time_constant_s: 0.02,
+            lander_height_m: 0.20,
+            lander_half_span_m: 0.12,
+            tether_attach_body_m: [0.0; 3],
+        }
+    }
+}
+
+impl VehicleParams {
+    /// Maximum rotor speed, rad/s.
+    pub fn max_speed_radps(&self) -> f64 {
+        (self.max_rotor_thrust_n / self.thrust_coeff).sqrt()
+    }
+    /// Thrust of one rotor at idle speed, N.
+    pub fn idle_rotor_thrust_n(&self) -> f64 {
+        self.thrust_coeff * self.idle_speed_radps * self.idle_speed_radps
+    }
+    pub fn inertia(&self) -> Matrix3<f64> {
+        Matrix3::from_diagonal(&Vector3::from(self.inertia_kgm2))
+    }
+    /// Body positions of the four rotors, PX4 quad-× order: front-right, rear-left,
+    /// front-left, rear-right (body x forward, y right, z down).
+    pub fn rotor_positions_body_m(&self) -> [Vector3<f64>; 4] {
+        let c = self.arm_length_m / std::f64::consts::SQRT_2;
+        [
+            Vector3::new(c, c, 0.0),
+            Vector3::new(-c, -c, 0.0),
+            Vector3::new(c, -c, 0.0),
+            Vector3::new(-c, c, 0.0),
+        ]
+    }
+    /// Sign of each rotor's drag torque about z_R (+1: counter-clockwise seen from
+    /// above, whose reaction on the body is positive about the downward z_R).
+    pub const ROTOR_SPIN: [f64; 4] = [1.0, 1.0, -1.0, -1.0];
+    /// Body positions of the landers' feet.
+    pub fn lander_positions_body_m(&self) -> [Vector3<f64>; 4] {
+        let a = self.lander_half_span_m;
+        let h = self.lander_height_m;
+        [
+            Vector3::new(a, a, h),
+            Vector3::new(-a, a, h),
+            Vector3::new(-a, -a, h),
+            Vector3::new(a, -a, h),
+        ]
+    }
+}
+
+/// The landing surface near the landing point.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlopeParams {
+    /// Tilt of the plane from horizontal, degrees (0..=75).
+    pub tilt_deg: f64,
+    /// Azimuth of the downhill direction about z_W, degrees (-360..=360).
+    pub azimuth_deg: f64,
+    /// Coulomb friction coefficient μ between landers and surface (>= 0).
+    pub friction: f64,
+    /// f̲_N: adhesive minimum normal force (Velcro), N (<= 0).
+    pub adhesion_n: f64,
+}
+
+impl Default for SlopeParams {
+    fn default() -> Self {
+        Self { tilt_deg: 30.0, azimuth_deg: 0.0, friction: 0.5, adhesion_n: 0.0 }
+    }
+}
+
+/// The passive tether.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TetherParams {
+    /// Cable length l, m (> 0).
+    pub length_m: f64,
+    /// h_A: height of the anchor above the slope plane, m (|h_R − h_A| < l).
+    pub anchor_height_m: f64,
+}
+
+impl Default for TetherParams {
+    fn default() -> Self {
+        Self { length_m: 1.0, anchor_height_m: 0.0487 }
+    }
+}
+
+/// Slope frame F_S and anchor frame F_A (SPEC §1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SlopeFrames {
+    /// [x_S y_S z_S]: slope to world. x_S points downhill, z_S = n_S.
+    pub world_from_slope: Matrix3<f64>,
+    /// [x_A y_A z_A]: anchor to world. z_A = z_W, y_A = y_S.
+    pub world_from_anchor: Matrix3<f64>,
+}
+
+impl SlopeFrames {
+    /// Frames of a plane with the given tilt and downhill azimuth (radians).
+    pub fn new(tilt_rad: f64, azimuth_rad: f64) -> Self {
+        let (st, ct) = tilt_rad.sin_cos();
+        let (sa, ca) = azimuth_rad.sin_cos();
+        let z_s = Vector3::new(st * ca, st * sa, ct);
+        let z_w = Vector3::z();
+        let cross = z_w.cross(&z_s);
+        // Horizontal plane: F_S = F_W rotated by the azimuth, so "downhill" is still
+        // defined (the limit of tilt → 0 from the given azimuth).
+        let y_s = if cross.norm() > 1e-12 {
+            cross.normalize()
+        } else {
+            Vector3::new(-sa, ca, 0.0)
+        };
+        let x_s = y_s.cross(&z_s);
+        let world_from_slope = Matrix3::from_columns(&[x_s, y_s, z_s]);
+        let y_a = y_s;
+        let x_a = y_a.cross(&z_w).normalize();
+        let world_from_anchor = Matrix3::from_columns(&[x_a, y_a, z_w]);
+        Self { world_from_slope, world_from_anchor }
+    }
+    pub fn from_params(slope: &SlopeParams) -> Self {
+        Self::new(slope.tilt_deg.to_radians(), slope.azimuth_deg.to_radians())
+    }
+    pub fn x_s(&self) -> Vector3<f64> {
+        self.world_from_slope.column(0).into()
+    }
+    pub fn y_s(&self) -> Vector3<f64> {
+        self.world_from_slope.column(1).into()
+    }
+    pub fn z_s(&self) -> Vector3<f64> {
+        self.world_from_slope.column(2).into()
+    }
+}
+
+/// Link direction in F_A from elevation φ and azimuth δ:
+/// `d_A = [cos δ cos φ, −sin δ, cos δ sin φ]`.
+pub fn link_dir_anchor(phi: f64, delta: f64) -> Vector3<f64> {
+    let (sp, cp) = phi.sin_cos();
+    let (sd, cd) = delta.sin_cos();
+    Vector3::new(cd * cp, -sd, cd * sp)
+}
+
+/// (φ, δ) of a unit link direction expressed in F_A.
+pub fn link_angles(d_anchor: &Vector3<f64>) -> (f64, f64) {
+    let phi = d_anchor.z.atan2(d_anchor.x);
+    let delta = (-d_anchor.y).atan2(d_anchor.x.hypot(d_anchor.z));
+    (phi, delta)
+}
+
+/// ϑ_A of a body z axis (world frame): `−[sin ϑ, cos ϑ] = P_xz z_R / |P_xz z_R|`.
+pub fn theta_a(world_from_anchor: &Matrix3<f64>, z_r_world: &Vector3<f64>) -> f64 {
+    let x = world_from_anchor.column(0).dot(z_r_world);
+    let z = world_from_anchor.column(2).dot(z_r_world);
+    (-x).atan2(-z)
+}

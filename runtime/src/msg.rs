@@ -1,0 +1,184 @@
+//! Every shared-memory message of incline, in one place (SPEC §5).
+//!
+//! Each message is `#[repr(C)]`, `Copy`, fixed size and starts with a [`Header`]:
+//! the CLOCK_MONOTONIC time of the sensor sample it derives from, its own publish
+//! time, and a sequence number, so every hop and the whole chain can be timed.
+//! iceoryx2 matches types by name, size and alignment only, so each type pins a
+//! versioned name in [`TYPE_NAME`](WireType::TYPE_NAME): bump the version whenever a
+//! field changes, even if the size does not.
+
+/// Implemented by every message type; the name is what iceoryx2 compares.
+pub trait WireType: Copy + Default + Send + 'static {
+    const TYPE_NAME: &'static str;
+}
+
+/// Timing and ordering header carried first by every message.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Header {
+    /// CLOCK_MONOTONIC (or simulated) time of the originating sensor sample, ns.
+    pub sample_time_ns: u64,
+    /// Time this message was published, ns (same clock).
+    pub publish_time_ns: u64,
+    /// Per-publisher sequence number, starting at 1.
+    pub seq: u64,
+}
+
+/// Motion-capture pose of the vehicle's body frame (120 Hz).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MocapPose {
+    pub header: Header,
+    pub pos_world_m: [f64; 3],
+    /// Unit quaternion world_from_body, [w, x, y, z].
+    pub quat_world_from_body: [f64; 4],
+}
+
+/// One IMU sample: body rates and specific force (accelerometer), body frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ImuSample {
+    pub header: Header,
+    pub gyro_body_radps: [f64; 3],
+    /// Specific force (acceleration minus gravity), m/s².
+    pub accel_body_mps2: [f64; 3],
+}
+
+/// The estimator's output at IMU rate.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StateEstimate {
+    pub header: Header,
+    pub pos_world_m: [f64; 3],
+    pub vel_world_mps: [f64; 3],
+    /// world_from_body, [w, x, y, z].
+    pub quat_world_from_body: [f64; 4],
+    pub rate_body_radps: [f64; 3],
+    pub gyro_bias_radps: [f64; 3],
+    pub accel_bias_mps2: [f64; 3],
+    /// Diagonal of the error-state covariance: δp, δv, δθ, δb_g, δb_a.
+    pub covariance_diag: [f64; 15],
+    /// Link elevation φ, azimuth δ and their rates (rad, rad/s).
+    pub link_angles_rad: [f64; 2],
+    pub link_rates_radps: [f64; 2],
+    /// Estimated tether tension f̂_L, N.
+    pub tension_n: f64,
+    /// 1 when the link is taut (with hysteresis).
+    pub taut: u8,
+    /// 1 when the mocap has been missing beyond its timeout.
+    pub degraded: u8,
+    pub _pad: [u8; 6],
+}
+
+/// Commanded propeller speeds from the controller (500 Hz).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MotorCommand {
+    pub header: Header,
+    /// Propeller speeds, rad/s, PX4 quad-× order; all finite, within limits.
+    pub rotor_speed_radps: [f64; 4],
+    /// 1 while the motors should spin; 0 commands them stopped.
+    pub armed: u8,
+    /// Mission phase index (see the controller's mission), for recording.
+    pub phase: u8,
+    pub _pad: [u8; 6],
+}
+
+/// What the plant really did (sim only): for reports, recording and tests.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GroundTruth {
+    pub header: Header,
+    pub pos_world_m: [f64; 3],
+    pub vel_world_mps: [f64; 3],
+    pub quat_world_from_body: [f64; 4],
+    pub rate_body_radps: [f64; 3],
+    pub rotor_speed_radps: [f64; 4],
+    pub tension_n: f64,
+    /// Sum of the landers' normal forces, N.
+    pub normal_force_n: f64,
+    /// Number of landers in contact.
+    pub contacts: u8,
+    pub _pad: [u8; 7],
+}
+
+/// The bridge's view of the autopilot link.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LinkStatus {
+    pub header: Header,
+    /// Time of the last autopilot heartbeat, ns (0: never).
+    pub last_heartbeat_ns: u64,
+    /// PX4 custom mode from the heartbeat.
+    pub custom_mode: u32,
+    pub armed: u8,
+    pub offboard: u8,
+    /// 1 when the heartbeat has timed out.
+    pub link_lost: u8,
+    pub _pad: u8,
+    /// Last TIMESYNC round trip, ns.
+    pub timesync_rtt_ns: u64,
+    /// Frames dropped as malformed (bad CRC, truncated, bad signature).
+    pub frames_dropped: u64,
+    pub frames_received: u64,
+}
+
+macro_rules! wire {
+    ($t:ty, $name:literal) => {
+        impl WireType for $t {
+            const TYPE_NAME: &'static str = $name;
+        }
+    };
+}
+wire!(MocapPose, "incline::MocapPose/v1");
+wire!(ImuSample, "incline::ImuSample/v1");
+wire!(StateEstimate, "incline::StateEstimate/v1");
+wire!(MotorCommand, "incline::MotorCommand/v1");
+wire!(GroundTruth, "incline::GroundTruth/v1");
+wire!(LinkStatus, "incline::LinkStatus/v1");
+
+/// iceoryx2 compares the name returned here (with size and alignment), so it is the
+/// pinned [`WireType::TYPE_NAME`], never Rust's own type name.
+#[cfg(feature = "ipc")]
+macro_rules! zero_copy_send {
+    ($($t:ty),*) => {$(
+        // SAFETY: every message is #[repr(C)], Copy, fixed size and made only of
+        // integers, floats and arrays of them (padding is explicit): no pointers, no
+        // heap; the layout is pinned by the test below.
+        unsafe impl iceoryx2::prelude::ZeroCopySend for $t {
+            unsafe fn type_name() -> &'static str {
+                <$t as WireType>::TYPE_NAME
+            }
+        }
+    )*};
+}
+#[cfg(feature = "ipc")]
+zero_copy_send!(MocapPose, ImuSample, StateEstimate, MotorCommand, GroundTruth, LinkStatus);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::{align_of, size_of};
+
+    /// The layout is part of the wire contract: a change here must bump the
+    /// version in the type name.
+    #[test]
+    fn message_layouts_are_pinned() {
+        assert_eq!(size_of::<Header>(), 24);
+        assert_eq!(size_of::<MocapPose>(), 24 + 7 * 8);
+        assert_eq!(size_of::<ImuSample>(), 24 + 6 * 8);
+        assert_eq!(size_of::<StateEstimate>(), 24 + 36 * 8 + 8);
+        assert_eq!(size_of::<MotorCommand>(), 24 + 4 * 8 + 8);
+        assert_eq!(size_of::<GroundTruth>(), 24 + 19 * 8 + 8);
+        assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
+        assert_eq!(align_of::<StateEstimate>(), 8);
+    }
+
+    #[test]
+    fn every_message_starts_with_its_header() {
+        let m = MotorCommand { header: Header { seq: 7, ..Default::default() }, ..Default::default() };
+        let p = &m as *const MotorCommand as *const Header;
+        // SAFETY: MotorCommand is repr(C) with Header as its first field.
+        assert_eq!(unsafe { (*p).seq }, 7);
+    }
+}

@@ -1,0 +1,1 @@
+//! The simulated plant of incline (SPEC §2).
