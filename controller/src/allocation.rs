@@ -40,7 +40,9 @@ impl Allocator {
             a[(2, i)] = r[i].x;
             a[(3, i)] = VehicleParams::ROTOR_SPIN[i] * vehicle.drag_ratio_m;
         }
-        let inv = a.try_inverse().expect("quad-x allocation is invertible for arm > 0, drag ratio > 0");
+        let inv = a
+            .try_inverse()
+            .expect("quad-x allocation is invertible for arm > 0, drag ratio > 0");
         Self {
             wrench_from_thrusts: a,
             thrusts_from_wrench: inv,
@@ -83,10 +85,16 @@ impl Allocator {
         for i in 0..4 {
             let fi = f[i].clamp(self.min_thrust_n, self.max_thrust_n);
             rotor_thrust_n[i] = fi;
-            rotor_speed_radps[i] =
-                (fi / self.thrust_coeff).sqrt().clamp(self.min_speed_radps, self.max_speed_radps);
+            rotor_speed_radps[i] = (fi / self.thrust_coeff)
+                .sqrt()
+                .clamp(self.min_speed_radps, self.max_speed_radps);
         }
-        Allocation { rotor_thrust_n, rotor_speed_radps, yaw_kept, roll_pitch_kept: rp_kept }
+        Allocation {
+            rotor_thrust_n,
+            rotor_speed_radps,
+            yaw_kept,
+            roll_pitch_kept: rp_kept,
+        }
     }
 }
 
@@ -108,7 +116,11 @@ mod tests {
             km, km, -km, -km,
         );
         let a = Allocator::new(&VehicleParams::default());
-        assert!((a.wrench_from_thrusts - golden).norm() < 1e-15, "{}", a.wrench_from_thrusts);
+        assert!(
+            (a.wrench_from_thrusts - golden).norm() < 1e-15,
+            "{}",
+            a.wrench_from_thrusts
+        );
     }
 
     #[test]
@@ -137,14 +149,21 @@ mod tests {
         assert!(out.yaw_kept < 1.0);
         assert!((w[0] - 21.0).abs() < 1e-9);
         assert!((w[1] - 0.1).abs() < 1e-9);
-        assert!(out.rotor_speed_radps.iter().all(|&s| s <= v.max_speed_radps() + 1e-9));
+        assert!(out
+            .rotor_speed_radps
+            .iter()
+            .all(|&s| s <= v.max_speed_radps() + 1e-9));
     }
 
     #[test]
     fn speeds_stay_within_limits_for_absurd_demands() {
         let v = VehicleParams::default();
         let a = Allocator::new(&v);
-        for (t, tau) in [(1e6, Vector3::new(1e3, -1e3, 1e3)), (-5.0, Vector3::zeros()), (0.0, Vector3::new(-9.0, 9.0, 0.0))] {
+        for (t, tau) in [
+            (1e6, Vector3::new(1e3, -1e3, 1e3)),
+            (-5.0, Vector3::zeros()),
+            (0.0, Vector3::new(-9.0, 9.0, 0.0)),
+        ] {
             let out = a.allocate(t, &tau);
             for s in out.rotor_speed_radps {
                 assert!(s >= v.idle_speed_radps - 1e-9 && s <= v.max_speed_radps() + 1e-9);

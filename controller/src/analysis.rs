@@ -123,10 +123,18 @@ mod tests {
     #[test]
     fn paper_experiment_values_are_reproduced() {
         let a = defaults();
-        assert!((a.phi_rad.to_degrees() - -21.3).abs() < 0.05, "phi {}", a.phi_rad.to_degrees());
+        assert!(
+            (a.phi_rad.to_degrees() - -21.3).abs() < 0.05,
+            "phi {}",
+            a.phi_rad.to_degrees()
+        );
         assert!(a.delta_rad.to_degrees().abs() < 1e-9);
         assert!((a.theta_a_rad.to_degrees() - 30.0).abs() < 1e-9);
-        assert!((a.tension_n - 4.96).abs() < 0.005, "tension {}", a.tension_n);
+        assert!(
+            (a.tension_n - 4.96).abs() < 0.005,
+            "tension {}",
+            a.tension_n
+        );
         assert!((a.thrust_n - 9.25).abs() < 0.005, "thrust {}", a.thrust_n);
         assert!(a.tension_holds_after_touchdown);
         assert!(a.friction_needed_n < 1e-12);
@@ -143,19 +151,39 @@ mod tests {
     fn free_flight_needs_friction_above_slope_tangent() {
         let v = VehicleParams::default();
         let t = TetherParams::default();
-        let low = SlopeParams { friction: 0.3, ..SlopeParams::default() };
+        let low = SlopeParams {
+            friction: 0.3,
+            ..SlopeParams::default()
+        };
         let a = analyze(&v, &low, &t, Vector3::zeros()).unwrap();
         assert!(!a.free_flight_feasible, "tan 30° = 0.577 > μ = 0.3");
         assert!(a.tension_holds_after_touchdown, "the tether can");
-        let high = SlopeParams { friction: 0.6, ..SlopeParams::default() };
-        assert!(analyze(&v, &high, &t, Vector3::zeros()).unwrap().free_flight_feasible);
+        let high = SlopeParams {
+            friction: 0.6,
+            ..SlopeParams::default()
+        };
+        assert!(
+            analyze(&v, &high, &t, Vector3::zeros())
+                .unwrap()
+                .free_flight_feasible
+        );
     }
 
     #[test]
     fn anchor_is_one_cable_length_from_the_touchdown_centre_of_mass() {
         let p = Vector3::new(0.3, -0.2, 0.1);
-        let slope = SlopeParams { tilt_deg: 45.0, azimuth_deg: 70.0, ..SlopeParams::default() };
-        let a = analyze(&VehicleParams::default(), &slope, &TetherParams::default(), p).unwrap();
+        let slope = SlopeParams {
+            tilt_deg: 45.0,
+            azimuth_deg: 70.0,
+            ..SlopeParams::default()
+        };
+        let a = analyze(
+            &VehicleParams::default(),
+            &slope,
+            &TetherParams::default(),
+            p,
+        )
+        .unwrap();
         let dist = (a.touchdown_pos_world_m - a.anchor_world_m).norm();
         assert!((dist - 1.0).abs() < 1e-12);
         // h_A is the anchor's height above the plane.
@@ -165,8 +193,16 @@ mod tests {
 
     #[test]
     fn too_short_a_link_is_an_error() {
-        let t = TetherParams { length_m: 0.1, anchor_height_m: 0.0 };
-        let r = analyze(&VehicleParams::default(), &SlopeParams::default(), &t, Vector3::zeros());
+        let t = TetherParams {
+            length_m: 0.1,
+            anchor_height_m: 0.0,
+        };
+        let r = analyze(
+            &VehicleParams::default(),
+            &SlopeParams::default(),
+            &t,
+            Vector3::zeros(),
+        );
         assert!(matches!(r, Err(AnalysisError::LinkTooShort(_))));
     }
 }

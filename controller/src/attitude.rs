@@ -19,7 +19,10 @@ pub struct AttitudeGains {
 impl Default for AttitudeGains {
     fn default() -> Self {
         // ≈ 15 rad/s, critically damped on roll/pitch: 4× the outer loop.
-        Self { kr: [225.0, 225.0, 64.0], kw: [30.0, 30.0, 16.0] }
+        Self {
+            kr: [225.0, 225.0, 64.0],
+            kw: [30.0, 30.0, 16.0],
+        }
     }
 }
 
@@ -81,7 +84,14 @@ mod tests {
     fn zero_error_gives_zero_torque() {
         let r = Rotation3::from_euler_angles(0.1, -0.2, 0.3).into_inner();
         let j = Matrix3::from_diagonal(&Vector3::new(0.015, 0.015, 0.025));
-        let tau = attitude_control(&r, &Vector3::zeros(), &r, &Vector3::zeros(), &j, &AttitudeGains::default());
+        let tau = attitude_control(
+            &r,
+            &Vector3::zeros(),
+            &r,
+            &Vector3::zeros(),
+            &j,
+            &AttitudeGains::default(),
+        );
         assert!(tau.norm() < 1e-15);
     }
 
@@ -104,7 +114,8 @@ mod tests {
         for base in bases {
             for axis in axes {
                 for angle in [-150f64, -60.0, -5.0, 5.0, 60.0, 150.0] {
-                    let off = Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle.to_radians());
+                    let off =
+                        Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle.to_radians());
                     let r0 = base * off.matrix();
                     let (r, w) = integrate(r0, Vector3::new(0.5, -0.3, 0.2), base, 3.0);
                     let err = Rotation3::from_matrix(&(base.transpose() * r)).angle();

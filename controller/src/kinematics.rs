@@ -14,7 +14,11 @@ pub fn jacobian(q: &Vector2<f64>, length_m: f64) -> Matrix3x2<f64> {
 }
 
 /// `J̇_q q̇` (anchor frame).
-pub fn jacobian_dot_times_rate(q: &Vector2<f64>, q_dot: &Vector2<f64>, length_m: f64) -> Vector3<f64> {
+pub fn jacobian_dot_times_rate(
+    q: &Vector2<f64>,
+    q_dot: &Vector2<f64>,
+    length_m: f64,
+) -> Vector3<f64> {
     let (sp, cp) = q.x.sin_cos();
     let (sd, cd) = q.y.sin_cos();
     let (pd, dd) = (q_dot.x, q_dot.y);
@@ -62,7 +66,13 @@ pub fn link_state(
     let c1 = j.column(1);
     let n0 = c0.norm_squared().max(1e-12);
     let q_dot = Vector2::new(c0.dot(&v_a) / n0, c1.dot(&v_a) / c1.norm_squared());
-    LinkState { q, q_dot, dir_world: dir, radius_m: radius, radius_rate_mps: dir.dot(vel_world_mps) }
+    LinkState {
+        q,
+        q_dot,
+        dir_world: dir,
+        radius_m: radius,
+        radius_rate_mps: dir.dot(vel_world_mps),
+    }
 }
 
 /// Link direction in the world frame for generalized coordinates q.
@@ -195,6 +205,8 @@ mod tests {
         // d·z_R = 0 ⇔ d parallel to z̄ in the xz plane... T's columns parallel.
         let q = Vector2::new(0.0, 0.0); // d = x_A
         let theta = -std::f64::consts::FRAC_PI_2; // z̄ = [1, 0]: parallel to P_xz d
-        assert!(nominal_tension(&q, &Vector2::zeros(), &Vector2::zeros(), theta, 1.0, 1.0).is_none());
+        assert!(
+            nominal_tension(&q, &Vector2::zeros(), &Vector2::zeros(), theta, 1.0, 1.0).is_none()
+        );
     }
 }

@@ -22,4 +22,6 @@ pub mod mission;
 pub mod reference;
 pub mod tethered;
 
-pub use mission::{ControlOutput, Controller, ControllerParams, LandingParams, Phase, Scenario, VehicleState};
+pub use mission::{
+    ControlOutput, Controller, ControllerParams, LandingParams, Phase, Scenario, VehicleState,
+};

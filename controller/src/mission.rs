@@ -10,8 +10,12 @@ use crate::allocation::Allocator;
 use crate::analysis::{analyze, AnalysisError, LandingAnalysis};
 use crate::attitude::{attitude_control, AttitudeGains};
 use crate::kinematics::{link_dir_world, link_state};
-use crate::reference::{check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, Spline};
-use crate::tethered::{attitude_from_z_and_yaw, outer_loop, FlatReference, OuterGains, TetherModel};
+use crate::reference::{
+    check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, Spline,
+};
+use crate::tethered::{
+    attitude_from_z_and_yaw, outer_loop, FlatReference, OuterGains, TetherModel,
+};
 use incline_runtime::model::{theta_a, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
 use nalgebra::{Matrix3, Vector2, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
@@ -192,8 +196,18 @@ pub fn tethered_hover(
     let thrust_vec = model.mass_kg * GRAVITY_MPS2 * Vector3::z() + tension_n * d;
     let z_r = -thrust_vec.normalize();
     let r = attitude_from_z_and_yaw(&z_r, yaw_rad);
-    let y = Vector4::new(phi_rad, 0.0, theta_a(&model.world_from_anchor, &z_r), yaw_rad);
-    (y, model.anchor_world_m + model.length_m * d, r, thrust_vec.norm())
+    let y = Vector4::new(
+        phi_rad,
+        0.0,
+        theta_a(&model.world_from_anchor, &z_r),
+        yaw_rad,
+    );
+    (
+        y,
+        model.anchor_world_m + model.length_m * d,
+        r,
+        thrust_vec.norm(),
+    )
 }
 
 /// The 500 Hz tethered controller with its mission.
@@ -246,21 +260,32 @@ impl Controller {
             world_from_anchor: analysis.frames.world_from_anchor,
         };
         let yaw = slope.azimuth_deg.to_radians() + landing.yaw_offset_deg.to_radians();
-        let (y_hover, _, _, _) =
-            tethered_hover(&model, landing.hover_elevation_deg.to_radians(), landing.hover_tension_n, yaw);
+        let (y_hover, _, _, _) = tethered_hover(
+            &model,
+            landing.hover_elevation_deg.to_radians(),
+            landing.hover_tension_n,
+            yaw,
+        );
         if !(landing.hover_tension_n > 0.0) {
             return Err(ControllerError::BadHover(landing.hover_elevation_deg));
         }
         // Touchdown target pressed `press_m` into the slope: z_S·d = (h_R − h_A − press)/l.
         let frames = analysis.frames;
-        let k = (vehicle.lander_height_m - tether.anchor_height_m - landing.press_m) / tether.length_m;
+        let k =
+            (vehicle.lander_height_m - tether.anchor_height_m - landing.press_m) / tether.length_m;
         let d = (1.0 - k * k).max(0.0).sqrt() * frames.x_s() + k * frames.z_s();
-        let (phi, delta) = incline_runtime::model::link_angles(&(frames.world_from_anchor.transpose() * d));
+        let (phi, delta) =
+            incline_runtime::model::link_angles(&(frames.world_from_anchor.transpose() * d));
         let y_land = Vector4::new(phi, delta, analysis.theta_a_rad, yaw);
         let land_attitude = attitude_from_z_and_yaw(&-frames.z_s(), yaw);
         let land_thrust_n = crate::tethered::nominal_setpoint(
             &model,
-            &FlatReference { q: Vector2::new(phi, delta), theta_a_rad: analysis.theta_a_rad, yaw_rad: yaw, ..Default::default() },
+            &FlatReference {
+                q: Vector2::new(phi, delta),
+                theta_a_rad: analysis.theta_a_rad,
+                yaw_rad: yaw,
+                ..Default::default()
+            },
         )
         .map(|s| s.thrust_n)
         .unwrap_or(analysis.thrust_n);
@@ -356,11 +381,21 @@ impl Controller {
         );
         let z_r: Vector3<f64> = s.world_from_body.column(2).into();
         let x_b: Vector3<f64> = s.world_from_body.column(0).into();
-        Vector4::new(link.q.x, link.q.y, theta_a(&self.model.world_from_anchor, &z_r), x_b.y.atan2(x_b.x))
+        Vector4::new(
+            link.q.x,
+            link.q.y,
+            theta_a(&self.model.world_from_anchor, &z_r),
+            x_b.y.atan2(x_b.x),
+        )
     }
 
     /// Plans a spline from the current flat output; on an infeasible plan, aborts.
-    fn plan(&mut self, s: &VehicleState, target: FlatOutput, duration_s: f64) -> Result<(), Infeasible> {
+    fn plan(
+        &mut self,
+        s: &VehicleState,
+        target: FlatOutput,
+        duration_s: f64,
+    ) -> Result<(), Infeasible> {
         let mut start = self.measured_output(s);
         // Keep the planned yaw: it is free (Sec. V-C) and the measured one is noisy.
         start[3] = self.spline.eval(s.t_s - self.spline_start_s).0[3];
@@ -431,7 +466,8 @@ impl Controller {
                 }
             }
             Phase::MotorsOff
-                if self.scenario == Scenario::Takeoff && in_phase >= p.motors_off_before_takeoff_s =>
+                if self.scenario == Scenario::Takeoff
+                    && in_phase >= p.motors_off_before_takeoff_s =>
             {
                 self.enter(Phase::SpinUp, t);
             }
@@ -462,7 +498,9 @@ impl Controller {
     pub fn step(&mut self, s: &VehicleState) -> ControlOutput {
         if !s.is_finite() {
             self.rejected_nonfinite += 1;
-            return self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros()));
+            return self
+                .last_output
+                .unwrap_or_else(|| self.stopped(Vector3::zeros()));
         }
         if !self.started {
             self.started = true;
@@ -496,14 +534,19 @@ impl Controller {
                         sp.nominal_tension_n,
                         reference,
                     ),
-                    None => self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros())),
+                    None => self
+                        .last_output
+                        .unwrap_or_else(|| self.stopped(Vector3::zeros())),
                 }
             }
         };
-        let finite = out.rotor_speed_radps.iter().all(|w| w.is_finite()) && out.thrust_n.is_finite();
+        let finite =
+            out.rotor_speed_radps.iter().all(|w| w.is_finite()) && out.thrust_n.is_finite();
         if !finite {
             self.rejected_nonfinite += 1;
-            return self.last_output.unwrap_or_else(|| self.stopped(Vector3::zeros()));
+            return self
+                .last_output
+                .unwrap_or_else(|| self.stopped(Vector3::zeros()));
         }
         self.last_output = Some(out);
         out

@@ -44,7 +44,12 @@ impl Spline {
     pub fn new(start: FlatOutput, end: FlatOutput, duration_s: f64) -> Self {
         let mut delta = end - start;
         delta[3] = angle_diff(start[3], end[3]);
-        Self { start, end, duration_s: duration_s.max(1e-3), delta }
+        Self {
+            start,
+            end,
+            duration_s: duration_s.max(1e-3),
+            delta,
+        }
     }
 
     /// A spline that stays at `y`.
@@ -72,7 +77,9 @@ impl Spline {
                 nominal_setpoint(model, &self.flat_sample(t_s - h)),
                 nominal_setpoint(model, &self.flat_sample(t_s + h)),
             ) {
-                let rel = Rotation3::from_matrix_unchecked(a.world_from_body.transpose() * b.world_from_body);
+                let rel = Rotation3::from_matrix_unchecked(
+                    a.world_from_body.transpose() * b.world_from_body,
+                );
                 r.rate_body_radps = rel.scaled_axis() / (2.0 * h);
             }
         }
@@ -118,9 +125,18 @@ pub struct FeasibilityReport {
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Infeasible {
     #[error("nominal tension {tension_n:.3} N below {required_n:.3} N at t = {t_s:.2} s")]
-    Tension { t_s: f64, tension_n: f64, required_n: f64 },
+    Tension {
+        t_s: f64,
+        tension_n: f64,
+        required_n: f64,
+    },
     #[error("thrust {thrust_n:.2} N outside [{min_n:.2}, {max_n:.2}] N at t = {t_s:.2} s")]
-    Thrust { t_s: f64, thrust_n: f64, min_n: f64, max_n: f64 },
+    Thrust {
+        t_s: f64,
+        thrust_n: f64,
+        min_n: f64,
+        max_n: f64,
+    },
     #[error("no nominal tension (link along the thrust) at t = {t_s:.2} s")]
     Singular { t_s: f64 },
 }
@@ -132,9 +148,12 @@ pub fn check_feasibility(
     limits: &FeasibilityLimits,
 ) -> Result<FeasibilityReport, Infeasible> {
     const SAMPLES: usize = 400;
-    let end_tension = |t: f64| nominal_setpoint(model, &spline.flat_sample(t)).map(|s| s.nominal_tension_n);
+    let end_tension =
+        |t: f64| nominal_setpoint(model, &spline.flat_sample(t)).map(|s| s.nominal_tension_n);
     let t0 = end_tension(0.0).ok_or(Infeasible::Singular { t_s: 0.0 })?;
-    let t1 = end_tension(spline.duration_s).ok_or(Infeasible::Singular { t_s: spline.duration_s })?;
+    let t1 = end_tension(spline.duration_s).ok_or(Infeasible::Singular {
+        t_s: spline.duration_s,
+    })?;
     let required = limits.min_tension_n.min(t0 - 1e-6).min(t1 - 1e-6).max(0.0);
     let span = limits.max_rotor_thrust_n - limits.min_rotor_thrust_n;
     let max_thrust = 4.0 * (limits.max_rotor_thrust_n - limits.torque_margin * span);
@@ -147,12 +166,22 @@ pub fn check_feasibility(
     };
     for i in 0..=SAMPLES {
         let t = spline.duration_s * i as f64 / SAMPLES as f64;
-        let sp = nominal_setpoint(model, &spline.flat_sample(t)).ok_or(Infeasible::Singular { t_s: t })?;
+        let sp = nominal_setpoint(model, &spline.flat_sample(t))
+            .ok_or(Infeasible::Singular { t_s: t })?;
         if sp.nominal_tension_n < required {
-            return Err(Infeasible::Tension { t_s: t, tension_n: sp.nominal_tension_n, required_n: required });
+            return Err(Infeasible::Tension {
+                t_s: t,
+                tension_n: sp.nominal_tension_n,
+                required_n: required,
+            });
         }
         if sp.thrust_n > max_thrust || sp.thrust_n < min_thrust {
-            return Err(Infeasible::Thrust { t_s: t, thrust_n: sp.thrust_n, min_n: min_thrust, max_n: max_thrust });
+            return Err(Infeasible::Thrust {
+                t_s: t,
+                thrust_n: sp.thrust_n,
+                min_n: min_thrust,
+                max_n: max_thrust,
+            });
         }
         report.min_tension_n = report.min_tension_n.min(sp.nominal_tension_n);
         report.max_thrust_n = report.max_thrust_n.max(sp.thrust_n);
@@ -188,18 +217,32 @@ mod tests {
 
     #[test]
     fn yaw_takes_the_short_way_round() {
-        let s = Spline::new(Vector4::new(0.0, 0.0, 0.0, 3.0), Vector4::new(0.0, 0.0, 0.0, -3.0), 2.0);
+        let s = Spline::new(
+            Vector4::new(0.0, 0.0, 0.0, 3.0),
+            Vector4::new(0.0, 0.0, 0.0, -3.0),
+            2.0,
+        );
         let (y, _, _) = s.eval(1.0);
         assert!(y[3] > 3.0, "passes through π, not 0: {}", y[3]);
     }
 
     fn model() -> TetherModel {
         let f = SlopeFrames::new(30f64.to_radians(), 0.0);
-        TetherModel { mass_kg: 1.0, length_m: 1.0, anchor_world_m: Vector3::zeros(), world_from_anchor: f.world_from_anchor }
+        TetherModel {
+            mass_kg: 1.0,
+            length_m: 1.0,
+            anchor_world_m: Vector3::zeros(),
+            world_from_anchor: f.world_from_anchor,
+        }
     }
 
     fn limits() -> FeasibilityLimits {
-        FeasibilityLimits { min_tension_n: 0.5, min_rotor_thrust_n: 0.165, max_rotor_thrust_n: 6.0, torque_margin: 0.1 }
+        FeasibilityLimits {
+            min_tension_n: 0.5,
+            min_rotor_thrust_n: 0.165,
+            max_rotor_thrust_n: 6.0,
+            torque_margin: 0.1,
+        }
     }
 
     #[test]
@@ -210,7 +253,13 @@ mod tests {
         assert!(ok.min_tension_n > 0.5 && ok.max_thrust_n < 24.0);
         // Swinging down 56° in 0.6 s needs the cable to push: tension goes negative.
         let fast = check_feasibility(&Spline::new(start, end, 0.6), &model(), &limits());
-        assert!(matches!(fast, Err(Infeasible::Tension { .. }) | Err(Infeasible::Thrust { .. })), "{fast:?}");
+        assert!(
+            matches!(
+                fast,
+                Err(Infeasible::Tension { .. }) | Err(Infeasible::Thrust { .. })
+            ),
+            "{fast:?}"
+        );
     }
 
     #[test]

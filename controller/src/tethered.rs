@@ -30,7 +30,12 @@ pub struct OuterGains {
 
 impl Default for OuterGains {
     fn default() -> Self {
-        Self { kp: [16.0, 16.0], kd: [8.0, 8.0], radial_kp: 16.0, radial_kd: 8.0 }
+        Self {
+            kp: [16.0, 16.0],
+            kd: [8.0, 8.0],
+            radial_kp: 16.0,
+            radial_kd: 8.0,
+        }
     }
 }
 
@@ -103,7 +108,8 @@ pub fn outer_loop(
         + Vector2::new(gains.kd[0] * e_dot.x, gains.kd[1] * e_dot.y)
         + Vector2::new(gains.kp[0] * e.x, gains.kp[1] * e.y);
     let l = model.length_m;
-    let acc_anchor = jacobian(&link.q, l) * q_ddot_star + jacobian_dot_times_rate(&link.q, &link.q_dot, l);
+    let acc_anchor =
+        jacobian(&link.q, l) * q_ddot_star + jacobian_dot_times_rate(&link.q, &link.q_dot, l);
     let a_radial = gains.radial_kp * (l - link.radius_m) - gains.radial_kd * link.radius_rate_mps;
     let m = model.mass_kg;
     let d = link.dir_world;
@@ -124,7 +130,10 @@ pub fn outer_loop(
 }
 
 /// The attitude and thrust the reference needs with zero tracking error.
-pub fn nominal_setpoint(model: &TetherModel, reference: &FlatReference) -> Option<AttitudeSetpoint> {
+pub fn nominal_setpoint(
+    model: &TetherModel,
+    reference: &FlatReference,
+) -> Option<AttitudeSetpoint> {
     let l = model.length_m;
     let dir = crate::kinematics::link_dir_world(&reference.q, &model.world_from_anchor);
     let link = LinkState {
@@ -164,7 +173,8 @@ mod tests {
         assert!((theta_a(&frames.world_from_anchor, &z_r) - reference.theta_a_rad).abs() < 1e-9);
         // Force balance: −f_R z_R − m g z − f_L d = 0.
         let d = link_dir_world(&reference.q, &frames.world_from_anchor);
-        let residual: Vector3<f64> = -sp.thrust_n * z_r - 9.81 * Vector3::<f64>::z() - sp.nominal_tension_n * d;
+        let residual: Vector3<f64> =
+            -sp.thrust_n * z_r - 9.81 * Vector3::<f64>::z() - sp.nominal_tension_n * d;
         assert!(residual.norm() < 1e-9);
         // R* is a rotation with the requested yaw of its x axis.
         let r = sp.world_from_body;
@@ -187,17 +197,27 @@ mod tests {
             anchor_world_m: Vector3::zeros(),
             world_from_anchor: frames.world_from_anchor,
         };
-        let reference =
-            FlatReference { q: Vector2::new(0.6, 0.0), theta_a_rad: 0.3, ..Default::default() };
+        let reference = FlatReference {
+            q: Vector2::new(0.6, 0.0),
+            theta_a_rad: 0.3,
+            ..Default::default()
+        };
         let behind = Vector2::new(0.5, 0.0);
         let dir = link_dir_world(&behind, &frames.world_from_anchor);
-        let link = LinkState { q: behind, q_dot: Vector2::zeros(), dir_world: dir, radius_m: 1.0, radius_rate_mps: 0.0 };
+        let link = LinkState {
+            q: behind,
+            q_dot: Vector2::zeros(),
+            dir_world: dir,
+            radius_m: 1.0,
+            radius_rate_mps: 0.0,
+        };
         let sp = outer_loop(&model, &OuterGains::default(), &link, &reference).unwrap();
         let nominal = nominal_setpoint(&model, &reference).unwrap();
         // Thrust vector (−f_R z_R) gains a component along +∂p/∂φ.
         let thrust_vec = -sp.thrust_n * sp.world_from_body.column(2);
         let thrust_nom = -nominal.thrust_n * nominal.world_from_body.column(2);
-        let tangent = frames.world_from_anchor * crate::kinematics::jacobian(&behind, 1.0).column(0);
+        let tangent =
+            frames.world_from_anchor * crate::kinematics::jacobian(&behind, 1.0).column(0);
         assert!((thrust_vec - thrust_nom).dot(&tangent) > 0.0);
     }
 }

@@ -49,7 +49,7 @@ impl Default for VehicleParams {
             idle_speed_radps: 100.0,
             motor_time_constant_s: 0.02,
             lander_height_m: 0.20,
-            lander_half_span_m: 0.12,
+            lander_half_span_m: 0.18,
             tether_attach_body_m: [0.0; 3],
         }
     }
@@ -110,7 +110,12 @@ pub struct SlopeParams {
 
 impl Default for SlopeParams {
     fn default() -> Self {
-        Self { tilt_deg: 30.0, azimuth_deg: 0.0, friction: 0.5, adhesion_n: 0.0 }
+        Self {
+            tilt_deg: 30.0,
+            azimuth_deg: 0.0,
+            friction: 0.5,
+            adhesion_n: 0.0,
+        }
     }
 }
 
@@ -126,7 +131,10 @@ pub struct TetherParams {
 
 impl Default for TetherParams {
     fn default() -> Self {
-        Self { length_m: 1.0, anchor_height_m: 0.0487 }
+        Self {
+            length_m: 1.0,
+            anchor_height_m: 0.0487,
+        }
     }
 }
 
@@ -159,7 +167,10 @@ impl SlopeFrames {
         let y_a = y_s;
         let x_a = y_a.cross(&z_w).normalize();
         let world_from_anchor = Matrix3::from_columns(&[x_a, y_a, z_w]);
-        Self { world_from_slope, world_from_anchor }
+        Self {
+            world_from_slope,
+            world_from_anchor,
+        }
     }
     pub fn from_params(slope: &SlopeParams) -> Self {
         Self::new(slope.tilt_deg.to_radians(), slope.azimuth_deg.to_radians())

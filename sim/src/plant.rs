@@ -1,0 +1,331 @@
+//! The tethered quadrotor plant (SPEC §2): a rigid body with four lagged rotors, a
+//! unilateral stiff-damped tether, and lander contact with a slope plane with
+//! Coulomb friction (stick-slip through a tangential spring per foot).
+//!
+//! Integration: semi-implicit (symplectic) Euler with the rotation updated through
+//! the exponential map, at a fixed step well below the stiffest mode's period.
+//! Springs are damped, so the total energy never grows (tested).
+
+use incline_runtime::model::{SlopeFrames, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Stiffness and damping of the compliant parts and the physics step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhysicsParams {
+    /// Physics step, s (1e-5..=1e-3).
+    pub dt_s: f64,
+    /// Tether axial stiffness, N/m (> 0). 5e4 stretches 0.1 mm under 5 N.
+    pub tether_stiffness_npm: f64,
+    /// Tether axial damping, N s/m (>= 0).
+    pub tether_damping_nspm: f64,
+    /// Normal stiffness of one lander foot, N/m (> 0).
+    pub contact_stiffness_npm: f64,
+    /// Normal damping of one foot, N s/m (>= 0).
+    pub contact_damping_nspm: f64,
+    /// Tangential (stiction) stiffness of one foot, N/m (> 0).
+    pub friction_stiffness_npm: f64,
+    /// Tangential damping of one foot, N s/m (>= 0).
+    pub friction_damping_nspm: f64,
+}
+
+impl Default for PhysicsParams {
+    fn default() -> Self {
+        Self {
+            dt_s: 2.5e-4,
+            tether_stiffness_npm: 5.0e4,
+            tether_damping_nspm: 150.0,
+            contact_stiffness_npm: 2.0e4,
+            contact_damping_nspm: 60.0,
+            friction_stiffness_npm: 2.0e4,
+            friction_damping_nspm: 60.0,
+        }
+    }
+}
+
+/// Everything the plant needs: the true vehicle, slope and tether, and where the
+/// anchor and the slope plane are.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantParams {
+    pub vehicle: VehicleParams,
+    pub slope: SlopeParams,
+    pub tether: TetherParams,
+    pub physics: PhysicsParams,
+    pub anchor_world_m: Vector3<f64>,
+    /// A point of the slope plane (the landing point), m.
+    pub plane_point_world_m: Vector3<f64>,
+    /// Whether the tether is hooked to the anchor.
+    pub tethered: bool,
+}
+
+/// The plant's state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlantState {
+    pub pos_world_m: Vector3<f64>,
+    pub vel_world_mps: Vector3<f64>,
+    pub world_from_body: UnitQuaternion<f64>,
+    pub rate_body_radps: Vector3<f64>,
+    pub rotor_speed_radps: [f64; 4],
+    /// Stiction anchor of each foot on the plane (None: foot not in contact).
+    stick_world_m: [Option<Vector3<f64>>; 4],
+}
+
+impl PlantState {
+    pub fn at_rest(
+        pos_world_m: Vector3<f64>,
+        world_from_body: UnitQuaternion<f64>,
+        rotor_speed_radps: [f64; 4],
+    ) -> Self {
+        Self {
+            pos_world_m,
+            vel_world_mps: Vector3::zeros(),
+            world_from_body,
+            rate_body_radps: Vector3::zeros(),
+            rotor_speed_radps,
+            stick_world_m: [None; 4],
+        }
+    }
+}
+
+/// Forces of one evaluation, for reports and sensors.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlantForces {
+    /// p̈ (world), m/s².
+    pub accel_world_mps2: Vector3<f64>,
+    /// ω̇ (body), rad/s².
+    pub ang_accel_body_radps2: Vector3<f64>,
+    pub tension_n: f64,
+    pub thrust_n: f64,
+    pub normal_force_n: f64,
+    pub friction_force_n: f64,
+    /// Number of feet in contact.
+    pub contacts: u8,
+}
+
+/// The tethered plant.
+#[derive(Debug, Clone)]
+pub struct Plant {
+    p: PlantParams,
+    frames: SlopeFrames,
+    inertia: Matrix3<f64>,
+    inertia_inv: Matrix3<f64>,
+    rotors_body_m: [Vector3<f64>; 4],
+    feet_body_m: [Vector3<f64>; 4],
+    max_speed_radps: f64,
+    pub state: PlantState,
+    last: PlantForces,
+}
+
+impl Plant {
+    pub fn new(params: PlantParams, state: PlantState) -> Self {
+        let frames = SlopeFrames::from_params(&params.slope);
+        let inertia = params.vehicle.inertia();
+        Self {
+            frames,
+            inertia,
+            inertia_inv: inertia.try_inverse().unwrap_or_else(Matrix3::identity),
+            rotors_body_m: params.vehicle.rotor_positions_body_m(),
+            feet_body_m: params.vehicle.lander_positions_body_m(),
+            max_speed_radps: params.vehicle.max_speed_radps(),
+            p: params,
+            state,
+            last: PlantForces::default(),
+        }
+    }
+
+    pub fn params(&self) -> &PlantParams {
+        &self.p
+    }
+    pub fn frames(&self) -> &SlopeFrames {
+        &self.frames
+    }
+    /// Forces of the last step.
+    pub fn forces(&self) -> &PlantForces {
+        &self.last
+    }
+    pub fn set_tethered(&mut self, tethered: bool) {
+        self.p.tethered = tethered;
+    }
+
+    /// Where the feet are, world frame.
+    pub fn feet_world_m(&self) -> [Vector3<f64>; 4] {
+        let r = self.state.world_from_body;
+        let p = self.state.pos_world_m;
+        self.feet_body_m.map(|f| p + r * f)
+    }
+
+    /// Net force and torque at the current state (does not change it).
+    pub fn evaluate(&self, state: &PlantState) -> (PlantForces, [Option<Vector3<f64>>; 4]) {
+        let v = &self.p.vehicle;
+        let ph = &self.p.physics;
+        let r = state.world_from_body.to_rotation_matrix();
+        let rm = r.matrix();
+        let z_r: Vector3<f64> = rm.column(2).into();
+        let w = &state.rate_body_radps;
+
+        // Rotors: thrust −f z_R at each rotor, drag torque about z_R.
+        let mut thrust = 0.0;
+        let mut torque_body = Vector3::zeros();
+        for i in 0..4 {
+            let f = v.thrust_coeff * state.rotor_speed_radps[i] * state.rotor_speed_radps[i];
+            thrust += f;
+            let ri = &self.rotors_body_m[i];
+            torque_body += Vector3::new(
+                -ri.y * f,
+                ri.x * f,
+                VehicleParams::ROTOR_SPIN[i] * v.drag_ratio_m * f,
+            );
+        }
+        let mut force = -v.mass_kg * GRAVITY_MPS2 * Vector3::z() - thrust * z_r;
+
+        // Tether: unilateral spring-damper along d from the anchor.
+        let mut tension = 0.0;
+        if self.p.tethered {
+            let att_body = Vector3::from(v.tether_attach_body_m);
+            let att = state.pos_world_m + r * att_body;
+            let rel = att - self.p.anchor_world_m;
+            let dist = rel.norm();
+            if dist > self.p.tether.length_m && dist > 1e-9 {
+                let d = rel / dist;
+                let att_vel = state.vel_world_mps + r * w.cross(&att_body);
+                let f = ph.tether_stiffness_npm * (dist - self.p.tether.length_m)
+                    + ph.tether_damping_nspm * d.dot(&att_vel);
+                if f > 0.0 {
+                    tension = f;
+                    force -= f * d;
+                    torque_body += att_body.cross(&(r.inverse() * (-f * d)));
+                }
+            }
+        }
+
+        // Contact: each foot below the plane pushes back along n_S; friction through
+        // a stiction spring capped by the Coulomb cone.
+        let n = self.frames.z_s();
+        let mut normal_total = 0.0;
+        let mut friction_total = 0.0;
+        let mut contacts = 0u8;
+        let mut sticks = state.stick_world_m;
+        let adhesion_per_foot = self.p.slope.adhesion_n / 4.0;
+        for i in 0..4 {
+            let fb = &self.feet_body_m[i];
+            let foot = state.pos_world_m + r * fb;
+            let pen = n.dot(&(foot - self.p.plane_point_world_m));
+            if pen >= 0.0 {
+                sticks[i] = None;
+                continue;
+            }
+            let foot_vel = state.vel_world_mps + r * w.cross(fb);
+            let vn = n.dot(&foot_vel);
+            let fn_ = (-ph.contact_stiffness_npm * pen - ph.contact_damping_nspm * vn)
+                .max(adhesion_per_foot);
+            let on_plane = foot - pen * n;
+            let stick = sticks[i].unwrap_or(on_plane);
+            let vt = foot_vel - vn * n;
+            let mut ft =
+                -ph.friction_stiffness_npm * (on_plane - stick) - ph.friction_damping_nspm * vt;
+            let cap = self.p.slope.friction * fn_.max(0.0);
+            let mag = ft.norm();
+            let new_stick = if mag > cap {
+                // Sliding: the force sits on the cone; drag the stiction point along.
+                ft = if mag > 0.0 { ft * (cap / mag) } else { ft };
+                // ft = −k (on_plane − stick) − c v_t  ⇒  stick = on_plane + (ft + c v_t)/k.
+                on_plane + (ft + ph.friction_damping_nspm * vt) / ph.friction_stiffness_npm
+            } else {
+                stick
+            };
+            sticks[i] = Some(new_stick);
+            let f_foot = fn_ * n + ft;
+            force += f_foot;
+            torque_body += fb.cross(&(r.inverse() * f_foot));
+            normal_total += fn_;
+            friction_total += ft.norm();
+            contacts += 1;
+        }
+
+        let accel = force / v.mass_kg;
+        let ang_accel = self.inertia_inv * ((self.inertia * w).cross(w) + torque_body);
+        (
+            PlantForces {
+                accel_world_mps2: accel,
+                ang_accel_body_radps2: ang_accel,
+                tension_n: tension,
+                thrust_n: thrust,
+                normal_force_n: normal_total,
+                friction_force_n: friction_total,
+                contacts,
+            },
+            sticks,
+        )
+    }
+
+    /// Advances one physics step with the rotor speed command (rad/s) applied by the
+    /// ESCs; `armed = false` stops the rotors.
+    pub fn step(&mut self, rotor_cmd_radps: &[f64; 4], armed: bool) {
+        let dt = self.p.physics.dt_s;
+        let v = &self.p.vehicle;
+        let (forces, sticks) = self.evaluate(&self.state);
+        let s = &mut self.state;
+        s.vel_world_mps += forces.accel_world_mps2 * dt;
+        s.pos_world_m += s.vel_world_mps * dt;
+        s.rate_body_radps += forces.ang_accel_body_radps2 * dt;
+        s.world_from_body *= UnitQuaternion::from_scaled_axis(s.rate_body_radps * dt);
+        s.world_from_body.renormalize_fast();
+        s.stick_world_m = sticks;
+        // First-order rotor lag, exact for a constant command over the step.
+        let alpha = if v.motor_time_constant_s > 0.0 {
+            1.0 - (-dt / v.motor_time_constant_s).exp()
+        } else {
+            1.0
+        };
+        for i in 0..4 {
+            let target = if armed {
+                let c = if rotor_cmd_radps[i].is_finite() {
+                    rotor_cmd_radps[i]
+                } else {
+                    0.0
+                };
+                c.clamp(v.idle_speed_radps, self.max_speed_radps)
+            } else {
+                0.0
+            };
+            s.rotor_speed_radps[i] += alpha * (target - s.rotor_speed_radps[i]);
+        }
+        self.last = forces;
+    }
+
+    /// Kinetic plus gravitational plus elastic (tether, contact normal) energy, J.
+    pub fn energy_j(&self) -> f64 {
+        let v = &self.p.vehicle;
+        let s = &self.state;
+        let ph = &self.p.physics;
+        let kin = 0.5 * v.mass_kg * s.vel_world_mps.norm_squared()
+            + 0.5 * s.rate_body_radps.dot(&(self.inertia * s.rate_body_radps));
+        let pot = v.mass_kg * GRAVITY_MPS2 * s.pos_world_m.z;
+        let mut elastic = 0.0;
+        if self.p.tethered {
+            let att = s.pos_world_m + s.world_from_body * Vector3::from(v.tether_attach_body_m);
+            let stretch = (att - self.p.anchor_world_m).norm() - self.p.tether.length_m;
+            if stretch > 0.0 {
+                elastic += 0.5 * ph.tether_stiffness_npm * stretch * stretch;
+            }
+        }
+        let n = self.frames.z_s();
+        for (foot, stick) in self.feet_world_m().iter().zip(&s.stick_world_m) {
+            let pen = n.dot(&(foot - self.p.plane_point_world_m));
+            if pen < 0.0 {
+                elastic += 0.5 * ph.contact_stiffness_npm * pen * pen;
+                if let Some(stick) = stick {
+                    let on_plane = foot - pen * n;
+                    elastic += 0.5 * ph.friction_stiffness_npm * (on_plane - stick).norm_squared();
+                }
+            }
+        }
+        kin + pot + elastic
+    }
+
+    /// Rotation matrix world_from_body.
+    pub fn attitude(&self) -> Rotation3<f64> {
+        self.state.world_from_body.to_rotation_matrix()
+    }
+}
