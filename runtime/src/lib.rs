@@ -8,3 +8,12 @@
 
 pub mod model;
 pub mod msg;
+
+#[cfg(feature = "ipc")]
+pub mod ipc;
+#[cfg(feature = "ipc")]
+pub mod offload;
+#[cfg(feature = "ipc")]
+pub mod rt;
+#[cfg(feature = "ipc")]
+pub mod stats;

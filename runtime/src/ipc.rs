@@ -1,0 +1,803 @@
+//! Typed zero-copy topics over iceoryx2 shared memory (SPEC §5): the pipes between
+//! the sim, estimator, controller and bridge processes.
+//!
+//! Every process opens one [`Context`] with the run's service prefix. A topic is a
+//! pair of iceoryx2 services with the same name `"{prefix}/{topic}"`: a
+//! publish-subscribe service carrying the message and an event service that wakes
+//! subscribers, so nobody busy-polls. A [`Publisher`] stamps the header
+//! (`publish_time_ns`, `seq`) and never blocks (safe overflow: a slow subscriber loses
+//! the oldest samples, it never stalls the publisher). A [`Subscriber`] keeps only the
+//! newest value ([`Subscriber::latest`]), counts sequence gaps and reports staleness
+//! against its timeout.
+//!
+//! Isolation and cleanup: the iceoryx2 configuration is built in code (nothing is read
+//! from the working directory), and its file prefix is derived from the service prefix,
+//! so two runs (or two tests) never share a file. iceoryx2 keeps its node and service
+//! bookkeeping under [`IOX_ROOT_DIR`] and the shared-memory segments under
+//! [`SHM_DIR`]; [`leftover_files`] lists what a prefix still owns, [`cleanup_stale`]
+//! removes what dead processes of a prefix left behind, and [`Context::new`] does the
+//! same before it creates its node.
+//!
+//! Ports of `ipc::Service` are not `Send`: create every [`Publisher`] and
+//! [`Subscriber`] on the thread that uses it.
+
+use core::fmt::Debug;
+use core::mem::ManuallyDrop;
+use core::time::Duration;
+use std::path::{Path, PathBuf};
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierNotifyError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
+use iceoryx2::prelude::{
+    ipc, BackpressureStrategy, CallbackProgression, FileDescriptorBased, FileName, Node,
+    NodeBuilder, NodeName, SemanticString, ServiceName, SignalHandlingMode, ZeroCopySend,
+};
+
+use crate::msg::{
+    GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate, WireType,
+};
+use crate::rt::monotonic_ns;
+
+/// Where iceoryx2 0.10 (Linux) keeps node monitors, node details and service
+/// descriptions (subdirectories `nodes/` and `services/`, plus event sockets).
+pub const IOX_ROOT_DIR: &str = "/tmp/iceoryx2";
+/// Where iceoryx2 0.10 (Linux) puts shared-memory segments (`shm_open`).
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// Errors of the shared-memory layer. Hot-path variants carry iceoryx2's `Copy` error
+/// enums, so failing there never allocates.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("invalid service prefix {prefix:?}: {reason}")]
+    Prefix {
+        prefix: String,
+        reason: &'static str,
+    },
+    #[error("invalid topic {topic:?}: {reason}")]
+    Topic { topic: String, reason: String },
+    #[error("iceoryx2 node for prefix {prefix:?}: {reason}")]
+    Node { prefix: String, reason: String },
+    #[error("iceoryx2 service {service:?}: {reason}")]
+    Service { service: String, reason: String },
+    #[error("iceoryx2 port on {service:?}: {reason}")]
+    Port { service: String, reason: String },
+    #[error("cannot loan a sample: {0:?}")]
+    Loan(LoanError),
+    #[error("cannot send a sample: {0:?}")]
+    Send(SendError),
+    #[error("cannot receive a sample: {0:?}")]
+    Receive(ReceiveError),
+    #[error("cannot notify subscribers: {0:?}")]
+    Notify(NotifierNotifyError),
+    #[error("waiting for an event failed: {0:?}")]
+    Wait(ListenerWaitError),
+    #[error("poll() on event sockets failed: errno {0}")]
+    Poll(i32),
+    #[error("at most {max} topics can be waited on together, got {got}")]
+    TooManyTopics { max: usize, got: usize },
+}
+
+/// A wire type that can travel over a topic: pinned name and layout
+/// ([`WireType`], iceoryx2's `ZeroCopySend`) and a [`Header`] the publisher stamps.
+pub trait Message: WireType + ZeroCopySend + Debug {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! message {
+    ($($t:ty),*) => {$(
+        impl Message for $t {
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+        }
+    )*};
+}
+message!(
+    MocapPose,
+    ImuSample,
+    StateEstimate,
+    MotorCommand,
+    GroundTruth,
+    LinkStatus
+);
+
+/// Settings of one topic. The process that creates a service fixes them for everybody
+/// (iceoryx2: the creator's settings win, openers must not ask for more), so every
+/// process uses the same values: [`TopicConfig::default`] unless a topic needs more.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TopicConfig {
+    /// Samples a subscriber can hold before the oldest is overwritten (>= 1).
+    pub subscriber_buffer: usize,
+    /// Samples a late-joining subscriber receives on connection (0..=buffer).
+    pub history: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    /// Processes that may hold the service open at the same time.
+    pub max_nodes: usize,
+}
+
+impl Default for TopicConfig {
+    fn default() -> Self {
+        Self {
+            subscriber_buffer: 4,
+            history: 1,
+            max_publishers: 2,
+            max_subscribers: 8,
+            max_nodes: 16,
+        }
+    }
+}
+
+/// A run prefix no other run or test shares: `"{tag}-{pid}-{nanos}"`.
+pub fn unique_prefix(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    format!("{tag}-{}-{}", std::process::id(), nanos % 1_000_000_000_000)
+}
+
+/// The iceoryx2 file prefix of a service prefix: every file of the run starts with it.
+pub fn iox_file_prefix(service_prefix: &str) -> Result<String, IpcError> {
+    let bad = |reason| IpcError::Prefix {
+        prefix: service_prefix.to_owned(),
+        reason,
+    };
+    if service_prefix.is_empty() {
+        return Err(bad("empty"));
+    }
+    if service_prefix.len() > 100 {
+        return Err(bad("longer than 100 bytes"));
+    }
+    if !service_prefix
+        .bytes()
+        .all(|c| c.is_ascii_alphanumeric() || b"-_.".contains(&c))
+    {
+        return Err(bad(
+            "only ASCII letters, digits, '-', '_' and '.' are allowed",
+        ));
+    }
+    Ok(format!("{service_prefix}_"))
+}
+
+/// The iceoryx2 configuration of a run, built in code: default iceoryx2 locations
+/// ([`IOX_ROOT_DIR`], [`SHM_DIR`]), the run's file prefix, dead-node cleanup on.
+pub fn iox_config(service_prefix: &str) -> Result<Config, IpcError> {
+    let file_prefix = iox_file_prefix(service_prefix)?;
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(file_prefix.as_bytes()).map_err(|e| IpcError::Prefix {
+        prefix: service_prefix.to_owned(),
+        reason: if matches!(
+            e,
+            iceoryx2::prelude::SemanticStringError::ExceedsMaximumLength
+        ) {
+            "too long for iceoryx2"
+        } else {
+            "not a valid iceoryx2 file name"
+        },
+    })?;
+    config.global.node.cleanup_dead_nodes_on_creation = true;
+    config.global.node.cleanup_dead_nodes_on_destruction = true;
+    config.global.service.cleanup_dead_nodes_on_open = true;
+    Ok(config)
+}
+
+/// What a stale-resource sweep found.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CleanupReport {
+    pub alive: u64,
+    /// Dead nodes whose resources were removed.
+    pub removed: u64,
+    /// Dead or inaccessible nodes that could not be removed.
+    pub failed: u64,
+}
+
+/// Removes everything that dead processes of `service_prefix` left behind (nodes,
+/// their ports in the services, services nobody holds anymore). Safe to call while
+/// other processes of the run are alive: only dead nodes are touched. The launcher
+/// calls it after a child crashed; [`Context::new`] calls it too.
+pub fn cleanup_stale(service_prefix: &str) -> Result<CleanupReport, IpcError> {
+    let config = iox_config(service_prefix)?;
+    let mut report = CleanupReport::default();
+    Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => report.alive += 1,
+            NodeState::Dead(view) => match view.try_remove_stale_resources() {
+                Ok(()) => report.removed += 1,
+                Err(_) => report.failed += 1,
+            },
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => report.failed += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node {
+        prefix: service_prefix.to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    if report.alive == 0 {
+        remove_id_segment_if_unused(service_prefix)?;
+    }
+    Ok(report)
+}
+
+/// Process ids of the live and the dead nodes of a prefix (for the launcher and tests).
+pub fn list_nodes(service_prefix: &str) -> Result<(Vec<u32>, Vec<u32>), IpcError> {
+    let config = iox_config(service_prefix)?;
+    let (mut alive, mut dead) = (Vec::new(), Vec::new());
+    let pid =
+        |d: &Option<iceoryx2::node::NodeDetails>| d.as_ref().map(|d| d.process_id().value() as u32);
+    Node::<ipc::Service>::list(&config, |state| {
+        match &state {
+            NodeState::Alive(v) => alive.extend(pid(v.details())),
+            NodeState::Dead(v) => dead.extend(pid(v.details())),
+            _ => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node {
+        prefix: service_prefix.to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    Ok((alive, dead))
+}
+
+/// Every file under [`IOX_ROOT_DIR`] and [`SHM_DIR`] whose name starts with the
+/// prefix's iceoryx2 file prefix: empty once all processes of a run have exited
+/// cleanly (or their leftovers were removed by [`cleanup_stale`]).
+pub fn leftover_files(service_prefix: &str) -> Result<Vec<PathBuf>, IpcError> {
+    let file_prefix = iox_file_prefix(service_prefix)?;
+    let mut found = Vec::new();
+    collect_prefixed(Path::new(IOX_ROOT_DIR), &file_prefix, 3, &mut found);
+    collect_prefixed(Path::new(SHM_DIR), &file_prefix, 0, &mut found);
+    found.sort();
+    Ok(found)
+}
+
+fn collect_prefixed(dir: &Path, prefix: &str, depth: u32, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        if entry.file_name().to_string_lossy().starts_with(prefix) {
+            out.push(path.clone());
+        }
+        if depth > 0 && entry.file_type().map(|t| t.is_dir()).unwrap_or(false) {
+            collect_prefixed(&path, prefix, depth - 1, out);
+        }
+    }
+}
+
+/// One process's membership in a run: an iceoryx2 node with the run's configuration.
+/// Dropping it (after the ports made from it) removes the node's files; services are
+/// removed by the last process that leaves them.
+pub struct Context {
+    // Dropped by hand in `Drop`, before the run's id segment is looked at.
+    node: ManuallyDrop<Node<ipc::Service>>,
+    prefix: String,
+    startup_cleanup: CleanupReport,
+}
+
+impl Debug for Context {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Context")
+            .field("prefix", &self.prefix)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Context {
+    /// Joins the run `service_prefix` (see [`unique_prefix`]) after removing what dead
+    /// processes of the same run left behind.
+    pub fn new(service_prefix: &str) -> Result<Context, IpcError> {
+        Self::with_name(service_prefix, "incline")
+    }
+
+    /// Like [`Context::new`] with a node name (shown by iceoryx2 tools and
+    /// [`list_nodes`]), e.g. the process name.
+    pub fn with_name(service_prefix: &str, node_name: &str) -> Result<Context, IpcError> {
+        let config = iox_config(service_prefix)?;
+        let startup_cleanup = cleanup_stale(service_prefix)?;
+        let node_err = |reason: String| IpcError::Node {
+            prefix: service_prefix.to_owned(),
+            reason,
+        };
+        let name = NodeName::new(node_name)
+            .map_err(|e| node_err(format!("node name {node_name:?}: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // Signals belong to the process main (see rt::termination_flag), not iceoryx2.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| node_err(format!("{e:?}")))?;
+        Ok(Context {
+            node: ManuallyDrop::new(node),
+            prefix: service_prefix.to_owned(),
+            startup_cleanup,
+        })
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// Dead nodes found and removed when this context was created.
+    pub fn startup_cleanup(&self) -> CleanupReport {
+        self.startup_cleanup
+    }
+
+    /// `"{prefix}/{topic}"`.
+    pub fn service_name(&self, topic: &str) -> String {
+        format!("{}/{topic}", self.prefix)
+    }
+
+    fn names(&self, topic: &str) -> Result<(String, ServiceName), IpcError> {
+        if topic.is_empty() || topic.contains(char::is_whitespace) {
+            return Err(IpcError::Topic {
+                topic: topic.to_owned(),
+                reason: "empty or contains whitespace".into(),
+            });
+        }
+        let full = self.service_name(topic);
+        let name = ServiceName::new(&full).map_err(|e| IpcError::Topic {
+            topic: topic.to_owned(),
+            reason: format!("{e:?}"),
+        })?;
+        Ok((full, name))
+    }
+
+    fn services<T: Message>(
+        &self,
+        topic: &str,
+        cfg: &TopicConfig,
+    ) -> Result<(String, PubSubService<T>, EventService), IpcError> {
+        let (full, name) = self.names(topic)?;
+        let svc_err = |reason: String| IpcError::Service {
+            service: full.clone(),
+            reason,
+        };
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(cfg.subscriber_buffer.max(1))
+            .history_size(cfg.history.min(cfg.subscriber_buffer.max(1)))
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(cfg.max_publishers)
+            .max_subscribers(cfg.max_subscribers)
+            .max_nodes(cfg.max_nodes)
+            .open_or_create()
+            .map_err(|e| svc_err(format!("publish-subscribe of {}: {e:?}", T::TYPE_NAME)))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(cfg.max_publishers)
+            .max_listeners(cfg.max_subscribers)
+            .max_nodes(cfg.max_nodes)
+            .open_or_create()
+            .map_err(|e| svc_err(format!("event: {e:?}")))?;
+        Ok((full, pubsub, event))
+    }
+
+    /// A publisher on `topic` with [`TopicConfig::default`].
+    pub fn publisher<T: Message>(&self, topic: &str) -> Result<Publisher<T>, IpcError> {
+        self.publisher_with(topic, &TopicConfig::default())
+    }
+
+    pub fn publisher_with<T: Message>(
+        &self,
+        topic: &str,
+        cfg: &TopicConfig,
+    ) -> Result<Publisher<T>, IpcError> {
+        let (service, pubsub, event) = self.services::<T>(topic, cfg)?;
+        let port_err = |reason: String| IpcError::Port {
+            service: service.clone(),
+            reason,
+        };
+        let port = pubsub
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| port_err(format!("publisher: {e:?}")))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_err(format!("notifier: {e:?}")))?;
+        Ok(Publisher {
+            port,
+            notifier,
+            seq: 0,
+            sent: 0,
+            _pubsub: pubsub,
+            _event: event,
+            service,
+        })
+    }
+
+    /// A subscriber on `topic` that calls its value stale `stale_after` after the
+    /// newest sample was published.
+    pub fn subscriber<T: Message>(
+        &self,
+        topic: &str,
+        stale_after: Duration,
+    ) -> Result<Subscriber<T>, IpcError> {
+        self.subscriber_with(topic, stale_after, &TopicConfig::default())
+    }
+
+    pub fn subscriber_with<T: Message>(
+        &self,
+        topic: &str,
+        stale_after: Duration,
+        cfg: &TopicConfig,
+    ) -> Result<Subscriber<T>, IpcError> {
+        let (service, pubsub, event) = self.services::<T>(topic, cfg)?;
+        let port_err = |reason: String| IpcError::Port {
+            service: service.clone(),
+            reason,
+        };
+        let port = pubsub
+            .subscriber_builder()
+            .buffer_size(cfg.subscriber_buffer.max(1))
+            .create()
+            .map_err(|e| port_err(format!("subscriber: {e:?}")))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| port_err(format!("listener: {e:?}")))?;
+        Ok(Subscriber {
+            port,
+            listener,
+            stale_after_ns: u64::try_from(stale_after.as_nanos()).unwrap_or(u64::MAX),
+            newest: None,
+            unread: false,
+            last_seq: 0,
+            received: 0,
+            missed: 0,
+            restarts: 0,
+            _pubsub: pubsub,
+            _event: event,
+            service,
+        })
+    }
+}
+
+impl Drop for Context {
+    /// Removes the node (iceoryx2 removes its files, and every service this was the
+    /// last user of, once the ports made from it are gone too) and, when it was the
+    /// run's last node, the run's node-id segment.
+    fn drop(&mut self) {
+        // SAFETY: the node is not used after this point.
+        unsafe { ManuallyDrop::drop(&mut self.node) };
+        let _ = remove_id_segment_if_unused(&self.prefix);
+    }
+}
+
+/// iceoryx2 keeps a small persistent segment per file prefix (`…node.<version>.global_mgmt`
+/// in [`SHM_DIR`], the node-id counter) that it never removes itself. Removes it when
+/// no node of the prefix exists anymore; returns whether it did.
+pub fn remove_id_segment_if_unused(service_prefix: &str) -> Result<bool, IpcError> {
+    let config = iox_config(service_prefix)?;
+    let mut nodes = 0u64;
+    Node::<ipc::Service>::list(&config, |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node {
+        prefix: service_prefix.to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    if nodes > 0 {
+        return Ok(false);
+    }
+    let file_prefix = iox_file_prefix(service_prefix)?;
+    let mut removed = false;
+    if let Ok(entries) = std::fs::read_dir(SHM_DIR) {
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(&file_prefix) && name.ends_with(".global_mgmt") {
+                removed |= std::fs::remove_file(entry.path()).is_ok();
+            }
+        }
+    }
+    Ok(removed)
+}
+
+type PubSubService<T> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type EventService = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+/// Publishes one message type on one topic. Not `Send`: create it on its thread.
+pub struct Publisher<T: Message> {
+    port: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    seq: u64,
+    sent: u64,
+    _pubsub: PubSubService<T>,
+    _event: EventService,
+    service: String,
+}
+
+impl<T: Message> Debug for Publisher<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Publisher")
+            .field("service", &self.service)
+            .field("seq", &self.seq)
+            .finish()
+    }
+}
+
+impl<T: Message> Publisher<T> {
+    /// Stamps `header.seq` (1, 2, ...) and `header.publish_time_ns` (now), writes the
+    /// message into a loaned shared-memory sample, sends it and wakes the topic's
+    /// listeners. `header.sample_time_ns` is the caller's (the sensor sample's time).
+    /// Never blocks and never allocates; returns the sequence number used.
+    pub fn publish(&mut self, msg: T) -> Result<u64, IpcError> {
+        let now = monotonic_ns();
+        self.publish_at(msg, now)
+    }
+
+    /// [`Publisher::publish`] with an explicit publish time (ns, CLOCK_MONOTONIC).
+    pub fn publish_at(&mut self, mut msg: T, publish_time_ns: u64) -> Result<u64, IpcError> {
+        let seq = self.seq + 1;
+        let header = msg.header_mut();
+        header.seq = seq;
+        header.publish_time_ns = publish_time_ns;
+        let sample = self.port.loan_uninit().map_err(IpcError::Loan)?;
+        sample.write_payload(msg).send().map_err(IpcError::Send)?;
+        self.seq = seq;
+        self.sent += 1;
+        self.notifier.notify().map_err(IpcError::Notify)?;
+        Ok(seq)
+    }
+
+    /// Sequence number of the last message sent (0: none yet).
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// The newest value of a topic with its age.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Fresh<T> {
+    pub msg: T,
+    /// now − `header.publish_time_ns`, ns (0 if the clock went backwards).
+    pub age_ns: u64,
+    /// True when this value arrived since the previous `latest`/`take_new` call.
+    pub is_new: bool,
+}
+
+/// Receives one message type on one topic, keeping only the newest value.
+/// Not `Send`: create it on its thread.
+pub struct Subscriber<T: Message> {
+    port: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    stale_after_ns: u64,
+    newest: Option<T>,
+    unread: bool,
+    last_seq: u64,
+    received: u64,
+    missed: u64,
+    restarts: u64,
+    _pubsub: PubSubService<T>,
+    _event: EventService,
+    service: String,
+}
+
+impl<T: Message> Debug for Subscriber<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Subscriber")
+            .field("service", &self.service)
+            .field("received", &self.received)
+            .field("missed", &self.missed)
+            .finish()
+    }
+}
+
+impl<T: Message> Subscriber<T> {
+    /// Takes every pending sample, keeps the newest and counts sequence gaps. Returns
+    /// how many samples arrived. Never blocks, never allocates.
+    pub fn drain(&mut self) -> Result<usize, IpcError> {
+        let mut n = 0;
+        while let Some(sample) = self.port.receive().map_err(IpcError::Receive)? {
+            let msg = *sample.payload();
+            drop(sample);
+            let seq = msg.header().seq;
+            if seq <= self.last_seq && self.last_seq != 0 {
+                // The publisher restarted (its sequence began again).
+                self.restarts += 1;
+            } else if self.last_seq != 0 && seq > self.last_seq + 1 {
+                self.missed += seq - self.last_seq - 1;
+            }
+            self.last_seq = seq;
+            self.newest = Some(msg);
+            self.unread = true;
+            self.received += 1;
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// The newest value unless it is older than the stale timeout; `None` when nothing
+    /// was ever received or the value is stale. Drains first.
+    pub fn latest(&mut self) -> Result<Option<Fresh<T>>, IpcError> {
+        self.drain()?;
+        Ok(self.fresh_at(monotonic_ns()))
+    }
+
+    /// The newest value only if it arrived since the last call and is not stale.
+    pub fn take_new(&mut self) -> Result<Option<Fresh<T>>, IpcError> {
+        self.drain()?;
+        if !self.unread {
+            return Ok(None);
+        }
+        Ok(self.fresh_at(monotonic_ns()))
+    }
+
+    fn fresh_at(&mut self, now_ns: u64) -> Option<Fresh<T>> {
+        let msg = self.newest?;
+        let is_new = core::mem::replace(&mut self.unread, false);
+        let age_ns = now_ns.saturating_sub(msg.header().publish_time_ns);
+        (age_ns <= self.stale_after_ns).then_some(Fresh {
+            msg,
+            age_ns,
+            is_new,
+        })
+    }
+
+    /// True when nothing was received yet or the newest value is older than the
+    /// timeout at `now_ns` (does not drain).
+    pub fn is_stale(&self, now_ns: u64) -> bool {
+        match &self.newest {
+            None => true,
+            Some(m) => now_ns.saturating_sub(m.header().publish_time_ns) > self.stale_after_ns,
+        }
+    }
+
+    /// Sleeps until the topic's publisher signals a new sample or `timeout` passes,
+    /// then drains. Returns the number of samples that arrived (0 on timeout).
+    /// Wake-ups for samples that were already drained are absorbed, so 0 really means
+    /// that nothing arrived within `timeout`.
+    pub fn wait(&mut self, timeout: Duration) -> Result<usize, IpcError> {
+        let deadline_ns =
+            monotonic_ns().saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
+        loop {
+            if self.port.has_samples().unwrap_or(false) {
+                self.consume_events()?;
+                return self.drain();
+            }
+            let now = monotonic_ns();
+            if now >= deadline_ns {
+                return Ok(0);
+            }
+            match self
+                .listener
+                .timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now))
+            {
+                Ok(_) => {}
+                // A signal (e.g. the termination request): let the caller look.
+                Err(ListenerWaitError::InterruptSignal) => return self.drain(),
+                Err(e) => return Err(IpcError::Wait(e)),
+            }
+            let n = self.drain()?;
+            if n > 0 {
+                return Ok(n);
+            }
+        }
+    }
+
+    fn consume_events(&self) -> Result<(), IpcError> {
+        self.listener
+            .try_wait(|_| {})
+            .map(|_| ())
+            .map_err(IpcError::Wait)
+    }
+
+    pub fn set_stale_after(&mut self, stale_after: Duration) {
+        self.stale_after_ns = u64::try_from(stale_after.as_nanos()).unwrap_or(u64::MAX);
+    }
+
+    /// Samples received so far.
+    pub fn received(&self) -> u64 {
+        self.received
+    }
+
+    /// Samples skipped according to the sequence numbers (overwritten in the buffer or
+    /// published while nobody listened).
+    pub fn missed(&self) -> u64 {
+        self.missed
+    }
+
+    /// How often the publisher's sequence started again (a restarted process).
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+
+    /// Sequence number of the newest sample (0: none).
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// Something [`wait_any`] can sleep on: a subscriber's event socket.
+pub trait Wakeable {
+    fn event_fd(&self) -> i32;
+    /// Consumes pending wake-ups and drains the topic; returns the samples that arrived.
+    fn on_wake(&mut self) -> Result<usize, IpcError>;
+}
+
+impl<T: Message> Wakeable for Subscriber<T> {
+    fn event_fd(&self) -> i32 {
+        // SAFETY: only read for poll(); the listener owns the descriptor and outlives
+        // this call.
+        unsafe { self.listener.file_descriptor().native_handle() }
+    }
+
+    fn on_wake(&mut self) -> Result<usize, IpcError> {
+        self.consume_events()?;
+        self.drain()
+    }
+}
+
+/// Most topics [`wait_any`] takes at once.
+pub const MAX_WAIT_TOPICS: usize = 8;
+
+/// Sleeps (poll(2) on the event sockets, no busy polling, no allocation) until at
+/// least one of `topics` signals or `timeout` passes. Every topic is drained
+/// afterwards; bit `i` of the result is set when topic `i` received samples.
+pub fn wait_any(topics: &mut [&mut dyn Wakeable], timeout: Duration) -> Result<u32, IpcError> {
+    if topics.len() > MAX_WAIT_TOPICS {
+        return Err(IpcError::TooManyTopics {
+            max: MAX_WAIT_TOPICS,
+            got: topics.len(),
+        });
+    }
+    let mut fds = [libc::pollfd {
+        fd: -1,
+        events: 0,
+        revents: 0,
+    }; MAX_WAIT_TOPICS];
+    for (slot, t) in fds.iter_mut().zip(topics.iter()) {
+        *slot = libc::pollfd {
+            fd: t.event_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+    }
+    // Round up so a sub-millisecond timeout still sleeps instead of spinning.
+    let timeout_ms = i32::try_from(timeout.as_micros().div_ceil(1000)).unwrap_or(i32::MAX);
+    // SAFETY: fds points to `topics.len()` initialised pollfd entries on our stack.
+    let rc = unsafe { libc::poll(fds.as_mut_ptr(), topics.len() as libc::nfds_t, timeout_ms) };
+    if rc < 0 {
+        let errno = std::io::Error::last_os_error().raw_os_error().unwrap_or(0);
+        if errno != libc::EINTR {
+            return Err(IpcError::Poll(errno));
+        }
+    }
+    let mut woken = 0u32;
+    for (i, t) in topics.iter_mut().enumerate() {
+        if t.on_wake()? > 0 {
+            woken |= 1 << i;
+        }
+    }
+    Ok(woken)
+}
