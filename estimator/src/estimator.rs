@@ -1,0 +1,505 @@
+//! [`Estimator`]: the message-level front end of the filter. It validates inputs,
+//! keeps the latency-compensation history, runs the ESKF or the differentiation
+//! comparison mode, and derives the tether outputs.
+
+use crate::eskf::{
+    correct_pose, propagate, Correction, FilterState, History, ImuInput, Mat15, Node, Nominal,
+    ProcessNoise, IBA, IBG, IP, ITH, IV,
+};
+use crate::params::{EstimatorMode, EstimatorParams, ParamsError, TetherModel};
+use crate::tether::{link_state, tension_from_forces, TautDetector};
+use incline_runtime::msg::{Header, ImuSample, MocapPose, StateEstimate};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+/// Input and correction statistics since construction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EstimatorCounters {
+    /// IMU samples accepted.
+    pub imu_samples: u64,
+    /// Mocap frames applied as corrections (or, in differentiation mode, used).
+    pub mocap_applied: u64,
+    /// Inputs with a NaN/infinite field, or a quaternion far from unit norm; dropped.
+    pub rejected_nonfinite: u64,
+    /// Inputs whose sample time is not after the previous one of the same kind
+    /// (includes IMU samples older than the initializing mocap frame); dropped.
+    pub rejected_out_of_order: u64,
+    /// Mocap frames rejected by the chi-square innovation gate.
+    pub gated_outliers: u64,
+    /// Mocap frames older than the whole history (latency above ~128 ms); dropped.
+    pub too_old: u64,
+    /// Re-initializations from the mocap after `max_consecutive_gated` gated frames.
+    pub resets: u64,
+    /// IMU gaps longer than `max_imu_dt_s`, integrated as `max_imu_dt_s`.
+    pub imu_gaps_clamped: u64,
+}
+
+/// A validated mocap pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Pose {
+    time_ns: u64,
+    pos_world_m: Vector3<f64>,
+    world_from_body: UnitQuaternion<f64>,
+}
+
+/// State of the differentiation comparison mode.
+#[derive(Clone, Copy, Debug)]
+struct DiffState {
+    x: Nominal,
+    last_pose: Option<Pose>,
+    have_velocity: bool,
+    vel_var: f64,
+}
+
+/// The state estimator (see the crate documentation for the data flow).
+#[derive(Clone, Debug)]
+pub struct Estimator {
+    params: EstimatorParams,
+    tether: TetherModel,
+    noise: ProcessNoise,
+    meas_var: (f64, f64),
+    init_cov: Mat15,
+    history: History,
+    initialized: bool,
+    pending: Option<Pose>,
+    diff: DiffState,
+    last_imu: Option<(u64, ImuInput)>,
+    last_mocap_ns: Option<u64>,
+    last_correction_ns: Option<u64>,
+    consecutive_gated: u32,
+    thrust_n: f64,
+    tension_n: f64,
+    taut: TautDetector,
+    counters: EstimatorCounters,
+}
+
+fn finite3(v: &[f64; 3]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+impl Estimator {
+    /// A new, uninitialized estimator.
+    ///
+    /// # Panics
+    /// If the parameters or the tether model are invalid; use [`Estimator::try_new`]
+    /// to get the error instead.
+    pub fn new(params: &EstimatorParams, tether: TetherModel) -> Self {
+        match Self::try_new(params, tether) {
+            Ok(e) => e,
+            Err(e) => panic!("{e}"),
+        }
+    }
+
+    /// A new estimator, or the first invalid parameter.
+    pub fn try_new(params: &EstimatorParams, tether: TetherModel) -> Result<Self, ParamsError> {
+        params.validate()?;
+        tether.validate()?;
+        let p = params;
+        let noise = ProcessNoise {
+            gyro_psd: p.gyro_noise_density_radps_rthz.powi(2),
+            accel_psd: p.accel_noise_density_mps2_rthz.powi(2),
+            gyro_walk_psd: p.gyro_bias_walk_radps2_rthz.powi(2),
+            accel_walk_psd: p.accel_bias_walk_mps3_rthz.powi(2),
+        };
+        let mut init_cov = Mat15::zeros();
+        for k in 0..3 {
+            init_cov[(IP + k, IP + k)] = p.init_pos_sigma_m.powi(2);
+            init_cov[(IV + k, IV + k)] = p.init_vel_sigma_mps.powi(2);
+            init_cov[(ITH + k, ITH + k)] = p.init_att_sigma_deg.to_radians().powi(2);
+            init_cov[(IBG + k, IBG + k)] = p.init_gyro_bias_sigma_radps.powi(2);
+            init_cov[(IBA + k, IBA + k)] = p.init_accel_bias_sigma_mps2.powi(2);
+        }
+        let rest = Nominal::at_pose(Vector3::zeros(), UnitQuaternion::identity());
+        let fill = Node {
+            time_ns: 0,
+            state: FilterState {
+                x: rest,
+                cov: init_cov,
+            },
+            imu: ImuInput::default(),
+            dt_s: 0.0,
+        };
+        Ok(Self {
+            params: params.clone(),
+            tether,
+            noise,
+            meas_var: (
+                p.mocap_pos_noise_m.powi(2),
+                p.mocap_att_noise_deg.to_radians().powi(2),
+            ),
+            init_cov,
+            history: History::new(fill),
+            initialized: false,
+            pending: None,
+            diff: DiffState {
+                x: rest,
+                last_pose: None,
+                have_velocity: false,
+                vel_var: 0.0,
+            },
+            last_imu: None,
+            last_mocap_ns: None,
+            last_correction_ns: None,
+            consecutive_gated: 0,
+            thrust_n: 0.0,
+            tension_n: 0.0,
+            taut: TautDetector::default(),
+            counters: EstimatorCounters::default(),
+        })
+    }
+
+    /// The parameters in use.
+    pub fn params(&self) -> &EstimatorParams {
+        &self.params
+    }
+
+    /// True once the first valid mocap frame has initialized the state.
+    pub fn initialized(&self) -> bool {
+        self.initialized
+    }
+
+    /// Input and correction statistics.
+    pub fn counters(&self) -> EstimatorCounters {
+        self.counters
+    }
+
+    /// Latest commanded rotor speeds (rad/s, any order), for the thrust
+    /// `f_R = k_f Σ w_i²` used by the tension estimate. Non-finite input is rejected.
+    pub fn on_motor_speeds(&mut self, speeds_radps: &[f64; 4]) {
+        if !speeds_radps.iter().all(|w| w.is_finite()) {
+            self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        self.thrust_n = self.tether.thrust_coeff * speeds_radps.iter().map(|w| w * w).sum::<f64>();
+    }
+
+    /// One IMU sample: propagates the state to its sample time (ESKF) and updates the
+    /// tether outputs. Samples must come in time order.
+    pub fn on_imu(&mut self, imu: &ImuSample) {
+        if !(finite3(&imu.gyro_body_radps) && finite3(&imu.accel_body_mps2)) {
+            self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        let t = imu.header.sample_time_ns;
+        let prev_t = self.last_imu.map(|(pt, _)| pt);
+        let newest_state_t = match self.params.mode {
+            EstimatorMode::Eskf if self.initialized => self.history.newest().map(|n| n.time_ns),
+            _ => None,
+        };
+        if prev_t.is_some_and(|pt| t <= pt) || newest_state_t.is_some_and(|nt| t <= nt) {
+            self.counters.rejected_out_of_order += 1;
+            return;
+        }
+        let u = ImuInput {
+            gyro_body_radps: Vector3::from(imu.gyro_body_radps),
+            accel_body_mps2: Vector3::from(imu.accel_body_mps2),
+        };
+        self.last_imu = Some((t, u));
+        self.counters.imu_samples += 1;
+        if !self.initialized {
+            return;
+        }
+        let dt_s = match self.params.mode {
+            EstimatorMode::Eskf => {
+                let newest = *self
+                    .history
+                    .newest()
+                    .expect("initialized history is never empty");
+                let dt_s = self.clamped_dt((t - newest.time_ns) as f64 * 1e-9);
+                let state = propagate(&newest.state, &u, dt_s, &self.noise);
+                self.history.push(Node {
+                    time_ns: t,
+                    state,
+                    imu: u,
+                    dt_s,
+                });
+                if let Some(p) = self.pending {
+                    if p.time_ns <= t {
+                        self.pending = None;
+                        self.apply_delayed(&p);
+                    }
+                }
+                dt_s
+            }
+            EstimatorMode::Differentiation => {
+                prev_t.map_or(0.0, |pt| self.clamped_dt((t - pt) as f64 * 1e-9))
+            }
+        };
+        self.update_tether_outputs(dt_s);
+    }
+
+    /// One mocap frame (`header.sample_time_ns` = capture instant). The first valid
+    /// frame initializes the state; later ones correct it at their capture time.
+    pub fn on_mocap(&mut self, mocap: &MocapPose) {
+        let q = &mocap.quat_world_from_body;
+        if !(finite3(&mocap.pos_world_m) && q.iter().all(|x| x.is_finite())) {
+            self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        let quat = Quaternion::new(q[0], q[1], q[2], q[3]);
+        let norm = quat.norm();
+        if !(0.5..=1.5).contains(&norm) {
+            self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        let t = mocap.header.sample_time_ns;
+        if self.last_mocap_ns.is_some_and(|last| t <= last) {
+            self.counters.rejected_out_of_order += 1;
+            return;
+        }
+        self.last_mocap_ns = Some(t);
+        let pose = Pose {
+            time_ns: t,
+            pos_world_m: Vector3::from(mocap.pos_world_m),
+            world_from_body: UnitQuaternion::from_quaternion(quat),
+        };
+        match self.params.mode {
+            EstimatorMode::Eskf => {
+                if !self.initialized {
+                    self.reinitialize(&pose, Vector3::zeros(), Vector3::zeros());
+                    self.initialized = true;
+                    self.counters.mocap_applied += 1;
+                } else if self.params.latency_compensation {
+                    self.apply_delayed(&pose);
+                } else {
+                    self.apply_at_newest(&pose);
+                }
+            }
+            EstimatorMode::Differentiation => self.differentiate(&pose),
+        }
+    }
+
+    fn clamped_dt(&mut self, dt_s: f64) -> f64 {
+        if dt_s > self.params.max_imu_dt_s {
+            self.counters.imu_gaps_clamped += 1;
+            self.params.max_imu_dt_s
+        } else {
+            dt_s
+        }
+    }
+
+    /// Restarts the filter at a mocap pose (velocity zero, given biases).
+    fn reinitialize(&mut self, pose: &Pose, gyro_bias: Vector3<f64>, accel_bias: Vector3<f64>) {
+        let mut x = Nominal::at_pose(pose.pos_world_m, pose.world_from_body);
+        x.gyro_bias_radps = gyro_bias;
+        x.accel_bias_mps2 = accel_bias;
+        self.history.clear();
+        self.history.push(Node {
+            time_ns: pose.time_ns,
+            state: FilterState {
+                x,
+                cov: self.init_cov,
+            },
+            imu: ImuInput::default(),
+            dt_s: 0.0,
+        });
+        self.pending = None;
+        self.consecutive_gated = 0;
+        self.last_correction_ns = Some(pose.time_ns);
+    }
+
+    /// Applies a frame at its capture time inside the history, then re-propagates
+    /// the newer nodes with their stored IMU samples.
+    fn apply_delayed(&mut self, pose: &Pose) {
+        let Some(j) = self.history.newest_at_or_before(pose.time_ns) else {
+            self.counters.too_old += 1;
+            return;
+        };
+        let last = self.history.len() - 1;
+        let node_j = *self.history.get(j);
+        if j == last && node_j.time_ns < pose.time_ns {
+            // Captured after the newest IMU sample: wait for the next one.
+            self.pending = Some(*pose);
+            return;
+        }
+        let (mut state, split) = if node_j.time_ns == pose.time_ns {
+            (node_j.state, None)
+        } else {
+            let next = *self.history.get(j + 1);
+            let dt1 = ((pose.time_ns - node_j.time_ns) as f64 * 1e-9).min(next.dt_s);
+            (
+                propagate(&node_j.state, &next.imu, dt1, &self.noise),
+                Some(next.dt_s - dt1),
+            )
+        };
+        if !self.correct(&mut state, pose) {
+            return;
+        }
+        let first_stale = match split {
+            None => {
+                self.history.get_mut(j).state = state;
+                j + 1
+            }
+            Some(dt2) => {
+                let node = self.history.get_mut(j + 1);
+                node.state = propagate(&state, &node.imu, dt2, &self.noise);
+                j + 2
+            }
+        };
+        for k in first_stale..=last {
+            let prev = self.history.get(k - 1).state;
+            let node = self.history.get_mut(k);
+            node.state = propagate(&prev, &node.imu, node.dt_s, &self.noise);
+        }
+    }
+
+    /// Applies a frame to the newest state as if it had no latency (comparison only).
+    fn apply_at_newest(&mut self, pose: &Pose) {
+        let last = self.history.len() - 1;
+        let mut state = self.history.get(last).state;
+        if self.correct(&mut state, pose) {
+            self.history.get_mut(last).state = state;
+        }
+    }
+
+    /// Gated correction with bookkeeping; true when `state` was corrected.
+    fn correct(&mut self, state: &mut FilterState, pose: &Pose) -> bool {
+        match correct_pose(
+            state,
+            &pose.pos_world_m,
+            &pose.world_from_body,
+            self.meas_var,
+            self.params.gate_chi2,
+        ) {
+            Correction::Applied { .. } => {
+                self.consecutive_gated = 0;
+                self.counters.mocap_applied += 1;
+                self.last_correction_ns = Some(
+                    self.last_correction_ns
+                        .map_or(pose.time_ns, |t| t.max(pose.time_ns)),
+                );
+                true
+            }
+            Correction::Gated { .. } | Correction::Singular => {
+                self.counters.gated_outliers += 1;
+                self.consecutive_gated += 1;
+                if self.consecutive_gated >= self.params.max_consecutive_gated {
+                    // The camera has disagreed for too long: trust it, keep the biases.
+                    let x = self.history.newest().map(|n| n.state.x).unwrap_or(state.x);
+                    self.reinitialize(pose, x.gyro_bias_radps, x.accel_bias_mps2);
+                    self.counters.resets += 1;
+                }
+                false
+            }
+        }
+    }
+
+    fn differentiate(&mut self, pose: &Pose) {
+        let d = &mut self.diff;
+        if let Some(prev) = d.last_pose {
+            let dt = (pose.time_ns - prev.time_ns) as f64 * 1e-9;
+            let v_raw = (pose.pos_world_m - prev.pos_world_m) / dt;
+            if d.have_velocity {
+                let alpha = dt / (self.params.diff_velocity_time_constant_s + dt);
+                d.x.vel_world_mps += (v_raw - d.x.vel_world_mps) * alpha;
+                d.vel_var = 2.0 * self.meas_var.0 / (dt * dt) * alpha / (2.0 - alpha);
+            } else {
+                d.x.vel_world_mps = v_raw;
+                d.have_velocity = true;
+                d.vel_var = 2.0 * self.meas_var.0 / (dt * dt);
+            }
+        }
+        d.x.pos_world_m = pose.pos_world_m;
+        d.x.world_from_body = pose.world_from_body;
+        d.last_pose = Some(*pose);
+        self.initialized = true;
+        self.last_correction_ns = Some(pose.time_ns);
+        self.counters.mocap_applied += 1;
+    }
+
+    /// The current nominal state.
+    fn nominal(&self) -> Nominal {
+        match self.params.mode {
+            EstimatorMode::Eskf => self.history.newest().map_or(self.diff.x, |n| n.state.x),
+            EstimatorMode::Differentiation => self.diff.x,
+        }
+    }
+
+    fn update_tether_outputs(&mut self, dt_s: f64) {
+        let x = self.nominal();
+        let Some(link) = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps) else {
+            return;
+        };
+        self.taut.update(
+            link.distance_m,
+            self.tether.length_m,
+            self.params.taut_on_margin_m,
+            self.params.taut_off_margin_m,
+        );
+        let Some((_, u)) = self.last_imu else { return };
+        let r = x.world_from_body.to_rotation_matrix().into_inner();
+        let f_body = u.accel_body_mps2 - x.accel_bias_mps2;
+        let raw = tension_from_forces(&self.tether, &link.dir_world, &r, &f_body, self.thrust_n);
+        let tc = self.params.tension_time_constant_s;
+        let alpha = if tc > 0.0 { dt_s / (tc + dt_s) } else { 1.0 };
+        self.tension_n += (raw - self.tension_n) * alpha;
+    }
+
+    /// Time of the newest state: the newest IMU sample (or the initializing mocap
+    /// frame before any IMU sample), ns.
+    pub fn time_ns(&self) -> Option<u64> {
+        match (self.last_imu, self.params.mode) {
+            (Some((t, _)), _) => Some(t),
+            (None, EstimatorMode::Eskf) => self.history.newest().map(|n| n.time_ns),
+            (None, EstimatorMode::Differentiation) => self.last_mocap_ns,
+        }
+    }
+
+    /// True when no mocap correction has been applied for more than
+    /// `mocap_timeout_s` (or before initialization).
+    pub fn degraded(&self) -> bool {
+        match (self.time_ns(), self.last_correction_ns) {
+            (Some(now), Some(last)) if self.initialized => {
+                now.saturating_sub(last) as f64 * 1e-9 > self.params.mocap_timeout_s
+            }
+            _ => true,
+        }
+    }
+
+    /// The estimate at [`Estimator::time_ns`]. `header.seq` and `publish_time_ns` are
+    /// left 0 for the publisher to fill.
+    pub fn estimate(&self) -> StateEstimate {
+        let x = self.nominal();
+        let mut covariance_diag = [0.0; 15];
+        match self.params.mode {
+            EstimatorMode::Eskf => {
+                if let Some(n) = self.history.newest() {
+                    for (k, c) in covariance_diag.iter_mut().enumerate() {
+                        *c = n.state.cov[(k, k)];
+                    }
+                }
+            }
+            EstimatorMode::Differentiation => {
+                for k in 0..3 {
+                    covariance_diag[IP + k] = self.meas_var.0;
+                    covariance_diag[IV + k] = self.diff.vel_var;
+                    covariance_diag[ITH + k] = self.meas_var.1;
+                }
+            }
+        }
+        let rate = self.last_imu.map_or(Vector3::zeros(), |(_, u)| {
+            u.gyro_body_radps - x.gyro_bias_radps
+        });
+        let link = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps);
+        let q = x.world_from_body.quaternion();
+        StateEstimate {
+            header: Header {
+                sample_time_ns: self.time_ns().unwrap_or(0),
+                publish_time_ns: 0,
+                seq: 0,
+            },
+            pos_world_m: x.pos_world_m.into(),
+            vel_world_mps: x.vel_world_mps.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            rate_body_radps: rate.into(),
+            gyro_bias_radps: x.gyro_bias_radps.into(),
+            accel_bias_mps2: x.accel_bias_mps2.into(),
+            covariance_diag,
+            link_angles_rad: link.map_or([0.0; 2], |l| l.angles_rad),
+            link_rates_radps: link.map_or([0.0; 2], |l| l.rates_radps),
+            tension_n: self.tension_n,
+            taut: self.taut.is_taut() as u8,
+            degraded: self.degraded() as u8,
+            _pad: [0; 6],
+        }
+    }
+}
