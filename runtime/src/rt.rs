@@ -103,7 +103,15 @@ impl RtConfig {
     /// (memory lock, dma latency). Call it at start-up on the loop's thread, and keep
     /// the returned report alive: it holds the dma-latency file open. Refusals are
     /// printed once to stderr as warnings and listed in the report.
+    ///
+    /// Always sets the thread's timer slack to 1 ns (the default 50 µs slack of normal
+    /// threads would otherwise dominate their wake-up lateness). With `priority: None`
+    /// the scheduling policy is left as it is; threads inherit policy and affinity
+    /// from their creator, so helper threads spawned by an RT thread should call
+    /// [`demote_current_thread`].
     pub fn apply(&self) -> RtReport {
+        // SAFETY: PR_SET_TIMERSLACK only changes the calling thread's timer slack.
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
         let mut report = RtReport {
             requested: *self,
             fifo_priority: None,
@@ -193,6 +201,34 @@ fn set_fifo(priority: u8) -> Result<(), String> {
     let policy = unsafe { libc::sched_getscheduler(0) };
     if policy != libc::SCHED_FIFO {
         return Err(format!("kernel reports policy {policy} after the change"));
+    }
+    Ok(())
+}
+
+/// Puts the calling thread back on the normal scheduler (SCHED_OTHER, nice 0) and
+/// lets it run on every CPU: for helper threads (log writers, recorders) spawned by a
+/// real-time thread, which inherit its FIFO priority and pinning.
+pub fn demote_current_thread() -> Result<(), String> {
+    // SAFETY: sched_param and cpu_set_t are plain data; SCHED_OTHER needs priority 0.
+    unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) != 0 {
+            return Err(format!(
+                "sched_setscheduler: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        let cpus = libc::sysconf(libc::_SC_NPROCESSORS_ONLN).max(1) as usize;
+        for cpu in 0..cpus.min(8 * std::mem::size_of::<libc::cpu_set_t>()) {
+            libc::CPU_SET(cpu, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "sched_setaffinity: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
     }
     Ok(())
 }
@@ -436,12 +472,16 @@ impl EventLoop {
 /// Measures the machine's timer: a cyclictest-style thread with `cfg`'s priority,
 /// pinning, memory lock and dma-latency setting runs the same [`PeriodicLoop`] as the
 /// incline loops for `duration` and records the wake-up lateness. The baseline the
-/// loop timings are compared with (SPEC §6).
+/// loop timings are compared with (SPEC §6). With `priority: None` the probe runs on
+/// the normal scheduler even when the caller is a FIFO thread.
 pub fn timer_baseline(period: Duration, duration: Duration, cfg: &RtConfig) -> LatencySummary {
     let cfg = *cfg;
     let handle = std::thread::Builder::new()
         .name("timer-baseline".into())
         .spawn(move || {
+            if cfg.priority.is_none() {
+                let _ = demote_current_thread();
+            }
             let _rt = cfg.apply();
             let mut stats = LoopStats::new(period);
             let mut l = PeriodicLoop::with_config(period, &cfg);

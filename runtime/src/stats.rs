@@ -429,7 +429,11 @@ impl IntervalLogSink {
         let file = std::fs::File::create(path)?;
         std::thread::Builder::new()
             .name("hlog-writer".into())
-            .spawn(move || self.run(file))
+            .spawn(move || {
+                // Off the real-time path even when spawned by a FIFO thread.
+                let _ = crate::rt::demote_current_thread();
+                self.run(file)
+            })
     }
 
     fn run(self, file: std::fs::File) -> std::io::Result<u64> {
