@@ -32,7 +32,7 @@ pub fn link_state(
 ) -> Option<LinkState> {
     let rel = pos_world_m - tether.anchor_world_m;
     let r = rel.norm();
-    if !(r > 1e-9) {
+    if r.is_nan() || r <= 1e-9 {
         return None;
     }
     let dir_world = rel / r;
