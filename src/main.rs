@@ -1,1 +1,237 @@
-fn main() {}
+//! `incline`: analyze a landing, simulate it, or run the real-time stack (SPEC §6).
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use incline::closed_loop;
+use incline::config::{Config, ConfigError};
+use incline::report::{Analysis, Report};
+use incline_controller::analysis::analyze;
+use incline_controller::Scenario;
+use nalgebra::Vector3;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "incline",
+    version,
+    about = "Tethered landing and takeoff on slopes by inclined hovering"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Clone)]
+struct ConfigArgs {
+    /// TOML configuration file.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a key: --set slope.tilt_deg=45 (TOML value; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ScenarioArg {
+    Landing,
+    Takeoff,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Landing conditions (SPEC §3) for the configured vehicle, slope and tether.
+    Analyze {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The whole stack in one process on a simulated clock (deterministic).
+    Sim {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long, value_enum, default_value = "landing")]
+        scenario: ScenarioArg,
+        /// Write the JSON report here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+}
+
+fn load(args: &ConfigArgs) -> Result<Config, ConfigError> {
+    Config::load(args.config.as_deref(), &args.sets)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Analyze { cfg, json } => load(&cfg).map(|c| cmd_analyze(&c, json)),
+        Command::Sim {
+            cfg,
+            scenario,
+            report,
+        } => load(&cfg).map(|c| cmd_sim(&c, scenario, report)),
+    };
+    match result {
+        Err(e) => {
+            eprintln!("incline: config error: {e}");
+            ExitCode::from(2)
+        }
+        Ok(Err(e)) => {
+            eprintln!("incline: {e:#}");
+            ExitCode::from(1)
+        }
+        Ok(Ok(code)) => code,
+    }
+}
+
+fn cmd_analyze(cfg: &Config, json: bool) -> anyhow::Result<ExitCode> {
+    let a = analyze(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        Vector3::from(cfg.landing.point_m),
+    )?;
+    let r = Analysis::from(&a);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let v3 = |v: [f64; 3]| format!("[{:.4}, {:.4}, {:.4}]", v[0], v[1], v[2]);
+    println!("inclined-hovering landing (Tognon et al. 2016, Sec. III-IV)");
+    println!(
+        "  slope {:.1}° (azimuth {:.1}°, μ = {}), tether l = {} m, h_R = {} m, h_A = {} m, m = {} kg",
+        cfg.slope.tilt_deg,
+        cfg.slope.azimuth_deg,
+        cfg.slope.friction,
+        cfg.tether.length_m,
+        cfg.vehicle.lander_height_m,
+        cfg.tether.anchor_height_m,
+        cfg.vehicle.mass_kg
+    );
+    println!(
+        "  φ*  = {:8.3}°   δ* = {:.3}°   ϑ_A* = {:.3}°",
+        r.phi_deg, r.delta_deg, r.theta_a_deg
+    );
+    println!("  landing point p*_L = {} m", v3(r.landing_point_m));
+    println!("  anchor        p_A  = {} m", v3(r.anchor_m));
+    println!(
+        "  inclined hover: tension {:.3} N, thrust {:.3} N",
+        r.tension_n, r.thrust_n
+    );
+    println!(
+        "  Cond.5: touchdown thrust must stay below {:.3} N ({})",
+        r.max_touchdown_thrust_n,
+        if r.tether_holds_after_touchdown {
+            "tether holds the vehicle"
+        } else {
+            "no tension: friction must"
+        }
+    );
+    println!(
+        "  free flight: {}",
+        if r.free_flight_feasible {
+            "could land here (tan t <= μ)".to_string()
+        } else {
+            format!(
+                "cannot land here: tan {:.1}° = {:.3} > μ = {}",
+                cfg.slope.tilt_deg,
+                cfg.slope.tilt_deg.to_radians().tan(),
+                cfg.slope.friction
+            )
+        }
+    );
+    println!("  tethered: can land here");
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_report(r: &Report) {
+    println!(
+        "incline sim: {} {} (seed {}), {:.2} s simulated in {:.3} s wall ({:.0}x real time)",
+        r.scenario,
+        if r.success { "SUCCEEDED" } else { "FAILED" },
+        r.seed,
+        r.sim_time_s,
+        r.wall_time_s,
+        r.realtime_factor
+    );
+    for p in &r.phases {
+        println!(
+            "  {:<15} {:7.3} – {:7.3} s{}",
+            p.name,
+            p.start_s,
+            p.end_s,
+            p.reason
+                .as_deref()
+                .map(|s| format!("  ({s})"))
+                .unwrap_or_default()
+        );
+    }
+    if let Some(t) = &r.touchdown {
+        println!(
+            "  touchdown at {:.3} s: position error {:.2} mm, attitude error {:.3}°, speed {:.2} mm/s, rate {:.3} °/s",
+            t.time_s,
+            t.position_error_m * 1e3,
+            t.attitude_error_deg,
+            t.speed_mps * 1e3,
+            t.angular_rate_dps
+        );
+        println!(
+            "  touchdown thrust {:.3} N (Cond.5 bound {:.3} N)",
+            t.thrust_n, t.max_touchdown_thrust_n
+        );
+    }
+    if let Some(a) = &r.after_motors_off {
+        println!(
+            "  motors cut at {:.3} N; then moved {:.3} mm in {:.1} s, {}",
+            a.thrust_at_cut_n,
+            a.slide_m * 1e3,
+            a.observed_s,
+            if a.lifted {
+                "LIFTED OFF"
+            } else {
+                "stayed in contact"
+            }
+        );
+    }
+    if let Some(t) = &r.takeoff {
+        println!(
+            "  takeoff: liftoff at {}, final hover error {:.2} mm, speed {:.2} mm/s, ϑ_A error {:.3}°",
+            t.liftoff_time_s.map(|x| format!("{x:.3} s")).unwrap_or("never".into()),
+            t.final_position_error_m * 1e3,
+            t.final_speed_mps * 1e3,
+            t.final_theta_a_error_deg
+        );
+    }
+    println!(
+        "  min tension (tethered flight) {:.3} N, max rotor speed {:.1} rad/s, state from {}",
+        r.min_tension_n, r.max_rotor_speed_radps, r.estimator.source
+    );
+    if let Some(a) = &r.abort_reason {
+        println!("  aborted: {a}");
+    }
+}
+
+fn cmd_sim(
+    cfg: &Config,
+    scenario: ScenarioArg,
+    report_path: Option<PathBuf>,
+) -> anyhow::Result<ExitCode> {
+    let scenario = match scenario {
+        ScenarioArg::Landing => Scenario::Landing,
+        ScenarioArg::Takeoff => Scenario::Takeoff,
+    };
+    let r = closed_loop::run(cfg, scenario, |_| {})?;
+    print_report(&r);
+    if let Some(p) = report_path {
+        std::fs::write(&p, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("writing report {}", p.display()))?;
+    }
+    Ok(if r.success {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
+}

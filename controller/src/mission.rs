@@ -51,7 +51,7 @@ impl Default for LandingParams {
             yaw_offset_deg: 45.0,
             duration_s: 8.0,
             takeoff_duration_s: 8.0,
-            press_m: 0.003,
+            press_m: 0.001,
         }
     }
 }
@@ -76,6 +76,9 @@ pub struct ControllerParams {
     pub spin_up_s: f64,
     /// f_L,min: smallest nominal tension a spline may need, N.
     pub min_tension_n: f64,
+    /// While settling, thrust is capped at this fraction of the Cond.5 touchdown
+    /// bound (eq. 15), so contact is an equilibrium and the vehicle cannot bounce (0.5..=1).
+    pub settle_thrust_fraction: f64,
     /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
     pub torque_margin: f64,
     /// Tracking error of φ or δ that aborts the landing, degrees.
@@ -96,6 +99,7 @@ impl Default for ControllerParams {
             motors_off_before_takeoff_s: 0.5,
             spin_up_s: 1.5,
             min_tension_n: 0.5,
+            settle_thrust_fraction: 0.995,
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
@@ -341,6 +345,10 @@ impl Controller {
     pub fn landing_output(&self) -> FlatOutput {
         self.y_land
     }
+    /// Attitude of the vehicle landed on the slope (z_R = −z_S, the planned yaw).
+    pub fn landed_attitude(&self) -> Matrix3<f64> {
+        self.land_attitude
+    }
     /// The thrust the controller aims at during touchdown, N (below the Cond.5 bound).
     pub fn touchdown_thrust_n(&self) -> f64 {
         self.land_thrust_n
@@ -447,7 +455,12 @@ impl Controller {
                 let err = self.measured_output(s) - self.spline.eval(t - self.spline_start_s).0;
                 if err[0].abs().max(err[1].abs()) > p.abort_error_deg.to_radians() {
                     self.abort(s, "tracking error too large");
-                } else if t - self.spline_start_s >= self.spline.duration_s {
+                } else if t - self.spline_start_s >= self.spline.duration_s
+                    || (t - self.spline_start_s >= 0.75 * self.spline.duration_s
+                        && self.lander_gap_m(s) < 0.5 * p.touchdown_gap_m)
+                {
+                    // Spline done, or touching down on its final stretch: settle on the
+                    // rest of it with the thrust below the Cond.5 bound.
                     self.enter(Phase::Settle, t);
                     self.contact_since_s = None;
                 }
@@ -528,7 +541,14 @@ impl Controller {
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
                     Some(sp) => self.actuate(
                         s,
-                        sp.thrust_n,
+                        if self.phase == Phase::Settle {
+                            sp.thrust_n.min(
+                                self.params.settle_thrust_fraction
+                                    * self.analysis.max_touchdown_thrust_n,
+                            )
+                        } else {
+                            sp.thrust_n
+                        },
                         &sp.world_from_body,
                         &sp.rate_body_radps,
                         sp.nominal_tension_n,
@@ -591,5 +611,65 @@ impl Controller {
             nominal_tension_n: 0.0,
             reference: FlatReference::default(),
         }
+    }
+}
+
+use incline_runtime::model::{check_positive, check_range, ParamError};
+
+impl LandingParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for (i, v) in self.point_m.iter().enumerate() {
+            check_range(&format!("point_m[{i}]"), *v, -1e4, 1e4)?;
+        }
+        check_range("hover_elevation_deg", self.hover_elevation_deg, -80.0, 80.0)?;
+        check_range("hover_tension_n", self.hover_tension_n, 0.01, 1e3)?;
+        check_range("yaw_offset_deg", self.yaw_offset_deg, -360.0, 360.0)?;
+        check_range("duration_s", self.duration_s, 0.5, 600.0)?;
+        check_range("takeoff_duration_s", self.takeoff_duration_s, 0.5, 600.0)?;
+        check_range("press_m", self.press_m, 0.0, 0.05)
+    }
+}
+
+impl ControllerParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for i in 0..2 {
+            check_positive(&format!("outer.kp[{i}]"), self.outer.kp[i])?;
+            check_positive(&format!("outer.kd[{i}]"), self.outer.kd[i])?;
+        }
+        check_range("outer.radial_kp", self.outer.radial_kp, 0.0, 1e4)?;
+        check_range("outer.radial_kd", self.outer.radial_kd, 0.0, 1e3)?;
+        for i in 0..3 {
+            check_positive(&format!("attitude.kr[{i}]"), self.attitude.kr[i])?;
+            check_positive(&format!("attitude.kw[{i}]"), self.attitude.kw[i])?;
+        }
+        if self.attitude.kr[0] <= 4.0 * self.outer.kp[0]
+            || self.attitude.kr[1] <= 4.0 * self.outer.kp[1]
+        {
+            return Err(ParamError::new(
+                "attitude.kr",
+                "the inner loop must be clearly faster than the outer loop (k_R > 4 k_P)",
+            ));
+        }
+        check_range("hover_before_s", self.hover_before_s, 0.0, 600.0)?;
+        check_range("settle_s", self.settle_s, 0.0, 10.0)?;
+        check_range("touchdown_gap_m", self.touchdown_gap_m, 1e-4, 0.1)?;
+        check_range("settle_timeout_s", self.settle_timeout_s, 0.1, 60.0)?;
+        check_range(
+            "motors_off_before_takeoff_s",
+            self.motors_off_before_takeoff_s,
+            0.0,
+            600.0,
+        )?;
+        check_range("spin_up_s", self.spin_up_s, 0.05, 30.0)?;
+        check_range("min_tension_n", self.min_tension_n, 0.0, 1e3)?;
+        check_range(
+            "settle_thrust_fraction",
+            self.settle_thrust_fraction,
+            0.5,
+            1.0,
+        )?;
+        check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
+        check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
+        check_range("abort_duration_s", self.abort_duration_s, 0.5, 600.0)
     }
 }

@@ -207,3 +207,107 @@ pub fn theta_a(world_from_anchor: &Matrix3<f64>, z_r_world: &Vector3<f64>) -> f6
     let z = world_from_anchor.column(2).dot(z_r_world);
     (-x).atan2(-z)
 }
+
+/// A parameter outside its documented range: `key` is the field's name within its
+/// section (the configuration loader prefixes the section).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key}: {reason}")]
+pub struct ParamError {
+    pub key: String,
+    pub reason: String,
+}
+
+impl ParamError {
+    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self {
+            key: key.into(),
+            reason: reason.into(),
+        }
+    }
+    /// The same error one level down: `section.key`.
+    pub fn within(self, section: &str) -> Self {
+        Self {
+            key: format!("{section}.{}", self.key),
+            reason: self.reason,
+        }
+    }
+}
+
+/// Checks `lo <= v <= hi` (and finiteness) for the field `key`.
+pub fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ParamError::new(key, format!("{v} is outside [{lo}, {hi}]")))
+    }
+}
+
+/// Checks `v > 0` (and finiteness) for the field `key`.
+pub fn check_positive(key: &str, v: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(ParamError::new(
+            key,
+            format!("{v} must be a finite number > 0"),
+        ))
+    }
+}
+
+impl VehicleParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_range("mass_kg", self.mass_kg, 0.05, 50.0)?;
+        for (i, j) in self.inertia_kgm2.iter().enumerate() {
+            check_positive(&format!("inertia_kgm2[{i}]"), *j)?;
+        }
+        check_range("arm_length_m", self.arm_length_m, 0.02, 2.0)?;
+        check_positive("thrust_coeff", self.thrust_coeff)?;
+        check_range("drag_ratio_m", self.drag_ratio_m, 1e-4, 1.0)?;
+        check_positive("max_rotor_thrust_n", self.max_rotor_thrust_n)?;
+        check_range(
+            "idle_speed_radps",
+            self.idle_speed_radps,
+            0.0,
+            self.max_speed_radps() * 0.5,
+        )?;
+        check_range(
+            "motor_time_constant_s",
+            self.motor_time_constant_s,
+            0.0,
+            0.5,
+        )?;
+        check_range("lander_height_m", self.lander_height_m, 0.01, 2.0)?;
+        check_range("lander_half_span_m", self.lander_half_span_m, 0.01, 2.0)?;
+        for (i, v) in self.tether_attach_body_m.iter().enumerate() {
+            check_range(&format!("tether_attach_body_m[{i}]"), *v, -0.5, 0.5)?;
+        }
+        if 4.0 * self.max_rotor_thrust_n <= self.mass_kg * GRAVITY_MPS2 {
+            return Err(ParamError::new(
+                "max_rotor_thrust_n",
+                "four rotors cannot lift the vehicle",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl SlopeParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_range("tilt_deg", self.tilt_deg, 0.0, 75.0)?;
+        check_range("azimuth_deg", self.azimuth_deg, -360.0, 360.0)?;
+        check_range("friction", self.friction, 0.0, 5.0)?;
+        check_range("adhesion_n", self.adhesion_n, -1e3, 0.0)
+    }
+}
+
+impl TetherParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_range("length_m", self.length_m, 0.1, 50.0)?;
+        check_range(
+            "anchor_height_m",
+            self.anchor_height_m,
+            -self.length_m,
+            self.length_m,
+        )
+    }
+}

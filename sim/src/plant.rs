@@ -329,3 +329,22 @@ impl Plant {
         self.state.world_from_body.to_rotation_matrix()
     }
 }
+
+use incline_runtime::model::{check_positive, check_range, ParamError};
+
+impl PhysicsParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_range("dt_s", self.dt_s, 1e-5, 1e-3)?;
+        check_positive("tether_stiffness_npm", self.tether_stiffness_npm)?;
+        check_range("tether_damping_nspm", self.tether_damping_nspm, 0.0, 1e5)?;
+        check_positive("contact_stiffness_npm", self.contact_stiffness_npm)?;
+        check_range("contact_damping_nspm", self.contact_damping_nspm, 0.0, 1e5)?;
+        check_positive("friction_stiffness_npm", self.friction_stiffness_npm)?;
+        check_range(
+            "friction_damping_nspm",
+            self.friction_damping_nspm,
+            0.0,
+            1e5,
+        )
+    }
+}

@@ -1,0 +1,353 @@
+//! `incline sim`: the whole stack in one process on a simulated clock.
+//!
+//! Each control period: the controller steps on the state (truth or estimate) of
+//! that instant, then the plant advances `control_period / dt` physics steps under
+//! the resulting rotor command while the sensors sample it. Nothing here reads the
+//! clock except the wall-time figures of the report, so a seed fixes the run.
+
+use crate::config::{Config, StateSource};
+use crate::report::{
+    AfterMotorsOff, Analysis, EstimatorReport, PhaseRecord, Report, Takeoff, Touchdown,
+};
+use incline_controller::allocation::Allocator;
+use incline_controller::analysis::{analyze, LandingAnalysis};
+use incline_controller::mission::tethered_hover;
+use incline_controller::{ControlOutput, Controller, Phase, Scenario, VehicleState};
+use incline_sim::sensors::{SensorTruth, Sensors};
+use incline_sim::{Plant, PlantParams, PlantState};
+use nalgebra::{UnitQuaternion, Vector3};
+use std::time::Instant;
+
+/// Why a simulated run could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("landing analysis: {0}")]
+    Analysis(#[from] incline_controller::analysis::AnalysisError),
+    #[error("controller: {0}")]
+    Controller(#[from] incline_controller::mission::ControllerError),
+}
+
+/// One control step as seen by an observer (recording, plots).
+#[derive(Debug, Clone, Copy)]
+pub struct StepRecord<'a> {
+    pub t_s: f64,
+    pub plant: &'a Plant,
+    pub state: &'a VehicleState,
+    pub output: &'a ControlOutput,
+}
+
+/// FNV-1a over f64 bit patterns.
+#[derive(Debug, Clone, Copy)]
+struct Digest(u64);
+
+impl Digest {
+    fn new() -> Self {
+        Digest(0xcbf2_9ce4_8422_2325)
+    }
+    fn add(&mut self, v: f64) {
+        for b in v.to_bits().to_le_bytes() {
+            self.0 ^= b as u64;
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+}
+
+fn truth_state(plant: &Plant, t_s: f64) -> VehicleState {
+    let s = &plant.state;
+    VehicleState {
+        t_s,
+        pos_world_m: s.pos_world_m,
+        vel_world_mps: s.vel_world_mps,
+        world_from_body: *s.world_from_body.to_rotation_matrix().matrix(),
+        rate_body_radps: s.rate_body_radps,
+    }
+}
+
+/// The plant's initial state for a scenario.
+fn initial_state(
+    cfg: &Config,
+    ctl: &Controller,
+    truth: &LandingAnalysis,
+    scenario: Scenario,
+) -> PlantState {
+    let v = &cfg.vehicle;
+    match scenario {
+        Scenario::Landing => {
+            let yaw = ctl.hover_output()[3];
+            let (_, pos, r, thrust) = tethered_hover(
+                ctl.model(),
+                cfg.landing.hover_elevation_deg.to_radians(),
+                cfg.landing.hover_tension_n,
+                yaw,
+            );
+            // Put the plant's cable at the stretch that carries the hover tension.
+            let d = (pos - truth.anchor_world_m).normalize();
+            let stretch = cfg.landing.hover_tension_n / cfg.sim.physics.tether_stiffness_npm;
+            let pos = truth.anchor_world_m + (cfg.tether.length_m + stretch) * d;
+            let speeds = Allocator::new(v)
+                .allocate(thrust, &Vector3::zeros())
+                .rotor_speed_radps;
+            let q = UnitQuaternion::from_matrix(&r);
+            PlantState::at_rest(pos, q, speeds)
+        }
+        Scenario::Takeoff => {
+            let q = UnitQuaternion::from_matrix(&ctl.landed_attitude());
+            PlantState::at_rest(
+                truth.touchdown_pos_world_m + 1e-5 * truth.frames.z_s(),
+                q,
+                [0.0; 4],
+            )
+        }
+    }
+}
+
+/// Runs one scenario to its end and reports; `observe` sees every control step.
+pub fn run(
+    cfg: &Config,
+    scenario: Scenario,
+    mut observe: impl FnMut(&StepRecord),
+) -> Result<Report, SimError> {
+    let wall = Instant::now();
+    let point = Vector3::from(cfg.landing.point_m);
+    let truth = analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?;
+    let mut ctl = Controller::new(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        &cfg.landing,
+        &cfg.controller,
+        scenario,
+    )?;
+    let params = PlantParams {
+        vehicle: cfg.vehicle.clone(),
+        slope: cfg.slope.clone(),
+        tether: cfg.tether.clone(),
+        physics: cfg.sim.physics.clone(),
+        anchor_world_m: truth.anchor_world_m,
+        plane_point_world_m: point,
+        tethered: true,
+    };
+    let mut plant = Plant::new(params, initial_state(cfg, &ctl, &truth, scenario));
+    let mut sensors = Sensors::new(&cfg.sim.sensors, cfg.sim.seed);
+
+    let dt = cfg.sim.physics.dt_s;
+    let substeps = (cfg.sim.control_period_s / dt).round() as usize;
+    let period = substeps as f64 * dt;
+    let h_r = cfg.vehicle.lander_height_m;
+    let z_s = truth.frames.z_s();
+    let hover_ref = ctl.hover_output();
+    let landing_budget = cfg.controller.hover_before_s
+        + cfg.landing.duration_s
+        + cfg.controller.settle_timeout_s
+        + cfg.sim.observe_after_motors_off_s
+        + cfg.controller.abort_duration_s
+        + 2.0;
+    let max_time = match scenario {
+        Scenario::Landing => landing_budget,
+        Scenario::Takeoff => {
+            cfg.controller.motors_off_before_takeoff_s
+                + cfg.controller.spin_up_s
+                + cfg.landing.takeoff_duration_s
+                + cfg.sim.hover_after_takeoff_s
+                + cfg.controller.abort_duration_s
+                + 2.0
+        }
+    };
+
+    let mut report = Report {
+        scenario: match scenario {
+            Scenario::Landing => "landing",
+            Scenario::Takeoff => "takeoff",
+        },
+        seed: cfg.sim.seed,
+        analysis: Analysis::from(&truth),
+        estimator: EstimatorReport {
+            source: "truth",
+            ..Default::default()
+        },
+        min_tension_n: f64::INFINITY,
+        ..Default::default()
+    };
+    let mut digest = Digest::new();
+    let mut phases: Vec<PhaseRecord> = Vec::new();
+    let mut touchdown: Option<Touchdown> = None;
+    let mut motors_off: Option<(f64, Vector3<f64>)> = None;
+    let mut after = AfterMotorsOff {
+        min_contacts: 4,
+        ..Default::default()
+    };
+    let mut liftoff: Option<f64> = None;
+    let mut step = 0u64;
+    let mut t = 0.0;
+    let mut end_at: Option<f64> = None;
+
+    while t < max_time && end_at.is_none_or(|e| t < e) {
+        let state = truth_state(&plant, t);
+        let out = match cfg.sim.state_source {
+            StateSource::Truth | StateSource::Estimator => ctl.step(&state),
+        };
+        // Phase bookkeeping.
+        if phases.last().map(|p| p.name) != Some(out.phase.name()) {
+            if let Some(last) = phases.last_mut() {
+                last.end_s = t;
+            }
+            let reason = (out.phase == Phase::Abort)
+                .then(|| ctl.abort_reason().unwrap_or("abort").to_string());
+            phases.push(PhaseRecord {
+                name: out.phase.name(),
+                start_s: t,
+                end_s: t,
+                ok: out.phase != Phase::Abort,
+                reason,
+            });
+            match out.phase {
+                Phase::MotorsOff if scenario == Scenario::Landing => {
+                    motors_off = Some((t, plant.state.pos_world_m));
+                    after.thrust_at_cut_n = plant.forces().thrust_n;
+                    end_at = Some(t + cfg.sim.observe_after_motors_off_s);
+                }
+                Phase::TetheredHover => end_at = Some(t + cfg.sim.hover_after_takeoff_s),
+                Phase::Abort => end_at = Some(t + cfg.controller.abort_duration_s + 1.0),
+                _ => {}
+            }
+        }
+        observe(&StepRecord {
+            t_s: t,
+            plant: &plant,
+            state: &state,
+            output: &out,
+        });
+
+        for _ in 0..substeps {
+            plant.step(&out.rotor_speed_radps, out.armed);
+            step += 1;
+            let ts = step as f64 * dt;
+            let f = *plant.forces();
+            let s = plant.state;
+            let r = s.world_from_body;
+            let z_r = r * Vector3::z();
+            report.max_rotor_speed_radps = report
+                .max_rotor_speed_radps
+                .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
+            let flying_tethered = match scenario {
+                Scenario::Landing => touchdown.is_none(),
+                Scenario::Takeoff => liftoff.is_some(),
+            };
+            if flying_tethered && f.contacts == 0 {
+                report.min_tension_n = report.min_tension_n.min(f.tension_n);
+            }
+            if scenario == Scenario::Landing
+                && touchdown.is_none()
+                && f.contacts > 0
+                && matches!(out.phase, Phase::Land | Phase::Settle)
+            {
+                let p_rl = s.pos_world_m + h_r * z_r;
+                touchdown = Some(Touchdown {
+                    time_s: ts,
+                    position_error_m: (p_rl - point).norm(),
+                    attitude_error_deg: z_r.dot(&-z_s).clamp(-1.0, 1.0).acos().to_degrees(),
+                    speed_mps: s.vel_world_mps.norm(),
+                    angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
+                    thrust_n: f.thrust_n,
+                    max_touchdown_thrust_n: truth.max_touchdown_thrust_n,
+                });
+            }
+            if scenario == Scenario::Takeoff
+                && liftoff.is_none()
+                && f.contacts == 0
+                && out.phase == Phase::Takeoff
+            {
+                liftoff = Some(ts);
+            }
+            if let Some((t_off, p_off)) = motors_off {
+                if ts > t_off {
+                    after.slide_m = after.slide_m.max((s.pos_world_m - p_off).norm());
+                    // Lifted: no foot within 0.2 mm of the surface (a foot that
+                    // chatters at zero load is still on it).
+                    let gap = plant
+                        .feet_world_m()
+                        .iter()
+                        .map(|foot| z_s.dot(&(foot - point)))
+                        .fold(f64::INFINITY, f64::min);
+                    after.max_gap_m = after.max_gap_m.max(gap);
+                    after.lifted |= gap > 2e-4;
+                    after.min_contacts = after.min_contacts.min(f.contacts);
+                    after.observed_s = ts - t_off;
+                }
+            }
+            let truth_in = SensorTruth {
+                pos_world_m: s.pos_world_m,
+                world_from_body: s.world_from_body,
+                rate_body_radps: s.rate_body_radps,
+                accel_world_mps2: f.accel_world_mps2,
+            };
+            let _measurements = sensors.update((ts * 1e9).round() as u64, &truth_in);
+        }
+        t += period;
+        let s = &plant.state;
+        for v in s
+            .pos_world_m
+            .iter()
+            .chain(s.vel_world_mps.iter())
+            .chain(s.rate_body_radps.iter())
+        {
+            digest.add(*v);
+        }
+        for v in s
+            .world_from_body
+            .coords
+            .iter()
+            .chain(s.rotor_speed_radps.iter())
+        {
+            digest.add(*v);
+        }
+    }
+    if let Some(last) = phases.last_mut() {
+        last.end_s = t;
+    }
+
+    // Outcome.
+    let final_state = truth_state(&plant, t);
+    match scenario {
+        Scenario::Landing => {
+            report.landed = touchdown.is_some()
+                && motors_off.is_some()
+                && !after.lifted
+                && plant.forces().contacts >= 3;
+            report.success = report.landed && ctl.abort_reason().is_none();
+            report.after_motors_off = motors_off.map(|_| after.clone());
+        }
+        Scenario::Takeoff => {
+            let (_, hover_pos, _, _) = tethered_hover(
+                ctl.model(),
+                hover_ref[0],
+                cfg.landing.hover_tension_n,
+                hover_ref[3],
+            );
+            let z_r: Vector3<f64> = final_state.world_from_body.column(2).into();
+            let theta = incline_runtime::model::theta_a(&ctl.model().world_from_anchor, &z_r);
+            let tk = Takeoff {
+                liftoff_time_s: liftoff,
+                final_position_error_m: (final_state.pos_world_m - hover_pos).norm(),
+                final_speed_mps: final_state.vel_world_mps.norm(),
+                final_angular_rate_dps: final_state.rate_body_radps.norm().to_degrees(),
+                final_theta_a_error_deg: (theta - hover_ref[2]).to_degrees().abs(),
+                hovering: ctl.phase() == Phase::TetheredHover,
+            };
+            report.success = tk.hovering && liftoff.is_some() && ctl.abort_reason().is_none();
+            report.takeoff = Some(tk);
+        }
+    }
+    if !report.min_tension_n.is_finite() {
+        report.min_tension_n = 0.0;
+    }
+    report.touchdown = touchdown;
+    report.phases = phases;
+    report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
+    report.abort_reason = ctl.abort_reason().map(str::to_string);
+    report.trajectory_digest = format!("{:016x}", digest.0);
+    report.sim_time_s = t;
+    report.wall_time_s = wall.elapsed().as_secs_f64();
+    report.realtime_factor = t / report.wall_time_s.max(1e-9);
+    Ok(report)
+}

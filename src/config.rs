@@ -1,0 +1,228 @@
+//! The configuration file (TOML) with `--set key=value` overrides (SPEC §6).
+//!
+//! Every section is a typed parameter struct with `deny_unknown_fields`; after
+//! deserializing, each section's `validate()` checks ranges. Every error names the
+//! dotted key it is about, and the binaries exit with code 2 on any of them.
+
+use incline_controller::{ControllerParams, LandingParams};
+use incline_runtime::model::{ParamError, SlopeParams, TetherParams, VehicleParams};
+use incline_sim::sensors::SensorParams;
+use incline_sim::PhysicsParams;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Where the controller's state comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateSource {
+    /// The plant's true state (no estimator in the loop).
+    Truth,
+    /// The state estimator fed by the simulated mocap and IMU.
+    Estimator,
+}
+
+/// `[sim]`: the simulated plant and its sensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSection {
+    /// Seed of every random draw of a run (sensor noise, biases, dropouts).
+    pub seed: u64,
+    /// Controller period, s (500 Hz: 0.002).
+    pub control_period_s: f64,
+    /// Simulated seconds the vehicle is watched after the motors are cut, s.
+    pub observe_after_motors_off_s: f64,
+    /// Simulated seconds of tethered hover after a takeoff, s.
+    pub hover_after_takeoff_s: f64,
+    /// What the controller acts on.
+    pub state_source: StateSource,
+    /// Where the autopilot stand-in listens (mavlink address syntax).
+    pub autopilot_url: String,
+    pub physics: PhysicsParams,
+    pub sensors: SensorParams,
+}
+
+impl Default for SimSection {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            control_period_s: 0.002,
+            observe_after_motors_off_s: 3.0,
+            hover_after_takeoff_s: 2.0,
+            state_source: StateSource::Truth,
+            autopilot_url: "udpin:127.0.0.1:14580".into(),
+            physics: PhysicsParams::default(),
+            sensors: SensorParams::default(),
+        }
+    }
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub vehicle: VehicleParams,
+    pub slope: SlopeParams,
+    pub tether: TetherParams,
+    pub landing: LandingParams,
+    pub controller: ControllerParams,
+    pub sim: SimSection,
+}
+
+/// A configuration problem; always names the key (or the file).
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {reason}")]
+    File { path: String, reason: String },
+    #[error("config file {path} is not valid TOML: {reason}")]
+    Syntax { path: String, reason: String },
+    #[error("--set {arg}: expected key=value")]
+    SetSyntax { arg: String },
+    #[error("{key}: {reason}")]
+    Key { key: String, reason: String },
+}
+
+impl ConfigError {
+    /// The offending key, when there is one.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            ConfigError::Key { key, .. } => Some(key),
+            _ => None,
+        }
+    }
+}
+
+impl From<ParamError> for ConfigError {
+    fn from(e: ParamError) -> Self {
+        ConfigError::Key {
+            key: e.key,
+            reason: e.reason,
+        }
+    }
+}
+
+/// Parses the value of `--set k=v`: a TOML value, or else a bare string.
+fn parse_value(raw: &str) -> toml::Value {
+    let doc = format!("v = {raw}");
+    match doc.parse::<toml::Table>() {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.into())),
+        Err(_) => toml::Value::String(raw.into()),
+    }
+}
+
+/// Inserts `value` at the dotted `key` of `table`, creating sections as needed.
+fn insert_dotted(
+    table: &mut toml::Table,
+    key: &str,
+    value: toml::Value,
+) -> Result<(), ConfigError> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(ConfigError::Key {
+            key: key.into(),
+            reason: "empty key segment".into(),
+        });
+    }
+    let mut cur = table;
+    for (i, part) in parts[..parts.len() - 1].iter().enumerate() {
+        let entry = cur
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = match entry {
+            toml::Value::Table(t) => t,
+            _ => {
+                return Err(ConfigError::Key {
+                    key: parts[..=i].join("."),
+                    reason: "is a value, not a section".into(),
+                })
+            }
+        };
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+impl Config {
+    /// Loads an optional file and applies `--set` overrides in order, then validates.
+    pub fn load(path: Option<&Path>, sets: &[String]) -> Result<Config, ConfigError> {
+        let mut table = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| ConfigError::File {
+                    path: p.display().to_string(),
+                    reason: e.to_string(),
+                })?;
+                text.parse::<toml::Table>()
+                    .map_err(|e| ConfigError::Syntax {
+                        path: p.display().to_string(),
+                        reason: e.to_string(),
+                    })?
+            }
+            None => toml::Table::new(),
+        };
+        for arg in sets {
+            let (k, v) = arg
+                .split_once('=')
+                .ok_or_else(|| ConfigError::SetSyntax { arg: arg.clone() })?;
+            insert_dotted(&mut table, k.trim(), parse_value(v.trim()))?;
+        }
+        Self::from_table(table)
+    }
+
+    /// Deserializes and validates a TOML table.
+    pub fn from_table(table: toml::Table) -> Result<Config, ConfigError> {
+        let value = toml::Value::Table(table);
+        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            // The path includes the unknown field itself.
+            let key = e.path().to_string();
+            let inner = e.into_inner().to_string();
+            ConfigError::Key {
+                key,
+                reason: inner.lines().next().unwrap_or("").to_string(),
+            }
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Range checks of every section; the error names the dotted key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.vehicle.validate().map_err(|e| e.within("vehicle"))?;
+        self.slope.validate().map_err(|e| e.within("slope"))?;
+        self.tether.validate().map_err(|e| e.within("tether"))?;
+        self.landing.validate().map_err(|e| e.within("landing"))?;
+        self.controller
+            .validate()
+            .map_err(|e| e.within("controller"))?;
+        self.sim
+            .physics
+            .validate()
+            .map_err(|e| e.within("sim.physics"))?;
+        self.sim
+            .sensors
+            .validate()
+            .map_err(|e| ParamError::new(e.key, e.reason).within("sim.sensors"))?;
+        incline_runtime::model::check_range(
+            "control_period_s",
+            self.sim.control_period_s,
+            1e-4,
+            0.1,
+        )
+        .map_err(|e| e.within("sim"))?;
+        let steps = self.sim.control_period_s / self.sim.physics.dt_s;
+        if (steps - steps.round()).abs() > 1e-6 {
+            return Err(
+                ParamError::new("sim.physics.dt_s", "must divide sim.control_period_s").into(),
+            );
+        }
+        let k = (self.vehicle.lander_height_m - self.tether.anchor_height_m) / self.tether.length_m;
+        if k.abs() >= 1.0 {
+            return Err(ParamError::new(
+                "tether.anchor_height_m",
+                format!("|h_R - h_A| / l = {k:.3} must be below 1"),
+            )
+            .into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,10 @@
+//! incline: takeoff and landing on slopes by inclined hovering on a passive tether
+//! (Tognon, Testa, Rossi, Franchi, IROS 2016).
+//!
+//! This crate is the top of the stack: the configuration file, the in-process
+//! closed loop behind `incline sim`, and the run report. The physics and control
+//! live in the `incline-sim` and `incline-controller` libraries.
+
+pub mod closed_loop;
+pub mod config;
+pub mod report;

@@ -1,0 +1,119 @@
+//! The run report (SPEC §6): what happened, in the keys tools rely on.
+
+use serde::Serialize;
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct Touchdown {
+    pub time_s: f64,
+    /// |p_RL − p*_L| at first contact, m.
+    pub position_error_m: f64,
+    /// Angle between z_R and −z_S at first contact, degrees.
+    pub attitude_error_deg: f64,
+    pub speed_mps: f64,
+    pub angular_rate_dps: f64,
+    /// Thrust at first contact and the Cond.5 bound it must respect, N.
+    pub thrust_n: f64,
+    pub max_touchdown_thrust_n: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct AfterMotorsOff {
+    /// Largest displacement of the CoM while watched, m.
+    pub slide_m: f64,
+    /// Whether the vehicle left the surface (no foot within 0.2 mm of it) while watched.
+    pub lifted: bool,
+    /// Largest distance of the nearest foot from the surface while watched, m.
+    pub max_gap_m: f64,
+    pub observed_s: f64,
+    /// Fewest feet in contact while watched.
+    pub min_contacts: u8,
+    /// Thrust when the motors were cut, N (Cond.5: below `touchdown.max_touchdown_thrust_n`).
+    pub thrust_at_cut_n: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct Takeoff {
+    pub liftoff_time_s: Option<f64>,
+    /// Distance from the planned tethered hover at the end, m.
+    pub final_position_error_m: f64,
+    pub final_speed_mps: f64,
+    pub final_angular_rate_dps: f64,
+    /// Error of ϑ_A from the planned hover at the end, degrees.
+    pub final_theta_a_error_deg: f64,
+    pub hovering: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PhaseRecord {
+    pub name: &'static str,
+    pub start_s: f64,
+    pub end_s: f64,
+    pub ok: bool,
+    pub reason: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct EstimatorReport {
+    pub source: &'static str,
+    pub position_rms_m: f64,
+    pub velocity_rms_mps: f64,
+    pub attitude_rms_deg: f64,
+    pub tension_rms_n: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct Analysis {
+    pub phi_deg: f64,
+    pub delta_deg: f64,
+    pub theta_a_deg: f64,
+    pub tension_n: f64,
+    pub thrust_n: f64,
+    pub max_touchdown_thrust_n: f64,
+    pub anchor_m: [f64; 3],
+    pub landing_point_m: [f64; 3],
+    pub free_flight_feasible: bool,
+    pub tether_holds_after_touchdown: bool,
+}
+
+impl Analysis {
+    pub fn from(a: &incline_controller::analysis::LandingAnalysis) -> Self {
+        Self {
+            phi_deg: a.phi_rad.to_degrees(),
+            delta_deg: a.delta_rad.to_degrees(),
+            theta_a_deg: a.theta_a_rad.to_degrees(),
+            tension_n: a.tension_n,
+            thrust_n: a.thrust_n,
+            max_touchdown_thrust_n: a.max_touchdown_thrust_n,
+            anchor_m: a.anchor_world_m.into(),
+            landing_point_m: a.landing_point_world_m.into(),
+            free_flight_feasible: a.free_flight_feasible,
+            tether_holds_after_touchdown: a.tension_holds_after_touchdown,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct Report {
+    pub scenario: &'static str,
+    pub seed: u64,
+    /// The maneuver met its goal (landed and stayed; or took off and hovers).
+    pub success: bool,
+    pub landed: bool,
+    pub touchdown: Option<Touchdown>,
+    pub after_motors_off: Option<AfterMotorsOff>,
+    pub takeoff: Option<Takeoff>,
+    /// Smallest tether tension during the tethered flight, N.
+    pub min_tension_n: f64,
+    pub max_rotor_speed_radps: f64,
+    pub phases: Vec<PhaseRecord>,
+    pub estimator: EstimatorReport,
+    pub analysis: Analysis,
+    pub controller_rejected_nonfinite: u64,
+    pub abort_reason: Option<String>,
+    /// FNV-1a digest of the plant state at every control step (determinism check).
+    pub trajectory_digest: String,
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+    /// Simulated seconds per wall-clock second.
+    pub realtime_factor: f64,
+}

@@ -1,0 +1,167 @@
+//! Closed-loop landing and takeoff on the simulated clock (`incline sim`), against the
+//! bounds of the core issue: touchdown position error < 1 cm, attitude error < 1°,
+//! speed < 5 cm/s, angular rate < 5 °/s; tension > 0.5 N in tethered flight; after the
+//! motors are cut the vehicle moves < 1 mm in 3 s and stays in contact.
+
+use incline::closed_loop::run;
+use incline::config::Config;
+use incline::report::Report;
+use incline_controller::Scenario;
+
+fn config(sets: &[&str]) -> Config {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Config::load(None, &sets).expect("valid config")
+}
+
+fn land(sets: &[&str]) -> Report {
+    run(&config(sets), Scenario::Landing, |_| {}).unwrap()
+}
+
+fn assert_landed_within_bounds(r: &Report, what: &str, min_tension_n: f64) {
+    assert!(r.success && r.landed, "{what}: not landed: {r:#?}");
+    let t = r.touchdown.as_ref().expect("touchdown");
+    assert!(
+        t.position_error_m < 0.01,
+        "{what}: position error {} m",
+        t.position_error_m
+    );
+    assert!(
+        t.attitude_error_deg < 1.0,
+        "{what}: attitude error {}°",
+        t.attitude_error_deg
+    );
+    assert!(
+        t.speed_mps < 0.05,
+        "{what}: touchdown speed {} m/s",
+        t.speed_mps
+    );
+    assert!(
+        t.angular_rate_dps < 5.0,
+        "{what}: angular rate {} °/s",
+        t.angular_rate_dps
+    );
+    let a = r.after_motors_off.as_ref().expect("motors were cut");
+    assert!(
+        a.thrust_at_cut_n <= t.max_touchdown_thrust_n,
+        "{what}: cut at {} N above the Cond.5 bound {} N",
+        a.thrust_at_cut_n,
+        t.max_touchdown_thrust_n
+    );
+    assert!(
+        a.observed_s >= 2.99,
+        "{what}: watched only {} s",
+        a.observed_s
+    );
+    assert!(
+        a.slide_m < 1e-3,
+        "{what}: moved {} m after motors off",
+        a.slide_m
+    );
+    assert!(!a.lifted, "{what}: lifted off after motors off");
+    assert!(
+        r.min_tension_n > min_tension_n,
+        "{what}: tension fell to {} N",
+        r.min_tension_n
+    );
+    assert!(r.abort_reason.is_none());
+}
+
+#[test]
+fn lands_on_the_papers_30_degree_slope() {
+    let r = land(&[]);
+    assert_landed_within_bounds(&r, "defaults", 0.5);
+    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    assert_eq!(names, ["hover", "land", "settle", "motors_off"]);
+}
+
+#[test]
+fn lands_without_friction_because_the_tether_holds_it() {
+    let r = land(&["slope.friction=0.0"]);
+    assert_landed_within_bounds(&r, "μ = 0", 0.5);
+}
+
+#[test]
+fn lands_on_tilts_from_0_to_60_degrees() {
+    for tilt in [15.0, 45.0, 60.0] {
+        for mu in [0.0, 0.5] {
+            let r = land(&[
+                &format!("slope.tilt_deg={tilt}"),
+                &format!("slope.friction={mu}"),
+            ]);
+            assert_landed_within_bounds(&r, &format!("tilt {tilt}°, μ = {mu}"), 0.5);
+        }
+    }
+    // A horizontal surface has zero tension at inclined hover (paper, footnote 1), so
+    // the tension bound holds on tilted slopes only, and friction holds the vehicle.
+    let r = land(&["slope.tilt_deg=0"]);
+    assert_landed_within_bounds(&r, "tilt 0°", -1e-9);
+    assert!(!r.analysis.tether_holds_after_touchdown && r.analysis.free_flight_feasible);
+}
+
+#[test]
+fn lands_at_other_azimuths_landing_points_and_cable_lengths() {
+    let cases: [&[&str]; 3] = [
+        &["slope.azimuth_deg=135", "landing.point_m=[0.3,-0.2,0.1]"],
+        &[
+            "tether.length_m=1.5",
+            "tether.anchor_height_m=0.1",
+            "vehicle.mass_kg=1.3",
+        ],
+        &[
+            "slope.tilt_deg=45",
+            "slope.azimuth_deg=-70",
+            "vehicle.lander_height_m=0.15",
+        ],
+    ];
+    for sets in cases {
+        assert_landed_within_bounds(&land(sets), &format!("{sets:?}"), 0.5);
+    }
+}
+
+#[test]
+fn takes_off_from_the_slope_into_a_tethered_hover() {
+    let r = run(&config(&[]), Scenario::Takeoff, |_| {}).unwrap();
+    assert!(r.success, "{r:#?}");
+    let t = r.takeoff.as_ref().unwrap();
+    assert!(t.liftoff_time_s.is_some());
+    assert!(t.hovering);
+    assert!(
+        t.final_position_error_m < 0.01,
+        "hover error {}",
+        t.final_position_error_m
+    );
+    assert!(t.final_speed_mps < 0.01);
+    assert!(t.final_theta_a_error_deg < 1.0);
+    assert!(r.min_tension_n > 0.5, "tension {}", r.min_tension_n);
+    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    assert_eq!(
+        names,
+        ["motors_off", "spin_up", "takeoff", "tethered_hover"]
+    );
+}
+
+#[test]
+fn the_same_seed_gives_the_same_run() {
+    let strip = |r: &Report| {
+        let mut v = serde_json::to_value(r).unwrap();
+        let o = v.as_object_mut().unwrap();
+        // The only fields read from the wall clock.
+        o.remove("wall_time_s");
+        o.remove("realtime_factor");
+        serde_json::to_string_pretty(&v).unwrap()
+    };
+    let a = land(&["sim.seed=7"]);
+    let b = land(&["sim.seed=7"]);
+    assert_eq!(strip(&a), strip(&b));
+    assert_eq!(a.trajectory_digest, b.trajectory_digest);
+}
+
+#[test]
+fn an_infeasible_landing_spline_aborts_to_a_hover_instead_of_flying() {
+    // 0.6 s to swing down 56°: the cable would have to push.
+    let r = land(&["landing.duration_s=0.6"]);
+    assert!(!r.success && !r.landed);
+    assert_eq!(r.abort_reason.as_deref(), Some("landing spline infeasible"));
+    assert!(r.phases.iter().any(|p| p.name == "abort" && !p.ok));
+    assert!(r.touchdown.is_none());
+}
