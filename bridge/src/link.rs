@@ -1,0 +1,968 @@
+//! The bridge's protocol state machine, pure: motor commands (rad/s) and received
+//! autopilot frames go in with their time, MAVLink frames to the autopilot and IMU /
+//! link status for shared memory come out.
+//!
+//! Data flow: controller → `on_motor_command` → [`Bridge::tick`] → SET_ACTUATOR_CONTROL_TARGET
+//! (+ HEARTBEAT 1 Hz, the OFFBOARD/arm COMMAND_LONGs, TIMESYNC, ATT_POS_MOCAP) →
+//! transport → autopilot; autopilot → transport → [`Bridge::on_datagram`] →
+//! [`Inbound`] (ImuSample, attitude) and [`Bridge::status`] (LinkStatus).
+//!
+//! OFFBOARD/arm sequence (PX4 ≤ 1.13 accepts actuator setpoints only in OFFBOARD):
+//! `Idle` → (fresh commands asking for armed motors) `Streaming` setpoints for
+//! `offboard_stream_s` → `RequestingOffboard` (DO_SET_MODE, retried) → `Arming`
+//! (COMPONENT_ARM_DISARM, retried) → `Active`. A motor command with `armed = 0`
+//! while armed gives `Disarming` → `Idle`. Retries exhausted, or the autopilot leaving
+//! OFFBOARD / disarming by itself while `Active`, give `Failed` (cleared by
+//! [`Bridge::reset_sequence`], or automatically when `auto_reengage` is set).
+//!
+//! Watchdog: a motor command older than `command_timeout_s` is stale; stale commands
+//! are never forwarded and the configured [`CommandFailsafe`] applies.
+
+use incline_runtime::msg::{Header, ImuSample, LinkStatus, MocapPose, MotorCommand};
+use mavlink::dialects::common::{MavCmd, MavMessage, MavModeFlag, MavResult};
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey};
+use crate::map::ThrottleMap;
+use crate::{check_range, s_to_ns, ParamError};
+
+/// What the bridge does while motor commands are stale.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CommandFailsafe {
+    /// Send no actuator setpoints, so the autopilot's own offboard-loss failsafe
+    /// engages after its timeout (PX4 `COM_OF_LOSS_T`). Default.
+    StopSending,
+    /// Keep sending throttle 0 (idle speed) at the controller rate.
+    SendIdle,
+}
+
+/// Bridge parameters (config table `bridge`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BridgeParams {
+    /// Where to send MAVLink, mavlink address syntax (`udpout:host:port`,
+    /// `udpin:host:port`, `serial:/dev/ttyX:baud`).
+    pub autopilot_url: String,
+    /// File with the 32-byte MAVLink 2 signing key (raw or 64 hex digits). When set,
+    /// every frame sent is signed and unsigned or wrongly signed frames are dropped.
+    pub signing_key_file: Option<String>,
+    /// Signing link id of this link (0..=255).
+    pub signing_link_id: u8,
+    /// Our system id (1..=255); MAVLink convention: the companion shares the vehicle's.
+    pub system_id: u8,
+    /// Our component id (1..=255); default 191 = MAV_COMP_ID_ONBOARD_COMPUTER.
+    pub component_id: u8,
+    /// The autopilot's system id (1..=255); frames from any other system are ignored
+    /// and counted.
+    pub autopilot_system_id: u8,
+    /// The autopilot's component id (1..=255); default 1 = MAV_COMP_ID_AUTOPILOT1.
+    pub autopilot_component_id: u8,
+    /// Controller period, s (0.0001..=1); the failsafe idle stream uses it.
+    pub controller_period_s: f64,
+    /// Age after which a motor command is stale, s (> 0, default 3 controller periods).
+    pub command_timeout_s: f64,
+    /// What to do while commands are stale.
+    pub command_failsafe: CommandFailsafe,
+    /// HEARTBEAT period, s (0.05..=5).
+    pub heartbeat_period_s: f64,
+    /// Autopilot heartbeat timeout for link loss, s (> heartbeat period of the
+    /// autopilot; 0.1..=60).
+    pub heartbeat_timeout_s: f64,
+    /// TIMESYNC request period, s (0.01..=60).
+    pub timesync_period_s: f64,
+    /// Run the OFFBOARD/arm sequence (false: only stream setpoints; a human arms).
+    pub auto_arm: bool,
+    /// Setpoints streamed before DO_SET_MODE(OFFBOARD) is sent, s (0..=10).
+    pub offboard_stream_s: f64,
+    /// Wait for a COMMAND_ACK before resending a command, s (0.01..=10).
+    pub command_retry_s: f64,
+    /// Sends of one command before the sequence fails (1..=100).
+    pub command_attempts: u32,
+    /// Leave `Failed` by itself when fresh commands ask for armed motors again.
+    pub auto_reengage: bool,
+    /// Forward mocap poses as ATT_POS_MOCAP.
+    pub forward_mocap: bool,
+    /// Rotor speed → throttle.
+    pub map: ThrottleMap,
+}
+
+impl Default for BridgeParams {
+    fn default() -> Self {
+        Self {
+            autopilot_url: "udpout:127.0.0.1:14580".into(),
+            signing_key_file: None,
+            signing_link_id: 0,
+            system_id: 1,
+            component_id: 191,
+            autopilot_system_id: 1,
+            autopilot_component_id: 1,
+            controller_period_s: 0.002,
+            command_timeout_s: 0.006,
+            command_failsafe: CommandFailsafe::StopSending,
+            heartbeat_period_s: 1.0,
+            heartbeat_timeout_s: 1.5,
+            timesync_period_s: 1.0,
+            auto_arm: true,
+            offboard_stream_s: 1.0,
+            command_retry_s: 0.2,
+            command_attempts: 5,
+            auto_reengage: false,
+            forward_mocap: true,
+            map: ThrottleMap::default(),
+        }
+    }
+}
+
+impl BridgeParams {
+    /// Checks every range; errors name the key under `bridge.`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        let k = |s: &str| format!("bridge.{s}");
+        if self.autopilot_url.split_once(':').is_none() {
+            return Err(ParamError::new(
+                k("autopilot_url"),
+                "expected <protocol>:<address>",
+            ));
+        }
+        for (name, id) in [
+            ("system_id", self.system_id),
+            ("component_id", self.component_id),
+            ("autopilot_system_id", self.autopilot_system_id),
+            ("autopilot_component_id", self.autopilot_component_id),
+        ] {
+            if id == 0 {
+                return Err(ParamError::new(k(name), "must be within 1..=255"));
+            }
+        }
+        check_range(
+            k("controller_period_s"),
+            self.controller_period_s,
+            1e-4,
+            1.0,
+        )?;
+        check_range(k("command_timeout_s"), self.command_timeout_s, 1e-5, 10.0)?;
+        check_range(k("heartbeat_period_s"), self.heartbeat_period_s, 0.05, 5.0)?;
+        check_range(
+            k("heartbeat_timeout_s"),
+            self.heartbeat_timeout_s,
+            0.1,
+            60.0,
+        )?;
+        check_range(k("timesync_period_s"), self.timesync_period_s, 0.01, 60.0)?;
+        check_range(k("offboard_stream_s"), self.offboard_stream_s, 0.0, 10.0)?;
+        check_range(k("command_retry_s"), self.command_retry_s, 0.01, 10.0)?;
+        if !(1..=100).contains(&self.command_attempts) {
+            return Err(ParamError::new(
+                k("command_attempts"),
+                "must be within 1..=100",
+            ));
+        }
+        self.map.validate("bridge.map")
+    }
+}
+
+/// Why the OFFBOARD/arm sequence gave up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SequenceFailure {
+    /// DO_SET_MODE(OFFBOARD) not accepted within the attempts; last result code if any
+    /// (MAV_RESULT).
+    OffboardNotAccepted { last_result: Option<u8> },
+    /// Arming not accepted within the attempts.
+    ArmNotAccepted { last_result: Option<u8> },
+    /// Disarming not accepted within the attempts.
+    DisarmNotAccepted { last_result: Option<u8> },
+    /// While active, the autopilot's heartbeat showed it disarmed or out of OFFBOARD
+    /// (e.g. its offboard-loss failsafe).
+    AutopilotLeftOffboard,
+}
+
+/// Stage of the OFFBOARD/arm sequence.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sequence {
+    Idle,
+    Streaming {
+        since_ns: u64,
+    },
+    RequestingOffboard {
+        attempts: u32,
+        last_tx_ns: u64,
+        last_result: Option<u8>,
+    },
+    Arming {
+        attempts: u32,
+        last_tx_ns: u64,
+        last_result: Option<u8>,
+    },
+    Active {
+        since_ns: u64,
+    },
+    Disarming {
+        attempts: u32,
+        last_tx_ns: u64,
+        last_result: Option<u8>,
+    },
+    Failed(SequenceFailure),
+}
+
+/// The autopilot as its heartbeat last described it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct AutopilotView {
+    /// Receive time of its last heartbeat, ns.
+    pub last_heartbeat_ns: Option<u64>,
+    pub custom_mode: u32,
+    pub armed: bool,
+    pub offboard: bool,
+    /// MAV_STATE value.
+    pub system_status: u8,
+}
+
+/// Attitude reported by the autopilot (ATTITUDE_QUATERNION), in incline's frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AttitudeSample {
+    pub header: Header,
+    /// world_from_body, [w, x, y, z] (converted from PX4's NED/FRD).
+    pub quat_world_from_body: [f64; 4],
+    /// Body rates, FRD body frame, rad/s.
+    pub rate_body_radps: [f64; 3],
+}
+
+/// What a received frame gives the bridge's process to publish.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Inbound {
+    Imu(ImuSample),
+    Attitude(AttitudeSample),
+}
+
+/// Counters of the bridge.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BridgeStats {
+    pub commands_received: u64,
+    /// SET_ACTUATOR_CONTROL_TARGET frames carrying a controller command.
+    pub setpoints_sent: u64,
+    /// Idle setpoints sent by the `send_idle` failsafe.
+    pub failsafe_setpoints_sent: u64,
+    /// Times commands went stale.
+    pub stale_events: u64,
+    /// Times the autopilot heartbeat timed out.
+    pub link_lost_events: u64,
+    /// Frames from a system other than the autopilot's (ignored).
+    pub wrong_system_frames: u64,
+    pub commands_sent: u64,
+    pub acks_received: u64,
+    pub imu_received: u64,
+    pub mocap_sent: u64,
+    pub timesync_responses: u64,
+}
+
+/// The bridge's state machine.
+#[derive(Debug)]
+pub struct Bridge {
+    p: BridgeParams,
+    enc: Encoder,
+    dec: Decoder,
+    out: Outbox,
+    unix_offset_ns: u64,
+    stats: BridgeStats,
+
+    latest_cmd: Option<MotorCommand>,
+    cmd_rx_ns: u64,
+    cmd_pending: bool,
+    stale: bool,
+    stale_since_ns: Option<u64>,
+    last_idle_tx_ns: Option<u64>,
+
+    last_heartbeat_tx_ns: Option<u64>,
+    ap: AutopilotView,
+    link_lost: bool,
+
+    seq: Sequence,
+
+    last_timesync_tx_ns: Option<u64>,
+    outstanding_ts1: Option<i64>,
+    timesync_rtt_ns: Option<u64>,
+    /// Autopilot clock minus ours, ns, from the lowest-RTT of the recent samples.
+    timesync_offset_ns: Option<i64>,
+    recent_sync: [(u64, i64); 8],
+    recent_sync_len: usize,
+    recent_sync_next: usize,
+
+    pending_mocap: Option<MocapPose>,
+    imu_seq: u64,
+    attitude_seq: u64,
+    status_seq: u64,
+}
+
+impl Bridge {
+    /// A bridge without signing. Check `params` with [`BridgeParams::validate`] first.
+    pub fn new(params: BridgeParams) -> Self {
+        let enc = Encoder::new(params.system_id, params.component_id);
+        Self {
+            enc,
+            dec: Decoder::new(),
+            out: Outbox::default(),
+            unix_offset_ns: 0,
+            stats: BridgeStats::default(),
+            latest_cmd: None,
+            cmd_rx_ns: 0,
+            cmd_pending: false,
+            stale: false,
+            stale_since_ns: None,
+            last_idle_tx_ns: None,
+            last_heartbeat_tx_ns: None,
+            ap: AutopilotView::default(),
+            link_lost: true,
+            seq: Sequence::Idle,
+            last_timesync_tx_ns: None,
+            outstanding_ts1: None,
+            timesync_rtt_ns: None,
+            timesync_offset_ns: None,
+            recent_sync: [(0, 0); 8],
+            recent_sync_len: 0,
+            recent_sync_next: 0,
+            pending_mocap: None,
+            imu_seq: 0,
+            attitude_seq: 0,
+            status_seq: 0,
+            p: params,
+        }
+    }
+
+    /// Signs everything sent and requires signed frames. `unix_offset_ns` is added to
+    /// the `t_ns` of every call to get Unix time for the signing time stamps (0 makes
+    /// them start near zero: fine for tests, but a receiver that saw an earlier run
+    /// would refuse them as replays).
+    pub fn with_signing(mut self, key: SigningKey, unix_offset_ns: u64) -> Self {
+        self.enc = self.enc.with_signing(key.clone(), self.p.signing_link_id);
+        self.dec = Decoder::new().with_signing(key);
+        self.unix_offset_ns = unix_offset_ns;
+        self
+    }
+
+    pub fn params(&self) -> &BridgeParams {
+        &self.p
+    }
+    pub fn sequence(&self) -> Sequence {
+        self.seq
+    }
+    pub fn autopilot(&self) -> AutopilotView {
+        self.ap
+    }
+    pub fn stats(&self) -> BridgeStats {
+        self.stats
+    }
+    pub fn decode_stats(&self) -> &codec::DecodeStats {
+        self.dec.stats()
+    }
+    /// True while motor commands are stale (watchdog engaged).
+    pub fn commands_stale(&self) -> bool {
+        self.stale
+    }
+    /// When the current stale period started, ns.
+    pub fn stale_since_ns(&self) -> Option<u64> {
+        self.stale_since_ns
+    }
+    pub fn link_lost(&self) -> bool {
+        self.link_lost
+    }
+    pub fn timesync_rtt_ns(&self) -> Option<u64> {
+        self.timesync_rtt_ns
+    }
+    /// Autopilot clock minus ours, ns.
+    pub fn timesync_offset_ns(&self) -> Option<i64> {
+        self.timesync_offset_ns
+    }
+    /// Leaves `Failed` (back to `Idle`).
+    pub fn reset_sequence(&mut self) {
+        if matches!(self.seq, Sequence::Failed(_)) {
+            self.seq = Sequence::Idle;
+        }
+    }
+
+    fn ts10us(&self, t_ns: u64) -> u64 {
+        codec::signing_timestamp(t_ns.saturating_add(self.unix_offset_ns))
+    }
+
+    fn push(&mut self, t_ns: u64, msg: &MavMessage) -> bool {
+        let ts = self.ts10us(t_ns);
+        self.out.push(&mut self.enc, msg, ts)
+    }
+
+    /// A new motor command from the controller, received at `t_ns`.
+    pub fn on_motor_command(&mut self, t_ns: u64, cmd: &MotorCommand) {
+        self.stats.commands_received += 1;
+        self.latest_cmd = Some(*cmd);
+        self.cmd_rx_ns = t_ns;
+        self.cmd_pending = true;
+        if self.stale {
+            self.stale = false;
+            self.stale_since_ns = None;
+        }
+    }
+
+    /// A mocap pose to forward as ATT_POS_MOCAP at the next tick.
+    pub fn on_mocap(&mut self, _t_ns: u64, pose: &MocapPose) {
+        if self.p.forward_mocap {
+            self.pending_mocap = Some(*pose);
+        }
+    }
+
+    /// Decodes one received datagram and handles its frames; `f` gets what they give.
+    pub fn on_datagram(&mut self, t_ns: u64, bytes: &[u8], mut f: impl FnMut(Inbound)) {
+        let mut dec = std::mem::take(&mut self.dec);
+        for frame in dec.frames(bytes) {
+            if let Some(x) = self.on_frame(t_ns, &frame) {
+                f(x);
+            }
+        }
+        self.dec = dec;
+    }
+
+    /// Handles one decoded frame received at `t_ns`.
+    pub fn on_frame(&mut self, t_ns: u64, frame: &Frame) -> Option<Inbound> {
+        if frame.system_id != self.p.autopilot_system_id {
+            self.stats.wrong_system_frames += 1;
+            return None;
+        }
+        let from_autopilot = frame.component_id == self.p.autopilot_component_id;
+        match &frame.msg {
+            MavMessage::HEARTBEAT(hb) if from_autopilot => {
+                self.ap.last_heartbeat_ns = Some(t_ns);
+                self.ap.custom_mode = hb.custom_mode;
+                self.ap.armed = hb
+                    .base_mode
+                    .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                self.ap.offboard = hb
+                    .base_mode
+                    .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+                    && Px4Mode::from_custom_mode(hb.custom_mode) == Some(Px4Mode::Offboard);
+                self.ap.system_status = hb.system_status as u8;
+                self.link_lost = false;
+                self.on_heartbeat_state(t_ns);
+                None
+            }
+            MavMessage::COMMAND_ACK(ack) => {
+                if ack.target_system != 0 && ack.target_system != self.p.system_id {
+                    return None;
+                }
+                self.stats.acks_received += 1;
+                self.on_ack(ack.command, ack.result);
+                None
+            }
+            MavMessage::HIGHRES_IMU(imu) => {
+                self.stats.imu_received += 1;
+                self.imu_seq += 1;
+                let sample_time_ns = self.local_time_ns(t_ns, imu.time_usec);
+                Some(Inbound::Imu(ImuSample {
+                    header: Header {
+                        sample_time_ns,
+                        publish_time_ns: t_ns,
+                        seq: self.imu_seq,
+                    },
+                    gyro_body_radps: [imu.xgyro, imu.ygyro, imu.zgyro].map(f64::from),
+                    accel_body_mps2: [imu.xacc, imu.yacc, imu.zacc].map(f64::from),
+                }))
+            }
+            MavMessage::ATTITUDE_QUATERNION(att) => {
+                self.attitude_seq += 1;
+                let sample_time_ns = self.local_time_ns(t_ns, u64::from(att.time_boot_ms) * 1000);
+                let q_ned = [att.q1, att.q2, att.q3, att.q4].map(f64::from);
+                Some(Inbound::Attitude(AttitudeSample {
+                    header: Header {
+                        sample_time_ns,
+                        publish_time_ns: t_ns,
+                        seq: self.attitude_seq,
+                    },
+                    quat_world_from_body: codec::frames::quat_world_from_ned(q_ned),
+                    rate_body_radps: [att.rollspeed, att.pitchspeed, att.yawspeed].map(f64::from),
+                }))
+            }
+            MavMessage::TIMESYNC(ts) => {
+                if ts.tc1 == 0 {
+                    // A request from the autopilot: answer with our time.
+                    let reply =
+                        codec::timesync(t_ns as i64, ts.ts1, frame.system_id, frame.component_id);
+                    self.push(t_ns, &reply);
+                } else if Some(ts.ts1) == self.outstanding_ts1 {
+                    self.outstanding_ts1 = None;
+                    self.stats.timesync_responses += 1;
+                    let now = t_ns as i64;
+                    let rtt = now.saturating_sub(ts.ts1).max(0) as u64;
+                    let offset = ts.tc1 - (ts.ts1 + now) / 2;
+                    self.record_sync(rtt, offset);
+                }
+                None
+            }
+            _ => None,
+        }
+    }
+
+    fn record_sync(&mut self, rtt: u64, offset: i64) {
+        self.timesync_rtt_ns = Some(rtt);
+        self.recent_sync[self.recent_sync_next] = (rtt, offset);
+        self.recent_sync_next = (self.recent_sync_next + 1) % self.recent_sync.len();
+        self.recent_sync_len = (self.recent_sync_len + 1).min(self.recent_sync.len());
+        let best = self.recent_sync[..self.recent_sync_len]
+            .iter()
+            .min_by_key(|(r, _)| *r);
+        self.timesync_offset_ns = best.map(|(_, o)| *o);
+    }
+
+    /// Our time of an autopilot time stamp (µs on its clock): converted with the
+    /// TIMESYNC offset when known, never later than the receive time; the receive time
+    /// when no offset is known yet.
+    fn local_time_ns(&self, rx_ns: u64, remote_usec: u64) -> u64 {
+        match self.timesync_offset_ns {
+            Some(off) => {
+                let local = (remote_usec as i64)
+                    .saturating_mul(1000)
+                    .saturating_sub(off);
+                (local.max(0) as u64).min(rx_ns)
+            }
+            None => rx_ns,
+        }
+    }
+
+    fn on_heartbeat_state(&mut self, t_ns: u64) {
+        match self.seq {
+            Sequence::RequestingOffboard { .. } if self.ap.offboard => {
+                self.enter_arming_or_active(t_ns);
+            }
+            Sequence::Arming { .. } if self.ap.armed && self.ap.offboard => {
+                self.seq = Sequence::Active { since_ns: t_ns };
+            }
+            Sequence::Active { since_ns }
+                if (!self.ap.armed || !self.ap.offboard)
+                    && t_ns.saturating_sub(since_ns) > STATE_GRACE_NS =>
+            {
+                self.seq = Sequence::Failed(SequenceFailure::AutopilotLeftOffboard);
+            }
+            Sequence::Disarming { .. } if !self.ap.armed => self.seq = Sequence::Idle,
+            _ => {}
+        }
+    }
+
+    fn enter_arming_or_active(&mut self, t_ns: u64) {
+        self.seq = if self.ap.armed {
+            Sequence::Active { since_ns: t_ns }
+        } else {
+            Sequence::Arming {
+                attempts: 0,
+                last_tx_ns: 0,
+                last_result: None,
+            }
+        };
+    }
+
+    fn on_ack(&mut self, command: MavCmd, result: MavResult) {
+        let accepted = result == MavResult::MAV_RESULT_ACCEPTED;
+        let in_progress = result == MavResult::MAV_RESULT_IN_PROGRESS;
+        let code = Some(result as u8);
+        match (&mut self.seq, command) {
+            (
+                Sequence::RequestingOffboard {
+                    last_result,
+                    last_tx_ns,
+                    ..
+                },
+                MavCmd::MAV_CMD_DO_SET_MODE,
+            ) => {
+                if accepted {
+                    let t = *last_tx_ns;
+                    self.enter_arming_or_active(t);
+                } else if !in_progress {
+                    *last_result = code;
+                }
+            }
+            (
+                Sequence::Arming {
+                    last_result,
+                    last_tx_ns,
+                    ..
+                },
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ) => {
+                if accepted {
+                    self.seq = Sequence::Active {
+                        since_ns: *last_tx_ns,
+                    };
+                } else if !in_progress {
+                    *last_result = code;
+                }
+            }
+            (Sequence::Disarming { last_result, .. }, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM) => {
+                if accepted {
+                    self.seq = Sequence::Idle;
+                } else if !in_progress {
+                    *last_result = code;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn commands_fresh(&self, t_ns: u64) -> bool {
+        self.latest_cmd.is_some()
+            && t_ns.saturating_sub(self.cmd_rx_ns) <= s_to_ns(self.p.command_timeout_s)
+    }
+
+    fn wants_armed(&self) -> bool {
+        self.latest_cmd.is_some_and(|c| c.armed != 0)
+    }
+
+    /// Advances time to `t_ns` and returns the frames to send now (valid until the
+    /// next call that sends).
+    pub fn tick(&mut self, t_ns: u64) -> &Outbox {
+        // Link loss.
+        let hb_timeout = s_to_ns(self.p.heartbeat_timeout_s);
+        if let Some(last) = self.ap.last_heartbeat_ns {
+            if !self.link_lost && t_ns.saturating_sub(last) > hb_timeout {
+                self.link_lost = true;
+                self.stats.link_lost_events += 1;
+            }
+        }
+
+        // Watchdog.
+        let fresh = self.commands_fresh(t_ns);
+        if self.latest_cmd.is_some() && !fresh && !self.stale {
+            self.stale = true;
+            self.stale_since_ns = Some(t_ns);
+            self.stats.stale_events += 1;
+            self.cmd_pending = false;
+        }
+
+        // Actuator setpoint first: it is the latency-critical frame.
+        if let (true, true, Some(cmd)) = (fresh, self.cmd_pending, self.latest_cmd) {
+            self.cmd_pending = false;
+            let throttles = if cmd.armed != 0 {
+                self.p.map.throttles(&cmd.rotor_speed_radps)
+            } else {
+                [0.0; 4]
+            };
+            let msg = codec::actuator_control_target(
+                cmd.header.sample_time_ns / 1000,
+                self.p.autopilot_system_id,
+                self.p.autopilot_component_id,
+                throttles,
+            );
+            if self.push(t_ns, &msg) {
+                self.stats.setpoints_sent += 1;
+            }
+        } else if self.stale && self.p.command_failsafe == CommandFailsafe::SendIdle {
+            let period = s_to_ns(self.p.controller_period_s);
+            if self
+                .last_idle_tx_ns
+                .is_none_or(|l| t_ns.saturating_sub(l) >= period)
+            {
+                self.last_idle_tx_ns = Some(t_ns);
+                let msg = codec::actuator_control_target(
+                    t_ns / 1000,
+                    self.p.autopilot_system_id,
+                    self.p.autopilot_component_id,
+                    [0.0; 4],
+                );
+                if self.push(t_ns, &msg) {
+                    self.stats.failsafe_setpoints_sent += 1;
+                }
+            }
+        }
+
+        self.step_sequence(t_ns, fresh);
+
+        // Heartbeat.
+        let hb_period = s_to_ns(self.p.heartbeat_period_s);
+        if self
+            .last_heartbeat_tx_ns
+            .is_none_or(|l| t_ns.saturating_sub(l) >= hb_period)
+        {
+            self.last_heartbeat_tx_ns = Some(t_ns);
+            self.push(t_ns, &codec::heartbeat_onboard());
+        }
+
+        // TIMESYNC request.
+        let ts_period = s_to_ns(self.p.timesync_period_s);
+        if self
+            .last_timesync_tx_ns
+            .is_none_or(|l| t_ns.saturating_sub(l) >= ts_period)
+        {
+            self.last_timesync_tx_ns = Some(t_ns);
+            self.outstanding_ts1 = Some(t_ns as i64);
+            let msg = codec::timesync(
+                0,
+                t_ns as i64,
+                self.p.autopilot_system_id,
+                self.p.autopilot_component_id,
+            );
+            self.push(t_ns, &msg);
+        }
+
+        // Mocap.
+        if let Some(pose) = self.pending_mocap.take() {
+            let p = codec::frames::ned_from_world(pose.pos_world_m).map(|x| x as f32);
+            let q = codec::frames::quat_ned_from_world(pose.quat_world_from_body).map(|x| x as f32);
+            if self.push(
+                t_ns,
+                &codec::att_pos_mocap(pose.header.sample_time_ns / 1000, p, q),
+            ) {
+                self.stats.mocap_sent += 1;
+            }
+        }
+
+        self.out.hand_out()
+    }
+
+    fn send_command(&mut self, t_ns: u64, attempts: u32) {
+        let (sys, comp) = (self.p.autopilot_system_id, self.p.autopilot_component_id);
+        let confirmation = attempts.min(255) as u8;
+        let msg = match self.seq {
+            Sequence::RequestingOffboard { .. } => {
+                codec::set_mode_command(sys, comp, Px4Mode::Offboard, confirmation)
+            }
+            Sequence::Arming { .. } => codec::arm_command(sys, comp, true, confirmation),
+            Sequence::Disarming { .. } => codec::arm_command(sys, comp, false, confirmation),
+            _ => return,
+        };
+        if self.push(t_ns, &msg) {
+            self.stats.commands_sent += 1;
+        }
+    }
+
+    fn step_sequence(&mut self, t_ns: u64, fresh: bool) {
+        if !self.p.auto_arm {
+            return;
+        }
+        let wants_armed = self.wants_armed();
+        let retry = s_to_ns(self.p.command_retry_s);
+        let max_attempts = self.p.command_attempts;
+        match self.seq {
+            Sequence::Idle => {
+                if fresh && wants_armed {
+                    self.seq = Sequence::Streaming { since_ns: t_ns };
+                }
+            }
+            Sequence::Streaming { since_ns } => {
+                if !fresh || !wants_armed {
+                    self.seq = Sequence::Idle;
+                } else if t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
+                    && self.ap.last_heartbeat_ns.is_some()
+                    && !self.link_lost
+                {
+                    if self.ap.offboard {
+                        self.enter_arming_or_active(t_ns);
+                    } else {
+                        self.seq = Sequence::RequestingOffboard {
+                            attempts: 0,
+                            last_tx_ns: 0,
+                            last_result: None,
+                        };
+                    }
+                }
+            }
+            Sequence::RequestingOffboard {
+                attempts,
+                last_tx_ns,
+                last_result,
+            }
+            | Sequence::Arming {
+                attempts,
+                last_tx_ns,
+                last_result,
+            } => {
+                if !fresh || !wants_armed {
+                    // The controller stopped or no longer wants the motors: abort.
+                    self.seq = if self.ap.armed {
+                        Sequence::Disarming {
+                            attempts: 0,
+                            last_tx_ns: 0,
+                            last_result: None,
+                        }
+                    } else {
+                        Sequence::Idle
+                    };
+                } else if attempts == 0 || t_ns.saturating_sub(last_tx_ns) >= retry {
+                    if attempts >= max_attempts {
+                        self.seq = Sequence::Failed(match self.seq {
+                            Sequence::Arming { .. } => {
+                                SequenceFailure::ArmNotAccepted { last_result }
+                            }
+                            _ => SequenceFailure::OffboardNotAccepted { last_result },
+                        });
+                        return;
+                    }
+                    self.set_attempt(attempts + 1, t_ns);
+                    self.send_command(t_ns, attempts);
+                }
+            }
+            Sequence::Active { .. } => {
+                if fresh && !wants_armed {
+                    self.seq = Sequence::Disarming {
+                        attempts: 0,
+                        last_tx_ns: 0,
+                        last_result: None,
+                    };
+                    self.step_sequence(t_ns, fresh);
+                }
+            }
+            Sequence::Disarming {
+                attempts,
+                last_tx_ns,
+                last_result,
+            } => {
+                if fresh && wants_armed && !self.ap.armed {
+                    self.seq = Sequence::Idle;
+                } else if attempts == 0 || t_ns.saturating_sub(last_tx_ns) >= retry {
+                    if attempts >= max_attempts {
+                        self.seq =
+                            Sequence::Failed(SequenceFailure::DisarmNotAccepted { last_result });
+                        return;
+                    }
+                    self.set_attempt(attempts + 1, t_ns);
+                    self.send_command(t_ns, attempts);
+                }
+            }
+            Sequence::Failed(_) => {
+                if self.p.auto_reengage && fresh && wants_armed {
+                    self.seq = Sequence::Streaming { since_ns: t_ns };
+                }
+            }
+        }
+    }
+
+    fn set_attempt(&mut self, n: u32, t_ns: u64) {
+        match &mut self.seq {
+            Sequence::RequestingOffboard {
+                attempts,
+                last_tx_ns,
+                ..
+            }
+            | Sequence::Arming {
+                attempts,
+                last_tx_ns,
+                ..
+            }
+            | Sequence::Disarming {
+                attempts,
+                last_tx_ns,
+                ..
+            } => {
+                *attempts = n;
+                *last_tx_ns = t_ns;
+            }
+            _ => {}
+        }
+    }
+
+    /// Link status for shared memory at `t_ns`.
+    pub fn status(&mut self, t_ns: u64) -> LinkStatus {
+        self.status_seq += 1;
+        let d = self.dec.stats();
+        LinkStatus {
+            header: Header {
+                sample_time_ns: self.ap.last_heartbeat_ns.unwrap_or(0),
+                publish_time_ns: t_ns,
+                seq: self.status_seq,
+            },
+            last_heartbeat_ns: self.ap.last_heartbeat_ns.unwrap_or(0),
+            custom_mode: self.ap.custom_mode,
+            armed: u8::from(self.ap.armed),
+            offboard: u8::from(self.ap.offboard),
+            link_lost: u8::from(self.link_lost),
+            _pad: 0,
+            timesync_rtt_ns: self.timesync_rtt_ns.unwrap_or(0),
+            frames_dropped: d.malformed(),
+            frames_received: d.frames_ok,
+        }
+    }
+}
+
+/// Heartbeats contradicting `Active` within this time after entering it are ignored
+/// (they may have been sent before the autopilot acknowledged), ns.
+const STATE_GRACE_NS: u64 = 200_000_000;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_parse_from_empty_toml() {
+        let p: BridgeParams = toml::from_str("").unwrap();
+        assert_eq!(p, BridgeParams::default());
+        p.validate().unwrap();
+        assert_eq!(p.autopilot_url, "udpout:127.0.0.1:14580");
+        assert!((p.command_timeout_s - 3.0 * p.controller_period_s).abs() < 1e-12);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        assert!(toml::from_str::<BridgeParams>("no_such_key = 1").is_err());
+    }
+
+    #[test]
+    fn validate_names_the_bad_key() {
+        let p = BridgeParams {
+            heartbeat_timeout_s: -1.0,
+            ..BridgeParams::default()
+        };
+        assert_eq!(p.validate().unwrap_err().key, "bridge.heartbeat_timeout_s");
+        let p = BridgeParams {
+            component_id: 0,
+            ..BridgeParams::default()
+        };
+        assert_eq!(p.validate().unwrap_err().key, "bridge.component_id");
+    }
+
+    #[test]
+    fn first_tick_sends_heartbeat_and_timesync_only() {
+        let mut b = Bridge::new(BridgeParams::default());
+        let out = b.tick(0);
+        let mut d = Decoder::new();
+        let ids: Vec<u32> = d
+            .frames(out.as_bytes())
+            .map(|f| codec::message_id(&f.msg))
+            .collect();
+        assert_eq!(ids, vec![0, 111]);
+    }
+
+    #[test]
+    fn link_is_lost_until_a_heartbeat_and_after_its_timeout() {
+        let mut b = Bridge::new(BridgeParams::default());
+        assert!(b.link_lost());
+        let hb = Frame {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+            signature: codec::Signature::Unsigned,
+            msg: codec::heartbeat_px4(
+                Px4Mode::Posctl,
+                false,
+                mavlink::dialects::common::MavState::MAV_STATE_STANDBY,
+            ),
+        };
+        b.on_frame(1_000, &hb);
+        b.tick(1_000);
+        assert!(!b.link_lost());
+        b.tick(1_000 + 1_400_000_000);
+        assert!(!b.link_lost());
+        b.tick(1_000 + 1_600_000_000);
+        assert!(b.link_lost());
+        assert_eq!(b.stats().link_lost_events, 1);
+    }
+
+    #[test]
+    fn frames_from_other_systems_are_ignored_and_counted() {
+        let mut b = Bridge::new(BridgeParams::default());
+        let hb = Frame {
+            system_id: 42,
+            component_id: 1,
+            sequence: 0,
+            signature: codec::Signature::Unsigned,
+            msg: codec::heartbeat_px4(
+                Px4Mode::Offboard,
+                true,
+                mavlink::dialects::common::MavState::MAV_STATE_ACTIVE,
+            ),
+        };
+        b.on_frame(0, &hb);
+        assert_eq!(b.stats().wrong_system_frames, 1);
+        assert!(b.autopilot().last_heartbeat_ns.is_none());
+    }
+}
