@@ -66,7 +66,9 @@ pub struct Estimator {
     last_mocap_ns: Option<u64>,
     last_correction_ns: Option<u64>,
     consecutive_gated: u32,
-    thrust_n: f64,
+    speed_cmd_radps: [f64; 4],
+    speed_radps: [f64; 4],
+    have_speeds: bool,
     tension_n: f64,
     taut: TautDetector,
     counters: EstimatorCounters,
@@ -140,7 +142,9 @@ impl Estimator {
             last_mocap_ns: None,
             last_correction_ns: None,
             consecutive_gated: 0,
-            thrust_n: 0.0,
+            speed_cmd_radps: [0.0; 4],
+            speed_radps: [0.0; 4],
+            have_speeds: false,
             tension_n: 0.0,
             taut: TautDetector::default(),
             counters: EstimatorCounters::default(),
@@ -162,14 +166,24 @@ impl Estimator {
         self.counters
     }
 
-    /// Latest commanded rotor speeds (rad/s, any order), for the thrust
-    /// `f_R = k_f Σ w_i²` used by the tension estimate. Non-finite input is rejected.
+    /// Latest commanded rotor speeds (rad/s, any order). They pass through the rotor
+    /// lag `motor_time_constant_s` and give the thrust `f_R = k_f Σ w_i²` used by the
+    /// tension estimate. Non-finite input is rejected and counted.
     pub fn on_motor_speeds(&mut self, speeds_radps: &[f64; 4]) {
         if !speeds_radps.iter().all(|w| w.is_finite()) {
             self.counters.rejected_nonfinite += 1;
             return;
         }
-        self.thrust_n = self.tether.thrust_coeff * speeds_radps.iter().map(|w| w * w).sum::<f64>();
+        self.speed_cmd_radps = *speeds_radps;
+        if !self.have_speeds {
+            self.speed_radps = *speeds_radps;
+            self.have_speeds = true;
+        }
+    }
+
+    /// Thrust f_R of the modelled rotor speeds, N.
+    fn thrust_n(&self) -> f64 {
+        self.tether.thrust_coeff * self.speed_radps.iter().map(|w| w * w).sum::<f64>()
     }
 
     /// One IMU sample: propagates the state to its sample time (ESKF) and updates the
@@ -415,6 +429,11 @@ impl Estimator {
     }
 
     fn update_tether_outputs(&mut self, dt_s: f64) {
+        let tm = self.params.motor_time_constant_s;
+        let beta = if tm > 0.0 { dt_s / (tm + dt_s) } else { 1.0 };
+        for (w, c) in self.speed_radps.iter_mut().zip(self.speed_cmd_radps) {
+            *w += (c - *w) * beta;
+        }
         let x = self.nominal();
         let Some(link) = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps) else {
             return;
@@ -428,7 +447,7 @@ impl Estimator {
         let Some((_, u)) = self.last_imu else { return };
         let r = x.world_from_body.to_rotation_matrix().into_inner();
         let f_body = u.accel_body_mps2 - x.accel_bias_mps2;
-        let raw = tension_from_forces(&self.tether, &link.dir_world, &r, &f_body, self.thrust_n);
+        let raw = tension_from_forces(&self.tether, &link.dir_world, &r, &f_body, self.thrust_n());
         let tc = self.params.tension_time_constant_s;
         let alpha = if tc > 0.0 { dt_s / (tc + dt_s) } else { 1.0 };
         self.tension_n += (raw - self.tension_n) * alpha;

@@ -69,6 +69,9 @@ pub struct EstimatorParams {
     /// Time constant of the low-pass on the differentiated velocity
     /// (`differentiation` mode), s (>= 0).
     pub diff_velocity_time_constant_s: f64,
+    /// Rotor speed time constant τ_m applied to the commanded speeds before the thrust
+    /// `f_R = k_f Σ w_i²` enters the tension estimate, s (>= 0; 0: use the command).
+    pub motor_time_constant_s: f64,
 }
 
 impl Default for EstimatorParams {
@@ -95,6 +98,7 @@ impl Default for EstimatorParams {
             taut_off_margin_m: 0.015,
             tension_time_constant_s: 0.02,
             diff_velocity_time_constant_s: 0.015,
+            motor_time_constant_s: 0.02,
         }
     }
 }

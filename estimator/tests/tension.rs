@@ -50,8 +50,8 @@ fn inclined_hover(distance_scale: f64) -> Hover {
 }
 
 /// Feeds `seconds` of exact (noise-free) mocap and IMU data of the static hover.
-fn hover_estimator(h: &Hover, seconds: f64) -> Estimator {
-    let mut est = Estimator::new(&EstimatorParams::default(), h.tether);
+fn hover_estimator(h: &Hover, params: &EstimatorParams, seconds: f64) -> Estimator {
+    let mut est = Estimator::new(params, h.tether);
     let w = (h.thrust_n / (4.0 * h.tether.thrust_coeff)).sqrt();
     est.on_motor_speeds(&[w; 4]);
     let f_body = h.world_from_body.inverse() * (Vector3::z() * GRAVITY_MPS2);
@@ -89,7 +89,7 @@ fn static_inclined_hover_gives_the_nominal_tension_and_link_angles() {
     let h = inclined_hover(1.0);
     // SPEC §3 check values for the paper's experiment.
     assert!((h.tension_n - 4.96).abs() < 0.01 && (h.thrust_n - 9.25).abs() < 0.01);
-    let est = hover_estimator(&h, 1.0);
+    let est = hover_estimator(&h, &EstimatorParams::default(), 1.0);
     let s = est.estimate();
     assert!(
         (s.tension_n - h.tension_n).abs() < 0.01,
@@ -108,7 +108,12 @@ fn static_inclined_hover_gives_the_nominal_tension_and_link_angles() {
 #[test]
 fn tension_follows_the_thrust_through_the_low_pass() {
     let h = inclined_hover(1.0);
-    let mut est = hover_estimator(&h, 0.5);
+    // The rotor lag is off here so that only the tension low-pass shapes the step.
+    let params = EstimatorParams {
+        motor_time_constant_s: 0.0,
+        ..EstimatorParams::default()
+    };
+    let mut est = hover_estimator(&h, &params, 0.5);
     // Cut the thrust command by 1 N: the force balance now needs less tension.
     let w = ((h.thrust_n - 1.0) / (4.0 * h.tether.thrust_coeff)).sqrt();
     est.on_motor_speeds(&[w; 4]);
@@ -148,6 +153,42 @@ fn tension_follows_the_thrust_through_the_low_pass() {
 #[test]
 fn link_inside_the_sphere_is_slack() {
     let h = inclined_hover(0.97);
-    let s = hover_estimator(&h, 0.3).estimate();
+    let s = hover_estimator(&h, &EstimatorParams::default(), 0.3).estimate();
     assert_eq!(s.taut, 0);
+}
+
+#[test]
+fn tension_estimate_with_sensor_noise_and_biases_stays_within_a_tenth_of_a_newton() {
+    use incline_sim::sensors::{SensorParams, SensorTruth, Sensors};
+    let h = inclined_hover(1.0);
+    let mut sensors = Sensors::new(&SensorParams::default(), 91);
+    let mut est = Estimator::new(&EstimatorParams::default(), h.tether);
+    let w = (h.thrust_n / (4.0 * h.tether.thrust_coeff)).sqrt();
+    est.on_motor_speeds(&[w; 4]);
+    let truth = SensorTruth {
+        pos_world_m: h.pos_world_m,
+        world_from_body: h.world_from_body,
+        rate_body_radps: Vector3::zeros(),
+        accel_world_mps2: Vector3::zeros(),
+    };
+    let (mut sq, mut n) = (0.0, 0.0);
+    for k in 0..=(20.0e9 as u64 / 200_000) {
+        let t_ns = k * 200_000;
+        let out = sensors.update(t_ns, &truth);
+        if let Some(m) = out.mocap {
+            est.on_mocap(&m);
+        }
+        if let Some(i) = out.imu {
+            est.on_imu(&i);
+            let s = est.estimate();
+            if t_ns > 5_000_000_000 {
+                sq += (s.tension_n - h.tension_n).powi(2);
+                n += 1.0;
+                assert_eq!(s.taut, 1);
+            }
+        }
+    }
+    let rms = (sq / n).sqrt();
+    eprintln!("static tension RMS {rms:.4} N");
+    assert!(rms < 0.1, "tension RMS {rms} N");
 }
