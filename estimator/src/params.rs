@@ -97,7 +97,7 @@ impl Default for EstimatorParams {
             taut_on_margin_m: 0.005,
             taut_off_margin_m: 0.015,
             tension_time_constant_s: 0.02,
-            diff_velocity_time_constant_s: 0.015,
+            diff_velocity_time_constant_s: 0.025,
             motor_time_constant_s: 0.02,
         }
     }

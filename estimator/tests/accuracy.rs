@@ -114,3 +114,32 @@ fn latency_compensation_beats_applying_frames_as_if_current() {
         );
     }
 }
+
+#[test]
+fn eskf_beats_the_best_tuned_differentiation_filter_threefold_in_velocity() {
+    let eskf = EstimatorParams::default();
+    let mut params = vec![eskf];
+    let tcs = [0.0, 0.005, 0.01, 0.015, 0.025, 0.04, 0.06];
+    for tc in tcs {
+        params.push(EstimatorParams {
+            mode: EstimatorMode::Differentiation,
+            diff_velocity_time_constant_s: tc,
+            ..EstimatorParams::default()
+        });
+    }
+    let (errs, _) = run(&SensorParams::default(), 14, 15.0, &params, |_, _| {});
+    let e = rms(errs[0].iter().filter(|e| e.time_s > WARMUP_S));
+    let best = errs[1..]
+        .iter()
+        .zip(tcs)
+        .map(|(er, tc)| (rms(er.iter().filter(|e| e.time_s > WARMUP_S)).vel_mps, tc))
+        .inspect(|(v, tc)| eprintln!("differentiation tc {tc} s: vel RMS {:.2} mm/s", v * 1e3))
+        .fold((f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a });
+    eprintln!(
+        "ESKF vel RMS {:.2} mm/s, best differentiation {:.2} mm/s (tc {} s)",
+        e.vel_mps * 1e3,
+        best.0 * 1e3,
+        best.1
+    );
+    assert!(e.vel_mps * 3.0 < best.0);
+}
