@@ -273,6 +273,12 @@ impl Outbox {
             }
         }
     }
+    /// Drops the contents if they were handed out (call at the start of a tick).
+    pub fn begin_batch(&mut self) {
+        if self.handed_out {
+            self.clear();
+        }
+    }
     pub fn clear(&mut self) {
         self.len = 0;
         self.handed_out = false;

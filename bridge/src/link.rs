@@ -612,6 +612,7 @@ impl Bridge {
     /// Advances time to `t_ns` and returns the frames to send now (valid until the
     /// next call that sends).
     pub fn tick(&mut self, t_ns: u64) -> &Outbox {
+        self.out.begin_batch();
         // Link loss.
         let hb_timeout = s_to_ns(self.p.heartbeat_timeout_s);
         if let Some(last) = self.ap.last_heartbeat_ns {

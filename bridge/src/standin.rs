@@ -412,6 +412,7 @@ impl StandIn {
 
     /// Advances time to `t_ns` and returns the frames to send now.
     pub fn tick(&mut self, t_ns: u64) -> &Outbox {
+        self.out.begin_batch();
         // Offboard-loss failsafe.
         if self.armed
             && self.mode == Px4Mode::Offboard
