@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Benchmarks, printed and never asserted: compute cost of the control and physics
+# steps (wall time and exact instruction counts from callgrind) and how much faster
+# than real time the in-process landing runs.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release --quiet --bin incline --example step_cost
+bin=target/release/incline
+out=$(mktemp -d)
+
+echo "-- compute cost (wall clock; clock read is the baseline)"
+target/release/examples/step_cost | tee "$out/step.json"
+
+if command -v valgrind >/dev/null 2>&1; then
+  echo "-- instruction counts (callgrind, deterministic)"
+  count() { # function-pattern calls
+    valgrind --tool=callgrind --callgrind-out-file="$out/cg" --toggle-collect="$1" \
+      target/release/examples/step_cost --no-timing 2>&1 | sed -n 's/.*Collected : \([0-9]*\).*/\1/p'
+  }
+  c=$(count 'incline_controller::mission::Controller::step')
+  p=$(count 'incline_sim::plant::Plant::step')
+  python3 - "$c" "$p" "$out/step.json" <<'PY'
+import json, sys
+c, p = int(sys.argv[1]), int(sys.argv[2])
+s = json.load(open(sys.argv[3]))
+print(f"controller step: {c / s['controller_steps']:.0f} instructions/step")
+print(f"physics step:    {p / s['physics_steps']:.0f} instructions/step")
+PY
+else
+  echo "valgrind not installed: no instruction counts"
+fi
+
+echo "-- closed loop speed (incline sim --scenario landing, 5 runs)"
+for i in 1 2 3 4 5; do
+  "$bin" sim --report "$out/r$i.json" >/dev/null
+done
+python3 - "$out" <<'PY'
+import json, sys, statistics
+rs = [json.load(open(f"{sys.argv[1]}/r{i}.json")) for i in range(1, 6)]
+f = sorted(r["realtime_factor"] for r in rs)
+print(f"simulated {rs[0]['sim_time_s']:.2f} s per run; real-time factor median {statistics.median(f):.0f}x, best {f[-1]:.0f}x, worst {f[0]:.0f}x")
+PY
+python3 - "$out/step.json" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))
+c, k = s["controller_step_ns"], s["clock_read_ns"]
+print(f"controller step p50 {c['p50']} ns = {c['p50'] / 2e6 * 100:.3f}% of the 2 ms period; "
+      f"{c['p50'] / max(k['p50'], 1):.0f}x the clock read ({k['p50']} ns); aim < 2000 ns")
+PY
+rm -rf "$out"

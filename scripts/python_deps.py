@@ -1,0 +1,11 @@
+"""Install the Python packages the tests use, if they are missing."""
+import importlib.util
+import subprocess
+import sys
+
+NEEDED = {"pymavlink": "pymavlink==2.4.50", "mcap": "mcap==1.6.0"}
+
+missing = [spec for mod, spec in NEEDED.items() if importlib.util.find_spec(mod) is None]
+if missing:
+    print("installing", " ".join(missing), flush=True)
+    subprocess.check_call([sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check", *missing])
