@@ -9,7 +9,9 @@
 //!    receive − publish from the message timestamps (one CLOCK_MONOTONIC, one host).
 //! 3. the timer baseline (`rt::timer_baseline`) at the normal scheduler and at FIFO.
 //!
-//! Run: `cargo run --release -p incline-runtime --example ipc_roundtrip -- [N] [--fifo P]`
+//! Run: `cargo run --release -p incline-runtime --example ipc_roundtrip -- [N] [--fifo P] [--mlock]`
+//! (`--mlock`: both processes also mlockall; on the 2-vCPU test VM that made every
+//! cross-process wake-up about 4× slower, see `RtConfig::realtime`).
 
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -23,11 +25,13 @@ use incline_runtime::stats::{Latency, LatencySummary};
 const WARMUP: u64 = 200;
 const PACE: Duration = Duration::from_millis(1);
 const CHILD_WAIT: Duration = Duration::from_secs(5);
+/// Set by `--mlock` (and inherited by the children): also mlockall.
+const MLOCK_VAR: &str = "INCLINE_RTT_MLOCK";
 
 fn rt_config(fifo: Option<u8>) -> RtConfig {
     match fifo {
         Some(p) => RtConfig {
-            cpu: None,
+            lock_memory: std::env::var_os(MLOCK_VAR).is_some(),
             ..RtConfig::realtime(p, None)
         },
         None => RtConfig::default(),
@@ -46,6 +50,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
     }
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(3000);
+    if args.iter().any(|a| a == "--mlock") {
+        // SAFETY: set before any thread or child exists.
+        unsafe { std::env::set_var(MLOCK_VAR, "1") };
+    }
     let fifo: Option<u8> = args
         .iter()
         .position(|a| a == "--fifo")
@@ -81,6 +89,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fifo_cfg = RtConfig::realtime(fifo.unwrap_or(80), None);
     let rt_base = timer_baseline(period, Duration::from_secs(3), &fifo_cfg);
     print("timer baseline 500 Hz, FIFO+dma+spin", &rt_base);
+    let locked = RtConfig {
+        lock_memory: true,
+        ..fifo_cfg
+    };
+    let rt_locked = timer_baseline(period, Duration::from_secs(3), &locked);
+    print("  same + mlockall (process-wide)", &rt_locked);
     Ok(())
 }
 

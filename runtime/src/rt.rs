@@ -88,12 +88,16 @@ impl Default for RtConfig {
 
 impl RtConfig {
     /// The setting the incline loops use on this kind of machine: FIFO at `priority`,
-    /// memory locked, dma latency held at 0, 50 µs spin.
+    /// dma latency held at 0, 50 µs spin, memory *not* locked. Measured on the 2-vCPU
+    /// test VM (`examples/ipc_roundtrip.rs --fifo 80 [--mlock]`): with mlockall in both
+    /// processes (even MCL_CURRENT only) a cross-process event round trip went from
+    /// ≈20 µs to ≈90 µs p50, while the loops preallocate everything and page-fault
+    /// only during warm-up. Set `lock_memory` explicitly where that trade is wanted.
     pub fn realtime(priority: u8, cpu: Option<usize>) -> Self {
         Self {
             priority: Some(priority),
             cpu,
-            lock_memory: true,
+            lock_memory: false,
             dma_latency_zero: true,
             spin_us: 50,
         }
