@@ -57,3 +57,25 @@ pub(crate) fn check_range(key: String, value: f64, lo: f64, hi: f64) -> Result<(
         ))
     }
 }
+
+/// Periodic schedule without drift: true when a send is due at `t_ns`; `last` holds
+/// the nominal time of the previous send (re-anchored to `t_ns` after a gap longer
+/// than one period).
+pub(crate) fn due(last: &mut Option<u64>, t_ns: u64, period_ns: u64) -> bool {
+    match *last {
+        None => {
+            *last = Some(t_ns);
+            true
+        }
+        Some(l) if t_ns >= l.saturating_add(period_ns) => {
+            let next = l + period_ns;
+            *last = Some(if t_ns >= next.saturating_add(period_ns) {
+                t_ns
+            } else {
+                next
+            });
+            true
+        }
+        Some(_) => false,
+    }
+}

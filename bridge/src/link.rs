@@ -671,21 +671,13 @@ impl Bridge {
 
         // Heartbeat.
         let hb_period = s_to_ns(self.p.heartbeat_period_s);
-        if self
-            .last_heartbeat_tx_ns
-            .is_none_or(|l| t_ns.saturating_sub(l) >= hb_period)
-        {
-            self.last_heartbeat_tx_ns = Some(t_ns);
+        if crate::due(&mut self.last_heartbeat_tx_ns, t_ns, hb_period) {
             self.push(t_ns, &codec::heartbeat_onboard());
         }
 
         // TIMESYNC request.
         let ts_period = s_to_ns(self.p.timesync_period_s);
-        if self
-            .last_timesync_tx_ns
-            .is_none_or(|l| t_ns.saturating_sub(l) >= ts_period)
-        {
-            self.last_timesync_tx_ns = Some(t_ns);
+        if crate::due(&mut self.last_timesync_tx_ns, t_ns, ts_period) {
             self.outstanding_ts1 = Some(t_ns as i64);
             let msg = codec::timesync(
                 0,

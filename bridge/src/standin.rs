@@ -441,11 +441,7 @@ impl StandIn {
             }
         }
         let period = s_to_ns(self.p.heartbeat_period_s);
-        if self
-            .last_heartbeat_tx_ns
-            .is_none_or(|l| t_ns.saturating_sub(l) >= period)
-        {
-            self.last_heartbeat_tx_ns = Some(t_ns);
+        if crate::due(&mut self.last_heartbeat_tx_ns, t_ns, period) {
             let status = if self.failsafe.is_some() {
                 MavState::MAV_STATE_CRITICAL
             } else if self.armed {

@@ -67,6 +67,7 @@ def check_frames(args):
     with open(args.expect) as f:
         expected = json.load(f)
     failures = []
+    unchecked = []
     accepted = 0
     # One parser for all frames, like a receiver on one link (signing time stamps
     # must increase per stream).
@@ -96,6 +97,11 @@ def check_frames(args):
         if bool(getattr(m, "_signed", False)) != exp["signed"]:
             failures.append(f"{name}: signed {getattr(m, '_signed', False)} != {exp['signed']}")
         for field, want in exp["fields"].items():
+            if field not in m.get_fieldnames():
+                # An extension field newer than pymavlink's copy of common.xml (e.g.
+                # TIMESYNC.target_system): the frame is still valid, the field unchecked.
+                unchecked.append(f"{name}.{field}")
+                continue
             got = getattr(m, field, None)
             if got is None or not values_equal(got, want):
                 failures.append(f"{name}: {field} = {got!r}, expected {want!r}")
@@ -104,6 +110,7 @@ def check_frames(args):
         "frames": len(expected),
         "accepted": accepted,
         "badsig_count": mav.signing.badsig_count,
+        "unchecked_fields": unchecked,
         "failures": failures,
     }
     return report, not failures
