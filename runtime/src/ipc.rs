@@ -227,6 +227,51 @@ pub fn cleanup_stale(service_prefix: &str) -> Result<CleanupReport, IpcError> {
     Ok(report)
 }
 
+/// Service prefixes starting with `tag` that have iceoryx2 files on this machine,
+/// found from the node monitors under [`IOX_ROOT_DIR`]`/nodes` and the id segments in
+/// [`SHM_DIR`] (the file prefix is `"{service_prefix}_"`; prefixes made by
+/// [`unique_prefix`] contain no `_`).
+pub fn prefixes_on_disk(tag: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    let dirs = [
+        Path::new(IOX_ROOT_DIR).join("nodes"),
+        PathBuf::from(SHM_DIR),
+    ];
+    for dir in &dirs {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if !name.starts_with(tag) {
+                continue;
+            }
+            if let Some((prefix, _)) = name.split_once('_') {
+                if iox_file_prefix(prefix).is_ok() && !found.iter().any(|p| p == prefix) {
+                    found.push(prefix.to_owned());
+                }
+            }
+        }
+    }
+    found.sort();
+    found
+}
+
+/// [`cleanup_stale`] for every prefix starting with `tag` (see [`prefixes_on_disk`]):
+/// what the launcher runs at start to remove the remains of earlier runs that were
+/// killed as a whole. Live runs are not touched.
+pub fn cleanup_stale_runs(tag: &str) -> Result<CleanupReport, IpcError> {
+    let mut total = CleanupReport::default();
+    for prefix in prefixes_on_disk(tag) {
+        let r = cleanup_stale(&prefix)?;
+        total.alive += r.alive;
+        total.removed += r.removed;
+        total.failed += r.failed;
+    }
+    Ok(total)
+}
+
 /// Process ids of the live and the dead nodes of a prefix (for the launcher and tests).
 pub fn list_nodes(service_prefix: &str) -> Result<(Vec<u32>, Vec<u32>), IpcError> {
     let config = iox_config(service_prefix)?;

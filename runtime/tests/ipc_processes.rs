@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use common::{test_prefix, watchdog, ChildGuard, PREFIX_VAR, ROLE_VAR};
 use incline_runtime::ipc::{
-    cleanup_stale, leftover_files, list_nodes, wait_any, Context, Wakeable,
+    cleanup_stale, cleanup_stale_runs, leftover_files, list_nodes, prefixes_on_disk, unique_prefix,
+    wait_any, Context, Wakeable,
 };
 use incline_runtime::msg::{Header, MotorCommand};
 
@@ -348,4 +349,37 @@ fn cleanup_stale_alone_removes_a_killed_process_leftovers() {
         leftover_files(&prefix).unwrap(),
         Vec::<std::path::PathBuf>::new()
     );
+}
+
+#[test]
+fn sweeping_by_tag_removes_a_killed_run_and_spares_a_live_one() {
+    watchdog("sweep", 120);
+    // A tag of its own, so parallel tests' prefixes are not swept.
+    let tag = format!("itestsweep{}x", std::process::id());
+    let (dead_run, live_run) = (
+        unique_prefix(&format!("{tag}-dead")),
+        unique_prefix(&format!("{tag}-live")),
+    );
+    let live = Context::new(&live_run).unwrap();
+    let _live_pub = live.publisher::<MotorCommand>("m").unwrap();
+    let mut child = ChildGuard::spawn(ENTRY, "hold", &dead_run);
+    assert!(child.wait_for_line("READY"), "child did not start");
+    child.child.kill().unwrap();
+    child.child.wait().unwrap();
+    assert_eq!(prefixes_on_disk(&tag), {
+        let mut v = vec![dead_run.clone(), live_run.clone()];
+        v.sort();
+        v
+    });
+    let report = cleanup_stale_runs(&tag).unwrap();
+    assert_eq!((report.alive, report.removed), (1, 1));
+    assert_eq!(
+        leftover_files(&dead_run).unwrap(),
+        Vec::<std::path::PathBuf>::new()
+    );
+    assert!(
+        !leftover_files(&live_run).unwrap().is_empty(),
+        "the live run keeps its files"
+    );
+    assert_eq!(list_nodes(&live_run).unwrap().0, vec![std::process::id()]);
 }
