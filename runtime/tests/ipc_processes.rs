@@ -383,3 +383,30 @@ fn sweeping_by_tag_removes_a_killed_run_and_spares_a_live_one() {
     );
     assert_eq!(list_nodes(&live_run).unwrap().0, vec![std::process::id()]);
 }
+
+#[test]
+fn subscriber_follows_a_publisher_that_was_killed_and_restarted() {
+    watchdog("restart", 120);
+    let prefix = test_prefix("restart");
+    let ctx = Context::new(&prefix).unwrap();
+    let mut sub = ctx
+        .subscriber::<MotorCommand>("held", Duration::from_secs(10))
+        .unwrap();
+    for round in 1..=2u64 {
+        let mut child = ChildGuard::spawn(ENTRY, "hold", &prefix);
+        assert!(child.wait_for_line("READY"), "child did not start");
+        let m = next_new(&mut sub);
+        assert_eq!(m.header.seq, 1, "a new process starts its sequence again");
+        child.child.kill().unwrap();
+        child.child.wait().unwrap();
+        assert_eq!(sub.restarts(), round - 1);
+    }
+    assert_eq!(sub.received(), 2);
+    assert_eq!(sub.missed(), 0);
+    // The parent is the only one left once the dead child is swept.
+    assert_eq!(cleanup_stale(&prefix).unwrap().removed, 1);
+    assert_eq!(
+        list_nodes(&prefix).unwrap(),
+        (vec![std::process::id()], vec![])
+    );
+}
