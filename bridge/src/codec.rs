@@ -458,6 +458,7 @@ impl Decoder {
             pos: 0,
             suppress_until: 0,
             stream: false,
+            last_len: 0,
         }
     }
 
@@ -471,6 +472,7 @@ impl Decoder {
             pos: 0,
             suppress_until: 0,
             stream: true,
+            last_len: 0,
         }
     }
 
@@ -627,9 +629,15 @@ pub struct Frames<'d, 'b> {
     /// Rejections starting before this index lie inside an already counted candidate.
     suppress_until: usize,
     stream: bool,
+    last_len: usize,
 }
 
 impl Frames<'_, '_> {
+    /// Length of the frame last returned, bytes.
+    pub fn last_frame_len(&self) -> usize {
+        self.last_len
+    }
+
     /// Bytes fully processed so far (all of them once the iterator returned `None`,
     /// except an incomplete frame at the end of a stream).
     pub fn consumed(&self) -> usize {
@@ -663,6 +671,7 @@ impl Iterator for Frames<'_, '_> {
             match self.dec.try_frame(&self.buf[start..]) {
                 Ok((frame, len)) => {
                     self.pos = start + len;
+                    self.last_len = len;
                     self.dec.stats.frames_ok += 1;
                     return Some(frame);
                 }
