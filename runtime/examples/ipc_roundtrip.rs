@@ -17,7 +17,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use incline_runtime::ipc::{iox_config, unique_prefix, Context};
+use incline_runtime::ipc::{iox_config, remove_id_segment_if_unused, unique_prefix, Context};
 use incline_runtime::msg::{Header, MotorCommand};
 use incline_runtime::rt::{monotonic_ns, timer_baseline, PeriodicLoop, RtConfig};
 use incline_runtime::stats::{Latency, LatencySummary};
@@ -157,6 +157,10 @@ fn run_bare(n: u64, fifo: Option<u8>) -> Result<LatencySummary, Box<dyn std::err
         }
     }
     child.wait()?;
+    // A bare node leaves iceoryx2's per-prefix id segment behind; `Context` removes
+    // it on drop, here it is done by hand.
+    drop((ping, pong, node));
+    remove_id_segment_if_unused(&prefix)?;
     Ok(rtt.summary())
 }
 
