@@ -13,6 +13,8 @@ use incline_controller::allocation::Allocator;
 use incline_controller::analysis::{analyze, LandingAnalysis};
 use incline_controller::mission::tethered_hover;
 use incline_controller::{ControlOutput, Controller, Phase, Scenario, VehicleState};
+use incline_estimator::{Estimator, TetherModel as EstimatorTether};
+use incline_runtime::msg::StateEstimate;
 use incline_sim::sensors::{SensorTruth, Sensors};
 use incline_sim::{Plant, PlantParams, PlantState};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -48,6 +50,53 @@ impl Digest {
         for b in v.to_bits().to_le_bytes() {
             self.0 ^= b as u64;
             self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+}
+
+fn estimate_state(e: &StateEstimate, t_s: f64) -> VehicleState {
+    let [w, x, y, z] = e.quat_world_from_body;
+    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    VehicleState {
+        t_s,
+        pos_world_m: Vector3::from(e.pos_world_m),
+        vel_world_mps: Vector3::from(e.vel_world_mps),
+        world_from_body: *q.to_rotation_matrix().matrix(),
+        rate_body_radps: Vector3::from(e.rate_body_radps),
+    }
+}
+
+/// Running sums of squared estimation errors.
+#[derive(Debug, Default)]
+struct ErrorSums {
+    n: u64,
+    pos: f64,
+    vel: f64,
+    att: f64,
+    tension_n: u64,
+    tension: f64,
+}
+
+impl ErrorSums {
+    fn add(&mut self, e: &StateEstimate, truth: &VehicleState, true_tension_n: f64) {
+        let est = estimate_state(e, truth.t_s);
+        self.n += 1;
+        self.pos += (est.pos_world_m - truth.pos_world_m).norm_squared();
+        self.vel += (est.vel_world_mps - truth.vel_world_mps).norm_squared();
+        let rel = nalgebra::Rotation3::from_matrix_unchecked(
+            est.world_from_body.transpose() * truth.world_from_body,
+        );
+        self.att += rel.angle().to_degrees().powi(2);
+        if true_tension_n > 0.0 {
+            self.tension_n += 1;
+            self.tension += (e.tension_n - true_tension_n).powi(2);
+        }
+    }
+    fn rms(sum: f64, n: u64) -> f64 {
+        if n == 0 {
+            0.0
+        } else {
+            (sum / n as f64).sqrt()
         }
     }
 }
@@ -129,6 +178,18 @@ pub fn run(
     };
     let mut plant = Plant::new(params, initial_state(cfg, &ctl, &truth, scenario));
     let mut sensors = Sensors::new(&cfg.sim.sensors, cfg.sim.seed);
+    let use_estimator = cfg.sim.state_source == StateSource::Estimator;
+    let mut estimator = Estimator::new(
+        &cfg.estimator,
+        EstimatorTether {
+            anchor_world_m: ctl.model().anchor_world_m,
+            world_from_anchor: ctl.model().world_from_anchor,
+            length_m: ctl.model().length_m,
+            mass_kg: cfg.vehicle.mass_kg,
+            thrust_coeff: cfg.vehicle.thrust_coeff,
+        },
+    );
+    let mut errors = ErrorSums::default();
 
     let dt = cfg.sim.physics.dt_s;
     let substeps = (cfg.sim.control_period_s / dt).round() as usize;
@@ -181,11 +242,50 @@ pub fn run(
     let mut t = 0.0;
     let mut end_at: Option<f64> = None;
 
-    while t < max_time && end_at.is_none_or(|e| t < e) {
-        let state = truth_state(&plant, t);
-        let out = match cfg.sim.state_source {
-            StateSource::Truth | StateSource::Estimator => ctl.step(&state),
+    // Warm-up: the sensors watch the vehicle held still while the estimator converges.
+    if use_estimator {
+        let warmup_steps = (cfg.sim.estimator_warmup_s / dt).round() as u64;
+        estimator.on_motor_speeds(&plant.state.rotor_speed_radps);
+        let s = plant.state;
+        let held = SensorTruth {
+            pos_world_m: s.pos_world_m,
+            world_from_body: s.world_from_body,
+            rate_body_radps: Vector3::zeros(),
+            accel_world_mps2: Vector3::zeros(),
         };
+        while step < warmup_steps {
+            step += 1;
+            let m = sensors.update((step as f64 * dt * 1e9).round() as u64, &held);
+            if let Some(imu) = m.imu {
+                estimator.on_imu(&imu);
+            }
+            if let Some(mocap) = m.mocap {
+                estimator.on_mocap(&mocap);
+            }
+        }
+        t = step as f64 * dt;
+    }
+    let t_start = t;
+
+    while t < t_start + max_time && end_at.is_none_or(|e| t < e) {
+        let truth_now = truth_state(&plant, t);
+        let est = estimator.estimate();
+        let state = if use_estimator {
+            estimate_state(&est, t)
+        } else {
+            truth_now
+        };
+        let out = ctl.step(&state);
+        if use_estimator {
+            estimator.on_motor_speeds(&out.rotor_speed_radps);
+            let flying_tethered = match scenario {
+                Scenario::Landing => touchdown.is_none(),
+                Scenario::Takeoff => liftoff.is_some(),
+            };
+            if flying_tethered {
+                errors.add(&est, &truth_now, plant.forces().tension_n);
+            }
+        }
         // Phase bookkeeping.
         if phases.last().map(|p| p.name) != Some(out.phase.name()) {
             if let Some(last) = phases.last_mut() {
@@ -204,6 +304,11 @@ pub fn run(
                 Phase::MotorsOff if scenario == Scenario::Landing => {
                     motors_off = Some((t, plant.state.pos_world_m));
                     after.thrust_at_cut_n = plant.forces().thrust_n;
+                    after.lateral_offset_at_cut_m = truth
+                        .frames
+                        .y_s()
+                        .dot(&(plant.state.pos_world_m - truth.touchdown_pos_world_m));
+                    after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
                     end_at = Some(t + cfg.sim.observe_after_motors_off_s);
                 }
                 Phase::TetheredHover => end_at = Some(t + cfg.sim.hover_after_takeoff_s),
@@ -281,7 +386,15 @@ pub fn run(
                 rate_body_radps: s.rate_body_radps,
                 accel_world_mps2: f.accel_world_mps2,
             };
-            let _measurements = sensors.update((ts * 1e9).round() as u64, &truth_in);
+            let m = sensors.update((ts * 1e9).round() as u64, &truth_in);
+            if use_estimator {
+                if let Some(imu) = m.imu {
+                    estimator.on_imu(&imu);
+                }
+                if let Some(mocap) = m.mocap {
+                    estimator.on_mocap(&mocap);
+                }
+            }
         }
         t += period;
         let s = &plant.state;
@@ -340,6 +453,15 @@ pub fn run(
     }
     if !report.min_tension_n.is_finite() {
         report.min_tension_n = 0.0;
+    }
+    if use_estimator {
+        report.estimator = EstimatorReport {
+            source: "estimator",
+            position_rms_m: ErrorSums::rms(errors.pos, errors.n),
+            velocity_rms_mps: ErrorSums::rms(errors.vel, errors.n),
+            attitude_rms_deg: ErrorSums::rms(errors.att, errors.n),
+            tension_rms_n: ErrorSums::rms(errors.tension, errors.tension_n),
+        };
     }
     report.touchdown = touchdown;
     report.phases = phases;

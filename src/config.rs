@@ -5,6 +5,7 @@
 //! dotted key it is about, and the binaries exit with code 2 on any of them.
 
 use incline_controller::{ControllerParams, LandingParams};
+use incline_estimator::EstimatorParams;
 use incline_runtime::model::{ParamError, SlopeParams, TetherParams, VehicleParams};
 use incline_sim::sensors::SensorParams;
 use incline_sim::PhysicsParams;
@@ -35,6 +36,9 @@ pub struct SimSection {
     pub hover_after_takeoff_s: f64,
     /// What the controller acts on.
     pub state_source: StateSource,
+    /// Sensors and estimator run this long on the vehicle held still before the
+    /// controller starts (the estimator converges, biases settle), s (0..=30).
+    pub estimator_warmup_s: f64,
     /// Where the autopilot stand-in listens (mavlink address syntax).
     pub autopilot_url: String,
     pub physics: PhysicsParams,
@@ -48,7 +52,8 @@ impl Default for SimSection {
             control_period_s: 0.002,
             observe_after_motors_off_s: 3.0,
             hover_after_takeoff_s: 2.0,
-            state_source: StateSource::Truth,
+            state_source: StateSource::Estimator,
+            estimator_warmup_s: 1.0,
             autopilot_url: "udpin:127.0.0.1:14580".into(),
             physics: PhysicsParams::default(),
             sensors: SensorParams::default(),
@@ -65,6 +70,7 @@ pub struct Config {
     pub tether: TetherParams,
     pub landing: LandingParams,
     pub controller: ControllerParams,
+    pub estimator: EstimatorParams,
     pub sim: SimSection,
 }
 

@@ -27,6 +27,12 @@ pub struct AfterMotorsOff {
     pub observed_s: f64,
     /// Fewest feet in contact while watched.
     pub min_contacts: u8,
+    /// Offset of the CoM across the slope (y_S) from the inclined-hover touchdown
+    /// position when the motors were cut, m: with μ = 0 nothing but d = d̃ holds it
+    /// (eq. 16), so the vehicle swings about that point on the slope.
+    pub lateral_offset_at_cut_m: f64,
+    /// Speed of the CoM when the motors were cut, m/s.
+    pub speed_at_cut_mps: f64,
     /// Thrust when the motors were cut, N (Cond.5: below `touchdown.max_touchdown_thrust_n`).
     pub thrust_at_cut_n: f64,
 }
