@@ -54,7 +54,7 @@ impl Digest {
     }
 }
 
-fn estimate_state(e: &StateEstimate, t_s: f64) -> VehicleState {
+pub fn estimate_state(e: &StateEstimate, t_s: f64) -> VehicleState {
     let [w, x, y, z] = e.quat_world_from_body;
     let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
     VehicleState {
@@ -101,7 +101,7 @@ impl ErrorSums {
     }
 }
 
-fn truth_state(plant: &Plant, t_s: f64) -> VehicleState {
+pub fn truth_state(plant: &Plant, t_s: f64) -> VehicleState {
     let s = &plant.state;
     VehicleState {
         t_s,
@@ -113,7 +113,7 @@ fn truth_state(plant: &Plant, t_s: f64) -> VehicleState {
 }
 
 /// The plant's initial state for a scenario.
-fn initial_state(
+pub fn initial_state(
     cfg: &Config,
     ctl: &Controller,
     truth: &LandingAnalysis,

@@ -153,7 +153,14 @@ macro_rules! zero_copy_send {
     )*};
 }
 #[cfg(feature = "ipc")]
-zero_copy_send!(MocapPose, ImuSample, StateEstimate, MotorCommand, GroundTruth, LinkStatus);
+zero_copy_send!(
+    MocapPose,
+    ImuSample,
+    StateEstimate,
+    MotorCommand,
+    GroundTruth,
+    LinkStatus
+);
 
 #[cfg(test)]
 mod tests {
@@ -167,7 +174,7 @@ mod tests {
         assert_eq!(size_of::<Header>(), 24);
         assert_eq!(size_of::<MocapPose>(), 24 + 7 * 8);
         assert_eq!(size_of::<ImuSample>(), 24 + 6 * 8);
-        assert_eq!(size_of::<StateEstimate>(), 24 + 36 * 8 + 8);
+        assert_eq!(size_of::<StateEstimate>(), 24 + 39 * 8 + 8);
         assert_eq!(size_of::<MotorCommand>(), 24 + 4 * 8 + 8);
         assert_eq!(size_of::<GroundTruth>(), 24 + 19 * 8 + 8);
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
@@ -176,7 +183,13 @@ mod tests {
 
     #[test]
     fn every_message_starts_with_its_header() {
-        let m = MotorCommand { header: Header { seq: 7, ..Default::default() }, ..Default::default() };
+        let m = MotorCommand {
+            header: Header {
+                seq: 7,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
         let p = &m as *const MotorCommand as *const Header;
         // SAFETY: MotorCommand is repr(C) with Header as its first field.
         assert_eq!(unsafe { (*p).seq }, 7);
