@@ -14,7 +14,7 @@ use incline_controller::analysis::{analyze, LandingAnalysis};
 use incline_controller::mission::tethered_hover;
 use incline_controller::{ControlOutput, Controller, Phase, Scenario, VehicleState};
 use incline_estimator::{Estimator, TetherModel as EstimatorTether};
-use incline_runtime::msg::StateEstimate;
+use incline_runtime::msg::{ImuSample, MocapPose, StateEstimate};
 use incline_sim::sensors::{SensorTruth, Sensors};
 use incline_sim::{Plant, PlantParams, PlantState};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -36,6 +36,12 @@ pub struct StepRecord<'a> {
     pub plant: &'a Plant,
     pub state: &'a VehicleState,
     pub output: &'a ControlOutput,
+    /// The estimator's output of this instant (None when the controller runs on truth).
+    pub estimate: Option<&'a StateEstimate>,
+    /// The newest mocap frame and IMU sample released during the previous control
+    /// period (mocap 120 Hz and IMU 500 Hz: at most one of each per 500 Hz period).
+    pub mocap: Option<&'a MocapPose>,
+    pub imu: Option<&'a ImuSample>,
 }
 
 /// FNV-1a over f64 bit patterns.
@@ -147,7 +153,22 @@ pub fn initial_state(
                 [0.0; 4],
             )
         }
+        Scenario::Full => {
+            // Free flight, level, 1 m downhill of the anchor and 1.3 m above it.
+            let x_a: Vector3<f64> = truth.frames.world_from_anchor.column(0).into();
+            let pos = truth.anchor_world_m + 1.0 * x_a + (cfg.tether.length_m + 0.3) * Vector3::z();
+            let r = incline_controller::tethered::attitude_from_z_and_yaw(&-Vector3::z(), ctl.hover_output()[3]);
+            let speeds = Allocator::new(v)
+                .allocate(v.mass_kg * incline_runtime::model::GRAVITY_MPS2, &Vector3::zeros())
+                .rotor_speed_radps;
+            PlantState::at_rest(pos, UnitQuaternion::from_matrix(&r), speeds)
+        }
     }
+}
+
+/// Whether `phase` flies on the taut tether (for the tension and estimator figures).
+fn tethered_flight(phase: Phase) -> bool {
+    matches!(phase, Phase::Hover | Phase::Land | Phase::Settle | Phase::Takeoff | Phase::TetheredHover)
 }
 
 /// Runs one scenario to its end and reports; `observe` sees every control step.
@@ -177,6 +198,9 @@ pub fn run(
         tethered: true,
     };
     let mut plant = Plant::new(params, initial_state(cfg, &ctl, &truth, scenario));
+    if scenario == Scenario::Full {
+        plant.arm_hook(cfg.sim.hook_capture_radius_m);
+    }
     let mut sensors = Sensors::new(&cfg.sim.sensors, cfg.sim.seed);
     let use_estimator = cfg.sim.state_source == StateSource::Estimator;
     let mut estimator = Estimator::new(
@@ -213,12 +237,22 @@ pub fn run(
                 + cfg.controller.abort_duration_s
                 + 2.0
         }
+        // Approach, hook and stretch take about 15 s; then a landing and a takeoff.
+        Scenario::Full => {
+            25.0 + cfg.controller.tether_transition_s
+                + landing_budget
+                + cfg.controller.full_motors_off_s
+                + cfg.controller.spin_up_s
+                + cfg.landing.takeoff_duration_s
+                + cfg.sim.hover_after_takeoff_s
+        }
     };
 
     let mut report = Report {
         scenario: match scenario {
             Scenario::Landing => "landing",
             Scenario::Takeoff => "takeoff",
+            Scenario::Full => "full",
         },
         seed: cfg.sim.seed,
         analysis: Analysis::from(&truth),
@@ -266,6 +300,8 @@ pub fn run(
         t = step as f64 * dt;
     }
     let t_start = t;
+    let mut period_mocap: Option<MocapPose> = None;
+    let mut period_imu: Option<ImuSample> = None;
 
     while t < t_start + max_time && end_at.is_none_or(|e| t < e) {
         let truth_now = truth_state(&plant, t);
@@ -278,11 +314,7 @@ pub fn run(
         let out = ctl.step(&state);
         if use_estimator {
             estimator.on_motor_speeds(&out.rotor_speed_radps);
-            let flying_tethered = match scenario {
-                Scenario::Landing => touchdown.is_none(),
-                Scenario::Takeoff => liftoff.is_some(),
-            };
-            if flying_tethered {
+            if tethered_flight(out.phase) && plant.forces().contacts == 0 {
                 errors.add(&est, &truth_now, plant.forces().tension_n);
             }
         }
@@ -291,17 +323,17 @@ pub fn run(
             if let Some(last) = phases.last_mut() {
                 last.end_s = t;
             }
-            let reason = (out.phase == Phase::Abort)
-                .then(|| ctl.abort_reason().unwrap_or("abort").to_string());
+            let failed = matches!(out.phase, Phase::Abort | Phase::FreeHover);
+            let reason = failed.then(|| ctl.abort_reason().unwrap_or("abort").to_string());
             phases.push(PhaseRecord {
                 name: out.phase.name(),
                 start_s: t,
                 end_s: t,
-                ok: out.phase != Phase::Abort,
+                ok: !failed,
                 reason,
             });
             match out.phase {
-                Phase::MotorsOff if scenario == Scenario::Landing => {
+                Phase::MotorsOff if scenario != Scenario::Takeoff && motors_off.is_none() => {
                     motors_off = Some((t, plant.state.pos_world_m));
                     after.thrust_at_cut_n = plant.forces().thrust_n;
                     after.lateral_offset_at_cut_m = truth
@@ -309,18 +341,24 @@ pub fn run(
                         .y_s()
                         .dot(&(plant.state.pos_world_m - truth.touchdown_pos_world_m));
                     after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
-                    end_at = Some(t + cfg.sim.observe_after_motors_off_s);
+                    if scenario == Scenario::Landing {
+                        end_at = Some(t + cfg.sim.observe_after_motors_off_s);
+                    }
                 }
                 Phase::TetheredHover => end_at = Some(t + cfg.sim.hover_after_takeoff_s),
-                Phase::Abort => end_at = Some(t + cfg.controller.abort_duration_s + 1.0),
+                Phase::Abort | Phase::FreeHover => end_at = Some(t + cfg.controller.abort_duration_s + 1.0),
                 _ => {}
             }
         }
+        let (mocap, imu) = (period_mocap.take(), period_imu.take());
         observe(&StepRecord {
             t_s: t,
             plant: &plant,
             state: &state,
             output: &out,
+            estimate: use_estimator.then_some(&est),
+            mocap: mocap.as_ref(),
+            imu: imu.as_ref(),
         });
 
         for _ in 0..substeps {
@@ -334,14 +372,10 @@ pub fn run(
             report.max_rotor_speed_radps = report
                 .max_rotor_speed_radps
                 .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
-            let flying_tethered = match scenario {
-                Scenario::Landing => touchdown.is_none(),
-                Scenario::Takeoff => liftoff.is_some(),
-            };
-            if flying_tethered && f.contacts == 0 {
+            if tethered_flight(out.phase) && f.contacts == 0 {
                 report.min_tension_n = report.min_tension_n.min(f.tension_n);
             }
-            if scenario == Scenario::Landing
+            if scenario != Scenario::Takeoff
                 && touchdown.is_none()
                 && f.contacts > 0
                 && matches!(out.phase, Phase::Land | Phase::Settle)
@@ -357,7 +391,7 @@ pub fn run(
                     max_touchdown_thrust_n: truth.max_touchdown_thrust_n,
                 });
             }
-            if scenario == Scenario::Takeoff
+            if scenario != Scenario::Landing
                 && liftoff.is_none()
                 && f.contacts == 0
                 && out.phase == Phase::Takeoff
@@ -365,7 +399,7 @@ pub fn run(
                 liftoff = Some(ts);
             }
             if let Some((t_off, p_off)) = motors_off {
-                if ts > t_off {
+                if ts > t_off && ts <= t_off + cfg.sim.observe_after_motors_off_s {
                     after.slide_m = after.slide_m.max((s.pos_world_m - p_off).norm());
                     // Lifted: no foot within 0.2 mm of the surface (a foot that
                     // chatters at zero load is still on it).
@@ -377,6 +411,7 @@ pub fn run(
                     after.max_gap_m = after.max_gap_m.max(gap);
                     after.lifted |= gap > 2e-4;
                     after.min_contacts = after.min_contacts.min(f.contacts);
+                    after.final_contacts = f.contacts;
                     after.observed_s = ts - t_off;
                 }
             }
@@ -387,6 +422,8 @@ pub fn run(
                 accel_world_mps2: f.accel_world_mps2,
             };
             let m = sensors.update((ts * 1e9).round() as u64, &truth_in);
+            period_mocap = m.mocap.or(period_mocap);
+            period_imu = m.imu.or(period_imu);
             if use_estimator {
                 if let Some(imu) = m.imu {
                     estimator.on_imu(&imu);
@@ -421,36 +458,30 @@ pub fn run(
 
     // Outcome.
     let final_state = truth_state(&plant, t);
-    match scenario {
-        Scenario::Landing => {
-            report.landed = touchdown.is_some()
-                && motors_off.is_some()
-                && !after.lifted
-                && plant.forces().contacts >= 3;
-            report.success = report.landed && ctl.abort_reason().is_none();
-            report.after_motors_off = motors_off.map(|_| after.clone());
-        }
-        Scenario::Takeoff => {
-            let (_, hover_pos, _, _) = tethered_hover(
-                ctl.model(),
-                hover_ref[0],
-                cfg.landing.hover_tension_n,
-                hover_ref[3],
-            );
-            let z_r: Vector3<f64> = final_state.world_from_body.column(2).into();
-            let theta = incline_runtime::model::theta_a(&ctl.model().world_from_anchor, &z_r);
-            let tk = Takeoff {
-                liftoff_time_s: liftoff,
-                final_position_error_m: (final_state.pos_world_m - hover_pos).norm(),
-                final_speed_mps: final_state.vel_world_mps.norm(),
-                final_angular_rate_dps: final_state.rate_body_radps.norm().to_degrees(),
-                final_theta_a_error_deg: (theta - hover_ref[2]).to_degrees().abs(),
-                hovering: ctl.phase() == Phase::TetheredHover,
-            };
-            report.success = tk.hovering && liftoff.is_some() && ctl.abort_reason().is_none();
-            report.takeoff = Some(tk);
-        }
+    if scenario != Scenario::Takeoff {
+        report.landed = touchdown.is_some() && motors_off.is_some() && !after.lifted && after.final_contacts >= 3;
+        report.after_motors_off = motors_off.map(|_| after.clone());
     }
+    let takeoff_ok = if scenario != Scenario::Landing {
+        let (_, hover_pos, _, _) = tethered_hover(ctl.model(), hover_ref[0], cfg.landing.hover_tension_n, hover_ref[3]);
+        let z_r: Vector3<f64> = final_state.world_from_body.column(2).into();
+        let theta = incline_runtime::model::theta_a(&ctl.model().world_from_anchor, &z_r);
+        let tk = Takeoff {
+            liftoff_time_s: liftoff,
+            final_position_error_m: (final_state.pos_world_m - hover_pos).norm(),
+            final_speed_mps: final_state.vel_world_mps.norm(),
+            final_angular_rate_dps: final_state.rate_body_radps.norm().to_degrees(),
+            final_theta_a_error_deg: (theta - hover_ref[2]).to_degrees().abs(),
+            hovering: ctl.phase() == Phase::TetheredHover,
+        };
+        let ok = tk.hovering && liftoff.is_some();
+        report.takeoff = Some(tk);
+        ok
+    } else {
+        true
+    };
+    let landing_ok = scenario == Scenario::Takeoff || report.landed;
+    report.success = landing_ok && takeoff_ok && ctl.abort_reason().is_none();
     if !report.min_tension_n.is_finite() {
         report.min_tension_n = 0.0;
     }
@@ -466,7 +497,10 @@ pub fn run(
     report.touchdown = touchdown;
     report.phases = phases;
     report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
-    report.abort_reason = ctl.abort_reason().map(str::to_string);
+    report.abort_reason = ctl.abort_reason().map(|r| match ctl.last_infeasible() {
+        Some(why) if r.contains("infeasible") => format!("{r}: {why}"),
+        _ => r.to_string(),
+    });
     report.trajectory_digest = format!("{:016x}", digest.0);
     report.sim_time_s = t;
     report.wall_time_s = wall.elapsed().as_secs_f64();

@@ -39,6 +39,8 @@ pub struct SimSection {
     /// Sensors and estimator run this long on the vehicle held still before the
     /// controller starts (the estimator converges, biases settle), s (0..=30).
     pub estimator_warmup_s: f64,
+    /// Full scenario: the hook catches the anchor cable within this distance, m.
+    pub hook_capture_radius_m: f64,
     /// Where the autopilot stand-in listens (mavlink address syntax).
     pub autopilot_url: String,
     pub physics: PhysicsParams,
@@ -54,6 +56,7 @@ impl Default for SimSection {
             hover_after_takeoff_s: 2.0,
             state_source: StateSource::Estimator,
             estimator_warmup_s: 1.0,
+            hook_capture_radius_m: 0.03,
             autopilot_url: "udpin:127.0.0.1:14580".into(),
             physics: PhysicsParams::default(),
             sensors: SensorParams::default(),
@@ -72,6 +75,7 @@ pub struct Config {
     pub controller: ControllerParams,
     pub estimator: EstimatorParams,
     pub sim: SimSection,
+    pub bridge: incline_bridge::link::BridgeParams,
 }
 
 /// A configuration problem; always names the key (or the file).
@@ -208,6 +212,10 @@ impl Config {
             .sensors
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason).within("sim.sensors"))?;
+        // BridgeParams names its keys under `bridge.` itself.
+        self.bridge
+            .validate()
+            .map_err(|e| ParamError::new(e.key, e.reason))?;
         incline_runtime::model::check_range(
             "control_period_s",
             self.sim.control_period_s,

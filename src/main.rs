@@ -36,6 +36,7 @@ struct ConfigArgs {
 enum ScenarioArg {
     Landing,
     Takeoff,
+    Full,
 }
 
 #[derive(Subcommand)]
@@ -58,6 +59,22 @@ enum Command {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// The real-time stack: sim, estimator and controller processes over shared memory.
+    Up {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long, value_enum, default_value = "landing")]
+        scenario: incline::proc::ScenarioArg,
+        /// Write the JSON report here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Stop after this many seconds of mission time.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Write HdrHistogram interval logs (one per process) into this directory.
+        #[arg(long)]
+        hlog_dir: Option<PathBuf>,
+    },
 }
 
 fn load(args: &ConfigArgs) -> Result<Config, ConfigError> {
@@ -73,6 +90,21 @@ fn main() -> ExitCode {
             scenario,
             report,
         } => load(&cfg).map(|c| cmd_sim(&c, scenario, report)),
+        Command::Up {
+            cfg,
+            scenario,
+            report,
+            duration,
+            hlog_dir,
+        } => load(&cfg).map(|c| {
+            let opts = incline::up::UpOptions {
+                scenario,
+                report,
+                duration_s: duration,
+                hlog_dir,
+            };
+            incline::up::main(&c, &opts)
+        }),
     };
     match result {
         Err(e) => {
@@ -222,6 +254,7 @@ fn cmd_sim(
     let scenario = match scenario {
         ScenarioArg::Landing => Scenario::Landing,
         ScenarioArg::Takeoff => Scenario::Takeoff,
+        ScenarioArg::Full => Scenario::Full,
     };
     let r = closed_loop::run(cfg, scenario, |_| {})?;
     print_report(&r);

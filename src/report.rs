@@ -25,8 +25,10 @@ pub struct AfterMotorsOff {
     /// Largest distance of the nearest foot from the surface while watched, m.
     pub max_gap_m: f64,
     pub observed_s: f64,
-    /// Fewest feet in contact while watched.
+    /// Fewest feet in contact while watched (a foot at zero load may chatter).
     pub min_contacts: u8,
+    /// Feet in contact at the end of the watch.
+    pub final_contacts: u8,
     /// Offset of the CoM across the slope (y_S) from the inclined-hover touchdown
     /// position when the motors were cut, m: with μ = 0 nothing but d = d̃ holds it
     /// (eq. 16), so the vehicle swings about that point on the slope.

@@ -10,13 +10,15 @@
 //! | [`kinematics`] | Sec. II, eq. 18 | tether kinematics J_q, J̇_q q̇, nominal tension |
 //! | [`tethered`] | Sec. V-B, eq. 19 | outer loop on the flat output |
 //! | [`attitude`] | Sec. V-B | SO(3) inner loop |
+//! | [`freeflight`] | Sec. VI (a–c) | near-hovering position loop for approach, hook, stretch |
 //! | [`allocation`] | — | quad-× allocation with saturation |
 //! | [`reference`] | Sec. V-C | rest-to-rest spline and feasibility check |
-//! | [`mission`] | Sec. VI (d, e) | phases: hover, land, settle, motors off, takeoff |
+//! | [`mission`] | Sec. VI (a–e) | phases: approach, hook, stretch, hover, land, settle, motors off, takeoff |
 
 pub mod allocation;
 pub mod analysis;
 pub mod attitude;
+pub mod freeflight;
 pub mod kinematics;
 pub mod mission;
 pub mod reference;

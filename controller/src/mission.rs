@@ -9,6 +9,7 @@
 use crate::allocation::Allocator;
 use crate::analysis::{analyze, AnalysisError, LandingAnalysis};
 use crate::attitude::{attitude_control, AttitudeGains};
+use crate::freeflight::{position_control, PositionGains, PositionSpline};
 use crate::kinematics::{link_dir_world, link_state};
 use crate::reference::{
     check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, Spline,
@@ -85,6 +86,28 @@ pub struct ControllerParams {
     pub abort_error_deg: f64,
     /// Duration of the spline that flies an abort back to the hover, s.
     pub abort_duration_s: f64,
+    /// Free-flight position loop (approach, hook, stretch, free hover).
+    pub position: PositionGains,
+    /// Mean speed of the approach, m/s.
+    pub approach_speed_mps: f64,
+    /// Mean speed while passing the hook through the anchor cable, m/s.
+    pub hook_speed_mps: f64,
+    /// The hook pass starts this far downhill of the anchor (along x_A), m.
+    pub hook_lead_m: f64,
+    /// The stretch reference lies this far outside the sphere of radius l, m.
+    pub stretch_margin_m: f64,
+    /// Mean speed of the stretch, m/s.
+    pub stretch_speed_mps: f64,
+    /// Taut when |p − p_A| >= l − this, with the position held back by the cable, m.
+    pub taut_margin_m: f64,
+    /// Taut this long hands over to the tethered controller, s.
+    pub taut_hold_s: f64,
+    /// From the flat output at the hand-over to the tethered hover, s.
+    pub tether_transition_s: f64,
+    /// Tethered phases abort when |p − p_A| < l − this (tether slack), m.
+    pub slack_abort_m: f64,
+    /// In the full scenario, motors stay off this long before the takeoff, s.
+    pub full_motors_off_s: f64,
 }
 
 impl Default for ControllerParams {
@@ -103,6 +126,17 @@ impl Default for ControllerParams {
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
+            position: PositionGains::default(),
+            approach_speed_mps: 0.5,
+            hook_speed_mps: 0.2,
+            hook_lead_m: 0.3,
+            stretch_margin_m: 0.15,
+            stretch_speed_mps: 0.3,
+            taut_margin_m: 0.005,
+            taut_hold_s: 0.05,
+            tether_transition_s: 3.0,
+            slack_abort_m: 0.03,
+            full_motors_off_s: 3.5,
         }
     }
 }
@@ -111,8 +145,13 @@ impl Default for ControllerParams {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Scenario {
+    /// From a tethered hover: land, cut the motors.
     Landing,
+    /// From landed and tethered: spin up, take off, hover on the tether.
     Takeoff,
+    /// The paper's whole maneuver from free flight: approach, hook, stretch, land,
+    /// motors off, take off, tethered hover.
+    Full,
 }
 
 /// Mission phase; the numeric value goes into `MotorCommand::phase`.
@@ -128,6 +167,11 @@ pub enum Phase {
     Takeoff = 6,
     TetheredHover = 7,
     Abort = 8,
+    Approach = 9,
+    Hook = 10,
+    Stretch = 11,
+    /// Free-flight position hold: where an abort goes when the tether is slack.
+    FreeHover = 12,
 }
 
 impl Phase {
@@ -141,6 +185,10 @@ impl Phase {
             Phase::Takeoff => "takeoff",
             Phase::TetheredHover => "tethered_hover",
             Phase::Abort => "abort",
+            Phase::Approach => "approach",
+            Phase::Hook => "hook",
+            Phase::Stretch => "stretch",
+            Phase::FreeHover => "free_hover",
         }
     }
 }
@@ -238,11 +286,17 @@ pub struct Controller {
     spline: Spline,
     spline_start_s: f64,
     contact_since_s: Option<f64>,
+    /// Free-flight reference and when it started.
+    path: PositionSpline,
+    path_start_s: f64,
+    taut_since_s: Option<f64>,
+    slack_since_s: Option<f64>,
     started: bool,
     last_output: Option<ControlOutput>,
     rejected_nonfinite: u64,
     abort_reason: Option<&'static str>,
     last_plan: Option<FeasibilityReport>,
+    last_infeasible: Option<Infeasible>,
 }
 
 impl Controller {
@@ -296,9 +350,10 @@ impl Controller {
         let phase = match scenario {
             Scenario::Landing => Phase::Hover,
             Scenario::Takeoff => Phase::MotorsOff,
+            Scenario::Full => Phase::Approach,
         };
         let spline = match scenario {
-            Scenario::Landing => Spline::hold(y_hover),
+            Scenario::Landing | Scenario::Full => Spline::hold(y_hover),
             Scenario::Takeoff => Spline::hold(y_land),
         };
         Ok(Self {
@@ -322,11 +377,16 @@ impl Controller {
             spline,
             spline_start_s: 0.0,
             contact_since_s: None,
+            path: PositionSpline { start: Vector3::zeros(), end: Vector3::zeros(), duration_s: 1.0, yaw_rad: yaw },
+            path_start_s: 0.0,
+            taut_since_s: None,
+            slack_since_s: None,
             started: false,
             last_output: None,
             rejected_nonfinite: 0,
             abort_reason: None,
             last_plan: None,
+            last_infeasible: None,
         })
     }
 
@@ -358,6 +418,10 @@ impl Controller {
     }
     pub fn abort_reason(&self) -> Option<&'static str> {
         self.abort_reason
+    }
+    /// Why the last rejected spline was infeasible.
+    pub fn last_infeasible(&self) -> Option<Infeasible> {
+        self.last_infeasible
     }
     /// Feasibility of the last planned spline.
     pub fn last_plan(&self) -> Option<FeasibilityReport> {
@@ -409,7 +473,9 @@ impl Controller {
         start[3] = self.spline.eval(s.t_s - self.spline_start_s).0[3];
         let spline = Spline::new(start, target, duration_s);
         let (fmin, fmax) = (self.idle_thrust_n / 4.0, self.max_rotor_thrust_n);
-        let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax))?;
+        let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax)).inspect_err(|e| {
+            self.last_infeasible = Some(*e);
+        })?;
         self.last_plan = Some(report);
         self.spline = spline;
         self.spline_start_s = s.t_s;
@@ -418,6 +484,13 @@ impl Controller {
 
     fn abort(&mut self, s: &VehicleState, reason: &'static str) {
         self.abort_reason = Some(reason);
+        let free_flight = matches!(self.phase, Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover);
+        if free_flight || self.link_radius_m(s) < self.model.length_m - self.params.slack_abort_m {
+            // No taut tether to hover on: hold the position in free flight.
+            self.enter(Phase::FreeHover, s.t_s);
+            self.fly_to(s, s.pos_world_m, 1.0);
+            return;
+        }
         self.enter(Phase::Abort, s.t_s);
         let y = self.y_hover;
         if self.plan(s, y, self.params.abort_duration_s).is_err() {
@@ -425,6 +498,35 @@ impl Controller {
             self.spline = Spline::hold(self.measured_output(s));
             self.spline_start_s = s.t_s;
         }
+    }
+
+    fn link_radius_m(&self, s: &VehicleState) -> f64 {
+        (s.pos_world_m - self.model.anchor_world_m).norm()
+    }
+
+    /// A free-flight line from the current position to `target`.
+    fn fly_to(&mut self, s: &VehicleState, target: Vector3<f64>, speed_mps: f64) {
+        self.path = PositionSpline::at_speed(s.pos_world_m, target, speed_mps, 1.0, self.y_hover[3]);
+        self.path_start_s = s.t_s;
+    }
+
+    /// Vehicle positions that put the hanging hook (l below the vehicle) just
+    /// downhill of the anchor cable and just past it.
+    fn hook_waypoints(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let x_a: Vector3<f64> = self.model.world_from_anchor.column(0).into();
+        let above = self.model.anchor_world_m + self.model.length_m * Vector3::z();
+        (above + self.params.hook_lead_m * x_a, above - 0.03 * x_a)
+    }
+
+    /// A point outside the sphere of radius l in the direction of the tethered hover.
+    fn stretch_target(&self) -> Vector3<f64> {
+        let d = link_dir_world(&Vector2::new(self.y_hover[0], self.y_hover[1]), &self.model.world_from_anchor);
+        self.model.anchor_world_m + (self.model.length_m + self.params.stretch_margin_m) * d
+    }
+
+    /// Whether this phase flies on the tether (and a slack tether is a fault).
+    fn tethered_flight(&self) -> bool {
+        matches!(self.phase, Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort)
     }
 
     /// Largest gap between a lander foot and the slope plane, m.
@@ -443,8 +545,60 @@ impl Controller {
         let t = s.t_s;
         let in_phase = t - self.phase_start_s;
         let p = &self.params;
+        if self.tethered_flight() && self.link_radius_m(s) < self.model.length_m - p.slack_abort_m {
+            let since = *self.slack_since_s.get_or_insert(t);
+            if t - since >= 0.1 {
+                self.slack_since_s = None;
+                self.abort(s, "tether went slack");
+                return;
+            }
+        } else {
+            self.slack_since_s = None;
+        }
+        let p = &self.params;
+        let in_path = t - self.path_start_s;
+        let transition = if self.spline.start == self.spline.end { 0.0 } else { self.spline.duration_s };
         match self.phase {
-            Phase::Hover if in_phase >= p.hover_before_s => {
+            Phase::Approach if in_path >= self.path.duration_s + 0.5 => {
+                let (_, pass) = self.hook_waypoints();
+                let speed = p.hook_speed_mps;
+                self.fly_to(s, pass, speed);
+                self.enter(Phase::Hook, t);
+            }
+            Phase::Hook if in_path >= self.path.duration_s => {
+                let (target, speed) = (self.stretch_target(), p.stretch_speed_mps);
+                self.fly_to(s, target, speed);
+                self.taut_since_s = None;
+                self.enter(Phase::Stretch, t);
+            }
+            Phase::Stretch => {
+                // Taut: at the sphere, and held back from the stretch target by the
+                // cable (a position error no free vehicle would keep).
+                let r = self.link_radius_m(s);
+                let held_back = (self.path.end - s.pos_world_m).norm() > 0.3 * p.stretch_margin_m;
+                let taut = in_path >= self.path.duration_s
+                    && r >= self.model.length_m - p.taut_margin_m
+                    && held_back;
+                if taut {
+                    let since = *self.taut_since_s.get_or_insert(t);
+                    if t - since >= p.taut_hold_s {
+                        let (y, d) = (self.y_hover, p.tether_transition_s);
+                        // The spline starts from the flat output at t0 (Sec. V-C).
+                        self.spline = Spline::hold(self.measured_output(s));
+                        self.spline_start_s = t;
+                        match self.plan(s, y, d) {
+                            Ok(()) => self.enter(Phase::Hover, t),
+                            Err(_) => self.abort(s, "spline to the tethered hover infeasible"),
+                        }
+                    }
+                } else {
+                    self.taut_since_s = None;
+                    if in_path > self.path.duration_s + 2.0 {
+                        self.abort(s, "hook missed: the link never became taut");
+                    }
+                }
+            }
+            Phase::Hover if in_phase >= p.hover_before_s + transition => {
                 let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
                 match self.plan(s, y, d) {
                     Ok(()) => self.enter(Phase::Land, t),
@@ -479,8 +633,8 @@ impl Controller {
                 }
             }
             Phase::MotorsOff
-                if self.scenario == Scenario::Takeoff
-                    && in_phase >= p.motors_off_before_takeoff_s =>
+                if (self.scenario == Scenario::Takeoff && in_phase >= p.motors_off_before_takeoff_s)
+                    || (self.scenario == Scenario::Full && in_phase >= p.full_motors_off_s) =>
             {
                 self.enter(Phase::SpinUp, t);
             }
@@ -519,11 +673,20 @@ impl Controller {
             self.started = true;
             self.phase_start_s = s.t_s;
             self.spline_start_s = s.t_s;
+            if self.phase == Phase::Approach {
+                let (pre_hook, _) = self.hook_waypoints();
+                self.fly_to(s, pre_hook, self.params.approach_speed_mps);
+            }
         }
         self.update_phase(s);
         let reference = self.spline.sample(&self.model, s.t_s - self.spline_start_s);
         let out = match self.phase {
             Phase::MotorsOff => self.stopped(Vector3::zeros()),
+            Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover => {
+                let r = self.path.sample(s.t_s - self.path_start_s);
+                let sp = position_control(self.model.mass_kg, &self.params.position, &s.pos_world_m, &s.vel_world_mps, &r);
+                self.actuate(s, sp.thrust_n, &sp.world_from_body, &sp.rate_body_radps, 0.0, reference)
+            }
             Phase::SpinUp => {
                 let frac = ((s.t_s - self.phase_start_s) / self.params.spin_up_s).clamp(0.0, 1.0);
                 let thrust = self.idle_thrust_n + frac * (self.land_thrust_n - self.idle_thrust_n);
@@ -670,6 +833,21 @@ impl ControllerParams {
         )?;
         check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
         check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
-        check_range("abort_duration_s", self.abort_duration_s, 0.5, 600.0)
+        check_range("abort_duration_s", self.abort_duration_s, 0.5, 600.0)?;
+        for i in 0..3 {
+            check_positive(&format!("position.kp[{i}]"), self.position.kp[i])?;
+            check_positive(&format!("position.kd[{i}]"), self.position.kd[i])?;
+        }
+        check_range("position.max_tilt_deg", self.position.max_tilt_deg, 1.0, 60.0)?;
+        check_range("approach_speed_mps", self.approach_speed_mps, 0.01, 5.0)?;
+        check_range("hook_speed_mps", self.hook_speed_mps, 0.01, 2.0)?;
+        check_range("hook_lead_m", self.hook_lead_m, 0.05, 2.0)?;
+        check_range("stretch_margin_m", self.stretch_margin_m, 0.02, 1.0)?;
+        check_range("stretch_speed_mps", self.stretch_speed_mps, 0.01, 2.0)?;
+        check_range("taut_margin_m", self.taut_margin_m, 1e-4, 0.1)?;
+        check_range("taut_hold_s", self.taut_hold_s, 0.0, 2.0)?;
+        check_range("tether_transition_s", self.tether_transition_s, 0.5, 60.0)?;
+        check_range("slack_abort_m", self.slack_abort_m, 0.005, 1.0)?;
+        check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)
     }
 }

@@ -154,7 +154,10 @@ pub fn check_feasibility(
     let t1 = end_tension(spline.duration_s).ok_or(Infeasible::Singular {
         t_s: spline.duration_s,
     })?;
-    let required = limits.min_tension_n.min(t0 - 1e-6).min(t1 - 1e-6).max(0.0);
+    // An end state with less tension than f_L,min (a horizontal surface has none at
+    // inclined hover) lowers the requirement to it, less a small tolerance.
+    const TOLERANCE_N: f64 = 0.05;
+    let required = limits.min_tension_n.min(t0 - TOLERANCE_N).min(t1 - TOLERANCE_N).max(-TOLERANCE_N);
     let span = limits.max_rotor_thrust_n - limits.min_rotor_thrust_n;
     let max_thrust = 4.0 * (limits.max_rotor_thrust_n - limits.torque_margin * span);
     let min_thrust = 4.0 * (limits.min_rotor_thrust_n + limits.torque_margin * span);

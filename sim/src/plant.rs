@@ -115,6 +115,9 @@ pub struct Plant {
     max_speed_radps: f64,
     pub state: PlantState,
     last: PlantForces,
+    /// Capture radius of the hanging hook while not yet tethered, m.
+    hook_capture_m: Option<f64>,
+    hooked: bool,
 }
 
 impl Plant {
@@ -131,6 +134,8 @@ impl Plant {
             p: params,
             state,
             last: PlantForces::default(),
+            hook_capture_m: None,
+            hooked: false,
         }
     }
 
@@ -146,6 +151,38 @@ impl Plant {
     }
     pub fn set_tethered(&mut self, tethered: bool) {
         self.p.tethered = tethered;
+    }
+
+    /// Untethered, with the cable hanging l below the attachment point and a hook at
+    /// its end: the tether attaches when the hook passes within `capture_radius_m`
+    /// of the anchor cable (a horizontal line through the anchor along y_A).
+    pub fn arm_hook(&mut self, capture_radius_m: f64) {
+        self.p.tethered = false;
+        self.hooked = false;
+        self.hook_capture_m = Some(capture_radius_m);
+    }
+
+    /// Whether the hook has caught the anchor cable.
+    pub fn hooked(&self) -> bool {
+        self.hooked
+    }
+
+    /// Where the hanging hook is (cable slack and vertical), world frame, m.
+    pub fn hook_world_m(&self) -> Vector3<f64> {
+        let att = self.state.pos_world_m + self.state.world_from_body * Vector3::from(self.p.vehicle.tether_attach_body_m);
+        att - self.p.tether.length_m * Vector3::z()
+    }
+
+    fn try_hook(&mut self) {
+        if let Some(radius) = self.hook_capture_m {
+            let rel = self.hook_world_m() - self.p.anchor_world_m;
+            let along = self.frames.y_s();
+            if (rel - rel.dot(&along) * along).norm() < radius {
+                self.p.tethered = true;
+                self.hooked = true;
+                self.hook_capture_m = None;
+            }
+        }
     }
 
     /// Where the feet are, world frame.
@@ -262,6 +299,7 @@ impl Plant {
     /// Advances one physics step with the rotor speed command (rad/s) applied by the
     /// ESCs; `armed = false` stops the rotors.
     pub fn step(&mut self, rotor_cmd_radps: &[f64; 4], armed: bool) {
+        self.try_hook();
         let dt = self.p.physics.dt_s;
         let v = &self.p.vehicle;
         let (forces, sticks) = self.evaluate(&self.state);
