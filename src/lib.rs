@@ -5,6 +5,7 @@
 //! closed loop behind `incline sim`, and the run report. The physics and control
 //! live in the `incline-sim` and `incline-controller` libraries.
 
+pub mod autopilot_link;
 pub mod closed_loop;
 pub mod config;
 pub mod report;

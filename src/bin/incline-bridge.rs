@@ -1,0 +1,102 @@
+//! `incline-bridge`: the MAVLink motor bridge process (SPEC §5). Motor commands from
+//! shared memory go to the autopilot at `bridge.autopilot_url` as MAVLink 2; its IMU
+//! and link status come back to shared memory. See `incline::autopilot_link`.
+//!
+//! Exit codes: 0 after SIGINT/SIGTERM, 2 on a configuration error (the message names
+//! the key), 1 on any other failure.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use clap::Parser;
+use incline::autopilot_link::{run_bridge, topics, BridgeOptions};
+use incline::config::Config;
+use incline_runtime::rt::{self, RtConfig};
+
+#[derive(Parser)]
+#[command(
+    name = "incline-bridge",
+    about = "MAVLink bridge: shm motor commands → autopilot, IMU and link status → shm"
+)]
+struct Args {
+    /// Service prefix of the run (shared by every process of it).
+    #[arg(long)]
+    prefix: String,
+    /// TOML configuration file.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a key: --set bridge.autopilot_url='"udpout:127.0.0.1:14580"' (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Written once the socket and the shared-memory ports exist.
+    #[arg(long)]
+    ready_file: Option<PathBuf>,
+    /// Timing and counters (JSON) written here at exit.
+    #[arg(long)]
+    timing_out: Option<PathBuf>,
+    /// Topic for the IMU decoded from the autopilot.
+    #[arg(long, default_value = topics::IMU)]
+    imu_topic: String,
+    /// LinkStatus period, ms (it is also published on every change).
+    #[arg(long, default_value_t = 100)]
+    status_period_ms: u64,
+    /// SCHED_FIFO priority (1..=99); the normal scheduler without it.
+    #[arg(long)]
+    rt_priority: Option<u8>,
+    /// CPU to pin the bridge to.
+    #[arg(long)]
+    cpu: Option<usize>,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let cfg = match Config::load(args.config.as_deref(), &args.sets) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("incline-bridge: config error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(&args, &cfg) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("incline-bridge: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
+    rt::termination_flag();
+    let rt_cfg = match args.rt_priority {
+        Some(p) => RtConfig::realtime(p, args.cpu),
+        None => RtConfig {
+            cpu: args.cpu,
+            ..RtConfig::default()
+        },
+    };
+    let _rt = rt_cfg.apply();
+    let opts = BridgeOptions {
+        imu_topic: args.imu_topic.clone(),
+        status_period: Duration::from_millis(args.status_period_ms.max(1)),
+        ready_file: args.ready_file.clone(),
+        log_events: true,
+    };
+    let report = run_bridge(&args.prefix, &cfg.bridge, &opts, &rt::termination_requested)
+        .context("bridge")?;
+    eprintln!(
+        "incline-bridge: exit: {} setpoints sent, {} frames dropped, shm→UDP p50 {:.1} µs p99 {:.1} µs, TIMESYNC RTT p50 {:.1} µs",
+        report.setpoints_sent,
+        report.decode.malformed,
+        report.motor_command_to_udp_send_us.receive_minus_publish.p50,
+        report.motor_command_to_udp_send_us.receive_minus_publish.p99,
+        report.timesync_rtt_us.p50,
+    );
+    if let Some(path) = &args.timing_out {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
