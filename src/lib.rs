@@ -8,4 +8,5 @@
 pub mod autopilot_link;
 pub mod closed_loop;
 pub mod config;
+pub mod record;
 pub mod report;

@@ -1,0 +1,932 @@
+//! Recording a run into an MCAP file that Foxglove, the `mcap` CLI and Python's
+//! `mcap` reader open.
+//!
+//! Place in the data flow: an observer at the end of the pipe. `incline sim` hands
+//! every control step ([`StepRecord`]) to a [`SimRecorder`], which turns it into the
+//! same typed messages the processes of `incline up` exchange over shared memory
+//! ([`MocapPose`], [`ImuSample`], [`StateEstimate`], [`MotorCommand`], [`GroundTruth`],
+//! [`LinkStatus`]) plus a few sim-side views (reference, tether, phase, timing), and
+//! passes each with its timestamp to a [`Recorder`]. The [`Recorder`] knows nothing of
+//! the simulation: a shared-memory subscriber can feed it the same wire types.
+//!
+//! Encoding: one MCAP channel per topic, messages as JSON (`message_encoding =
+//! "json"`), each channel with a JSON Schema (`encoding = "jsonschema"`) named after
+//! the wire type's pinned versioned name (e.g. `incline::MocapPose/v1`). The schema
+//! and the message come from the same field walk ([`Recordable::fields`]), so they
+//! cannot disagree. `log_time` is when the recorder got the message, `publish_time`
+//! the message header's publish time; in `sim` both are the simulated time in ns.
+
+use crate::closed_loop::StepRecord;
+use crate::config::Config;
+use incline_controller::analysis::analyze;
+use incline_controller::kinematics::link_state;
+use incline_controller::Phase;
+use incline_runtime::model::theta_a;
+use incline_runtime::msg::{
+    GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate, WireType,
+};
+use nalgebra::{Matrix3, Vector3};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::Path;
+use std::time::Instant;
+
+/// Why a recording could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("mcap: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("{path}: {source}")]
+    Create {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("landing analysis: {0}")]
+    Analysis(#[from] incline_controller::analysis::AnalysisError),
+}
+
+/// Writes one JSON object, or the JSON Schema of its type, from the same field walk.
+///
+/// In value mode each call appends `"name":value`; in schema mode it appends the
+/// field's schema to `properties` and its name to `required`.
+#[derive(Debug)]
+pub struct Fields<'a> {
+    out: &'a mut Vec<u8>,
+    schema: bool,
+    first: bool,
+    required: Vec<&'static str>,
+}
+
+impl<'a> Fields<'a> {
+    fn new(out: &'a mut Vec<u8>, schema: bool) -> Self {
+        Fields {
+            out,
+            schema,
+            first: true,
+            required: Vec::new(),
+        }
+    }
+
+    fn key(&mut self, name: &'static str) {
+        if !self.first {
+            self.out.push(b',');
+        }
+        self.first = false;
+        self.out.push(b'"');
+        self.out.extend_from_slice(name.as_bytes());
+        self.out.extend_from_slice(b"\":");
+        if self.schema {
+            self.required.push(name);
+        }
+    }
+
+    fn number(&mut self, v: f64) {
+        // JSON has no NaN or infinity: write null (the schema then flags it).
+        if !v.is_finite() {
+            self.out.extend_from_slice(b"null");
+        } else if v == 0.0 || (1e-5..1e15).contains(&v.abs()) {
+            let _ = write!(self.out, "{v}");
+        } else {
+            let _ = write!(self.out, "{v:e}");
+        }
+    }
+
+    /// A real number.
+    pub fn num(&mut self, name: &'static str, v: f64) {
+        self.key(name);
+        if self.schema {
+            self.out.extend_from_slice(br#"{"type":"number"}"#);
+        } else {
+            self.number(v);
+        }
+    }
+
+    /// A real number that may be absent (null).
+    pub fn opt_num(&mut self, name: &'static str, v: Option<f64>) {
+        self.key(name);
+        if self.schema {
+            self.out.extend_from_slice(br#"{"type":["number","null"]}"#);
+        } else {
+            match v {
+                Some(v) => self.number(v),
+                None => self.out.extend_from_slice(b"null"),
+            }
+        }
+    }
+
+    /// A non-negative integer.
+    pub fn int(&mut self, name: &'static str, v: u64) {
+        self.key(name);
+        if self.schema {
+            self.out
+                .extend_from_slice(br#"{"type":"integer","minimum":0}"#);
+        } else {
+            let _ = write!(self.out, "{v}");
+        }
+    }
+
+    pub fn boolean(&mut self, name: &'static str, v: bool) {
+        self.key(name);
+        if self.schema {
+            self.out.extend_from_slice(br#"{"type":"boolean"}"#);
+        } else {
+            self.out
+                .extend_from_slice(if v { b"true" } else { b"false" });
+        }
+    }
+
+    /// A string of plain identifier characters (phase names): not escaped.
+    pub fn text(&mut self, name: &'static str, v: &str) {
+        self.key(name);
+        if self.schema {
+            self.out.extend_from_slice(br#"{"type":"string"}"#);
+        } else {
+            self.out.push(b'"');
+            for c in v
+                .bytes()
+                .filter(|c| *c != b'"' && *c != b'\\' && *c >= 0x20)
+            {
+                self.out.push(c);
+            }
+            self.out.push(b'"');
+        }
+    }
+
+    /// A fixed-length array of reals.
+    pub fn nums(&mut self, name: &'static str, v: &[f64]) {
+        self.key(name);
+        if self.schema {
+            let _ = write!(
+                self.out,
+                r#"{{"type":"array","items":{{"type":"number"}},"minItems":{n},"maxItems":{n}}}"#,
+                n = v.len()
+            );
+        } else {
+            self.out.push(b'[');
+            for (i, x) in v.iter().enumerate() {
+                if i > 0 {
+                    self.out.push(b',');
+                }
+                self.number(*x);
+            }
+            self.out.push(b']');
+        }
+    }
+
+    /// A nested object.
+    pub fn object(&mut self, name: &'static str, f: impl FnOnce(&mut Fields)) {
+        self.key(name);
+        let schema = self.schema;
+        write_object(self.out, schema, None, f);
+    }
+
+    /// The message header every message starts with.
+    pub fn header(&mut self, h: &Header) {
+        self.object("header", |f| {
+            f.int("sample_time_ns", h.sample_time_ns);
+            f.int("publish_time_ns", h.publish_time_ns);
+            f.int("seq", h.seq);
+        });
+    }
+}
+
+fn write_object(out: &mut Vec<u8>, schema: bool, title: Option<&str>, f: impl FnOnce(&mut Fields)) {
+    if schema {
+        out.extend_from_slice(br#"{"type":"object","#);
+        if let Some(t) = title {
+            let _ = write!(out, r#""title":"{t}","#);
+        }
+        out.extend_from_slice(br#""properties":{"#);
+    } else {
+        out.push(b'{');
+    }
+    let mut fields = Fields::new(out, schema);
+    f(&mut fields);
+    let required = std::mem::take(&mut fields.required);
+    if schema {
+        out.extend_from_slice(br#"},"required":["#);
+        for (i, r) in required.iter().enumerate() {
+            if i > 0 {
+                out.push(b',');
+            }
+            let _ = write!(out, r#""{r}""#);
+        }
+        out.extend_from_slice(b"]}");
+    } else {
+        out.push(b'}');
+    }
+}
+
+/// A message type the recorder can write: its default topic, schema name, header
+/// and fields.
+pub trait Recordable: Default {
+    /// Default topic name.
+    const TOPIC: &'static str;
+    /// Schema name: the wire type's pinned versioned name.
+    const SCHEMA_NAME: &'static str;
+    fn header(&self) -> &Header;
+    fn fields(&self, f: &mut Fields);
+
+    /// The JSON Schema of this type.
+    fn json_schema() -> Vec<u8> {
+        let mut out = Vec::new();
+        let d = Self::default();
+        write_object(&mut out, true, Some(Self::SCHEMA_NAME), |f| d.fields(f));
+        out
+    }
+}
+
+/// Writes `msg` as JSON into `out` (cleared first).
+pub fn to_json<T: Recordable>(msg: &T, out: &mut Vec<u8>) {
+    out.clear();
+    write_object(out, false, None, |f| msg.fields(f));
+}
+
+fn quat(f: &mut Fields, name: &'static str, q: &[f64; 4]) {
+    f.nums(name, q);
+}
+
+impl Recordable for MocapPose {
+    const TOPIC: &'static str = "/mocap";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("pos_world_m", &self.pos_world_m);
+        quat(f, "quat_world_from_body_wxyz", &self.quat_world_from_body);
+    }
+}
+
+impl Recordable for ImuSample {
+    const TOPIC: &'static str = "/imu";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("gyro_body_radps", &self.gyro_body_radps);
+        f.nums("accel_body_mps2", &self.accel_body_mps2);
+    }
+}
+
+impl Recordable for StateEstimate {
+    const TOPIC: &'static str = "/estimate";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("pos_world_m", &self.pos_world_m);
+        f.nums("vel_world_mps", &self.vel_world_mps);
+        quat(f, "quat_world_from_body_wxyz", &self.quat_world_from_body);
+        f.nums("rate_body_radps", &self.rate_body_radps);
+        f.nums("gyro_bias_radps", &self.gyro_bias_radps);
+        f.nums("accel_bias_mps2", &self.accel_bias_mps2);
+        f.nums("covariance_diag", &self.covariance_diag);
+        f.nums("link_angles_rad", &self.link_angles_rad);
+        f.nums("link_rates_radps", &self.link_rates_radps);
+        f.num("tension_n", self.tension_n);
+        f.boolean("taut", self.taut != 0);
+        f.boolean("degraded", self.degraded != 0);
+    }
+}
+
+impl Recordable for MotorCommand {
+    const TOPIC: &'static str = "/motor_command";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("rotor_speed_radps", &self.rotor_speed_radps);
+        f.boolean("armed", self.armed != 0);
+        f.int("phase", self.phase as u64);
+    }
+}
+
+impl Recordable for GroundTruth {
+    const TOPIC: &'static str = "/truth";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("pos_world_m", &self.pos_world_m);
+        f.nums("vel_world_mps", &self.vel_world_mps);
+        quat(f, "quat_world_from_body_wxyz", &self.quat_world_from_body);
+        f.nums("rate_body_radps", &self.rate_body_radps);
+        f.nums("rotor_speed_radps", &self.rotor_speed_radps);
+        f.num("tension_n", self.tension_n);
+        f.num("normal_force_n", self.normal_force_n);
+        f.int("contacts", self.contacts as u64);
+    }
+}
+
+impl Recordable for LinkStatus {
+    const TOPIC: &'static str = "/link_status";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.int("last_heartbeat_ns", self.last_heartbeat_ns);
+        f.int("custom_mode", self.custom_mode as u64);
+        f.boolean("armed", self.armed != 0);
+        f.boolean("offboard", self.offboard != 0);
+        f.boolean("link_lost", self.link_lost != 0);
+        f.int("timesync_rtt_ns", self.timesync_rtt_ns);
+        f.int("frames_dropped", self.frames_dropped);
+        f.int("frames_received", self.frames_received);
+    }
+}
+
+/// The controller's flat reference y_d and its derivatives (paper Sec. V-C).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ReferenceSample {
+    pub header: Header,
+    /// φ_d, δ_d, rad.
+    pub q_rad: [f64; 2],
+    pub q_dot_radps: [f64; 2],
+    pub q_ddot_radps2: [f64; 2],
+    /// ϑ_A,d, rad.
+    pub theta_a_rad: f64,
+    pub yaw_rad: f64,
+    /// Feed-forward body rate of the nominal attitude, rad/s.
+    pub rate_body_radps: [f64; 3],
+}
+
+impl Recordable for ReferenceSample {
+    const TOPIC: &'static str = "/reference";
+    const SCHEMA_NAME: &'static str = "incline::FlatReference/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.num("phi_rad", self.q_rad[0]);
+        f.num("delta_rad", self.q_rad[1]);
+        f.num("phi_rate_radps", self.q_dot_radps[0]);
+        f.num("delta_rate_radps", self.q_dot_radps[1]);
+        f.num("phi_acc_radps2", self.q_ddot_radps2[0]);
+        f.num("delta_acc_radps2", self.q_ddot_radps2[1]);
+        f.num("theta_a_rad", self.theta_a_rad);
+        f.num("yaw_rad", self.yaw_rad);
+        f.nums("rate_body_radps", &self.rate_body_radps);
+    }
+}
+
+/// The flat output y = [φ, δ, ϑ_A, ψ] and q̇ of a vehicle state (paper Sec. V).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FlatState {
+    pub header: Header,
+    pub phi_rad: f64,
+    pub delta_rad: f64,
+    pub phi_rate_radps: f64,
+    pub delta_rate_radps: f64,
+    pub theta_a_rad: f64,
+    pub yaw_rad: f64,
+    /// |p_R − p_A|, m (the cable length plus its stretch when taut).
+    pub link_radius_m: f64,
+}
+
+impl FlatState {
+    /// The flat output of a state tethered at `anchor_world_m`.
+    pub fn of(
+        header: Header,
+        pos_world_m: &Vector3<f64>,
+        vel_world_mps: &Vector3<f64>,
+        world_from_body: &Matrix3<f64>,
+        anchor_world_m: &Vector3<f64>,
+        world_from_anchor: &Matrix3<f64>,
+        length_m: f64,
+    ) -> Self {
+        let link = link_state(
+            pos_world_m,
+            vel_world_mps,
+            anchor_world_m,
+            world_from_anchor,
+            length_m,
+        );
+        let z_r: Vector3<f64> = world_from_body.column(2).into();
+        let x_r: Vector3<f64> = world_from_body.column(0).into();
+        FlatState {
+            header,
+            phi_rad: link.q.x,
+            delta_rad: link.q.y,
+            phi_rate_radps: link.q_dot.x,
+            delta_rate_radps: link.q_dot.y,
+            theta_a_rad: theta_a(world_from_anchor, &z_r),
+            yaw_rad: x_r.y.atan2(x_r.x),
+            link_radius_m: link.radius_m,
+        }
+    }
+}
+
+impl Recordable for FlatState {
+    const TOPIC: &'static str = "/truth/flat";
+    const SCHEMA_NAME: &'static str = "incline::FlatState/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.num("phi_rad", self.phi_rad);
+        f.num("delta_rad", self.delta_rad);
+        f.num("phi_rate_radps", self.phi_rate_radps);
+        f.num("delta_rate_radps", self.delta_rate_radps);
+        f.num("theta_a_rad", self.theta_a_rad);
+        f.num("yaw_rad", self.yaw_rad);
+        f.num("link_radius_m", self.link_radius_m);
+    }
+}
+
+/// Tether tension: the plant's, the reference's nominal f_L,n and the estimate f̂_L.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TetherSample {
+    pub header: Header,
+    pub true_n: f64,
+    /// f_L,n(y_d) (eq. 18); None while the controller has no tethered reference.
+    pub nominal_n: Option<f64>,
+    /// f̂_L from the estimator; None when it does not run.
+    pub estimated_n: Option<f64>,
+}
+
+impl Recordable for TetherSample {
+    const TOPIC: &'static str = "/tether";
+    const SCHEMA_NAME: &'static str = "incline::Tether/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.num("true_n", self.true_n);
+        f.opt_num("nominal_n", self.nominal_n);
+        f.opt_num("estimated_n", self.estimated_n);
+    }
+}
+
+/// What the controller commands besides the rotor speeds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ControlSample {
+    pub header: Header,
+    pub armed: bool,
+    /// Collective thrust f_R, N.
+    pub thrust_n: f64,
+    pub torque_body_nm: [f64; 3],
+    /// Commanded rotor forces f_i = k_f w_i² (0 when disarmed), N, PX4 quad-× order.
+    pub rotor_force_n: [f64; 4],
+}
+
+impl Recordable for ControlSample {
+    const TOPIC: &'static str = "/control";
+    const SCHEMA_NAME: &'static str = "incline::Control/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.boolean("armed", self.armed);
+        f.num("thrust_n", self.thrust_n);
+        f.nums("torque_body_nm", &self.torque_body_nm);
+        f.nums("rotor_force_n", &self.rotor_force_n);
+    }
+}
+
+/// A mission phase change (published on change only).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PhaseChange {
+    pub header: Header,
+    pub name: &'static str,
+    pub index: u8,
+}
+
+impl Recordable for PhaseChange {
+    const TOPIC: &'static str = "/phase";
+    const SCHEMA_NAME: &'static str = "incline::Phase/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.text("name", self.name);
+        f.int("index", self.index as u64);
+    }
+}
+
+/// Wall time of one control period of the in-process loop (`incline sim`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepTiming {
+    pub header: Header,
+    /// Wall time from the end of one observed step to the start of the next: the
+    /// physics substeps, sensors, estimator and controller of one period; the
+    /// recorder's own time is excluded. µs.
+    pub step_wall_us: f64,
+    /// The simulated control period, µs.
+    pub period_us: f64,
+}
+
+impl Recordable for StepTiming {
+    const TOPIC: &'static str = "/timing";
+    const SCHEMA_NAME: &'static str = "incline::StepTiming/v1";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.num("step_wall_us", self.step_wall_us);
+        f.num("period_us", self.period_us);
+    }
+}
+
+/// An MCAP file being written: one channel per topic, added on its first message.
+pub struct Recorder<W: Write + Seek> {
+    writer: mcap::Writer<W>,
+    /// (topic, channel id, next sequence number); a handful of topics: linear search.
+    channels: Vec<(&'static str, u16, u32)>,
+    buf: Vec<u8>,
+}
+
+impl<W: Write + Seek> std::fmt::Debug for Recorder<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder")
+            .field("channels", &self.channels)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Recorder<BufWriter<File>> {
+    /// Creates (truncates) the file at `path`.
+    pub fn create(path: &Path) -> Result<Self, RecordError> {
+        let file = File::create(path).map_err(|source| RecordError::Create {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::new(BufWriter::new(file))
+    }
+}
+
+impl<W: Write + Seek> Recorder<W> {
+    /// Starts an MCAP stream on `w` (zstd-compressed chunks, profile "").
+    pub fn new(w: W) -> Result<Self, RecordError> {
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .library(concat!("incline ", env!("CARGO_PKG_VERSION")));
+        Ok(Recorder {
+            writer: opts.create(w)?,
+            channels: Vec::with_capacity(16),
+            buf: Vec::with_capacity(2048),
+        })
+    }
+
+    /// Writes `msg` on its default topic, received at `log_time_ns`.
+    pub fn write<T: Recordable>(&mut self, log_time_ns: u64, msg: &T) -> Result<(), RecordError> {
+        self.write_on(T::TOPIC, log_time_ns, msg)
+    }
+
+    /// Writes `msg` on `topic`; a topic keeps the type of its first message.
+    pub fn write_on<T: Recordable>(
+        &mut self,
+        topic: &'static str,
+        log_time_ns: u64,
+        msg: &T,
+    ) -> Result<(), RecordError> {
+        let idx = match self.channels.iter().position(|c| c.0 == topic) {
+            Some(i) => i,
+            None => {
+                let schema =
+                    self.writer
+                        .add_schema(T::SCHEMA_NAME, "jsonschema", &T::json_schema())?;
+                let id = self
+                    .writer
+                    .add_channel(schema, topic, "json", &BTreeMap::new())?;
+                self.channels.push((topic, id, 0));
+                self.channels.len() - 1
+            }
+        };
+        let (_, channel_id, seq) = &mut self.channels[idx];
+        *seq += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: *channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: msg.header().publish_time_ns,
+        };
+        to_json(msg, &mut self.buf);
+        self.writer.write_to_known_channel(&header, &self.buf)?;
+        Ok(())
+    }
+
+    /// A metadata record (e.g. the vehicle parameters the plots need).
+    pub fn metadata(&mut self, name: &str, entries: &[(&str, String)]) -> Result<(), RecordError> {
+        let metadata = entries
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
+        self.writer.write_metadata(&mcap::records::Metadata {
+            name: name.to_string(),
+            metadata,
+        })?;
+        Ok(())
+    }
+
+    /// Writes the summary and footer; returns the sink.
+    pub fn finish(mut self) -> Result<W, RecordError> {
+        self.writer.finish()?;
+        Ok(self.writer.into_inner())
+    }
+}
+
+/// Metadata record holding the vehicle and tether parameters of a recording.
+pub const METADATA_NAME: &str = "incline.params";
+
+/// Adapts the in-process closed loop's [`StepRecord`]s to recorder messages.
+///
+/// Per 500 Hz step: /truth, /truth/flat, /motor_command, /control, /tether, /timing,
+/// /estimate (when the estimator runs), /reference (while armed); /mocap and /imu as
+/// the sensors release them; /phase on change.
+pub struct SimRecorder<W: Write + Seek> {
+    rec: Recorder<W>,
+    thrust_coeff: f64,
+    anchor_world_m: Vector3<f64>,
+    world_from_anchor: Matrix3<f64>,
+    length_m: f64,
+    period_us: f64,
+    last_phase: Option<Phase>,
+    seq: u64,
+    last_step_end: Option<Instant>,
+    error: Option<RecordError>,
+}
+
+impl<W: Write + Seek> std::fmt::Debug for SimRecorder<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimRecorder")
+            .field("rec", &self.rec)
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<W: Write + Seek> SimRecorder<W> {
+    /// A recorder for a run of `cfg`; writes the parameters as MCAP metadata.
+    pub fn new(mut rec: Recorder<W>, cfg: &Config) -> Result<Self, RecordError> {
+        let a = analyze(
+            &cfg.vehicle,
+            &cfg.slope,
+            &cfg.tether,
+            Vector3::from(cfg.landing.point_m),
+        )?;
+        let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
+        rec.metadata(
+            METADATA_NAME,
+            &[
+                ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
+                ("mass_kg", cfg.vehicle.mass_kg.to_string()),
+                ("tether_length_m", cfg.tether.length_m.to_string()),
+                ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
+                ("anchor_world_m", v3(a.anchor_world_m)),
+                ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
+                ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
+                ("control_period_s", cfg.sim.control_period_s.to_string()),
+                ("seed", cfg.sim.seed.to_string()),
+            ],
+        )?;
+        Ok(SimRecorder {
+            rec,
+            thrust_coeff: cfg.vehicle.thrust_coeff,
+            anchor_world_m: a.anchor_world_m,
+            world_from_anchor: a.frames.world_from_anchor,
+            length_m: cfg.tether.length_m,
+            period_us: cfg.sim.control_period_s * 1e6,
+            last_phase: None,
+            seq: 0,
+            last_step_end: None,
+            error: None,
+        })
+    }
+
+    /// Records one control step; the first error is kept for [`finish`](Self::finish)
+    /// and stops further writing.
+    pub fn observe(&mut self, r: &StepRecord) {
+        let started = Instant::now();
+        if self.error.is_none() {
+            if let Err(e) = self.write_step(r, started) {
+                self.error = Some(e);
+            }
+        }
+        self.last_step_end = Some(Instant::now());
+    }
+
+    fn write_step(&mut self, r: &StepRecord, started: Instant) -> Result<(), RecordError> {
+        let t_ns = (r.t_s * 1e9).round() as u64;
+        self.seq += 1;
+        let header = Header {
+            sample_time_ns: t_ns,
+            publish_time_ns: t_ns,
+            seq: self.seq,
+        };
+        let s = &r.plant.state;
+        let f = r.plant.forces();
+        let q = s.world_from_body;
+        let rot = *q.to_rotation_matrix().matrix();
+        let out = r.output;
+
+        if let Some(m) = r.mocap {
+            self.rec.write(m.header.publish_time_ns, m)?;
+        }
+        if let Some(m) = r.imu {
+            self.rec.write(m.header.publish_time_ns, m)?;
+        }
+        if self.last_phase != Some(out.phase) {
+            self.last_phase = Some(out.phase);
+            let p = PhaseChange {
+                header,
+                name: out.phase.name(),
+                index: out.phase as u8,
+            };
+            self.rec.write(t_ns, &p)?;
+        }
+        let truth = GroundTruth {
+            header,
+            pos_world_m: s.pos_world_m.into(),
+            vel_world_mps: s.vel_world_mps.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            rate_body_radps: s.rate_body_radps.into(),
+            rotor_speed_radps: s.rotor_speed_radps,
+            tension_n: f.tension_n,
+            normal_force_n: f.normal_force_n,
+            contacts: f.contacts,
+            _pad: [0; 7],
+        };
+        self.rec.write(t_ns, &truth)?;
+        let flat = FlatState::of(
+            header,
+            &s.pos_world_m,
+            &s.vel_world_mps,
+            &rot,
+            &self.anchor_world_m,
+            &self.world_from_anchor,
+            self.length_m,
+        );
+        self.rec.write(t_ns, &flat)?;
+        if let Some(e) = r.estimate {
+            self.rec.write(t_ns, e)?;
+        }
+        // The command derives from the state's sensor sample (the estimate's IMU sample).
+        let cmd = MotorCommand {
+            header: Header {
+                sample_time_ns: r.estimate.map_or(t_ns, |e| e.header.sample_time_ns),
+                ..header
+            },
+            rotor_speed_radps: out.rotor_speed_radps,
+            armed: out.armed as u8,
+            phase: out.phase as u8,
+            _pad: [0; 6],
+        };
+        self.rec.write(t_ns, &cmd)?;
+        let control = ControlSample {
+            header,
+            armed: out.armed,
+            thrust_n: out.thrust_n,
+            torque_body_nm: out.torque_body_nm.into(),
+            rotor_force_n: out.rotor_speed_radps.map(|w| {
+                if out.armed {
+                    self.thrust_coeff * w * w
+                } else {
+                    0.0
+                }
+            }),
+        };
+        self.rec.write(t_ns, &control)?;
+        let tethered_reference = out.armed && out.nominal_tension_n > 0.0;
+        if out.armed {
+            let rf = &out.reference;
+            let reference = ReferenceSample {
+                header,
+                q_rad: rf.q.into(),
+                q_dot_radps: rf.q_dot.into(),
+                q_ddot_radps2: rf.q_ddot.into(),
+                theta_a_rad: rf.theta_a_rad,
+                yaw_rad: rf.yaw_rad,
+                rate_body_radps: rf.rate_body_radps.into(),
+            };
+            self.rec.write(t_ns, &reference)?;
+        }
+        let tether = TetherSample {
+            header,
+            true_n: f.tension_n,
+            nominal_n: tethered_reference.then_some(out.nominal_tension_n),
+            estimated_n: r.estimate.map(|e| e.tension_n),
+        };
+        self.rec.write(t_ns, &tether)?;
+        if let Some(end) = self.last_step_end {
+            let timing = StepTiming {
+                header,
+                step_wall_us: started.duration_since(end).as_secs_f64() * 1e6,
+                period_us: self.period_us,
+            };
+            self.rec.write(t_ns, &timing)?;
+        }
+        Ok(())
+    }
+
+    /// Finishes the file; reports the first error met while recording.
+    pub fn finish(self) -> Result<W, RecordError> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        self.rec.finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn json(v: &[u8]) -> serde_json::Value {
+        serde_json::from_slice(v).expect("valid JSON")
+    }
+
+    #[test]
+    fn schema_lists_every_field_the_message_writes() {
+        let m = StateEstimate {
+            tension_n: 4.5,
+            taut: 1,
+            ..Default::default()
+        };
+        let mut buf = Vec::new();
+        to_json(&m, &mut buf);
+        let value = json(&buf);
+        let schema = json(&StateEstimate::json_schema());
+        let props = schema["properties"].as_object().unwrap();
+        let keys = value.as_object().unwrap();
+        assert_eq!(
+            props.keys().collect::<Vec<_>>(),
+            keys.keys().collect::<Vec<_>>()
+        );
+        assert_eq!(schema["title"], "incline::StateEstimate/v1");
+        assert_eq!(value["tension_n"], 4.5);
+        assert_eq!(value["taut"], true);
+        assert_eq!(value["covariance_diag"].as_array().unwrap().len(), 15);
+        assert_eq!(schema["required"].as_array().unwrap().len(), keys.len());
+    }
+
+    #[test]
+    fn numbers_round_trip_and_non_finite_becomes_null() {
+        let t = TetherSample {
+            true_n: 1.234_567_890_123e-9,
+            nominal_n: Some(f64::NAN),
+            estimated_n: None,
+            ..Default::default()
+        };
+        let mut buf = Vec::new();
+        to_json(&t, &mut buf);
+        let v = json(&buf);
+        assert_eq!(v["true_n"].as_f64(), Some(1.234_567_890_123e-9));
+        assert!(v["nominal_n"].is_null());
+        assert!(v["estimated_n"].is_null());
+    }
+
+    #[test]
+    fn recorder_writes_a_readable_mcap_with_one_channel_per_topic() {
+        let mut rec = Recorder::new(std::io::Cursor::new(Vec::new())).unwrap();
+        for k in 1..=3u64 {
+            let m = MocapPose {
+                header: Header {
+                    sample_time_ns: k * 1000,
+                    publish_time_ns: k * 1000 + 5,
+                    seq: k,
+                },
+                ..Default::default()
+            };
+            rec.write(k * 1000 + 7, &m).unwrap();
+        }
+        rec.write(9, &PhaseChange::default()).unwrap();
+        let bytes = rec.finish().unwrap().into_inner();
+        let msgs: Vec<_> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .collect();
+        assert_eq!(msgs.len(), 4);
+        let mocap: Vec<_> = msgs
+            .iter()
+            .filter(|m| m.channel.topic == "/mocap")
+            .collect();
+        assert_eq!(mocap.len(), 3);
+        assert_eq!(mocap[1].log_time, 2007);
+        assert_eq!(mocap[1].publish_time, 2005);
+        let schema = mocap[0].channel.schema.as_ref().unwrap();
+        assert_eq!(schema.name, "incline::MocapPose/v1");
+        assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(mocap[0].channel.message_encoding, "json");
+        assert_eq!(json(&mocap[2].data)["header"]["seq"], 3);
+    }
+}
