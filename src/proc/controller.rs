@@ -1,0 +1,249 @@
+//! `incline-controller`: the 500 Hz law as its own real-time process (SPEC §5,
+//! fourth row).
+//!
+//! A [`PeriodicLoop`] at `sim.control_period_s` (SCHED_FIFO, pinned, dma latency held;
+//! each degrades with a warning), phased `--phase-us` after the IMU instants so a
+//! fresh estimate is waiting. The controller is built exactly as in `incline sim`.
+//! Each tick, in order ([`ControllerNode::tick`]): take the newest state estimate;
+//! mission time = its sample time − mission start; step the law; reject a
+//! non-finite output; publish the motor command with the estimate's sample time
+//! (so sensor → motor latency is measurable downstream); record timing.
+//!
+//! Stale estimate (none newer than [`ESTIMATE_TIMEOUT`]): the last command is held
+//! for [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted.
+//! Nothing in the loop allocates, logs or blocks.
+
+use std::time::Duration;
+
+use incline_controller::{Controller, Phase, Scenario};
+use incline_runtime::ipc::{Context, IpcError, Publisher, Subscriber};
+use incline_runtime::msg::{Header, MotorCommand, StateEstimate};
+use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
+use incline_runtime::stats::{HopLatency, LoopStats};
+
+use super::sim::{finish_hlog, start_hlog};
+use super::summary::{ProcSummary, RtSummary};
+use super::{announce, die_with_parent, mission_start_ns, topic, Control, ProcArgs, ProcError};
+use crate::closed_loop::estimate_state;
+use crate::config::Config;
+
+/// An estimate older than this (by its publish time) is stale.
+pub const ESTIMATE_TIMEOUT: Duration = Duration::from_millis(20);
+/// How long the last command is held on a stale estimate before the rotors stop.
+pub const HOLD_ON_STALE: Duration = Duration::from_millis(100);
+
+pub struct ControllerNode {
+    ctl: Controller,
+    est_sub: Subscriber<StateEstimate>,
+    cmd_pub: Publisher<MotorCommand>,
+    mission_start_ns: u64,
+    period_us: f64,
+    last_cmd: MotorCommand,
+    stale_since_ns: Option<u64>,
+    pub stats: LoopStats,
+    est_hop: HopLatency,
+    stale_ticks: u64,
+    stopped_on_stale_ticks: u64,
+    reused_estimates: u64,
+    rejected_nonfinite: u64,
+    publish_errors: u64,
+}
+
+impl ControllerNode {
+    /// The controller of `cfg` for `scenario` (as `closed_loop::run` builds it), with
+    /// its ports on `ctx`. Call on the loop's thread.
+    pub fn new(
+        ctx: &Context,
+        cfg: &Config,
+        scenario: Scenario,
+        mission_start_ns: u64,
+    ) -> Result<ControllerNode, ProcError> {
+        let ctl = Controller::new(
+            &cfg.vehicle,
+            &cfg.slope,
+            &cfg.tether,
+            &cfg.landing,
+            &cfg.controller,
+            scenario,
+        )
+        .map_err(anyhow::Error::from)?;
+        let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+        Ok(ControllerNode {
+            ctl,
+            est_sub: ctx.subscriber(topic::ESTIMATE, ESTIMATE_TIMEOUT)?,
+            cmd_pub: ctx.publisher(topic::MOTOR_COMMAND)?,
+            mission_start_ns,
+            period_us: cfg.sim.control_period_s * 1e6,
+            last_cmd: MotorCommand::default(),
+            stale_since_ns: None,
+            stats: LoopStats::new(period),
+            est_hop: HopLatency::new(),
+            stale_ticks: 0,
+            stopped_on_stale_ticks: 0,
+            reused_estimates: 0,
+            rejected_nonfinite: 0,
+            publish_errors: 0,
+        })
+    }
+
+    /// One control period. Never allocates (except inside iceoryx2's publish, see
+    /// `incline_runtime::ipc`), never blocks.
+    pub fn tick(&mut self, tick: &Tick) {
+        self.stats.record_tick(tick);
+        let cmd = match self.est_sub.latest() {
+            Ok(Some(f)) => {
+                self.stale_since_ns = None;
+                if f.is_new {
+                    self.est_hop.record(&f.msg.header, tick.woke_ns);
+                } else {
+                    self.reused_estimates += 1;
+                }
+                let sample = f.msg.header.sample_time_ns;
+                let t_s = (sample as i64 - self.mission_start_ns as i64) as f64 * 1e-9;
+                let state = estimate_state(&f.msg, t_s);
+                let out = self.ctl.step(&state);
+                if out.rotor_speed_radps.iter().all(|w| w.is_finite()) {
+                    MotorCommand {
+                        header: Header {
+                            sample_time_ns: sample,
+                            ..Default::default()
+                        },
+                        rotor_speed_radps: out.rotor_speed_radps,
+                        armed: u8::from(out.armed),
+                        phase: out.phase as u8,
+                        _pad: [0; 6],
+                    }
+                } else {
+                    self.rejected_nonfinite += 1;
+                    self.last_cmd
+                }
+            }
+            _ => {
+                self.stale_ticks += 1;
+                let since = *self.stale_since_ns.get_or_insert(tick.woke_ns);
+                if tick.woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64 {
+                    self.stopped_on_stale_ticks += 1;
+                    MotorCommand {
+                        rotor_speed_radps: [0.0; 4],
+                        armed: 0,
+                        ..self.last_cmd
+                    }
+                } else {
+                    self.last_cmd
+                }
+            }
+        };
+        // Before the first estimate there is nothing to hold: publish nothing.
+        if cmd.header.sample_time_ns != 0 {
+            self.last_cmd = cmd;
+            self.publish_errors += u64::from(self.publish(cmd).is_err());
+        }
+        self.stats.record_compute(tick, monotonic_ns());
+    }
+
+    /// The first deadline: `phase_ns` after an IMU instant (the sample time of an
+    /// estimate that arrives during the warm-up), on the control period's grid, not
+    /// before the mission start. Waits (event-driven) for that estimate; without one
+    /// by the mission start + 1 s, the grid starts at the mission start.
+    pub fn first_deadline(&mut self, period_ns: u64, phase_ns: u64, control: &Control) -> u64 {
+        let give_up = self.mission_start_ns + 1_000_000_000;
+        let mut anchor = self.mission_start_ns;
+        while !control.stop_requested() && monotonic_ns() < give_up {
+            let _ = self.est_sub.wait(Duration::from_millis(10));
+            if let Ok(Some(f)) = self.est_sub.latest() {
+                anchor = f.msg.header.sample_time_ns;
+                break;
+            }
+        }
+        let mut first = anchor + phase_ns;
+        if first < self.mission_start_ns {
+            let behind = self.mission_start_ns - first;
+            first += behind.div_ceil(period_ns) * period_ns;
+        }
+        first
+    }
+
+    fn publish(&mut self, cmd: MotorCommand) -> Result<u64, IpcError> {
+        self.cmd_pub.publish(cmd)
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.ctl.phase()
+    }
+
+    pub fn summary(&self, rt: &RtSummary) -> ProcSummary {
+        let mut s = ProcSummary {
+            process: "controller".into(),
+            rt: rt.clone(),
+            period_us: self.period_us,
+            timing: self.stats.summary(),
+            abort_reason: self.ctl.abort_reason().map(str::to_string),
+            ..Default::default()
+        };
+        s.hops
+            .insert(topic::ESTIMATE.into(), self.est_hop.summary());
+        for (k, v) in [
+            ("stale_ticks", self.stale_ticks),
+            ("stopped_on_stale_ticks", self.stopped_on_stale_ticks),
+            ("reused_estimates", self.reused_estimates),
+            ("rejected_nonfinite", self.rejected_nonfinite),
+            (
+                "controller_rejected_nonfinite",
+                self.ctl.rejected_nonfinite(),
+            ),
+            ("publish_errors", self.publish_errors),
+            ("estimates_received", self.est_sub.received()),
+            ("estimates_missed", self.est_sub.missed()),
+            ("commands_published", self.cmd_pub.seq()),
+        ] {
+            s.counters.insert(k.into(), v);
+        }
+        s
+    }
+}
+
+/// The `incline-controller` main.
+pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+    die_with_parent(args.parent_pid);
+    let cfg = args.load_config()?;
+    let control = Control::spawn();
+    let scenario = args.scenario.scenario();
+    let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
+    let rt_cfg = args.rt_config(80, Some(1));
+    let rt = rt_cfg.apply();
+    let rt_summary = RtSummary::from(&rt);
+    let ctx = Context::with_name(&args.prefix, "controller")?;
+    let mut node = ControllerNode::new(&ctx, &cfg, scenario, 0)?;
+    announce("ready");
+    if let Some(start_ns) = control.wait_start() {
+        node.mission_start_ns = mission_start_ns(&cfg, start_ns);
+        let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+        let mut pacer = PeriodicLoop::with_config(period, &rt_cfg);
+        let first = node.first_deadline(period.as_nanos() as u64, args.phase_us * 1000, &control);
+        pacer.start_at(first);
+        let flush_every = (1.0 / cfg.sim.control_period_s).round().max(1.0) as u64;
+        while !control.stop_requested() {
+            let tick = pacer.wait_next();
+            node.tick(&tick);
+            if let Some(x) = hlog.as_mut() {
+                if tick.index % flush_every == 0 {
+                    node.stats.flush_interval(
+                        x,
+                        monotonic_ns(),
+                        "controller.lateness",
+                        "controller.compute",
+                    );
+                }
+            }
+        }
+    }
+    let summary = node.summary(&rt_summary);
+    drop(node);
+    drop(ctx);
+    finish_hlog(hlog, hlog_writer);
+    if let Some(p) = &args.summary {
+        summary.write(p).map_err(anyhow::Error::from)?;
+    }
+    drop(rt);
+    Ok(())
+}

@@ -1,0 +1,193 @@
+//! `incline-estimator`: the state estimator as its own process (SPEC §5, third row).
+//!
+//! Event-driven: sleeps in `wait_any` on the IMU, mocap and motor-command topics
+//! (50 ms timeout, so a stop request or a dead sim is noticed) and never polls. On
+//! each wake-up, in order: new motor speeds → `on_motor_speeds`, a new mocap frame →
+//! `on_mocap` (the library re-propagates delayed frames), a new IMU sample →
+//! `on_imu`, then the estimate is published with the IMU sample's time as its
+//! `sample_time_ns` (one estimate per IMU sample, 500 Hz). Timing: wake-up lateness
+//! against the IMU sample's publish time, compute from wake-up to publish.
+
+use std::time::Duration;
+
+use incline_controller::analysis::analyze;
+use incline_controller::Controller;
+use incline_estimator::{Estimator, TetherModel as EstimatorTether};
+use incline_runtime::ipc::{Context, Publisher, Subscriber, Wakeable};
+use incline_runtime::msg::{ImuSample, MocapPose, MotorCommand, StateEstimate};
+use incline_runtime::rt::{monotonic_ns, EventLoop};
+use incline_runtime::stats::{HopLatency, IntervalExchange, LoopStats};
+use nalgebra::Vector3;
+
+use super::sim::{finish_hlog, start_hlog};
+use super::summary::{ProcSummary, RtSummary};
+use super::{announce, die_with_parent, topic, Control, ProcArgs, ProcError};
+use crate::closed_loop::initial_state;
+
+/// Longest sleep between checks of the stop flag.
+pub const WAKE_TIMEOUT: Duration = Duration::from_millis(50);
+
+pub struct EstimatorNode {
+    estimator: Estimator,
+    imu_sub: Subscriber<ImuSample>,
+    mocap_sub: Subscriber<MocapPose>,
+    cmd_sub: Subscriber<MotorCommand>,
+    est_pub: Publisher<StateEstimate>,
+    pub stats: LoopStats,
+    imu_hop: HopLatency,
+    mocap_hop: HopLatency,
+    events: EventLoop,
+    publish_errors: u64,
+    nonfinite: u64,
+}
+
+impl EstimatorNode {
+    /// Sleeps until inputs arrive (or the timeout), handles them, publishes.
+    pub fn wake(&mut self) {
+        let mut topics: [&mut dyn Wakeable; 3] =
+            [&mut self.imu_sub, &mut self.mocap_sub, &mut self.cmd_sub];
+        let Ok(wake) = self.events.wait_any(&mut topics) else {
+            return;
+        };
+        if wake.timed_out() {
+            return;
+        }
+        let woke = wake.woke_ns;
+        if let Ok(Some(c)) = self.cmd_sub.take_new() {
+            let speeds = if c.msg.armed != 0 {
+                c.msg.rotor_speed_radps
+            } else {
+                [0.0; 4]
+            };
+            self.estimator.on_motor_speeds(&speeds);
+        }
+        if let Ok(Some(m)) = self.mocap_sub.take_new() {
+            self.mocap_hop.record(&m.msg.header, woke);
+            self.estimator.on_mocap(&m.msg);
+        }
+        if let Ok(Some(imu)) = self.imu_sub.take_new() {
+            self.imu_hop.record(&imu.msg.header, woke);
+            self.stats
+                .record_event(imu.msg.header.publish_time_ns, woke);
+            self.estimator.on_imu(&imu.msg);
+            let mut e = self.estimator.estimate();
+            e.header.sample_time_ns = imu.msg.header.sample_time_ns;
+            let finite = e.pos_world_m.iter().all(|v| v.is_finite())
+                && e.vel_world_mps.iter().all(|v| v.is_finite())
+                && e.quat_world_from_body.iter().all(|v| v.is_finite())
+                && e.rate_body_radps.iter().all(|v| v.is_finite());
+            if finite {
+                self.publish_errors += u64::from(self.est_pub.publish(e).is_err());
+            } else {
+                self.nonfinite += 1;
+            }
+            self.stats
+                .record_compute_ns(monotonic_ns().saturating_sub(woke));
+        }
+    }
+
+    pub fn summary(&self, rt: &RtSummary) -> ProcSummary {
+        let mut s = ProcSummary {
+            process: "estimator".into(),
+            rt: rt.clone(),
+            period_us: 2000.0,
+            timing: self.stats.summary(),
+            ..Default::default()
+        };
+        s.hops.insert(topic::IMU.into(), self.imu_hop.summary());
+        s.hops.insert(topic::MOCAP.into(), self.mocap_hop.summary());
+        let c = self.estimator.counters();
+        for (k, v) in [
+            ("imu_received", self.imu_sub.received()),
+            ("imu_missed", self.imu_sub.missed()),
+            ("mocap_received", self.mocap_sub.received()),
+            ("mocap_missed", self.mocap_sub.missed()),
+            ("estimates_published", self.est_pub.seq()),
+            ("publish_errors", self.publish_errors),
+            ("nonfinite_estimates", self.nonfinite),
+            ("wake_timeouts", self.events.timeouts()),
+            ("imu_samples_accepted", c.imu_samples),
+            ("mocap_applied", c.mocap_applied),
+            ("rejected_nonfinite", c.rejected_nonfinite),
+            ("rejected_out_of_order", c.rejected_out_of_order),
+            ("gated_outliers", c.gated_outliers),
+            ("mocap_too_old", c.too_old),
+            ("resets", c.resets),
+        ] {
+            s.counters.insert(k.into(), v);
+        }
+        s
+    }
+}
+
+/// The `incline-estimator` main.
+pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+    die_with_parent(args.parent_pid);
+    let cfg = args.load_config()?;
+    let control = Control::spawn();
+    let scenario = args.scenario.scenario();
+    let point = Vector3::from(cfg.landing.point_m);
+    let truth =
+        analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point).map_err(anyhow::Error::from)?;
+    let ctl = Controller::new(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        &cfg.landing,
+        &cfg.controller,
+        scenario,
+    )
+    .map_err(anyhow::Error::from)?;
+    let mut estimator = Estimator::new(
+        &cfg.estimator,
+        EstimatorTether {
+            anchor_world_m: ctl.model().anchor_world_m,
+            world_from_anchor: ctl.model().world_from_anchor,
+            length_m: ctl.model().length_m,
+            mass_kg: cfg.vehicle.mass_kg,
+            thrust_coeff: cfg.vehicle.thrust_coeff,
+        },
+    );
+    // The rotors spin at the plant's initial speeds until the first command.
+    estimator.on_motor_speeds(&initial_state(&cfg, &ctl, &truth, scenario).rotor_speed_radps);
+    let (mut hlog, hlog_writer): (Option<IntervalExchange>, _) = start_hlog(args.hlog.as_ref())?;
+
+    let rt = args.rt_config(75, Some(0)).apply();
+    let rt_summary = RtSummary::from(&rt);
+    let ctx = Context::with_name(&args.prefix, "estimator")?;
+    let mut node = EstimatorNode {
+        estimator,
+        imu_sub: ctx.subscriber(topic::IMU, Duration::from_millis(100))?,
+        mocap_sub: ctx.subscriber(topic::MOCAP, Duration::from_millis(200))?,
+        cmd_sub: ctx.subscriber(topic::MOTOR_COMMAND, Duration::from_millis(100))?,
+        est_pub: ctx.publisher(topic::ESTIMATE)?,
+        stats: LoopStats::new(Duration::from_millis(2)),
+        imu_hop: HopLatency::new(),
+        mocap_hop: HopLatency::new(),
+        events: EventLoop::new(WAKE_TIMEOUT),
+        publish_errors: 0,
+        nonfinite: 0,
+    };
+    announce("ready");
+    let mut last_flush = monotonic_ns();
+    while !control.stop_requested() {
+        node.wake();
+        if let Some(x) = hlog.as_mut() {
+            let now = monotonic_ns();
+            if now - last_flush >= 1_000_000_000 {
+                node.stats
+                    .flush_interval(x, now, "estimator.lateness", "estimator.compute");
+                last_flush = now;
+            }
+        }
+    }
+    let summary = node.summary(&rt_summary);
+    drop(node);
+    drop(ctx);
+    finish_hlog(hlog, hlog_writer);
+    if let Some(p) = &args.summary {
+        summary.write(p).map_err(anyhow::Error::from)?;
+    }
+    drop(rt);
+    Ok(())
+}

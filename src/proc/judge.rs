@@ -1,0 +1,294 @@
+//! The referee of a real-time run: watches the true plant at every physics step in
+//! the sim process, with the mission phase of the motor command the plant runs on,
+//! and keeps the figures of the report (touchdown errors, slide after the motors are
+//! cut, smallest tension, phases) and the scenario's end condition. The same
+//! bookkeeping as `closed_loop::run`, kept apart so the in-process loop stays as is.
+//! Allocation-free per step (the phase list is preallocated).
+
+use incline_controller::analysis::LandingAnalysis;
+use incline_controller::mission::tethered_hover;
+use incline_controller::{Controller, Phase, Scenario, VehicleState};
+use incline_runtime::msg::StateEstimate;
+use incline_sim::Plant;
+use nalgebra::{Matrix3, Vector3};
+
+use super::summary::{
+    AfterMotorsOffRecord, EstimatorErrors, Outcome, PhaseSpan, TakeoffRecord, TouchdownRecord,
+};
+use crate::config::Config;
+
+/// Phases kept; a mission has fewer than ten.
+const MAX_PHASES: usize = 32;
+
+pub struct Judge {
+    scenario: Scenario,
+    point: Vector3<f64>,
+    z_s: Vector3<f64>,
+    h_r: f64,
+    analysis: LandingAnalysis,
+    observe_after_s: f64,
+    hover_after_s: f64,
+    abort_after_s: f64,
+    max_time_s: f64,
+    hover_pos: Vector3<f64>,
+    hover_theta_a_rad: f64,
+    world_from_anchor: Matrix3<f64>,
+    phases: Vec<(Phase, f64, f64)>,
+    touchdown: Option<TouchdownRecord>,
+    motors_off: Option<(f64, Vector3<f64>)>,
+    after: AfterMotorsOffRecord,
+    liftoff: Option<f64>,
+    min_tension_n: f64,
+    max_rotor_speed_radps: f64,
+    end_at: Option<f64>,
+    t_s: f64,
+    last_contacts: u8,
+}
+
+impl Judge {
+    /// `ctl` is a controller built like the mission's (for the planned hover).
+    pub fn new(cfg: &Config, ctl: &Controller, scenario: Scenario) -> Judge {
+        let analysis = ctl.analysis().clone();
+        let hover_ref = ctl.hover_output();
+        let (_, hover_pos, _, _) = tethered_hover(
+            ctl.model(),
+            hover_ref[0],
+            cfg.landing.hover_tension_n,
+            hover_ref[3],
+        );
+        let landing_budget = cfg.controller.hover_before_s
+            + cfg.landing.duration_s
+            + cfg.controller.settle_timeout_s
+            + cfg.sim.observe_after_motors_off_s
+            + cfg.controller.abort_duration_s
+            + 2.0;
+        let max_time_s = if scenario == Scenario::Landing {
+            landing_budget
+        } else {
+            cfg.controller.motors_off_before_takeoff_s
+                + cfg.controller.spin_up_s
+                + cfg.landing.takeoff_duration_s
+                + cfg.sim.hover_after_takeoff_s
+                + cfg.controller.abort_duration_s
+                + 2.0
+        };
+        Judge {
+            scenario,
+            point: Vector3::from(cfg.landing.point_m),
+            z_s: analysis.frames.z_s(),
+            h_r: cfg.vehicle.lander_height_m,
+            observe_after_s: cfg.sim.observe_after_motors_off_s,
+            hover_after_s: cfg.sim.hover_after_takeoff_s,
+            abort_after_s: cfg.controller.abort_duration_s + 1.0,
+            max_time_s,
+            hover_pos,
+            hover_theta_a_rad: hover_ref[2],
+            world_from_anchor: ctl.model().world_from_anchor,
+            analysis,
+            phases: Vec::with_capacity(MAX_PHASES),
+            touchdown: None,
+            motors_off: None,
+            after: AfterMotorsOffRecord {
+                min_contacts: 4,
+                ..Default::default()
+            },
+            liftoff: None,
+            min_tension_n: f64::INFINITY,
+            max_rotor_speed_radps: 0.0,
+            end_at: None,
+            t_s: 0.0,
+            last_contacts: 0,
+        }
+    }
+
+    /// While the vehicle flies on the taut tether (the span of the tension and
+    /// estimator figures).
+    pub fn flying_tethered(&self) -> bool {
+        if self.scenario == Scenario::Landing {
+            self.touchdown.is_none()
+        } else {
+            self.liftoff.is_some()
+        }
+    }
+
+    /// The plant has just taken the step that ends at mission time `t_s`, under a
+    /// command of `phase`. Returns the new phase when it changed.
+    pub fn on_step(&mut self, t_s: f64, phase: Phase, plant: &Plant) -> Option<Phase> {
+        self.t_s = t_s;
+        let changed = self.phases.last().map(|p| p.0) != Some(phase);
+        if changed {
+            if let Some(last) = self.phases.last_mut() {
+                last.2 = t_s;
+            }
+            if self.phases.len() < MAX_PHASES {
+                self.phases.push((phase, t_s, t_s));
+            }
+            match phase {
+                Phase::MotorsOff if self.scenario == Scenario::Landing => {
+                    self.motors_off = Some((t_s, plant.state.pos_world_m));
+                    self.after.thrust_at_cut_n = plant.forces().thrust_n;
+                    self.after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
+                    self.end_at = Some(t_s + self.observe_after_s);
+                }
+                Phase::TetheredHover => self.end_at = Some(t_s + self.hover_after_s),
+                Phase::Abort => self.end_at = Some(t_s + self.abort_after_s),
+                _ => {}
+            }
+        } else if let Some(last) = self.phases.last_mut() {
+            last.2 = t_s;
+        }
+
+        let f = *plant.forces();
+        let s = plant.state;
+        self.last_contacts = f.contacts;
+        let z_r = s.world_from_body * Vector3::z();
+        self.max_rotor_speed_radps = self
+            .max_rotor_speed_radps
+            .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
+        if self.flying_tethered() && f.contacts == 0 {
+            self.min_tension_n = self.min_tension_n.min(f.tension_n);
+        }
+        if self.scenario == Scenario::Landing
+            && self.touchdown.is_none()
+            && f.contacts > 0
+            && matches!(phase, Phase::Land | Phase::Settle)
+        {
+            let p_rl = s.pos_world_m + self.h_r * z_r;
+            self.touchdown = Some(TouchdownRecord {
+                time_s: t_s,
+                position_error_m: (p_rl - self.point).norm(),
+                attitude_error_deg: z_r.dot(&-self.z_s).clamp(-1.0, 1.0).acos().to_degrees(),
+                speed_mps: s.vel_world_mps.norm(),
+                angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
+                thrust_n: f.thrust_n,
+                max_touchdown_thrust_n: self.analysis.max_touchdown_thrust_n,
+            });
+        }
+        if self.scenario == Scenario::Takeoff
+            && self.liftoff.is_none()
+            && f.contacts == 0
+            && phase == Phase::Takeoff
+        {
+            self.liftoff = Some(t_s);
+        }
+        if let Some((t_off, p_off)) = self.motors_off {
+            if t_s > t_off {
+                self.after.slide_m = self.after.slide_m.max((s.pos_world_m - p_off).norm());
+                // Lifted: no foot within 0.2 mm of the surface.
+                let gap = plant
+                    .feet_world_m()
+                    .iter()
+                    .map(|foot| self.z_s.dot(&(foot - self.point)))
+                    .fold(f64::INFINITY, f64::min);
+                self.after.max_gap_m = self.after.max_gap_m.max(gap);
+                self.after.lifted |= gap > 2e-4;
+                self.after.min_contacts = self.after.min_contacts.min(f.contacts);
+                self.after.observed_s = t_s - t_off;
+            }
+        }
+        changed.then_some(phase)
+    }
+
+    /// The scenario has reached its end condition (as `closed_loop::run`).
+    pub fn done(&self) -> bool {
+        self.t_s >= self.max_time_s || self.end_at.is_some_and(|e| self.t_s >= e)
+    }
+
+    pub fn max_time_s(&self) -> f64 {
+        self.max_time_s
+    }
+
+    /// The outcome so far (`finished`: the end condition was reached).
+    pub fn outcome(&self, plant: &Plant) -> Outcome {
+        let phases = self
+            .phases
+            .iter()
+            .map(|&(p, start_s, end_s)| PhaseSpan {
+                name: p.name().to_string(),
+                start_s,
+                end_s,
+                ok: p != Phase::Abort,
+                reason: None,
+            })
+            .collect();
+        let mut out = Outcome {
+            finished: self.done(),
+            touchdown: self.touchdown.clone(),
+            min_tension_n: if self.min_tension_n.is_finite() {
+                self.min_tension_n
+            } else {
+                0.0
+            },
+            max_rotor_speed_radps: self.max_rotor_speed_radps,
+            phases,
+            sim_time_s: self.t_s,
+            ..Default::default()
+        };
+        if self.scenario == Scenario::Landing {
+            out.landed = self.touchdown.is_some()
+                && self.motors_off.is_some()
+                && !self.after.lifted
+                && self.last_contacts >= 3;
+            out.after_motors_off = self.motors_off.map(|_| self.after.clone());
+        } else {
+            let s = &plant.state;
+            let z_r = s.world_from_body * Vector3::z();
+            let theta = incline_runtime::model::theta_a(&self.world_from_anchor, &z_r);
+            out.takeoff = Some(TakeoffRecord {
+                liftoff_time_s: self.liftoff,
+                final_position_error_m: (s.pos_world_m - self.hover_pos).norm(),
+                final_speed_mps: s.vel_world_mps.norm(),
+                final_angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
+                final_theta_a_error_deg: (theta - self.hover_theta_a_rad).to_degrees().abs(),
+                hovering: self.phases.last().map(|p| p.0) == Some(Phase::TetheredHover),
+            });
+        }
+        out
+    }
+}
+
+/// Running sums of squared estimation errors (estimate vs. truth at its sample time).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct ErrorSums {
+    n: u64,
+    pos: f64,
+    vel: f64,
+    att: f64,
+    tension_n: u64,
+    tension: f64,
+}
+
+impl ErrorSums {
+    pub fn add(&mut self, e: &StateEstimate, truth: &VehicleState, true_tension_n: f64) {
+        let est = crate::closed_loop::estimate_state(e, truth.t_s);
+        self.n += 1;
+        self.pos += (est.pos_world_m - truth.pos_world_m).norm_squared();
+        self.vel += (est.vel_world_mps - truth.vel_world_mps).norm_squared();
+        let rel = nalgebra::Rotation3::from_matrix_unchecked(
+            est.world_from_body.transpose() * truth.world_from_body,
+        );
+        self.att += rel.angle().to_degrees().powi(2);
+        if true_tension_n > 0.0 {
+            self.tension_n += 1;
+            self.tension += (e.tension_n - true_tension_n).powi(2);
+        }
+    }
+
+    fn rms(sum: f64, n: u64) -> f64 {
+        if n == 0 {
+            0.0
+        } else {
+            (sum / n as f64).sqrt()
+        }
+    }
+
+    pub fn summary(&self) -> EstimatorErrors {
+        EstimatorErrors {
+            position_rms_m: Self::rms(self.pos, self.n),
+            velocity_rms_mps: Self::rms(self.vel, self.n),
+            attitude_rms_deg: Self::rms(self.att, self.n),
+            tension_rms_n: Self::rms(self.tension, self.tension_n),
+            samples: self.n,
+        }
+    }
+}

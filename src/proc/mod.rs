@@ -1,0 +1,292 @@
+//! The real-time processes of `incline up` (SPEC §5): what `incline-sim`,
+//! `incline-estimator` and `incline-controller` share, and each one's node (setup
+//! plus a loop body that the binaries call and the tests drive).
+//!
+//! Data flow over iceoryx2 topics of one run prefix:
+//! sim → `mocap`, `imu` → estimator → `estimate` → controller → `motor_command` → sim
+//! (until the bridge exists); the sim also publishes `ground_truth`.
+//!
+//! Supervision protocol with the launcher ([`crate::up`]), over the child's pipes:
+//! - the child prints `ready` on stdout once its ports exist;
+//! - the launcher writes `start <CLOCK_MONOTONIC ns>` on the child's stdin: the sim's
+//!   clock origin (the estimator warm-up begins there, the mission one
+//!   `sim.estimator_warmup_s` later);
+//! - `stop`, or the end of stdin (the launcher exited or was killed), SIGINT or SIGTERM
+//!   make the child leave its loop, write its summary (JSON, [`summary`]) and exit;
+//! - the sim prints `phase <name> <t_s>` when the mission phase changes and `done`
+//!   when the scenario has reached its end condition.
+//!
+//! Each child also asks the kernel for SIGTERM when the launcher dies
+//! (PR_SET_PDEATHSIG), so no process outlives a `kill -9` of the launcher.
+
+pub mod controller;
+pub mod estimator;
+pub mod judge;
+pub mod sim;
+pub mod summary;
+
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use incline_controller::Scenario;
+use incline_runtime::rt::{self, RtConfig};
+
+use crate::config::{Config, ConfigError};
+
+/// Topic names (the service is `"{prefix}/{topic}"`).
+pub mod topic {
+    pub const MOCAP: &str = "mocap";
+    pub const IMU: &str = "imu";
+    pub const ESTIMATE: &str = "estimate";
+    pub const MOTOR_COMMAND: &str = "motor_command";
+    pub const GROUND_TRUTH: &str = "ground_truth";
+}
+
+/// The scenario on a child's command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScenarioArg {
+    Landing,
+    Takeoff,
+}
+
+impl ScenarioArg {
+    pub fn scenario(self) -> Scenario {
+        match self {
+            ScenarioArg::Landing => Scenario::Landing,
+            ScenarioArg::Takeoff => Scenario::Takeoff,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ScenarioArg::Landing => "landing",
+            ScenarioArg::Takeoff => "takeoff",
+        }
+    }
+}
+
+/// Command line shared by the three process binaries.
+#[derive(Clone, Debug, clap::Parser)]
+pub struct ProcArgs {
+    /// TOML configuration file (the launcher writes the run's effective config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a key: --set slope.tilt_deg=45 (TOML value; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Service prefix of the run (see `incline_runtime::ipc::unique_prefix`).
+    #[arg(long)]
+    pub prefix: String,
+    #[arg(long, value_enum, default_value = "landing")]
+    pub scenario: ScenarioArg,
+    /// Write the timing summary (JSON) here at exit.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+    /// Write an HdrHistogram interval log of the loop here.
+    #[arg(long)]
+    pub hlog: Option<PathBuf>,
+    /// SCHED_FIFO priority (0: normal scheduler); default per process.
+    #[arg(long)]
+    pub priority: Option<u8>,
+    /// CPU to pin the loop thread to (-1: no pinning); default per process.
+    #[arg(long, allow_hyphen_values = true)]
+    pub cpu: Option<i64>,
+    /// Do not hold /dev/cpu_dma_latency at 0.
+    #[arg(long)]
+    pub no_dma: bool,
+    /// Spin this long before each periodic deadline, µs.
+    #[arg(long, default_value_t = 50)]
+    pub spin_us: u32,
+    /// The launcher's pid: exit at once if it is already gone.
+    #[arg(long)]
+    pub parent_pid: Option<u32>,
+    /// Sim only: real-time tick of the physics, µs (a multiple of sim.physics.dt_s).
+    #[arg(long, default_value_t = 1000)]
+    pub tick_us: u64,
+    /// Controller only: its deadlines lag the IMU instants by this much, µs, so a
+    /// fresh estimate is waiting at each tick.
+    #[arg(long, default_value_t = 300)]
+    pub phase_us: u64,
+}
+
+impl ProcArgs {
+    pub fn load_config(&self) -> Result<Config, ConfigError> {
+        Config::load(self.config.as_deref(), &self.sets)
+    }
+
+    /// The loop's real-time setting: FIFO at `priority` (or the process default),
+    /// pinned to `cpu`, dma latency held, `spin_us` spin; memory not locked (see
+    /// `RtConfig::realtime`).
+    pub fn rt_config(&self, default_priority: u8, default_cpu: Option<usize>) -> RtConfig {
+        let priority = self.priority.unwrap_or(default_priority);
+        let cpu = match self.cpu {
+            Some(c) if c < 0 => None,
+            Some(c) => Some(c as usize),
+            None => default_cpu,
+        };
+        RtConfig {
+            priority: (priority > 0).then_some(priority),
+            cpu,
+            lock_memory: false,
+            dma_latency_zero: !self.no_dma,
+            spin_us: self.spin_us,
+        }
+    }
+}
+
+extern "C" {
+    // From the C library every Rust program on Linux links (prctl(2), getppid(2)).
+    fn prctl(option: i32, ...) -> i32;
+    fn getppid() -> i32;
+}
+const PR_SET_PDEATHSIG: i32 = 1;
+const SIGTERM: i32 = 15;
+
+/// Asks the kernel to send SIGTERM to this process when its parent dies, and exits
+/// right away when the parent (`parent_pid`) is already gone. Must run on the main
+/// thread (the parent's death is tracked per thread that forked us, and the launcher
+/// spawns from its main thread).
+pub fn die_with_parent(parent_pid: Option<u32>) {
+    // SAFETY: PR_SET_PDEATHSIG takes one integer argument (the signal); getppid has
+    // no preconditions.
+    unsafe {
+        prctl(PR_SET_PDEATHSIG, SIGTERM as std::ffi::c_ulong);
+        if let Some(p) = parent_pid {
+            if getppid() != p as i32 {
+                eprintln!("incline: launcher {p} is gone; exiting");
+                std::process::exit(1);
+            }
+        }
+    }
+}
+
+/// Prints one protocol line on stdout and flushes it (never from a real-time loop).
+pub fn announce(line: &str) {
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}
+
+/// The launcher's commands as a child sees them: a normal thread reads stdin and
+/// sets two atomics that the loops check without locking or allocating.
+#[derive(Clone, Debug)]
+pub struct Control {
+    start_ns: Arc<AtomicU64>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Control {
+    /// Installs the SIGINT/SIGTERM flag and starts the stdin reader. Call before the
+    /// loop thread goes real-time (the reader inherits the normal scheduler).
+    pub fn spawn() -> Control {
+        rt::termination_flag();
+        let c = Control {
+            start_ns: Arc::new(AtomicU64::new(0)),
+            stop: Arc::new(AtomicBool::new(false)),
+        };
+        let reader = c.clone();
+        let _ = std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || {
+                let stdin = std::io::stdin();
+                for line in stdin.lock().lines() {
+                    let Ok(line) = line else { break };
+                    let mut words = line.split_whitespace();
+                    match words.next() {
+                        Some("start") => {
+                            let at = words
+                                .next()
+                                .and_then(|w| w.parse::<u64>().ok())
+                                .unwrap_or_else(|| rt::monotonic_ns() + 100_000_000);
+                            reader.start_ns.store(at.max(1), Ordering::SeqCst);
+                        }
+                        Some("stop") => break,
+                        _ => {}
+                    }
+                }
+                // Stop, or the launcher is gone.
+                reader.stop.store(true, Ordering::SeqCst);
+            });
+        c
+    }
+
+    /// True once the launcher said stop (or vanished) or a termination signal arrived.
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Relaxed) || rt::termination_requested()
+    }
+
+    pub fn start_ns(&self) -> Option<u64> {
+        match self.start_ns.load(Ordering::Relaxed) {
+            0 => None,
+            t => Some(t),
+        }
+    }
+
+    /// Sleeps (10 ms steps) until the start time is known; `None` on stop.
+    pub fn wait_start(&self) -> Option<u64> {
+        loop {
+            if self.stop_requested() {
+                return None;
+            }
+            if let Some(t) = self.start_ns() {
+                return Some(t);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Sleeps (10 ms steps) until stop.
+    pub fn wait_stop(&self) {
+        while !self.stop_requested() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+/// Sim steps of the estimator warm-up (as `closed_loop`: the vehicle is held still).
+pub fn warmup_steps(cfg: &Config) -> u64 {
+    (cfg.sim.estimator_warmup_s / cfg.sim.physics.dt_s).round() as u64
+}
+
+/// Simulated time of physics step `k`, ns.
+pub fn step_ns(cfg: &Config, k: u64) -> u64 {
+    (k as f64 * cfg.sim.physics.dt_s * 1e9).round() as u64
+}
+
+/// The mission clock's origin for a run that starts at `start_ns`: the end of the
+/// warm-up, CLOCK_MONOTONIC ns.
+pub fn mission_start_ns(cfg: &Config, start_ns: u64) -> u64 {
+    start_ns + step_ns(cfg, warmup_steps(cfg))
+}
+
+/// Runs a process main: config errors exit with 2, other errors with 1.
+pub fn exit_code(result: Result<(), ProcError>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(ProcError::Config(e)) => {
+            eprintln!("incline: config error: {e}");
+            std::process::ExitCode::from(2)
+        }
+        Err(ProcError::Other(e)) => {
+            eprintln!("incline: {e:#}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+/// Why a process main failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Other(#[from] anyhow::Error),
+}
+
+impl From<incline_runtime::ipc::IpcError> for ProcError {
+    fn from(e: incline_runtime::ipc::IpcError) -> Self {
+        ProcError::Other(e.into())
+    }
+}

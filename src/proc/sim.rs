@@ -1,0 +1,448 @@
+//! `incline-sim`: the plant in real time (SPEC §5, first row).
+//!
+//! The physics runs in simulated steps of `sim.physics.dt_s` (4 kHz), advanced in
+//! real-time ticks of a [`PeriodicLoop`] (1 ms): at each tick the plant catches up to
+//! the tick's deadline. The simulated clock is mapped onto CLOCK_MONOTONIC as
+//! `t_mono = start + t_sim`, so every sensor message carries the monotonic instant
+//! it represents. The first `sim.estimator_warmup_s` hold the vehicle still (the
+//! estimator converges, as in `incline sim`); the mission starts after it.
+//!
+//! Each tick, in order: step the physics to the deadline under the motor command
+//! taken at the previous tick (a 1 kHz zero-order hold), publishing mocap (120 Hz)
+//! and IMU (500 Hz) samples as the sensors release them; publish the ground truth;
+//! take the newest motor command for the next interval; compare a new state
+//! estimate with the truth at its sample time; record timing.
+//!
+//! Motor-command failsafe: the newest command is held while it is fresh; when none
+//! has been published for `COMMAND_TIMEOUT` (never, after the mission started, or
+//! stale after a controller death) the rotors are stopped (disarmed) until a fresh
+//! command arrives. Ticks in failsafe are counted (`failsafe_ticks`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use incline_controller::analysis::analyze;
+use incline_controller::{Controller, Phase, Scenario, VehicleState};
+use incline_runtime::ipc::{Context, Publisher, Subscriber};
+use incline_runtime::msg::{
+    GroundTruth, Header, ImuSample, MocapPose, MotorCommand, StateEstimate,
+};
+use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
+use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
+use incline_runtime::stats::{interval_channel, HopLatency, IntervalExchange, Latency, LoopStats};
+use incline_sim::sensors::{SensorTruth, Sensors};
+use incline_sim::{Plant, PlantParams};
+use nalgebra::Vector3;
+
+use super::judge::{ErrorSums, Judge};
+use super::summary::ProcSummary;
+use super::{announce, die_with_parent, topic, warmup_steps, Control, ProcArgs, ProcError};
+use crate::closed_loop::{initial_state, truth_state};
+use crate::config::Config;
+
+/// No fresh motor command for this long: stop the rotors.
+pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(50);
+/// Truths kept for matching estimates to their sample time (IMU samples).
+const TRUTH_RING: usize = 32;
+
+/// The mission phase a motor command carries.
+pub fn phase_from_index(i: u8) -> Option<Phase> {
+    [
+        Phase::Hover,
+        Phase::Land,
+        Phase::Settle,
+        Phase::MotorsOff,
+        Phase::SpinUp,
+        Phase::Takeoff,
+        Phase::TetheredHover,
+        Phase::Abort,
+    ]
+    .into_iter()
+    .find(|p| *p as u8 == i)
+}
+
+/// What the loop tells the printer thread.
+#[derive(Clone, Copy, Debug)]
+enum SimEvent {
+    Phase(Phase, f64),
+    Done(f64),
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Active {
+    rotor_speed_radps: [f64; 4],
+    armed: bool,
+    phase: Phase,
+}
+
+/// The sim's state and ports; [`SimNode::tick`] is the loop body.
+pub struct SimNode {
+    dt_s: f64,
+    warmup: u64,
+    origin_ns: u64,
+    k: u64,
+    plant: Plant,
+    sensors: Sensors,
+    judge: Judge,
+    held: SensorTruth,
+    active: Active,
+    had_command: bool,
+    in_failsafe: bool,
+    mocap_pub: Publisher<MocapPose>,
+    imu_pub: Publisher<ImuSample>,
+    truth_pub: Publisher<GroundTruth>,
+    cmd_sub: Subscriber<MotorCommand>,
+    est_sub: Subscriber<StateEstimate>,
+    pub stats: LoopStats,
+    cmd_hop: HopLatency,
+    end_to_end: Latency,
+    truths: [(u64, VehicleState, f64); TRUTH_RING],
+    truth_next: usize,
+    errors: ErrorSums,
+    failsafe_ticks: u64,
+    failsafe_events: u64,
+    publish_errors: u64,
+    events: OffloadSender<SimEvent>,
+    done: bool,
+}
+
+impl SimNode {
+    /// Steps the physics to `tick`'s deadline, publishes, takes the next command.
+    /// Returns true once the scenario has reached its end (the plant then stops).
+    pub fn tick(&mut self, tick: &Tick) -> bool {
+        self.stats.record_tick(tick);
+        if self.done {
+            return true;
+        }
+        let elapsed_ns = tick.deadline_ns.saturating_sub(self.origin_ns);
+        let target = (elapsed_ns as f64 / (self.dt_s * 1e9) + 1e-6).floor() as u64;
+        while self.k < target && !self.done {
+            self.k += 1;
+            self.step_once();
+        }
+        self.publish_truth();
+        self.take_command(tick);
+        self.compare_estimate();
+        self.stats.record_compute(tick, monotonic_ns());
+        self.done
+    }
+
+    fn sample_ns(&self, k: u64) -> u64 {
+        self.origin_ns + (k as f64 * self.dt_s * 1e9).round() as u64
+    }
+
+    fn step_once(&mut self) {
+        let t_sim_ns = (self.k as f64 * self.dt_s * 1e9).round() as u64;
+        let out = if self.k <= self.warmup {
+            self.sensors.update(t_sim_ns, &self.held)
+        } else {
+            let a = self.active;
+            self.plant.step(&a.rotor_speed_radps, a.armed);
+            let t_s = (self.k - self.warmup) as f64 * self.dt_s;
+            if let Some(p) = self.judge.on_step(t_s, a.phase, &self.plant) {
+                self.events.send(SimEvent::Phase(p, t_s));
+            }
+            if self.judge.done() {
+                self.done = true;
+                self.events.send(SimEvent::Done(t_s));
+            }
+            let s = self.plant.state;
+            let f = *self.plant.forces();
+            let truth = SensorTruth {
+                pos_world_m: s.pos_world_m,
+                world_from_body: s.world_from_body,
+                rate_body_radps: s.rate_body_radps,
+                accel_world_mps2: f.accel_world_mps2,
+            };
+            self.sensors.update(t_sim_ns, &truth)
+        };
+        if let Some(mut m) = out.mocap {
+            m.header.sample_time_ns += self.origin_ns;
+            self.publish_errors += u64::from(self.mocap_pub.publish(m).is_err());
+        }
+        if let Some(mut imu) = out.imu {
+            imu.header.sample_time_ns += self.origin_ns;
+            if self.k > self.warmup {
+                let sample = imu.header.sample_time_ns;
+                let t_s = (self.k - self.warmup) as f64 * self.dt_s;
+                self.truths[self.truth_next] = (
+                    sample,
+                    truth_state(&self.plant, t_s),
+                    self.plant.forces().tension_n,
+                );
+                self.truth_next = (self.truth_next + 1) % TRUTH_RING;
+            }
+            self.publish_errors += u64::from(self.imu_pub.publish(imu).is_err());
+        }
+    }
+
+    fn publish_truth(&mut self) {
+        let s = self.plant.state;
+        let f = *self.plant.forces();
+        let q = s.world_from_body.quaternion();
+        let msg = GroundTruth {
+            header: Header {
+                sample_time_ns: self.sample_ns(self.k),
+                ..Default::default()
+            },
+            pos_world_m: s.pos_world_m.into(),
+            vel_world_mps: s.vel_world_mps.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            rate_body_radps: s.rate_body_radps.into(),
+            rotor_speed_radps: s.rotor_speed_radps,
+            tension_n: f.tension_n,
+            normal_force_n: f.normal_force_n,
+            contacts: f.contacts,
+            _pad: [0; 7],
+        };
+        self.publish_errors += u64::from(self.truth_pub.publish(msg).is_err());
+    }
+
+    fn take_command(&mut self, tick: &Tick) {
+        if self.k <= self.warmup {
+            return;
+        }
+        match self.cmd_sub.latest() {
+            Ok(Some(f)) => {
+                if f.is_new {
+                    self.cmd_hop.record(&f.msg.header, tick.woke_ns);
+                    self.end_to_end
+                        .record_span(f.msg.header.sample_time_ns, tick.woke_ns);
+                }
+                self.active = Active {
+                    rotor_speed_radps: f.msg.rotor_speed_radps,
+                    armed: f.msg.armed != 0,
+                    phase: phase_from_index(f.msg.phase).unwrap_or(self.active.phase),
+                };
+                self.had_command = true;
+                self.in_failsafe = false;
+            }
+            _ => {
+                let waited_ns = tick.deadline_ns.saturating_sub(self.sample_ns(self.warmup));
+                if self.had_command || waited_ns > COMMAND_TIMEOUT.as_nanos() as u64 {
+                    if !self.in_failsafe {
+                        self.failsafe_events += 1;
+                        self.in_failsafe = true;
+                    }
+                    self.failsafe_ticks += 1;
+                    self.active.rotor_speed_radps = [0.0; 4];
+                    self.active.armed = false;
+                }
+            }
+        }
+    }
+
+    fn compare_estimate(&mut self) {
+        let Ok(Some(e)) = self.est_sub.take_new() else {
+            return;
+        };
+        if self.k <= self.warmup || !self.judge.flying_tethered() {
+            return;
+        }
+        let sample = e.msg.header.sample_time_ns;
+        if let Some((_, truth, tension)) = self.truths.iter().find(|t| t.0 == sample) {
+            self.errors.add(&e.msg, truth, *tension);
+        }
+    }
+
+    pub fn summary(&self, rt: &super::summary::RtSummary, tick_us: u64) -> ProcSummary {
+        let mut s = ProcSummary {
+            process: "sim".into(),
+            rt: rt.clone(),
+            period_us: tick_us as f64,
+            timing: self.stats.summary(),
+            end_to_end_us: Some(self.end_to_end.summary()),
+            outcome: Some(self.judge.outcome(&self.plant)),
+            estimator_errors: Some(self.errors.summary()),
+            ..Default::default()
+        };
+        s.hops
+            .insert(topic::MOTOR_COMMAND.into(), self.cmd_hop.summary());
+        for (k, v) in [
+            ("failsafe_ticks", self.failsafe_ticks),
+            ("failsafe_events", self.failsafe_events),
+            ("publish_errors", self.publish_errors),
+            ("commands_received", self.cmd_sub.received()),
+            ("commands_missed", self.cmd_sub.missed()),
+            ("controller_restarts", self.cmd_sub.restarts()),
+            ("physics_steps", self.k),
+            ("mocap_published", self.mocap_pub.seq()),
+            ("imu_published", self.imu_pub.seq()),
+        ] {
+            s.counters.insert(k.into(), v);
+        }
+        s
+    }
+}
+
+fn spawn_printer(rx: OffloadReceiver<SimEvent>) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("sim-events".into())
+        .spawn(move || loop {
+            match rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(SimEvent::Phase(p, t)) => announce(&format!("phase {} {t:.3}", p.name())),
+                Ok(SimEvent::Done(t)) => announce(&format!("done {t:.3}")),
+                Err(Recv::Timeout) => {}
+                Err(Recv::Closed) => break,
+            }
+        })
+}
+
+struct Built {
+    plant: Plant,
+    sensors: Sensors,
+    judge: Judge,
+    initial: Active,
+}
+
+fn build(cfg: &Config, scenario: Scenario) -> anyhow::Result<Built> {
+    let point = Vector3::from(cfg.landing.point_m);
+    let truth = analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?;
+    let ctl = Controller::new(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        &cfg.landing,
+        &cfg.controller,
+        scenario,
+    )?;
+    let params = PlantParams {
+        vehicle: cfg.vehicle.clone(),
+        slope: cfg.slope.clone(),
+        tether: cfg.tether.clone(),
+        physics: cfg.sim.physics.clone(),
+        anchor_world_m: truth.anchor_world_m,
+        plane_point_world_m: point,
+        tethered: true,
+    };
+    let state = initial_state(cfg, &ctl, &truth, scenario);
+    let initial = Active {
+        rotor_speed_radps: state.rotor_speed_radps,
+        armed: scenario == Scenario::Landing,
+        phase: if scenario == Scenario::Landing {
+            Phase::Hover
+        } else {
+            Phase::MotorsOff
+        },
+    };
+    Ok(Built {
+        plant: Plant::new(params, state),
+        sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
+        judge: Judge::new(cfg, &ctl, scenario),
+        initial,
+    })
+}
+
+/// The `incline-sim` main: setup, wait for the start, the loop, the summary.
+pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+    die_with_parent(args.parent_pid);
+    let cfg = args.load_config()?;
+    let control = Control::spawn();
+    let scenario = args.scenario.scenario();
+    let built = build(&cfg, scenario)?;
+    let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
+    let tick_ns = args.tick_us * 1000;
+    if tick_ns == 0 || tick_ns % dt_ns != 0 {
+        return Err(anyhow::anyhow!(
+            "--tick-us {} must be a positive multiple of sim.physics.dt_s",
+            args.tick_us
+        )
+        .into());
+    }
+    let (events, events_rx) = offload::<SimEvent>(64);
+    let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
+    let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
+
+    let rt_cfg = args.rt_config(70, Some(0));
+    let rt = rt_cfg.apply();
+    let rt_summary = super::summary::RtSummary::from(&rt);
+    let ctx = Context::with_name(&args.prefix, "sim")?;
+    let s0 = built.plant.state;
+    let mut node = SimNode {
+        dt_s: cfg.sim.physics.dt_s,
+        warmup: warmup_steps(&cfg),
+        origin_ns: 0,
+        k: 0,
+        held: SensorTruth {
+            pos_world_m: s0.pos_world_m,
+            world_from_body: s0.world_from_body,
+            rate_body_radps: Vector3::zeros(),
+            accel_world_mps2: Vector3::zeros(),
+        },
+        truths: [(0, truth_state(&built.plant, 0.0), 0.0); TRUTH_RING],
+        plant: built.plant,
+        sensors: built.sensors,
+        judge: built.judge,
+        active: built.initial,
+        had_command: false,
+        in_failsafe: false,
+        mocap_pub: ctx.publisher(topic::MOCAP)?,
+        imu_pub: ctx.publisher(topic::IMU)?,
+        truth_pub: ctx.publisher(topic::GROUND_TRUTH)?,
+        cmd_sub: ctx.subscriber(topic::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
+        est_sub: ctx.subscriber(topic::ESTIMATE, Duration::from_millis(100))?,
+        stats: LoopStats::new(Duration::from_nanos(tick_ns)),
+        cmd_hop: HopLatency::new(),
+        end_to_end: Latency::default(),
+        truth_next: 0,
+        errors: ErrorSums::default(),
+        failsafe_ticks: 0,
+        failsafe_events: 0,
+        publish_errors: 0,
+        events,
+        done: false,
+    };
+    announce("ready");
+    if let Some(start_ns) = control.wait_start() {
+        node.origin_ns = start_ns;
+        let mut pacer = PeriodicLoop::with_config(Duration::from_nanos(tick_ns), &rt_cfg);
+        pacer.start_at(start_ns + tick_ns);
+        let flush_every = (1_000_000_000 / tick_ns).max(1);
+        while !control.stop_requested() {
+            let tick = pacer.wait_next();
+            let done = node.tick(&tick);
+            if let Some(x) = hlog.as_mut() {
+                if tick.index % flush_every == 0 {
+                    node.stats
+                        .flush_interval(x, monotonic_ns(), "sim.lateness", "sim.compute");
+                }
+            }
+            if done {
+                break;
+            }
+        }
+        // The scenario is over: the plant stands still until the launcher says stop.
+        control.wait_stop();
+    }
+    let summary = node.summary(&rt_summary, args.tick_us);
+    drop(node);
+    drop(ctx);
+    finish_hlog(hlog, hlog_writer);
+    let _ = printer.join();
+    if let Some(p) = &args.summary {
+        summary.write(p).map_err(anyhow::Error::from)?;
+    }
+    drop(rt);
+    Ok(())
+}
+
+type HlogWriter = Option<std::thread::JoinHandle<std::io::Result<u64>>>;
+
+/// Starts the interval-log writer when a path is given (before the thread goes RT).
+pub(crate) fn start_hlog(
+    path: Option<&PathBuf>,
+) -> Result<(Option<IntervalExchange>, HlogWriter), ProcError> {
+    let Some(path) = path else {
+        return Ok((None, None));
+    };
+    let (exchange, sink) = interval_channel(8, monotonic_ns());
+    let writer = sink.spawn_writer(path).map_err(anyhow::Error::from)?;
+    Ok((Some(exchange), Some(writer)))
+}
+
+pub(crate) fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
+    drop(exchange);
+    if let Some(w) = writer {
+        let _ = w.join();
+    }
+}

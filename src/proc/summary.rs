@@ -1,0 +1,136 @@
+//! What each process hands the launcher at exit: one JSON file with its loop timing,
+//! the latency of every topic it consumes, its counters and (sim) the outcome of the
+//! run as the plant saw it. Written once, off the loop, after the loop has ended.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use incline_runtime::rt::RtReport;
+use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
+use serde::{Deserialize, Serialize};
+
+/// The real-time setting a loop actually ran with.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RtSummary {
+    pub fifo_priority: Option<u8>,
+    pub cpu: Option<usize>,
+    pub dma_latency_held: bool,
+    pub memory_locked: bool,
+    pub spin_us: u32,
+    pub warnings: Vec<String>,
+}
+
+impl From<&RtReport> for RtSummary {
+    fn from(r: &RtReport) -> Self {
+        Self {
+            fifo_priority: r.fifo_priority,
+            cpu: r.cpu,
+            dma_latency_held: r.dma_latency_held,
+            memory_locked: r.memory_locked,
+            spin_us: r.requested.spin_us,
+            warnings: r.warnings.clone(),
+        }
+    }
+}
+
+/// Touchdown as the plant saw it (keys of SPEC §6 `touchdown`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct TouchdownRecord {
+    pub time_s: f64,
+    pub position_error_m: f64,
+    pub attitude_error_deg: f64,
+    pub speed_mps: f64,
+    pub angular_rate_dps: f64,
+    pub thrust_n: f64,
+    pub max_touchdown_thrust_n: f64,
+}
+
+/// After the motors were cut (keys of SPEC §6 `after_motors_off`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct AfterMotorsOffRecord {
+    pub slide_m: f64,
+    pub lifted: bool,
+    pub max_gap_m: f64,
+    pub observed_s: f64,
+    pub min_contacts: u8,
+    pub speed_at_cut_mps: f64,
+    pub thrust_at_cut_n: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct TakeoffRecord {
+    pub liftoff_time_s: Option<f64>,
+    pub final_position_error_m: f64,
+    pub final_speed_mps: f64,
+    pub final_angular_rate_dps: f64,
+    pub final_theta_a_error_deg: f64,
+    pub hovering: bool,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct PhaseSpan {
+    pub name: String,
+    pub start_s: f64,
+    pub end_s: f64,
+    pub ok: bool,
+    pub reason: Option<String>,
+}
+
+/// The run's outcome, judged by the sim from the true plant state at every physics
+/// step (mission time: 0 at the end of the estimator warm-up).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Outcome {
+    pub finished: bool,
+    pub landed: bool,
+    pub touchdown: Option<TouchdownRecord>,
+    pub after_motors_off: Option<AfterMotorsOffRecord>,
+    pub takeoff: Option<TakeoffRecord>,
+    pub min_tension_n: f64,
+    pub max_rotor_speed_radps: f64,
+    pub phases: Vec<PhaseSpan>,
+    pub sim_time_s: f64,
+}
+
+/// Estimate minus truth at the estimate's sample time (SPEC §6 `estimator`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EstimatorErrors {
+    pub position_rms_m: f64,
+    pub velocity_rms_mps: f64,
+    pub attitude_rms_deg: f64,
+    pub tension_rms_n: f64,
+    pub samples: u64,
+}
+
+/// One process's exit summary.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ProcSummary {
+    pub process: String,
+    pub rt: RtSummary,
+    /// Period of the loop, µs (event loops: the expected input period).
+    pub period_us: f64,
+    pub timing: LoopSummary,
+    /// Per consumed topic: publish − sample, receive − publish, receive − sample.
+    pub hops: BTreeMap<String, HopSummary>,
+    /// Sim only: sensor sample → motor command taken by the plant.
+    pub end_to_end_us: Option<LatencySummary>,
+    pub counters: BTreeMap<String, u64>,
+    pub outcome: Option<Outcome>,
+    pub estimator_errors: Option<EstimatorErrors>,
+    /// Controller only: why it aborted, if it did.
+    pub abort_reason: Option<String>,
+}
+
+impl ProcSummary {
+    pub fn write(&self, path: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        // Write then rename, so the launcher never reads half a file.
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, text + "\n")?;
+        std::fs::rename(&tmp, path)
+    }
+
+    pub fn read(path: &Path) -> std::io::Result<ProcSummary> {
+        let text = std::fs::read_to_string(path)?;
+        serde_json::from_str(&text).map_err(std::io::Error::other)
+    }
+}

@@ -1,0 +1,405 @@
+//! `incline up` as a user runs it: the landing through real processes over shared
+//! memory, a clean stop on Ctrl-C, a killed process reported and cleaned up, and the
+//! controller's loop body free of allocations. Each test has its own run prefix and
+//! a watchdog; none asserts a duration or a percentile (only gross rate failures).
+//! The process tests run one at a time: the loops are pinned to the two CPUs.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use incline::config::Config;
+use incline::proc::controller::ControllerNode;
+use incline_controller::analysis::analyze;
+use incline_controller::{Controller, Scenario};
+use incline_runtime::ipc::{leftover_files, unique_prefix, Context};
+use incline_runtime::msg::{Header, StateEstimate};
+use incline_runtime::rt::{monotonic_ns, Tick};
+use nalgebra::Vector3;
+
+/// One run at a time.
+static RUNS: Mutex<()> = Mutex::new(());
+
+fn watchdog(name: &'static str, secs: u64) {
+    std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_secs(secs));
+        eprintln!("watchdog: {name} still running after {secs} s, aborting");
+        std::process::abort();
+    });
+}
+
+fn report_path(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("{}.json", unique_prefix(&format!("up-test-{tag}"))))
+}
+
+/// A launcher whose stdout is read line by line; killed when dropped.
+struct Launcher {
+    child: Child,
+    out: BufReader<std::process::ChildStdout>,
+    seen: Vec<String>,
+}
+
+impl Launcher {
+    fn start(args: &[&str]) -> Launcher {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
+            .arg("up")
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start incline up");
+        let out = BufReader::new(child.stdout.take().unwrap());
+        Launcher {
+            child,
+            out,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Reads until a line containing `needle`; false at the end of the output.
+    fn wait_for(&mut self, needle: &str) -> bool {
+        let mut line = String::new();
+        loop {
+            line.clear();
+            match self.out.read_line(&mut line) {
+                Ok(0) | Err(_) => return false,
+                Ok(_) => {
+                    print!("{line}");
+                    self.seen.push(line.trim_end().to_string());
+                    if line.contains(needle) {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The process ids and prefix from the launcher's first line.
+    fn run_info(&self) -> (String, Vec<(String, u32)>) {
+        let line = self
+            .seen
+            .iter()
+            .find(|l| l.starts_with("incline up: run "))
+            .expect("run line");
+        let rest = line.trim_start_matches("incline up: run ");
+        let (prefix, procs) = rest.split_once(": ").unwrap();
+        let pids = procs
+            .split(", ")
+            .map(|p| {
+                let w: Vec<&str> = p.split_whitespace().collect();
+                (w[0].to_string(), w[2].parse().unwrap())
+            })
+            .collect();
+        (prefix.to_string(), pids)
+    }
+
+    fn finish(&mut self) -> i32 {
+        while self.wait_for("\u{0}") {}
+        self.child.wait().unwrap().code().unwrap_or(-1)
+    }
+}
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig} {pid}");
+}
+
+/// True while `pid` exists and is not a zombie.
+fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(s) => !s
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+fn assert_clean(prefix: &str, pids: &[(String, u32)]) {
+    for (name, pid) in pids {
+        // The launcher reaps its children before it exits.
+        assert!(!alive(*pid), "{name} (pid {pid}) outlived the launcher");
+    }
+    let left = leftover_files(prefix).unwrap();
+    assert!(left.is_empty(), "leftover iceoryx2 files: {left:?}");
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("report written")).expect("JSON")
+}
+
+#[test]
+fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("landing", 120);
+    let report = report_path("landing");
+    let mut up = Launcher::start(&[
+        "--scenario",
+        "landing",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(up.wait_for("incline up: run "), "no run line");
+    let code = up.finish();
+    let (prefix, pids) = up.run_info();
+    assert_eq!(code, 0, "incline up failed");
+    assert_clean(&prefix, &pids);
+
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["scenario"], "landing");
+    assert_eq!(r["landed"], true);
+    assert_eq!(r["after_motors_off"]["lifted"], false);
+    let td = &r["touchdown"];
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("key {k}"));
+    assert!(f(td, "position_error_m") < 0.02, "{td}");
+    assert!(f(td, "attitude_error_deg") < 2.0, "{td}");
+    assert!(f(td, "speed_mps") < 0.10, "{td}");
+    assert!(f(td, "angular_rate_dps") < 10.0, "{td}");
+    for k in [
+        "min_tension_n",
+        "max_rotor_speed_radps",
+        "sim_time_s",
+        "wall_time_s",
+    ] {
+        assert!(r[k].is_number(), "{k}");
+    }
+    for k in [
+        "position_rms_m",
+        "velocity_rms_mps",
+        "attitude_rms_deg",
+        "tension_rms_n",
+    ] {
+        assert!(r["estimator"][k].is_number(), "estimator.{k}");
+    }
+    for name in ["controller", "sim", "estimator"] {
+        let t = &r["timing"][name];
+        for k in ["p50", "p99", "p999", "max"] {
+            assert!(
+                t["wakeup_lateness_us"][k].is_number(),
+                "{name} lateness {k}"
+            );
+        }
+        assert!(t["compute_us"]["p50"].is_number());
+        assert!(t["deadline_misses"].is_u64());
+        assert!(t["rate_hz"].is_number());
+    }
+    // Gross failures only: the loops ran at their rates.
+    assert!(f(&r["timing"]["controller"], "rate_hz") > 400.0);
+    assert!(f(&r["timing"]["sim"], "rate_hz") > 800.0);
+    let mocap = r["counters"]["estimator"]["mocap_received"]
+        .as_u64()
+        .unwrap() as f64;
+    assert!(mocap / f(&r, "sim_time_s") > 100.0, "mocap rate");
+    for hop in ["imu", "mocap", "estimate", "motor_command"] {
+        assert!(
+            r["latency_us"][hop]["receive_minus_publish"]["count"].as_u64() > Some(0),
+            "{hop}"
+        );
+    }
+    assert!(r["latency_us"]["end_to_end"]["p50"].as_f64() > Some(0.0));
+    assert!(r["baseline"]["p50"].is_number());
+    assert!(r["baseline"]["count"].as_u64() > Some(0));
+    assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));
+}
+
+#[test]
+fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("sigint", 90);
+    let report = report_path("sigint");
+    let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
+    assert!(up.wait_for("landing started"), "never started");
+    let (prefix, pids) = up.run_info();
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(up.child.id(), "-INT");
+    let code = up.finish();
+    assert_eq!(code, 130, "interrupted runs exit with 130");
+    assert!(up.seen.iter().any(|l| l.contains("interrupted")));
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["ended"], "interrupted");
+    assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));
+}
+
+#[test]
+fn a_killed_process_is_named_and_the_next_run_starts_cleanly() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("kill9", 120);
+    let report = report_path("kill9");
+    let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
+    assert!(up.wait_for("landing started"), "never started");
+    let (prefix, pids) = up.run_info();
+    std::thread::sleep(Duration::from_millis(1500));
+    let (_, victim) = pids.iter().find(|(n, _)| n == "controller").unwrap();
+    signal(*victim, "-KILL");
+    let code = up.finish();
+    assert_ne!(code, 0);
+    assert!(
+        up.seen
+            .iter()
+            .any(|l| l.contains("failure: controller was killed")),
+        "the launcher names the dead process"
+    );
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["ended"], "failed");
+    assert_eq!(r["failures"][0]["process"], "controller");
+
+    // The next run starts and runs (cut short by --duration) without failures.
+    let mut next = Launcher::start(&["--duration", "0.5", "--report", report.to_str().unwrap()]);
+    assert!(next.wait_for("landing started"), "next run never started");
+    let _ = next.finish();
+    let (prefix, pids) = next.run_info();
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["ended"], "duration");
+    assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));
+}
+
+// ---- allocation counting (only the measuring thread, only while measuring) ----
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static DEALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note(counter: &AtomicU64) {
+    if COUNTING.with(|c| c.get()) {
+        counter.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: forwards to the system allocator unchanged.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note(&ALLOCATIONS);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note(&ALLOCATIONS);
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note(&ALLOCATIONS);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        note(&DEALLOCATIONS);
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// The controller's tick through a whole hover → land transition (the landing spline
+/// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
+/// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it.
+#[test]
+fn the_controller_loop_body_does_not_allocate() {
+    watchdog("no_alloc", 60);
+    let prefix = unique_prefix("up-test-noalloc");
+    let cfg = Config::default();
+    let ctx = Context::new(&prefix).unwrap();
+    let mut est_pub = ctx
+        .publisher::<StateEstimate>(incline::proc::topic::ESTIMATE)
+        .unwrap();
+    let start = monotonic_ns();
+    let mut node = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
+    // The estimate: the vehicle at the planned tethered hover, at rest.
+    let ctl = Controller::new(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        &cfg.landing,
+        &cfg.controller,
+        Scenario::Landing,
+    )
+    .unwrap();
+    let truth = analyze(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        Vector3::from(cfg.landing.point_m),
+    )
+    .unwrap();
+    let s = incline::closed_loop::initial_state(&cfg, &ctl, &truth, Scenario::Landing);
+    let q = s.world_from_body.quaternion();
+    let period_ns = (cfg.sim.control_period_s * 1e9) as u64;
+    let (mut allocs, mut frees, mut publishes) = (0u64, 0u64, 0u64);
+    // 1.5 s of mission: hover, then the landing spline is planned at 1.0 s.
+    for i in 0..750u64 {
+        let sample = start + i * period_ns;
+        let est = StateEstimate {
+            header: Header {
+                sample_time_ns: sample,
+                ..Default::default()
+            },
+            pos_world_m: s.pos_world_m.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            ..Default::default()
+        };
+        est_pub.publish(est).unwrap();
+        let now = monotonic_ns();
+        let tick = Tick {
+            deadline_ns: now,
+            woke_ns: now,
+            lateness_ns: 0,
+            missed: 0,
+            index: i,
+        };
+        let measure = i >= 50;
+        let before = node.summary(&Default::default()).counters["commands_published"];
+        let (a0, d0) = (
+            ALLOCATIONS.load(Ordering::Relaxed),
+            DEALLOCATIONS.load(Ordering::Relaxed),
+        );
+        COUNTING.with(|c| c.set(measure));
+        node.tick(&tick);
+        COUNTING.with(|c| c.set(false));
+        if measure {
+            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
+            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            publishes += node.summary(&Default::default()).counters["commands_published"] - before;
+        }
+    }
+    assert_eq!(
+        node.phase(),
+        incline_controller::Phase::Land,
+        "the landing began"
+    );
+    assert_eq!(publishes, 700, "one command per tick");
+    assert!(
+        allocs <= publishes,
+        "{allocs} allocations in {publishes} ticks: more than iceoryx2's one per publish"
+    );
+    assert_eq!(
+        frees, allocs,
+        "everything allocated in the tick is freed in it"
+    );
+    drop(node);
+    drop(est_pub);
+    drop(ctx);
+    assert!(leftover_files(&prefix).unwrap().is_empty());
+}
