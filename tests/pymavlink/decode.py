@@ -12,12 +12,14 @@ stderr), 2 when pymavlink is missing.
       With --key: signing with that 32-byte key (hex) is required; with --reject every
       frame must instead be refused (wrong key, or unsigned frames with a key).
 
-  decode.py udp --port P [--key HEX] [--duration S] [--idle S]
+  decode.py udp --port P [--key HEX] [--also-key HEX] [--duration S] [--idle S]
       Listens on 127.0.0.1:P (prints READY on stderr once bound), parses everything
       until S seconds passed or nothing arrived for --idle seconds after the first
       datagram, and reports per message type: count, rate (Hz, from receive times),
       ids seen, and sequence gaps per (sysid, compid); plus bad-CRC and bad-signature
-      counts. The caller judges the numbers.
+      counts. With --also-key, a second parser with that key reads the same datagrams
+      (report "also_key": accepted frames, bad signatures), e.g. a wrong key. The
+      caller judges the numbers.
 """
 
 import argparse
@@ -123,6 +125,8 @@ def listen_udp(args):
     sock.settimeout(0.05)
     print("READY", file=sys.stderr, flush=True)
     mav = new_parser(args.key)
+    also = new_parser(args.also_key) if args.also_key is not None else None
+    also_accepted = 0
     start = time.monotonic()
     first = last = None
     per_type = {}
@@ -145,6 +149,10 @@ def listen_udp(args):
         datagrams += 1
         first = t if first is None else first
         last = t
+        if also is not None:
+            also_accepted += sum(
+                1 for m in also.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"
+            )
         for m in mav.parse_buffer(data) or []:
             if m.get_type() == "BAD_DATA":
                 reason = getattr(m, "reason", "")
@@ -186,6 +194,12 @@ def listen_udp(args):
         "goodsig_count": mav.signing.goodsig_count,
         "failures": [],
     }
+    if also is not None:
+        report["also_key"] = {
+            "accepted": also_accepted,
+            "badsig_count": also.signing.badsig_count,
+            "goodsig_count": also.signing.goodsig_count,
+        }
     return report, True
 
 
@@ -199,6 +213,7 @@ def main():
     ud = sub.add_parser("udp")
     ud.add_argument("--port", type=int, required=True)
     ud.add_argument("--key")
+    ud.add_argument("--also-key")
     ud.add_argument("--duration", type=float, default=10.0)
     ud.add_argument("--idle", type=float, default=0.5)
     args = ap.parse_args()
