@@ -452,7 +452,7 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
         .as_f64()
         .unwrap();
     assert!(
-        stale_ms >= 6.0 && stale_ms < 200.0,
+        (6.0..200.0).contains(&stale_ms),
         "stale after {stale_ms} ms"
     );
     drop((imu_in, status_in, ctx));
