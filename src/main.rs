@@ -4,6 +4,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use incline::closed_loop;
 use incline::config::{Config, ConfigError};
+use incline::record::{Recorder, SimRecorder};
 use incline::report::{Analysis, Report};
 use incline_controller::analysis::analyze;
 use incline_controller::Scenario;
@@ -58,6 +59,23 @@ enum Command {
         /// Write the JSON report here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Record every topic into this MCAP file (opens in Foxglove; `incline plot` draws it).
+        #[arg(long, value_name = "FILE.mcap")]
+        record: Option<PathBuf>,
+    },
+    /// Draw the paper's Fig. 3 panels (and a timing panel) from an MCAP recording.
+    Plot {
+        /// The recording (`incline sim --record`).
+        input: PathBuf,
+        /// The PNG to write.
+        #[arg(short, long, value_name = "FILE.png")]
+        output: PathBuf,
+        /// Start of the plotted window, s on the recording's clock (sim: the report's time).
+        #[arg(long, value_name = "T0")]
+        from_s: Option<f64>,
+        /// End of the plotted window, s on the recording's clock.
+        #[arg(long, value_name = "T1")]
+        to_s: Option<f64>,
     },
     /// The real-time stack: sim, estimator and controller processes over shared memory.
     Up {
@@ -89,7 +107,14 @@ fn main() -> ExitCode {
             cfg,
             scenario,
             report,
-        } => load(&cfg).map(|c| cmd_sim(&c, scenario, report)),
+            record,
+        } => load(&cfg).map(|c| cmd_sim(&c, scenario, report, record)),
+        Command::Plot {
+            input,
+            output,
+            from_s,
+            to_s,
+        } => Ok(cmd_plot(&input, &output, from_s, to_s)),
         Command::Up {
             cfg,
             scenario,
@@ -250,13 +275,23 @@ fn cmd_sim(
     cfg: &Config,
     scenario: ScenarioArg,
     report_path: Option<PathBuf>,
+    record_path: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let scenario = match scenario {
         ScenarioArg::Landing => Scenario::Landing,
         ScenarioArg::Takeoff => Scenario::Takeoff,
         ScenarioArg::Full => Scenario::Full,
     };
-    let r = closed_loop::run(cfg, scenario, |_| {})?;
+    let r = match &record_path {
+        None => closed_loop::run(cfg, scenario, |_| {})?,
+        Some(p) => {
+            let mut rec = SimRecorder::new(Recorder::create(p)?, cfg)?;
+            let r = closed_loop::run(cfg, scenario, |s| rec.observe(s))?;
+            rec.finish()
+                .with_context(|| format!("writing recording {}", p.display()))?;
+            r
+        }
+    };
     print_report(&r);
     if let Some(p) = report_path {
         std::fs::write(&p, serde_json::to_string_pretty(&r)? + "\n")
@@ -267,4 +302,25 @@ fn cmd_sim(
     } else {
         ExitCode::from(1)
     })
+}
+
+fn cmd_plot(
+    input: &std::path::Path,
+    output: &std::path::Path,
+    from_s: Option<f64>,
+    to_s: Option<f64>,
+) -> anyhow::Result<ExitCode> {
+    let opts = incline::plot::PlotOptions {
+        from_s,
+        to_s,
+        ..Default::default()
+    };
+    let summary = incline::plot::plot_file(input, output, &opts)
+        .with_context(|| format!("plotting {}", input.display()))?;
+    println!(
+        "incline plot: {} -> {} ({summary})",
+        input.display(),
+        output.display()
+    );
+    Ok(ExitCode::SUCCESS)
 }

@@ -697,6 +697,8 @@ impl<W: Write + Seek> SimRecorder<W> {
                 ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
                 ("control_period_s", cfg.sim.control_period_s.to_string()),
                 ("seed", cfg.sim.seed.to_string()),
+                // Timestamps are simulated ns from the start of the run.
+                ("time_origin_ns", "0".to_string()),
             ],
         )?;
         Ok(SimRecorder {

@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""Checks an `incline sim --record` MCAP file with Python's independent `mcap` reader.
+
+Usage: python3 tests/mcap_check.py run.mcap
+
+Every expected topic must be present, carry a JSON Schema (`jsonschema`) and JSON
+messages that satisfy it, have non-decreasing log times, a publish time equal to the
+message header's, and arrive at its nominal rate: (count - 1) / (last - first log
+time) within ±5 %. Exit status 0 when all hold, 1 when a check fails, 2 when the
+`mcap` package is missing (install it with `python3 scripts/python_deps.py`).
+"""
+import json
+import sys
+
+try:
+    from mcap.reader import make_reader
+except ImportError:
+    print(
+        "mcap_check: the Python package 'mcap' is missing; install it with "
+        "`python3 scripts/python_deps.py` (pip install mcap)",
+        file=sys.stderr,
+    )
+    sys.exit(2)
+
+# topic -> nominal rate, Hz (None: published on change).
+EXPECTED = {
+    "/truth": 500.0,
+    "/truth/flat": 500.0,
+    "/estimate": 500.0,
+    "/motor_command": 500.0,
+    "/control": 500.0,
+    "/reference": 500.0,
+    "/tether": 500.0,
+    "/timing": 500.0,
+    "/imu": 500.0,
+    "/mocap": 120.0,
+    "/phase": None,
+}
+TOLERANCE = 0.05
+VALIDATE_PER_TOPIC = 200
+
+
+def type_ok(value, t):
+    if isinstance(t, list):
+        return any(type_ok(value, x) for x in t)
+    if t == "number":
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if t == "integer":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if t == "boolean":
+        return isinstance(value, bool)
+    if t == "string":
+        return isinstance(value, str)
+    if t == "array":
+        return isinstance(value, list)
+    if t == "object":
+        return isinstance(value, dict)
+    if t == "null":
+        return value is None
+    raise ValueError(f"schema type {t!r} not handled")
+
+
+def validate(value, schema, path="$"):
+    """The subset of JSON Schema the recorder writes; returns a list of errors."""
+    errors = []
+    if not type_ok(value, schema["type"]):
+        return [f"{path}: {value!r} is not {schema['type']}"]
+    if isinstance(value, dict):
+        props = schema.get("properties", {})
+        for key in schema.get("required", []):
+            if key not in value:
+                errors.append(f"{path}: missing {key}")
+        for key, v in value.items():
+            if key not in props:
+                errors.append(f"{path}: {key} not in the schema")
+            else:
+                errors += validate(v, props[key], f"{path}.{key}")
+    if isinstance(value, list):
+        n = len(value)
+        if n < schema.get("minItems", 0) or n > schema.get("maxItems", n):
+            errors.append(f"{path}: {n} items")
+        for i, v in enumerate(value):
+            errors += validate(v, schema.get("items", {"type": ["number"]}), f"{path}[{i}]")
+    if isinstance(value, int) and not isinstance(value, bool) and value < schema.get("minimum", value):
+        errors.append(f"{path}: {value} below minimum")
+    return errors
+
+
+def main(path):
+    failures = []
+    stats = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None:
+            print(f"mcap_check: {path} has no summary section", file=sys.stderr)
+            return 1
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            s = stats.setdefault(
+                channel.topic,
+                {"n": 0, "first": None, "last": None, "schema": schema, "channel": channel, "errors": []},
+            )
+            s["n"] += 1
+            if s["last"] is not None and message.log_time < s["last"]:
+                s["errors"].append(f"log time goes back at message {s['n']}")
+            if s["first"] is None:
+                s["first"] = message.log_time
+            s["last"] = message.log_time
+            if s["n"] <= VALIDATE_PER_TOPIC and schema is not None:
+                value = json.loads(message.data)
+                s["errors"] += validate(value, json.loads(schema.data))
+                header = value.get("header", {})
+                if header.get("publish_time_ns") != message.publish_time:
+                    s["errors"].append("publish_time differs from header.publish_time_ns")
+
+    print(f"{'topic':<16} {'schema':<28} {'count':>6} {'rate Hz':>9} {'nominal':>8}")
+    for topic, nominal in EXPECTED.items():
+        s = stats.get(topic)
+        if s is None:
+            failures.append(f"{topic}: missing")
+            print(f"{topic:<16} {'-':<28} {0:>6} {'-':>9} {nominal or '-':>8}")
+            continue
+        schema, channel = s["schema"], s["channel"]
+        if schema is None or schema.encoding != "jsonschema" or not schema.data:
+            failures.append(f"{topic}: no JSON Schema")
+        if channel.message_encoding != "json":
+            failures.append(f"{topic}: message encoding {channel.message_encoding!r}")
+        failures += [f"{topic}: {e}" for e in s["errors"][:5]]
+        span_s = (s["last"] - s["first"]) * 1e-9
+        rate = (s["n"] - 1) / span_s if span_s > 0 else float("nan")
+        name = schema.name if schema else "-"
+        print(f"{topic:<16} {name:<28} {s['n']:>6} {rate:>9.2f} {nominal or 'change':>8}")
+        if nominal is None:
+            if s["n"] < 2:
+                failures.append(f"{topic}: {s['n']} messages, expected a change of phase")
+        elif not abs(rate - nominal) <= TOLERANCE * nominal:
+            failures.append(f"{topic}: {rate:.2f} Hz, expected {nominal} Hz ± {TOLERANCE:.0%}")
+    for topic in sorted(set(stats) - set(EXPECTED)):
+        print(f"{topic:<16} (not checked) {stats[topic]['n']:>6}")
+    if failures:
+        print("mcap_check: FAILED", file=sys.stderr)
+        for f in failures:
+            print("  " + f, file=sys.stderr)
+        return 1
+    print(f"mcap_check: ok ({len(EXPECTED)} topics)")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        print(__doc__, file=sys.stderr)
+        sys.exit(2)
+    sys.exit(main(sys.argv[1]))
