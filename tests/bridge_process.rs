@@ -850,3 +850,101 @@ fn bad_bridge_config_exits_2_naming_the_key() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("bridge.no_such_key"));
 }
+
+/// Serves `link` for up to `limit` or until `until` holds; true when it did.
+fn serve(link: &mut StandInLink, limit: Duration, until: impl Fn(&StandInLink) -> bool) -> bool {
+    let start = Instant::now();
+    let mut next_imu_ns = monotonic_ns();
+    while start.elapsed() < limit {
+        link.wait_readable(Duration::from_millis(1));
+        let now = monotonic_ns();
+        link.poll(now);
+        if now >= next_imu_ns {
+            link.on_imu(now, &imu_at(now, 0));
+            next_imu_ns += 2 * MS;
+        }
+        if until(link) {
+            return true;
+        }
+    }
+    false
+}
+
+#[test]
+fn signed_bridge_process_drives_a_signed_stand_in_and_refuses_an_unsigned_one() {
+    let _serial = serial();
+    let wd = Watchdog::new("signed_standin", Duration::from_secs(90));
+    let dir = temp_dir("signed-standin");
+    let key_file = dir.join("signing.key");
+    std::fs::write(&key_file, "c3".repeat(32)).unwrap();
+    let key_set = format!("bridge.signing_key_file=\"{}\"", key_file.display());
+    let armed_offboard = |l: &StandInLink| l.state().armed && l.state().mode == Px4Mode::Offboard;
+
+    // The stand-in of the run's config signs with the same key: it arms.
+    let cfg = incline::config::Config::load(
+        None,
+        &[
+            "sim.autopilot_url=\"udpin:127.0.0.1:0\"".to_string(),
+            key_set.clone(),
+        ],
+    )
+    .unwrap();
+    let mut link = StandInLink::from_config(&cfg).unwrap();
+    let port = link.local_addr().unwrap().port();
+    let prefix = ipc::unique_prefix("incline-bp-signed");
+    let bridge = BridgeProc::spawn(
+        &prefix,
+        &dir,
+        &[
+            format!("bridge.autopilot_url=\"udpout:127.0.0.1:{port}\""),
+            key_set.clone(),
+        ],
+        &wd,
+    );
+    let commands = Commands::start(&prefix);
+    assert!(
+        serve(&mut link, Duration::from_secs(15), armed_offboard),
+        "signed stand-in did not arm: {:?}",
+        link.state()
+    );
+    assert_eq!(link.standin().decode_stats().malformed(), 0);
+    commands.stop();
+    let timing = bridge.stop();
+    assert_eq!(timing["decode"]["malformed"], 0, "{timing}");
+    assert_eq!(timing["link_lost"], false);
+
+    // A stand-in without the key: its unsigned frames are refused, the link stays lost
+    // and nothing is armed.
+    let mut unsigned = StandInLink::open(StandInParams {
+        autopilot_url: "udpin:127.0.0.1:0".into(),
+        ..StandInParams::default()
+    })
+    .unwrap();
+    let port = unsigned.local_addr().unwrap().port();
+    let prefix = ipc::unique_prefix("incline-bp-unsigned");
+    let _ = std::fs::remove_file(dir.join("ready.json"));
+    let bridge = BridgeProc::spawn(
+        &prefix,
+        &dir,
+        &[
+            format!("bridge.autopilot_url=\"udpout:127.0.0.1:{port}\""),
+            key_set,
+        ],
+        &wd,
+    );
+    let commands = Commands::start(&prefix);
+    assert!(!serve(
+        &mut unsigned,
+        Duration::from_millis(2500),
+        armed_offboard
+    ));
+    commands.stop();
+    let timing = bridge.stop();
+    let rejected = timing["decode"]["unsigned_rejected"].as_u64().unwrap();
+    assert!(rejected > 100, "{timing}");
+    assert_eq!(timing["decode"]["frames_ok"], 0, "{timing}");
+    assert_eq!(timing["link_lost"], true);
+    assert_eq!(timing["imu_received"], 0);
+    println!("signing on: signed stand-in armed; unsigned stand-in: {rejected} frames refused, link lost");
+    let _ = std::fs::remove_dir_all(&dir);
+}
