@@ -95,7 +95,7 @@ pub struct Recording {
     pub series: BTreeMap<String, Vec<(f64, f64)>>,
     /// Phase changes (time, name, index).
     pub phases: Vec<(f64, String, u64)>,
-    /// First touchdown (contacts 0 → >0), s.
+    /// First touchdown with the motors armed (contacts 0 → >0), s.
     pub touchdown_s: Option<f64>,
     /// First motor cut (armed → disarmed), s.
     pub motors_off_s: Option<f64>,
@@ -208,7 +208,11 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, PlotError> {
                 }
                 let c = v.get("contacts").and_then(Value::as_u64).unwrap_or(0);
                 match last_contacts {
-                    Some(0) if c > 0 && rec.touchdown_s.is_none() => rec.touchdown_s = Some(t),
+                    // A touchdown under power (not the settling of a vehicle that
+                    // starts on the surface with its motors off).
+                    Some(0) if c > 0 && last_armed == Some(true) && rec.touchdown_s.is_none() => {
+                        rec.touchdown_s = Some(t)
+                    }
                     Some(p) if p > 0 && c == 0 => last_left_ground = Some(t),
                     _ => {}
                 }
@@ -398,7 +402,8 @@ where
             ))
             .map_err(draw_err)?;
         // Alternate left/right of the line so close events stay readable.
-        let pos = if i % 2 == 0 {
+        let near_left = (*t - x0) < 0.08 * (x1 - x0);
+        let pos = if i % 2 == 0 && !near_left {
             Pos::new(HPos::Right, VPos::Top)
         } else {
             Pos::new(HPos::Left, VPos::Top)
@@ -540,8 +545,8 @@ pub fn draw(rec: &Recording, output: &Path, opts: &PlotOptions) -> Result<(), Pl
     let (head, body) = root.split_vertically(50);
     let p = |k: &str| rec.params.get(k).map(String::as_str).unwrap_or("?");
     let title = format!(
-        "incline: tethered landing as in Tognon et al. 2016 Fig. 3 (slope {}°, φ* = {:.1}°, ϑ_A* = {:.1}°); \
-         solid: true state, dashed: reference",
+        "incline: tethered run on a {}° slope (φ* = {:.1}°, ϑ_A* = {:.1}°), panels of Tognon et al. 2016 \
+         Fig. 3; solid: true state, dashed: reference",
         p("slope_tilt_deg"),
         p("phi_star_deg").parse::<f64>().unwrap_or(f64::NAN),
         p("theta_a_star_deg").parse::<f64>().unwrap_or(f64::NAN),

@@ -736,7 +736,10 @@ impl<W: Write + Seek> SimRecorder<W> {
             seq: self.seq,
         };
         let s = &r.plant.state;
-        let f = r.plant.forces();
+        // Forces at the recorded state (pure; the plant's cached forces are those of
+        // its last substep, and all zero before the first one).
+        let (f, _) = r.plant.evaluate(s);
+        let f = &f;
         let q = s.world_from_body;
         let rot = *q.to_rotation_matrix().matrix();
         let out = r.output;
