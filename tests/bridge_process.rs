@@ -34,7 +34,10 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 /// One timing test at a time on this 2-core machine.
 fn serial() -> MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+    let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // What killed earlier runs of these tests left behind (live runs are spared).
+    let _ = ipc::cleanup_stale_runs("incline-bp");
+    guard
 }
 
 /// Kills the registered processes and aborts the test binary when a test runs
@@ -114,6 +117,10 @@ struct BridgeProc {
 
 impl BridgeProc {
     fn spawn(prefix: &str, dir: &Path, sets: &[String], wd: &Watchdog) -> Self {
+        Self::spawn_with(prefix, dir, sets, &[], wd)
+    }
+
+    fn spawn_with(prefix: &str, dir: &Path, sets: &[String], args: &[&str], wd: &Watchdog) -> Self {
         let log = std::fs::File::create(dir.join("bridge.log")).unwrap();
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_incline-bridge"));
         cmd.args(["--prefix", prefix])
@@ -124,6 +131,7 @@ impl BridgeProc {
         for s in sets {
             cmd.args(["--set", s]);
         }
+        cmd.args(args);
         let child = cmd
             .stdout(Stdio::null())
             .stderr(log)
@@ -194,10 +202,20 @@ impl BridgeProc {
 }
 
 impl Drop for BridgeProc {
+    /// After a failed assert: SIGTERM (a clean exit removes its iceoryx2 files), then
+    /// SIGKILL if it does not go within 2 s.
     fn drop(&mut self) {
         if self.child.try_wait().ok().flatten().is_none() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
+            signal(self.child.id(), "TERM");
+            let start = Instant::now();
+            while self.child.try_wait().ok().flatten().is_none() {
+                if start.elapsed() > Duration::from_secs(2) {
+                    let _ = self.child.kill();
+                    let _ = self.child.wait();
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
         }
     }
 }
@@ -229,16 +247,27 @@ struct Commands {
 }
 
 impl Commands {
+    /// On the normal scheduler.
     fn start(prefix: &str) -> Self {
+        Self::start_with(prefix, RtConfig::default())
+    }
+
+    /// As a controller runs: SCHED_FIFO 70 with the last 50 µs before each deadline
+    /// spun (falls back to the normal scheduler where FIFO is refused).
+    fn start_realtime(prefix: &str) -> Self {
+        Self::start_with(prefix, RtConfig::realtime(70, None))
+    }
+
+    fn start_with(prefix: &str, rt: RtConfig) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let (s, prefix) = (stop.clone(), prefix.to_owned());
         let handle = std::thread::spawn(move || {
-            let _rt = RtConfig::default().apply();
+            let _rt = rt.apply();
             let ctx = Context::new(&prefix).unwrap();
             let mut publisher = ctx
                 .publisher::<MotorCommand>(topics::MOTOR_COMMAND)
                 .unwrap();
-            let mut l = PeriodicLoop::new(Duration::from_millis(2));
+            let mut l = PeriodicLoop::with_config(Duration::from_millis(2), &rt);
             let mut log = PublishLog::default();
             while !s.load(Ordering::SeqCst) {
                 let tick = l.wait_next();
@@ -298,10 +327,13 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     let descend = params.map.speed(params.descend_throttle);
     let mut link = StandInLink::open(params).unwrap();
     let port = link.local_addr().unwrap().port();
-    let bridge = BridgeProc::spawn(
+    // Publisher and bridge on SCHED_FIFO as `incline up` runs them; the stand-in
+    // (this thread) on the normal scheduler.
+    let bridge = BridgeProc::spawn_with(
         &prefix,
         &dir,
         &[format!("bridge.autopilot_url=\"udpout:127.0.0.1:{port}\"")],
+        &["--rt-priority", "60"],
         &wd,
     );
     let ctx = Context::new(&prefix).unwrap();
@@ -313,7 +345,7 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
         .unwrap();
 
     let t0 = monotonic_ns();
-    let commands = Commands::start(&prefix);
+    let commands = Commands::start_realtime(&prefix);
     let mut imu_k = 0u64;
     let mut next_imu_ns = t0;
     // Runs the sim side until `until(link)`, for at most `limit`; the closure also
@@ -460,6 +492,12 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     let l = latency.summary();
     let hop = &timing["motor_command_to_udp_send_us"]["receive_minus_publish"];
     let rtt = &timing["timesync_rtt_us"];
+    let wake = &timing["event_loop"]["wakeup_lateness_us"];
+    let compute = &timing["event_loop"]["compute_us"];
+    println!(
+        "  bridge: publish → wake-up p50 {} µs, p99 {} µs; wake-up → end of loop body p50 {} µs, p99 {} µs",
+        wake["p50"], wake["p99"], compute["p50"], compute["p99"]
+    );
     println!(
         "bridge process → stand-in: armed in OFFBOARD after {armed_after_s:.2} s; {checked} setpoints \
          checked, worst relative speed error {worst_rel:.1e}; publisher {} commands, {} skipped \
@@ -560,8 +598,10 @@ fn bridge_to(
     let dir = temp_dir(tag);
     let mut sets = vec![format!("bridge.autopilot_url=\"udpout:127.0.0.1:{port}\"")];
     sets.extend_from_slice(extra);
-    let mut bridge = BridgeProc::spawn(&prefix, &dir, &sets, wd);
-    let commands = Commands::start(&prefix);
+    // Both sides as `incline up` runs them (FIFO), so the rate is theirs, not the
+    // load of whatever else this machine runs.
+    let mut bridge = BridgeProc::spawn_with(&prefix, &dir, &sets, &["--rt-priority", "60"], wd);
+    let commands = Commands::start_realtime(&prefix);
     std::thread::sleep(duration);
     let log = commands.stop();
     assert!(bridge.alive());
@@ -601,6 +641,12 @@ fn pymavlink_hears_the_bridge_process_at_500_hz_with_heartbeat_and_no_gaps() {
     assert!((rate - 500.0).abs() <= 5.0, "setpoint rate {rate} Hz: {r}");
     assert_eq!(sp["ids"], serde_json::json!(["1/191"]));
     assert_eq!(sp["count"], timing["setpoints_sent"]);
+    let forwarded = sp["count"].as_u64().unwrap();
+    assert!(
+        forwarded * 100 >= log.published * 99,
+        "{forwarded} of {} commands forwarded",
+        log.published
+    );
     let hb = &r["types"]["HEARTBEAT"];
     assert!(hb["count"].as_u64().unwrap() >= 3, "{r}");
     assert!((hb["rate_hz"].as_f64().unwrap() - 1.0).abs() < 0.02, "{r}");
@@ -822,6 +868,7 @@ fn garbage_truncated_and_wrong_crc_datagrams_are_dropped_and_counted_and_the_pro
         Some(n_stranger_frames)
     );
     drop((imu_in, status_in, ctx));
+    assert!(ipc::leftover_files(&prefix).unwrap().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
