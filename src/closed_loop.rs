@@ -138,7 +138,9 @@ pub fn initial_state(
             // Put the plant's cable at the stretch that carries the hover tension.
             let d = (pos - truth.anchor_world_m).normalize();
             let stretch = cfg.landing.hover_tension_n / cfg.sim.physics.tether_stiffness_npm;
-            let pos = truth.anchor_world_m + (cfg.tether.length_m + stretch) * d;
+            // The cable attaches at the (possibly offset) attachment point.
+            let attach = r * Vector3::from(cfg.model_error.cable_offset_body_m);
+            let pos = truth.anchor_world_m + (cfg.tether.length_m + stretch) * d - attach;
             let speeds = Allocator::new(v)
                 .allocate(thrust, &Vector3::zeros())
                 .rotor_speed_radps;
@@ -157,9 +159,15 @@ pub fn initial_state(
             // Free flight, level, 1 m downhill of the anchor and 1.3 m above it.
             let x_a: Vector3<f64> = truth.frames.world_from_anchor.column(0).into();
             let pos = truth.anchor_world_m + 1.0 * x_a + (cfg.tether.length_m + 0.3) * Vector3::z();
-            let r = incline_controller::tethered::attitude_from_z_and_yaw(&-Vector3::z(), ctl.hover_output()[3]);
+            let r = incline_controller::tethered::attitude_from_z_and_yaw(
+                &-Vector3::z(),
+                ctl.hover_output()[3],
+            );
             let speeds = Allocator::new(v)
-                .allocate(v.mass_kg * incline_runtime::model::GRAVITY_MPS2, &Vector3::zeros())
+                .allocate(
+                    v.mass_kg * incline_runtime::model::GRAVITY_MPS2,
+                    &Vector3::zeros(),
+                )
                 .rotor_speed_radps;
             PlantState::at_rest(pos, UnitQuaternion::from_matrix(&r), speeds)
         }
@@ -168,7 +176,10 @@ pub fn initial_state(
 
 /// Whether `phase` flies on the taut tether (for the tension and estimator figures).
 fn tethered_flight(phase: Phase) -> bool {
-    matches!(phase, Phase::Hover | Phase::Land | Phase::Settle | Phase::Takeoff | Phase::TetheredHover)
+    matches!(
+        phase,
+        Phase::Hover | Phase::Land | Phase::Settle | Phase::Takeoff | Phase::TetheredHover
+    )
 }
 
 /// Runs one scenario to its end and reports; `observe` sees every control step.
@@ -180,16 +191,28 @@ pub fn run(
     let wall = Instant::now();
     let point = Vector3::from(cfg.landing.point_m);
     let truth = analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?;
+    // What the controller believes: the configured model with the model errors.
+    let me = &cfg.model_error;
+    let mut believed_vehicle = cfg.vehicle.clone();
+    believed_vehicle.mass_kg *= me.mass_scale;
+    believed_vehicle.inertia_kgm2 = believed_vehicle.inertia_kgm2.map(|j| j * me.inertia_scale);
+    let mut believed_slope = cfg.slope.clone();
+    believed_slope.tilt_deg = (believed_slope.tilt_deg + me.tilt_offset_deg).max(0.0);
     let mut ctl = Controller::new(
-        &cfg.vehicle,
-        &cfg.slope,
+        &believed_vehicle,
+        &believed_slope,
         &cfg.tether,
         &cfg.landing,
         &cfg.controller,
         scenario,
     )?;
+    ctl.set_anchor_belief(truth.anchor_world_m + Vector3::from(me.anchor_offset_m));
+    let mut true_vehicle = cfg.vehicle.clone();
+    if me.cable_offset_body_m != [0.0; 3] {
+        true_vehicle.tether_attach_body_m = me.cable_offset_body_m;
+    }
     let params = PlantParams {
-        vehicle: cfg.vehicle.clone(),
+        vehicle: true_vehicle,
         slope: cfg.slope.clone(),
         tether: cfg.tether.clone(),
         physics: cfg.sim.physics.clone(),
@@ -209,7 +232,7 @@ pub fn run(
             anchor_world_m: ctl.model().anchor_world_m,
             world_from_anchor: ctl.model().world_from_anchor,
             length_m: ctl.model().length_m,
-            mass_kg: cfg.vehicle.mass_kg,
+            mass_kg: believed_vehicle.mass_kg,
             thrust_coeff: cfg.vehicle.thrust_coeff,
         },
     );
@@ -346,7 +369,9 @@ pub fn run(
                     }
                 }
                 Phase::TetheredHover => end_at = Some(t + cfg.sim.hover_after_takeoff_s),
-                Phase::Abort | Phase::FreeHover => end_at = Some(t + cfg.controller.abort_duration_s + 1.0),
+                Phase::Abort | Phase::FreeHover => {
+                    end_at = Some(t + cfg.controller.abort_duration_s + 1.0)
+                }
                 _ => {}
             }
         }
@@ -459,11 +484,19 @@ pub fn run(
     // Outcome.
     let final_state = truth_state(&plant, t);
     if scenario != Scenario::Takeoff {
-        report.landed = touchdown.is_some() && motors_off.is_some() && !after.lifted && after.final_contacts >= 3;
+        report.landed = touchdown.is_some()
+            && motors_off.is_some()
+            && !after.lifted
+            && after.final_contacts >= 3;
         report.after_motors_off = motors_off.map(|_| after.clone());
     }
     let takeoff_ok = if scenario != Scenario::Landing {
-        let (_, hover_pos, _, _) = tethered_hover(ctl.model(), hover_ref[0], cfg.landing.hover_tension_n, hover_ref[3]);
+        let (_, hover_pos, _, _) = tethered_hover(
+            ctl.model(),
+            hover_ref[0],
+            cfg.landing.hover_tension_n,
+            hover_ref[3],
+        );
         let z_r: Vector3<f64> = final_state.world_from_body.column(2).into();
         let theta = incline_runtime::model::theta_a(&ctl.model().world_from_anchor, &z_r);
         let tk = Takeoff {

@@ -64,6 +64,60 @@ impl Default for SimSection {
     }
 }
 
+/// `[model_error]`: what the controller (and the estimator) believe differs from
+/// the plant by this much. Zero by default; `incline montecarlo` draws them per run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelError {
+    /// Believed mass = true mass × this (0.2..=5).
+    pub mass_scale: f64,
+    /// Believed inertia = true inertia × this (0.2..=5).
+    pub inertia_scale: f64,
+    /// Believed slope tilt = true tilt + this, degrees (-20..=20).
+    pub tilt_offset_deg: f64,
+    /// Believed anchor = true anchor + this, world frame, m (each within ±0.5).
+    pub anchor_offset_m: [f64; 3],
+    /// Unmodelled attachment point of the cable on the body (the plant's truth; the
+    /// controller assumes the centre of mass), m (each within ±0.1).
+    pub cable_offset_body_m: [f64; 3],
+}
+
+impl Default for ModelError {
+    fn default() -> Self {
+        Self {
+            mass_scale: 1.0,
+            inertia_scale: 1.0,
+            tilt_offset_deg: 0.0,
+            anchor_offset_m: [0.0; 3],
+            cable_offset_body_m: [0.0; 3],
+        }
+    }
+}
+
+impl ModelError {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        use incline_runtime::model::check_range;
+        check_range("mass_scale", self.mass_scale, 0.2, 5.0)?;
+        check_range("inertia_scale", self.inertia_scale, 0.2, 5.0)?;
+        check_range("tilt_offset_deg", self.tilt_offset_deg, -20.0, 20.0)?;
+        for i in 0..3 {
+            check_range(
+                &format!("anchor_offset_m[{i}]"),
+                self.anchor_offset_m[i],
+                -0.5,
+                0.5,
+            )?;
+            check_range(
+                &format!("cable_offset_body_m[{i}]"),
+                self.cable_offset_body_m[i],
+                -0.1,
+                0.1,
+            )?;
+        }
+        Ok(())
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -74,6 +128,7 @@ pub struct Config {
     pub landing: LandingParams,
     pub controller: ControllerParams,
     pub estimator: EstimatorParams,
+    pub model_error: ModelError,
     pub sim: SimSection,
     pub bridge: incline_bridge::link::BridgeParams,
 }
@@ -212,6 +267,22 @@ impl Config {
             .sensors
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason).within("sim.sensors"))?;
+        self.estimator
+            .validate()
+            .map_err(|e| ParamError::new(e.key, e.reason).within("estimator"))?;
+        self.model_error
+            .validate()
+            .map_err(|e| e.within("model_error"))?;
+        use incline_runtime::model::check_range;
+        check_range("estimator_warmup_s", self.sim.estimator_warmup_s, 0.0, 30.0)
+            .map_err(|e| e.within("sim"))?;
+        check_range(
+            "hook_capture_radius_m",
+            self.sim.hook_capture_radius_m,
+            0.001,
+            0.5,
+        )
+        .map_err(|e| e.within("sim"))?;
         // BridgeParams names its keys under `bridge.` itself.
         self.bridge
             .validate()

@@ -8,6 +8,7 @@
 pub mod autopilot_link;
 pub mod closed_loop;
 pub mod config;
+pub mod montecarlo;
 pub mod plot;
 pub mod proc;
 pub mod record;

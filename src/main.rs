@@ -77,6 +77,30 @@ enum Command {
         #[arg(long, value_name = "T1")]
         to_s: Option<f64>,
     },
+    /// Landings with model errors drawn per run: success table and touchdown errors.
+    Montecarlo {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Runs per error level.
+        #[arg(short = 'n', long, default_value_t = 100)]
+        runs: usize,
+        /// Error levels (1 = mass ±20%, inertia ±30%, tilt ±3°, anchor ±2 cm, 1 cm cable offset).
+        #[arg(long, value_delimiter = ',', default_value = "1")]
+        levels: Vec<f64>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long, value_enum, default_value = "landing")]
+        scenario: ScenarioArg,
+        /// Success bounds as a multiple of the nominal landing bounds.
+        #[arg(long, default_value_t = 2.0)]
+        bounds_factor: f64,
+        /// Write the JSON report (every run) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
     /// The real-time stack: sim, estimator and controller processes over shared memory.
     Up {
         #[command(flatten)]
@@ -115,6 +139,28 @@ fn main() -> ExitCode {
             from_s,
             to_s,
         } => Ok(cmd_plot(&input, &output, from_s, to_s)),
+        Command::Montecarlo {
+            cfg,
+            runs,
+            levels,
+            seed,
+            jobs,
+            scenario,
+            bounds_factor,
+            report,
+        } => load(&cfg).map(|c| {
+            let opts = incline::montecarlo::McOptions {
+                runs_per_level: runs,
+                levels,
+                seed,
+                jobs: jobs
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+                scenario: scenario_of(scenario),
+                bounds: Default::default(),
+                success: incline::montecarlo::SuccessBounds::nominal_times(bounds_factor),
+            };
+            cmd_montecarlo(&c, &opts, report)
+        }),
         Command::Up {
             cfg,
             scenario,
@@ -277,11 +323,7 @@ fn cmd_sim(
     report_path: Option<PathBuf>,
     record_path: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
-    let scenario = match scenario {
-        ScenarioArg::Landing => Scenario::Landing,
-        ScenarioArg::Takeoff => Scenario::Takeoff,
-        ScenarioArg::Full => Scenario::Full,
-    };
+    let scenario = scenario_of(scenario);
     let r = match &record_path {
         None => closed_loop::run(cfg, scenario, |_| {})?,
         Some(p) => {
@@ -322,5 +364,40 @@ fn cmd_plot(
         input.display(),
         output.display()
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn scenario_of(s: ScenarioArg) -> Scenario {
+    match s {
+        ScenarioArg::Landing => Scenario::Landing,
+        ScenarioArg::Takeoff => Scenario::Takeoff,
+        ScenarioArg::Full => Scenario::Full,
+    }
+}
+
+fn cmd_montecarlo(
+    cfg: &Config,
+    opts: &incline::montecarlo::McOptions,
+    report_path: Option<PathBuf>,
+) -> anyhow::Result<ExitCode> {
+    let total = (opts.runs_per_level * opts.levels.len()) as u64;
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs  {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let r = incline::montecarlo::campaign(cfg, opts, &|| bar.inc(1));
+    bar.finish_and_clear();
+    print!("{}", incline::montecarlo::table(&r));
+    println!(
+        "{} runs in {:.1} s wall on {} threads",
+        r.runs.len(),
+        r.wall_time_s,
+        opts.jobs
+    );
+    if let Some(p) = report_path {
+        std::fs::write(&p, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("writing report {}", p.display()))?;
+    }
     Ok(ExitCode::SUCCESS)
 }

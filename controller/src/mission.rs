@@ -108,6 +108,13 @@ pub struct ControllerParams {
     pub slack_abort_m: f64,
     /// In the full scenario, motors stay off this long before the takeoff, s.
     pub full_motors_off_s: f64,
+    /// After the landing spline the reference creeps on into the slope at this
+    /// speed until the surface stops the vehicle, m/s.
+    pub creep_speed_mps: f64,
+    /// ... by at most this much, m (then: abort, no touchdown).
+    pub creep_max_m: f64,
+    /// Contact: the vehicle lags the creeping reference by more than this, m.
+    pub contact_error_m: f64,
 }
 
 impl Default for ControllerParams {
@@ -137,6 +144,9 @@ impl Default for ControllerParams {
             tether_transition_s: 3.0,
             slack_abort_m: 0.03,
             full_motors_off_s: 3.5,
+            creep_speed_mps: 0.01,
+            creep_max_m: 0.04,
+            contact_error_m: 0.004,
         }
     }
 }
@@ -291,6 +301,11 @@ pub struct Controller {
     path_start_s: f64,
     taut_since_s: Option<f64>,
     slack_since_s: Option<f64>,
+    /// ∫(q_d − q) dt of the tethered phases, and the time of the last step.
+    q_integral: Vector2<f64>,
+    last_t_s: Option<f64>,
+    /// Sign of φ's change along the landing spline (the way into the slope).
+    approach_sign: f64,
     started: bool,
     last_output: Option<ControlOutput>,
     rejected_nonfinite: u64,
@@ -377,10 +392,18 @@ impl Controller {
             spline,
             spline_start_s: 0.0,
             contact_since_s: None,
-            path: PositionSpline { start: Vector3::zeros(), end: Vector3::zeros(), duration_s: 1.0, yaw_rad: yaw },
+            path: PositionSpline {
+                start: Vector3::zeros(),
+                end: Vector3::zeros(),
+                duration_s: 1.0,
+                yaw_rad: yaw,
+            },
             path_start_s: 0.0,
             taut_since_s: None,
             slack_since_s: None,
+            q_integral: Vector2::zeros(),
+            last_t_s: None,
+            approach_sign: -1.0,
             started: false,
             last_output: None,
             rejected_nonfinite: 0,
@@ -404,6 +427,15 @@ impl Controller {
     }
     pub fn landing_output(&self) -> FlatOutput {
         self.y_land
+    }
+    /// Replaces the believed anchor position (a measured anchor with its error);
+    /// the landing point and touchdown position move with it.
+    pub fn set_anchor_belief(&mut self, anchor_world_m: Vector3<f64>) {
+        let shift = anchor_world_m - self.model.anchor_world_m;
+        self.model.anchor_world_m = anchor_world_m;
+        self.analysis.anchor_world_m += shift;
+        self.analysis.landing_point_world_m += shift;
+        self.analysis.touchdown_pos_world_m += shift;
     }
     /// Attitude of the vehicle landed on the slope (z_R = −z_S, the planned yaw).
     pub fn landed_attitude(&self) -> Matrix3<f64> {
@@ -473,9 +505,10 @@ impl Controller {
         start[3] = self.spline.eval(s.t_s - self.spline_start_s).0[3];
         let spline = Spline::new(start, target, duration_s);
         let (fmin, fmax) = (self.idle_thrust_n / 4.0, self.max_rotor_thrust_n);
-        let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax)).inspect_err(|e| {
-            self.last_infeasible = Some(*e);
-        })?;
+        let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax))
+            .inspect_err(|e| {
+                self.last_infeasible = Some(*e);
+            })?;
         self.last_plan = Some(report);
         self.spline = spline;
         self.spline_start_s = s.t_s;
@@ -484,7 +517,10 @@ impl Controller {
 
     fn abort(&mut self, s: &VehicleState, reason: &'static str) {
         self.abort_reason = Some(reason);
-        let free_flight = matches!(self.phase, Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover);
+        let free_flight = matches!(
+            self.phase,
+            Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover
+        );
         if free_flight || self.link_radius_m(s) < self.model.length_m - self.params.slack_abort_m {
             // No taut tether to hover on: hold the position in free flight.
             self.enter(Phase::FreeHover, s.t_s);
@@ -506,7 +542,8 @@ impl Controller {
 
     /// A free-flight line from the current position to `target`.
     fn fly_to(&mut self, s: &VehicleState, target: Vector3<f64>, speed_mps: f64) {
-        self.path = PositionSpline::at_speed(s.pos_world_m, target, speed_mps, 1.0, self.y_hover[3]);
+        self.path =
+            PositionSpline::at_speed(s.pos_world_m, target, speed_mps, 1.0, self.y_hover[3]);
         self.path_start_s = s.t_s;
     }
 
@@ -520,13 +557,32 @@ impl Controller {
 
     /// A point outside the sphere of radius l in the direction of the tethered hover.
     fn stretch_target(&self) -> Vector3<f64> {
-        let d = link_dir_world(&Vector2::new(self.y_hover[0], self.y_hover[1]), &self.model.world_from_anchor);
+        let d = link_dir_world(
+            &Vector2::new(self.y_hover[0], self.y_hover[1]),
+            &self.model.world_from_anchor,
+        );
         self.model.anchor_world_m + (self.model.length_m + self.params.stretch_margin_m) * d
+    }
+
+    /// Seconds the reference has been creeping beyond the end of the landing spline.
+    fn creep_time_s(&self, t_s: f64) -> f64 {
+        (t_s - self.spline_start_s - self.spline.duration_s).max(0.0)
+    }
+
+    /// φ of the creeping touchdown reference at `t_s`.
+    fn creep_reference_phi(&self, t_s: f64) -> f64 {
+        let p = &self.params;
+        let creep_m = (self.creep_time_s(t_s) * p.creep_speed_mps).min(p.creep_max_m);
+        self.spline.eval(t_s - self.spline_start_s).0[0]
+            + self.approach_sign * creep_m / self.model.length_m
     }
 
     /// Whether this phase flies on the tether (and a slack tether is a fault).
     fn tethered_flight(&self) -> bool {
-        matches!(self.phase, Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort)
+        matches!(
+            self.phase,
+            Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort
+        )
     }
 
     /// Largest gap between a lander foot and the slope plane, m.
@@ -557,7 +613,11 @@ impl Controller {
         }
         let p = &self.params;
         let in_path = t - self.path_start_s;
-        let transition = if self.spline.start == self.spline.end { 0.0 } else { self.spline.duration_s };
+        let transition = if self.spline.start == self.spline.end {
+            0.0
+        } else {
+            self.spline.duration_s
+        };
         match self.phase {
             Phase::Approach if in_path >= self.path.duration_s + 0.5 => {
                 let (_, pass) = self.hook_waypoints();
@@ -601,7 +661,14 @@ impl Controller {
             Phase::Hover if in_phase >= p.hover_before_s + transition => {
                 let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
                 match self.plan(s, y, d) {
-                    Ok(()) => self.enter(Phase::Land, t),
+                    Ok(()) => {
+                        self.approach_sign = if self.spline.end[0] >= self.spline.start[0] {
+                            1.0
+                        } else {
+                            -1.0
+                        };
+                        self.enter(Phase::Land, t)
+                    }
                     Err(_) => self.abort(s, "landing spline infeasible"),
                 }
             }
@@ -620,20 +687,37 @@ impl Controller {
                 }
             }
             Phase::Settle => {
-                if self.lander_gap_m(s) < p.touchdown_gap_m {
+                // Contact: the surface holds the vehicle back from the creeping
+                // reference (no model of where the surface is needed).
+                let link = link_state(
+                    &s.pos_world_m,
+                    &s.vel_world_mps,
+                    &self.model.anchor_world_m,
+                    &self.model.world_from_anchor,
+                    self.model.length_m,
+                );
+                let l = self.model.length_m;
+                let lag_m = (self.creep_reference_phi(t) - link.q.x) * self.approach_sign * l;
+                let still = link.q_dot.x.abs() * l < 0.01;
+                if lag_m > p.contact_error_m && still {
                     let since = *self.contact_since_s.get_or_insert(t);
                     if t - since >= p.settle_s {
                         self.enter(Phase::MotorsOff, t);
                     }
                 } else {
                     self.contact_since_s = None;
-                    if in_phase > p.settle_timeout_s {
+                    let creep_done = self.creep_time_s(t) * p.creep_speed_mps >= p.creep_max_m;
+                    if creep_done
+                        && self.creep_time_s(t) * p.creep_speed_mps
+                            >= p.creep_max_m + p.creep_speed_mps
+                    {
                         self.abort(s, "no touchdown after the landing spline");
                     }
                 }
             }
             Phase::MotorsOff
-                if (self.scenario == Scenario::Takeoff && in_phase >= p.motors_off_before_takeoff_s)
+                if (self.scenario == Scenario::Takeoff
+                    && in_phase >= p.motors_off_before_takeoff_s)
                     || (self.scenario == Scenario::Full && in_phase >= p.full_motors_off_s) =>
             {
                 self.enter(Phase::SpinUp, t);
@@ -678,14 +762,71 @@ impl Controller {
                 self.fly_to(s, pre_hook, self.params.approach_speed_mps);
             }
         }
+        let phase_before = self.phase;
         self.update_phase(s);
-        let reference = self.spline.sample(&self.model, s.t_s - self.spline_start_s);
+        if self.phase != phase_before && matches!(self.phase, Phase::Hover | Phase::Takeoff) {
+            // A new tethered flight starts from a fresh integral.
+            self.q_integral = Vector2::zeros();
+        }
+        let dt = self
+            .last_t_s
+            .map_or(0.0, |t0| (s.t_s - t0).clamp(0.0, 0.01));
+        self.last_t_s = Some(s.t_s);
+        let mut reference = self.spline.sample(&self.model, s.t_s - self.spline_start_s);
+        if self.phase == Phase::Settle {
+            let p = &self.params;
+            reference.q.x = self.creep_reference_phi(s.t_s);
+            if self.creep_time_s(s.t_s) * p.creep_speed_mps < p.creep_max_m
+                && self.creep_time_s(s.t_s) > 0.0
+            {
+                reference.q_dot.x = self.approach_sign * p.creep_speed_mps / self.model.length_m;
+            }
+        }
+        if matches!(
+            self.phase,
+            Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort
+        ) {
+            let link = link_state(
+                &s.pos_world_m,
+                &s.vel_world_mps,
+                &self.model.anchor_world_m,
+                &self.model.world_from_anchor,
+                self.model.length_m,
+            );
+            self.q_integral += (reference.q - link.q) * dt;
+        }
+        // Frozen (not reset) while in contact, so it cannot wind up against the slope.
+        let g = &self.params.outer;
+        let lim = g.integral_limit;
+        reference.q_ddot_correction = Vector2::new(
+            (g.ki[0] * self.q_integral.x).clamp(-lim, lim),
+            (g.ki[1] * self.q_integral.y).clamp(-lim, lim),
+        );
+        // Anti-windup: keep the state where the clamp holds.
+        for k in 0..2 {
+            if g.ki[k] > 0.0 {
+                self.q_integral[k] = self.q_integral[k].clamp(-lim / g.ki[k], lim / g.ki[k]);
+            }
+        }
         let out = match self.phase {
             Phase::MotorsOff => self.stopped(Vector3::zeros()),
             Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover => {
                 let r = self.path.sample(s.t_s - self.path_start_s);
-                let sp = position_control(self.model.mass_kg, &self.params.position, &s.pos_world_m, &s.vel_world_mps, &r);
-                self.actuate(s, sp.thrust_n, &sp.world_from_body, &sp.rate_body_radps, 0.0, reference)
+                let sp = position_control(
+                    self.model.mass_kg,
+                    &self.params.position,
+                    &s.pos_world_m,
+                    &s.vel_world_mps,
+                    &r,
+                );
+                self.actuate(
+                    s,
+                    sp.thrust_n,
+                    &sp.world_from_body,
+                    &sp.rate_body_radps,
+                    0.0,
+                    reference,
+                )
             }
             Phase::SpinUp => {
                 let frac = ((s.t_s - self.phase_start_s) / self.params.spin_up_s).clamp(0.0, 1.0);
@@ -838,7 +979,12 @@ impl ControllerParams {
             check_positive(&format!("position.kp[{i}]"), self.position.kp[i])?;
             check_positive(&format!("position.kd[{i}]"), self.position.kd[i])?;
         }
-        check_range("position.max_tilt_deg", self.position.max_tilt_deg, 1.0, 60.0)?;
+        check_range(
+            "position.max_tilt_deg",
+            self.position.max_tilt_deg,
+            1.0,
+            60.0,
+        )?;
         check_range("approach_speed_mps", self.approach_speed_mps, 0.01, 5.0)?;
         check_range("hook_speed_mps", self.hook_speed_mps, 0.01, 2.0)?;
         check_range("hook_lead_m", self.hook_lead_m, 0.05, 2.0)?;
@@ -848,6 +994,14 @@ impl ControllerParams {
         check_range("taut_hold_s", self.taut_hold_s, 0.0, 2.0)?;
         check_range("tether_transition_s", self.tether_transition_s, 0.5, 60.0)?;
         check_range("slack_abort_m", self.slack_abort_m, 0.005, 1.0)?;
-        check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)
+        check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)?;
+        check_range("creep_speed_mps", self.creep_speed_mps, 1e-4, 0.2)?;
+        check_range("creep_max_m", self.creep_max_m, 1e-3, 0.5)?;
+        check_range("contact_error_m", self.contact_error_m, 1e-4, 0.1)?;
+        check_range("outer.integral_limit", self.outer.integral_limit, 0.0, 20.0)?;
+        for i in 0..2 {
+            check_range(&format!("outer.ki[{i}]"), self.outer.ki[i], 0.0, 1e3)?;
+        }
+        Ok(())
     }
 }

@@ -95,6 +95,7 @@ impl Spline {
             theta_a_rad: y[2],
             yaw_rad: y[3],
             rate_body_radps: Vector3::zeros(),
+            q_ddot_correction: Vector2::zeros(),
         }
     }
 }
@@ -157,7 +158,11 @@ pub fn check_feasibility(
     // An end state with less tension than f_L,min (a horizontal surface has none at
     // inclined hover) lowers the requirement to it, less a small tolerance.
     const TOLERANCE_N: f64 = 0.05;
-    let required = limits.min_tension_n.min(t0 - TOLERANCE_N).min(t1 - TOLERANCE_N).max(-TOLERANCE_N);
+    let required = limits
+        .min_tension_n
+        .min(t0 - TOLERANCE_N)
+        .min(t1 - TOLERANCE_N)
+        .max(-TOLERANCE_N);
     let span = limits.max_rotor_thrust_n - limits.min_rotor_thrust_n;
     let max_thrust = 4.0 * (limits.max_rotor_thrust_n - limits.torque_margin * span);
     let min_thrust = 4.0 * (limits.min_rotor_thrust_n + limits.torque_margin * span);

@@ -26,6 +26,11 @@ pub struct OuterGains {
     pub radial_kp: f64,
     /// Radial damping, 1/s (>= 0).
     pub radial_kd: f64,
+    /// k_I on [φ, δ], 1/s³ (>= 0): removes the steady error a wrong mass or an
+    /// unmodelled force leaves (an addition to the paper's PD).
+    pub ki: [f64; 2],
+    /// Largest integral correction of q̈*, rad/s² (anti-windup).
+    pub integral_limit: f64,
 }
 
 impl Default for OuterGains {
@@ -35,6 +40,8 @@ impl Default for OuterGains {
             kd: [8.0, 8.0],
             radial_kp: 16.0,
             radial_kd: 8.0,
+            ki: [8.0, 8.0],
+            integral_limit: 3.0,
         }
     }
 }
@@ -58,6 +65,8 @@ pub struct FlatReference {
     pub yaw_rad: f64,
     /// Feed-forward body rate of the nominal attitude, rad/s.
     pub rate_body_radps: Vector3<f64>,
+    /// Added to q̈* by the caller: the integral action k_I ∫(q_d − q), rad/s².
+    pub q_ddot_correction: Vector2<f64>,
 }
 
 /// Output of the outer loop: what the inner loop tracks.
@@ -106,7 +115,8 @@ pub fn outer_loop(
     let e_dot = reference.q_dot - link.q_dot;
     let q_ddot_star = reference.q_ddot
         + Vector2::new(gains.kd[0] * e_dot.x, gains.kd[1] * e_dot.y)
-        + Vector2::new(gains.kp[0] * e.x, gains.kp[1] * e.y);
+        + Vector2::new(gains.kp[0] * e.x, gains.kp[1] * e.y)
+        + reference.q_ddot_correction;
     let l = model.length_m;
     let acc_anchor =
         jacobian(&link.q, l) * q_ddot_star + jacobian_dot_times_rate(&link.q, &link.q_dot, l);

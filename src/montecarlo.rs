@@ -1,0 +1,368 @@
+//! `incline montecarlo`: how robust is the tethered landing to model errors?
+//!
+//! Each run draws the controller's (and estimator's) belief errors — mass, inertia,
+//! slope tilt, anchor position — and an unmodelled cable offset on the plant, all
+//! scaled by an error level, and flies the scenario on the simulated clock with its
+//! own sensor seed. A run succeeds when Cond.1–5 hold within twice the nominal
+//! landing bounds. Runs are spread over threads; results are in run order, so a
+//! seed gives the same table whatever the thread count.
+
+use crate::closed_loop::run;
+use crate::config::{Config, ModelError};
+use crate::report::Report;
+use incline_controller::Scenario;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// Error bounds at level 1 (the paper's "model not very accurate").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ErrorBounds {
+    pub mass_frac: f64,
+    pub inertia_frac: f64,
+    pub tilt_deg: f64,
+    pub anchor_m: f64,
+    pub cable_offset_m: f64,
+}
+
+impl Default for ErrorBounds {
+    fn default() -> Self {
+        Self {
+            mass_frac: 0.2,
+            inertia_frac: 0.3,
+            tilt_deg: 3.0,
+            anchor_m: 0.02,
+            cable_offset_m: 0.01,
+        }
+    }
+}
+
+/// The landing bounds a run must meet (twice the nominal ones by default).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SuccessBounds {
+    pub position_m: f64,
+    pub attitude_deg: f64,
+    pub speed_mps: f64,
+    pub rate_dps: f64,
+    pub min_tension_n: f64,
+    pub slide_m: f64,
+}
+
+impl SuccessBounds {
+    /// The core issue's bounds scaled by `factor`.
+    pub fn nominal_times(factor: f64) -> Self {
+        Self {
+            position_m: 0.01 * factor,
+            attitude_deg: 1.0 * factor,
+            speed_mps: 0.05 * factor,
+            rate_dps: 5.0 * factor,
+            min_tension_n: 0.5 / factor,
+            slide_m: 1e-3 * factor,
+        }
+    }
+}
+
+/// Which landing condition a run broke first (paper Sec. III).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    Ok,
+    /// No touchdown, or an abort (reason in the run).
+    NoTouchdown,
+    /// Cond.1: touchdown position.
+    Position,
+    /// Cond.2: touchdown attitude.
+    Attitude,
+    /// Cond.3: touchdown speed or angular rate.
+    Speed,
+    /// Cond.4 (inclined hover on a taut tether): tension fell too low.
+    Tension,
+    /// Cond.5: moved or lifted after the motors were cut.
+    Stay,
+}
+
+/// One run.
+#[derive(Debug, Clone, Serialize)]
+pub struct McRun {
+    pub index: usize,
+    pub level: f64,
+    pub seed: u64,
+    pub model_error: ModelError,
+    pub verdict: Verdict,
+    pub position_error_m: Option<f64>,
+    pub attitude_error_deg: Option<f64>,
+    pub speed_mps: Option<f64>,
+    pub angular_rate_dps: Option<f64>,
+    pub slide_m: Option<f64>,
+    pub min_tension_n: f64,
+    pub abort_reason: Option<String>,
+}
+
+/// Percentiles of a touchdown figure over the runs that touched down.
+#[derive(Debug, Clone, Copy, Serialize, Default)]
+pub struct Spread {
+    pub p50: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+fn spread(mut v: Vec<f64>) -> Spread {
+    if v.is_empty() {
+        return Spread::default();
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Spread {
+        p50: at(0.5),
+        p95: at(0.95),
+        max: v[v.len() - 1],
+    }
+}
+
+/// All runs of one error level.
+#[derive(Debug, Clone, Serialize)]
+pub struct McLevel {
+    pub level: f64,
+    pub runs: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// Count of runs per verdict.
+    pub verdicts: Vec<(Verdict, usize)>,
+    pub position_error_m: Spread,
+    pub attitude_error_deg: Spread,
+    pub speed_mps: Spread,
+    pub slide_m: Spread,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct McReport {
+    pub scenario: &'static str,
+    pub runs_per_level: usize,
+    pub seed: u64,
+    pub bounds_at_level_1: ErrorBounds,
+    pub success_bounds: SuccessBounds,
+    pub levels: Vec<McLevel>,
+    pub runs: Vec<McRun>,
+    pub wall_time_s: f64,
+}
+
+/// Draws the model errors of one run at `level`.
+pub fn draw(rng: &mut ChaCha8Rng, bounds: &ErrorBounds, level: f64) -> ModelError {
+    let mut u = || rng.random_range(-1.0..=1.0);
+    let mass_scale = 1.0 + bounds.mass_frac * level * u();
+    let inertia_scale = 1.0 + bounds.inertia_frac * level * u();
+    let tilt_offset_deg = bounds.tilt_deg * level * u();
+    let anchor_offset_m = [u(), u(), u()].map(|x| x * bounds.anchor_m * level);
+    // A cable offset of the given length in a random body direction.
+    let dir = nalgebra::Vector3::new(u(), u(), u())
+        .try_normalize(1e-9)
+        .unwrap_or(nalgebra::Vector3::x());
+    let cable_offset_body_m = (dir * bounds.cable_offset_m * level).into();
+    ModelError {
+        mass_scale,
+        inertia_scale,
+        tilt_offset_deg,
+        anchor_offset_m,
+        cable_offset_body_m,
+    }
+}
+
+/// The verdict on one report.
+pub fn judge(r: &Report, b: &SuccessBounds) -> Verdict {
+    let Some(t) = r.touchdown.as_ref() else {
+        return Verdict::NoTouchdown;
+    };
+    if r.abort_reason.is_some() {
+        return Verdict::NoTouchdown;
+    }
+    if t.position_error_m > b.position_m {
+        return Verdict::Position;
+    }
+    if t.attitude_error_deg > b.attitude_deg {
+        return Verdict::Attitude;
+    }
+    if t.speed_mps > b.speed_mps || t.angular_rate_dps > b.rate_dps {
+        return Verdict::Speed;
+    }
+    if r.min_tension_n < b.min_tension_n && r.analysis.tether_holds_after_touchdown {
+        return Verdict::Tension;
+    }
+    match r.after_motors_off.as_ref() {
+        Some(a) if a.slide_m <= b.slide_m && !a.lifted && r.landed => Verdict::Ok,
+        _ => Verdict::Stay,
+    }
+}
+
+/// Options of a campaign.
+#[derive(Debug, Clone)]
+pub struct McOptions {
+    pub runs_per_level: usize,
+    pub levels: Vec<f64>,
+    pub seed: u64,
+    pub jobs: usize,
+    pub scenario: Scenario,
+    pub bounds: ErrorBounds,
+    pub success: SuccessBounds,
+}
+
+/// Runs the campaign; `progress` is called once per finished run.
+pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -> McReport {
+    let wall = std::time::Instant::now();
+    let total = opts.runs_per_level * opts.levels.len();
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<McRun>>> = Mutex::new(vec![None; total]);
+    std::thread::scope(|scope| {
+        for _ in 0..opts.jobs.max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= total {
+                    break;
+                }
+                let level = opts.levels[i / opts.runs_per_level];
+                let seed = opts.seed.wrapping_add(i as u64);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d63_6172_6c6f);
+                let me = draw(&mut rng, &opts.bounds, level);
+                let mut cfg = base.clone();
+                cfg.model_error = me.clone();
+                cfg.sim.seed = seed;
+                let run_result = run(&cfg, opts.scenario, |_| {});
+                let out = match run_result {
+                    Ok(r) => McRun {
+                        index: i,
+                        level,
+                        seed,
+                        model_error: me,
+                        verdict: judge(&r, &opts.success),
+                        position_error_m: r.touchdown.as_ref().map(|t| t.position_error_m),
+                        attitude_error_deg: r.touchdown.as_ref().map(|t| t.attitude_error_deg),
+                        speed_mps: r.touchdown.as_ref().map(|t| t.speed_mps),
+                        angular_rate_dps: r.touchdown.as_ref().map(|t| t.angular_rate_dps),
+                        slide_m: r.after_motors_off.as_ref().map(|a| a.slide_m),
+                        min_tension_n: r.min_tension_n,
+                        abort_reason: r.abort_reason.clone(),
+                    },
+                    Err(e) => McRun {
+                        index: i,
+                        level,
+                        seed,
+                        model_error: me,
+                        verdict: Verdict::NoTouchdown,
+                        position_error_m: None,
+                        attitude_error_deg: None,
+                        speed_mps: None,
+                        angular_rate_dps: None,
+                        slide_m: None,
+                        min_tension_n: 0.0,
+                        abort_reason: Some(e.to_string()),
+                    },
+                };
+                results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(out);
+                progress();
+            });
+        }
+    });
+    let runs: Vec<McRun> = results
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .flatten()
+        .collect();
+    let levels = opts
+        .levels
+        .iter()
+        .map(|&level| {
+            let rs: Vec<&McRun> = runs.iter().filter(|r| r.level == level).collect();
+            let successes = rs.iter().filter(|r| r.verdict == Verdict::Ok).count();
+            let kinds = [
+                Verdict::Ok,
+                Verdict::NoTouchdown,
+                Verdict::Position,
+                Verdict::Attitude,
+                Verdict::Speed,
+                Verdict::Tension,
+                Verdict::Stay,
+            ];
+            let verdicts = kinds
+                .iter()
+                .map(|k| (*k, rs.iter().filter(|r| r.verdict == *k).count()))
+                .filter(|(_, n)| *n > 0)
+                .collect();
+            McLevel {
+                level,
+                runs: rs.len(),
+                successes,
+                success_rate: successes as f64 / rs.len().max(1) as f64,
+                verdicts,
+                position_error_m: spread(rs.iter().filter_map(|r| r.position_error_m).collect()),
+                attitude_error_deg: spread(
+                    rs.iter().filter_map(|r| r.attitude_error_deg).collect(),
+                ),
+                speed_mps: spread(rs.iter().filter_map(|r| r.speed_mps).collect()),
+                slide_m: spread(rs.iter().filter_map(|r| r.slide_m).collect()),
+            }
+        })
+        .collect();
+    McReport {
+        scenario: match opts.scenario {
+            Scenario::Landing => "landing",
+            Scenario::Takeoff => "takeoff",
+            Scenario::Full => "full",
+        },
+        runs_per_level: opts.runs_per_level,
+        seed: opts.seed,
+        bounds_at_level_1: opts.bounds,
+        success_bounds: opts.success,
+        levels,
+        runs,
+        wall_time_s: wall.elapsed().as_secs_f64(),
+    }
+}
+
+/// The success table as text.
+pub fn table(r: &McReport) -> String {
+    let b = &r.bounds_at_level_1;
+    let mut s = format!(
+        "monte carlo: {} runs per level, {} scenario, seed {}; level 1 = mass ±{:.0}%, inertia ±{:.0}%, tilt ±{}°, anchor ±{} cm, cable offset {} cm\n",
+        r.runs_per_level,
+        r.scenario,
+        r.seed,
+        b.mass_frac * 100.0,
+        b.inertia_frac * 100.0,
+        b.tilt_deg,
+        b.anchor_m * 100.0,
+        b.cable_offset_m * 100.0
+    );
+    s += "level  success   pos p50/p95 mm   att p50/p95 °   speed p50/p95 mm/s   slide p95 mm   failures\n";
+    for l in &r.levels {
+        let fails: Vec<String> = l
+            .verdicts
+            .iter()
+            .filter(|(v, _)| *v != Verdict::Ok)
+            .map(|(v, n)| {
+                format!(
+                    "{}:{n}",
+                    serde_json::to_value(v)
+                        .ok()
+                        .and_then(|x| x.as_str().map(str::to_string))
+                        .unwrap_or_default()
+                )
+            })
+            .collect();
+        s += &format!(
+            "{:5.2}  {:6.1}%   {:6.2} / {:6.2}    {:5.2} / {:5.2}   {:7.1} / {:7.1}      {:7.3}     {}\n",
+            l.level,
+            l.success_rate * 100.0,
+            l.position_error_m.p50 * 1e3,
+            l.position_error_m.p95 * 1e3,
+            l.attitude_error_deg.p50,
+            l.attitude_error_deg.p95,
+            l.speed_mps.p50 * 1e3,
+            l.speed_mps.p95 * 1e3,
+            l.slide_m.p95 * 1e3,
+            if fails.is_empty() { "-".to_string() } else { fails.join(" ") }
+        );
+    }
+    s
+}

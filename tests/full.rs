@@ -1,0 +1,134 @@
+//! The whole maneuver of the paper's experiment (Sec. VI a–e) and the takeoff, and
+//! the model-error campaign, on the simulated clock.
+
+use incline::closed_loop::run;
+use incline::config::Config;
+use incline::montecarlo::{campaign, McOptions, SuccessBounds, Verdict};
+use incline::report::Report;
+use incline_controller::Scenario;
+
+fn full(sets: &[String]) -> Report {
+    run(
+        &Config::load(None, sets).expect("config"),
+        Scenario::Full,
+        |_| {},
+    )
+    .unwrap()
+}
+
+#[test]
+fn full_maneuver_runs_every_phase_in_order_on_the_defaults() {
+    let r = full(&[]);
+    assert!(r.success, "{r:#?}");
+    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    assert_eq!(
+        names,
+        [
+            "approach",
+            "hook",
+            "stretch",
+            "hover",
+            "land",
+            "settle",
+            "motors_off",
+            "spin_up",
+            "takeoff",
+            "tethered_hover"
+        ]
+    );
+    assert!(r.phases.iter().all(|p| p.ok && p.end_s >= p.start_s));
+    let t = r.touchdown.as_ref().unwrap();
+    assert!(t.position_error_m < 0.01 && t.attitude_error_deg < 1.0 && t.speed_mps < 0.05);
+    let a = r.after_motors_off.as_ref().unwrap();
+    assert!(a.slide_m < 1e-3 && !a.lifted);
+    let k = r.takeoff.as_ref().unwrap();
+    assert!(k.hovering && k.final_position_error_m < 0.01);
+}
+
+#[test]
+fn full_maneuver_succeeds_on_tilts_0_to_60_at_three_azimuths() {
+    for tilt in [0.0, 30.0, 60.0] {
+        for az in [0.0, 120.0, 240.0] {
+            let r = full(&[
+                format!("slope.tilt_deg={tilt}"),
+                format!("slope.azimuth_deg={az}"),
+            ]);
+            assert!(
+                r.success,
+                "tilt {tilt} azimuth {az}: {:?} {:?}",
+                r.abort_reason, r.touchdown
+            );
+            let t = r.touchdown.as_ref().unwrap();
+            assert!(
+                t.position_error_m < 0.01 && t.attitude_error_deg < 1.0,
+                "tilt {tilt} az {az}: {t:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_missed_hook_aborts_to_a_free_flight_hover() {
+    // The believed anchor is 25 cm too high: the hook passes far above the cable.
+    let r = full(&["model_error.anchor_offset_m=[0.0,0.0,0.25]".into()]);
+    assert!(!r.success);
+    assert_eq!(
+        r.abort_reason.as_deref(),
+        Some("hook missed: the link never became taut")
+    );
+    let last = r.phases.last().unwrap();
+    assert_eq!(last.name, "free_hover");
+    assert!(!last.ok);
+    assert!(r.touchdown.is_none());
+}
+
+#[test]
+fn integral_action_lands_a_vehicle_whose_mass_is_believed_20_percent_off() {
+    for scale in [0.8, 1.2] {
+        let r = run(
+            &Config::load(None, &[format!("model_error.mass_scale={scale}")]).unwrap(),
+            Scenario::Landing,
+            |_| {},
+        )
+        .unwrap();
+        assert!(r.landed, "mass × {scale}: {:?}", r.abort_reason);
+        let t = r.touchdown.as_ref().unwrap();
+        assert!(
+            t.position_error_m < 0.02 && t.attitude_error_deg < 3.0,
+            "mass × {scale}: {t:?}"
+        );
+    }
+}
+
+#[test]
+fn monte_carlo_is_seeded_and_the_error_free_level_always_succeeds() {
+    let opts = |jobs| McOptions {
+        runs_per_level: 6,
+        levels: vec![0.0, 1.0],
+        seed: 11,
+        jobs,
+        scenario: Scenario::Landing,
+        bounds: Default::default(),
+        success: SuccessBounds::nominal_times(2.0),
+    };
+    let cfg = Config::default();
+    let a = campaign(&cfg, &opts(2), &|| {});
+    let b = campaign(&cfg, &opts(1), &|| {});
+    assert_eq!(a.levels[0].successes, 6, "{:?}", a.levels[0]);
+    let verdicts = |r: &incline::montecarlo::McReport| {
+        r.runs
+            .iter()
+            .map(|x| (x.verdict, x.position_error_m))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(verdicts(&a), verdicts(&b), "thread count changes nothing");
+    // Level 1 draws real errors: the touchdown errors spread.
+    let l1 = &a.levels[1];
+    assert_eq!(l1.runs, 6);
+    assert!(l1.position_error_m.max > a.levels[0].position_error_m.max);
+    assert!(a
+        .runs
+        .iter()
+        .filter(|r| r.level == 0.0)
+        .all(|r| r.verdict == Verdict::Ok));
+}
