@@ -4,7 +4,7 @@
 # than real time the in-process landing runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --quiet --bin incline --example step_cost
+cargo build --release --quiet --bins --example step_cost
 bin=target/release/incline
 out=$(mktemp -d)
 
@@ -47,4 +47,10 @@ c, k = s["controller_step_ns"], s["clock_read_ns"]
 print(f"controller step p50 {c['p50']} ns = {c['p50'] / 2e6 * 100:.3f}% of the 2 ms period; "
       f"{c['p50'] / max(k['p50'], 1):.0f}x the clock read ({k['p50']} ns); aim < 2000 ns")
 PY
+echo "-- real-time stack (incline up --scenario landing): loop timing against the timer baseline"
+if "$bin" up --scenario landing --report "$out/up.json"; then
+  echo "incline up: landing succeeded"
+else
+  echo "incline up: landing FAILED (exit $?); tests/up.rs asserts it, the benchmark only reports" 
+fi
 rm -rf "$out"
