@@ -21,9 +21,15 @@ fn main() {
     let timing = !std::env::args().any(|a| a == "--no-timing");
     let cfg = Config::default();
     let point = Vector3::from(cfg.landing.point_m);
-    let mut ctl =
-        Controller::new(&cfg.vehicle, &cfg.slope, &cfg.tether, &cfg.landing, &cfg.controller, Scenario::Landing)
-            .expect("controller");
+    let mut ctl = Controller::new(
+        &cfg.vehicle,
+        &cfg.slope,
+        &cfg.tether,
+        &cfg.landing,
+        &cfg.controller,
+        Scenario::Landing,
+    )
+    .expect("controller");
     let a = ctl.analysis().clone();
     let yaw = ctl.hover_output()[3];
     let (_, pos, r, thrust) = tethered_hover(
@@ -32,7 +38,9 @@ fn main() {
         cfg.landing.hover_tension_n,
         yaw,
     );
-    let speeds = Allocator::new(&cfg.vehicle).allocate(thrust, &Vector3::zeros()).rotor_speed_radps;
+    let speeds = Allocator::new(&cfg.vehicle)
+        .allocate(thrust, &Vector3::zeros())
+        .rotor_speed_radps;
     let params = PlantParams {
         vehicle: cfg.vehicle.clone(),
         slope: cfg.slope.clone(),
@@ -42,7 +50,10 @@ fn main() {
         plane_point_world_m: point,
         tethered: true,
     };
-    let mut plant = Plant::new(params, PlantState::at_rest(pos, UnitQuaternion::from_matrix(&r), speeds));
+    let mut plant = Plant::new(
+        params,
+        PlantState::at_rest(pos, UnitQuaternion::from_matrix(&r), speeds),
+    );
     let substeps = (cfg.sim.control_period_s / cfg.sim.physics.dt_s).round() as usize;
     // The landing: 1 s hover, 8 s spline, settle.
     let steps = 4500usize;

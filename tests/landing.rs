@@ -179,7 +179,10 @@ fn an_infeasible_landing_spline_aborts_to_a_hover_instead_of_flying() {
     let r = land(&["landing.duration_s=0.6"]);
     assert!(!r.success && !r.landed);
     let reason = r.abort_reason.as_deref().unwrap_or("");
-    assert!(reason.starts_with("landing spline infeasible: nominal tension"), "{reason}");
+    assert!(
+        reason.starts_with("landing spline infeasible: nominal tension"),
+        "{reason}"
+    );
     assert!(r.phases.iter().any(|p| p.name == "abort" && !p.ok));
     assert!(r.touchdown.is_none());
 }

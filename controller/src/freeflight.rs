@@ -25,7 +25,11 @@ pub struct PositionGains {
 
 impl Default for PositionGains {
     fn default() -> Self {
-        Self { kp: [6.0, 6.0, 9.0], kd: [4.5, 4.5, 6.0], max_tilt_deg: 30.0 }
+        Self {
+            kp: [6.0, 6.0, 9.0],
+            kd: [4.5, 4.5, 6.0],
+            max_tilt_deg: 30.0,
+        }
     }
 }
 
@@ -49,9 +53,20 @@ pub struct PositionSpline {
 
 impl PositionSpline {
     /// A line flown at about `speed_mps` on average (at least `min_s`).
-    pub fn at_speed(start: Vector3<f64>, end: Vector3<f64>, speed_mps: f64, min_s: f64, yaw_rad: f64) -> Self {
+    pub fn at_speed(
+        start: Vector3<f64>,
+        end: Vector3<f64>,
+        speed_mps: f64,
+        min_s: f64,
+        yaw_rad: f64,
+    ) -> Self {
         let duration_s = ((end - start).norm() / speed_mps.max(1e-3)).max(min_s);
-        Self { start, end, duration_s, yaw_rad }
+        Self {
+            start,
+            end,
+            duration_s,
+            yaw_rad,
+        }
     }
     pub fn sample(&self, t_s: f64) -> PositionReference {
         let (s, ds, dds) = smoothstep9(t_s / self.duration_s);
@@ -104,8 +119,18 @@ mod tests {
 
     #[test]
     fn hovering_on_the_reference_thrusts_m_g_straight_up() {
-        let r = PositionReference { pos_world_m: Vector3::new(1.0, 2.0, 3.0), yaw_rad: 0.4, ..Default::default() };
-        let sp = position_control(1.2, &PositionGains::default(), &r.pos_world_m, &Vector3::zeros(), &r);
+        let r = PositionReference {
+            pos_world_m: Vector3::new(1.0, 2.0, 3.0),
+            yaw_rad: 0.4,
+            ..Default::default()
+        };
+        let sp = position_control(
+            1.2,
+            &PositionGains::default(),
+            &r.pos_world_m,
+            &Vector3::zeros(),
+            &r,
+        );
         assert!((sp.thrust_n - 1.2 * GRAVITY_MPS2).abs() < 1e-12);
         assert!((sp.world_from_body.column(2) + Vector3::z()).norm() < 1e-12);
     }
@@ -113,7 +138,10 @@ mod tests {
     #[test]
     fn tilt_is_limited_for_large_errors() {
         let g = PositionGains::default();
-        let r = PositionReference { pos_world_m: Vector3::new(50.0, 0.0, 0.0), ..Default::default() };
+        let r = PositionReference {
+            pos_world_m: Vector3::new(50.0, 0.0, 0.0),
+            ..Default::default()
+        };
         let sp = position_control(1.0, &g, &Vector3::zeros(), &Vector3::zeros(), &r);
         let z = sp.world_from_body.column(2);
         let tilt = (-z.z).acos().to_degrees();
@@ -124,7 +152,8 @@ mod tests {
 
     #[test]
     fn position_spline_is_rest_to_rest() {
-        let s = PositionSpline::at_speed(Vector3::zeros(), Vector3::new(3.0, 4.0, 0.0), 1.0, 1.0, 0.0);
+        let s =
+            PositionSpline::at_speed(Vector3::zeros(), Vector3::new(3.0, 4.0, 0.0), 1.0, 1.0, 0.0);
         assert!((s.duration_s - 5.0).abs() < 1e-12);
         assert_eq!(s.sample(0.0).vel_world_mps, Vector3::zeros());
         assert!((s.sample(5.0).pos_world_m - s.end).norm() < 1e-12);

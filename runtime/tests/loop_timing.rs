@@ -88,7 +88,11 @@ fn loop_summary_reports_rate_lateness_compute_and_misses() {
     let t0 = 1_000_000_000;
     // 1001 ticks on the grid, lateness 10 µs except every 100th at 100 µs.
     for k in 0..=1000u64 {
-        let late = if k.is_multiple_of(100) { 100_000 } else { 10_000 };
+        let late = if k.is_multiple_of(100) {
+            100_000
+        } else {
+            10_000
+        };
         let t = tick(k, t0 + k * PERIOD_NS, late, 0);
         s.record_tick(&t);
         s.record_compute(&t, t.woke_ns + 50_000);

@@ -169,7 +169,8 @@ impl Plant {
 
     /// Where the hanging hook is (cable slack and vertical), world frame, m.
     pub fn hook_world_m(&self) -> Vector3<f64> {
-        let att = self.state.pos_world_m + self.state.world_from_body * Vector3::from(self.p.vehicle.tether_attach_body_m);
+        let att = self.state.pos_world_m
+            + self.state.world_from_body * Vector3::from(self.p.vehicle.tether_attach_body_m);
         att - self.p.tether.length_m * Vector3::z()
     }
 
