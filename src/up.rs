@@ -3,20 +3,26 @@
 //! It removes the remains of earlier runs (`cleanup_stale_runs`), writes the run's
 //! effective configuration to a file every process loads, spawns `incline-sim`,
 //! `incline-estimator` and `incline-controller` with a unique service prefix (each
-//! in its own process group, so a terminal's Ctrl-C reaches only the launcher),
-//! waits until each prints `ready`, measures the timer baseline with the
-//! controller's real-time setting while they wait, then starts the run (one
+//! in its own process group, so a terminal's Ctrl-C reaches only the launcher) and,
+//! on the MAVLink motor path (the default), `incline-bridge` (controller →
+//! `motor_command` → bridge → MAVLink over UDP loopback → the sim's autopilot
+//! stand-in), waits until each prints `ready` (the bridge: writes its ready file),
+//! measures the timer baseline with the controller's real-time setting while they
+//! wait, waits (landing) until the sim reports its stand-in armed in OFFBOARD (the
+//! controller streams its hover command meanwhile), then starts the run (one
 //! CLOCK_MONOTONIC start instant for all, see [`crate::proc`]). It supervises until
 //! the sim reports the scenario's end, Ctrl-C/SIGTERM, `--duration`, or the death
 //! of any process (named in the message and in `failures`), then stops everything
-//! (stdin `stop`, SIGKILL after a grace period), removes what dead processes left
+//! (stdin `stop`; SIGTERM for the bridge; SIGKILL after a grace period), removes what dead processes left
 //! in shared memory (`cleanup_stale`), reads each process's summary and prints the
 //! outcome and the timing table, and writes the JSON report.
 //!
 //! Knobs that have no config key yet (environment): `INCLINE_UP_RT=off` runs every
 //! loop on the normal scheduler, unpinned, without the dma-latency hold;
 //! `INCLINE_UP_BASELINE_S` (default 2) is the length of the timer probe;
-//! `INCLINE_BIN_DIR` is where the process binaries are (default: next to `incline`).
+//! `INCLINE_BIN_DIR` is where the process binaries are (default: next to `incline`);
+//! `INCLINE_UP_MOTOR_PATH=shm` keeps the old path (the sim reads `motor_command`
+//! directly, no bridge; default `mavlink`).
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Write};
@@ -38,7 +44,7 @@ use crate::proc::summary::{
     AfterMotorsOffRecord, Outcome, PhaseSpan, ProcSummary, RtSummary, TakeoffRecord,
     TouchdownRecord,
 };
-use crate::proc::{mission_start_ns, ScenarioArg};
+use crate::proc::{mission_start_ns, MotorPath, ScenarioArg};
 use crate::report::Analysis;
 
 /// Every run's service prefix starts with this.
@@ -49,6 +55,15 @@ pub const PROCESSES: [(&str, &str); 3] = [
     ("estimator", "incline-estimator"),
     ("controller", "incline-controller"),
 ];
+/// The MAVLink bridge (fourth process on the MAVLink path): (name, binary).
+pub const BRIDGE: (&str, &str) = ("bridge", "incline-bridge");
+/// The topic the bridge publishes the autopilot's IMU on (the estimator keeps the
+/// sim's `imu`).
+const BRIDGE_IMU_TOPIC: &str = "imu_autopilot";
+const BRIDGE_PRIORITY: u8 = 60;
+const BRIDGE_CPU: usize = 1;
+/// The stand-in not armed in OFFBOARD this long after everything was ready: failure.
+const ARM_TIMEOUT: Duration = Duration::from_secs(15);
 /// A process that has not printed `ready` by then is a failure.
 const READY_TIMEOUT: Duration = Duration::from_secs(30);
 /// Grace period between `stop` and SIGKILL.
@@ -110,7 +125,13 @@ pub struct Latencies {
     pub mocap: HopSummary,
     pub estimate: HopSummary,
     pub motor_command: HopSummary,
-    /// Sensor (IMU) sample → motor command taken by the plant.
+    /// Bridge: motor command published → SET_ACTUATOR_CONTROL_TARGET sent on UDP
+    /// (MAVLink path only; zero counts otherwise).
+    pub motor_command_to_udp: HopSummary,
+    /// Bridge ↔ autopilot TIMESYNC round trip.
+    pub timesync_rtt: LatencySummary,
+    /// Sensor (IMU) sample → motor command taken by the plant (on the MAVLink path:
+    /// → the stand-in's setpoint applied by the plant).
     pub end_to_end: LatencySummary,
 }
 
@@ -127,6 +148,10 @@ pub struct EstimatorFigures {
 #[derive(Clone, Debug, Serialize)]
 pub struct UpReport {
     pub scenario: &'static str,
+    /// `mavlink` (controller → bridge → MAVLink → stand-in) or `shm`.
+    pub motor_path: &'static str,
+    /// Ready → stand-in armed in OFFBOARD, as the sim reported it, s.
+    pub autopilot_armed_after_s: Option<f64>,
     pub success: bool,
     pub landed: bool,
     pub touchdown: Option<TouchdownRecord>,
@@ -151,6 +176,14 @@ pub struct UpReport {
     pub restarts: BTreeMap<String, u64>,
     /// iceoryx2 files of the run still present after the cleanup (should be empty).
     pub leftover_files: Vec<String>,
+}
+
+/// The motor-command path (`INCLINE_UP_MOTOR_PATH`, default MAVLink).
+pub fn motor_path() -> MotorPath {
+    match std::env::var("INCLINE_UP_MOTOR_PATH").as_deref() {
+        Ok("shm") => MotorPath::Shm,
+        _ => MotorPath::Mavlink,
+    }
 }
 
 fn rt_off() -> bool {
@@ -188,6 +221,8 @@ struct Proc {
     child: Child,
     stdin: Option<ChildStdin>,
     summary_path: PathBuf,
+    /// The bridge: ready once this file exists; stopped with SIGTERM.
+    ready_file: Option<PathBuf>,
     ready: bool,
     status: Option<ExitStatus>,
     seen_alive: Instant,
@@ -226,6 +261,8 @@ struct Supervisor {
     failures: Vec<Failure>,
     mission_start_ns: Option<u64>,
     done: bool,
+    /// The sim's `armed <s>`.
+    armed_after_s: Option<f64>,
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -256,6 +293,11 @@ impl Supervisor {
         while let Ok(l) = self.lines.try_recv() {
             if let Line::Text(i, text) = l {
                 self.on_line(i, &text);
+            }
+        }
+        for p in &mut self.procs {
+            if !p.ready && p.ready_file.as_ref().is_some_and(|f| f.exists()) {
+                p.ready = true;
             }
         }
         let mut healthy = true;
@@ -301,6 +343,14 @@ impl Supervisor {
                 println!("incline up: t = {t} s  phase {phase}");
             }
             Some("done") if name == "sim" => self.done = true,
+            Some("armed") if name == "sim" => {
+                let t = words
+                    .next()
+                    .and_then(|w| w.parse::<f64>().ok())
+                    .unwrap_or(0.0);
+                println!("incline up: autopilot stand-in armed in OFFBOARD {t:.2} s after ready");
+                self.armed_after_s = Some(t);
+            }
             _ => println!("[{name}] {text}"),
         }
     }
@@ -319,6 +369,8 @@ impl Supervisor {
             p.stop_sent = true;
             if let Some(mut s) = p.stdin.take() {
                 let _ = writeln!(s, "stop").and_then(|_| s.flush());
+            } else if p.ready_file.is_some() && p.status.is_none() {
+                terminate(&p.child);
             }
         }
         let deadline = Instant::now() + STOP_GRACE;
@@ -356,6 +408,48 @@ impl Drop for Supervisor {
     }
 }
 
+extern "C" {
+    // From the C library every Rust program on Linux links (kill(2)).
+    fn kill(pid: i32, sig: i32) -> i32;
+}
+
+/// SIGTERM to a child that is not reaped yet (so the pid is still ours).
+fn terminate(child: &Child) {
+    // SAFETY: kill(2) has no memory preconditions; the pid is an unreaped child.
+    unsafe {
+        kill(child.id() as i32, 15);
+    }
+}
+
+/// Spawns the bridge (no stdin/stdout protocol: ready file, SIGTERM, exit status).
+fn spawn_bridge(
+    bin: &Path,
+    args: &[String],
+    ready_file: PathBuf,
+    timing_path: PathBuf,
+) -> anyhow::Result<Proc> {
+    use std::os::unix::process::CommandExt;
+    let child = Command::new(bin)
+        .args(args)
+        .process_group(0)
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting bridge ({})", bin.display()))?;
+    Ok(Proc {
+        name: BRIDGE.0,
+        child,
+        stdin: None,
+        summary_path: timing_path,
+        ready_file: Some(ready_file),
+        ready: false,
+        status: None,
+        seen_alive: Instant::now(),
+        stop_sent: false,
+    })
+}
+
 fn spawn(
     idx: usize,
     name: &'static str,
@@ -390,6 +484,7 @@ fn spawn(
         stdin: child.stdin.take(),
         child,
         summary_path,
+        ready_file: None,
         ready: false,
         status: None,
         seen_alive: Instant::now(),
@@ -442,7 +537,9 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         failures: Vec::new(),
         mission_start_ns: None,
         done: false,
+        armed_after_s: None,
     };
+    let path = motor_path();
     for (i, (name, bin)) in PROCESSES.iter().enumerate() {
         let summary_path = run_dir.join(format!("{name}.json"));
         let mut args = vec![
@@ -458,6 +555,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             std::process::id().to_string(),
             "--spin-us".into(),
             SPIN_US.to_string(),
+            "--motor-path".into(),
+            path.name().into(),
         ];
         if rt_off() {
             args.extend(["--priority", "0", "--cpu", "-1", "--no-dma"].map(String::from));
@@ -470,6 +569,37 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         sup.procs.push(p);
     }
     drop(tx);
+    if path == MotorPath::Mavlink {
+        let mut args = vec![
+            "--config".to_string(),
+            config_path.display().to_string(),
+            "--prefix".into(),
+            prefix.clone(),
+            "--ready-file".into(),
+            run_dir.join("bridge.ready").display().to_string(),
+            "--timing-out".into(),
+            run_dir.join("bridge-timing.json").display().to_string(),
+            "--imu-topic".into(),
+            BRIDGE_IMU_TOPIC.into(),
+            "--parent-pid".into(),
+            std::process::id().to_string(),
+        ];
+        if !rt_off() {
+            args.extend([
+                "--rt-priority".into(),
+                BRIDGE_PRIORITY.to_string(),
+                "--cpu".into(),
+                BRIDGE_CPU.to_string(),
+            ]);
+        }
+        let p = spawn_bridge(
+            &bins.join(BRIDGE.1),
+            &args,
+            run_dir.join("bridge.ready"),
+            run_dir.join("bridge-timing.json"),
+        )?;
+        sup.procs.push(p);
+    }
     println!(
         "incline up: run {prefix}: {}",
         sup.procs
@@ -526,6 +656,29 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         baseline = probe.join().unwrap_or_default();
     }
 
+    // The mission must not start before the autopilot accepts the commands.
+    if end.is_none() && path == MotorPath::Mavlink && opts.scenario == ScenarioArg::Landing {
+        let arm_by = Instant::now() + ARM_TIMEOUT;
+        while end.is_none() && sup.armed_after_s.is_none() {
+            if !sup.poll(POLL) {
+                end = Some(End::Failed);
+            } else if rt::termination_requested() {
+                end = Some(End::Interrupted);
+            } else if Instant::now() > arm_by {
+                sup.failures.push(Failure {
+                    process: BRIDGE.0.into(),
+                    at_s: 0.0,
+                    what: format!(
+                        "the autopilot stand-in was not armed in OFFBOARD within {} s",
+                        ARM_TIMEOUT.as_secs()
+                    ),
+                    detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
+                });
+                end = Some(End::Failed);
+            }
+        }
+    }
+
     // Run.
     if end.is_none() {
         let start_ns = monotonic_ns() + 50_000_000;
@@ -572,8 +725,14 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let summaries: BTreeMap<&'static str, ProcSummary> = sup
         .procs
         .iter()
+        .filter(|p| p.ready_file.is_none())
         .filter_map(|p| ProcSummary::read(&p.summary_path).ok().map(|s| (p.name, s)))
         .collect();
+    let bridge = sup
+        .procs
+        .iter()
+        .find(|p| p.ready_file.is_some())
+        .and_then(|p| BridgeTiming::read(&p.summary_path));
     let _ = std::fs::remove_dir_all(&run_dir);
 
     let point = Vector3::from(cfg.landing.point_m);
@@ -592,17 +751,73 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         },
     };
     let failures = std::mem::take(&mut sup.failures);
+    let run = RunFacts {
+        end,
+        prefix,
+        motor_path: path,
+        armed_after_s: sup.armed_after_s,
+        control_period_s: cfg.sim.control_period_s,
+    };
     Ok(build_report(
-        opts, end, prefix, summaries, base, analysis, failures, leftovers, wall,
+        opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
     ))
+}
+
+/// What the report takes from the bridge's timing file (`BridgeReport`).
+#[derive(Clone, Debug, Default, serde::Deserialize)]
+#[serde(default)]
+struct BridgeTiming {
+    motor_command_to_udp_send_us: HopSummary,
+    timesync_rtt_us: LatencySummary,
+    event_loop: LoopSummary,
+    /// Its top-level counters (every unsigned integer field).
+    #[serde(skip)]
+    counters: BTreeMap<String, u64>,
+}
+
+impl BridgeTiming {
+    fn read(path: &Path) -> Option<BridgeTiming> {
+        let text = std::fs::read_to_string(path).ok()?;
+        let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+        let mut t: BridgeTiming = serde_json::from_value(v.clone()).ok()?;
+        if let Some(obj) = v.as_object() {
+            for (k, x) in obj {
+                if let Some(n) = x.as_u64() {
+                    t.counters.insert(k.clone(), n);
+                }
+            }
+            for group in ["io", "decode"] {
+                for (k, x) in obj
+                    .get(group)
+                    .and_then(|g| g.as_object())
+                    .into_iter()
+                    .flatten()
+                {
+                    if let Some(n) = x.as_u64() {
+                        t.counters.insert(format!("{group}_{k}"), n);
+                    }
+                }
+            }
+        }
+        Some(t)
+    }
+}
+
+/// Facts of the run the report needs besides the summaries.
+struct RunFacts {
+    end: End,
+    prefix: String,
+    motor_path: MotorPath,
+    armed_after_s: Option<f64>,
+    control_period_s: f64,
 }
 
 #[allow(clippy::too_many_arguments)]
 fn build_report(
     opts: &UpOptions,
-    end: End,
-    prefix: String,
+    run: RunFacts,
     summaries: BTreeMap<&'static str, ProcSummary>,
+    bridge: Option<BridgeTiming>,
     baseline: Baseline,
     analysis: Analysis,
     failures: Vec<Failure>,
@@ -620,8 +835,15 @@ fn build_report(
     let abort_reason = summaries
         .get("controller")
         .and_then(|s| s.abort_reason.clone());
+    let RunFacts {
+        end,
+        prefix,
+        motor_path,
+        armed_after_s,
+        control_period_s,
+    } = run;
     let ratio = |x: f64, b: f64| if b > 0.0 { x / b } else { 0.0 };
-    let timing = summaries
+    let mut timing: BTreeMap<String, LoopTiming> = summaries
         .iter()
         .map(|(name, s)| {
             let l = s.timing.wakeup_lateness_us;
@@ -637,6 +859,31 @@ fn build_report(
             )
         })
         .collect();
+    if let Some(b) = &bridge {
+        let l = b.event_loop.wakeup_lateness_us;
+        let (fifo_priority, cpu) = if rt_off() {
+            (None, None)
+        } else {
+            (Some(BRIDGE_PRIORITY), Some(BRIDGE_CPU))
+        };
+        timing.insert(
+            BRIDGE.0.into(),
+            LoopTiming {
+                summary: b.event_loop,
+                period_us: control_period_s * 1e6,
+                ratio_p50: ratio(l.p50, baseline.wakeup_lateness_us.p50),
+                ratio_p99: ratio(l.p99, baseline.wakeup_lateness_us.p99),
+                rt: RtSummary {
+                    fifo_priority,
+                    cpu,
+                    dma_latency_held: fifo_priority.is_some(),
+                    memory_locked: false,
+                    spin_us: 0,
+                    warnings: Vec::new(),
+                },
+            },
+        );
+    }
     let hop = |proc_name: &str, topic: &str| {
         summaries
             .get(proc_name)
@@ -648,6 +895,14 @@ fn build_report(
         mocap: hop("estimator", crate::proc::topic::MOCAP),
         estimate: hop("controller", crate::proc::topic::ESTIMATE),
         motor_command: hop("sim", crate::proc::topic::MOTOR_COMMAND),
+        motor_command_to_udp: bridge
+            .as_ref()
+            .map(|b| b.motor_command_to_udp_send_us)
+            .unwrap_or_default(),
+        timesync_rtt: bridge
+            .as_ref()
+            .map(|b| b.timesync_rtt_us)
+            .unwrap_or_default(),
         end_to_end: summaries
             .get("sim")
             .and_then(|s| s.end_to_end_us)
@@ -667,6 +922,8 @@ fn build_report(
         };
     UpReport {
         scenario: opts.scenario.name(),
+        motor_path: motor_path.name(),
+        autopilot_armed_after_s: armed_after_s,
         success,
         landed,
         touchdown: outcome.touchdown,
@@ -694,9 +951,14 @@ fn build_report(
         counters: summaries
             .iter()
             .map(|(n, s)| (n.to_string(), s.counters.clone()))
+            .chain(bridge.map(|b| (BRIDGE.0.to_string(), b.counters)))
             .collect(),
         failures,
-        restarts: PROCESSES.iter().map(|(n, _)| (n.to_string(), 0)).collect(),
+        restarts: PROCESSES
+            .iter()
+            .chain((motor_path == MotorPath::Mavlink).then_some(&BRIDGE))
+            .map(|(n, _)| (n.to_string(), 0))
+            .collect(),
         leftover_files: leftovers,
     }
 }
@@ -704,10 +966,11 @@ fn build_report(
 /// The outcome and the timing table.
 pub fn print_report(r: &UpReport) {
     println!(
-        "incline up: {} {} ({}), {:.2} s mission time, {:.1} s wall",
+        "incline up: {} {} ({}, motor path {}), {:.2} s mission time, {:.1} s wall",
         r.scenario,
         if r.success { "SUCCEEDED" } else { "FAILED" },
         r.ended,
+        r.motor_path,
         r.sim_time_s,
         r.wall_time_s
     );
@@ -806,6 +1069,7 @@ pub fn print_report(r: &UpReport) {
         ("mocap → estimator", &l.mocap),
         ("estimate → controller", &l.estimate),
         ("motor command → sim", &l.motor_command),
+        ("motor command → UDP (bridge)", &l.motor_command_to_udp),
     ] {
         println!(
             "  {:<34} {:>7.1} {:>6.1} {:>17.1} {:>6.1}",
@@ -820,6 +1084,12 @@ pub fn print_report(r: &UpReport) {
         "  end to end (IMU sample → plant)    p50 {:.1}  p99 {:.1}  max {:.1}",
         l.end_to_end.p50, l.end_to_end.p99, l.end_to_end.max
     );
+    if r.motor_path == "mavlink" {
+        println!(
+            "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
+            l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count
+        );
+    }
     if !r.leftover_files.is_empty() {
         println!("  WARNING: leftover iceoryx2 files: {:?}", r.leftover_files);
     }

@@ -213,6 +213,18 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
         );
     }
     assert!(r["latency_us"]["end_to_end"]["p50"].as_f64() > Some(0.0));
+    // The default motor path: controller → bridge → MAVLink → the sim's stand-in.
+    assert_eq!(r["motor_path"], "mavlink");
+    assert!(r["autopilot_armed_after_s"].is_number());
+    assert!(
+        r["latency_us"]["motor_command_to_udp"]["receive_minus_publish"]["count"].as_u64()
+            > Some(0)
+    );
+    assert!(r["latency_us"]["timesync_rtt"]["count"].as_u64() > Some(0));
+    assert!(r["timing"]["bridge"]["rate_hz"].is_number());
+    assert!(r["counters"]["bridge"]["setpoints_sent"].as_u64() > Some(0));
+    assert!(r["counters"]["sim"]["standin_setpoints_received"].as_u64() > Some(0));
+    assert_eq!(r["counters"]["sim"]["failsafe_ticks"], 0);
     assert!(r["baseline"]["p50"].is_number());
     assert!(r["baseline"]["count"].as_u64() > Some(0));
     assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));

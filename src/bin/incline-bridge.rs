@@ -48,10 +48,17 @@ struct Args {
     /// CPU to pin the bridge to.
     #[arg(long)]
     cpu: Option<usize>,
+    /// The launcher's pid: exit at once if it is already gone, and get SIGTERM when
+    /// it dies (as the other processes of `incline up`).
+    #[arg(long)]
+    parent_pid: Option<u32>,
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if args.parent_pid.is_some() {
+        incline::proc::die_with_parent(args.parent_pid);
+    }
     let cfg = match Config::load(args.config.as_deref(), &args.sets) {
         Ok(c) => c,
         Err(e) => {

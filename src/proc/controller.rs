@@ -12,6 +12,13 @@
 //! Stale estimate (none newer than [`ESTIMATE_TIMEOUT`]): the last command is held
 //! for [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted.
 //! Nothing in the loop allocates, logs or blocks.
+//!
+//! On the MAVLink motor path ([`MotorPath::Mavlink`]) the bridge arms the autopilot
+//! only after it has streamed fresh commands for a while, so from `ready` until the
+//! mission's first tick the loop publishes the scenario's initial command (the
+//! plant's initial rotor speeds; the sim holds the vehicle still meanwhile) without
+//! stepping the law: the mission clock starts only at the mission start, as on the
+//! shared-memory path.
 
 use std::time::Duration;
 
@@ -23,8 +30,10 @@ use incline_runtime::stats::{HopLatency, LoopStats};
 
 use super::sim::{finish_hlog, start_hlog};
 use super::summary::{ProcSummary, RtSummary};
-use super::{announce, die_with_parent, mission_start_ns, topic, Control, ProcArgs, ProcError};
-use crate::closed_loop::estimate_state;
+use super::{
+    announce, die_with_parent, mission_start_ns, topic, Control, MotorPath, ProcArgs, ProcError,
+};
+use crate::closed_loop::{estimate_state, initial_state};
 use crate::config::Config;
 
 /// An estimate older than this (by its publish time) is stale.
@@ -39,6 +48,9 @@ pub struct ControllerNode {
     mission_start_ns: u64,
     period_us: f64,
     last_cmd: MotorCommand,
+    /// Published before the mission starts on the MAVLink path.
+    hold_cmd: MotorCommand,
+    hold_ticks: u64,
     stale_since_ns: Option<u64>,
     pub stats: LoopStats,
     est_hop: HopLatency,
@@ -68,6 +80,29 @@ impl ControllerNode {
         )
         .map_err(anyhow::Error::from)?;
         let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+        let truth = incline_controller::analysis::analyze(
+            &cfg.vehicle,
+            &cfg.slope,
+            &cfg.tether,
+            nalgebra::Vector3::from(cfg.landing.point_m),
+        )
+        .map_err(anyhow::Error::from)?;
+        let s0 = initial_state(cfg, &ctl, &truth, scenario);
+        let landing = scenario == Scenario::Landing;
+        let hold_cmd = MotorCommand {
+            rotor_speed_radps: if landing {
+                s0.rotor_speed_radps
+            } else {
+                [0.0; 4]
+            },
+            armed: u8::from(landing),
+            phase: if landing {
+                Phase::Hover as u8
+            } else {
+                Phase::MotorsOff as u8
+            },
+            ..Default::default()
+        };
         Ok(ControllerNode {
             ctl,
             est_sub: ctx.subscriber(topic::ESTIMATE, ESTIMATE_TIMEOUT)?,
@@ -75,6 +110,8 @@ impl ControllerNode {
             mission_start_ns,
             period_us: cfg.sim.control_period_s * 1e6,
             last_cmd: MotorCommand::default(),
+            hold_cmd,
+            hold_ticks: 0,
             stale_since_ns: None,
             stats: LoopStats::new(period),
             est_hop: HopLatency::new(),
@@ -141,6 +178,46 @@ impl ControllerNode {
         self.stats.record_compute(tick, monotonic_ns());
     }
 
+    /// Before the mission (MAVLink path): publishes the scenario's initial command
+    /// stamped with this tick's wake-up time; the law is not stepped.
+    pub fn hold_tick(&mut self, tick: &Tick) {
+        let cmd = MotorCommand {
+            header: Header {
+                sample_time_ns: tick.woke_ns,
+                ..Default::default()
+            },
+            ..self.hold_cmd
+        };
+        self.hold_ticks += 1;
+        self.publish_errors += u64::from(self.publish(cmd).is_err());
+    }
+
+    /// `phase_ns` after the IMU instant `anchor_ns`, on the control period's grid, not
+    /// before the mission start.
+    fn grid_deadline(&self, anchor_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
+        let mut first = anchor_ns + phase_ns;
+        if first < self.mission_start_ns {
+            let behind = self.mission_start_ns - first;
+            first += behind.div_ceil(period_ns) * period_ns;
+        }
+        first
+    }
+
+    /// [`Self::first_deadline`] without waiting: `Some` once an estimate has arrived
+    /// (or, without one, from the mission start + 1 s on, the mission start).
+    pub fn poll_first_deadline(
+        &mut self,
+        period_ns: u64,
+        phase_ns: u64,
+        now_ns: u64,
+    ) -> Option<u64> {
+        if let Ok(Some(f)) = self.est_sub.latest() {
+            return Some(self.grid_deadline(f.msg.header.sample_time_ns, period_ns, phase_ns));
+        }
+        (now_ns >= self.mission_start_ns + 1_000_000_000)
+            .then(|| self.grid_deadline(self.mission_start_ns, period_ns, phase_ns))
+    }
+
     /// The first deadline: `phase_ns` after an IMU instant (the sample time of an
     /// estimate that arrives during the warm-up), on the control period's grid, not
     /// before the mission start. Waits (event-driven) for that estimate; without one
@@ -155,12 +232,7 @@ impl ControllerNode {
                 break;
             }
         }
-        let mut first = anchor + phase_ns;
-        if first < self.mission_start_ns {
-            let behind = self.mission_start_ns - first;
-            first += behind.div_ceil(period_ns) * period_ns;
-        }
-        first
+        self.grid_deadline(anchor, period_ns, phase_ns)
     }
 
     fn publish(&mut self, cmd: MotorCommand) -> Result<u64, IpcError> {
@@ -195,6 +267,7 @@ impl ControllerNode {
             ("estimates_received", self.est_sub.received()),
             ("estimates_missed", self.est_sub.missed()),
             ("commands_published", self.cmd_pub.seq()),
+            ("hold_commands_published", self.hold_ticks),
         ] {
             s.counters.insert(k.into(), v);
         }
@@ -215,11 +288,18 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let ctx = Context::with_name(&args.prefix, "controller")?;
     let mut node = ControllerNode::new(&ctx, &cfg, scenario, 0)?;
     announce("ready");
-    if let Some(start_ns) = control.wait_start() {
-        node.mission_start_ns = mission_start_ns(&cfg, start_ns);
-        let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+    let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+    let period_ns = period.as_nanos() as u64;
+    let phase_ns = args.phase_us * 1000;
+    let first = match args.motor_path {
+        MotorPath::Shm => control.wait_start().map(|start_ns| {
+            node.mission_start_ns = mission_start_ns(&cfg, start_ns);
+            node.first_deadline(period_ns, phase_ns, &control)
+        }),
+        MotorPath::Mavlink => hold_until_mission(&mut node, &cfg, &control, &rt_cfg, phase_ns),
+    };
+    if let Some(first) = first {
         let mut pacer = PeriodicLoop::with_config(period, &rt_cfg);
-        let first = node.first_deadline(period.as_nanos() as u64, args.phase_us * 1000, &control);
         pacer.start_at(first);
         let flush_every = (1.0 / cfg.sim.control_period_s).round().max(1.0) as u64;
         while !control.stop_requested() {
@@ -246,4 +326,34 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     }
     drop(rt);
     Ok(())
+}
+
+/// The MAVLink path before the mission: [`ControllerNode::hold_tick`] every control
+/// period from now until the period before the mission's first deadline, which it
+/// returns (`None` on stop).
+fn hold_until_mission(
+    node: &mut ControllerNode,
+    cfg: &Config,
+    control: &Control,
+    rt_cfg: &incline_runtime::rt::RtConfig,
+    phase_ns: u64,
+) -> Option<u64> {
+    let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+    let period_ns = period.as_nanos() as u64;
+    let mut pacer = PeriodicLoop::with_config(period, rt_cfg);
+    let mut first: Option<u64> = None;
+    while !control.stop_requested() {
+        let tick = pacer.wait_next();
+        if first.is_some_and(|f| tick.deadline_ns + period_ns > f) {
+            return first;
+        }
+        node.hold_tick(&tick);
+        if first.is_none() {
+            if let Some(start_ns) = control.start_ns() {
+                node.mission_start_ns = mission_start_ns(cfg, start_ns);
+                first = node.poll_first_deadline(period_ns, phase_ns, tick.woke_ns);
+            }
+        }
+    }
+    None
 }

@@ -3,8 +3,10 @@
 //! plus a loop body that the binaries call and the tests drive).
 //!
 //! Data flow over iceoryx2 topics of one run prefix:
-//! sim → `mocap`, `imu` → estimator → `estimate` → controller → `motor_command` → sim
-//! (until the bridge exists); the sim also publishes `ground_truth`.
+//! sim → `mocap`, `imu` → estimator → `estimate` → controller → `motor_command` →
+//! either `incline-bridge` → MAVLink (UDP) → the sim's autopilot stand-in
+//! ([`MotorPath::Mavlink`], the default) or the sim directly ([`MotorPath::Shm`]); the
+//! sim also publishes `ground_truth`.
 //!
 //! Supervision protocol with the launcher ([`crate::up`]), over the child's pipes:
 //! - the child prints `ready` on stdout once its ports exist;
@@ -14,7 +16,8 @@
 //! - `stop`, or the end of stdin (the launcher exited or was killed), SIGINT or SIGTERM
 //!   make the child leave its loop, write its summary (JSON, [`summary`]) and exit;
 //! - the sim prints `phase <name> <t_s>` when the mission phase changes and `done`
-//!   when the scenario has reached its end condition.
+//!   when the scenario has reached its end condition; on the MAVLink path it prints
+//!   `armed <s>` once its autopilot stand-in is armed in OFFBOARD (s since `ready`).
 //!
 //! Each child also asks the kernel for SIGTERM when the launcher dies
 //! (PR_SET_PDEATHSIG), so no process outlives a `kill -9` of the launcher.
@@ -67,6 +70,26 @@ impl ScenarioArg {
     }
 }
 
+/// Where the plant's rotor speeds come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MotorPath {
+    /// The controller's `motor_command` topic, read by the sim directly.
+    Shm,
+    /// The sim's autopilot stand-in, fed by `incline-bridge` over MAVLink; the
+    /// controller streams its hover command from `ready` on so the bridge can switch
+    /// the stand-in to OFFBOARD and arm it before the mission starts.
+    Mavlink,
+}
+
+impl MotorPath {
+    pub fn name(self) -> &'static str {
+        match self {
+            MotorPath::Shm => "shm",
+            MotorPath::Mavlink => "mavlink",
+        }
+    }
+}
+
 /// Command line shared by the three process binaries.
 #[derive(Clone, Debug, clap::Parser)]
 pub struct ProcArgs {
@@ -109,6 +132,9 @@ pub struct ProcArgs {
     /// fresh estimate is waiting at each tick.
     #[arg(long, default_value_t = 300)]
     pub phase_us: u64,
+    /// Sim and controller: the motor-command path (see [`MotorPath`]).
+    #[arg(long, value_enum, default_value = "mavlink")]
+    pub motor_path: MotorPath,
 }
 
 impl ProcArgs {

@@ -13,10 +13,19 @@
 //! take the newest motor command for the next interval; compare a new state
 //! estimate with the truth at its sample time; record timing.
 //!
-//! Motor-command failsafe: the newest command is held while it is fresh; when none
-//! has been published for `COMMAND_TIMEOUT` (never, after the mission started, or
-//! stale after a controller death) the rotors are stopped (disarmed) until a fresh
-//! command arrives. Ticks in failsafe are counted (`failsafe_ticks`).
+//! Motor-command paths (`--motor-path`):
+//! - `mavlink` (default): the rotor speeds are what the PX4-style autopilot stand-in
+//!   ([`StandInLink`], listening on `sim.autopilot_url`) applies from the bridge's
+//!   SET_ACTUATOR_CONTROL_TARGET; every IMU sample also goes to it (HIGHRES_IMU), and
+//!   it is polled once per tick (and every few ms before the start). Disarmed: rotors
+//!   stopped; its offboard-loss failsafe applies when it engages (ticks counted as
+//!   `failsafe_ticks`). Once it is armed in OFFBOARD the sim prints `armed <s>`.
+//!   The controller's `motor_command` topic still gives the mission phase the judge
+//!   follows, never the rotor speeds.
+//! - `shm`: the newest `motor_command` is held while it is fresh; when none has been
+//!   published for `COMMAND_TIMEOUT` (never, after the mission started, or stale
+//!   after a controller death) the rotors are stopped (disarmed) until a fresh
+//!   command arrives. Ticks in failsafe are counted (`failsafe_ticks`).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -36,7 +45,10 @@ use nalgebra::Vector3;
 
 use super::judge::{ErrorSums, Judge};
 use super::summary::ProcSummary;
-use super::{announce, die_with_parent, topic, warmup_steps, Control, ProcArgs, ProcError};
+use super::{
+    announce, die_with_parent, topic, warmup_steps, Control, MotorPath, ProcArgs, ProcError,
+};
+use crate::autopilot_link::StandInLink;
 use crate::closed_loop::{initial_state, truth_state};
 use crate::config::Config;
 
@@ -93,6 +105,9 @@ pub struct SimNode {
     truth_pub: Publisher<GroundTruth>,
     cmd_sub: Subscriber<MotorCommand>,
     est_sub: Subscriber<StateEstimate>,
+    /// The autopilot stand-in on the MAVLink path.
+    link: Option<StandInLink>,
+    tick_woke_ns: u64,
     pub stats: LoopStats,
     cmd_hop: HopLatency,
     end_to_end: Latency,
@@ -111,7 +126,11 @@ impl SimNode {
     /// Returns true once the scenario has reached its end (the plant then stops).
     pub fn tick(&mut self, tick: &Tick) -> bool {
         self.stats.record_tick(tick);
+        self.tick_woke_ns = tick.woke_ns;
         if self.done {
+            if let Some(link) = self.link.as_mut() {
+                link.poll(tick.woke_ns);
+            }
             return true;
         }
         let elapsed_ns = tick.deadline_ns.saturating_sub(self.origin_ns);
@@ -172,6 +191,9 @@ impl SimNode {
                 );
                 self.truth_next = (self.truth_next + 1) % TRUTH_RING;
             }
+            if let Some(link) = self.link.as_mut() {
+                link.on_imu(self.tick_woke_ns, &imu);
+            }
             self.publish_errors += u64::from(self.imu_pub.publish(imu).is_err());
         }
     }
@@ -199,6 +221,10 @@ impl SimNode {
     }
 
     fn take_command(&mut self, tick: &Tick) {
+        if self.link.is_some() {
+            self.take_autopilot_command(tick);
+            return;
+        }
         if self.k <= self.warmup {
             return;
         }
@@ -232,6 +258,64 @@ impl SimNode {
         }
     }
 
+    /// The MAVLink path: the stand-in's rotor speeds; the phase from `motor_command`.
+    fn take_autopilot_command(&mut self, tick: &Tick) {
+        let Some(link) = self.link.as_mut() else {
+            return;
+        };
+        link.poll(monotonic_ns());
+        if let Ok(Some(f)) = self.cmd_sub.latest() {
+            if f.is_new {
+                self.cmd_hop.record(&f.msg.header, tick.woke_ns);
+            }
+            if self.k > self.warmup {
+                self.active.phase = phase_from_index(f.msg.phase).unwrap_or(self.active.phase);
+            }
+        }
+        if self.k <= self.warmup {
+            return;
+        }
+        let in_failsafe = link.state().failsafe.is_some();
+        if in_failsafe {
+            self.failsafe_ticks += 1;
+            if !self.in_failsafe {
+                self.failsafe_events += 1;
+            }
+        }
+        self.in_failsafe = in_failsafe;
+        match link.rotor_command() {
+            Some(w) => {
+                self.active.rotor_speed_radps = w;
+                self.active.armed = true;
+                self.had_command = true;
+            }
+            None => {
+                self.active.rotor_speed_radps = [0.0; 4];
+                self.active.armed = false;
+            }
+        }
+    }
+
+    /// True while the stand-in is armed in OFFBOARD (always false on the shm path).
+    pub fn autopilot_engaged(&self) -> bool {
+        self.link.as_ref().is_some_and(|l| {
+            let st = l.state();
+            st.armed && st.mode == incline_bridge::codec::Px4Mode::Offboard && st.failsafe.is_none()
+        })
+    }
+
+    /// Before the start: sleeps until a datagram arrives or `timeout`, then serves
+    /// the stand-in (without a link, just sleeps).
+    pub fn serve_link(&mut self, timeout: Duration) {
+        match self.link.as_mut() {
+            Some(link) => {
+                link.wait_readable(timeout);
+                link.poll(monotonic_ns());
+            }
+            None => std::thread::sleep(timeout),
+        }
+    }
+
     fn compare_estimate(&mut self) {
         let Ok(Some(e)) = self.est_sub.take_new() else {
             return;
@@ -246,12 +330,18 @@ impl SimNode {
     }
 
     pub fn summary(&self, rt: &super::summary::RtSummary, tick_us: u64) -> ProcSummary {
+        // On the MAVLink path the plant takes the stand-in's setpoint: its age at the
+        // poll that applied it is the sensor sample → plant latency.
+        let end_to_end = match &self.link {
+            Some(l) => l.setpoint_age(),
+            None => self.end_to_end.summary(),
+        };
         let mut s = ProcSummary {
             process: "sim".into(),
             rt: rt.clone(),
             period_us: tick_us as f64,
             timing: self.stats.summary(),
-            end_to_end_us: Some(self.end_to_end.summary()),
+            end_to_end_us: Some(end_to_end),
             outcome: Some(self.judge.outcome(&self.plant)),
             estimator_errors: Some(self.errors.summary()),
             ..Default::default()
@@ -270,6 +360,28 @@ impl SimNode {
             ("imu_published", self.imu_pub.seq()),
         ] {
             s.counters.insert(k.into(), v);
+        }
+        if let Some(l) = &self.link {
+            let st = l.standin().stats();
+            let c = l.counters();
+            for (k, v) in [
+                ("standin_setpoints_received", st.setpoints_received),
+                ("standin_setpoints_ignored", st.setpoints_ignored),
+                ("standin_setpoints_invalid", st.setpoints_invalid),
+                ("standin_commands_received", st.commands_received),
+                ("standin_commands_rejected", st.commands_rejected),
+                ("standin_imu_sent", st.imu_sent),
+                ("standin_timesync_replies", st.timesync_replies),
+                ("standin_mocap_received", st.mocap_received),
+                ("standin_failsafes", st.failsafes),
+                ("standin_datagrams_received", c.datagrams_received),
+                ("standin_frames_sent", c.frames_sent),
+                ("standin_sends_dropped", c.sends_dropped),
+                ("standin_send_errors", c.send_errors),
+                ("standin_malformed", l.standin().decode_stats().malformed()),
+            ] {
+                s.counters.insert(k.into(), v);
+            }
         }
         s
     }
@@ -353,6 +465,10 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
     let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
 
+    let link = match args.motor_path {
+        MotorPath::Mavlink => Some(StandInLink::from_config(&cfg).map_err(anyhow::Error::from)?),
+        MotorPath::Shm => None,
+    };
     let rt_cfg = args.rt_config(70, Some(0));
     let rt = rt_cfg.apply();
     let rt_summary = super::summary::RtSummary::from(&rt);
@@ -381,6 +497,8 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
         truth_pub: ctx.publisher(topic::GROUND_TRUTH)?,
         cmd_sub: ctx.subscriber(topic::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
         est_sub: ctx.subscriber(topic::ESTIMATE, Duration::from_millis(100))?,
+        link,
+        tick_woke_ns: 0,
         stats: LoopStats::new(Duration::from_nanos(tick_ns)),
         cmd_hop: HopLatency::new(),
         end_to_end: Latency::default(),
@@ -393,7 +511,22 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
         done: false,
     };
     announce("ready");
-    if let Some(start_ns) = control.wait_start() {
+    let ready_at = std::time::Instant::now();
+    let mut armed_announced = false;
+    let start = loop {
+        if control.stop_requested() {
+            break None;
+        }
+        if let Some(t) = control.start_ns() {
+            break Some(t);
+        }
+        node.serve_link(Duration::from_millis(5));
+        if !armed_announced && node.autopilot_engaged() {
+            armed_announced = true;
+            announce(&format!("armed {:.3}", ready_at.elapsed().as_secs_f64()));
+        }
+    };
+    if let Some(start_ns) = start {
         node.origin_ns = start_ns;
         let mut pacer = PeriodicLoop::with_config(Duration::from_nanos(tick_ns), &rt_cfg);
         pacer.start_at(start_ns + tick_ns);
@@ -412,7 +545,9 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
             }
         }
         // The scenario is over: the plant stands still until the launcher says stop.
-        control.wait_stop();
+        while !control.stop_requested() {
+            node.serve_link(Duration::from_millis(10));
+        }
     }
     let summary = node.summary(&rt_summary, args.tick_us);
     drop(node);
