@@ -339,7 +339,7 @@ impl Controller {
             landing.hover_tension_n,
             yaw,
         );
-        if !(landing.hover_tension_n > 0.0) {
+        if landing.hover_tension_n.is_nan() || landing.hover_tension_n <= 0.0 {
             return Err(ControllerError::BadHover(landing.hover_elevation_deg));
         }
         // Touchdown target pressed `press_m` into the slope: z_S·d = (h_R − h_A − press)/l.

@@ -127,7 +127,7 @@ pub fn outer_loop(
         - f_ln * d
         - m * (model.world_from_anchor * acc_anchor + a_radial * d);
     let thrust = f_star.norm();
-    if !(thrust > 1e-6) {
+    if thrust.is_nan() || thrust <= 1e-6 {
         return None;
     }
     let z_r = f_star / thrust;

@@ -20,6 +20,9 @@ pub struct EstimatorCounters {
     pub mocap_applied: u64,
     /// Inputs with a NaN/infinite field, or a quaternion far from unit norm; dropped.
     pub rejected_nonfinite: u64,
+    /// Finite inputs outside the sensor's range (gyro, accelerometer, mocap volume,
+    /// rotor speed); dropped.
+    pub rejected_out_of_range: u64,
     /// Inputs whose sample time is not after the previous one of the same kind
     /// (includes IMU samples older than the initializing mocap frame); dropped.
     pub rejected_out_of_order: u64,
@@ -76,6 +79,10 @@ pub struct Estimator {
 
 fn finite3(v: &[f64; 3]) -> bool {
     v.iter().all(|x| x.is_finite())
+}
+
+fn within(v: &[f64], limit: f64) -> bool {
+    v.iter().all(|x| x.abs() <= limit)
 }
 
 impl Estimator {
@@ -174,6 +181,10 @@ impl Estimator {
             self.counters.rejected_nonfinite += 1;
             return;
         }
+        if !within(speeds_radps, self.params.max_rotor_speed_radps) {
+            self.counters.rejected_out_of_range += 1;
+            return;
+        }
         self.speed_cmd_radps = *speeds_radps;
         if !self.have_speeds {
             self.speed_radps = *speeds_radps;
@@ -191,6 +202,12 @@ impl Estimator {
     pub fn on_imu(&mut self, imu: &ImuSample) {
         if !(finite3(&imu.gyro_body_radps) && finite3(&imu.accel_body_mps2)) {
             self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        if !(within(&imu.gyro_body_radps, self.params.max_gyro_radps)
+            && within(&imu.accel_body_mps2, self.params.max_accel_mps2))
+        {
+            self.counters.rejected_out_of_range += 1;
             return;
         }
         let t = imu.header.sample_time_ns;
@@ -247,6 +264,10 @@ impl Estimator {
         let q = &mocap.quat_world_from_body;
         if !(finite3(&mocap.pos_world_m) && q.iter().all(|x| x.is_finite())) {
             self.counters.rejected_nonfinite += 1;
+            return;
+        }
+        if !within(&mocap.pos_world_m, self.params.max_position_m) {
+            self.counters.rejected_out_of_range += 1;
             return;
         }
         let quat = Quaternion::new(q[0], q[1], q[2], q[3]);

@@ -59,6 +59,14 @@ pub struct EstimatorParams {
     pub mocap_timeout_s: f64,
     /// Longest IMU gap integrated in one step, s (> 0); longer gaps are clamped and counted.
     pub max_imu_dt_s: f64,
+    /// Gyro range: samples beyond it are rejected as implausible, rad/s (> 0).
+    pub max_gyro_radps: f64,
+    /// Accelerometer range: samples beyond it are rejected, m/s² (> 0).
+    pub max_accel_mps2: f64,
+    /// Mocap volume: positions farther from the origin are rejected, m (> 0).
+    pub max_position_m: f64,
+    /// Rotor speeds above this are rejected, rad/s (> 0).
+    pub max_rotor_speed_radps: f64,
     /// The link turns taut when the anchor distance exceeds `l − taut_on_margin_m`, m (>= 0).
     pub taut_on_margin_m: f64,
     /// The link turns slack when the distance falls below `l − taut_off_margin_m`, m
@@ -94,6 +102,10 @@ impl Default for EstimatorParams {
             latency_compensation: true,
             mocap_timeout_s: 0.1,
             max_imu_dt_s: 0.05,
+            max_gyro_radps: 35.0,
+            max_accel_mps2: 160.0,
+            max_position_m: 1.0e3,
+            max_rotor_speed_radps: 5.0e3,
             taut_on_margin_m: 0.005,
             taut_off_margin_m: 0.015,
             tension_time_constant_s: 0.02,
@@ -171,6 +183,10 @@ impl EstimatorParams {
         }
         positive(self.mocap_timeout_s, "mocap_timeout_s")?;
         positive(self.max_imu_dt_s, "max_imu_dt_s")?;
+        positive(self.max_gyro_radps, "max_gyro_radps")?;
+        positive(self.max_accel_mps2, "max_accel_mps2")?;
+        positive(self.max_position_m, "max_position_m")?;
+        positive(self.max_rotor_speed_radps, "max_rotor_speed_radps")?;
         non_negative(self.taut_on_margin_m, "taut_on_margin_m")?;
         non_negative(self.taut_off_margin_m, "taut_off_margin_m")?;
         if self.taut_off_margin_m < self.taut_on_margin_m {

@@ -245,12 +245,11 @@ impl Plant {
         let mut contacts = 0u8;
         let mut sticks = state.stick_world_m;
         let adhesion_per_foot = self.p.slope.adhesion_n / 4.0;
-        for i in 0..4 {
-            let fb = &self.feet_body_m[i];
+        for (fb, stick_slot) in self.feet_body_m.iter().zip(sticks.iter_mut()) {
             let foot = state.pos_world_m + r * fb;
             let pen = n.dot(&(foot - self.p.plane_point_world_m));
             if pen >= 0.0 {
-                sticks[i] = None;
+                *stick_slot = None;
                 continue;
             }
             let foot_vel = state.vel_world_mps + r * w.cross(fb);
@@ -258,7 +257,7 @@ impl Plant {
             let fn_ = (-ph.contact_stiffness_npm * pen - ph.contact_damping_nspm * vn)
                 .max(adhesion_per_foot);
             let on_plane = foot - pen * n;
-            let stick = sticks[i].unwrap_or(on_plane);
+            let stick = stick_slot.unwrap_or(on_plane);
             let vt = foot_vel - vn * n;
             let mut ft =
                 -ph.friction_stiffness_npm * (on_plane - stick) - ph.friction_damping_nspm * vt;
@@ -272,7 +271,7 @@ impl Plant {
             } else {
                 stick
             };
-            sticks[i] = Some(new_stick);
+            *stick_slot = Some(new_stick);
             let f_foot = fn_ * n + ft;
             force += f_foot;
             torque_body += fb.cross(&(r.inverse() * f_foot));
@@ -317,18 +316,14 @@ impl Plant {
         } else {
             1.0
         };
-        for i in 0..4 {
+        for (speed, &cmd) in s.rotor_speed_radps.iter_mut().zip(rotor_cmd_radps) {
             let target = if armed {
-                let c = if rotor_cmd_radps[i].is_finite() {
-                    rotor_cmd_radps[i]
-                } else {
-                    0.0
-                };
+                let c = if cmd.is_finite() { cmd } else { 0.0 };
                 c.clamp(v.idle_speed_radps, self.max_speed_radps)
             } else {
                 0.0
             };
-            s.rotor_speed_radps[i] += alpha * (target - s.rotor_speed_radps[i]);
+            *speed += alpha * (target - *speed);
         }
         self.last = forces;
     }

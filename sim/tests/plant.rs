@@ -22,7 +22,7 @@ fn hover_plant(
     let z_r = -a.frames.z_s();
     let x = (Vector3::x() - z_r * z_r.x)
         .try_normalize(1e-9)
-        .unwrap_or_else(|| Vector3::y());
+        .unwrap_or_else(Vector3::y);
     let y = z_r.cross(&x);
     let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z_r]));
     let w = (a.thrust_n / 4.0 / vehicle.thrust_coeff).sqrt();
