@@ -307,6 +307,9 @@ pub struct Controller {
     /// Sign of φ's change along the landing spline (the way into the slope).
     approach_sign: f64,
     started: bool,
+    /// Restarted mid-mission: the first step plans from the measured flat output to
+    /// the touchdown target and enters `Land` (see [`Controller::resuming`]).
+    resume: bool,
     last_output: Option<ControlOutput>,
     rejected_nonfinite: u64,
     abort_reason: Option<&'static str>,
@@ -405,6 +408,7 @@ impl Controller {
             last_t_s: None,
             approach_sign: -1.0,
             started: false,
+            resume: false,
             last_output: None,
             rejected_nonfinite: 0,
             abort_reason: None,
@@ -467,6 +471,15 @@ impl Controller {
             max_rotor_thrust_n: vehicle_max,
             torque_margin: self.params.torque_margin,
         }
+    }
+
+    /// For a controller restarted during a landing (its process died and came back):
+    /// the first step plans a spline from the measured flat output to the touchdown
+    /// target (landing duration) and enters `Land`, instead of starting from the hover.
+    /// Only the landing scenario resumes; others ignore it.
+    pub fn resuming(mut self) -> Self {
+        self.resume = self.scenario == Scenario::Landing;
+        self
     }
 
     fn enter(&mut self, phase: Phase, t_s: f64) {
@@ -761,6 +774,21 @@ impl Controller {
                 let (pre_hook, _) = self.hook_waypoints();
                 self.fly_to(s, pre_hook, self.params.approach_speed_mps);
             }
+            if self.resume {
+                self.spline = Spline::hold(self.measured_output(s));
+                let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
+                match self.plan(s, y, d) {
+                    Ok(()) => {
+                        self.approach_sign = if self.spline.end[0] >= self.spline.start[0] {
+                            1.0
+                        } else {
+                            -1.0
+                        };
+                        self.enter(Phase::Land, s.t_s);
+                    }
+                    Err(_) => self.abort(s, "landing spline infeasible"),
+                }
+            }
         }
         let phase_before = self.phase;
         self.update_phase(s);
@@ -1003,5 +1031,63 @@ impl ControllerParams {
             check_range(&format!("outer.ki[{i}]"), self.outer.ki[i], 0.0, 1e3)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn landing_controller() -> Controller {
+        Controller::new(
+            &VehicleParams::default(),
+            &SlopeParams::default(),
+            &TetherParams::default(),
+            &LandingParams::default(),
+            &ControllerParams::default(),
+            Scenario::Landing,
+        )
+        .unwrap()
+    }
+
+    /// At rest at elevation `phi_rad` on the taut tether, at mission time `t_s`.
+    fn state_at(ctl: &Controller, phi_rad: f64, t_s: f64) -> VehicleState {
+        let yaw = ctl.hover_output()[3];
+        let (_, pos, r, _) = tethered_hover(ctl.model(), phi_rad, 2.0, yaw);
+        VehicleState {
+            t_s,
+            pos_world_m: pos,
+            vel_world_mps: Vector3::zeros(),
+            world_from_body: r,
+            rate_body_radps: Vector3::zeros(),
+        }
+    }
+
+    #[test]
+    fn resumed_controller_lands_from_the_measured_output_at_once() {
+        let fresh = landing_controller();
+        let (phi_hover, phi_land) = (fresh.hover_output()[0], fresh.landing_output()[0]);
+        let phi_mid = 0.5 * (phi_hover + phi_land);
+        let mut ctl = landing_controller().resuming();
+        let s = state_at(&ctl, phi_mid, 7.3);
+        let out = ctl.step(&s);
+        assert_eq!(ctl.phase(), Phase::Land);
+        assert!(ctl.abort_reason().is_none());
+        // The reference starts where the vehicle is, not at the hover.
+        assert!((out.reference.q.x - phi_mid).abs() < 1e-6);
+        assert!((ctl.spline.end[0] - phi_land).abs() < 1e-12);
+        assert!(out
+            .rotor_speed_radps
+            .iter()
+            .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn fresh_controller_starts_from_the_hover() {
+        let mut ctl = landing_controller();
+        let phi_hover = ctl.hover_output()[0];
+        let s = state_at(&ctl, phi_hover, 0.0);
+        ctl.step(&s);
+        assert_eq!(ctl.phase(), Phase::Hover);
     }
 }
