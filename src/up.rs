@@ -12,7 +12,14 @@
 //! controller streams its hover command meanwhile), then starts the run (one
 //! CLOCK_MONOTONIC start instant for all, see [`crate::proc`]). It supervises until
 //! the sim reports the scenario's end, Ctrl-C/SIGTERM, `--duration`, or the death
-//! of any process (named in the message and in `failures`), then stops everything
+//! of any process (named in the message and in `failures`; death is detected by
+//! polling every 5 ms). The restart policy ([`restart_policy`], default: estimator
+//! and controller) instead brings a process that dies during the run back: its
+//! iceoryx2 remains removed, the same arguments plus `--resume`, wait for `ready`,
+//! the run's `start` (so a restarted controller resumes the mission clock and
+//! re-plans from the current state), counted in `restarts`; on the MAVLink path the
+//! bridge runs with `bridge.auto_reengage` so it takes the autopilot back into
+//! OFFBOARD if its offboard-loss failsafe engaged meanwhile. Then it stops everything
 //! (stdin `stop`; SIGTERM for the bridge; SIGKILL after a grace period), removes what dead processes left
 //! in shared memory (`cleanup_stale`), reads each process's summary and prints the
 //! outcome and the timing table, and writes the JSON report.
@@ -69,7 +76,9 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 /// Grace period between `stop` and SIGKILL.
 const STOP_GRACE: Duration = Duration::from_secs(5);
 /// Supervision poll period (also the bound on death detection).
-const POLL: Duration = Duration::from_millis(20);
+const POLL: Duration = Duration::from_millis(5);
+/// A restarted process that has not printed `ready` by then ends the run.
+const RESTART_READY_TIMEOUT: Duration = Duration::from_secs(10);
 /// The controller's real-time setting (its process defaults), used for the baseline.
 const CONTROLLER_PRIORITY: u8 = 80;
 const CONTROLLER_CPU: usize = 1;
@@ -95,6 +104,31 @@ pub struct Failure {
     pub what: String,
     /// Upper bound: time since the supervisor last saw the process alive, ms.
     pub detected_after_ms: f64,
+    /// Restarted by the restart policy and ready again (its start sent) this long
+    /// after the death was detected, ms; `None`: not restarted.
+    pub recovered_after_ms: Option<f64>,
+}
+
+/// The processes restarted when they die during the run: `INCLINE_UP_RESTART`, a
+/// comma-separated list of `estimator`, `controller` (default both; `none`: none).
+/// The sim and the bridge are never restarted (their death ends the run).
+pub fn restart_policy() -> Vec<&'static str> {
+    let v = std::env::var("INCLINE_UP_RESTART").unwrap_or_else(|_| "estimator,controller".into());
+    let mut out = Vec::new();
+    for w in v
+        .split(',')
+        .map(str::trim)
+        .filter(|w| !w.is_empty() && *w != "none")
+    {
+        match w {
+            "estimator" => out.push("estimator"),
+            "controller" => out.push("controller"),
+            other => {
+                eprintln!("incline up: INCLINE_UP_RESTART: {other} cannot be restarted; ignored")
+            }
+        }
+    }
+    out
 }
 
 /// One loop's line of `timing`, with its ratio to the timer baseline.
@@ -218,6 +252,9 @@ fn bin_dir() -> anyhow::Result<PathBuf> {
 
 struct Proc {
     name: &'static str,
+    /// How it was started (a restart reuses them, plus `--resume`).
+    bin: PathBuf,
+    args: Vec<String>,
     child: Child,
     stdin: Option<ChildStdin>,
     summary_path: PathBuf,
@@ -263,6 +300,15 @@ struct Supervisor {
     done: bool,
     /// The sim's `armed <s>`.
     armed_after_s: Option<f64>,
+    /// Output lines of (re)started processes.
+    tx: mpsc::Sender<Line>,
+    prefix: String,
+    /// The restart policy, restarts so far, and dead processes waiting for theirs.
+    restartable: Vec<&'static str>,
+    restarts: BTreeMap<String, u64>,
+    pending_restart: Vec<usize>,
+    /// The run's `start` instant once sent.
+    start_ns: Option<u64>,
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -323,13 +369,67 @@ impl Supervisor {
                             at_s,
                             what,
                             detected_after_ms: after,
+                            recovered_after_ms: None,
                         });
+                        if self.start_ns.is_some() && self.restartable.contains(&name) {
+                            healthy = true;
+                            self.pending_restart.push(i);
+                        }
                     }
                 }
                 Err(_) => {}
             }
         }
         healthy
+    }
+
+    /// Restarts the dead processes the policy covers (see [`restart_policy`]): removes
+    /// their iceoryx2 remains, starts them with the same arguments plus `--resume`,
+    /// waits for `ready`, sends them the run's `start`. False when that fails or
+    /// another process died meanwhile.
+    fn restart_pending(&mut self) -> bool {
+        while let Some(i) = self.pending_restart.pop() {
+            let detected = Instant::now();
+            let _ = cleanup_stale(&self.prefix);
+            let old = &self.procs[i];
+            let (name, bin, summary_path) = (old.name, old.bin.clone(), old.summary_path.clone());
+            let mut args = old.args.clone();
+            if !args.iter().any(|a| a == "--resume") {
+                args.push("--resume".into());
+            }
+            let p = match spawn(i, name, &bin, &args, summary_path, self.tx.clone()) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("incline up: restarting {name}: {e:#}");
+                    return false;
+                }
+            };
+            println!("incline up: restarting {name} (pid {})", p.child.id());
+            self.procs[i] = p;
+            let ready_by = detected + RESTART_READY_TIMEOUT;
+            while !self.procs[i].ready {
+                if !self.poll(POLL) {
+                    return false;
+                }
+                if self.procs[i].status.is_some() || Instant::now() > ready_by {
+                    eprintln!("incline up: restarted {name} did not become ready");
+                    return false;
+                }
+            }
+            if let (Some(start), Some(s)) = (self.start_ns, self.procs[i].stdin.as_mut()) {
+                let _ = writeln!(s, "start {start}").and_then(|_| s.flush());
+            }
+            let ms = detected.elapsed().as_secs_f64() * 1e3;
+            *self.restarts.entry(name.to_string()).or_insert(0) += 1;
+            if let Some(f) = self.failures.iter_mut().rev().find(|f| f.process == name) {
+                f.recovered_after_ms = Some(ms);
+            }
+            println!(
+                "incline up: {name} restarted and started {ms:.0} ms after its death was detected (t = {:.2} s)",
+                self.mission_time_s()
+            );
+        }
+        true
     }
 
     fn on_line(&mut self, i: usize, text: &str) {
@@ -390,6 +490,7 @@ impl Supervisor {
                         STOP_GRACE.as_secs()
                     ),
                     detected_after_ms: STOP_GRACE.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
                 });
             }
         }
@@ -439,6 +540,8 @@ fn spawn_bridge(
         .with_context(|| format!("starting bridge ({})", bin.display()))?;
     Ok(Proc {
         name: BRIDGE.0,
+        bin: bin.to_path_buf(),
+        args: args.to_vec(),
         child,
         stdin: None,
         summary_path: timing_path,
@@ -481,6 +584,8 @@ fn spawn(
         })?;
     Ok(Proc {
         name,
+        bin: bin.to_path_buf(),
+        args: args.to_vec(),
         stdin: child.stdin.take(),
         child,
         summary_path,
@@ -502,7 +607,7 @@ pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
     }
     Ok(match report.ended {
         "interrupted" => ExitCode::from(130),
-        _ if report.success && report.failures.is_empty() => ExitCode::SUCCESS,
+        _ if report.success => ExitCode::SUCCESS,
         _ => ExitCode::from(1),
     })
 }
@@ -522,9 +627,17 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let run_dir = std::env::temp_dir().join(RUN_TAG).join(&prefix);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
+    let path = motor_path();
+    let restartable = restart_policy();
+    // A restarted controller needs the bridge to take the autopilot back into
+    // OFFBOARD if its offboard-loss failsafe engaged during the outage.
+    let mut run_cfg = cfg.clone();
+    if path == MotorPath::Mavlink && restartable.contains(&"controller") {
+        run_cfg.bridge.auto_reengage = true;
+    }
     std::fs::write(
         &config_path,
-        toml::to_string(cfg).context("serializing the configuration")?,
+        toml::to_string(&run_cfg).context("serializing the configuration")?,
     )?;
     if let Some(d) = &opts.hlog_dir {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
@@ -538,8 +651,13 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         mission_start_ns: None,
         done: false,
         armed_after_s: None,
+        tx: tx.clone(),
+        prefix: prefix.clone(),
+        restartable,
+        restarts: BTreeMap::new(),
+        pending_restart: Vec::new(),
+        start_ns: None,
     };
-    let path = motor_path();
     for (i, (name, bin)) in PROCESSES.iter().enumerate() {
         let summary_path = run_dir.join(format!("{name}.json"));
         let mut args = vec![
@@ -624,6 +742,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
                     at_s: 0.0,
                     what: format!("{} not ready within {} s", p.name, READY_TIMEOUT.as_secs()),
                     detected_after_ms: READY_TIMEOUT.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
                 });
             }
             end = Some(End::Failed);
@@ -673,6 +792,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
                         ARM_TIMEOUT.as_secs()
                     ),
                     detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
                 });
                 end = Some(End::Failed);
             }
@@ -684,6 +804,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         let start_ns = monotonic_ns() + 50_000_000;
         sup.mission_start_ns = Some(mission_start_ns(cfg, start_ns));
         sup.send(&format!("start {start_ns}"));
+        sup.start_ns = Some(start_ns);
         println!(
             "incline up: {} started (estimator warm-up {:.1} s)",
             opts.scenario.name(),
@@ -695,7 +816,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             + cfg.landing.duration_s.max(cfg.landing.takeoff_duration_s)
             + cfg.controller.abort_duration_s;
         while end.is_none() {
-            if !sup.poll(POLL) {
+            if !sup.poll(POLL) || !sup.restart_pending() {
                 end = Some(End::Failed);
             } else if sup.done {
                 end = Some(End::Finished);
@@ -757,6 +878,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         motor_path: path,
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,
+        restarts: std::mem::take(&mut sup.restarts),
     };
     Ok(build_report(
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
@@ -810,6 +932,7 @@ struct RunFacts {
     motor_path: MotorPath,
     armed_after_s: Option<f64>,
     control_period_s: f64,
+    restarts: BTreeMap<String, u64>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -841,6 +964,7 @@ fn build_report(
         motor_path,
         armed_after_s,
         control_period_s,
+        restarts,
     } = run;
     let ratio = |x: f64, b: f64| if b > 0.0 { x / b } else { 0.0 };
     let mut timing: BTreeMap<String, LoopTiming> = summaries
@@ -909,8 +1033,9 @@ fn build_report(
             .unwrap_or_default(),
     };
     let landed = outcome.landed;
+    // A failure the restart policy recovered from does not fail the run.
     let success = end == End::Finished
-        && failures.is_empty()
+        && failures.iter().all(|f| f.recovered_after_ms.is_some())
         && abort_reason.is_none()
         && if opts.scenario == ScenarioArg::Landing {
             landed
@@ -957,7 +1082,7 @@ fn build_report(
         restarts: PROCESSES
             .iter()
             .chain((motor_path == MotorPath::Mavlink).then_some(&BRIDGE))
-            .map(|(n, _)| (n.to_string(), 0))
+            .map(|(n, _)| (n.to_string(), restarts.get(*n).copied().unwrap_or(0)))
             .collect(),
         leftover_files: leftovers,
     }
@@ -976,8 +1101,13 @@ pub fn print_report(r: &UpReport) {
     );
     for f in &r.failures {
         println!(
-            "  failure: {} (at {:.2} s, detected within {:.0} ms)",
-            f.what, f.at_s, f.detected_after_ms
+            "  failure: {} (at {:.2} s, detected within {:.0} ms{})",
+            f.what,
+            f.at_s,
+            f.detected_after_ms,
+            f.recovered_after_ms
+                .map(|ms| format!(", restarted in {ms:.0} ms"))
+                .unwrap_or_default()
         );
     }
     for p in &r.phases {

@@ -259,21 +259,22 @@ fn a_killed_process_is_named_and_the_next_run_starts_cleanly() {
     assert!(up.wait_for("landing started"), "never started");
     let (prefix, pids) = up.run_info();
     std::thread::sleep(Duration::from_millis(1500));
-    let (_, victim) = pids.iter().find(|(n, _)| n == "controller").unwrap();
+    // The sim: the restart policy brings a dead controller back (tests/faults.rs).
+    let (_, victim) = pids.iter().find(|(n, _)| n == "sim").unwrap();
     signal(*victim, "-KILL");
     let code = up.finish();
     assert_ne!(code, 0);
     assert!(
         up.seen
             .iter()
-            .any(|l| l.contains("failure: controller was killed")),
+            .any(|l| l.contains("failure: sim was killed")),
         "the launcher names the dead process"
     );
     assert_clean(&prefix, &pids);
     let r = read_json(&report);
     let _ = std::fs::remove_file(&report);
     assert_eq!(r["ended"], "failed");
-    assert_eq!(r["failures"][0]["process"], "controller");
+    assert_eq!(r["failures"][0]["process"], "sim");
 
     // The next run starts and runs (cut short by --duration) without failures.
     let mut next = Launcher::start(&["--duration", "0.5", "--report", report.to_str().unwrap()]);

@@ -70,6 +70,17 @@ impl ControllerNode {
         scenario: Scenario,
         mission_start_ns: u64,
     ) -> Result<ControllerNode, ProcError> {
+        Self::with_resume(ctx, cfg, scenario, mission_start_ns, false)
+    }
+
+    /// [`Self::new`]; `resume`: a restarted controller (see `Controller::resuming`).
+    pub fn with_resume(
+        ctx: &Context,
+        cfg: &Config,
+        scenario: Scenario,
+        mission_start_ns: u64,
+        resume: bool,
+    ) -> Result<ControllerNode, ProcError> {
         let ctl = Controller::new(
             &cfg.vehicle,
             &cfg.slope,
@@ -79,6 +90,7 @@ impl ControllerNode {
             scenario,
         )
         .map_err(anyhow::Error::from)?;
+        let ctl = if resume { ctl.resuming() } else { ctl };
         let period = Duration::from_secs_f64(cfg.sim.control_period_s);
         let truth = incline_controller::analysis::analyze(
             &cfg.vehicle,
@@ -286,12 +298,17 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let rt = rt_cfg.apply();
     let rt_summary = RtSummary::from(&rt);
     let ctx = Context::with_name(&args.prefix, "controller")?;
-    let mut node = ControllerNode::new(&ctx, &cfg, scenario, 0)?;
+    let mut node = ControllerNode::with_resume(&ctx, &cfg, scenario, 0, args.resume)?;
     announce("ready");
     let period = Duration::from_secs_f64(cfg.sim.control_period_s);
     let period_ns = period.as_nanos() as u64;
     let phase_ns = args.phase_us * 1000;
+    // A restarted controller joins the running mission at once (no hold).
     let first = match args.motor_path {
+        _ if args.resume => control.wait_start().map(|start_ns| {
+            node.mission_start_ns = mission_start_ns(&cfg, start_ns);
+            node.first_deadline(period_ns, phase_ns, &control)
+        }),
         MotorPath::Shm => control.wait_start().map(|start_ns| {
             node.mission_start_ns = mission_start_ns(&cfg, start_ns);
             node.first_deadline(period_ns, phase_ns, &control)

@@ -135,6 +135,11 @@ pub struct ProcArgs {
     /// Sim and controller: the motor-command path (see [`MotorPath`]).
     #[arg(long, value_enum, default_value = "mavlink")]
     pub motor_path: MotorPath,
+    /// Restarted by the launcher during the run (its predecessor died): the
+    /// controller re-plans from the current state (`Controller::resuming`) and starts
+    /// its loop at once, without the pre-mission hold.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 impl ProcArgs {
