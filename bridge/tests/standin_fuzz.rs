@@ -117,7 +117,7 @@ fn twenty_thousand_datagrams_never_panic_and_signed_standin_refuses_them() {
 fn one_million_datagrams_never_panic() {
     let n = 1_000_000;
     let t0 = std::time::Instant::now();
-    let ok = run_many(n, 0x57a_1d);
+    let ok = run_many(n, 0x57a1d);
     eprintln!(
         "{n} datagrams into the stand-in in {:?}: {ok} frames accepted",
         t0.elapsed()
