@@ -39,6 +39,8 @@ pub struct EstimatorNode {
     events: EventLoop,
     publish_errors: u64,
     nonfinite: u64,
+    /// IMU samples before the first mocap frame (no estimate published).
+    uninitialized: u64,
 }
 
 impl EstimatorNode {
@@ -76,7 +78,11 @@ impl EstimatorNode {
                 && e.vel_world_mps.iter().all(|v| v.is_finite())
                 && e.quat_world_from_body.iter().all(|v| v.is_finite())
                 && e.rate_body_radps.iter().all(|v| v.is_finite());
-            if finite {
+            if !self.estimator.initialized() {
+                // No mocap frame yet (e.g. just restarted mid-flight): nothing to
+                // publish that the controller could act on.
+                self.uninitialized += 1;
+            } else if finite {
                 self.publish_errors += u64::from(self.est_pub.publish(e).is_err());
             } else {
                 self.nonfinite += 1;
@@ -105,6 +111,7 @@ impl EstimatorNode {
             ("estimates_published", self.est_pub.seq()),
             ("publish_errors", self.publish_errors),
             ("nonfinite_estimates", self.nonfinite),
+            ("uninitialized_imu_samples", self.uninitialized),
             ("wake_timeouts", self.events.timeouts()),
             ("imu_samples_accepted", c.imu_samples),
             ("mocap_applied", c.mocap_applied),
@@ -167,6 +174,7 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
         events: EventLoop::new(WAKE_TIMEOUT),
         publish_errors: 0,
         nonfinite: 0,
+        uninitialized: 0,
     };
     announce("ready");
     let mut last_flush = monotonic_ns();
