@@ -6,6 +6,7 @@
 //! live in the `incline-sim` and `incline-controller` libraries.
 
 pub mod autopilot_link;
+pub mod bench;
 pub mod closed_loop;
 pub mod config;
 pub mod montecarlo;

@@ -117,6 +117,23 @@ enum Command {
         #[arg(long)]
         hlog_dir: Option<PathBuf>,
     },
+    /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
+    Bench {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Mission time of the stack, s.
+        #[arg(long, default_value_t = incline::bench::DEFAULT_DURATION_S)]
+        duration: f64,
+        /// CPU load on every core (busy threads at normal priority) for the whole run.
+        #[arg(long)]
+        load: bool,
+        /// Write the JSON report here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Write HdrHistogram interval logs (one per process) into this directory.
+        #[arg(long)]
+        hlog_dir: Option<PathBuf>,
+    },
 }
 
 fn load(args: &ConfigArgs) -> Result<Config, ConfigError> {
@@ -175,6 +192,21 @@ fn main() -> ExitCode {
                 hlog_dir,
             };
             incline::up::main(&c, &opts)
+        }),
+        Command::Bench {
+            cfg,
+            duration,
+            load: with_load,
+            report,
+            hlog_dir,
+        } => load(&cfg).map(|c| {
+            let opts = incline::bench::BenchOptions {
+                duration_s: duration,
+                load: with_load,
+                report,
+                hlog_dir,
+            };
+            incline::bench::main(&c, &opts)
         }),
     };
     match result {

@@ -1,0 +1,719 @@
+//! `incline bench` (SPEC §6): the timing benchmark of the real-time stack.
+//!
+//! It sits on top of the launcher ([`crate::up`]): it runs the whole stack (sim,
+//! estimator, controller, bridge) in the landing scenario held in its tethered hover
+//! (`controller.hover_before_s` raised past the duration) for a fixed mission time,
+//! with the launcher's timer baseline (same priority, pinning and dma-latency setting
+//! as the controller) measured in the same run. When `cyclictest` (Debian rt-tests)
+//! is on PATH it also runs it right after the stack, for the same duration, priority,
+//! CPU and a 2000 µs interval, under the same load. `--load` keeps two busy threads
+//! at normal priority (nice 0, SCHED_OTHER, one pinned per core) spinning on
+//! arithmetic for the whole benchmark.
+//!
+//! Output: a table per loop (rate, wake-up lateness and compute p50/p99/p99.9/max,
+//! deadline misses, ratios to the baseline) and per hop, the end-to-end sensor-to-motor
+//! latency, a JSON report ([`BenchReport`]) and the launcher's HdrHistogram interval
+//! logs. Exit code: non-zero only on gross failure (a loop below 95% of its nominal
+//! rate or without samples, a process died, the run failed), never on percentiles.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::{Command, ExitCode, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use anyhow::Context as _;
+use incline_runtime::rt;
+use incline_runtime::stats::{LatencySummary, LoopSummary};
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::proc::summary::RtSummary;
+use crate::proc::ScenarioArg;
+use crate::up::{self, Baseline, Failure, Latencies, UpOptions, UpReport};
+
+/// Default mission time of a benchmark, s.
+pub const DEFAULT_DURATION_S: f64 = 20.0;
+/// A loop below this fraction of its nominal rate is a gross failure.
+pub const MIN_RATE_FRACTION: f64 = 0.95;
+/// The hover lasts this much longer than the benchmark.
+const HOVER_MARGIN_S: f64 = 30.0;
+/// `controller.hover_before_s` upper bound (its validation range).
+const HOVER_MAX_S: f64 = 600.0;
+/// The timer probe's length when `INCLINE_UP_BASELINE_S` is not set, s.
+const BASELINE_S: f64 = 5.0;
+/// Below this a baseline percentile is too small to divide by, µs.
+const MIN_BASELINE_US: f64 = 1.0;
+/// cyclictest's interval, µs.
+const CYCLICTEST_INTERVAL_US: u32 = 2000;
+/// cyclictest's histogram range, µs (longer latencies count as overflows).
+const CYCLICTEST_HIST_US: u32 = 20_000;
+
+/// What `incline bench` was asked to do.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    /// Mission time of the stack, s.
+    pub duration_s: f64,
+    /// Two busy threads at normal priority for the whole benchmark.
+    pub load: bool,
+    pub report: Option<PathBuf>,
+    pub hlog_dir: Option<PathBuf>,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            duration_s: DEFAULT_DURATION_S,
+            load: false,
+            report: None,
+            hlog_dir: None,
+        }
+    }
+}
+
+/// One loop of the benchmark: its timing, nominal rate and ratios to the baseline.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchLoop {
+    #[serde(flatten)]
+    pub summary: LoopSummary,
+    pub period_us: f64,
+    pub nominal_rate_hz: f64,
+    /// rate_hz / nominal_rate_hz.
+    pub rate_fraction: f64,
+    /// Wake-up lateness p50 / the baseline's p50 (null when undefined, see `ratio_note`).
+    pub ratio_p50: Option<f64>,
+    pub ratio_p99: Option<f64>,
+    /// Why a ratio is null.
+    pub ratio_note: Option<String>,
+    pub rt: RtSummary,
+}
+
+/// cyclictest's figures (µs, 1 µs resolution).
+#[derive(Clone, Debug, Serialize, Default)]
+pub struct CyclictestResult {
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+    pub mean: f64,
+    pub count: u64,
+    pub overflows: u64,
+    pub command: String,
+    /// When it ran relative to the stack.
+    pub when: &'static str,
+}
+
+/// The `incline bench` report (SPEC §6).
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub duration_s: f64,
+    pub load: bool,
+    pub load_threads: usize,
+    /// No gross failure.
+    pub ok: bool,
+    pub gross_failures: Vec<String>,
+    pub baseline: Baseline,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cyclictest: Option<CyclictestResult>,
+    /// Why there is no `cyclictest` (not installed, failed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cyclictest_note: Option<String>,
+    pub timing: BTreeMap<String, BenchLoop>,
+    pub latency_us: Latencies,
+    pub motor_path: &'static str,
+    pub ended: &'static str,
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+    pub failures: Vec<Failure>,
+    pub prefix: String,
+    pub hlog_dir: Option<String>,
+}
+
+/// Busy threads at normal priority; stopped (and joined) on drop.
+pub struct CpuLoad {
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<u64>>,
+}
+
+impl CpuLoad {
+    /// Starts one spinning thread per CPU in `cpus` (each pinned to its CPU), on the
+    /// normal scheduler at the caller's nice value.
+    pub fn start(cpus: &[usize]) -> CpuLoad {
+        let stop = Arc::new(AtomicBool::new(false));
+        let threads = cpus
+            .iter()
+            .filter_map(|&cpu| {
+                let stop = stop.clone();
+                std::thread::Builder::new()
+                    .name(format!("load-{cpu}"))
+                    .spawn(move || {
+                        // Never FIFO, whatever the creator was.
+                        let _ = rt::demote_current_thread();
+                        let _ = rt::pin_to_cpu(cpu);
+                        spin(&stop)
+                    })
+                    .ok()
+            })
+            .collect();
+        CpuLoad { stop, threads }
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads.len()
+    }
+
+    /// Stops the threads and waits for them.
+    pub fn stop(mut self) {
+        self.halt();
+    }
+
+    fn halt(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for CpuLoad {
+    fn drop(&mut self) {
+        self.halt();
+    }
+}
+
+/// Integer and floating-point arithmetic until `stop`; returns a value so the work
+/// is not optimised away.
+fn spin(stop: &AtomicBool) -> u64 {
+    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut y: f64 = 1.0;
+    while !stop.load(Ordering::Relaxed) {
+        for _ in 0..10_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            y = (y * 1.000_000_1 + (x & 0xff) as f64 * 1e-9).sqrt() + 0.5;
+        }
+        std::hint::black_box(y);
+    }
+    x ^ y.to_bits()
+}
+
+/// The configuration the benchmark runs: the mission stays in its tethered hover.
+pub fn bench_config(cfg: &Config, duration_s: f64) -> Config {
+    let mut c = cfg.clone();
+    let want = (duration_s + HOVER_MARGIN_S).min(HOVER_MAX_S);
+    if c.controller.hover_before_s < want {
+        c.controller.hover_before_s = want;
+    }
+    c
+}
+
+/// When the sim's stand-in and the bridge use one loopback UDP port that something
+/// else holds (another `incline up` on this machine), moves both to a free port.
+/// Returns the new port.
+pub fn free_autopilot_port(c: &mut Config) -> Option<u16> {
+    let listen = c.sim.autopilot_url.strip_prefix("udpin:")?;
+    let send = c.bridge.autopilot_url.strip_prefix("udpout:")?;
+    if listen != send || !listen.starts_with("127.0.0.1:") {
+        return None;
+    }
+    if std::net::UdpSocket::bind(listen).is_ok() {
+        return None;
+    }
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .ok()?
+        .local_addr()
+        .ok()?
+        .port();
+    c.sim.autopilot_url = format!("udpin:127.0.0.1:{port}");
+    c.bridge.autopilot_url = format!("udpout:127.0.0.1:{port}");
+    Some(port)
+}
+
+/// `a / b`, or why not.
+fn ratio(x: f64, b: &LatencySummary, b_x: f64, samples: u64) -> Result<f64, String> {
+    if samples == 0 {
+        Err("the loop has no samples".into())
+    } else if b.count == 0 {
+        Err("the timer baseline has no samples".into())
+    } else if b_x < MIN_BASELINE_US {
+        Err(format!(
+            "the baseline is {b_x:.3} µs, below {MIN_BASELINE_US} µs (the spin before each deadline absorbs the timer's lateness): a ratio would be noise"
+        ))
+    } else {
+        Ok(x / b_x)
+    }
+}
+
+/// The loops a run must have: the three processes, and the bridge on the MAVLink path.
+pub fn expected_loops(motor_path: &str) -> Vec<&'static str> {
+    let mut v: Vec<&'static str> = up::PROCESSES.iter().map(|(n, _)| *n).collect();
+    if motor_path == "mavlink" {
+        v.push(up::BRIDGE.0);
+    }
+    v
+}
+
+/// The benchmark's loops and its gross failures from the launcher's report.
+pub fn judge(r: &UpReport) -> (BTreeMap<String, BenchLoop>, Vec<String>) {
+    let b = &r.baseline.wakeup_lateness_us;
+    let mut gross = Vec::new();
+    let timing: BTreeMap<String, BenchLoop> = r
+        .timing
+        .iter()
+        .map(|(name, t)| {
+            let s = t.summary;
+            let l = s.wakeup_lateness_us;
+            let nominal = if t.period_us > 0.0 {
+                1e6 / t.period_us
+            } else {
+                0.0
+            };
+            let p50 = ratio(l.p50, b, b.p50, s.ticks);
+            let p99 = ratio(l.p99, b, b.p99, s.ticks);
+            let notes: Vec<String> = [("ratio_p50", &p50), ("ratio_p99", &p99)]
+                .iter()
+                .filter_map(|(k, r)| r.as_ref().err().map(|e| format!("{k}: {e}")))
+                .collect();
+            let note = (!notes.is_empty()).then(|| notes.join("; "));
+            let bl = BenchLoop {
+                summary: s,
+                period_us: t.period_us,
+                nominal_rate_hz: nominal,
+                rate_fraction: if nominal > 0.0 {
+                    s.rate_hz / nominal
+                } else {
+                    0.0
+                },
+                ratio_p50: p50.ok(),
+                ratio_p99: p99.ok(),
+                ratio_note: note,
+                rt: t.rt.clone(),
+            };
+            (name.clone(), bl)
+        })
+        .collect();
+    for name in expected_loops(r.motor_path) {
+        match timing.get(name) {
+            None => gross.push(format!("{name}: no timing (no summary from the process)")),
+            Some(t) if t.summary.ticks == 0 => gross.push(format!("{name}: no samples")),
+            Some(t) if t.rate_fraction < MIN_RATE_FRACTION => gross.push(format!(
+                "{name}: {:.1} Hz is {:.1}% of its nominal {:.1} Hz (< {:.0}%)",
+                t.summary.rate_hz,
+                t.rate_fraction * 100.0,
+                t.nominal_rate_hz,
+                MIN_RATE_FRACTION * 100.0
+            )),
+            Some(_) => {}
+        }
+    }
+    if r.baseline.wakeup_lateness_us.count == 0 {
+        gross.push("timer baseline: no samples".into());
+    }
+    for f in &r.failures {
+        gross.push(format!("process failure: {}", f.what));
+    }
+    if matches!(r.ended, "failed" | "timeout") {
+        gross.push(format!("the run ended: {}", r.ended));
+    }
+    (timing, gross)
+}
+
+/// Parses cyclictest's `-q -h N` output (one thread): the histogram and the summary
+/// lines.
+pub fn parse_cyclictest(text: &str) -> Option<CyclictestResult> {
+    let mut hist: Vec<(u64, u64)> = Vec::new();
+    let mut max = None;
+    let mut overflows = 0;
+    for line in text.lines() {
+        let line = line.trim();
+        if let Some(rest) = line.strip_prefix('#') {
+            let Some((key, value)) = rest.split_once(':') else {
+                continue;
+            };
+            let value: Option<u64> = value.split_whitespace().next().and_then(|v| v.parse().ok());
+            match key.trim() {
+                "Max Latencies" => max = value,
+                "Histogram Overflows" => overflows = value.unwrap_or(0),
+                _ => {}
+            }
+            continue;
+        }
+        let mut w = line.split_whitespace();
+        if let (Some(us), Some(n)) = (w.next(), w.next()) {
+            if let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>()) {
+                hist.push((us, n));
+            }
+        }
+    }
+    let count: u64 = hist.iter().map(|(_, n)| n).sum::<u64>() + overflows;
+    if count == 0 {
+        return None;
+    }
+    let at = |q: f64| {
+        let rank = (q * count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for &(us, n) in &hist {
+            seen += n;
+            if seen >= rank {
+                return us as f64;
+            }
+        }
+        max.map_or(f64::INFINITY, |m| m as f64)
+    };
+    let sum: u64 = hist.iter().map(|(us, n)| us * n).sum();
+    Some(CyclictestResult {
+        p50: at(0.50),
+        p99: at(0.99),
+        p999: at(0.999),
+        max: max.map_or_else(
+            || {
+                hist.iter()
+                    .rev()
+                    .find(|(_, n)| *n > 0)
+                    .map_or(0.0, |h| h.0 as f64)
+            },
+            |m| m as f64,
+        ),
+        mean: sum as f64 / (count - overflows).max(1) as f64,
+        count,
+        overflows,
+        command: String::new(),
+        when: "",
+    })
+}
+
+fn on_path(name: &str) -> bool {
+    std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(name).is_file()))
+}
+
+/// Runs cyclictest with the baseline's setting for `duration_s`; `Err` says why not.
+fn run_cyclictest(base: &Baseline, duration_s: f64) -> Result<CyclictestResult, String> {
+    if !on_path("cyclictest") {
+        return Err("cyclictest not installed (Debian rt-tests)".into());
+    }
+    let mut args = vec![
+        "-q".to_string(),
+        "-t".into(),
+        "1".into(),
+        "-i".into(),
+        CYCLICTEST_INTERVAL_US.to_string(),
+        "-D".into(),
+        format!("{}s", duration_s.ceil().max(1.0) as u64),
+        "-h".into(),
+        CYCLICTEST_HIST_US.to_string(),
+    ];
+    if let Some(p) = base.rt.fifo_priority {
+        args.extend(["-p".into(), p.to_string()]);
+    }
+    if let Some(c) = base.rt.cpu {
+        args.extend(["-a".into(), c.to_string()]);
+    }
+    if base.rt.memory_locked {
+        args.push("-m".into());
+    }
+    if !base.rt.dma_latency_held {
+        args.push("--laptop".into());
+    }
+    let command = format!("cyclictest {}", args.join(" "));
+    println!("incline bench: {command} ...");
+    let out = Command::new("cyclictest")
+        .args(&args)
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| format!("starting cyclictest: {e}"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "cyclictest failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        ));
+    }
+    let mut r = parse_cyclictest(&String::from_utf8_lossy(&out.stdout))
+        .ok_or_else(|| "cyclictest printed no histogram".to_string())?;
+    r.command = command;
+    r.when = "right after the stack, same load";
+    Ok(r)
+}
+
+/// Runs the benchmark, prints the table, writes the report; the exit code says
+/// whether there was a gross failure.
+pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(
+        opts.duration_s > 0.0 && opts.duration_s.is_finite(),
+        "--duration must be positive"
+    );
+    if opts.duration_s + HOVER_MARGIN_S > HOVER_MAX_S {
+        eprintln!(
+            "incline bench: the hover lasts at most {HOVER_MAX_S} s; a longer benchmark leaves it"
+        );
+    }
+    if std::env::var_os("INCLINE_UP_BASELINE_S").is_none() {
+        // Before any thread exists (the launcher reads it).
+        std::env::set_var(
+            "INCLINE_UP_BASELINE_S",
+            BASELINE_S.min(opts.duration_s.max(1.0)).to_string(),
+        );
+    }
+    let mut cfg = bench_config(cfg, opts.duration_s);
+    if let Some(port) = free_autopilot_port(&mut cfg) {
+        println!("incline bench: the autopilot port is in use; MAVLink on 127.0.0.1:{port}");
+    }
+    let load = opts.load.then(|| {
+        let cpus: Vec<usize> =
+            (0..std::thread::available_parallelism().map_or(2, |n| n.get())).collect();
+        let l = CpuLoad::start(&cpus);
+        println!(
+            "incline bench: load on: {} busy threads at normal priority (nice 0)",
+            l.threads()
+        );
+        l
+    });
+    let load_threads = load.as_ref().map_or(0, CpuLoad::threads);
+    let up_opts = UpOptions {
+        scenario: ScenarioArg::Landing,
+        report: None,
+        duration_s: Some(opts.duration_s),
+        hlog_dir: opts.hlog_dir.clone(),
+    };
+    println!(
+        "incline bench: {:.0} s of tethered hover through the real-time stack{}",
+        opts.duration_s,
+        if opts.load { ", under load" } else { "" }
+    );
+    let r = up::run(&cfg, &up_opts)?;
+    let (cyclictest, cyclictest_note) = if matches!(r.ended, "interrupted" | "failed") {
+        (None, Some(format!("not run: the stack {}", r.ended)))
+    } else {
+        match run_cyclictest(&r.baseline, opts.duration_s) {
+            Ok(c) => (Some(c), None),
+            Err(e) => (None, Some(e)),
+        }
+    };
+    if let Some(l) = load {
+        l.stop();
+    }
+    let (timing, gross) = judge(&r);
+    let report = BenchReport {
+        duration_s: opts.duration_s,
+        load: opts.load,
+        load_threads,
+        ok: gross.is_empty(),
+        gross_failures: gross,
+        baseline: r.baseline.clone(),
+        cyclictest,
+        cyclictest_note,
+        timing,
+        latency_us: r.latency_us.clone(),
+        motor_path: r.motor_path,
+        ended: r.ended,
+        sim_time_s: r.sim_time_s,
+        wall_time_s: r.wall_time_s,
+        failures: r.failures.clone(),
+        prefix: r.prefix.clone(),
+        hlog_dir: opts.hlog_dir.as_ref().map(|d| d.display().to_string()),
+    };
+    print!("{}", table(&report));
+    if let Some(p) = &opts.report {
+        std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing report {}", p.display()))?;
+    }
+    Ok(if r.ended == "interrupted" {
+        ExitCode::from(130)
+    } else if report.ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
+}
+
+/// The benchmark's table (what CI prints).
+pub fn table(r: &BenchReport) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let ratio = |x: Option<f64>| x.map_or("  n/a".to_string(), |v| format!("{v:.2}"));
+    let _ = writeln!(
+        s,
+        "incline bench: {:.1} s mission time ({}), {:.1} s wall, motor path {}, load {}",
+        r.sim_time_s,
+        r.ended,
+        r.wall_time_s,
+        r.motor_path,
+        if r.load {
+            format!("on ({} threads)", r.load_threads)
+        } else {
+            "off".into()
+        }
+    );
+    let _ = writeln!(
+        s,
+        "timing (µs)          nominal     rate | wake-up late p50    p99  p99.9    max | compute p50    p99  p99.9    max | misses | ×base p50    p99"
+    );
+    for (name, t) in &r.timing {
+        let l = t.summary.wakeup_lateness_us;
+        let c = t.summary.compute_us;
+        let _ = writeln!(
+            s,
+            "  {:<18} {:>7.1} {:>8.1} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} | {:>11.1} {:>6.1} {:>6.1} {:>6.1} | {:>6} | {:>9} {:>6}",
+            name,
+            t.nominal_rate_hz,
+            t.summary.rate_hz,
+            l.p50,
+            l.p99,
+            l.p999,
+            l.max,
+            c.p50,
+            c.p99,
+            c.p999,
+            c.max,
+            t.summary.deadline_misses,
+            ratio(t.ratio_p50),
+            ratio(t.ratio_p99)
+        );
+        if let Some(n) = &t.ratio_note {
+            let _ = writeln!(s, "    ({name}: {n})");
+        }
+    }
+    let b = &r.baseline;
+    let _ = writeln!(
+        s,
+        "  {:<18} {:>7.1} {:>8} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} |   timer probe {:.1} s, {} samples, FIFO {:?}, CPU {:?}, dma {}",
+        "baseline",
+        1e6 / b.period_us.max(1e-9),
+        "",
+        b.wakeup_lateness_us.p50,
+        b.wakeup_lateness_us.p99,
+        b.wakeup_lateness_us.p999,
+        b.wakeup_lateness_us.max,
+        b.duration_s,
+        b.wakeup_lateness_us.count,
+        b.rt.fifo_priority,
+        b.rt.cpu,
+        b.rt.dma_latency_held
+    );
+    match (&r.cyclictest, &r.cyclictest_note) {
+        (Some(c), _) => {
+            let _ = writeln!(
+                s,
+                "  {:<18} {:>7.1} {:>8} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} |   {} samples, {}",
+                "cyclictest",
+                1e6 / CYCLICTEST_INTERVAL_US as f64,
+                "",
+                c.p50,
+                c.p99,
+                c.p999,
+                c.max,
+                c.count,
+                c.when
+            );
+        }
+        (None, Some(n)) => {
+            let _ = writeln!(s, "  cyclictest: {n}");
+        }
+        (None, None) => {}
+    }
+    let _ = writeln!(
+        s,
+        "latency (µs)                      hop p50    p99  p99.9    max | sample→here p50    p99"
+    );
+    let l = &r.latency_us;
+    for (name, h) in [
+        ("imu → estimator", &l.imu),
+        ("mocap → estimator", &l.mocap),
+        ("estimate → controller", &l.estimate),
+        ("motor command → sim", &l.motor_command),
+        ("motor command → UDP (bridge)", &l.motor_command_to_udp),
+    ] {
+        let t = h.receive_minus_publish;
+        let _ = writeln!(
+            s,
+            "  {:<30} {:>7.1} {:>6.1} {:>6.1} {:>6.1} | {:>15.1} {:>6.1}",
+            name,
+            t.p50,
+            t.p99,
+            t.p999,
+            t.max,
+            h.receive_minus_sample.p50,
+            h.receive_minus_sample.p99
+        );
+    }
+    let e = &l.end_to_end;
+    let _ = writeln!(
+        s,
+        "  end to end (IMU sample → motor command at the plant): p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  ({} samples)",
+        e.p50, e.p99, e.p999, e.max, e.count
+    );
+    if r.motor_path == "mavlink" {
+        let t = &l.timesync_rtt;
+        let _ = writeln!(
+            s,
+            "  TIMESYNC round trip (bridge ↔ stand-in): p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
+            t.p50, t.p99, t.max, t.count
+        );
+    }
+    if r.gross_failures.is_empty() {
+        let _ = writeln!(
+            s,
+            "incline bench: OK (every loop ≥ {:.0}% of its rate, no process died; percentiles are reported, not judged)",
+            MIN_RATE_FRACTION * 100.0
+        );
+    } else {
+        for g in &r.gross_failures {
+            let _ = writeln!(s, "incline bench: GROSS FAILURE: {g}");
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cyclictest_histogram_gives_percentiles_and_max() {
+        let mut text = String::new();
+        // 90 samples at 10 µs, 9 at 20 µs, 1 at 300 µs.
+        for us in 0..400u64 {
+            let n = match us {
+                10 => 90,
+                20 => 9,
+                300 => 1,
+                _ => 0,
+            };
+            text.push_str(&format!("{us:06} {n:06}\n"));
+        }
+        text.push_str("# Total: 000000100\n# Min Latencies: 00010\n# Avg Latencies: 00013\n");
+        text.push_str("# Max Latencies: 00300\n# Histogram Overflows: 00000\n# Thread 0:\n");
+        let c = parse_cyclictest(&text).expect("parsed");
+        assert_eq!(c.count, 100);
+        assert_eq!(c.p50, 10.0);
+        assert_eq!(c.p99, 20.0);
+        assert_eq!(c.p999, 300.0);
+        assert_eq!(c.max, 300.0);
+    }
+
+    #[test]
+    fn cyclictest_without_histogram_is_none() {
+        assert!(parse_cyclictest("# Total: 000000000\n").is_none());
+    }
+
+    #[test]
+    fn bench_config_holds_the_hover_past_the_duration() {
+        let cfg = Config::default();
+        let c = bench_config(&cfg, 20.0);
+        assert!(c.controller.hover_before_s >= 20.0 + HOVER_MARGIN_S);
+        assert!(c.validate().is_ok());
+        let long = bench_config(&cfg, 10_000.0);
+        assert!(long.controller.hover_before_s <= HOVER_MAX_S);
+    }
+
+    #[test]
+    fn load_threads_stop_when_asked() {
+        let l = CpuLoad::start(&[0]);
+        assert_eq!(l.threads(), 1);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        l.stop();
+    }
+}
