@@ -53,4 +53,13 @@ if "$bin" up --scenario landing --report "$out/up.json"; then
 else
   echo "incline up: landing FAILED (exit $?); tests/up.rs asserts it, the benchmark only reports" 
 fi
+echo "-- timing benchmark (incline bench --duration 20): loops against the timer baseline of the same run"
+# The only asserted part: the bench exits non-zero on gross failure alone (a loop
+# below 95% of its rate or without samples, a process died), never on percentiles.
+status=0
+timeout 120 "$bin" bench --duration 20 --report "$out/bench.json" || status=$?
 rm -rf "$out"
+if [ "$status" -ne 0 ]; then
+  echo "incline bench: GROSS FAILURE (exit $status)"
+  exit "$status"
+fi
