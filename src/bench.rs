@@ -86,6 +86,9 @@ pub struct BenchLoop {
     pub ratio_p99: Option<f64>,
     /// Why a ratio is null.
     pub ratio_note: Option<String>,
+    /// Wake-up lateness p50 and p99 / cyclictest's (when it ran and is ≥ 1 µs).
+    pub cyclictest_ratio_p50: Option<f64>,
+    pub cyclictest_ratio_p99: Option<f64>,
     pub rt: RtSummary,
 }
 
@@ -239,7 +242,7 @@ fn ratio(x: f64, b: &LatencySummary, b_x: f64, samples: u64) -> Result<f64, Stri
         Err("the timer baseline has no samples".into())
     } else if b_x < MIN_BASELINE_US {
         Err(format!(
-            "the baseline is {b_x:.3} µs, below {MIN_BASELINE_US} µs (the spin before each deadline absorbs the timer's lateness): a ratio would be noise"
+            "baseline {b_x:.3} µs < {MIN_BASELINE_US} µs (the spin before each deadline absorbs the timer's lateness)"
         ))
     } else {
         Ok(x / b_x)
@@ -289,6 +292,8 @@ pub fn judge(r: &UpReport) -> (BTreeMap<String, BenchLoop>, Vec<String>) {
                 ratio_p50: p50.ok(),
                 ratio_p99: p99.ok(),
                 ratio_note: note,
+                cyclictest_ratio_p50: None,
+                cyclictest_ratio_p99: None,
                 rt: t.rt.clone(),
             };
             (name.clone(), bl)
@@ -495,7 +500,15 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
     if let Some(l) = load {
         l.stop();
     }
-    let (timing, gross) = judge(&r);
+    let (mut timing, gross) = judge(&r);
+    if let Some(c) = &cyclictest {
+        let div = |x: f64, b: f64| (b >= MIN_BASELINE_US).then(|| x / b);
+        for t in timing.values_mut().filter(|t| t.summary.ticks > 0) {
+            let l = t.summary.wakeup_lateness_us;
+            t.cyclictest_ratio_p50 = div(l.p50, c.p50);
+            t.cyclictest_ratio_p99 = div(l.p99, c.p99);
+        }
+    }
     let report = BenchReport {
         duration_s: opts.duration_s,
         load: opts.load,
@@ -549,14 +562,14 @@ pub fn table(r: &BenchReport) -> String {
     );
     let _ = writeln!(
         s,
-        "timing (µs)          nominal     rate | wake-up late p50    p99  p99.9    max | compute p50    p99  p99.9    max | misses | ×base p50    p99"
+        "timing (µs)          nominal     rate | wake-up late p50    p99  p99.9    max | compute p50    p99  p99.9    max | misses | ×base p50    p99 | ×cyclictest p50    p99"
     );
     for (name, t) in &r.timing {
         let l = t.summary.wakeup_lateness_us;
         let c = t.summary.compute_us;
         let _ = writeln!(
             s,
-            "  {:<18} {:>7.1} {:>8.1} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} | {:>11.1} {:>6.1} {:>6.1} {:>6.1} | {:>6} | {:>9} {:>6}",
+            "  {:<18} {:>7.1} {:>8.1} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} | {:>11.1} {:>6.1} {:>6.1} {:>6.1} | {:>6} | {:>9} {:>6} | {:>15} {:>6}",
             name,
             t.nominal_rate_hz,
             t.summary.rate_hz,
@@ -570,11 +583,19 @@ pub fn table(r: &BenchReport) -> String {
             c.max,
             t.summary.deadline_misses,
             ratio(t.ratio_p50),
-            ratio(t.ratio_p99)
+            ratio(t.ratio_p99),
+            ratio(t.cyclictest_ratio_p50),
+            ratio(t.cyclictest_ratio_p99)
         );
-        if let Some(n) = &t.ratio_note {
-            let _ = writeln!(s, "    ({name}: {n})");
-        }
+    }
+    let mut notes: Vec<&str> = r
+        .timing
+        .values()
+        .filter_map(|t| t.ratio_note.as_deref())
+        .collect();
+    notes.dedup();
+    for n in notes {
+        let _ = writeln!(s, "    (n/a: {n})");
     }
     let b = &r.baseline;
     let _ = writeln!(
