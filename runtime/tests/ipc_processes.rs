@@ -371,8 +371,20 @@ fn sweeping_by_tag_removes_a_killed_run_and_spares_a_live_one() {
         v.sort();
         v
     });
-    let report = cleanup_stale_runs(&tag).unwrap();
-    assert_eq!((report.alive, report.removed), (1, 1));
+    // Right after the kill, iceoryx2 may still classify the dead node as undefined
+    // (counted as failed) on a loaded machine; the sweep is meant to be repeated, so
+    // repeat it until the dead node is removed. The live run is never touched.
+    let mut removed = 0;
+    for _ in 0..50 {
+        let report = cleanup_stale_runs(&tag).unwrap();
+        assert_eq!(report.alive, 1, "the live run is alive");
+        removed += report.removed;
+        if removed > 0 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(removed, 1, "the killed run's node was removed exactly once");
     assert_eq!(
         leftover_files(&dead_run).unwrap(),
         Vec::<std::path::PathBuf>::new()
