@@ -6,6 +6,7 @@
 //! clock except the wall-time figures of the report, so a seed fixes the run.
 
 use crate::config::{Config, StateSource};
+use crate::proc::judge::ErrorSums;
 use crate::report::{
     AfterMotorsOff, Analysis, EstimatorReport, PhaseRecord, Report, Takeoff, Touchdown,
 };
@@ -69,41 +70,6 @@ pub fn estimate_state(e: &StateEstimate, t_s: f64) -> VehicleState {
         vel_world_mps: Vector3::from(e.vel_world_mps),
         world_from_body: *q.to_rotation_matrix().matrix(),
         rate_body_radps: Vector3::from(e.rate_body_radps),
-    }
-}
-
-/// Running sums of squared estimation errors.
-#[derive(Debug, Default)]
-struct ErrorSums {
-    n: u64,
-    pos: f64,
-    vel: f64,
-    att: f64,
-    tension_n: u64,
-    tension: f64,
-}
-
-impl ErrorSums {
-    fn add(&mut self, e: &StateEstimate, truth: &VehicleState, true_tension_n: f64) {
-        let est = estimate_state(e, truth.t_s);
-        self.n += 1;
-        self.pos += (est.pos_world_m - truth.pos_world_m).norm_squared();
-        self.vel += (est.vel_world_mps - truth.vel_world_mps).norm_squared();
-        let rel = nalgebra::Rotation3::from_matrix_unchecked(
-            est.world_from_body.transpose() * truth.world_from_body,
-        );
-        self.att += rel.angle().to_degrees().powi(2);
-        if true_tension_n > 0.0 {
-            self.tension_n += 1;
-            self.tension += (e.tension_n - true_tension_n).powi(2);
-        }
-    }
-    fn rms(sum: f64, n: u64) -> f64 {
-        if n == 0 {
-            0.0
-        } else {
-            (sum / n as f64).sqrt()
-        }
     }
 }
 
@@ -519,12 +485,13 @@ pub fn run(
         report.min_tension_n = 0.0;
     }
     if use_estimator {
+        let e = errors.summary();
         report.estimator = EstimatorReport {
             source: "estimator",
-            position_rms_m: ErrorSums::rms(errors.pos, errors.n),
-            velocity_rms_mps: ErrorSums::rms(errors.vel, errors.n),
-            attitude_rms_deg: ErrorSums::rms(errors.att, errors.n),
-            tension_rms_n: ErrorSums::rms(errors.tension, errors.tension_n),
+            position_rms_m: e.position_rms_m,
+            velocity_rms_mps: e.velocity_rms_mps,
+            attitude_rms_deg: e.attitude_rms_deg,
+            tension_rms_n: e.tension_rms_n,
         };
     }
     report.touchdown = touchdown;

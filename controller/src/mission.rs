@@ -489,13 +489,7 @@ impl Controller {
 
     /// Flat output of the current state.
     fn measured_output(&self, s: &VehicleState) -> FlatOutput {
-        let link = link_state(
-            &s.pos_world_m,
-            &s.vel_world_mps,
-            &self.model.anchor_world_m,
-            &self.model.world_from_anchor,
-            self.model.length_m,
-        );
+        let link = self.link(s);
         let z_r: Vector3<f64> = s.world_from_body.column(2).into();
         let x_b: Vector3<f64> = s.world_from_body.column(0).into();
         Vector4::new(
@@ -547,6 +541,17 @@ impl Controller {
             self.spline = Spline::hold(self.measured_output(s));
             self.spline_start_s = s.t_s;
         }
+    }
+
+    /// The link seen from the believed anchor for state `s`.
+    fn link(&self, s: &VehicleState) -> crate::kinematics::LinkState {
+        link_state(
+            &s.pos_world_m,
+            &s.vel_world_mps,
+            &self.model.anchor_world_m,
+            &self.model.world_from_anchor,
+            self.model.length_m,
+        )
     }
 
     fn link_radius_m(&self, s: &VehicleState) -> f64 {
@@ -702,13 +707,7 @@ impl Controller {
             Phase::Settle => {
                 // Contact: the surface holds the vehicle back from the creeping
                 // reference (no model of where the surface is needed).
-                let link = link_state(
-                    &s.pos_world_m,
-                    &s.vel_world_mps,
-                    &self.model.anchor_world_m,
-                    &self.model.world_from_anchor,
-                    self.model.length_m,
-                );
+                let link = self.link(s);
                 let l = self.model.length_m;
                 let lag_m = (self.creep_reference_phi(t) - link.q.x) * self.approach_sign * l;
                 let still = link.q_dot.x.abs() * l < 0.01;
@@ -814,13 +813,7 @@ impl Controller {
             self.phase,
             Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort
         ) {
-            let link = link_state(
-                &s.pos_world_m,
-                &s.vel_world_mps,
-                &self.model.anchor_world_m,
-                &self.model.world_from_anchor,
-                self.model.length_m,
-            );
+            let link = self.link(s);
             self.q_integral += (reference.q - link.q) * dt;
         }
         // Frozen (not reset) while in contact, so it cannot wind up against the slope.
@@ -863,13 +856,7 @@ impl Controller {
                 self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
             }
             _ => {
-                let link = link_state(
-                    &s.pos_world_m,
-                    &s.vel_world_mps,
-                    &self.model.anchor_world_m,
-                    &self.model.world_from_anchor,
-                    self.model.length_m,
-                );
+                let link = self.link(s);
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
                     Some(sp) => self.actuate(
                         s,
