@@ -239,8 +239,15 @@ fn killed_estimator_is_restarted_and_the_landing_completes() {
     println!("estimator: detected within {det:.1} ms, restarted after {rec:?} ms");
     assert_eq!(r["success"], true);
     assert_landed_within_twice_the_bounds(&r);
-    // The controller saw its estimates go stale (and held the last command).
-    assert!(counter(&r, "controller", "stale_ticks") >= 1);
+    // The controller noticed the missing estimates: stale ticks (it held the last
+    // command) when the outage outlasted the 20 ms stale timeout, or, when the restart
+    // beat that timeout, ticks that found no new estimate and re-used the last one.
+    let stale = counter(&r, "controller", "stale_ticks");
+    let reused = counter(&r, "controller", "reused_estimates");
+    assert!(
+        stale >= 1 || reused >= 5,
+        "stale ticks {stale}, reused estimates {reused}"
+    );
 }
 
 #[test]
