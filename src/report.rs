@@ -1,8 +1,8 @@
 //! The run report (SPEC §6): what happened, in the keys tools rely on.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct Touchdown {
     pub time_s: f64,
     /// |p_RL − p*_L| at first contact, m.
@@ -39,7 +39,7 @@ pub struct AfterMotorsOff {
     pub thrust_at_cut_n: f64,
 }
 
-#[derive(Debug, Clone, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct Takeoff {
     pub liftoff_time_s: Option<f64>,
     /// Distance from the planned tethered hover at the end, m.

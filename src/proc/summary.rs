@@ -9,6 +9,9 @@ use incline_runtime::rt::RtReport;
 use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
 use serde::{Deserialize, Serialize};
 
+/// The touchdown and takeoff figures are the in-process report's own types.
+pub use crate::report::{Takeoff as TakeoffRecord, Touchdown as TouchdownRecord};
+
 /// The real-time setting a loop actually ran with.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RtSummary {
@@ -33,18 +36,6 @@ impl From<&RtReport> for RtSummary {
     }
 }
 
-/// Touchdown as the plant saw it (keys of SPEC §6 `touchdown`).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct TouchdownRecord {
-    pub time_s: f64,
-    pub position_error_m: f64,
-    pub attitude_error_deg: f64,
-    pub speed_mps: f64,
-    pub angular_rate_dps: f64,
-    pub thrust_n: f64,
-    pub max_touchdown_thrust_n: f64,
-}
-
 /// After the motors were cut (keys of SPEC §6 `after_motors_off`).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct AfterMotorsOffRecord {
@@ -55,16 +46,6 @@ pub struct AfterMotorsOffRecord {
     pub min_contacts: u8,
     pub speed_at_cut_mps: f64,
     pub thrust_at_cut_n: f64,
-}
-
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct TakeoffRecord {
-    pub liftoff_time_s: Option<f64>,
-    pub final_position_error_m: f64,
-    pub final_speed_mps: f64,
-    pub final_angular_rate_dps: f64,
-    pub final_theta_a_error_deg: f64,
-    pub hovering: bool,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
