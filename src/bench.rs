@@ -242,7 +242,7 @@ fn ratio(x: f64, b: &LatencySummary, b_x: f64, samples: u64) -> Result<f64, Stri
         Err("the timer baseline has no samples".into())
     } else if b_x < MIN_BASELINE_US {
         Err(format!(
-            "baseline {b_x:.3} µs < {MIN_BASELINE_US} µs (the spin before each deadline absorbs the timer's lateness)"
+            "baseline {b_x:.3} µs < {MIN_BASELINE_US} µs: too small to divide by"
         ))
     } else {
         Ok(x / b_x)
@@ -482,6 +482,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         report: None,
         duration_s: Some(opts.duration_s),
         hlog_dir: opts.hlog_dir.clone(),
+        record: None,
     };
     println!(
         "incline bench: {:.0} s of tethered hover through the real-time stack{}",
@@ -597,6 +598,12 @@ pub fn table(r: &BenchReport) -> String {
     for n in notes {
         let _ = writeln!(s, "    (n/a: {n})");
     }
+    let _ = writeln!(
+        s,
+        "    (×base: lateness / the timer probe's, which sleeps to each deadline without spinning; \
+         timed loops that spin their last µs before the deadline beat it (< 1), event-woken loops \
+         add the publisher's wake-up)"
+    );
     let b = &r.baseline;
     let _ = writeln!(
         s,

@@ -140,8 +140,39 @@ pub fn initial_state(
     }
 }
 
+/// The longest a scenario may take on the mission clock, s (it normally ends
+/// earlier, at its end condition).
+pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
+    let landing_budget = cfg.controller.hover_before_s
+        + cfg.landing.duration_s
+        + cfg.controller.settle_timeout_s
+        + cfg.sim.observe_after_motors_off_s
+        + cfg.controller.abort_duration_s
+        + 2.0;
+    match scenario {
+        Scenario::Landing => landing_budget,
+        Scenario::Takeoff => {
+            cfg.controller.motors_off_before_takeoff_s
+                + cfg.controller.spin_up_s
+                + cfg.landing.takeoff_duration_s
+                + cfg.sim.hover_after_takeoff_s
+                + cfg.controller.abort_duration_s
+                + 2.0
+        }
+        // Approach, hook and stretch take about 15 s; then a landing and a takeoff.
+        Scenario::Full => {
+            25.0 + cfg.controller.tether_transition_s
+                + landing_budget
+                + cfg.controller.full_motors_off_s
+                + cfg.controller.spin_up_s
+                + cfg.landing.takeoff_duration_s
+                + cfg.sim.hover_after_takeoff_s
+        }
+    }
+}
+
 /// Whether `phase` flies on the taut tether (for the tension and estimator figures).
-fn tethered_flight(phase: Phase) -> bool {
+pub(crate) fn tethered_flight(phase: Phase) -> bool {
     matches!(
         phase,
         Phase::Hover | Phase::Land | Phase::Settle | Phase::Takeoff | Phase::TetheredHover
@@ -210,32 +241,7 @@ pub fn run(
     let h_r = cfg.vehicle.lander_height_m;
     let z_s = truth.frames.z_s();
     let hover_ref = ctl.hover_output();
-    let landing_budget = cfg.controller.hover_before_s
-        + cfg.landing.duration_s
-        + cfg.controller.settle_timeout_s
-        + cfg.sim.observe_after_motors_off_s
-        + cfg.controller.abort_duration_s
-        + 2.0;
-    let max_time = match scenario {
-        Scenario::Landing => landing_budget,
-        Scenario::Takeoff => {
-            cfg.controller.motors_off_before_takeoff_s
-                + cfg.controller.spin_up_s
-                + cfg.landing.takeoff_duration_s
-                + cfg.sim.hover_after_takeoff_s
-                + cfg.controller.abort_duration_s
-                + 2.0
-        }
-        // Approach, hook and stretch take about 15 s; then a landing and a takeoff.
-        Scenario::Full => {
-            25.0 + cfg.controller.tether_transition_s
-                + landing_budget
-                + cfg.controller.full_motors_off_s
-                + cfg.controller.spin_up_s
-                + cfg.landing.takeoff_duration_s
-                + cfg.sim.hover_after_takeoff_s
-        }
-    };
+    let max_time = max_mission_time_s(cfg, scenario);
 
     let mut report = Report {
         scenario: match scenario {

@@ -16,7 +16,7 @@ pub struct Touchdown {
     pub max_touchdown_thrust_n: f64,
 }
 
-#[derive(Debug, Clone, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct AfterMotorsOff {
     /// Largest displacement of the CoM while watched, m.
     pub slide_m: f64,

@@ -749,8 +749,14 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         }
     }
 
-    // Timer baseline with the controller's setting, while the processes wait.
-    let base_cfg = controller_rt_config();
+    // Timer baseline with the controller's priority, pinning and dma-latency setting,
+    // while the processes wait. Cyclictest-style: it sleeps to each absolute deadline
+    // and does not spin, so it measures the kernel timer the loops are up against
+    // (the controller spins its last SPIN_US and so can beat it: a ratio below 1).
+    let base_cfg = RtConfig {
+        spin_us: 0,
+        ..controller_rt_config()
+    };
     let base_period = Duration::from_secs_f64(cfg.sim.control_period_s);
     let base_s: f64 = std::env::var("INCLINE_UP_BASELINE_S")
         .ok()
@@ -776,7 +782,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     }
 
     // The mission must not start before the autopilot accepts the commands.
-    if end.is_none() && path == MotorPath::Mavlink && opts.scenario == ScenarioArg::Landing {
+    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.scenario().starts_flying() {
         let arm_by = Instant::now() + ARM_TIMEOUT;
         while end.is_none() && sup.armed_after_s.is_none() {
             if !sup.poll(POLL) {
@@ -811,10 +817,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             cfg.sim.estimator_warmup_s
         );
         // The sim ends the scenario; this is only a backstop.
-        let backstop_s = 60.0
-            + cfg.controller.hover_before_s
-            + cfg.landing.duration_s.max(cfg.landing.takeoff_duration_s)
-            + cfg.controller.abort_duration_s;
+        let backstop_s =
+            30.0 + crate::closed_loop::max_mission_time_s(cfg, opts.scenario.scenario());
         while end.is_none() {
             if !sup.poll(POLL) || !sup.restart_pending() {
                 end = Some(End::Failed);
@@ -1037,14 +1041,12 @@ fn build_report(
     let success = end == End::Finished
         && failures.iter().all(|f| f.recovered_after_ms.is_some())
         && abort_reason.is_none()
-        && if opts.scenario == ScenarioArg::Landing {
-            landed
-        } else {
-            outcome
+        && (opts.scenario == ScenarioArg::Takeoff || landed)
+        && (opts.scenario == ScenarioArg::Landing
+            || outcome
                 .takeoff
                 .as_ref()
-                .is_some_and(|t| t.hovering && t.liftoff_time_s.is_some())
-        };
+                .is_some_and(|t| t.hovering && t.liftoff_time_s.is_some()));
     UpReport {
         scenario: opts.scenario.name(),
         motor_path: motor_path.name(),

@@ -227,6 +227,73 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
     assert_eq!(r["counters"]["sim"]["failsafe_ticks"], 0);
     assert!(r["baseline"]["p50"].is_number());
     assert!(r["baseline"]["count"].as_u64() > Some(0));
+    // The probe does not spin, so it has a lateness to divide by.
+    assert_eq!(r["baseline"]["rt"]["spin_us"], 0);
+    assert!(r["timing"]["controller"]["ratio_p50"].as_f64() > Some(0.0));
+    assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));
+}
+
+#[test]
+fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("full", 150);
+    let report = report_path("full");
+    let mut up = Launcher::start(&["--scenario", "full", "--report", report.to_str().unwrap()]);
+    assert!(up.wait_for("incline up: run "), "no run line");
+    let code = up.finish();
+    let (prefix, pids) = up.run_info();
+    assert_eq!(code, 0, "incline up --scenario full failed");
+    assert_clean(&prefix, &pids);
+
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["scenario"], "full");
+    assert_eq!(r["success"], true, "{r}");
+    // The same phases, in the same order, as the in-process maneuver on the same config.
+    let sim = incline::closed_loop::run(&Config::default(), Scenario::Full, |_| {}).unwrap();
+    let names = |v: &serde_json::Value| -> Vec<String> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["name"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let sim_names: Vec<String> = sim.phases.iter().map(|p| p.name.to_string()).collect();
+    assert_eq!(names(&r["phases"]), sim_names);
+    for p in r["phases"].as_array().unwrap() {
+        assert_eq!(p["ok"], true, "{p}");
+    }
+    for want in [
+        "approach",
+        "hook",
+        "stretch",
+        "land",
+        "motors_off",
+        "takeoff",
+        "tethered_hover",
+    ] {
+        assert!(sim_names.iter().any(|n| n == want), "sim has no {want}");
+    }
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("key {k}"));
+    let td = &r["touchdown"];
+    assert!(f(td, "position_error_m") < 0.02, "{td}");
+    assert!(f(td, "attitude_error_deg") < 2.0, "{td}");
+    assert!(f(td, "speed_mps") < 0.10, "{td}");
+    assert_eq!(r["landed"], true);
+    assert_eq!(r["after_motors_off"]["lifted"], false);
+    assert!(f(&r["after_motors_off"], "slide_m") < 2e-3);
+    // Cond.5: the motors are cut within the touchdown thrust bound.
+    let cut_n = f(&r["after_motors_off"], "thrust_at_cut_n");
+    assert!(
+        cut_n <= f(td, "max_touchdown_thrust_n"),
+        "cut at {cut_n} N, {td}"
+    );
+    let tk = &r["takeoff"];
+    assert_eq!(tk["hovering"], true, "{tk}");
+    assert!(tk["liftoff_time_s"].is_number(), "{tk}");
+    assert!(f(tk, "final_position_error_m") < 0.02, "{tk}");
+    // Gross timing only.
+    assert!(f(&r["timing"]["controller"], "rate_hz") > 400.0);
     assert_eq!(r["failures"].as_array().map(Vec::len), Some(0));
 }
 

@@ -164,6 +164,22 @@ pub enum Scenario {
     Full,
 }
 
+impl Scenario {
+    /// The phase the mission starts in.
+    pub fn initial_phase(self) -> Phase {
+        match self {
+            Scenario::Landing => Phase::Hover,
+            Scenario::Takeoff => Phase::MotorsOff,
+            Scenario::Full => Phase::Approach,
+        }
+    }
+
+    /// Whether the vehicle is in the air (rotors at hover speed) when it starts.
+    pub fn starts_flying(self) -> bool {
+        self != Scenario::Takeoff
+    }
+}
+
 /// Mission phase; the numeric value goes into `MotorCommand::phase`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -365,11 +381,7 @@ impl Controller {
         )
         .map(|s| s.thrust_n)
         .unwrap_or(analysis.thrust_n);
-        let phase = match scenario {
-            Scenario::Landing => Phase::Hover,
-            Scenario::Takeoff => Phase::MotorsOff,
-            Scenario::Full => Phase::Approach,
-        };
+        let phase = scenario.initial_phase();
         let spline = match scenario {
             Scenario::Landing | Scenario::Full => Spline::hold(y_hover),
             Scenario::Takeoff => Spline::hold(y_land),

@@ -477,7 +477,9 @@ impl EventLoop {
 /// pinning, memory lock and dma-latency setting runs the same [`PeriodicLoop`] as the
 /// incline loops for `duration` and records the wake-up lateness. The baseline the
 /// loop timings are compared with (SPEC §6). With `priority: None` the probe runs on
-/// the normal scheduler even when the caller is a FIFO thread.
+/// the normal scheduler even when the caller is a FIFO thread. Pass `spin_us: 0` for
+/// what cyclictest measures (the kernel's wake-up lateness); with a spin the probe
+/// measures how well the spin hides it.
 pub fn timer_baseline(period: Duration, duration: Duration, cfg: &RtConfig) -> LatencySummary {
     let cfg = *cfg;
     let handle = std::thread::Builder::new()

@@ -100,19 +100,15 @@ impl ControllerNode {
         )
         .map_err(anyhow::Error::from)?;
         let s0 = initial_state(cfg, &ctl, &truth, scenario);
-        let landing = scenario == Scenario::Landing;
+        let flying = scenario.starts_flying();
         let hold_cmd = MotorCommand {
-            rotor_speed_radps: if landing {
+            rotor_speed_radps: if flying {
                 s0.rotor_speed_radps
             } else {
                 [0.0; 4]
             },
-            armed: u8::from(landing),
-            phase: if landing {
-                Phase::Hover as u8
-            } else {
-                Phase::MotorsOff as u8
-            },
+            armed: u8::from(flying),
+            phase: scenario.initial_phase() as u8,
             ..Default::default()
         };
         Ok(ControllerNode {

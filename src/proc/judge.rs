@@ -56,22 +56,7 @@ impl Judge {
             cfg.landing.hover_tension_n,
             hover_ref[3],
         );
-        let landing_budget = cfg.controller.hover_before_s
-            + cfg.landing.duration_s
-            + cfg.controller.settle_timeout_s
-            + cfg.sim.observe_after_motors_off_s
-            + cfg.controller.abort_duration_s
-            + 2.0;
-        let max_time_s = if scenario == Scenario::Landing {
-            landing_budget
-        } else {
-            cfg.controller.motors_off_before_takeoff_s
-                + cfg.controller.spin_up_s
-                + cfg.landing.takeoff_duration_s
-                + cfg.sim.hover_after_takeoff_s
-                + cfg.controller.abort_duration_s
-                + 2.0
-        };
+        let max_time_s = crate::closed_loop::max_mission_time_s(cfg, scenario);
         Judge {
             scenario,
             point: Vector3::from(cfg.landing.point_m),
@@ -101,14 +86,14 @@ impl Judge {
         }
     }
 
-    /// While the vehicle flies on the taut tether (the span of the tension and
-    /// estimator figures).
+    /// While the vehicle flies on the tether, not touching the slope (the span of
+    /// the tension and estimator figures, as in `closed_loop::run`).
     pub fn flying_tethered(&self) -> bool {
-        if self.scenario == Scenario::Landing {
-            self.touchdown.is_none()
-        } else {
-            self.liftoff.is_some()
-        }
+        self.last_contacts == 0
+            && self
+                .phases
+                .last()
+                .is_some_and(|p| crate::closed_loop::tethered_flight(p.0))
     }
 
     /// The plant has just taken the step that ends at mission time `t_s`, under a
@@ -124,14 +109,24 @@ impl Judge {
                 self.phases.push((phase, t_s, t_s));
             }
             match phase {
-                Phase::MotorsOff if self.scenario == Scenario::Landing => {
-                    self.motors_off = Some((t_s, plant.state.pos_world_m));
+                Phase::MotorsOff
+                    if self.scenario != Scenario::Takeoff && self.motors_off.is_none() =>
+                {
+                    let p = plant.state.pos_world_m;
+                    self.motors_off = Some((t_s, p));
                     self.after.thrust_at_cut_n = plant.forces().thrust_n;
                     self.after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
-                    self.end_at = Some(t_s + self.observe_after_s);
+                    self.after.lateral_offset_at_cut_m = self
+                        .analysis
+                        .frames
+                        .y_s()
+                        .dot(&(p - self.analysis.touchdown_pos_world_m));
+                    if self.scenario == Scenario::Landing {
+                        self.end_at = Some(t_s + self.observe_after_s);
+                    }
                 }
                 Phase::TetheredHover => self.end_at = Some(t_s + self.hover_after_s),
-                Phase::Abort => self.end_at = Some(t_s + self.abort_after_s),
+                Phase::Abort | Phase::FreeHover => self.end_at = Some(t_s + self.abort_after_s),
                 _ => {}
             }
         } else if let Some(last) = self.phases.last_mut() {
@@ -145,10 +140,10 @@ impl Judge {
         self.max_rotor_speed_radps = self
             .max_rotor_speed_radps
             .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
-        if self.flying_tethered() && f.contacts == 0 {
+        if self.flying_tethered() {
             self.min_tension_n = self.min_tension_n.min(f.tension_n);
         }
-        if self.scenario == Scenario::Landing
+        if self.scenario != Scenario::Takeoff
             && self.touchdown.is_none()
             && f.contacts > 0
             && matches!(phase, Phase::Land | Phase::Settle)
@@ -164,7 +159,7 @@ impl Judge {
                 max_touchdown_thrust_n: self.analysis.max_touchdown_thrust_n,
             });
         }
-        if self.scenario == Scenario::Takeoff
+        if self.scenario != Scenario::Landing
             && self.liftoff.is_none()
             && f.contacts == 0
             && phase == Phase::Takeoff
@@ -172,7 +167,7 @@ impl Judge {
             self.liftoff = Some(t_s);
         }
         if let Some((t_off, p_off)) = self.motors_off {
-            if t_s > t_off {
+            if t_s > t_off && t_s <= t_off + self.observe_after_s {
                 self.after.slide_m = self.after.slide_m.max((s.pos_world_m - p_off).norm());
                 // Lifted: no foot within 0.2 mm of the surface.
                 let gap = plant
@@ -183,6 +178,7 @@ impl Judge {
                 self.after.max_gap_m = self.after.max_gap_m.max(gap);
                 self.after.lifted |= gap > 2e-4;
                 self.after.min_contacts = self.after.min_contacts.min(f.contacts);
+                self.after.final_contacts = f.contacts;
                 self.after.observed_s = t_s - t_off;
             }
         }
@@ -207,7 +203,7 @@ impl Judge {
                 name: p.name().to_string(),
                 start_s,
                 end_s,
-                ok: p != Phase::Abort,
+                ok: !matches!(p, Phase::Abort | Phase::FreeHover),
                 reason: None,
             })
             .collect();
@@ -224,13 +220,14 @@ impl Judge {
             sim_time_s: self.t_s,
             ..Default::default()
         };
-        if self.scenario == Scenario::Landing {
+        if self.scenario != Scenario::Takeoff {
             out.landed = self.touchdown.is_some()
                 && self.motors_off.is_some()
                 && !self.after.lifted
-                && self.last_contacts >= 3;
+                && self.after.final_contacts >= 3;
             out.after_motors_off = self.motors_off.map(|_| self.after.clone());
-        } else {
+        }
+        if self.scenario != Scenario::Landing {
             let s = &plant.state;
             let z_r = s.world_from_body * Vector3::z();
             let theta = incline_runtime::model::theta_a(&self.world_from_anchor, &z_r);

@@ -53,6 +53,8 @@ pub mod topic {
 pub enum ScenarioArg {
     Landing,
     Takeoff,
+    /// Approach, hook, stretch, land, motors off, takeoff, tethered hover.
+    Full,
 }
 
 impl ScenarioArg {
@@ -60,12 +62,14 @@ impl ScenarioArg {
         match self {
             ScenarioArg::Landing => Scenario::Landing,
             ScenarioArg::Takeoff => Scenario::Takeoff,
+            ScenarioArg::Full => Scenario::Full,
         }
     }
     pub fn name(self) -> &'static str {
         match self {
             ScenarioArg::Landing => "landing",
             ScenarioArg::Takeoff => "takeoff",
+            ScenarioArg::Full => "full",
         }
     }
 }

@@ -68,6 +68,10 @@ pub fn phase_from_index(i: u8) -> Option<Phase> {
         Phase::Takeoff,
         Phase::TetheredHover,
         Phase::Abort,
+        Phase::Approach,
+        Phase::Hook,
+        Phase::Stretch,
+        Phase::FreeHover,
     ]
     .into_iter()
     .find(|p| *p as u8 == i)
@@ -430,15 +434,15 @@ fn build(cfg: &Config, scenario: Scenario) -> anyhow::Result<Built> {
     let state = initial_state(cfg, &ctl, &truth, scenario);
     let initial = Active {
         rotor_speed_radps: state.rotor_speed_radps,
-        armed: scenario == Scenario::Landing,
-        phase: if scenario == Scenario::Landing {
-            Phase::Hover
-        } else {
-            Phase::MotorsOff
-        },
+        armed: scenario.starts_flying(),
+        phase: scenario.initial_phase(),
     };
+    let mut plant = Plant::new(params, state);
+    if scenario == Scenario::Full {
+        plant.arm_hook(cfg.sim.hook_capture_radius_m);
+    }
     Ok(Built {
-        plant: Plant::new(params, state),
+        plant,
         sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
         judge: Judge::new(cfg, &ctl, scenario),
         initial,

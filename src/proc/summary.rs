@@ -9,8 +9,10 @@ use incline_runtime::rt::RtReport;
 use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
 use serde::{Deserialize, Serialize};
 
-/// The touchdown and takeoff figures are the in-process report's own types.
-pub use crate::report::{Takeoff as TakeoffRecord, Touchdown as TouchdownRecord};
+/// The touchdown, after-cut and takeoff figures are the in-process report's own types.
+pub use crate::report::{
+    AfterMotorsOff as AfterMotorsOffRecord, Takeoff as TakeoffRecord, Touchdown as TouchdownRecord,
+};
 
 /// The real-time setting a loop actually ran with.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -34,18 +36,6 @@ impl From<&RtReport> for RtSummary {
             warnings: r.warnings.clone(),
         }
     }
-}
-
-/// After the motors were cut (keys of SPEC §6 `after_motors_off`).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct AfterMotorsOffRecord {
-    pub slide_m: f64,
-    pub lifted: bool,
-    pub max_gap_m: f64,
-    pub observed_s: f64,
-    pub min_contacts: u8,
-    pub speed_at_cut_mps: f64,
-    pub thrust_at_cut_n: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
