@@ -25,6 +25,7 @@
 pub mod controller;
 pub mod estimator;
 pub mod judge;
+pub mod recorder;
 pub mod sim;
 pub mod summary;
 

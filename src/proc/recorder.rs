@@ -1,0 +1,626 @@
+//! `incline up --record`: every shared-memory topic of a real run into an MCAP file
+//! that `incline plot`, Foxglove and Python's `mcap` reader open.
+//!
+//! Place in the data flow: a passive listener beside the four processes, inside the
+//! launcher ([`crate::up`]). It subscribes to `mocap`, `imu`, `estimate`,
+//! `motor_command`, `ground_truth` and the bridge's IMU and `link_status` topics,
+//! and hands each sample to [`record::Recorder`] with the same channel names,
+//! schemas and metadata as `incline sim --record` ([`record::SimRecorder`]), plus the
+//! derived channels the plot needs: `/truth/flat` and `/tether` per ground-truth
+//! sample, `/control` per motor command, `/phase` when the commanded phase changes.
+//! The controller's reference is internal to it and not on shared memory: an `up`
+//! recording has no `/reference` (and no `/timing`, a sim-only view).
+//!
+//! Two threads, so the file never slows the taking of samples:
+//! - the *tap* thread owns the iceoryx2 ports (they are not `Send`), sleeps in one
+//!   poll(2) on every topic's event socket ([`ipc::wait_any`]) and, per wake-up,
+//!   takes each topic's new sample and queues it (bounded [`offload`] queue, never
+//!   blocks). It runs at a low SCHED_FIFO priority, below every real-time process, so
+//!   it cannot delay them but wakes before the normal threads of the machine.
+//! - the *writer* thread (normal scheduler) encodes JSON, derives the plot's
+//!   channels and writes the zstd-compressed MCAP.
+//!
+//! The processes never wait for the recorder: their publishers overwrite the oldest
+//! sample of a full subscriber buffer (iceoryx2 safe overflow) and notify with a
+//! non-blocking send. Loss is counted, never hidden: iceoryx2's subscriber keeps the
+//! run's buffer (the creator's service setting, [`ipc::TopicConfig`]: 4 samples) and
+//! [`ipc::Subscriber`] hands out only the newest of what arrived since the last take,
+//! so the tap takes after every event; whatever it still did not write shows as a
+//! gap in the sequence numbers and is reported per topic ([`TopicStats::missed`]).
+//!
+//! Log times are the samples' own `sample_time_ns` (CLOCK_MONOTONIC; the sim maps
+//! its clock as `t_mono = start + t_sim`); metadata `time_origin_ns` is the mission
+//! start, so the plot's time axis is mission time as in the `up` report.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use incline_controller::allocation::Allocator;
+use incline_controller::analysis::analyze;
+use incline_runtime::ipc::{self, Context, IpcError, Message, Subscriber, Wakeable};
+use incline_runtime::msg::{
+    GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
+};
+use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
+use incline_runtime::rt::RtConfig;
+use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
+use serde::Serialize;
+
+use super::sim::phase_from_index;
+use super::topic;
+use crate::autopilot_link::topics as bridge_topics;
+use crate::config::Config;
+use crate::record::{
+    ControlSample, FlatState, PhaseChange, RecordError, Recorder, TetherSample, METADATA_NAME,
+};
+
+/// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
+/// controller (80) and bridge (60).
+pub const DEFAULT_PRIORITY: u8 = 20;
+/// The tap thread's longest sleep without an event (how soon it sees a stop).
+const WAKE_TIMEOUT: Duration = Duration::from_millis(20);
+/// Samples the writer may fall behind before the tap drops (and counts) them: about
+/// 5 s of every topic together.
+const QUEUE_CAPACITY: usize = 16_384;
+/// How long [`spawn`] waits for the tap's subscribers.
+const READY_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Why the recorder could not start or finish.
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error("recorder thread: {0}")]
+    Thread(String),
+}
+
+/// How [`spawn`] runs the recorder.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RecorderOptions {
+    /// SCHED_FIFO priority of the tap thread; `None`: normal scheduler.
+    pub priority: Option<u8>,
+    /// The topic the bridge publishes the autopilot's IMU on (channel `/autopilot/imu`).
+    pub autopilot_imu_topic: String,
+}
+
+impl Default for RecorderOptions {
+    fn default() -> Self {
+        Self {
+            priority: Some(DEFAULT_PRIORITY),
+            autopilot_imu_topic: bridge_topics::IMU.into(),
+        }
+    }
+}
+
+/// One shared-memory topic's bookkeeping. Without publisher restarts,
+/// `before_start + written + missed == last_seq`, and `last_seq` is the number the
+/// publisher sent when the recording ended.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct TopicStats {
+    /// Samples written to the file.
+    pub written: u64,
+    /// Published after the recorder's first sample of the topic but not written.
+    pub missed: u64,
+    /// Of `missed`: overwritten in the subscriber buffer before the tap woke
+    /// (`Subscriber::missed`).
+    pub overwritten: u64,
+    /// Of `missed`: dropped because the writer fell [`QUEUE_CAPACITY`] behind.
+    pub queue_dropped: u64,
+    /// Published before the recorder subscribed (sequence number of its first sample
+    /// minus one).
+    pub before_start: u64,
+    /// Sequence number of the newest sample seen.
+    pub last_seq: u64,
+    /// How often the publisher's sequence began again (a restarted process); the
+    /// samples its successor sent before the first one seen count as `missed`.
+    pub restarts: u64,
+}
+
+/// What a finished recording holds (the `recording` entry of the `up` report).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RecordStats {
+    pub path: PathBuf,
+    /// Per shared-memory topic, by MCAP channel (`/mocap`, `/truth`, ...).
+    pub topics: BTreeMap<String, TopicStats>,
+    /// Sum of `missed` over the topics.
+    pub missed: u64,
+    /// Messages in the file, derived channels included.
+    pub messages: u64,
+    pub file_bytes: u64,
+    /// Tap thread wake-ups (events or timeouts).
+    pub wakes: u64,
+    /// CPU time of the tap and the writer thread, s (from /proc schedstat).
+    pub tap_cpu_s: f64,
+    pub writer_cpu_s: f64,
+    /// Mission start the time axis is relative to, CLOCK_MONOTONIC ns (0: never set).
+    pub time_origin_ns: u64,
+}
+
+impl RecordStats {
+    /// `"…, N messages, M missed, X MB"`: the line `incline up` prints.
+    pub fn summary_line(&self) -> String {
+        let per_topic: Vec<String> = self
+            .topics
+            .iter()
+            .filter(|(_, s)| s.written + s.missed > 0)
+            .map(|(t, s)| format!("{t} {}", s.written))
+            .collect();
+        format!(
+            "{}: {} messages ({}), {} missed, {:.1} MB, recorder CPU {:.2} s",
+            self.path.display(),
+            self.messages,
+            per_topic.join(", "),
+            self.missed,
+            self.file_bytes as f64 / 1e6,
+            self.tap_cpu_s + self.writer_cpu_s
+        )
+    }
+}
+
+/// A sample on its way from the tap to the writer.
+#[derive(Clone, Copy, Debug)]
+enum Sample {
+    Mocap(MocapPose),
+    Imu(ImuSample),
+    AutopilotImu(ImuSample),
+    Estimate(StateEstimate),
+    Command(MotorCommand),
+    Truth(GroundTruth),
+    Link(LinkStatus),
+}
+
+/// MCAP channel of each tapped topic, in the tap's order.
+const CHANNELS: [&str; 7] = [
+    "/mocap",
+    "/imu",
+    "/autopilot/imu",
+    "/estimate",
+    "/motor_command",
+    "/truth",
+    "/link_status",
+];
+
+/// One topic of the tap: its subscriber and sequence bookkeeping.
+struct Tap<T: Message> {
+    sub: Subscriber<T>,
+    wrap: fn(T) -> Sample,
+    stats: TopicStats,
+}
+
+impl<T: Message + Copy> Tap<T> {
+    fn new(ctx: &Context, topic: &str, wrap: fn(T) -> Sample) -> Result<Self, IpcError> {
+        Ok(Tap {
+            // Never stale: the recorder wants every sample, however old.
+            sub: ctx.subscriber::<T>(topic, Duration::MAX)?,
+            wrap,
+            stats: TopicStats::default(),
+        })
+    }
+
+    /// Queues the topic's new sample, if any; accounts for the ones it never saw.
+    fn take(&mut self, queue: &OffloadSender<Sample>) -> Result<(), IpcError> {
+        let Some(fresh) = self.sub.take_new()? else {
+            return Ok(());
+        };
+        let seq = fresh.msg.header().seq;
+        let s = &mut self.stats;
+        if s.last_seq == 0 {
+            s.before_start = seq.saturating_sub(1);
+        } else if seq <= s.last_seq {
+            s.restarts += 1;
+            s.missed += seq.saturating_sub(1);
+        } else {
+            s.missed += seq - s.last_seq - 1;
+        }
+        s.last_seq = seq;
+        if queue.send((self.wrap)(fresh.msg)) {
+            s.written += 1;
+        } else {
+            s.queue_dropped += 1;
+            s.missed += 1;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> TopicStats {
+        self.stats.overwritten = self.sub.missed();
+        self.stats
+    }
+}
+
+impl<T: Message> Wakeable for Tap<T> {
+    fn event_fd(&self) -> i32 {
+        self.sub.event_fd()
+    }
+    fn on_wake(&mut self) -> Result<usize, IpcError> {
+        self.sub.on_wake()
+    }
+}
+
+struct TapReport {
+    topics: [TopicStats; 7],
+    wakes: u64,
+    cpu_s: f64,
+}
+
+struct WriterReport {
+    messages: u64,
+    cpu_s: f64,
+}
+
+/// A running recorder; [`RecorderHandle::finish`] ends it and returns the statistics.
+#[derive(Debug)]
+pub struct RecorderHandle {
+    path: PathBuf,
+    stop: Arc<AtomicBool>,
+    origin_ns: Arc<AtomicU64>,
+    tap: Option<JoinHandle<Result<TapReport, IpcError>>>,
+    writer: Option<JoinHandle<Result<WriterReport, RecordError>>>,
+}
+
+/// Creates the file at `path` and starts recording the run `prefix`; returns once
+/// every topic is subscribed (samples published from then on are recorded).
+pub fn spawn(
+    prefix: &str,
+    path: &Path,
+    cfg: &Config,
+    opts: &RecorderOptions,
+) -> Result<RecorderHandle, RecorderError> {
+    let derive = Derive::new(cfg)?;
+    let rec = Recorder::create(path)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let origin_ns = Arc::new(AtomicU64::new(0));
+    let (queue, samples) = offload::<Sample>(QUEUE_CAPACITY);
+    let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
+    let tap = {
+        let (prefix, opts, stop) = (prefix.to_owned(), opts.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("recorder-tap".into())
+            .spawn(move || tap_loop(&prefix, &opts, queue, &stop, ready_tx))
+            .map_err(|e| RecorderError::Thread(e.to_string()))?
+    };
+    let ready = ready_rx
+        .recv_timeout(READY_TIMEOUT)
+        .unwrap_or_else(|_| Err("the tap thread did not subscribe in time".into()));
+    if let Err(e) = ready {
+        stop.store(true, Ordering::Release);
+        // The tap's own error is the informative one.
+        return Err(match tap.join() {
+            Ok(Err(ipc)) => RecorderError::Ipc(ipc),
+            _ => RecorderError::Thread(e),
+        });
+    }
+    let writer = {
+        let (origin_ns, prefix) = (origin_ns.clone(), prefix.to_owned());
+        std::thread::Builder::new()
+            .name("recorder-write".into())
+            .spawn(move || write_loop(rec, samples, derive, &origin_ns, &prefix))
+            .map_err(|e| RecorderError::Thread(e.to_string()))?
+    };
+    Ok(RecorderHandle {
+        path: path.to_path_buf(),
+        stop,
+        origin_ns,
+        tap: Some(tap),
+        writer: Some(writer),
+    })
+}
+
+impl RecorderHandle {
+    /// The mission start (CLOCK_MONOTONIC ns): the recording's time origin.
+    pub fn set_mission_start_ns(&self, t_ns: u64) {
+        self.origin_ns.store(t_ns, Ordering::Release);
+    }
+
+    /// Takes what is still pending, writes the summary and closes the file. Call it
+    /// after the processes stopped (the recording then holds their last samples).
+    pub fn finish(mut self) -> Result<RecordStats, RecorderError> {
+        self.stop.store(true, Ordering::Release);
+        let tap = join(self.tap.take());
+        let writer = join(self.writer.take());
+        let (tap, writer) = (tap?, writer?);
+        let topics: BTreeMap<String, TopicStats> = CHANNELS
+            .iter()
+            .zip(tap.topics)
+            .map(|(c, s)| (c.to_string(), s))
+            .collect();
+        Ok(RecordStats {
+            file_bytes: std::fs::metadata(&self.path).map_or(0, |m| m.len()),
+            path: std::mem::take(&mut self.path),
+            missed: topics.values().map(|s| s.missed).sum(),
+            topics,
+            messages: writer.messages,
+            wakes: tap.wakes,
+            tap_cpu_s: tap.cpu_s,
+            writer_cpu_s: writer.cpu_s,
+            time_origin_ns: self.origin_ns.load(Ordering::Acquire),
+        })
+    }
+}
+
+fn join<T, E>(h: Option<JoinHandle<Result<T, E>>>) -> Result<T, RecorderError>
+where
+    RecorderError: From<E>,
+{
+    match h.map(JoinHandle::join) {
+        Some(Ok(r)) => r.map_err(RecorderError::from),
+        Some(Err(_)) => Err(RecorderError::Thread("panicked".into())),
+        None => Err(RecorderError::Thread("already finished".into())),
+    }
+}
+
+impl Drop for RecorderHandle {
+    /// An unfinished recorder (the launcher failed) still stops its threads and
+    /// closes a readable file.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.tap.take() {
+            let _ = t.join();
+        }
+        if let Some(w) = self.writer.take() {
+            let _ = w.join();
+        }
+    }
+}
+
+/// CPU time the calling thread has used, s (0 when /proc does not say).
+fn thread_cpu_s() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(0.0, |ns| ns as f64 * 1e-9)
+}
+
+fn tap_loop(
+    prefix: &str,
+    opts: &RecorderOptions,
+    queue: OffloadSender<Sample>,
+    stop: &AtomicBool,
+    ready: mpsc::Sender<Result<(), String>>,
+) -> Result<TapReport, IpcError> {
+    let rt = RtConfig {
+        priority: opts.priority,
+        ..RtConfig::default()
+    }
+    .apply();
+    drop(rt);
+    let setup = || -> Result<_, IpcError> {
+        let ctx = Context::with_name(prefix, "recorder")?;
+        let taps = (
+            Tap::<MocapPose>::new(&ctx, topic::MOCAP, Sample::Mocap)?,
+            Tap::<ImuSample>::new(&ctx, topic::IMU, Sample::Imu)?,
+            Tap::<ImuSample>::new(&ctx, &opts.autopilot_imu_topic, Sample::AutopilotImu)?,
+            Tap::<StateEstimate>::new(&ctx, topic::ESTIMATE, Sample::Estimate)?,
+            Tap::<MotorCommand>::new(&ctx, topic::MOTOR_COMMAND, Sample::Command)?,
+            Tap::<GroundTruth>::new(&ctx, topic::GROUND_TRUTH, Sample::Truth)?,
+            Tap::<LinkStatus>::new(&ctx, bridge_topics::LINK_STATUS, Sample::Link)?,
+        );
+        Ok((ctx, taps))
+    };
+    let (ctx, mut t) = match setup() {
+        Ok(x) => x,
+        Err(e) => {
+            let _ = ready.send(Err(e.to_string()));
+            return Err(e);
+        }
+    };
+    let _ = ready.send(Ok(()));
+    let mut wakes = 0u64;
+    loop {
+        // Checked before the wait: after a stop, one more pass takes what is left.
+        let stopping = stop.load(Ordering::Acquire);
+        let timeout = if stopping {
+            Duration::ZERO
+        } else {
+            WAKE_TIMEOUT
+        };
+        ipc::wait_any(
+            &mut [
+                &mut t.0, &mut t.1, &mut t.2, &mut t.3, &mut t.4, &mut t.5, &mut t.6,
+            ],
+            timeout,
+        )?;
+        wakes += 1;
+        t.0.take(&queue)?;
+        t.1.take(&queue)?;
+        t.2.take(&queue)?;
+        t.3.take(&queue)?;
+        t.4.take(&queue)?;
+        t.5.take(&queue)?;
+        t.6.take(&queue)?;
+        if stopping {
+            break;
+        }
+    }
+    let topics = [
+        t.0.finish(),
+        t.1.finish(),
+        t.2.finish(),
+        t.3.finish(),
+        t.4.finish(),
+        t.5.finish(),
+        t.6.finish(),
+    ];
+    drop(ctx);
+    Ok(TapReport {
+        topics,
+        wakes,
+        cpu_s: thread_cpu_s(),
+    })
+}
+
+/// What the writer derives from the raw samples (the tether geometry of the run).
+struct Derive {
+    anchor_world_m: Vector3<f64>,
+    world_from_anchor: Matrix3<f64>,
+    length_m: f64,
+    thrust_coeff: f64,
+    /// [f_R, τ_x, τ_y, τ_z] from the four rotor thrusts.
+    allocator: Allocator,
+    metadata: Vec<(&'static str, String)>,
+    last_phase: Option<u8>,
+    /// The phase in effect at the mission start has been written after the origin.
+    phase_at_origin: bool,
+    estimated_tension_n: Option<f64>,
+}
+
+impl Derive {
+    fn new(cfg: &Config) -> Result<Self, RecordError> {
+        let a = analyze(
+            &cfg.vehicle,
+            &cfg.slope,
+            &cfg.tether,
+            Vector3::from(cfg.landing.point_m),
+        )?;
+        let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
+        // The keys of `SimRecorder` (the plot reads them), time_origin_ns at finish.
+        let metadata = vec![
+            ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
+            ("mass_kg", cfg.vehicle.mass_kg.to_string()),
+            ("tether_length_m", cfg.tether.length_m.to_string()),
+            ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
+            ("anchor_world_m", v3(a.anchor_world_m)),
+            ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
+            ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
+            ("control_period_s", cfg.sim.control_period_s.to_string()),
+            ("seed", cfg.sim.seed.to_string()),
+        ];
+        Ok(Derive {
+            anchor_world_m: a.anchor_world_m,
+            world_from_anchor: a.frames.world_from_anchor,
+            length_m: cfg.tether.length_m,
+            thrust_coeff: cfg.vehicle.thrust_coeff,
+            allocator: Allocator::new(&cfg.vehicle),
+            metadata,
+            last_phase: None,
+            phase_at_origin: false,
+            estimated_tension_n: None,
+        })
+    }
+
+    /// Writes one sample and its derived channels; returns the messages written.
+    fn write(
+        &mut self,
+        rec: &mut Recorder<BufWriter<File>>,
+        sample: &Sample,
+        origin_ns: u64,
+    ) -> Result<u64, RecordError> {
+        let mut n = 1;
+        match sample {
+            Sample::Mocap(m) => rec.write(m.header.sample_time_ns, m)?,
+            Sample::Imu(m) => rec.write(m.header.sample_time_ns, m)?,
+            Sample::AutopilotImu(m) => rec.write_on(CHANNELS[2], m.header.sample_time_ns, m)?,
+            Sample::Link(m) => rec.write(m.header.sample_time_ns, m)?,
+            Sample::Estimate(m) => {
+                rec.write(m.header.sample_time_ns, m)?;
+                self.estimated_tension_n = Some(m.tension_n);
+            }
+            Sample::Truth(m) => {
+                let t = m.header.sample_time_ns;
+                rec.write(t, m)?;
+                let [w, i, j, k] = m.quat_world_from_body;
+                let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, i, j, k));
+                let flat = FlatState::of(
+                    m.header,
+                    &Vector3::from(m.pos_world_m),
+                    &Vector3::from(m.vel_world_mps),
+                    q.to_rotation_matrix().matrix(),
+                    &self.anchor_world_m,
+                    &self.world_from_anchor,
+                    self.length_m,
+                );
+                rec.write(t, &flat)?;
+                // The estimate held since it arrived (the estimator runs at the IMU
+                // rate, the truth at the sim's tick rate).
+                let tether = TetherSample {
+                    header: m.header,
+                    true_n: m.tension_n,
+                    nominal_n: None,
+                    estimated_n: self.estimated_tension_n,
+                };
+                rec.write(t, &tether)?;
+                n += 2;
+            }
+            Sample::Command(m) => {
+                let t = m.header.sample_time_ns;
+                rec.write(t, m)?;
+                let armed = m.armed != 0;
+                let f = m.rotor_speed_radps.map(|w| {
+                    if armed {
+                        self.thrust_coeff * w * w
+                    } else {
+                        0.0
+                    }
+                });
+                // The wrench of the commanded rotor speeds (the controller's own
+                // thrust and torque are not on shared memory).
+                let wrench = self.allocator.wrench_from_thrusts * Vector4::from(f);
+                let control = ControlSample {
+                    header: m.header,
+                    armed,
+                    thrust_n: wrench[0],
+                    torque_body_nm: [wrench[1], wrench[2], wrench[3]],
+                    rotor_force_n: f,
+                };
+                rec.write(t, &control)?;
+                n += 1;
+                let at_origin = !self.phase_at_origin && origin_ns > 0 && t >= origin_ns;
+                if self.last_phase != Some(m.phase) || at_origin {
+                    self.phase_at_origin |= at_origin;
+                    self.last_phase = Some(m.phase);
+                    if let Some(p) = phase_from_index(m.phase) {
+                        let change = PhaseChange {
+                            header: m.header,
+                            name: p.name(),
+                            index: m.phase,
+                        };
+                        rec.write(t, &change)?;
+                        n += 1;
+                    }
+                }
+            }
+        }
+        Ok(n)
+    }
+}
+
+fn write_loop(
+    mut rec: Recorder<BufWriter<File>>,
+    samples: OffloadReceiver<Sample>,
+    mut derive: Derive,
+    origin_ns: &AtomicU64,
+    prefix: &str,
+) -> Result<WriterReport, RecordError> {
+    let mut messages = 0u64;
+    loop {
+        match samples.recv_timeout(Duration::from_millis(100)) {
+            Ok(s) => messages += derive.write(&mut rec, &s, origin_ns.load(Ordering::Acquire))?,
+            Err(Recv::Timeout) => {}
+            // The tap has stopped and everything it queued is written.
+            Err(Recv::Closed) => break,
+        }
+    }
+    let mut meta = std::mem::take(&mut derive.metadata);
+    meta.push((
+        "time_origin_ns",
+        origin_ns.load(Ordering::Acquire).to_string(),
+    ));
+    meta.push(("source", "incline up (shared memory)".to_string()));
+    meta.push(("prefix", prefix.to_string()));
+    let entries: Vec<(&str, String)> = meta.iter().map(|(k, v)| (*k, v.clone())).collect();
+    rec.metadata(METADATA_NAME, &entries)?;
+    let mut w = rec.finish()?;
+    std::io::Write::flush(&mut w).map_err(mcap::McapError::Io)?;
+    Ok(WriterReport {
+        messages,
+        cpu_s: thread_cpu_s(),
+    })
+}
