@@ -152,15 +152,18 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, PlotError> {
             }
         }
     }
-    // The recorder names its clock's origin (sim: 0, so times match the report);
-    // otherwise time starts at the first message.
-    let first = raw.first().map_or(0, |r| r.0);
-    let t0 = rec
+    // The recorder names its clock's origin (sim: 0, so times match the report; up:
+    // the mission start, the warm-up before it is not drawn); otherwise time starts
+    // at the first message.
+    let origin = rec
         .params
         .get("time_origin_ns")
-        .and_then(|s| s.parse::<u64>().ok())
-        .unwrap_or(first)
-        .min(first);
+        .and_then(|s| s.parse::<u64>().ok());
+    if let Some(t) = origin {
+        raw.retain(|r| r.0 >= t);
+    }
+    let first = raw.first().map_or(0, |r| r.0);
+    let t0 = origin.unwrap_or(first).min(first);
     rec.start_s = (first - t0) as f64 * 1e-9;
     let deg = f64::to_degrees;
     let push = |rec: &mut Recording, name: &str, t: f64, v: Option<f64>| {
