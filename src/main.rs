@@ -116,6 +116,9 @@ enum Command {
         /// Write HdrHistogram interval logs (one per process) into this directory.
         #[arg(long)]
         hlog_dir: Option<PathBuf>,
+        /// Record every shared-memory topic of the run into this MCAP file.
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -184,12 +187,14 @@ fn main() -> ExitCode {
             report,
             duration,
             hlog_dir,
+            record,
         } => load(&cfg).map(|c| {
             let opts = incline::up::UpOptions {
                 scenario,
                 report,
                 duration_s: duration,
                 hlog_dir,
+                record,
             };
             incline::up::main(&c, &opts)
         }),

@@ -93,6 +93,8 @@ pub struct UpOptions {
     pub duration_s: Option<f64>,
     /// Write one HdrHistogram interval log per process here.
     pub hlog_dir: Option<PathBuf>,
+    /// Record every shared-memory topic into this MCAP file ([`crate::proc::recorder`]).
+    pub record: Option<PathBuf>,
 }
 
 /// One process's death or misbehaviour (SPEC §6 `failures`).
@@ -210,6 +212,8 @@ pub struct UpReport {
     pub restarts: BTreeMap<String, u64>,
     /// iceoryx2 files of the run still present after the cleanup (should be empty).
     pub leftover_files: Vec<String>,
+    /// `--record`: the file, per-topic samples written and missed.
+    pub recording: Option<crate::proc::recorder::RecordStats>,
 }
 
 /// The motor-command path (`INCLINE_UP_MOTOR_PATH`, default MAVLink).
@@ -805,10 +809,25 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         }
     }
 
-    // Run.
+    // Run (the recorder subscribes first, so it sees the whole mission).
+    let recorder = match &opts.record {
+        Some(p) if end.is_none() => Some(crate::proc::recorder::spawn(
+            &prefix,
+            p,
+            cfg,
+            &crate::proc::recorder::RecorderOptions {
+                priority: (!rt_off()).then_some(crate::proc::recorder::DEFAULT_PRIORITY),
+                autopilot_imu_topic: BRIDGE_IMU_TOPIC.into(),
+            },
+        )?),
+        _ => None,
+    };
     if end.is_none() {
         let start_ns = monotonic_ns() + 50_000_000;
         sup.mission_start_ns = Some(mission_start_ns(cfg, start_ns));
+        if let Some(r) = &recorder {
+            r.set_mission_start_ns(mission_start_ns(cfg, start_ns));
+        }
         sup.send(&format!("start {start_ns}"));
         sup.start_ns = Some(start_ns);
         println!(
@@ -840,6 +859,11 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         _ => {}
     }
     sup.stop_all();
+    // After the processes' last samples, before their services are cleaned up.
+    let recording = recorder
+        .map(|r| r.finish())
+        .transpose()
+        .context("writing the recording")?;
     // Whatever dead processes left behind in shared memory.
     let _ = cleanup_stale(&prefix);
     let leftovers: Vec<String> = leftover_files(&prefix)
@@ -884,9 +908,11 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         control_period_s: cfg.sim.control_period_s,
         restarts: std::mem::take(&mut sup.restarts),
     };
-    Ok(build_report(
+    let mut report = build_report(
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
-    ))
+    );
+    report.recording = recording;
+    Ok(report)
 }
 
 /// What the report takes from the bridge's timing file (`BridgeReport`).
@@ -1087,6 +1113,7 @@ fn build_report(
             .map(|(n, _)| (n.to_string(), restarts.get(*n).copied().unwrap_or(0)))
             .collect(),
         leftover_files: leftovers,
+        recording: None,
     }
 }
 
@@ -1221,6 +1248,9 @@ pub fn print_report(r: &UpReport) {
             "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
             l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count
         );
+    }
+    if let Some(rec) = &r.recording {
+        println!("  recording {}", rec.summary_line());
     }
     if !r.leftover_files.is_empty() {
         println!("  WARNING: leftover iceoryx2 files: {:?}", r.leftover_files);
