@@ -486,6 +486,28 @@ impl Context {
         stale_after: Duration,
         cfg: &TopicConfig,
     ) -> Result<Subscriber<T>, IpcError> {
+        self.make_subscriber(topic, stale_after, cfg, true)
+    }
+
+    /// A subscriber without an event listener: publishers do not wake it (their
+    /// notify costs nothing extra); it is read by polling ([`Subscriber::drain_each`]
+    /// on the caller's own period) and cannot be waited on. For passive taps such as
+    /// a recorder, which must not add to the real-time loops' publish cost.
+    pub fn passive_subscriber<T: Message>(
+        &self,
+        topic: &str,
+        stale_after: Duration,
+    ) -> Result<Subscriber<T>, IpcError> {
+        self.make_subscriber(topic, stale_after, &TopicConfig::default(), false)
+    }
+
+    fn make_subscriber<T: Message>(
+        &self,
+        topic: &str,
+        stale_after: Duration,
+        cfg: &TopicConfig,
+        wakeable: bool,
+    ) -> Result<Subscriber<T>, IpcError> {
         let (service, pubsub, event) = self.services::<T>(topic, cfg)?;
         let port_err = |reason: String| IpcError::Port {
             service: service.clone(),
@@ -496,10 +518,16 @@ impl Context {
             .buffer_size(cfg.subscriber_buffer.max(1))
             .create()
             .map_err(|e| port_err(format!("subscriber: {e:?}")))?;
-        let listener = event
-            .listener_builder()
-            .create()
-            .map_err(|e| port_err(format!("listener: {e:?}")))?;
+        let listener = if wakeable {
+            Some(
+                event
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| port_err(format!("listener: {e:?}")))?,
+            )
+        } else {
+            None
+        };
         Ok(Subscriber {
             port,
             listener,
@@ -631,7 +659,8 @@ pub struct Fresh<T> {
 /// Not `Send`: create it on its thread.
 pub struct Subscriber<T: Message> {
     port: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    /// `None` for a passive subscriber (nobody wakes it).
+    listener: Option<Listener<ipc::Service>>,
     stale_after_ns: u64,
     newest: Option<T>,
     unread: bool,
@@ -658,10 +687,17 @@ impl<T: Message> Subscriber<T> {
     /// Takes every pending sample, keeps the newest and counts sequence gaps. Returns
     /// how many samples arrived. Never blocks, never allocates.
     pub fn drain(&mut self) -> Result<usize, IpcError> {
+        self.drain_each(|_| {})
+    }
+
+    /// [`Self::drain`], handing every pending sample to `f` in arrival order first
+    /// (for consumers that want all of them, not only the newest).
+    pub fn drain_each(&mut self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
         let mut n = 0;
         while let Some(sample) = self.port.receive().map_err(IpcError::Receive)? {
             let msg = *sample.payload();
             drop(sample);
+            f(&msg);
             let seq = msg.header().seq;
             if seq <= self.last_seq && self.last_seq != 0 {
                 // The publisher restarted (its sequence began again).
@@ -717,7 +753,8 @@ impl<T: Message> Subscriber<T> {
     /// Sleeps until the topic's publisher signals a new sample or `timeout` passes,
     /// then drains. Returns the number of samples that arrived (0 on timeout).
     /// Wake-ups for samples that were already drained are absorbed, so 0 really means
-    /// that nothing arrived within `timeout`.
+    /// that nothing arrived within `timeout`. A passive subscriber has nothing to
+    /// sleep on: it polls every millisecond.
     pub fn wait(&mut self, timeout: Duration) -> Result<usize, IpcError> {
         let deadline_ns =
             monotonic_ns().saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
@@ -730,10 +767,11 @@ impl<T: Message> Subscriber<T> {
             if now >= deadline_ns {
                 return Ok(0);
             }
-            match self
-                .listener
-                .timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now))
-            {
+            let Some(listener) = self.listener.as_ref() else {
+                std::thread::sleep(Duration::from_nanos(deadline_ns - now).min(PASSIVE_POLL));
+                continue;
+            };
+            match listener.timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now)) {
                 Ok(_) => {}
                 // A signal (e.g. the termination request): let the caller look.
                 Err(ListenerWaitError::InterruptSignal) => return self.drain(),
@@ -747,10 +785,10 @@ impl<T: Message> Subscriber<T> {
     }
 
     fn consume_events(&self) -> Result<(), IpcError> {
-        self.listener
-            .try_wait(|_| {})
-            .map(|_| ())
-            .map_err(IpcError::Wait)
+        match self.listener.as_ref() {
+            Some(l) => l.try_wait(|_| {}).map(|_| ()).map_err(IpcError::Wait),
+            None => Ok(()),
+        }
     }
 
     pub fn set_stale_after(&mut self, stale_after: Duration) {
@@ -791,10 +829,13 @@ pub trait Wakeable {
 }
 
 impl<T: Message> Wakeable for Subscriber<T> {
+    /// −1 for a passive subscriber (poll(2) ignores it: it never wakes the wait).
     fn event_fd(&self) -> i32 {
         // SAFETY: only read for poll(); the listener owns the descriptor and outlives
         // this call.
-        unsafe { self.listener.file_descriptor().native_handle() }
+        self.listener
+            .as_ref()
+            .map_or(-1, |l| unsafe { l.file_descriptor().native_handle() })
     }
 
     fn on_wake(&mut self) -> Result<usize, IpcError> {
@@ -802,6 +843,9 @@ impl<T: Message> Wakeable for Subscriber<T> {
         self.drain()
     }
 }
+
+/// How often [`Subscriber::wait`] looks at a passive subscriber.
+const PASSIVE_POLL: Duration = Duration::from_millis(1);
 
 /// Most topics [`wait_any`] takes at once.
 pub const MAX_WAIT_TOPICS: usize = 8;

@@ -213,6 +213,37 @@ fn value_goes_stale_after_the_timeout_and_fresh_again_on_publish() {
 }
 
 #[test]
+fn a_passive_subscriber_takes_every_buffered_sample_in_order_and_is_never_woken() {
+    watchdog("passive", 60);
+    let prefix = test_prefix("passive");
+    let ctx = Context::new(&prefix).unwrap();
+    let mut publ = ctx.publisher::<MotorCommand>("m").unwrap();
+    let mut tap = ctx
+        .passive_subscriber::<MotorCommand>("m", Duration::MAX)
+        .unwrap();
+    let mut woken = ctx.subscriber::<MotorCommand>("m", Duration::MAX).unwrap();
+    for v in 1..=3 {
+        publ.publish(cmd(f64::from(v), 0)).unwrap();
+    }
+    let mut seen = Vec::new();
+    assert_eq!(
+        tap.drain_each(|m| seen.push(m.rotor_speed_radps[0]))
+            .unwrap(),
+        3
+    );
+    assert_eq!(seen, [1.0, 2.0, 3.0]);
+    assert_eq!(tap.missed(), 0);
+    // poll(2) ignores its descriptor: a wait over both wakes for the listening one only.
+    assert_eq!(tap.event_fd(), -1);
+    let mut topics: [&mut dyn Wakeable; 2] = [&mut tap, &mut woken];
+    assert_eq!(wait_any(&mut topics, WAIT).unwrap(), 0b10);
+    // Its own wait falls back to polling and still sees a new sample.
+    publ.publish(cmd(4.0, 0)).unwrap();
+    assert_eq!(tap.wait(WAIT).unwrap(), 1);
+    assert_eq!(tap.latest().unwrap().unwrap().msg.rotor_speed_radps[0], 4.0);
+}
+
+#[test]
 fn wait_times_out_without_a_publisher_and_wait_any_names_the_topic() {
     watchdog("wait_any", 60);
     let prefix = test_prefix("waitany");
