@@ -12,21 +12,22 @@
 //! recording has no `/reference` (and no `/timing`, a sim-only view).
 //!
 //! Two threads, so the file never slows the taking of samples:
-//! - the *tap* thread owns the iceoryx2 ports (they are not `Send`), sleeps in one
-//!   poll(2) on every topic's event socket ([`ipc::wait_any`]) and, per wake-up,
-//!   takes each topic's new sample and queues it (bounded [`offload`] queue, never
-//!   blocks). It runs at a low SCHED_FIFO priority, below every real-time process, so
-//!   it cannot delay them but wakes before the normal threads of the machine.
+//! - the *tap* thread owns the iceoryx2 ports (they are not `Send`). They are
+//!   *passive* subscribers ([`Context::passive_subscriber`]): no event listener, so
+//!   the processes' publishes wake nobody extra and cost what they cost without a
+//!   recording. Every [`TAP_PERIOD`] it takes every buffered sample of every topic
+//!   ([`Subscriber::drain_each`]) and queues it (bounded [`offload`] queue, never
+//!   blocks). It runs at a low SCHED_FIFO priority, below every real-time process,
+//!   so it cannot delay them but is not starved by the normal threads.
 //! - the *writer* thread (normal scheduler) encodes JSON, derives the plot's
 //!   channels and writes the zstd-compressed MCAP.
 //!
 //! The processes never wait for the recorder: their publishers overwrite the oldest
-//! sample of a full subscriber buffer (iceoryx2 safe overflow) and notify with a
-//! non-blocking send. Loss is counted, never hidden: iceoryx2's subscriber keeps the
-//! run's buffer (the creator's service setting, [`ipc::TopicConfig`]: 4 samples) and
-//! [`ipc::Subscriber`] hands out only the newest of what arrived since the last take,
-//! so the tap takes after every event; whatever it still did not write shows as a
-//! gap in the sequence numbers and is reported per topic ([`TopicStats::missed`]).
+//! sample of a full subscriber buffer (iceoryx2 safe overflow). The buffer is the
+//! run's (the creator's service setting, [`incline_runtime::ipc::TopicConfig`]: 4 samples, 4 ms of
+//! the 1 kHz truth), twice the tap period. Loss is counted, never hidden: a sample
+//! the tap did not take shows as a gap in the sequence numbers and is reported per
+//! topic ([`TopicStats::missed`]).
 //!
 //! Log times are the samples' own `sample_time_ns` (CLOCK_MONOTONIC; the sim maps
 //! its clock as `t_mono = start + t_sim`); metadata `time_origin_ns` is the mission
@@ -43,7 +44,7 @@ use std::time::Duration;
 
 use incline_controller::allocation::Allocator;
 use incline_controller::analysis::analyze;
-use incline_runtime::ipc::{self, Context, IpcError, Message, Subscriber, Wakeable};
+use incline_runtime::ipc::{Context, IpcError, Message, Subscriber};
 use incline_runtime::msg::{
     GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
 };
@@ -63,8 +64,9 @@ use crate::record::{
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
 /// controller (80) and bridge (60).
 pub const DEFAULT_PRIORITY: u8 = 20;
-/// The tap thread's longest sleep without an event (how soon it sees a stop).
-const WAKE_TIMEOUT: Duration = Duration::from_millis(20);
+/// How often the tap takes what arrived: half the subscriber buffer at the
+/// fastest topic (4 samples of the 1 kHz truth).
+pub const TAP_PERIOD: Duration = Duration::from_millis(2);
 /// Samples the writer may fall behind before the tap drops (and counts) them: about
 /// 5 s of every topic together.
 const QUEUE_CAPACITY: usize = 16_384;
@@ -135,7 +137,7 @@ pub struct RecordStats {
     /// Messages in the file, derived channels included.
     pub messages: u64,
     pub file_bytes: u64,
-    /// Tap thread wake-ups (events or timeouts).
+    /// Tap thread passes (one per [`TAP_PERIOD`]).
     pub wakes: u64,
     /// CPU time of the tap and the writer thread, s (from /proc schedstat).
     pub tap_cpu_s: f64,
@@ -199,49 +201,40 @@ impl<T: Message + Copy> Tap<T> {
     fn new(ctx: &Context, topic: &str, wrap: fn(T) -> Sample) -> Result<Self, IpcError> {
         Ok(Tap {
             // Never stale: the recorder wants every sample, however old.
-            sub: ctx.subscriber::<T>(topic, Duration::MAX)?,
+            sub: ctx.passive_subscriber::<T>(topic, Duration::MAX)?,
             wrap,
             stats: TopicStats::default(),
         })
     }
 
-    /// Queues the topic's new sample, if any; accounts for the ones it never saw.
+    /// Queues every sample that arrived since the last take; accounts for the ones
+    /// it never saw.
     fn take(&mut self, queue: &OffloadSender<Sample>) -> Result<(), IpcError> {
-        let Some(fresh) = self.sub.take_new()? else {
-            return Ok(());
-        };
-        let seq = fresh.msg.header().seq;
-        let s = &mut self.stats;
-        if s.last_seq == 0 {
-            s.before_start = seq.saturating_sub(1);
-        } else if seq <= s.last_seq {
-            s.restarts += 1;
-            s.missed += seq.saturating_sub(1);
-        } else {
-            s.missed += seq - s.last_seq - 1;
-        }
-        s.last_seq = seq;
-        if queue.send((self.wrap)(fresh.msg)) {
-            s.written += 1;
-        } else {
-            s.queue_dropped += 1;
-            s.missed += 1;
-        }
+        let (s, wrap) = (&mut self.stats, self.wrap);
+        self.sub.drain_each(|msg| {
+            let seq = msg.header().seq;
+            if s.last_seq == 0 {
+                s.before_start = seq.saturating_sub(1);
+            } else if seq <= s.last_seq {
+                s.restarts += 1;
+                s.missed += seq.saturating_sub(1);
+            } else {
+                s.missed += seq - s.last_seq - 1;
+            }
+            s.last_seq = seq;
+            if queue.send(wrap(*msg)) {
+                s.written += 1;
+            } else {
+                s.queue_dropped += 1;
+                s.missed += 1;
+            }
+        })?;
         Ok(())
     }
 
     fn finish(mut self) -> TopicStats {
         self.stats.overwritten = self.sub.missed();
         self.stats
-    }
-}
-
-impl<T: Message> Wakeable for Tap<T> {
-    fn event_fd(&self) -> i32 {
-        self.sub.event_fd()
-    }
-    fn on_wake(&mut self) -> Result<usize, IpcError> {
-        self.sub.on_wake()
     }
 }
 
@@ -414,20 +407,20 @@ fn tap_loop(
     };
     let _ = ready.send(Ok(()));
     let mut wakes = 0u64;
+    // Absolute deadlines, so the period does not drift by the pass's own time.
+    let mut next = std::time::Instant::now();
     loop {
-        // Checked before the wait: after a stop, one more pass takes what is left.
+        // Checked before the sleep: after a stop, one more pass takes what is left.
         let stopping = stop.load(Ordering::Acquire);
-        let timeout = if stopping {
-            Duration::ZERO
-        } else {
-            WAKE_TIMEOUT
-        };
-        ipc::wait_any(
-            &mut [
-                &mut t.0, &mut t.1, &mut t.2, &mut t.3, &mut t.4, &mut t.5, &mut t.6,
-            ],
-            timeout,
-        )?;
+        if !stopping {
+            next += TAP_PERIOD;
+            let now = std::time::Instant::now();
+            if next > now {
+                std::thread::sleep(next - now);
+            } else {
+                next = now;
+            }
+        }
         wakes += 1;
         t.0.take(&queue)?;
         t.1.take(&queue)?;
