@@ -241,6 +241,24 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, PlotError> {
                 push(&mut rec, "tension_nominal_n", t, num(v, "nominal_n"));
                 push(&mut rec, "tension_estimated_n", t, num(v, "estimated_n"));
             }
+            // A real-time run's commands carry the IMU sample they answer and their
+            // publish instant: the estimator + controller latency.
+            "/motor_command" => {
+                let h = v.get("header");
+                let int = |k: &str| h.and_then(|h| h.get(k)).and_then(Value::as_u64);
+                if let (Some(sample), Some(publish)) =
+                    (int("sample_time_ns"), int("publish_time_ns"))
+                {
+                    if sample > 0 && publish >= sample {
+                        push(
+                            &mut rec,
+                            "cmd_latency_us",
+                            t,
+                            Some((publish - sample) as f64 * 1e-3),
+                        );
+                    }
+                }
+            }
             "/timing" => {
                 push(&mut rec, "step_wall_us", t, num(v, "step_wall_us"));
                 push(&mut rec, "period_us", t, num(v, "period_us"));
@@ -547,9 +565,14 @@ pub fn draw(rec: &Recording, output: &Path, opts: &PlotOptions) -> Result<(), Pl
     root.fill(&WHITE).map_err(draw_err)?;
     let (head, body) = root.split_vertically(50);
     let p = |k: &str| rec.params.get(k).map(String::as_str).unwrap_or("?");
+    let legend = if rec.get("ref.phi_deg").is_empty() {
+        "solid: true state (no reference recorded)"
+    } else {
+        "solid: true state, dashed: reference"
+    };
     let title = format!(
         "incline: tethered run on a {}° slope (φ* = {:.1}°, ϑ_A* = {:.1}°), panels of Tognon et al. 2016 \
-         Fig. 3; solid: true state, dashed: reference",
+         Fig. 3; {legend}",
         p("slope_tilt_deg"),
         p("phi_star_deg").parse::<f64>().unwrap_or(f64::NAN),
         p("theta_a_star_deg").parse::<f64>().unwrap_or(f64::NAN),
@@ -654,17 +677,24 @@ pub fn draw(rec: &Recording, output: &Path, opts: &PlotOptions) -> Result<(), Pl
         ],
         &markers,
     )?;
-    panel(
-        &areas[8],
-        &format!(
-            "sim loop wall time per {:.0} µs control period (excl. recorder)",
-            rec.get("period_us").first().map_or(f64::NAN, |p| p.1)
-        ),
-        "[µs]",
-        xr,
-        &[line("step wall time", "step_wall_us", MEASURED, false)],
-        &markers,
-    )?;
+    match rec.get("period_us").first() {
+        Some(&(_, period_us)) => panel(
+            &areas[8],
+            &format!("sim loop wall time per {period_us:.0} µs control period (excl. recorder)"),
+            "[µs]",
+            xr,
+            &[line("step wall time", "step_wall_us", MEASURED, false)],
+            &markers,
+        )?,
+        None => panel(
+            &areas[8],
+            "IMU sample → motor command published (estimator + controller)",
+            "[µs]",
+            xr,
+            &[line("latency", "cmd_latency_us", MEASURED, false)],
+            &markers,
+        )?,
+    }
     phase_panel(&areas[9], rec, xr, &markers)?;
     root.present().map_err(draw_err)?;
     Ok(())
