@@ -104,15 +104,21 @@ pub struct ControllerParams {
     pub taut_hold_s: f64,
     /// From the flat output at the hand-over to the tethered hover, s.
     pub tether_transition_s: f64,
-    /// Tethered phases abort when |p − p_A| < l − this (tether slack), m.
+    /// Tethered phases abort when |p − p_A| < l − this (tether slack), m. The
+    /// believed anchor p_A is off by its placement error: keep this above it.
     pub slack_abort_m: f64,
     /// In the full scenario, motors stay off this long before the takeoff, s.
     pub full_motors_off_s: f64,
     /// After the landing spline the reference creeps on into the slope at this
     /// speed until the surface stops the vehicle, m/s.
     pub creep_speed_mps: f64,
-    /// ... by at most this much, m (then: abort, no touchdown).
+    /// ... by at most this much beyond the believed surface, m (then: abort, no
+    /// touchdown).
     pub creep_max_m: f64,
+    /// The landing spline ends this far short of the believed touchdown (along the
+    /// tether's arc) and the creep covers the rest: a surface met early by a model
+    /// error is met at the creep speed, not at the spline's, m.
+    pub land_standoff_m: f64,
     /// Contact: the vehicle lags the creeping reference by more than this, m.
     pub contact_error_m: f64,
 }
@@ -142,10 +148,11 @@ impl Default for ControllerParams {
             taut_margin_m: 0.005,
             taut_hold_s: 0.05,
             tether_transition_s: 3.0,
-            slack_abort_m: 0.03,
+            slack_abort_m: 0.05,
             full_motors_off_s: 3.5,
-            creep_speed_mps: 0.01,
-            creep_max_m: 0.04,
+            creep_speed_mps: 0.02,
+            creep_max_m: 0.06,
+            land_standoff_m: 0.04,
             contact_error_m: 0.004,
         }
     }
@@ -594,15 +601,47 @@ impl Controller {
         self.model.anchor_world_m + (self.model.length_m + self.params.stretch_margin_m) * d
     }
 
+    /// Plans the landing spline from the current reference to `land_standoff_m` short
+    /// of the touchdown output and enters `Land` (or aborts).
+    fn plan_landing(&mut self, s: &VehicleState) {
+        let start_phi = self.measured_output(s)[0];
+        self.approach_sign = if self.y_land[0] >= start_phi {
+            1.0
+        } else {
+            -1.0
+        };
+        let mut y = self.y_land;
+        let short_rad = self.params.land_standoff_m / self.model.length_m;
+        // Never short of the start: a vehicle that is already that close creeps.
+        y[0] -= self.approach_sign * short_rad.min((self.y_land[0] - start_phi).abs());
+        match self.plan(s, y, self.spline_duration(Phase::Land)) {
+            Ok(()) => self.enter(Phase::Land, s.t_s),
+            Err(_) => self.abort(s, "landing spline infeasible"),
+        }
+    }
+
+    /// Whether the settle thrust is held below the Cond.5 bound: once the surface
+    /// holds the vehicle. Before, it still hovers on the tether and needs its full
+    /// inclined-hover thrust: a cap from a believed mass that is too small would drop
+    /// it onto a surface that is not where it is believed to be.
+    fn settle_capped(&self, _t_s: f64) -> bool {
+        self.contact_since_s.is_some()
+    }
+
     /// Seconds the reference has been creeping beyond the end of the landing spline.
     fn creep_time_s(&self, t_s: f64) -> f64 {
         (t_s - self.spline_start_s - self.spline.duration_s).max(0.0)
     }
 
+    /// How far the reference creeps beyond the end of the landing spline, m.
+    fn creep_limit_m(&self) -> f64 {
+        self.params.land_standoff_m + self.params.creep_max_m
+    }
+
     /// φ of the creeping touchdown reference at `t_s`.
     fn creep_reference_phi(&self, t_s: f64) -> f64 {
         let p = &self.params;
-        let creep_m = (self.creep_time_s(t_s) * p.creep_speed_mps).min(p.creep_max_m);
+        let creep_m = (self.creep_time_s(t_s) * p.creep_speed_mps).min(self.creep_limit_m());
         self.spline.eval(t_s - self.spline_start_s).0[0]
             + self.approach_sign * creep_m / self.model.length_m
     }
@@ -688,20 +727,7 @@ impl Controller {
                     }
                 }
             }
-            Phase::Hover if in_phase >= p.hover_before_s + transition => {
-                let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
-                match self.plan(s, y, d) {
-                    Ok(()) => {
-                        self.approach_sign = if self.spline.end[0] >= self.spline.start[0] {
-                            1.0
-                        } else {
-                            -1.0
-                        };
-                        self.enter(Phase::Land, t)
-                    }
-                    Err(_) => self.abort(s, "landing spline infeasible"),
-                }
-            }
+            Phase::Hover if in_phase >= p.hover_before_s + transition => self.plan_landing(s),
             Phase::Land => {
                 let err = self.measured_output(s) - self.spline.eval(t - self.spline_start_s).0;
                 if err[0].abs().max(err[1].abs()) > p.abort_error_deg.to_radians() {
@@ -730,10 +756,9 @@ impl Controller {
                     }
                 } else {
                     self.contact_since_s = None;
-                    let creep_done = self.creep_time_s(t) * p.creep_speed_mps >= p.creep_max_m;
-                    if creep_done
-                        && self.creep_time_s(t) * p.creep_speed_mps
-                            >= p.creep_max_m + p.creep_speed_mps
+                    // One second past the end of the creep.
+                    if self.creep_time_s(t) * p.creep_speed_mps
+                        >= self.creep_limit_m() + p.creep_speed_mps
                     {
                         self.abort(s, "no touchdown after the landing spline");
                     }
@@ -787,18 +812,7 @@ impl Controller {
             }
             if self.resume {
                 self.spline = Spline::hold(self.measured_output(s));
-                let (y, d) = (self.y_land, self.spline_duration(Phase::Land));
-                match self.plan(s, y, d) {
-                    Ok(()) => {
-                        self.approach_sign = if self.spline.end[0] >= self.spline.start[0] {
-                            1.0
-                        } else {
-                            -1.0
-                        };
-                        self.enter(Phase::Land, s.t_s);
-                    }
-                    Err(_) => self.abort(s, "landing spline infeasible"),
-                }
+                self.plan_landing(s);
             }
         }
         let phase_before = self.phase;
@@ -815,7 +829,7 @@ impl Controller {
         if self.phase == Phase::Settle {
             let p = &self.params;
             reference.q.x = self.creep_reference_phi(s.t_s);
-            if self.creep_time_s(s.t_s) * p.creep_speed_mps < p.creep_max_m
+            if self.creep_time_s(s.t_s) * p.creep_speed_mps < self.creep_limit_m()
                 && self.creep_time_s(s.t_s) > 0.0
             {
                 reference.q_dot.x = self.approach_sign * p.creep_speed_mps / self.model.length_m;
@@ -872,7 +886,7 @@ impl Controller {
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
                     Some(sp) => self.actuate(
                         s,
-                        if self.phase == Phase::Settle {
+                        if self.phase == Phase::Settle && self.settle_capped(s.t_s) {
                             sp.thrust_n.min(
                                 self.params.settle_thrust_fraction
                                     * self.analysis.max_touchdown_thrust_n,
@@ -1024,6 +1038,7 @@ impl ControllerParams {
         check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)?;
         check_range("creep_speed_mps", self.creep_speed_mps, 1e-4, 0.2)?;
         check_range("creep_max_m", self.creep_max_m, 1e-3, 0.5)?;
+        check_range("land_standoff_m", self.land_standoff_m, 0.0, 0.2)?;
         check_range("contact_error_m", self.contact_error_m, 1e-4, 0.1)?;
         check_range("outer.integral_limit", self.outer.integral_limit, 0.0, 20.0)?;
         for i in 0..2 {
@@ -1074,7 +1089,10 @@ mod tests {
         assert!(ctl.abort_reason().is_none());
         // The reference starts where the vehicle is, not at the hover.
         assert!((out.reference.q.x - phi_mid).abs() < 1e-6);
-        assert!((ctl.spline.end[0] - phi_land).abs() < 1e-12);
+        // It ends the standoff short of the touchdown output; the creep does the rest.
+        let short = ctl.params.land_standoff_m / ctl.model().length_m;
+        let sign = (phi_land - phi_mid).signum();
+        assert!((ctl.spline.end[0] - (phi_land - sign * short)).abs() < 1e-12);
         assert!(out
             .rotor_speed_radps
             .iter()
