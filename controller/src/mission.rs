@@ -884,16 +884,25 @@ impl Controller {
             _ => {
                 let link = self.link(s);
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
-                    Some(sp) => self.actuate(
-                        s,
-                        if self.phase == Phase::Settle && self.settle_capped(s.t_s) {
+                    Some(sp) if self.phase == Phase::Settle && self.settle_capped(s.t_s) => {
+                        // In contact: thrust below the Cond.5 bound, and the attitude
+                        // loop only damps, so the lander settles onto all its feet on
+                        // the real surface instead of being held at the believed one.
+                        self.actuate(
+                            s,
                             sp.thrust_n.min(
                                 self.params.settle_thrust_fraction
                                     * self.analysis.max_touchdown_thrust_n,
-                            )
-                        } else {
-                            sp.thrust_n
-                        },
+                            ),
+                            &s.world_from_body,
+                            &Vector3::zeros(),
+                            sp.nominal_tension_n,
+                            reference,
+                        )
+                    }
+                    Some(sp) => self.actuate(
+                        s,
+                        sp.thrust_n,
                         &sp.world_from_body,
                         &sp.rate_body_radps,
                         sp.nominal_tension_n,
