@@ -90,7 +90,16 @@ pub struct McRun {
     pub level: f64,
     pub seed: u64,
     pub model_error: ModelError,
+    /// Cond.1–5 within the success bounds.
     pub verdict: Verdict,
+    /// The verdict with the Cond.1 bound widened by this run's anchor and cable
+    /// errors and the Cond.2 bound by its tilt error: what the controller can do
+    /// with the geometry it believes (a landing point or a slope normal that is
+    /// wrong by x cannot be met better than x without sensing them).
+    pub verdict_within_model_error: Verdict,
+    /// Safe landing: Cond.3–5 (speed, tension, stays) without an abort, wherever
+    /// and however tilted it touched down.
+    pub safe: bool,
     pub position_error_m: Option<f64>,
     pub attitude_error_deg: Option<f64>,
     pub speed_mps: Option<f64>,
@@ -128,6 +137,10 @@ pub struct McLevel {
     pub runs: usize,
     pub successes: usize,
     pub success_rate: f64,
+    /// Share of runs that succeed within bounds widened by their own model error.
+    pub within_model_error_rate: f64,
+    /// Share of safe landings (Cond.3–5, no abort).
+    pub safe_rate: f64,
     /// Count of runs per verdict.
     pub verdicts: Vec<(Verdict, usize)>,
     pub position_error_m: Spread,
@@ -195,6 +208,28 @@ pub fn judge(r: &Report, b: &SuccessBounds) -> Verdict {
     }
 }
 
+impl SuccessBounds {
+    /// These bounds with Cond.1 widened by the anchor and cable errors of `me` and
+    /// Cond.2 by its tilt error.
+    pub fn widened_by(&self, me: &ModelError) -> SuccessBounds {
+        let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        SuccessBounds {
+            position_m: self.position_m + norm(&me.anchor_offset_m) + norm(&me.cable_offset_body_m),
+            attitude_deg: self.attitude_deg + me.tilt_offset_deg.abs(),
+            ..*self
+        }
+    }
+
+    /// These bounds without Cond.1 and Cond.2 (a safe landing anywhere).
+    pub fn safe_only(&self) -> SuccessBounds {
+        SuccessBounds {
+            position_m: f64::INFINITY,
+            attitude_deg: f64::INFINITY,
+            ..*self
+        }
+    }
+}
+
 /// Options of a campaign.
 #[derive(Debug, Clone)]
 pub struct McOptions {
@@ -230,6 +265,8 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                 let run_result = run(&cfg, opts.scenario, |_| {});
                 let out = match run_result {
                     Ok(r) => McRun {
+                        verdict_within_model_error: judge(&r, &opts.success.widened_by(&me)),
+                        safe: judge(&r, &opts.success.safe_only()) == Verdict::Ok,
                         index: i,
                         level,
                         seed,
@@ -249,6 +286,8 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                         seed,
                         model_error: me,
                         verdict: Verdict::NoTouchdown,
+                        verdict_within_model_error: Verdict::NoTouchdown,
+                        safe: false,
                         position_error_m: None,
                         attitude_error_deg: None,
                         speed_mps: None,
@@ -275,6 +314,12 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
         .map(|&level| {
             let rs: Vec<&McRun> = runs.iter().filter(|r| r.level == level).collect();
             let successes = rs.iter().filter(|r| r.verdict == Verdict::Ok).count();
+            let share = |n: usize| n as f64 / rs.len().max(1) as f64;
+            let within = rs
+                .iter()
+                .filter(|r| r.verdict_within_model_error == Verdict::Ok)
+                .count();
+            let safe = rs.iter().filter(|r| r.safe).count();
             let kinds = [
                 Verdict::Ok,
                 Verdict::NoTouchdown,
@@ -293,7 +338,9 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                 level,
                 runs: rs.len(),
                 successes,
-                success_rate: successes as f64 / rs.len().max(1) as f64,
+                success_rate: share(successes),
+                within_model_error_rate: share(within),
+                safe_rate: share(safe),
                 verdicts,
                 position_error_m: spread(rs.iter().filter_map(|r| r.position_error_m).collect()),
                 attitude_error_deg: spread(
@@ -334,7 +381,7 @@ pub fn table(r: &McReport) -> String {
         b.anchor_m * 100.0,
         b.cable_offset_m * 100.0
     );
-    s += "level  success   pos p50/p95 mm   att p50/p95 °   speed p50/p95 mm/s   slide p95 mm   failures\n";
+    s += "level  success  ±model err   safe   pos p50/p95 mm   att p50/p95 °   speed p50/p95 mm/s   slide p95 mm   failures\n";
     for l in &r.levels {
         let fails: Vec<String> = l
             .verdicts
@@ -351,9 +398,11 @@ pub fn table(r: &McReport) -> String {
             })
             .collect();
         s += &format!(
-            "{:5.2}  {:6.1}%   {:6.2} / {:6.2}    {:5.2} / {:5.2}   {:7.1} / {:7.1}      {:7.3}     {}\n",
+            "{:5.2}  {:6.1}%     {:6.1}% {:5.1}%   {:6.2} / {:6.2}    {:5.2} / {:5.2}   {:7.1} / {:7.1}      {:7.3}     {}\n",
             l.level,
             l.success_rate * 100.0,
+            l.within_model_error_rate * 100.0,
+            l.safe_rate * 100.0,
             l.position_error_m.p50 * 1e3,
             l.position_error_m.p95 * 1e3,
             l.attitude_error_deg.p50,
@@ -364,5 +413,58 @@ pub fn table(r: &McReport) -> String {
             if fails.is_empty() { "-".to_string() } else { fails.join(" ") }
         );
     }
+    s += "  success: Cond.1-5 within the bounds; ±model err: Cond.1 bound + the run's |anchor| + |cable| \
+          error, Cond.2 bound + its |tilt| error; safe: Cond.3-5 and no abort, wherever it touched down; \
+          failures: the first condition each run broke\n";
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::{AfterMotorsOff, Touchdown};
+
+    fn landed(position_error_m: f64, attitude_error_deg: f64) -> Report {
+        Report {
+            landed: true,
+            min_tension_n: 3.0,
+            touchdown: Some(Touchdown {
+                position_error_m,
+                attitude_error_deg,
+                speed_mps: 0.02,
+                angular_rate_dps: 1.0,
+                ..Default::default()
+            }),
+            after_motors_off: Some(AfterMotorsOff {
+                slide_m: 1e-4,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn bounds_widen_by_the_runs_own_geometry_errors_only() {
+        let b = SuccessBounds::nominal_times(2.0);
+        let me = ModelError {
+            mass_scale: 1.2,
+            inertia_scale: 0.7,
+            tilt_offset_deg: -3.0,
+            anchor_offset_m: [0.03, 0.0, 0.04],
+            cable_offset_body_m: [0.0, 0.01, 0.0],
+        };
+        let w = b.widened_by(&me);
+        assert!((w.position_m - (0.02 + 0.05 + 0.01)).abs() < 1e-12);
+        assert!((w.attitude_deg - 5.0).abs() < 1e-12);
+        assert_eq!((w.speed_mps, w.slide_m), (b.speed_mps, b.slide_m));
+        // 7 cm and 4° off: a failure, within this run's model error, and safe.
+        let r = landed(0.07, 4.0);
+        assert_eq!(judge(&r, &b), Verdict::Position);
+        assert_eq!(judge(&r, &w), Verdict::Ok);
+        assert_eq!(judge(&r, &b.safe_only()), Verdict::Ok);
+        // A slide after the cut is unsafe however the bounds are widened.
+        let mut slid = landed(0.001, 0.1);
+        slid.after_motors_off.as_mut().unwrap().slide_m = 0.01;
+        assert_eq!(judge(&slid, &b.safe_only()), Verdict::Stay);
+    }
 }
