@@ -648,6 +648,26 @@ impl<W: Write + Seek> Recorder<W> {
 /// Metadata record holding the vehicle and tether parameters of a recording.
 pub const METADATA_NAME: &str = "incline.params";
 
+/// The parameters of a run that the plot reads, as [`METADATA_NAME`] entries (the
+/// recorder adds `time_origin_ns`).
+pub fn run_metadata(
+    cfg: &Config,
+    a: &incline_controller::analysis::LandingAnalysis,
+) -> Vec<(&'static str, String)> {
+    let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
+    vec![
+        ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
+        ("mass_kg", cfg.vehicle.mass_kg.to_string()),
+        ("tether_length_m", cfg.tether.length_m.to_string()),
+        ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
+        ("anchor_world_m", v3(a.anchor_world_m)),
+        ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
+        ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
+        ("control_period_s", cfg.sim.control_period_s.to_string()),
+        ("seed", cfg.sim.seed.to_string()),
+    ]
+}
+
 /// Adapts the in-process closed loop's [`StepRecord`]s to recorder messages.
 ///
 /// Per 500 Hz step: /truth, /truth/flat, /motor_command, /control, /tether, /timing,
@@ -684,23 +704,10 @@ impl<W: Write + Seek> SimRecorder<W> {
             &cfg.tether,
             Vector3::from(cfg.landing.point_m),
         )?;
-        let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
-        rec.metadata(
-            METADATA_NAME,
-            &[
-                ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
-                ("mass_kg", cfg.vehicle.mass_kg.to_string()),
-                ("tether_length_m", cfg.tether.length_m.to_string()),
-                ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
-                ("anchor_world_m", v3(a.anchor_world_m)),
-                ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
-                ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
-                ("control_period_s", cfg.sim.control_period_s.to_string()),
-                ("seed", cfg.sim.seed.to_string()),
-                // Timestamps are simulated ns from the start of the run.
-                ("time_origin_ns", "0".to_string()),
-            ],
-        )?;
+        let mut meta = run_metadata(cfg, &a);
+        // Timestamps are simulated ns from the start of the run.
+        meta.push(("time_origin_ns", "0".to_string()));
+        rec.metadata(METADATA_NAME, &meta)?;
         Ok(SimRecorder {
             rec,
             thrust_coeff: cfg.vehicle.thrust_coeff,

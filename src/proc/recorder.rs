@@ -473,19 +473,8 @@ impl Derive {
             &cfg.tether,
             Vector3::from(cfg.landing.point_m),
         )?;
-        let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
         // The keys of `SimRecorder` (the plot reads them), time_origin_ns at finish.
-        let metadata = vec![
-            ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
-            ("mass_kg", cfg.vehicle.mass_kg.to_string()),
-            ("tether_length_m", cfg.tether.length_m.to_string()),
-            ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
-            ("anchor_world_m", v3(a.anchor_world_m)),
-            ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
-            ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
-            ("control_period_s", cfg.sim.control_period_s.to_string()),
-            ("seed", cfg.sim.seed.to_string()),
-        ];
+        let metadata = crate::record::run_metadata(cfg, &a);
         Ok(Derive {
             anchor_world_m: a.anchor_world_m,
             world_from_anchor: a.frames.world_from_anchor,
