@@ -483,6 +483,8 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         duration_s: Some(opts.duration_s),
         hlog_dir: opts.hlog_dir.clone(),
         record: None,
+        motor_path: None,
+        restart: None,
     };
     println!(
         "incline bench: {:.0} s of tethered hover through the real-time stack{}",

@@ -6,10 +6,8 @@
 //! clock except the wall-time figures of the report, so a seed fixes the run.
 
 use crate::config::{Config, StateSource};
-use crate::proc::judge::ErrorSums;
-use crate::report::{
-    AfterMotorsOff, Analysis, EstimatorReport, PhaseRecord, Report, Takeoff, Touchdown,
-};
+use crate::proc::judge::{ErrorSums, Judge};
+use crate::report::{Analysis, EstimatorReport, Report};
 use incline_controller::allocation::Allocator;
 use incline_controller::analysis::{analyze, LandingAnalysis};
 use incline_controller::mission::tethered_hover;
@@ -238,10 +236,8 @@ pub fn run(
     let dt = cfg.sim.physics.dt_s;
     let substeps = (cfg.sim.control_period_s / dt).round() as usize;
     let period = substeps as f64 * dt;
-    let h_r = cfg.vehicle.lander_height_m;
-    let z_s = truth.frames.z_s();
-    let hover_ref = ctl.hover_output();
     let max_time = max_mission_time_s(cfg, scenario);
+    let mut judge = Judge::new(cfg, &truth, &ctl, scenario);
 
     let mut report = Report {
         scenario: match scenario {
@@ -255,21 +251,11 @@ pub fn run(
             source: "truth",
             ..Default::default()
         },
-        min_tension_n: f64::INFINITY,
         ..Default::default()
     };
     let mut digest = Digest::new();
-    let mut phases: Vec<PhaseRecord> = Vec::new();
-    let mut touchdown: Option<Touchdown> = None;
-    let mut motors_off: Option<(f64, Vector3<f64>)> = None;
-    let mut after = AfterMotorsOff {
-        min_contacts: 4,
-        ..Default::default()
-    };
-    let mut liftoff: Option<f64> = None;
     let mut step = 0u64;
     let mut t = 0.0;
-    let mut end_at: Option<f64> = None;
 
     // Warm-up: the sensors watch the vehicle held still while the estimator converges.
     if use_estimator {
@@ -298,7 +284,7 @@ pub fn run(
     let mut period_mocap: Option<MocapPose> = None;
     let mut period_imu: Option<ImuSample> = None;
 
-    while t < t_start + max_time && end_at.is_none_or(|e| t < e) {
+    while t < t_start + max_time && judge.end_at().is_none_or(|e| t < e) {
         let truth_now = truth_state(&plant, t);
         let est = estimator.estimate();
         let state = if use_estimator {
@@ -311,40 +297,6 @@ pub fn run(
             estimator.on_motor_speeds(&out.rotor_speed_radps);
             if tethered_flight(out.phase) && plant.forces().contacts == 0 {
                 errors.add(&est, &truth_now, plant.forces().tension_n);
-            }
-        }
-        // Phase bookkeeping.
-        if phases.last().map(|p| p.name) != Some(out.phase.name()) {
-            if let Some(last) = phases.last_mut() {
-                last.end_s = t;
-            }
-            let failed = matches!(out.phase, Phase::Abort | Phase::FreeHover);
-            let reason = failed.then(|| ctl.abort_reason().unwrap_or("abort").to_string());
-            phases.push(PhaseRecord {
-                name: out.phase.name(),
-                start_s: t,
-                end_s: t,
-                ok: !failed,
-                reason,
-            });
-            match out.phase {
-                Phase::MotorsOff if scenario != Scenario::Takeoff && motors_off.is_none() => {
-                    motors_off = Some((t, plant.state.pos_world_m));
-                    after.thrust_at_cut_n = plant.forces().thrust_n;
-                    after.lateral_offset_at_cut_m = truth
-                        .frames
-                        .y_s()
-                        .dot(&(plant.state.pos_world_m - truth.touchdown_pos_world_m));
-                    after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
-                    if scenario == Scenario::Landing {
-                        end_at = Some(t + cfg.sim.observe_after_motors_off_s);
-                    }
-                }
-                Phase::TetheredHover => end_at = Some(t + cfg.sim.hover_after_takeoff_s),
-                Phase::Abort | Phase::FreeHover => {
-                    end_at = Some(t + cfg.controller.abort_duration_s + 1.0)
-                }
-                _ => {}
             }
         }
         let (mocap, imu) = (period_mocap.take(), period_imu.take());
@@ -362,56 +314,9 @@ pub fn run(
             plant.step(&out.rotor_speed_radps, out.armed);
             step += 1;
             let ts = step as f64 * dt;
+            judge.on_step(ts, out.phase, &plant);
             let f = *plant.forces();
             let s = plant.state;
-            let r = s.world_from_body;
-            let z_r = r * Vector3::z();
-            report.max_rotor_speed_radps = report
-                .max_rotor_speed_radps
-                .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
-            if tethered_flight(out.phase) && f.contacts == 0 {
-                report.min_tension_n = report.min_tension_n.min(f.tension_n);
-            }
-            if scenario != Scenario::Takeoff
-                && touchdown.is_none()
-                && f.contacts > 0
-                && matches!(out.phase, Phase::Land | Phase::Settle)
-            {
-                let p_rl = s.pos_world_m + h_r * z_r;
-                touchdown = Some(Touchdown {
-                    time_s: ts,
-                    position_error_m: (p_rl - point).norm(),
-                    attitude_error_deg: z_r.dot(&-z_s).clamp(-1.0, 1.0).acos().to_degrees(),
-                    speed_mps: s.vel_world_mps.norm(),
-                    angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
-                    thrust_n: f.thrust_n,
-                    max_touchdown_thrust_n: truth.max_touchdown_thrust_n,
-                });
-            }
-            if scenario != Scenario::Landing
-                && liftoff.is_none()
-                && f.contacts == 0
-                && out.phase == Phase::Takeoff
-            {
-                liftoff = Some(ts);
-            }
-            if let Some((t_off, p_off)) = motors_off {
-                if ts > t_off && ts <= t_off + cfg.sim.observe_after_motors_off_s {
-                    after.slide_m = after.slide_m.max((s.pos_world_m - p_off).norm());
-                    // Lifted: no foot within 0.2 mm of the surface (a foot that
-                    // chatters at zero load is still on it).
-                    let gap = plant
-                        .feet_world_m()
-                        .iter()
-                        .map(|foot| z_s.dot(&(foot - point)))
-                        .fold(f64::INFINITY, f64::min);
-                    after.max_gap_m = after.max_gap_m.max(gap);
-                    after.lifted |= gap > 2e-4;
-                    after.min_contacts = after.min_contacts.min(f.contacts);
-                    after.final_contacts = f.contacts;
-                    after.observed_s = ts - t_off;
-                }
-            }
             let truth_in = SensorTruth {
                 pos_world_m: s.pos_world_m,
                 world_from_body: s.world_from_body,
@@ -449,47 +354,20 @@ pub fn run(
             digest.add(*v);
         }
     }
-    if let Some(last) = phases.last_mut() {
-        last.end_s = t;
-    }
-
     // Outcome.
-    let final_state = truth_state(&plant, t);
-    if scenario != Scenario::Takeoff {
-        report.landed = touchdown.is_some()
-            && motors_off.is_some()
-            && !after.lifted
-            && after.final_contacts >= 3;
-        report.after_motors_off = motors_off.map(|_| after.clone());
-    }
-    let takeoff_ok = if scenario != Scenario::Landing {
-        let (_, hover_pos, _, _) = tethered_hover(
-            ctl.model(),
-            hover_ref[0],
-            cfg.landing.hover_tension_n,
-            hover_ref[3],
-        );
-        let z_r: Vector3<f64> = final_state.world_from_body.column(2).into();
-        let theta = incline_runtime::model::theta_a(&ctl.model().world_from_anchor, &z_r);
-        let tk = Takeoff {
-            liftoff_time_s: liftoff,
-            final_position_error_m: (final_state.pos_world_m - hover_pos).norm(),
-            final_speed_mps: final_state.vel_world_mps.norm(),
-            final_angular_rate_dps: final_state.rate_body_radps.norm().to_degrees(),
-            final_theta_a_error_deg: (theta - hover_ref[2]).to_degrees().abs(),
-            hovering: ctl.phase() == Phase::TetheredHover,
-        };
-        let ok = tk.hovering && liftoff.is_some();
-        report.takeoff = Some(tk);
-        ok
-    } else {
-        true
-    };
+    let outcome = judge.outcome(&plant);
+    report.landed = outcome.landed;
+    report.after_motors_off = outcome.after_motors_off;
+    report.min_tension_n = outcome.min_tension_n;
+    report.max_rotor_speed_radps = outcome.max_rotor_speed_radps;
     let landing_ok = scenario == Scenario::Takeoff || report.landed;
+    let takeoff_ok = scenario == Scenario::Landing
+        || outcome
+            .takeoff
+            .as_ref()
+            .is_some_and(|tk| tk.hovering && tk.liftoff_time_s.is_some());
+    report.takeoff = outcome.takeoff;
     report.success = landing_ok && takeoff_ok && ctl.abort_reason().is_none();
-    if !report.min_tension_n.is_finite() {
-        report.min_tension_n = 0.0;
-    }
     if use_estimator {
         let e = errors.summary();
         report.estimator = EstimatorReport {
@@ -500,8 +378,9 @@ pub fn run(
             tension_rms_n: e.tension_rms_n,
         };
     }
-    report.touchdown = touchdown;
-    report.phases = phases;
+    report.touchdown = outcome.touchdown;
+    report.phases = outcome.phases;
+    crate::report::name_failed_phases(&mut report.phases, ctl.abort_reason());
     report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
     report.abort_reason = ctl.abort_reason().map(|r| match ctl.last_infeasible() {
         Some(why) if r.contains("infeasible") => format!("{r}: {why}"),

@@ -119,6 +119,14 @@ enum Command {
         /// Record every shared-memory topic of the run into this MCAP file.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Motor commands to the plant over MAVLink (bridge + autopilot stand-in) or
+        /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].
+        #[arg(long, value_enum)]
+        motor_path: Option<incline::proc::MotorPath>,
+        /// Processes restarted when they die: estimator, controller (comma-separated)
+        /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
+        #[arg(long, value_parser = incline::up::parse_restart_list)]
+        restart: Option<incline::up::RestartList>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -188,6 +196,8 @@ fn main() -> ExitCode {
             duration,
             hlog_dir,
             record,
+            motor_path,
+            restart,
         } => load(&cfg).map(|c| {
             let opts = incline::up::UpOptions {
                 scenario,
@@ -195,6 +205,8 @@ fn main() -> ExitCode {
                 duration_s: duration,
                 hlog_dir,
                 record,
+                motor_path,
+                restart,
             };
             incline::up::main(&c, &opts)
         }),
@@ -297,54 +309,12 @@ fn print_report(r: &Report) {
         r.wall_time_s,
         r.realtime_factor
     );
-    for p in &r.phases {
-        println!(
-            "  {:<15} {:7.3} – {:7.3} s{}",
-            p.name,
-            p.start_s,
-            p.end_s,
-            p.reason
-                .as_deref()
-                .map(|s| format!("  ({s})"))
-                .unwrap_or_default()
-        );
-    }
-    if let Some(t) = &r.touchdown {
-        println!(
-            "  touchdown at {:.3} s: position error {:.2} mm, attitude error {:.3}°, speed {:.2} mm/s, rate {:.3} °/s",
-            t.time_s,
-            t.position_error_m * 1e3,
-            t.attitude_error_deg,
-            t.speed_mps * 1e3,
-            t.angular_rate_dps
-        );
-        println!(
-            "  touchdown thrust {:.3} N (Cond.5 bound {:.3} N)",
-            t.thrust_n, t.max_touchdown_thrust_n
-        );
-    }
-    if let Some(a) = &r.after_motors_off {
-        println!(
-            "  motors cut at {:.3} N; then moved {:.3} mm in {:.1} s, {}",
-            a.thrust_at_cut_n,
-            a.slide_m * 1e3,
-            a.observed_s,
-            if a.lifted {
-                "LIFTED OFF"
-            } else {
-                "stayed in contact"
-            }
-        );
-    }
-    if let Some(t) = &r.takeoff {
-        println!(
-            "  takeoff: liftoff at {}, final hover error {:.2} mm, speed {:.2} mm/s, ϑ_A error {:.3}°",
-            t.liftoff_time_s.map(|x| format!("{x:.3} s")).unwrap_or("never".into()),
-            t.final_position_error_m * 1e3,
-            t.final_speed_mps * 1e3,
-            t.final_theta_a_error_deg
-        );
-    }
+    incline::report::print_outcome(
+        &r.phases,
+        r.touchdown.as_ref(),
+        r.after_motors_off.as_ref(),
+        r.takeoff.as_ref(),
+    );
     println!(
         "  min tension (tethered flight) {:.3} N, max rotor speed {:.1} rad/s, state from {}",
         r.min_tension_n, r.max_rotor_speed_radps, r.estimator.source

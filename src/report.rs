@@ -51,9 +51,76 @@ pub struct Takeoff {
     pub hovering: bool,
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// Prints a run's phases, touchdown, motor cut and takeoff (`incline sim` and
+/// `incline up` alike).
+pub fn print_outcome(
+    phases: &[PhaseRecord],
+    touchdown: Option<&Touchdown>,
+    after: Option<&AfterMotorsOff>,
+    takeoff: Option<&Takeoff>,
+) {
+    for p in phases {
+        let why = p.reason.as_deref().map(|s| format!("  ({s})"));
+        println!(
+            "  {:<15} {:7.3} – {:7.3} s{}",
+            p.name,
+            p.start_s,
+            p.end_s,
+            why.unwrap_or_default()
+        );
+    }
+    if let Some(t) = touchdown {
+        println!(
+            "  touchdown at {:.3} s: position error {:.2} mm, attitude error {:.3}°, speed {:.2} mm/s, rate {:.3} °/s",
+            t.time_s,
+            t.position_error_m * 1e3,
+            t.attitude_error_deg,
+            t.speed_mps * 1e3,
+            t.angular_rate_dps
+        );
+        println!(
+            "  touchdown thrust {:.3} N (Cond.5 bound {:.3} N)",
+            t.thrust_n, t.max_touchdown_thrust_n
+        );
+    }
+    if let Some(a) = after {
+        println!(
+            "  motors cut at {:.3} N; then moved {:.3} mm in {:.1} s, {}",
+            a.thrust_at_cut_n,
+            a.slide_m * 1e3,
+            a.observed_s,
+            if a.lifted {
+                "LIFTED OFF"
+            } else {
+                "stayed in contact"
+            }
+        );
+    }
+    if let Some(t) = takeoff {
+        println!(
+            "  takeoff: liftoff at {}, final hover error {:.2} mm, speed {:.2} mm/s, ϑ_A error {:.3}°, hovering {}",
+            t.liftoff_time_s
+                .map(|x| format!("{x:.3} s"))
+                .unwrap_or("never".into()),
+            t.final_position_error_m * 1e3,
+            t.final_speed_mps * 1e3,
+            t.final_theta_a_error_deg,
+            t.hovering
+        );
+    }
+}
+
+/// Names `reason` on the phases that failed (an abort, a free-flight hold).
+pub fn name_failed_phases(phases: &mut [PhaseRecord], reason: Option<&str>) {
+    for p in phases.iter_mut().filter(|p| !p.ok) {
+        p.reason = Some(reason.unwrap_or("abort").to_string());
+    }
+}
+
+/// One mission phase of a run (SPEC §6 `phases`).
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct PhaseRecord {
-    pub name: &'static str,
+    pub name: String,
     pub start_s: f64,
     pub end_s: f64,
     pub ok: bool,

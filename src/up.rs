@@ -24,12 +24,13 @@
 //! in shared memory (`cleanup_stale`), reads each process's summary and prints the
 //! outcome and the timing table, and writes the JSON report.
 //!
-//! Knobs that have no config key yet (environment): `INCLINE_UP_RT=off` runs every
-//! loop on the normal scheduler, unpinned, without the dma-latency hold;
+//! Flags: `--motor-path shm` keeps the old path (the sim reads `motor_command`
+//! directly, no bridge; default `mavlink`, or `INCLINE_UP_MOTOR_PATH`); `--restart`
+//! the restart policy (default `estimator,controller`, or `INCLINE_UP_RESTART`).
+//! Knobs that have no flag or config key yet (environment): `INCLINE_UP_RT=off` runs
+//! every loop on the normal scheduler, unpinned, without the dma-latency hold;
 //! `INCLINE_UP_BASELINE_S` (default 2) is the length of the timer probe;
-//! `INCLINE_BIN_DIR` is where the process binaries are (default: next to `incline`);
-//! `INCLINE_UP_MOTOR_PATH=shm` keeps the old path (the sim reads `motor_command`
-//! directly, no bridge; default `mavlink`).
+//! `INCLINE_BIN_DIR` is where the process binaries are (default: next to `incline`).
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Write};
@@ -95,6 +96,10 @@ pub struct UpOptions {
     pub hlog_dir: Option<PathBuf>,
     /// Record every shared-memory topic into this MCAP file ([`crate::proc::recorder`]).
     pub record: Option<PathBuf>,
+    /// The motor-command path (`None`: [`motor_path`], from the environment).
+    pub motor_path: Option<MotorPath>,
+    /// The processes restarted when they die (`None`: [`restart_policy`]).
+    pub restart: Option<RestartList>,
 }
 
 /// One process's death or misbehaviour (SPEC §6 `failures`).
@@ -111,11 +116,27 @@ pub struct Failure {
     pub recovered_after_ms: Option<f64>,
 }
 
-/// The processes restarted when they die during the run: `INCLINE_UP_RESTART`, a
-/// comma-separated list of `estimator`, `controller` (default both; `none`: none).
-/// The sim and the bridge are never restarted (their death ends the run).
+/// The processes restarted when they die during the run, without `--restart`:
+/// `INCLINE_UP_RESTART` (same syntax as [`parse_restart`]), default both restartable
+/// ones. The sim and the bridge are never restarted (their death ends the run).
 pub fn restart_policy() -> Vec<&'static str> {
     let v = std::env::var("INCLINE_UP_RESTART").unwrap_or_else(|_| "estimator,controller".into());
+    parse_restart(&v).unwrap_or_else(|e| {
+        eprintln!("incline up: INCLINE_UP_RESTART: {e}; restarting none");
+        Vec::new()
+    })
+}
+
+/// The processes a restart policy names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RestartList(pub Vec<&'static str>);
+
+/// `--restart`: a comma-separated list of `estimator`, `controller`, or `none`.
+pub fn parse_restart_list(v: &str) -> Result<RestartList, String> {
+    parse_restart(v).map(RestartList)
+}
+
+fn parse_restart(v: &str) -> Result<Vec<&'static str>, String> {
     let mut out = Vec::new();
     for w in v
         .split(',')
@@ -126,11 +147,13 @@ pub fn restart_policy() -> Vec<&'static str> {
             "estimator" => out.push("estimator"),
             "controller" => out.push("controller"),
             other => {
-                eprintln!("incline up: INCLINE_UP_RESTART: {other} cannot be restarted; ignored")
+                return Err(format!(
+                    "{other:?} cannot be restarted (only estimator, controller, or none)"
+                ))
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// One loop's line of `timing`, with its ratio to the timer baseline.
@@ -631,8 +654,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let run_dir = std::env::temp_dir().join(RUN_TAG).join(&prefix);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
-    let path = motor_path();
-    let restartable = restart_policy();
+    let path = opts.motor_path.unwrap_or_else(motor_path);
+    let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
     // A restarted controller needs the bridge to take the autopilot back into
     // OFFBOARD if its offboard-loss failsafe engaged during the outage.
     let mut run_cfg = cfg.clone();
@@ -1084,7 +1107,11 @@ fn build_report(
         takeoff: outcome.takeoff,
         min_tension_n: outcome.min_tension_n,
         max_rotor_speed_radps: outcome.max_rotor_speed_radps,
-        phases: outcome.phases,
+        phases: {
+            let mut p = outcome.phases;
+            crate::report::name_failed_phases(&mut p, abort_reason.as_deref());
+            p
+        },
         estimator: EstimatorFigures {
             source: "estimator",
             position_rms_m: errors.position_rms_m,
@@ -1139,42 +1166,12 @@ pub fn print_report(r: &UpReport) {
                 .unwrap_or_default()
         );
     }
-    for p in &r.phases {
-        println!("  {:<15} {:7.3} – {:7.3} s", p.name, p.start_s, p.end_s);
-    }
-    if let Some(t) = &r.touchdown {
-        println!(
-            "  touchdown at {:.3} s: position error {:.2} mm, attitude error {:.3}°, speed {:.2} mm/s, rate {:.3} °/s",
-            t.time_s,
-            t.position_error_m * 1e3,
-            t.attitude_error_deg,
-            t.speed_mps * 1e3,
-            t.angular_rate_dps
-        );
-    }
-    if let Some(a) = &r.after_motors_off {
-        println!(
-            "  motors cut at {:.3} N; then moved {:.3} mm in {:.1} s, {}",
-            a.thrust_at_cut_n,
-            a.slide_m * 1e3,
-            a.observed_s,
-            if a.lifted {
-                "LIFTED OFF"
-            } else {
-                "stayed in contact"
-            }
-        );
-    }
-    if let Some(t) = &r.takeoff {
-        println!(
-            "  takeoff: liftoff {}, final hover error {:.2} mm, hovering {}",
-            t.liftoff_time_s
-                .map(|x| format!("at {x:.3} s"))
-                .unwrap_or("never".into()),
-            t.final_position_error_m * 1e3,
-            t.hovering
-        );
-    }
+    crate::report::print_outcome(
+        &r.phases,
+        r.touchdown.as_ref(),
+        r.after_motors_off.as_ref(),
+        r.takeoff.as_ref(),
+    );
     println!(
         "  min tension {:.3} N, max rotor speed {:.1} rad/s; estimator rms: position {:.2} mm, velocity {:.2} mm/s, attitude {:.3}°",
         r.min_tension_n,

@@ -181,3 +181,16 @@ fn sim_writes_the_report_contract() {
     assert_eq!(code, 0, "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn up_refuses_a_restart_policy_or_motor_path_it_does_not_know_before_starting_anything() {
+    let (code, _, err) = incline(&["up", "--restart", "estimator,sim"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("--restart") && err.contains("\"sim\" cannot be restarted"),
+        "{err}"
+    );
+    let (code, _, err) = incline(&["up", "--motor-path", "can"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--motor-path"), "{err}");
+}

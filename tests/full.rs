@@ -20,7 +20,7 @@ fn full(sets: &[String]) -> Report {
 fn full_maneuver_runs_every_phase_in_order_on_the_defaults() {
     let r = full(&[]);
     assert!(r.success, "{r:#?}");
-    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    let names: Vec<_> = r.phases.iter().map(|p| p.name.as_str()).collect();
     assert_eq!(
         names,
         [

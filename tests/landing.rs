@@ -70,7 +70,7 @@ fn assert_landed_within_bounds(r: &Report, what: &str, min_tension_n: f64) {
 fn lands_on_the_papers_30_degree_slope() {
     let r = land(&[]);
     assert_landed_within_bounds(&r, "defaults", 0.5);
-    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    let names: Vec<_> = r.phases.iter().map(|p| p.name.as_str()).collect();
     assert_eq!(names, ["hover", "land", "settle", "motors_off"]);
 }
 
@@ -150,7 +150,7 @@ fn takes_off_from_the_slope_into_a_tethered_hover() {
     assert!(t.final_speed_mps < 0.01);
     assert!(t.final_theta_a_error_deg < 1.0);
     assert!(r.min_tension_n > 0.5, "tension {}", r.min_tension_n);
-    let names: Vec<_> = r.phases.iter().map(|p| p.name).collect();
+    let names: Vec<_> = r.phases.iter().map(|p| p.name.as_str()).collect();
     assert_eq!(
         names,
         ["motors_off", "spin_up", "takeoff", "tethered_hover"]

@@ -1,9 +1,9 @@
-//! The referee of a real-time run: watches the true plant at every physics step in
-//! the sim process, with the mission phase of the motor command the plant runs on,
-//! and keeps the figures of the report (touchdown errors, slide after the motors are
-//! cut, smallest tension, phases) and the scenario's end condition. The same
-//! bookkeeping as `closed_loop::run`, kept apart so the in-process loop stays as is.
-//! Allocation-free per step (the phase list is preallocated).
+//! The referee of a run: watches the true plant at every physics step, with the
+//! mission phase of the motor command the plant runs on, and keeps the figures of
+//! the report (touchdown errors, slide after the motors are cut, smallest tension,
+//! phases) and the scenario's end condition. One referee for both: `incline sim`
+//! (`closed_loop::run`) and the sim process of `incline up`. Allocation-free per step
+//! (the phase list is preallocated).
 
 use incline_controller::analysis::LandingAnalysis;
 use incline_controller::mission::tethered_hover;
@@ -46,9 +46,16 @@ pub struct Judge {
 }
 
 impl Judge {
-    /// `ctl` is a controller built like the mission's (for the planned hover).
-    pub fn new(cfg: &Config, ctl: &Controller, scenario: Scenario) -> Judge {
-        let analysis = ctl.analysis().clone();
+    /// `truth`: the landing analysis of the real plant (the slope normal, the
+    /// touchdown point and thrust bound the run is judged against); `ctl`: the
+    /// mission's controller (its planned hover is the takeoff's target).
+    pub fn new(
+        cfg: &Config,
+        truth: &LandingAnalysis,
+        ctl: &Controller,
+        scenario: Scenario,
+    ) -> Judge {
+        let analysis = truth.clone();
         let hover_ref = ctl.hover_output();
         let (_, hover_pos, _, _) = tethered_hover(
             ctl.model(),
@@ -194,13 +201,19 @@ impl Judge {
         self.max_time_s
     }
 
+    /// When the run ends on its own (observation after the cut, hover after the
+    /// takeoff, or an abort's hold), once that is known.
+    pub fn end_at(&self) -> Option<f64> {
+        self.end_at
+    }
+
     /// The outcome so far (`finished`: the end condition was reached).
     pub fn outcome(&self, plant: &Plant) -> Outcome {
         let phases = self
             .phases
             .iter()
             .map(|&(p, start_s, end_s)| PhaseSpan {
-                name: p.name().to_string(),
+                name: p.name().into(),
                 start_s,
                 end_s,
                 ok: !matches!(p, Phase::Abort | Phase::FreeHover),

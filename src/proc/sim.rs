@@ -444,7 +444,7 @@ fn build(cfg: &Config, scenario: Scenario) -> anyhow::Result<Built> {
     Ok(Built {
         plant,
         sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
-        judge: Judge::new(cfg, &ctl, scenario),
+        judge: Judge::new(cfg, &truth, &ctl, scenario),
         initial,
     })
 }

@@ -9,9 +9,11 @@ use incline_runtime::rt::RtReport;
 use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
 use serde::{Deserialize, Serialize};
 
-/// The touchdown, after-cut and takeoff figures are the in-process report's own types.
+/// The phases, touchdown, after-cut and takeoff figures are the in-process report's
+/// own types.
 pub use crate::report::{
-    AfterMotorsOff as AfterMotorsOffRecord, Takeoff as TakeoffRecord, Touchdown as TouchdownRecord,
+    AfterMotorsOff as AfterMotorsOffRecord, PhaseRecord as PhaseSpan, Takeoff as TakeoffRecord,
+    Touchdown as TouchdownRecord,
 };
 
 /// The real-time setting a loop actually ran with.
@@ -36,15 +38,6 @@ impl From<&RtReport> for RtSummary {
             warnings: r.warnings.clone(),
         }
     }
-}
-
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct PhaseSpan {
-    pub name: String,
-    pub start_s: f64,
-    pub end_s: f64,
-    pub ok: bool,
-    pub reason: Option<String>,
 }
 
 /// The run's outcome, judged by the sim from the true plant state at every physics
