@@ -6,150 +6,16 @@
 //! gross timing (detection and recovery bounds far above the measured ones). The
 //! process tests run one at a time: the loops are pinned to the two CPUs.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod common;
+
 use std::sync::Mutex;
 use std::time::Duration;
 
-use incline_runtime::ipc::{leftover_files, unique_prefix};
+use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
 use serde_json::Value;
 
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
-
-fn watchdog(name: &'static str, secs: u64) {
-    std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
-    });
-}
-
-fn report_path(tag: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("{}.json", unique_prefix(&format!("faults-{tag}"))))
-}
-
-/// A launcher whose stdout is read line by line; killed when dropped.
-struct Launcher {
-    child: Child,
-    out: BufReader<std::process::ChildStdout>,
-    seen: Vec<String>,
-}
-
-impl Launcher {
-    fn start(report: &Path) -> Launcher {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
-            .args(["up", "--scenario", "landing", "--report"])
-            .arg(report)
-            .env_remove("INCLINE_UP_RESTART")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("start incline up");
-        let out = BufReader::new(child.stdout.take().unwrap());
-        Launcher {
-            child,
-            out,
-            seen: Vec::new(),
-        }
-    }
-
-    /// Reads until a line containing `needle`; false at the end of the output.
-    fn wait_for(&mut self, needle: &str) -> bool {
-        let mut line = String::new();
-        loop {
-            line.clear();
-            match self.out.read_line(&mut line) {
-                Ok(0) | Err(_) => return false,
-                Ok(_) => {
-                    print!("{line}");
-                    self.seen.push(line.trim_end().to_string());
-                    if line.contains(needle) {
-                        return true;
-                    }
-                }
-            }
-        }
-    }
-
-    /// The run prefix and the process ids from the launcher's first line.
-    fn run_info(&self) -> (String, Vec<(String, u32)>) {
-        let line = self
-            .seen
-            .iter()
-            .find(|l| l.starts_with("incline up: run "))
-            .expect("run line");
-        let rest = line.trim_start_matches("incline up: run ");
-        let (prefix, procs) = rest.split_once(": ").unwrap();
-        let pids = procs
-            .split(", ")
-            .map(|p| {
-                let w: Vec<&str> = p.split_whitespace().collect();
-                (w[0].to_string(), w[2].parse().unwrap())
-            })
-            .collect();
-        (prefix.to_string(), pids)
-    }
-
-    /// Pids of restarted processes ("incline up: restarting NAME (pid N)").
-    fn restarted_pids(&self) -> Vec<(String, u32)> {
-        self.seen
-            .iter()
-            .filter_map(|l| l.strip_prefix("incline up: restarting "))
-            .filter_map(|r| {
-                let (name, rest) = r.split_once(" (pid ")?;
-                Some((name.to_string(), rest.trim_end_matches(')').parse().ok()?))
-            })
-            .collect()
-    }
-
-    fn finish(&mut self) -> i32 {
-        while self.wait_for("\u{0}") {}
-        self.child.wait().unwrap().code().unwrap_or(-1)
-    }
-}
-
-impl Drop for Launcher {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn signal(pid: u32, sig: &str) {
-    let ok = Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill {sig} {pid}");
-}
-
-/// True while `pid` exists and is not a zombie.
-fn alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(s) => !s
-            .rsplit_once(')')
-            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
-        Err(_) => false,
-    }
-}
-
-fn assert_clean(prefix: &str, pids: &[(String, u32)]) {
-    for (name, pid) in pids {
-        assert!(!alive(*pid), "{name} (pid {pid}) outlived the launcher");
-    }
-    let left = leftover_files(prefix).unwrap();
-    assert!(left.is_empty(), "leftover iceoryx2 files: {left:?}");
-}
-
-fn read_json(p: &Path) -> Value {
-    let r =
-        serde_json::from_str(&std::fs::read_to_string(p).expect("report written")).expect("JSON");
-    let _ = std::fs::remove_file(p);
-    r
-}
 
 fn num(v: &Value, k: &str) -> f64 {
     v[k].as_f64().unwrap_or_else(|| panic!("key {k} in {v}"))
@@ -174,8 +40,13 @@ fn assert_landed_within_twice_the_bounds(r: &Value) {
 
 /// kill -9 of `victim` half a second into the landing phase; returns the report.
 fn kill_during_landing(victim: &str, expect_exit: i32) -> (Value, Launcher) {
-    let report = report_path(victim);
-    let mut up = Launcher::start(&report);
+    let report = report_path(&format!("faults-{victim}"));
+    let mut up = Launcher::start(&[
+        "--scenario",
+        "landing",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
     assert!(up.wait_for("phase land"), "the landing never began");
     let (prefix, pids) = up.run_info();
     std::thread::sleep(Duration::from_millis(500));
@@ -281,8 +152,13 @@ fn killed_bridge_ends_the_run_and_is_named() {
 fn controller_stopped_for_100_ms_is_detected_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("sigstop controller", 150);
-    let report = report_path("sigstop");
-    let mut up = Launcher::start(&report);
+    let report = report_path("faults-sigstop");
+    let mut up = Launcher::start(&[
+        "--scenario",
+        "landing",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
     assert!(up.wait_for("phase land"), "the landing never began");
     let (prefix, pids) = up.run_info();
     std::thread::sleep(Duration::from_millis(500));

@@ -6,13 +6,13 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod common;
+
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::Duration;
 
+use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
 use incline::config::Config;
 use incline::proc::controller::ControllerNode;
 use incline_controller::analysis::analyze;
@@ -25,129 +25,11 @@ use nalgebra::Vector3;
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
 
-fn watchdog(name: &'static str, secs: u64) {
-    std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
-    });
-}
-
-fn report_path(tag: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("{}.json", unique_prefix(&format!("up-test-{tag}"))))
-}
-
-/// A launcher whose stdout is read line by line; killed when dropped.
-struct Launcher {
-    child: Child,
-    out: BufReader<std::process::ChildStdout>,
-    seen: Vec<String>,
-}
-
-impl Launcher {
-    fn start(args: &[&str]) -> Launcher {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
-            .arg("up")
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("start incline up");
-        let out = BufReader::new(child.stdout.take().unwrap());
-        Launcher {
-            child,
-            out,
-            seen: Vec::new(),
-        }
-    }
-
-    /// Reads until a line containing `needle`; false at the end of the output.
-    fn wait_for(&mut self, needle: &str) -> bool {
-        let mut line = String::new();
-        loop {
-            line.clear();
-            match self.out.read_line(&mut line) {
-                Ok(0) | Err(_) => return false,
-                Ok(_) => {
-                    print!("{line}");
-                    self.seen.push(line.trim_end().to_string());
-                    if line.contains(needle) {
-                        return true;
-                    }
-                }
-            }
-        }
-    }
-
-    /// The process ids and prefix from the launcher's first line.
-    fn run_info(&self) -> (String, Vec<(String, u32)>) {
-        let line = self
-            .seen
-            .iter()
-            .find(|l| l.starts_with("incline up: run "))
-            .expect("run line");
-        let rest = line.trim_start_matches("incline up: run ");
-        let (prefix, procs) = rest.split_once(": ").unwrap();
-        let pids = procs
-            .split(", ")
-            .map(|p| {
-                let w: Vec<&str> = p.split_whitespace().collect();
-                (w[0].to_string(), w[2].parse().unwrap())
-            })
-            .collect();
-        (prefix.to_string(), pids)
-    }
-
-    fn finish(&mut self) -> i32 {
-        while self.wait_for("\u{0}") {}
-        self.child.wait().unwrap().code().unwrap_or(-1)
-    }
-}
-
-impl Drop for Launcher {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn signal(pid: u32, sig: &str) {
-    let ok = Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill {sig} {pid}");
-}
-
-/// True while `pid` exists and is not a zombie.
-fn alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(s) => !s
-            .rsplit_once(')')
-            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
-        Err(_) => false,
-    }
-}
-
-fn assert_clean(prefix: &str, pids: &[(String, u32)]) {
-    for (name, pid) in pids {
-        // The launcher reaps its children before it exits.
-        assert!(!alive(*pid), "{name} (pid {pid}) outlived the launcher");
-    }
-    let left = leftover_files(prefix).unwrap();
-    assert!(left.is_empty(), "leftover iceoryx2 files: {left:?}");
-}
-
-fn read_json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("report written")).expect("JSON")
-}
-
 #[test]
 fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("landing", 120);
-    let report = report_path("landing");
+    let report = report_path("up-test-landing");
     let mut up = Launcher::start(&[
         "--scenario",
         "landing",
@@ -237,7 +119,7 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
 fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("full", 150);
-    let report = report_path("full");
+    let report = report_path("up-test-full");
     let mut up = Launcher::start(&["--scenario", "full", "--report", report.to_str().unwrap()]);
     assert!(up.wait_for("incline up: run "), "no run line");
     let code = up.finish();
@@ -301,12 +183,12 @@ fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() 
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("sigint", 90);
-    let report = report_path("sigint");
+    let report = report_path("up-test-sigint");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
     let (prefix, pids) = up.run_info();
     std::thread::sleep(Duration::from_millis(1500));
-    signal(up.child.id(), "-INT");
+    signal(up.pid(), "-INT");
     let code = up.finish();
     assert_eq!(code, 130, "interrupted runs exit with 130");
     assert!(up.seen.iter().any(|l| l.contains("interrupted")));
@@ -321,7 +203,7 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 fn a_killed_process_is_named_and_the_next_run_starts_cleanly() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("kill9", 120);
-    let report = report_path("kill9");
+    let report = report_path("up-test-kill9");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
     let (prefix, pids) = up.run_info();

@@ -1,0 +1,157 @@
+//! The launcher harness shared by the tests that run `incline up` as a user does
+//! (tests/up.rs, tests/faults.rs): start it, read its output line by line, find the
+//! run's prefix and process ids, signal processes, check that nothing is left.
+// Each test binary uses its own part of it.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use incline_runtime::ipc::{leftover_files, unique_prefix};
+
+/// Aborts the test binary if a test is still running after `secs`.
+pub fn watchdog(name: &'static str, secs: u64) {
+    std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_secs(secs));
+        eprintln!("watchdog: {name} still running after {secs} s, aborting");
+        std::process::abort();
+    });
+}
+
+/// A fresh report path in the temp directory.
+pub fn report_path(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("{}.json", unique_prefix(tag)))
+}
+
+/// `incline up ARGS` whose stdout is read line by line; killed when dropped. The
+/// restart policy is the default one (the environment's is removed).
+pub struct Launcher {
+    child: Child,
+    out: BufReader<std::process::ChildStdout>,
+    pub seen: Vec<String>,
+}
+
+impl Launcher {
+    pub fn start(args: &[&str]) -> Launcher {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
+            .arg("up")
+            .args(args)
+            .env_remove("INCLINE_UP_RESTART")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start incline up");
+        let out = BufReader::new(child.stdout.take().unwrap());
+        Launcher {
+            child,
+            out,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Reads until a line containing `needle`; false at the end of the output.
+    pub fn wait_for(&mut self, needle: &str) -> bool {
+        let mut line = String::new();
+        loop {
+            line.clear();
+            match self.out.read_line(&mut line) {
+                Ok(0) | Err(_) => return false,
+                Ok(_) => {
+                    print!("{line}");
+                    self.seen.push(line.trim_end().to_string());
+                    if line.contains(needle) {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The run prefix and the process ids from the launcher's first line.
+    pub fn run_info(&self) -> (String, Vec<(String, u32)>) {
+        let line = self
+            .seen
+            .iter()
+            .find(|l| l.starts_with("incline up: run "))
+            .expect("run line");
+        let rest = line.trim_start_matches("incline up: run ");
+        let (prefix, procs) = rest.split_once(": ").unwrap();
+        let pids = procs
+            .split(", ")
+            .map(|p| {
+                let w: Vec<&str> = p.split_whitespace().collect();
+                (w[0].to_string(), w[2].parse().unwrap())
+            })
+            .collect();
+        (prefix.to_string(), pids)
+    }
+
+    /// Pids of restarted processes ("incline up: restarting NAME (pid N)").
+    pub fn restarted_pids(&self) -> Vec<(String, u32)> {
+        self.seen
+            .iter()
+            .filter_map(|l| l.strip_prefix("incline up: restarting "))
+            .filter_map(|r| {
+                let (name, rest) = r.split_once(" (pid ")?;
+                Some((name.to_string(), rest.trim_end_matches(')').parse().ok()?))
+            })
+            .collect()
+    }
+
+    /// Reads the rest of the output; the launcher's exit code.
+    pub fn finish(&mut self) -> i32 {
+        while self.wait_for("\u{0}") {}
+        self.child.wait().unwrap().code().unwrap_or(-1)
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// `kill SIG PID`.
+pub fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig} {pid}");
+}
+
+/// True while `pid` exists and is not a zombie.
+pub fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(s) => !s
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+/// No process of the run outlived the launcher and no iceoryx2 file is left.
+pub fn assert_clean(prefix: &str, pids: &[(String, u32)]) {
+    for (name, pid) in pids {
+        // The launcher reaps its children before it exits.
+        assert!(!alive(*pid), "{name} (pid {pid}) outlived the launcher");
+    }
+    let left = leftover_files(prefix).unwrap();
+    assert!(left.is_empty(), "leftover iceoryx2 files: {left:?}");
+}
+
+/// The JSON report at `p` (removed after reading).
+pub fn read_json(p: &Path) -> serde_json::Value {
+    let r =
+        serde_json::from_str(&std::fs::read_to_string(p).expect("report written")).expect("JSON");
+    let _ = std::fs::remove_file(p);
+    r
+}
