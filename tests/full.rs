@@ -132,3 +132,27 @@ fn monte_carlo_is_seeded_and_the_error_free_level_always_succeeds() {
         .filter(|r| r.level == 0.0)
         .all(|r| r.verdict == Verdict::Ok));
 }
+
+#[test]
+fn hooking_and_stretching_catch_the_cable_gently() {
+    // The cable is stiff (5e4 N/m): caught at the stretch's cruise speed it snapped
+    // to ~55 N. The stretch now ends radially at a creep: stay under 3x the hover
+    // tension while the link becomes taut.
+    let cfg = Config::default();
+    let mut peak_n: f64 = 0.0;
+    let r = run(&cfg, Scenario::Full, |s| {
+        if matches!(s.output.phase.name(), "hook" | "stretch" | "hover") {
+            peak_n = peak_n.max(s.plant.forces().tension_n);
+        }
+    })
+    .unwrap();
+    assert!(r.success, "{:?}", r.abort_reason);
+    assert!(
+        peak_n > 0.5 * cfg.landing.hover_tension_n,
+        "the link became taut: {peak_n} N"
+    );
+    assert!(
+        peak_n < 3.0 * cfg.landing.hover_tension_n,
+        "peak tension {peak_n} N"
+    );
+}

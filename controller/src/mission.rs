@@ -94,10 +94,20 @@ pub struct ControllerParams {
     pub hook_speed_mps: f64,
     /// The hook pass starts this far downhill of the anchor (along x_A), m.
     pub hook_lead_m: f64,
+    /// After the capture the vehicle flies this much lower than the pass, so the
+    /// hooked cable stays slack until the stretch, m.
+    pub hook_drop_m: f64,
     /// The stretch reference lies this far outside the sphere of radius l, m.
     pub stretch_margin_m: f64,
-    /// Mean speed of the stretch, m/s.
+    /// Mean speed of the stretch's first leg, to `stretch_inside_m` inside the
+    /// sphere in the hover's direction (the cable slack), m/s.
     pub stretch_speed_mps: f64,
+    /// Where the first leg of the stretch ends, inside the sphere, m.
+    pub stretch_inside_m: f64,
+    /// Mean speed of the last leg, radially out through the sphere: the cable is
+    /// caught at this speed (a faster stretch snaps it: a 5e4 N/m cable caught at
+    /// 0.6 m/s peaks at about 50 N), m/s.
+    pub stretch_final_speed_mps: f64,
     /// Taut when |p − p_A| >= l − this, with the position held back by the cable, m.
     pub taut_margin_m: f64,
     /// Taut this long hands over to the tethered controller, s.
@@ -143,8 +153,11 @@ impl Default for ControllerParams {
             approach_speed_mps: 0.5,
             hook_speed_mps: 0.2,
             hook_lead_m: 0.3,
+            hook_drop_m: 0.02,
             stretch_margin_m: 0.15,
             stretch_speed_mps: 0.3,
+            stretch_inside_m: 0.02,
+            stretch_final_speed_mps: 0.03,
             taut_margin_m: 0.005,
             taut_hold_s: 0.05,
             tether_transition_s: 3.0,
@@ -323,6 +336,8 @@ pub struct Controller {
     path: PositionSpline,
     path_start_s: f64,
     taut_since_s: Option<f64>,
+    /// The stretch flies its last, radial leg.
+    stretch_final_leg: bool,
     slack_since_s: Option<f64>,
     /// ∫(q_d − q) dt of the tethered phases, and the time of the last step.
     q_integral: Vector2<f64>,
@@ -422,6 +437,7 @@ impl Controller {
             },
             path_start_s: 0.0,
             taut_since_s: None,
+            stretch_final_leg: false,
             slack_since_s: None,
             q_integral: Vector2::zeros(),
             last_t_s: None,
@@ -589,7 +605,19 @@ impl Controller {
     fn hook_waypoints(&self) -> (Vector3<f64>, Vector3<f64>) {
         let x_a: Vector3<f64> = self.model.world_from_anchor.column(0).into();
         let above = self.model.anchor_world_m + self.model.length_m * Vector3::z();
-        (above + self.params.hook_lead_m * x_a, above - 0.03 * x_a)
+        (
+            above + self.params.hook_lead_m * x_a,
+            above - 0.03 * x_a - self.params.hook_drop_m * Vector3::z(),
+        )
+    }
+
+    /// The end of the stretch's first leg: inside the sphere, in the hover's direction.
+    fn stretch_inside(&self) -> Vector3<f64> {
+        let d = link_dir_world(
+            &Vector2::new(self.y_hover[0], self.y_hover[1]),
+            &self.model.world_from_anchor,
+        );
+        self.model.anchor_world_m + (self.model.length_m - self.params.stretch_inside_m) * d
     }
 
     /// A point outside the sphere of radius l in the direction of the tethered hover.
@@ -695,12 +723,18 @@ impl Controller {
                 self.enter(Phase::Hook, t);
             }
             Phase::Hook if in_path >= self.path.duration_s => {
-                let (target, speed) = (self.stretch_target(), p.stretch_speed_mps);
+                let (target, speed) = (self.stretch_inside(), p.stretch_speed_mps);
                 self.fly_to(s, target, speed);
+                self.stretch_final_leg = false;
                 self.taut_since_s = None;
                 self.enter(Phase::Stretch, t);
             }
-            Phase::Stretch => {
+            Phase::Stretch if !self.stretch_final_leg && in_path >= self.path.duration_s => {
+                let (target, speed) = (self.stretch_target(), p.stretch_final_speed_mps);
+                self.fly_to(s, target, speed);
+                self.stretch_final_leg = true;
+            }
+            Phase::Stretch if self.stretch_final_leg => {
                 // Taut: at the sphere, and held back from the stretch target by the
                 // cable (a position error no free vehicle would keep).
                 let r = self.link_radius_m(s);
@@ -1040,6 +1074,14 @@ impl ControllerParams {
         check_range("hook_lead_m", self.hook_lead_m, 0.05, 2.0)?;
         check_range("stretch_margin_m", self.stretch_margin_m, 0.02, 1.0)?;
         check_range("stretch_speed_mps", self.stretch_speed_mps, 0.01, 2.0)?;
+        check_range("hook_drop_m", self.hook_drop_m, 0.0, 0.2)?;
+        check_range("stretch_inside_m", self.stretch_inside_m, 0.0, 0.5)?;
+        check_range(
+            "stretch_final_speed_mps",
+            self.stretch_final_speed_mps,
+            0.005,
+            2.0,
+        )?;
         check_range("taut_margin_m", self.taut_margin_m, 1e-4, 0.1)?;
         check_range("taut_hold_s", self.taut_hold_s, 0.0, 2.0)?;
         check_range("tether_transition_s", self.tether_transition_s, 0.5, 60.0)?;
