@@ -154,8 +154,11 @@ impl Plant {
     }
 
     /// Untethered, with the cable hanging l below the attachment point and a hook at
-    /// its end: the tether attaches when the hook passes within `capture_radius_m`
-    /// of the anchor cable (a horizontal line through the anchor along y_A).
+    /// its end: the tether attaches when the hanging cable is swept across the
+    /// anchor bar (a horizontal line through the anchor along y_S), i.e. within
+    /// `capture_radius_m` of it horizontally with the hook below it and the
+    /// attachment above it; the cable then slides over the bar until the hook holds,
+    /// l from the bar (a vehicle lower than l above it hangs on a slack cable).
     pub fn arm_hook(&mut self, capture_radius_m: f64) {
         self.p.tethered = false;
         self.hooked = false;
@@ -178,7 +181,10 @@ impl Plant {
         if let Some(radius) = self.hook_capture_m {
             let rel = self.hook_world_m() - self.p.anchor_world_m;
             let along = self.frames.y_s();
-            if (rel - rel.dot(&along) * along).norm() < radius {
+            let across = rel - rel.dot(&along) * along;
+            let below_m = -across.z;
+            let horizontal_m = across.xy().norm();
+            if horizontal_m < radius && (0.0..=self.p.tether.length_m).contains(&below_m) {
                 self.p.tethered = true;
                 self.hooked = true;
                 self.hook_capture_m = None;

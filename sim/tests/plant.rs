@@ -218,3 +218,53 @@ fn rotors_follow_a_first_order_lag_within_limits() {
     );
     assert!((s[2] - v.idle_speed_radps).abs() < 1e-6);
 }
+
+/// A level vehicle hovering with its hanging hook at `hook_rel` from the anchor bar.
+fn hanging_hook_plant(hook_rel: Vector3<f64>) -> Plant {
+    let vehicle = VehicleParams::default();
+    let tether = TetherParams::default();
+    let anchor = Vector3::new(0.0, 0.0, 1.0);
+    // Attachment at the CoM by default: the hook hangs l below the vehicle.
+    let pos = anchor + hook_rel + tether.length_m * Vector3::z();
+    let w = (vehicle.mass_kg * 9.81 / 4.0 / vehicle.thrust_coeff).sqrt();
+    // Level: body z (opposite to the thrust) points down.
+    let level = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
+        Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)),
+    ));
+    let params = PlantParams {
+        vehicle,
+        slope: SlopeParams::default(),
+        tether,
+        physics: PhysicsParams::default(),
+        anchor_world_m: anchor,
+        // The slope far below: no contact.
+        plane_point_world_m: Vector3::new(0.0, 0.0, -5.0),
+        tethered: true,
+    };
+    let mut plant = Plant::new(params, PlantState::at_rest(pos, level, [w; 4]));
+    plant.arm_hook(0.03);
+    plant
+}
+
+#[test]
+fn the_hanging_cable_catches_the_bar_only_when_swept_across_it_from_above() {
+    let cases = [
+        // (hook relative to the bar, caught)
+        (Vector3::new(0.0, 0.0, -0.02), true),
+        (Vector3::new(0.02, 0.3, -0.5), true),
+        (Vector3::new(0.0, 0.0, 0.02), false),
+        (Vector3::new(0.10, 0.0, -0.02), false),
+        (Vector3::new(0.0, 0.0, -1.2), false),
+    ];
+    for (rel, caught) in cases {
+        let mut plant = hanging_hook_plant(rel);
+        assert!(!plant.hooked());
+        let w = plant.state.rotor_speed_radps;
+        for _ in 0..4 {
+            plant.step(&w, true);
+        }
+        assert_eq!(plant.hooked(), caught, "hook at {rel:?}");
+        // A caught cable is slack: the vehicle is less than l above the bar.
+        assert!(plant.forces().tension_n.abs() < 1e-9, "hook at {rel:?}");
+    }
+}
