@@ -156,3 +156,24 @@ fn hooking_and_stretching_catch_the_cable_gently() {
         "peak tension {peak_n} N"
     );
 }
+
+#[test]
+fn full_maneuver_hooks_and_lands_with_a_wrong_mass_and_anchor_belief() {
+    // A 10 % heavier belief lifted the PD position loop by 11 cm: the hook passed over
+    // the bar and the free vehicle was taken for a taut one (it touched down 0.4 m
+    // off); a 2 cm higher anchor put the pass above the bar. The position loop's
+    // integral and the hook pass below the believed bar take both.
+    for (mass, anchor_z) in [(1.1, 0.02_f64), (1.1, -0.02), (0.9, 0.02)] {
+        let r = full(&[
+            format!("model_error.mass_scale={mass}"),
+            format!("model_error.anchor_offset_m=[0.0,0.0,{anchor_z}]"),
+        ]);
+        assert!(
+            r.success,
+            "mass × {mass}, anchor {anchor_z}: {:?}",
+            r.abort_reason
+        );
+        let t = r.touchdown.as_ref().unwrap();
+        assert!(t.position_error_m < 0.02 + anchor_z.abs(), "{t:?}");
+    }
+}

@@ -1,7 +1,9 @@
 //! Near-hovering geometric position controller for free flight (paper Sec. VI,
 //! phases a–c: approach, hook, stretch), and rest-to-rest position references.
 //!
-//! `f* = −m g z_W − m (p̈_d + k_D (ṗ_d − ṗ) + k_P (p_d − p))` (this is f_R z_R),
+//! `f* = −m g z_W − m (p̈_d + k_D (ṗ_d − ṗ) + k_P (p_d − p) + a_I)` (this is f_R z_R),
+//! where `a_I = k_I ∫(p_d − p)`, kept by the caller, takes out what a mass error
+//! would leave (a 10 % lighter belief sags a PD loop by 0.1 g / k_P = 11 cm),
 //! with the tilt of f* limited; the attitude R* follows from z_R* and the yaw as in
 //! the tethered outer loop, and the same SO(3) inner loop tracks it.
 
@@ -21,6 +23,10 @@ pub struct PositionGains {
     pub kd: [f64; 3],
     /// Largest tilt of the thrust from vertical, degrees (1..=60).
     pub max_tilt_deg: f64,
+    /// k_I per world axis, 1/s³ (0: none; stable below k_P k_D).
+    pub ki: [f64; 3],
+    /// The integral term is clamped to this, m/s² per axis.
+    pub max_integral_mps2: f64,
 }
 
 impl Default for PositionGains {
@@ -29,6 +35,8 @@ impl Default for PositionGains {
             kp: [6.0, 6.0, 9.0],
             kd: [4.5, 4.5, 6.0],
             max_tilt_deg: 30.0,
+            ki: [3.0, 3.0, 6.0],
+            max_integral_mps2: 3.0,
         }
     }
 }
@@ -87,12 +95,14 @@ pub fn position_control(
     pos_world_m: &Vector3<f64>,
     vel_world_mps: &Vector3<f64>,
     reference: &PositionReference,
+    integral_mps2: &Vector3<f64>,
 ) -> AttitudeSetpoint {
     let e = reference.pos_world_m - pos_world_m;
     let e_dot = reference.vel_world_mps - vel_world_mps;
     let kp = Vector3::from(gains.kp);
     let kd = Vector3::from(gains.kd);
-    let mut acc = reference.acc_world_mps2 + kp.component_mul(&e) + kd.component_mul(&e_dot);
+    let mut acc =
+        reference.acc_world_mps2 + kp.component_mul(&e) + kd.component_mul(&e_dot) + integral_mps2;
     // Never ask for less than a fifth of gravity upward, nor for more tilt than allowed.
     acc.z = acc.z.max(-0.8 * GRAVITY_MPS2);
     let vertical = acc.z + GRAVITY_MPS2;
@@ -130,6 +140,7 @@ mod tests {
             &r.pos_world_m,
             &Vector3::zeros(),
             &r,
+            &Vector3::zeros(),
         );
         assert!((sp.thrust_n - 1.2 * GRAVITY_MPS2).abs() < 1e-12);
         assert!((sp.world_from_body.column(2) + Vector3::z()).norm() < 1e-12);
@@ -142,7 +153,14 @@ mod tests {
             pos_world_m: Vector3::new(50.0, 0.0, 0.0),
             ..Default::default()
         };
-        let sp = position_control(1.0, &g, &Vector3::zeros(), &Vector3::zeros(), &r);
+        let sp = position_control(
+            1.0,
+            &g,
+            &Vector3::zeros(),
+            &Vector3::zeros(),
+            &r,
+            &Vector3::zeros(),
+        );
         let z = sp.world_from_body.column(2);
         let tilt = (-z.z).acos().to_degrees();
         assert!((tilt - g.max_tilt_deg).abs() < 1e-9, "tilt {tilt}");

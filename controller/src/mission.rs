@@ -94,8 +94,9 @@ pub struct ControllerParams {
     pub hook_speed_mps: f64,
     /// The hook pass starts this far downhill of the anchor (along x_A), m.
     pub hook_lead_m: f64,
-    /// After the capture the vehicle flies this much lower than the pass, so the
-    /// hooked cable stays slack until the stretch, m.
+    /// The pass ends this much lower than l above the believed anchor: the hook
+    /// is swept below the bar even when the anchor is that much higher than
+    /// believed, and the hooked cable stays slack until the stretch, m.
     pub hook_drop_m: f64,
     /// The stretch reference lies this far outside the sphere of radius l, m.
     pub stretch_margin_m: f64,
@@ -109,6 +110,8 @@ pub struct ControllerParams {
     /// 0.6 m/s peaks at about 50 N), m/s.
     pub stretch_final_speed_mps: f64,
     /// Taut when |p − p_A| >= l − this, with the position held back by the cable, m.
+    /// The believed anchor p_A is off by its placement error: keep this above it
+    /// (being held back is what tells a taut cable from a free vehicle).
     pub taut_margin_m: f64,
     /// Taut this long hands over to the tethered controller, s.
     pub taut_hold_s: f64,
@@ -153,12 +156,12 @@ impl Default for ControllerParams {
             approach_speed_mps: 0.5,
             hook_speed_mps: 0.2,
             hook_lead_m: 0.3,
-            hook_drop_m: 0.02,
+            hook_drop_m: 0.03,
             stretch_margin_m: 0.15,
             stretch_speed_mps: 0.3,
             stretch_inside_m: 0.02,
             stretch_final_speed_mps: 0.03,
-            taut_margin_m: 0.005,
+            taut_margin_m: 0.04,
             taut_hold_s: 0.05,
             tether_transition_s: 3.0,
             slack_abort_m: 0.05,
@@ -341,6 +344,8 @@ pub struct Controller {
     slack_since_s: Option<f64>,
     /// ∫(q_d − q) dt of the tethered phases, and the time of the last step.
     q_integral: Vector2<f64>,
+    /// ∫(p_d − p) dt of the free-flight position loop, m s.
+    pos_integral: Vector3<f64>,
     last_t_s: Option<f64>,
     /// Sign of φ's change along the landing spline (the way into the slope).
     approach_sign: f64,
@@ -440,6 +445,7 @@ impl Controller {
             stretch_final_leg: false,
             slack_since_s: None,
             q_integral: Vector2::zeros(),
+            pos_integral: Vector3::zeros(),
             last_t_s: None,
             approach_sign: -1.0,
             started: false,
@@ -893,12 +899,25 @@ impl Controller {
             Phase::MotorsOff => self.stopped(Vector3::zeros()),
             Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover => {
                 let r = self.path.sample(s.t_s - self.path_start_s);
+                let g = &self.params.position;
+                self.pos_integral += (r.pos_world_m - s.pos_world_m) * dt;
+                let lim = g.max_integral_mps2;
+                let mut integral = Vector3::zeros();
+                for k in 0..3 {
+                    if g.ki[k] > 0.0 {
+                        // Anti-windup: keep the state where the clamp holds.
+                        self.pos_integral[k] =
+                            self.pos_integral[k].clamp(-lim / g.ki[k], lim / g.ki[k]);
+                        integral[k] = g.ki[k] * self.pos_integral[k];
+                    }
+                }
                 let sp = position_control(
                     self.model.mass_kg,
-                    &self.params.position,
+                    g,
                     &s.pos_world_m,
                     &s.vel_world_mps,
                     &r,
+                    &integral,
                 );
                 self.actuate(
                     s,
@@ -1062,7 +1081,21 @@ impl ControllerParams {
         for i in 0..3 {
             check_positive(&format!("position.kp[{i}]"), self.position.kp[i])?;
             check_positive(&format!("position.kd[{i}]"), self.position.kd[i])?;
+            // Routh: s³ + k_D s² + k_P s + k_I is stable for k_I < k_P k_D.
+            let ki_max = self.position.kp[i] * self.position.kd[i];
+            check_range(
+                &format!("position.ki[{i}]"),
+                self.position.ki[i],
+                0.0,
+                0.9 * ki_max,
+            )?;
         }
+        check_range(
+            "position.max_integral_mps2",
+            self.position.max_integral_mps2,
+            0.0,
+            GRAVITY_MPS2,
+        )?;
         check_range(
             "position.max_tilt_deg",
             self.position.max_tilt_deg,
