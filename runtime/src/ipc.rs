@@ -113,7 +113,9 @@ message!(
 /// process uses the same values: [`TopicConfig::default`] unless a topic needs more.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TopicConfig {
-    /// Samples a subscriber can hold before the oldest is overwritten (>= 1).
+    /// Samples a subscriber can hold before the oldest is overwritten (>= 1). The
+    /// loops only want the newest; a recorder wants all, also the burst a sim
+    /// publishes when it catches up after a stall (16: 32 ms of the 500 Hz topics).
     pub subscriber_buffer: usize,
     /// Samples a late-joining subscriber receives on connection (0..=buffer).
     pub history: usize,
@@ -126,7 +128,7 @@ pub struct TopicConfig {
 impl Default for TopicConfig {
     fn default() -> Self {
         Self {
-            subscriber_buffer: 4,
+            subscriber_buffer: 16,
             history: 1,
             max_publishers: 2,
             max_subscribers: 8,

@@ -24,8 +24,9 @@
 //!
 //! The processes never wait for the recorder: their publishers overwrite the oldest
 //! sample of a full subscriber buffer (iceoryx2 safe overflow). The buffer is the
-//! run's (the creator's service setting, [`incline_runtime::ipc::TopicConfig`]: 4 samples, 4 ms of
-//! the 1 kHz truth), twice the tap period. Loss is counted, never hidden: a sample
+//! run's (the creator's service setting, [`incline_runtime::ipc::TopicConfig`]: 16
+//! samples, 16 ms of the 1 kHz truth, 32 ms of the 500 Hz topics: a sim catching up
+//! after a stall of about that long loses nothing). Loss is counted, never hidden: a sample
 //! the tap did not take shows as a gap in the sequence numbers and is reported per
 //! topic ([`TopicStats::missed`]).
 //!
@@ -64,8 +65,8 @@ use crate::record::{
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
 /// controller (80) and bridge (60).
 pub const DEFAULT_PRIORITY: u8 = 20;
-/// How often the tap takes what arrived: half the subscriber buffer at the
-/// fastest topic (4 samples of the 1 kHz truth).
+/// How often the tap takes what arrived: an eighth of the subscriber buffer at
+/// the fastest topic (16 samples of the 1 kHz truth).
 pub const TAP_PERIOD: Duration = Duration::from_millis(2);
 /// Samples the writer may fall behind before the tap drops (and counts) them: about
 /// 5 s of every topic together.
