@@ -23,7 +23,8 @@ use incline_controller::kinematics::link_state;
 use incline_controller::Phase;
 use incline_runtime::model::theta_a;
 use incline_runtime::msg::{
-    GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate, WireType,
+    ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
+    StateEstimate, WireType,
 };
 use nalgebra::{Matrix3, Vector3};
 use std::collections::BTreeMap;
@@ -307,6 +308,26 @@ impl Recordable for MotorCommand {
         f.nums("rotor_speed_radps", &self.rotor_speed_radps);
         f.boolean("armed", self.armed != 0);
         f.int("phase", self.phase as u64);
+    }
+}
+
+impl Recordable for ControllerStatus {
+    const TOPIC: &'static str = "/controller_status";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.nums("q_rad", &self.q_rad);
+        f.nums("q_dot_radps", &self.q_dot_radps);
+        f.nums("q_ddot_radps2", &self.q_ddot_radps2);
+        f.num("theta_a_rad", self.theta_a_rad);
+        f.num("yaw_rad", self.yaw_rad);
+        f.num("thrust_n", self.thrust_n);
+        f.num("nominal_tension_n", self.nominal_tension_n);
+        f.int("phase", self.phase as u64);
+        f.boolean("tethered", self.tethered != 0);
     }
 }
 

@@ -43,8 +43,9 @@ EXPECTED_SIM = {
 }
 # `incline up`: what the processes publish on shared memory (the ground truth at the
 # sim's 1 kHz tick, the bridge's IMU from the autopilot stand-in, the link status at
-# 10 Hz and on change) and what the recorder derives from it; no /reference (inside
-# the controller) and no /timing (sim only).
+# 10 Hz and on change, the controller's status) and what the recorder derives from
+# it: /reference while the controller flies on the tether (not after the motor cut,
+# hence a lower bound); no /timing (sim only).
 EXPECTED_UP = {
     "/truth": 1000.0,
     "/truth/flat": 1000.0,
@@ -56,6 +57,8 @@ EXPECTED_UP = {
     "/autopilot/imu": 500.0,
     "/mocap": 120.0,
     "/link_status": ("min", 9.5),
+    "/controller_status": 500.0,
+    "/reference": ("min", 250.0),
     "/phase": None,
 }
 PROFILES = {"sim": EXPECTED_SIM, "up": EXPECTED_UP}

@@ -309,7 +309,7 @@ fn the_controller_loop_body_does_not_allocate() {
     let s = incline::closed_loop::initial_state(&cfg, &ctl, &truth, Scenario::Landing);
     let q = s.world_from_body.quaternion();
     let period_ns = (cfg.sim.control_period_s * 1e9) as u64;
-    let (mut allocs, mut frees, mut publishes) = (0u64, 0u64, 0u64);
+    let (mut allocs, mut frees, mut publishes, mut statuses) = (0u64, 0u64, 0u64, 0u64);
     // 1.5 s of mission: hover, then the landing spline is planned at 1.0 s.
     for i in 0..750u64 {
         let sample = start + i * period_ns;
@@ -332,7 +332,9 @@ fn the_controller_loop_body_does_not_allocate() {
             index: i,
         };
         let measure = i >= 50;
-        let before = node.summary(&Default::default()).counters["commands_published"];
+        let counters = node.summary(&Default::default()).counters;
+        let (before, status_before) =
+            (counters["commands_published"], counters["status_published"]);
         let (a0, d0) = (
             ALLOCATIONS.load(Ordering::Relaxed),
             DEALLOCATIONS.load(Ordering::Relaxed),
@@ -343,7 +345,9 @@ fn the_controller_loop_body_does_not_allocate() {
         if measure {
             allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
             frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
-            publishes += node.summary(&Default::default()).counters["commands_published"] - before;
+            let counters = node.summary(&Default::default()).counters;
+            publishes += counters["commands_published"] - before;
+            statuses += counters["status_published"] - status_before;
         }
     }
     assert_eq!(
@@ -352,8 +356,9 @@ fn the_controller_loop_body_does_not_allocate() {
         "the landing began"
     );
     assert_eq!(publishes, 700, "one command per tick");
+    assert_eq!(statuses, 700, "one controller status per tick");
     assert!(
-        allocs <= publishes,
+        allocs <= publishes + statuses,
         "{allocs} allocations in {publishes} ticks: more than iceoryx2's one per publish"
     );
     assert_eq!(

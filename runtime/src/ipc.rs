@@ -37,7 +37,8 @@ use iceoryx2::prelude::{
 };
 
 use crate::msg::{
-    GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate, WireType,
+    ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
+    StateEstimate, WireType,
 };
 use crate::rt::monotonic_ns;
 
@@ -105,7 +106,8 @@ message!(
     StateEstimate,
     MotorCommand,
     GroundTruth,
-    LinkStatus
+    LinkStatus,
+    ControllerStatus
 );
 
 /// Settings of one topic. The process that creates a service fixes them for everybody

@@ -84,6 +84,30 @@ pub struct MotorCommand {
     pub _pad: [u8; 6],
 }
 
+/// The controller's flat reference and nominal tension behind each command (500 Hz),
+/// for recording and plots (nobody controls on it).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ControllerStatus {
+    /// `sample_time_ns`: the estimate's sample time, as the command's.
+    pub header: Header,
+    /// φ_d, δ_d, rad, and their first and second derivatives.
+    pub q_rad: [f64; 2],
+    pub q_dot_radps: [f64; 2],
+    pub q_ddot_radps2: [f64; 2],
+    /// ϑ_A,d and the yaw reference, rad.
+    pub theta_a_rad: f64,
+    pub yaw_rad: f64,
+    /// Commanded collective thrust and the nominal tension f_L,n of the outer loop, N.
+    pub thrust_n: f64,
+    pub nominal_tension_n: f64,
+    /// Mission phase index (as `MotorCommand::phase`).
+    pub phase: u8,
+    /// 1 while the reference is the tethered controller's (it flies on the tether).
+    pub tethered: u8,
+    pub _pad: [u8; 6],
+}
+
 /// What the plant really did (sim only): for reports, recording and tests.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -136,6 +160,7 @@ wire!(StateEstimate, "incline::StateEstimate/v1");
 wire!(MotorCommand, "incline::MotorCommand/v1");
 wire!(GroundTruth, "incline::GroundTruth/v1");
 wire!(LinkStatus, "incline::LinkStatus/v1");
+wire!(ControllerStatus, "incline::ControllerStatus/v1");
 
 /// iceoryx2 compares the name returned here (with size and alignment), so it is the
 /// pinned [`WireType::TYPE_NAME`], never Rust's own type name.
@@ -159,7 +184,8 @@ zero_copy_send!(
     StateEstimate,
     MotorCommand,
     GroundTruth,
-    LinkStatus
+    LinkStatus,
+    ControllerStatus
 );
 
 #[cfg(test)]
@@ -178,6 +204,7 @@ mod tests {
         assert_eq!(size_of::<MotorCommand>(), 24 + 4 * 8 + 8);
         assert_eq!(size_of::<GroundTruth>(), 24 + 19 * 8 + 8);
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
+        assert_eq!(size_of::<ControllerStatus>(), 24 + 12 * 8 + 8);
         assert_eq!(align_of::<StateEstimate>(), 8);
     }
 

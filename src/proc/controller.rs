@@ -24,7 +24,7 @@ use std::time::Duration;
 
 use incline_controller::{Controller, Phase, Scenario};
 use incline_runtime::ipc::{Context, IpcError, Publisher, Subscriber};
-use incline_runtime::msg::{Header, MotorCommand, StateEstimate};
+use incline_runtime::msg::{ControllerStatus, Header, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
 
@@ -45,6 +45,8 @@ pub struct ControllerNode {
     ctl: Controller,
     est_sub: Subscriber<StateEstimate>,
     cmd_pub: Publisher<MotorCommand>,
+    /// The reference and nominal tension behind each command (for recording).
+    status_pub: Publisher<ControllerStatus>,
     mission_start_ns: u64,
     period_us: f64,
     last_cmd: MotorCommand,
@@ -115,6 +117,7 @@ impl ControllerNode {
             ctl,
             est_sub: ctx.subscriber(topic::ESTIMATE, ESTIMATE_TIMEOUT)?,
             cmd_pub: ctx.publisher(topic::MOTOR_COMMAND)?,
+            status_pub: ctx.publisher(topic::CONTROLLER_STATUS)?,
             mission_start_ns,
             period_us: cfg.sim.control_period_s * 1e6,
             last_cmd: MotorCommand::default(),
@@ -135,6 +138,7 @@ impl ControllerNode {
     /// `incline_runtime::ipc`), never blocks.
     pub fn tick(&mut self, tick: &Tick) {
         self.stats.record_tick(tick);
+        let mut status = None;
         let cmd = match self.est_sub.latest() {
             Ok(Some(f)) => {
                 self.stale_since_ns = None;
@@ -147,6 +151,23 @@ impl ControllerNode {
                 let t_s = (sample as i64 - self.mission_start_ns as i64) as f64 * 1e-9;
                 let state = estimate_state(&f.msg, t_s);
                 let out = self.ctl.step(&state);
+                let r = &out.reference;
+                status = Some(ControllerStatus {
+                    header: Header {
+                        sample_time_ns: sample,
+                        ..Default::default()
+                    },
+                    q_rad: r.q.into(),
+                    q_dot_radps: r.q_dot.into(),
+                    q_ddot_radps2: r.q_ddot.into(),
+                    theta_a_rad: r.theta_a_rad,
+                    yaw_rad: r.yaw_rad,
+                    thrust_n: out.thrust_n,
+                    nominal_tension_n: out.nominal_tension_n,
+                    phase: out.phase as u8,
+                    tethered: u8::from(crate::closed_loop::tethered_flight(out.phase)),
+                    _pad: [0; 6],
+                });
                 if out.rotor_speed_radps.iter().all(|w| w.is_finite()) {
                     MotorCommand {
                         header: Header {
@@ -182,6 +203,10 @@ impl ControllerNode {
         if cmd.header.sample_time_ns != 0 {
             self.last_cmd = cmd;
             self.publish_errors += u64::from(self.publish(cmd).is_err());
+        }
+        // After the command, so recording never delays it.
+        if let Some(st) = status {
+            self.publish_errors += u64::from(self.status_pub.publish(st).is_err());
         }
         self.stats.record_compute(tick, monotonic_ns());
     }
@@ -275,6 +300,7 @@ impl ControllerNode {
             ("estimates_received", self.est_sub.received()),
             ("estimates_missed", self.est_sub.missed()),
             ("commands_published", self.cmd_pub.seq()),
+            ("status_published", self.status_pub.seq()),
             ("hold_commands_published", self.hold_ticks),
         ] {
             s.counters.insert(k.into(), v);

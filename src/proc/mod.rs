@@ -47,6 +47,7 @@ pub mod topic {
     pub const ESTIMATE: &str = "estimate";
     pub const MOTOR_COMMAND: &str = "motor_command";
     pub const GROUND_TRUTH: &str = "ground_truth";
+    pub const CONTROLLER_STATUS: &str = "controller_status";
 }
 
 /// The scenario on a child's command line.

@@ -8,8 +8,10 @@
 //! schemas and metadata as `incline sim --record` ([`record::SimRecorder`]), plus the
 //! derived channels the plot needs: `/truth/flat` and `/tether` per ground-truth
 //! sample, `/control` per motor command, `/phase` when the commanded phase changes.
-//! The controller's reference is internal to it and not on shared memory: an `up`
-//! recording has no `/reference` (and no `/timing`, a sim-only view).
+//! The controller publishes its flat reference and nominal tension on
+//! `controller_status` (for recording only): they become `/reference` (while it flies
+//! on the tether) and the `/tether` nominal, as in `incline sim --record`; an `up`
+//! recording has no `/timing` (a sim-only view).
 //!
 //! Two threads, so the file never slows the taking of samples:
 //! - the *tap* thread owns the iceoryx2 ports (they are not `Send`). They are
@@ -47,7 +49,7 @@ use incline_controller::allocation::Allocator;
 use incline_controller::analysis::analyze;
 use incline_runtime::ipc::{Context, IpcError, Message, Subscriber};
 use incline_runtime::msg::{
-    GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
+    ControllerStatus, GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
 };
 use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
 use incline_runtime::rt::RtConfig;
@@ -59,7 +61,8 @@ use super::topic;
 use crate::autopilot_link::topics as bridge_topics;
 use crate::config::Config;
 use crate::record::{
-    ControlSample, FlatState, PhaseChange, RecordError, Recorder, TetherSample, METADATA_NAME,
+    ControlSample, FlatState, PhaseChange, RecordError, Recorder, ReferenceSample, TetherSample,
+    METADATA_NAME,
 };
 
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
@@ -178,10 +181,11 @@ enum Sample {
     Command(MotorCommand),
     Truth(GroundTruth),
     Link(LinkStatus),
+    Status(ControllerStatus),
 }
 
 /// MCAP channel of each tapped topic, in the tap's order.
-const CHANNELS: [&str; 7] = [
+const CHANNELS: [&str; 8] = [
     "/mocap",
     "/imu",
     "/autopilot/imu",
@@ -189,6 +193,7 @@ const CHANNELS: [&str; 7] = [
     "/motor_command",
     "/truth",
     "/link_status",
+    "/controller_status",
 ];
 
 /// One topic of the tap: its subscriber and sequence bookkeeping.
@@ -240,7 +245,7 @@ impl<T: Message + Copy> Tap<T> {
 }
 
 struct TapReport {
-    topics: [TopicStats; 7],
+    topics: [TopicStats; 8],
     wakes: u64,
     cpu_s: f64,
 }
@@ -396,6 +401,7 @@ fn tap_loop(
             Tap::<MotorCommand>::new(&ctx, topic::MOTOR_COMMAND, Sample::Command)?,
             Tap::<GroundTruth>::new(&ctx, topic::GROUND_TRUTH, Sample::Truth)?,
             Tap::<LinkStatus>::new(&ctx, bridge_topics::LINK_STATUS, Sample::Link)?,
+            Tap::<ControllerStatus>::new(&ctx, topic::CONTROLLER_STATUS, Sample::Status)?,
         );
         Ok((ctx, taps))
     };
@@ -430,6 +436,7 @@ fn tap_loop(
         t.4.take(&queue)?;
         t.5.take(&queue)?;
         t.6.take(&queue)?;
+        t.7.take(&queue)?;
         if stopping {
             break;
         }
@@ -442,6 +449,7 @@ fn tap_loop(
         t.4.finish(),
         t.5.finish(),
         t.6.finish(),
+        t.7.finish(),
     ];
     drop(ctx);
     Ok(TapReport {
@@ -464,6 +472,8 @@ struct Derive {
     /// The phase in effect at the mission start has been written after the origin.
     phase_at_origin: bool,
     estimated_tension_n: Option<f64>,
+    /// The outer loop's nominal tension while it flies on the tether.
+    nominal_tension_n: Option<f64>,
 }
 
 impl Derive {
@@ -486,6 +496,7 @@ impl Derive {
             last_phase: None,
             phase_at_origin: false,
             estimated_tension_n: None,
+            nominal_tension_n: None,
         })
     }
 
@@ -502,6 +513,29 @@ impl Derive {
             Sample::Imu(m) => rec.write(m.header.sample_time_ns, m)?,
             Sample::AutopilotImu(m) => rec.write_on(CHANNELS[2], m.header.sample_time_ns, m)?,
             Sample::Link(m) => rec.write(m.header.sample_time_ns, m)?,
+            Sample::Status(m) => {
+                let t = m.header.sample_time_ns;
+                rec.write(t, m)?;
+                let tethered = m.tethered != 0;
+                self.nominal_tension_n = tethered.then_some(m.nominal_tension_n);
+                // The tethered controller's flat reference (in free flight the
+                // controller tracks a position path, not y_d).
+                if tethered {
+                    rec.write(
+                        t,
+                        &ReferenceSample {
+                            header: m.header,
+                            q_rad: m.q_rad,
+                            q_dot_radps: m.q_dot_radps,
+                            q_ddot_radps2: m.q_ddot_radps2,
+                            theta_a_rad: m.theta_a_rad,
+                            yaw_rad: m.yaw_rad,
+                            rate_body_radps: [0.0; 3],
+                        },
+                    )?;
+                    n += 1;
+                }
+            }
             Sample::Estimate(m) => {
                 rec.write(m.header.sample_time_ns, m)?;
                 self.estimated_tension_n = Some(m.tension_n);
@@ -526,7 +560,7 @@ impl Derive {
                 let tether = TetherSample {
                     header: m.header,
                     true_n: m.tension_n,
-                    nominal_n: None,
+                    nominal_n: self.nominal_tension_n,
                     estimated_n: self.estimated_tension_n,
                 };
                 rec.write(t, &tether)?;
