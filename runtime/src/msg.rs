@@ -204,7 +204,7 @@ mod tests {
         assert_eq!(size_of::<MotorCommand>(), 24 + 4 * 8 + 8);
         assert_eq!(size_of::<GroundTruth>(), 24 + 19 * 8 + 8);
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
-        assert_eq!(size_of::<ControllerStatus>(), 24 + 12 * 8 + 8);
+        assert_eq!(size_of::<ControllerStatus>(), 24 + 10 * 8 + 8);
         assert_eq!(align_of::<StateEstimate>(), 8);
     }
 
