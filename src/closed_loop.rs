@@ -9,7 +9,7 @@ use crate::config::{Config, StateSource};
 use crate::proc::judge::{ErrorSums, Judge};
 use crate::report::{Analysis, EstimatorReport, Report};
 use incline_controller::allocation::Allocator;
-use incline_controller::analysis::{analyze, LandingAnalysis};
+use incline_controller::analysis::LandingAnalysis;
 use incline_controller::mission::tethered_hover;
 use incline_controller::{ControlOutput, Controller, Phase, Scenario, VehicleState};
 use incline_estimator::{Estimator, TetherModel as EstimatorTether};
@@ -185,7 +185,7 @@ pub fn run(
 ) -> Result<Report, SimError> {
     let wall = Instant::now();
     let point = Vector3::from(cfg.landing.point_m);
-    let truth = analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?;
+    let truth = cfg.analysis()?;
     // What the controller believes: the configured model with the model errors.
     let me = &cfg.model_error;
     let mut believed_vehicle = cfg.vehicle.clone();

@@ -209,6 +209,37 @@ fn insert_dotted(
 }
 
 impl Config {
+    /// The landing analysis (SPEC §3) of the configured vehicle, slope, tether and
+    /// landing point: the true geometry a run is flown in and judged against.
+    pub fn analysis(
+        &self,
+    ) -> Result<
+        incline_controller::analysis::LandingAnalysis,
+        incline_controller::analysis::AnalysisError,
+    > {
+        incline_controller::analysis::analyze(
+            &self.vehicle,
+            &self.slope,
+            &self.tether,
+            nalgebra::Vector3::from(self.landing.point_m),
+        )
+    }
+
+    /// The mission controller of the configured model (without model errors).
+    pub fn controller(
+        &self,
+        scenario: incline_controller::Scenario,
+    ) -> Result<incline_controller::Controller, incline_controller::mission::ControllerError> {
+        incline_controller::Controller::new(
+            &self.vehicle,
+            &self.slope,
+            &self.tether,
+            &self.landing,
+            &self.controller,
+            scenario,
+        )
+    }
+
     /// Loads an optional file and applies `--set` overrides in order, then validates.
     pub fn load(path: Option<&Path>, sets: &[String]) -> Result<Config, ConfigError> {
         let mut table = match path {

@@ -6,9 +6,7 @@ use incline::closed_loop;
 use incline::config::{Config, ConfigError};
 use incline::record::{Recorder, SimRecorder};
 use incline::report::{Analysis, Report};
-use incline_controller::analysis::analyze;
 use incline_controller::Scenario;
-use nalgebra::Vector3;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -240,12 +238,7 @@ fn main() -> ExitCode {
 }
 
 fn cmd_analyze(cfg: &Config, json: bool) -> anyhow::Result<ExitCode> {
-    let a = analyze(
-        &cfg.vehicle,
-        &cfg.slope,
-        &cfg.tether,
-        Vector3::from(cfg.landing.point_m),
-    )?;
+    let a = cfg.analysis()?;
     let r = Analysis::from(&a);
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);

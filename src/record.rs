@@ -18,7 +18,6 @@
 
 use crate::closed_loop::StepRecord;
 use crate::config::Config;
-use incline_controller::analysis::analyze;
 use incline_controller::kinematics::link_state;
 use incline_controller::Phase;
 use incline_runtime::model::theta_a;
@@ -719,12 +718,7 @@ impl<W: Write + Seek> std::fmt::Debug for SimRecorder<W> {
 impl<W: Write + Seek> SimRecorder<W> {
     /// A recorder for a run of `cfg`; writes the parameters as MCAP metadata.
     pub fn new(mut rec: Recorder<W>, cfg: &Config) -> Result<Self, RecordError> {
-        let a = analyze(
-            &cfg.vehicle,
-            &cfg.slope,
-            &cfg.tether,
-            Vector3::from(cfg.landing.point_m),
-        )?;
+        let a = cfg.analysis()?;
         let mut meta = run_metadata(cfg, &a);
         // Timestamps are simulated ns from the start of the run.
         meta.push(("time_origin_ns", "0".to_string()));

@@ -40,11 +40,9 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use incline_controller::analysis::analyze;
 use incline_runtime::ipc::{cleanup_stale, cleanup_stale_runs, leftover_files, unique_prefix};
 use incline_runtime::rt::{self, monotonic_ns, timer_baseline, RtConfig};
 use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
-use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::config::Config;
@@ -907,8 +905,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .and_then(|p| BridgeTiming::read(&p.summary_path));
     let _ = std::fs::remove_dir_all(&run_dir);
 
-    let point = Vector3::from(cfg.landing.point_m);
-    let analysis = Analysis::from(&analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?);
+    let analysis = Analysis::from(&cfg.analysis()?);
     let base = Baseline {
         wakeup_lateness_us: baseline,
         period_us: cfg.sim.control_period_s * 1e6,

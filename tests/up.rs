@@ -15,12 +15,10 @@ use std::time::Duration;
 use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
 use incline::config::Config;
 use incline::proc::controller::ControllerNode;
-use incline_controller::analysis::analyze;
-use incline_controller::{Controller, Scenario};
+use incline_controller::Scenario;
 use incline_runtime::ipc::{leftover_files, unique_prefix, Context};
 use incline_runtime::msg::{Header, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, Tick};
-use nalgebra::Vector3;
 
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
@@ -290,22 +288,8 @@ fn the_controller_loop_body_does_not_allocate() {
     let start = monotonic_ns();
     let mut node = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
     // The estimate: the vehicle at the planned tethered hover, at rest.
-    let ctl = Controller::new(
-        &cfg.vehicle,
-        &cfg.slope,
-        &cfg.tether,
-        &cfg.landing,
-        &cfg.controller,
-        Scenario::Landing,
-    )
-    .unwrap();
-    let truth = analyze(
-        &cfg.vehicle,
-        &cfg.slope,
-        &cfg.tether,
-        Vector3::from(cfg.landing.point_m),
-    )
-    .unwrap();
+    let ctl = cfg.controller(Scenario::Landing).unwrap();
+    let truth = cfg.analysis().unwrap();
     let s = incline::closed_loop::initial_state(&cfg, &ctl, &truth, Scenario::Landing);
     let q = s.world_from_body.quaternion();
     let period_ns = (cfg.sim.control_period_s * 1e9) as u64;

@@ -224,6 +224,27 @@ pub enum Phase {
 }
 
 impl Phase {
+    /// Every phase, in index order.
+    pub const ALL: [Phase; 12] = [
+        Phase::Hover,
+        Phase::Land,
+        Phase::Settle,
+        Phase::MotorsOff,
+        Phase::SpinUp,
+        Phase::Takeoff,
+        Phase::TetheredHover,
+        Phase::Abort,
+        Phase::Approach,
+        Phase::Hook,
+        Phase::Stretch,
+        Phase::FreeHover,
+    ];
+
+    /// The phase a `MotorCommand::phase` index names.
+    pub fn from_index(i: u8) -> Option<Phase> {
+        Phase::ALL.into_iter().find(|p| *p as u8 == i)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Phase::Hover => "hover",
@@ -1135,6 +1156,15 @@ impl ControllerParams {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_phase_round_trips_through_its_wire_index() {
+        for p in Phase::ALL {
+            assert_eq!(Phase::from_index(p as u8), Some(p), "{}", p.name());
+        }
+        assert_eq!(Phase::from_index(0), None);
+        assert_eq!(Phase::from_index(Phase::ALL.len() as u8 + 1), None);
+    }
 
     fn landing_controller() -> Controller {
         Controller::new(

@@ -83,24 +83,10 @@ impl ControllerNode {
         mission_start_ns: u64,
         resume: bool,
     ) -> Result<ControllerNode, ProcError> {
-        let ctl = Controller::new(
-            &cfg.vehicle,
-            &cfg.slope,
-            &cfg.tether,
-            &cfg.landing,
-            &cfg.controller,
-            scenario,
-        )
-        .map_err(anyhow::Error::from)?;
+        let ctl = cfg.controller(scenario).map_err(anyhow::Error::from)?;
         let ctl = if resume { ctl.resuming() } else { ctl };
         let period = Duration::from_secs_f64(cfg.sim.control_period_s);
-        let truth = incline_controller::analysis::analyze(
-            &cfg.vehicle,
-            &cfg.slope,
-            &cfg.tether,
-            nalgebra::Vector3::from(cfg.landing.point_m),
-        )
-        .map_err(anyhow::Error::from)?;
+        let truth = cfg.analysis().map_err(anyhow::Error::from)?;
         let s0 = initial_state(cfg, &ctl, &truth, scenario);
         let flying = scenario.starts_flying();
         let hold_cmd = MotorCommand {

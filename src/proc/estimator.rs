@@ -10,14 +10,11 @@
 
 use std::time::Duration;
 
-use incline_controller::analysis::analyze;
-use incline_controller::Controller;
 use incline_estimator::{Estimator, TetherModel as EstimatorTether};
 use incline_runtime::ipc::{Context, Publisher, Subscriber, Wakeable};
 use incline_runtime::msg::{ImuSample, MocapPose, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, EventLoop};
 use incline_runtime::stats::{HopLatency, IntervalExchange, LoopStats};
-use nalgebra::Vector3;
 
 use super::sim::{finish_hlog, start_hlog};
 use super::summary::{ProcSummary, RtSummary};
@@ -133,18 +130,8 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let cfg = args.load_config()?;
     let control = Control::spawn();
     let scenario = args.scenario.scenario();
-    let point = Vector3::from(cfg.landing.point_m);
-    let truth =
-        analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point).map_err(anyhow::Error::from)?;
-    let ctl = Controller::new(
-        &cfg.vehicle,
-        &cfg.slope,
-        &cfg.tether,
-        &cfg.landing,
-        &cfg.controller,
-        scenario,
-    )
-    .map_err(anyhow::Error::from)?;
+    let truth = cfg.analysis().map_err(anyhow::Error::from)?;
+    let ctl = cfg.controller(scenario).map_err(anyhow::Error::from)?;
     let mut estimator = Estimator::new(
         &cfg.estimator,
         EstimatorTether {

@@ -46,7 +46,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use incline_controller::allocation::Allocator;
-use incline_controller::analysis::analyze;
+use incline_controller::Phase;
 use incline_runtime::ipc::{Context, IpcError, Message, Subscriber};
 use incline_runtime::msg::{
     ControllerStatus, GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
@@ -56,7 +56,6 @@ use incline_runtime::rt::RtConfig;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 use serde::Serialize;
 
-use super::sim::phase_from_index;
 use super::topic;
 use crate::autopilot_link::topics as bridge_topics;
 use crate::config::Config;
@@ -478,12 +477,7 @@ struct Derive {
 
 impl Derive {
     fn new(cfg: &Config) -> Result<Self, RecordError> {
-        let a = analyze(
-            &cfg.vehicle,
-            &cfg.slope,
-            &cfg.tether,
-            Vector3::from(cfg.landing.point_m),
-        )?;
+        let a = cfg.analysis()?;
         // The keys of `SimRecorder` (the plot reads them), time_origin_ns at finish.
         let metadata = crate::record::run_metadata(cfg, &a);
         Ok(Derive {
@@ -593,7 +587,7 @@ impl Derive {
                 if self.last_phase != Some(m.phase) || at_origin {
                     self.phase_at_origin |= at_origin;
                     self.last_phase = Some(m.phase);
-                    if let Some(p) = phase_from_index(m.phase) {
+                    if let Some(p) = Phase::from_index(m.phase) {
                         let change = PhaseChange {
                             header: m.header,
                             name: p.name(),

@@ -30,8 +30,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use incline_controller::analysis::analyze;
-use incline_controller::{Controller, Phase, Scenario, VehicleState};
+use incline_controller::{Phase, Scenario, VehicleState};
 use incline_runtime::ipc::{Context, Publisher, Subscriber};
 use incline_runtime::msg::{
     GroundTruth, Header, ImuSample, MocapPose, MotorCommand, StateEstimate,
@@ -56,26 +55,6 @@ use crate::config::Config;
 pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(50);
 /// Truths kept for matching estimates to their sample time (IMU samples).
 const TRUTH_RING: usize = 32;
-
-/// The mission phase a motor command carries.
-pub fn phase_from_index(i: u8) -> Option<Phase> {
-    [
-        Phase::Hover,
-        Phase::Land,
-        Phase::Settle,
-        Phase::MotorsOff,
-        Phase::SpinUp,
-        Phase::Takeoff,
-        Phase::TetheredHover,
-        Phase::Abort,
-        Phase::Approach,
-        Phase::Hook,
-        Phase::Stretch,
-        Phase::FreeHover,
-    ]
-    .into_iter()
-    .find(|p| *p as u8 == i)
-}
 
 /// What the loop tells the printer thread.
 #[derive(Clone, Copy, Debug)]
@@ -242,7 +221,7 @@ impl SimNode {
                 self.active = Active {
                     rotor_speed_radps: f.msg.rotor_speed_radps,
                     armed: f.msg.armed != 0,
-                    phase: phase_from_index(f.msg.phase).unwrap_or(self.active.phase),
+                    phase: Phase::from_index(f.msg.phase).unwrap_or(self.active.phase),
                 };
                 self.had_command = true;
                 self.in_failsafe = false;
@@ -273,7 +252,7 @@ impl SimNode {
                 self.cmd_hop.record(&f.msg.header, tick.woke_ns);
             }
             if self.k > self.warmup {
-                self.active.phase = phase_from_index(f.msg.phase).unwrap_or(self.active.phase);
+                self.active.phase = Phase::from_index(f.msg.phase).unwrap_or(self.active.phase);
             }
         }
         if self.k <= self.warmup {
@@ -413,15 +392,8 @@ struct Built {
 
 fn build(cfg: &Config, scenario: Scenario) -> anyhow::Result<Built> {
     let point = Vector3::from(cfg.landing.point_m);
-    let truth = analyze(&cfg.vehicle, &cfg.slope, &cfg.tether, point)?;
-    let ctl = Controller::new(
-        &cfg.vehicle,
-        &cfg.slope,
-        &cfg.tether,
-        &cfg.landing,
-        &cfg.controller,
-        scenario,
-    )?;
+    let truth = cfg.analysis()?;
+    let ctl = cfg.controller(scenario)?;
     let params = PlantParams {
         vehicle: cfg.vehicle.clone(),
         slope: cfg.slope.clone(),
