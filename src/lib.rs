@@ -1,17 +1,23 @@
 //! incline: takeoff and landing on slopes by inclined hovering on a passive tether
-//! (Tognon, Testa, Rossi, Franchi, IROS 2016).
-//!
-//! This crate is the top of the stack: the configuration file, the in-process
-//! closed loop behind `incline sim`, and the run report. The physics and control
-//! live in the `incline-sim` and `incline-controller` libraries.
+//! (Tognon, Testa, Rossi, Franchi, IROS 2016). The top of the stack:
+//! - [`config`]: the TOML configuration with `--set` overrides;
+//! - [`world`]: one run's true plant, believed models, initial state, time budget;
+//! - [`closed_loop`]: `incline sim`, the whole stack on a simulated clock;
+//! - [`referee`]: judges a run from the true plant (both `sim` and `up`);
+//! - [`report`]: the run report of `incline sim`;
+//! - [`nodes`]: the process bodies of `incline up` and their shared lifecycle;
+//! - [`launch`]: `incline up`, the launcher and supervisor;
+//! - [`recording`]: MCAP writer, the sim recorder, the shared-memory tap;
+//! - [`tools`]: `plot`, `montecarlo`, `bench`.
 
-pub mod autopilot_link;
-pub mod bench;
 pub mod closed_loop;
 pub mod config;
-pub mod montecarlo;
-pub mod plot;
-pub mod proc;
-pub mod record;
+pub mod launch;
+pub mod nodes;
+pub mod recording;
+pub mod referee;
 pub mod report;
-pub mod up;
+pub mod scenario;
+pub mod tools;
+pub mod topics;
+pub mod world;

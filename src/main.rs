@@ -1,12 +1,12 @@
-//! `incline`: analyze a landing, simulate it, or run the real-time stack (SPEC §6).
+//! `incline`: analyze a landing, simulate it, or run the real-time stack (docs/design.md §6).
 
 use anyhow::Context;
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
 use incline::closed_loop;
 use incline::config::{Config, ConfigError};
-use incline::record::{Recorder, SimRecorder};
+use incline::recording::{Recorder, SimRecorder};
 use incline::report::{Analysis, Report};
-use incline_controller::Scenario;
+use incline::scenario::ScenarioArg;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -31,16 +31,9 @@ struct ConfigArgs {
     sets: Vec<String>,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum ScenarioArg {
-    Landing,
-    Takeoff,
-    Full,
-}
-
 #[derive(Subcommand)]
 enum Command {
-    /// Landing conditions (SPEC §3) for the configured vehicle, slope and tether.
+    /// Landing conditions (docs/design.md §3) for the configured vehicle, slope and tether.
     Analyze {
         #[command(flatten)]
         cfg: ConfigArgs,
@@ -104,7 +97,7 @@ enum Command {
         #[command(flatten)]
         cfg: ConfigArgs,
         #[arg(long, value_enum, default_value = "landing")]
-        scenario: incline::proc::ScenarioArg,
+        scenario: ScenarioArg,
         /// Write the JSON report here.
         #[arg(long)]
         report: Option<PathBuf>,
@@ -120,18 +113,18 @@ enum Command {
         /// Motor commands to the plant over MAVLink (bridge + autopilot stand-in) or
         /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].
         #[arg(long, value_enum)]
-        motor_path: Option<incline::proc::MotorPath>,
+        motor_path: Option<incline::nodes::MotorPath>,
         /// Processes restarted when they die: estimator, controller (comma-separated)
         /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
-        #[arg(long, value_parser = incline::up::parse_restart_list)]
-        restart: Option<incline::up::RestartList>,
+        #[arg(long, value_parser = incline::launch::parse_restart_list)]
+        restart: Option<incline::launch::RestartList>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
         #[command(flatten)]
         cfg: ConfigArgs,
         /// Mission time of the stack, s.
-        #[arg(long, default_value_t = incline::bench::DEFAULT_DURATION_S)]
+        #[arg(long, default_value_t = incline::tools::bench::DEFAULT_DURATION_S)]
         duration: f64,
         /// CPU load on every core (busy threads at normal priority) for the whole run.
         #[arg(long)]
@@ -175,15 +168,15 @@ fn main() -> ExitCode {
             bounds_factor,
             report,
         } => load(&cfg).map(|c| {
-            let opts = incline::montecarlo::McOptions {
+            let opts = incline::tools::montecarlo::McOptions {
                 runs_per_level: runs,
                 levels,
                 seed,
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-                scenario: scenario_of(scenario),
+                scenario: scenario.scenario(),
                 bounds: Default::default(),
-                success: incline::montecarlo::SuccessBounds::nominal_times(bounds_factor),
+                success: incline::tools::montecarlo::SuccessBounds::nominal_times(bounds_factor),
             };
             cmd_montecarlo(&c, &opts, report)
         }),
@@ -197,7 +190,7 @@ fn main() -> ExitCode {
             motor_path,
             restart,
         } => load(&cfg).map(|c| {
-            let opts = incline::up::UpOptions {
+            let opts = incline::launch::UpOptions {
                 scenario,
                 report,
                 duration_s: duration,
@@ -206,7 +199,7 @@ fn main() -> ExitCode {
                 motor_path,
                 restart,
             };
-            incline::up::main(&c, &opts)
+            incline::launch::main(&c, &opts)
         }),
         Command::Bench {
             cfg,
@@ -215,13 +208,13 @@ fn main() -> ExitCode {
             report,
             hlog_dir,
         } => load(&cfg).map(|c| {
-            let opts = incline::bench::BenchOptions {
+            let opts = incline::tools::bench::BenchOptions {
                 duration_s: duration,
                 load: with_load,
                 report,
                 hlog_dir,
             };
-            incline::bench::main(&c, &opts)
+            incline::tools::bench::main(&c, &opts)
         }),
     };
     match result {
@@ -323,7 +316,7 @@ fn cmd_sim(
     report_path: Option<PathBuf>,
     record_path: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
-    let scenario = scenario_of(scenario);
+    let scenario = scenario.scenario();
     let r = match &record_path {
         None => closed_loop::run(cfg, scenario, |_| {})?,
         Some(p) => {
@@ -352,12 +345,12 @@ fn cmd_plot(
     from_s: Option<f64>,
     to_s: Option<f64>,
 ) -> anyhow::Result<ExitCode> {
-    let opts = incline::plot::PlotOptions {
+    let opts = incline::tools::plot::PlotOptions {
         from_s,
         to_s,
         ..Default::default()
     };
-    let summary = incline::plot::plot_file(input, output, &opts)
+    let summary = incline::tools::plot::plot_file(input, output, &opts)
         .with_context(|| format!("plotting {}", input.display()))?;
     println!(
         "incline plot: {} -> {} ({summary})",
@@ -367,17 +360,9 @@ fn cmd_plot(
     Ok(ExitCode::SUCCESS)
 }
 
-fn scenario_of(s: ScenarioArg) -> Scenario {
-    match s {
-        ScenarioArg::Landing => Scenario::Landing,
-        ScenarioArg::Takeoff => Scenario::Takeoff,
-        ScenarioArg::Full => Scenario::Full,
-    }
-}
-
 fn cmd_montecarlo(
     cfg: &Config,
-    opts: &incline::montecarlo::McOptions,
+    opts: &incline::tools::montecarlo::McOptions,
     report_path: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let total = (opts.runs_per_level * opts.levels.len()) as u64;
@@ -386,9 +371,9 @@ fn cmd_montecarlo(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let r = incline::montecarlo::campaign(cfg, opts, &|| bar.inc(1));
+    let r = incline::tools::montecarlo::campaign(cfg, opts, &|| bar.inc(1));
     bar.finish_and_clear();
-    print!("{}", incline::montecarlo::table(&r));
+    print!("{}", incline::tools::montecarlo::table(&r));
     println!(
         "{} runs in {:.1} s wall on {} threads",
         r.runs.len(),

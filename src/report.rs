@@ -7,6 +7,9 @@ pub struct Touchdown {
     pub time_s: f64,
     /// |p_RL − p*_L| at first contact, m.
     pub position_error_m: f64,
+    /// p_RL, the lander's reference point, at first contact, world frame, m.
+    #[serde(default)]
+    pub position_world_m: [f64; 3],
     /// Angle between z_R and −z_S at first contact, degrees.
     pub attitude_error_deg: f64,
     pub speed_mps: f64,

@@ -1,5 +1,5 @@
 //! The `incline-bridge` process on real loopback sockets: motor commands published
-//! over shared memory at 500 Hz reach the sim's stand-in ([`StandInLink`]) as MAVLink,
+//! over shared memory at 500 Hz reach the sim's stand-in ([`StandInSocket`]) as MAVLink,
 //! which arms, enters OFFBOARD and follows them; when they stop, the bridge stops
 //! forwarding and the stand-in's offboard-loss failsafe engages. pymavlink (nobody
 //! here wrote it, tests/pymavlink/decode.py) checks the process's UDP output, signed
@@ -18,7 +18,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use incline::autopilot_link::{topics, StandInLink};
+use incline::nodes::autopilot_socket::StandInSocket;
+use incline::topics;
 use incline_bridge::codec::Px4Mode;
 use incline_bridge::map::ThrottleMap;
 use incline_bridge::standin::{OffboardLossAction, StandIn, StandInParams};
@@ -325,7 +326,7 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     };
     let loss_timeout_ns = (params.offboard_loss_timeout_s * 1e9) as u64;
     let descend = params.map.speed(params.descend_throttle);
-    let mut link = StandInLink::open(params).unwrap();
+    let mut link = StandInSocket::open(params).unwrap();
     let port = link.local_addr().unwrap().port();
     // Publisher and bridge on SCHED_FIFO as `incline up` runs them; the stand-in
     // (this thread) on the normal scheduler.
@@ -350,10 +351,10 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     let mut next_imu_ns = t0;
     // Runs the sim side until `until(link)`, for at most `limit`; the closure also
     // sees every new setpoint (receive time, its sample time in µs).
-    let mut run = |link: &mut StandInLink,
+    let mut run = |link: &mut StandInSocket,
                    limit: Duration,
-                   on_setpoint: &mut dyn FnMut(&StandInLink, u64, u64),
-                   until: &mut dyn FnMut(&StandInLink) -> bool| {
+                   on_setpoint: &mut dyn FnMut(&StandInSocket, u64, u64),
+                   until: &mut dyn FnMut(&StandInSocket) -> bool| {
         let start = Instant::now();
         let mut last_usec = link.state().setpoint_time_usec;
         while start.elapsed() < limit {
@@ -899,7 +900,11 @@ fn bad_bridge_config_exits_2_naming_the_key() {
 }
 
 /// Serves `link` for up to `limit` or until `until` holds; true when it did.
-fn serve(link: &mut StandInLink, limit: Duration, until: impl Fn(&StandInLink) -> bool) -> bool {
+fn serve(
+    link: &mut StandInSocket,
+    limit: Duration,
+    until: impl Fn(&StandInSocket) -> bool,
+) -> bool {
     let start = Instant::now();
     let mut next_imu_ns = monotonic_ns();
     while start.elapsed() < limit {
@@ -925,7 +930,7 @@ fn signed_bridge_process_drives_a_signed_stand_in_and_refuses_an_unsigned_one() 
     let key_file = dir.join("signing.key");
     std::fs::write(&key_file, "c3".repeat(32)).unwrap();
     let key_set = format!("bridge.signing_key_file=\"{}\"", key_file.display());
-    let armed_offboard = |l: &StandInLink| l.state().armed && l.state().mode == Px4Mode::Offboard;
+    let armed_offboard = |l: &StandInSocket| l.state().armed && l.state().mode == Px4Mode::Offboard;
 
     // The stand-in of the run's config signs with the same key: it arms.
     let cfg = incline::config::Config::load(
@@ -936,7 +941,7 @@ fn signed_bridge_process_drives_a_signed_stand_in_and_refuses_an_unsigned_one() 
         ],
     )
     .unwrap();
-    let mut link = StandInLink::from_config(&cfg).unwrap();
+    let mut link = StandInSocket::from_config(&cfg).unwrap();
     let port = link.local_addr().unwrap().port();
     let prefix = ipc::unique_prefix("incline-bp-signed");
     let bridge = BridgeProc::spawn(
@@ -962,7 +967,7 @@ fn signed_bridge_process_drives_a_signed_stand_in_and_refuses_an_unsigned_one() 
 
     // A stand-in without the key: its unsigned frames are refused, the link stays lost
     // and nothing is armed.
-    let mut unsigned = StandInLink::open(StandInParams {
+    let mut unsigned = StandInSocket::open(StandInParams {
         autopilot_url: "udpin:127.0.0.1:0".into(),
         ..StandInParams::default()
     })

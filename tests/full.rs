@@ -3,8 +3,8 @@
 
 use incline::closed_loop::run;
 use incline::config::Config;
-use incline::montecarlo::{campaign, McOptions, SuccessBounds, Verdict};
 use incline::report::Report;
+use incline::tools::montecarlo::{campaign, McOptions, SuccessBounds, Verdict};
 use incline_controller::Scenario;
 
 fn full(sets: &[String]) -> Report {
@@ -115,7 +115,7 @@ fn monte_carlo_is_seeded_and_the_error_free_level_always_succeeds() {
     let a = campaign(&cfg, &opts(2), &|| {});
     let b = campaign(&cfg, &opts(1), &|| {});
     assert_eq!(a.levels[0].successes, 6, "{:?}", a.levels[0]);
-    let verdicts = |r: &incline::montecarlo::McReport| {
+    let verdicts = |r: &incline::tools::montecarlo::McReport| {
         r.runs
             .iter()
             .map(|x| (x.verdict, x.position_error_m))

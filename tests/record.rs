@@ -10,8 +10,8 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use incline::config::Config;
-use incline::proc::recorder::{self, RecorderOptions};
-use incline::proc::topic;
+use incline::recording::tap::{self as recorder, RecorderOptions};
+use incline::topics as topic;
 use incline_runtime::ipc::{leftover_files, unique_prefix, Context};
 use incline_runtime::msg::{GroundTruth, Header, MocapPose, MotorCommand};
 use incline_runtime::rt::monotonic_ns;
@@ -117,7 +117,10 @@ fn assert_is_a_drawn_png(png_path: &Path) {
     let mut reader = decoder.read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!((info.width, info.height), incline::plot::DEFAULT_SIZE);
+    assert_eq!(
+        (info.width, info.height),
+        incline::tools::plot::DEFAULT_SIZE
+    );
     let px = info.color_type.samples();
     let pixels = &buf[..info.buffer_size()];
     let mut colours = std::collections::HashSet::new();
@@ -296,7 +299,7 @@ fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
         .metadata_indexes
         .iter()
         .map(|i| mcap::read::metadata(&bytes, i).unwrap())
-        .find(|m| m.name == incline::record::METADATA_NAME)
+        .find(|m| m.name == incline::recording::METADATA_NAME)
         .expect("incline.params metadata");
     assert_eq!(meta.metadata["time_origin_ns"], origin_ns.to_string());
     assert!(meta.metadata.contains_key("anchor_world_m"));

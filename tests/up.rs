@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
 use incline::config::Config;
-use incline::proc::controller::ControllerNode;
+use incline::nodes::controller::ControllerNode;
 use incline_controller::Scenario;
 use incline_runtime::ipc::{leftover_files, unique_prefix, Context};
 use incline_runtime::msg::{Header, StateEstimate};
@@ -276,6 +276,62 @@ static GLOBAL: Counting = Counting;
 /// The controller's tick through a whole hover → land transition (the landing spline
 /// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
 /// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it.
+/// Model errors that move the touchdown by about 3 cm in `incline sim`.
+const MODEL_ERRORS: [&str; 3] = [
+    "model_error.anchor_offset_m=[0.0,0.03,0.0]",
+    "model_error.mass_scale=1.1",
+    "model_error.cable_offset_body_m=[0.0,0.0,0.02]",
+];
+
+#[test]
+fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
+    let sets: Vec<String> = MODEL_ERRORS.iter().map(|s| s.to_string()).collect();
+    let touchdown = |r: &incline::report::Report| {
+        nalgebra::Vector3::from(r.touchdown.as_ref().expect("touchdown").position_world_m)
+    };
+    let nominal = incline::closed_loop::run(&Config::default(), Scenario::Landing, |_| {}).unwrap();
+    let cfg = Config::load(None, &sets).unwrap();
+    let sim = incline::closed_loop::run(&cfg, Scenario::Landing, |_| {}).unwrap();
+    assert!(sim.landed, "sim with model errors did not land");
+    // The errors matter: ignoring them would land about 3 cm away.
+    let moved_m = (touchdown(&sim) - touchdown(&nominal)).norm();
+    assert!(
+        moved_m > 0.02,
+        "model errors moved the sim touchdown by {moved_m} m only"
+    );
+
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("model_errors", 120);
+    let report = report_path("up-test-model-errors");
+    let mut args = vec![
+        "--scenario",
+        "landing",
+        "--report",
+        report.to_str().unwrap(),
+    ];
+    for s in &MODEL_ERRORS {
+        args.extend(["--set", s]);
+    }
+    let mut up = Launcher::start(&args);
+    assert!(up.wait_for("incline up: run "), "no run line");
+    let code = up.finish();
+    let (prefix, pids) = up.run_info();
+    assert_eq!(code, 0, "incline up failed");
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+    assert_eq!(r["landed"], true, "{r}");
+    let p = &r["touchdown"]["position_world_m"];
+    let up_td = nalgebra::Vector3::from_fn(|i, _| p[i].as_f64().expect("position_world_m"));
+    let apart_m = (up_td - touchdown(&sim)).norm();
+    assert!(
+        apart_m < 0.01,
+        "up touched down {apart_m} m from sim (sim {:?}, up {:?}, nominal {:?})",
+        touchdown(&sim),
+        up_td,
+        touchdown(&nominal)
+    );
+}
+
 #[test]
 fn the_controller_loop_body_does_not_allocate() {
     watchdog("no_alloc", 60);
@@ -283,14 +339,14 @@ fn the_controller_loop_body_does_not_allocate() {
     let cfg = Config::default();
     let ctx = Context::new(&prefix).unwrap();
     let mut est_pub = ctx
-        .publisher::<StateEstimate>(incline::proc::topic::ESTIMATE)
+        .publisher::<StateEstimate>(incline::topics::ESTIMATE)
         .unwrap();
     let start = monotonic_ns();
     let mut node = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
     // The estimate: the vehicle at the planned tethered hover, at rest.
-    let ctl = cfg.controller(Scenario::Landing).unwrap();
-    let truth = cfg.analysis().unwrap();
-    let s = incline::closed_loop::initial_state(&cfg, &ctl, &truth, Scenario::Landing);
+    let s = *incline::world::World::new(&cfg, Scenario::Landing)
+        .unwrap()
+        .initial_state();
     let q = s.world_from_body.quaternion();
     let period_ns = (cfg.sim.control_period_s * 1e9) as u64;
     let (mut allocs, mut frees, mut publishes, mut statuses) = (0u64, 0u64, 0u64, 0u64);

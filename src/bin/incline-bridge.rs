@@ -1,6 +1,6 @@
-//! `incline-bridge`: the MAVLink motor bridge process (SPEC §5). Motor commands from
+//! `incline-bridge`: the MAVLink motor bridge process (docs/design.md §5). Motor commands from
 //! shared memory go to the autopilot at `bridge.autopilot_url` as MAVLink 2; its IMU
-//! and link status come back to shared memory. See `incline::autopilot_link`.
+//! and link status come back to shared memory. See `incline::nodes::bridge`.
 //!
 //! Exit codes: 0 after SIGINT/SIGTERM, 2 on a configuration error (the message names
 //! the key), 1 on any other failure.
@@ -11,8 +11,9 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Parser;
-use incline::autopilot_link::{run_bridge, topics, BridgeOptions};
 use incline::config::Config;
+use incline::nodes::bridge::{run_bridge, BridgeOptions};
+use incline::topics;
 use incline_runtime::rt::{self, RtConfig};
 
 #[derive(Parser)]
@@ -57,7 +58,7 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     if args.parent_pid.is_some() {
-        incline::proc::die_with_parent(args.parent_pid);
+        incline::nodes::die_with_parent(args.parent_pid);
     }
     let cfg = match Config::load(args.config.as_deref(), &args.sets) {
         Ok(c) => c,

@@ -1,8 +1,8 @@
-//! `incline-controller`: one real-time process of `incline up` (see `incline::proc::controller`).
+//! `incline-controller`: one real-time process of `incline up` (see `incline::nodes::controller`).
 
 use clap::Parser;
-use incline::proc::{controller, exit_code, ProcArgs};
+use incline::nodes::{controller, exit_code, NodeArgs};
 
 fn main() -> std::process::ExitCode {
-    exit_code(controller::main(ProcArgs::parse()))
+    exit_code(controller::main(NodeArgs::parse()))
 }

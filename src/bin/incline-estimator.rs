@@ -1,8 +1,8 @@
-//! `incline-estimator`: one real-time process of `incline up` (see `incline::proc::estimator`).
+//! `incline-estimator`: one real-time process of `incline up` (see `incline::nodes::estimator`).
 
 use clap::Parser;
-use incline::proc::{estimator, exit_code, ProcArgs};
+use incline::nodes::{estimator, exit_code, NodeArgs};
 
 fn main() -> std::process::ExitCode {
-    exit_code(estimator::main(ProcArgs::parse()))
+    exit_code(estimator::main(NodeArgs::parse()))
 }

@@ -1,8 +1,8 @@
-//! `incline-sim`: one real-time process of `incline up` (see `incline::proc::sim`).
+//! `incline-sim`: one real-time process of `incline up` (see `incline::nodes::sim`).
 
 use clap::Parser;
-use incline::proc::{exit_code, sim, ProcArgs};
+use incline::nodes::{exit_code, sim, NodeArgs};
 
 fn main() -> std::process::ExitCode {
-    exit_code(sim::main(ProcArgs::parse()))
+    exit_code(sim::main(NodeArgs::parse()))
 }

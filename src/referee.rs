@@ -1,26 +1,26 @@
-//! The referee of a run: watches the true plant at every physics step, with the
-//! mission phase of the motor command the plant runs on, and keeps the figures of
-//! the report (touchdown errors, slide after the motors are cut, smallest tension,
-//! phases) and the scenario's end condition. One referee for both: `incline sim`
-//! (`closed_loop::run`) and the sim process of `incline up`. Allocation-free per step
-//! (the phase list is preallocated).
+//! The referee of a run: from the true plant at every physics step and the phase of
+//! the motor command the plant runs on, it keeps the report's figures (touchdown
+//! errors, slide after the cut, smallest tension, phases) and the scenario's end
+//! condition. One referee for `incline sim` and the sim node of `incline up`;
+//! allocation-free per step. [`ErrorSums`]: estimate-minus-truth figures.
 
 use incline_controller::analysis::LandingAnalysis;
 use incline_controller::mission::tethered_hover;
-use incline_controller::{Controller, Phase, Scenario, VehicleState};
+use incline_controller::{Phase, Scenario, VehicleState};
 use incline_runtime::msg::StateEstimate;
 use incline_sim::Plant;
 use nalgebra::{Matrix3, Vector3};
 
-use super::summary::{
+use crate::config::Config;
+use crate::nodes::summary::{
     AfterMotorsOffRecord, EstimatorErrors, Outcome, PhaseSpan, TakeoffRecord, TouchdownRecord,
 };
-use crate::config::Config;
+use crate::world::World;
 
 /// Phases kept; a mission has fewer than ten.
 const MAX_PHASES: usize = 32;
 
-pub struct Judge {
+pub struct Referee {
     scenario: Scenario,
     point: Vector3<f64>,
     z_s: Vector3<f64>,
@@ -45,17 +45,13 @@ pub struct Judge {
     last_contacts: u8,
 }
 
-impl Judge {
-    /// `truth`: the landing analysis of the real plant (the slope normal, the
-    /// touchdown point and thrust bound the run is judged against); `ctl`: the
-    /// mission's controller (its planned hover is the takeoff's target).
-    pub fn new(
-        cfg: &Config,
-        truth: &LandingAnalysis,
-        ctl: &Controller,
-        scenario: Scenario,
-    ) -> Judge {
-        let analysis = truth.clone();
+impl Referee {
+    /// Judges against `world`'s true analysis (the slope normal, touchdown point and
+    /// thrust bound); the believed controller's planned hover is the takeoff's target.
+    pub fn new(cfg: &Config, world: &World) -> Referee {
+        let analysis = world.true_analysis.clone();
+        let ctl = &world.controller;
+        let scenario = world.scenario;
         let hover_ref = ctl.hover_output();
         let (_, hover_pos, _, _) = tethered_hover(
             ctl.model(),
@@ -63,8 +59,8 @@ impl Judge {
             cfg.landing.hover_tension_n,
             hover_ref[3],
         );
-        let max_time_s = crate::closed_loop::max_mission_time_s(cfg, scenario);
-        Judge {
+        let max_time_s = world.max_mission_time_s;
+        Referee {
             scenario,
             point: Vector3::from(cfg.landing.point_m),
             z_s: analysis.frames.z_s(),
@@ -100,7 +96,7 @@ impl Judge {
             && self
                 .phases
                 .last()
-                .is_some_and(|p| crate::closed_loop::tethered_flight(p.0))
+                .is_some_and(|p| crate::world::tethered_flight(p.0))
     }
 
     /// The plant has just taken the step that ends at mission time `t_s`, under a
@@ -159,6 +155,7 @@ impl Judge {
             self.touchdown = Some(TouchdownRecord {
                 time_s: t_s,
                 position_error_m: (p_rl - self.point).norm(),
+                position_world_m: p_rl.into(),
                 attitude_error_deg: z_r.dot(&-self.z_s).clamp(-1.0, 1.0).acos().to_degrees(),
                 speed_mps: s.vel_world_mps.norm(),
                 angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
@@ -270,7 +267,7 @@ pub struct ErrorSums {
 
 impl ErrorSums {
     pub fn add(&mut self, e: &StateEstimate, truth: &VehicleState, true_tension_n: f64) {
-        let est = crate::closed_loop::estimate_state(e, truth.t_s);
+        let est = crate::world::estimate_state(e, truth.t_s);
         self.n += 1;
         self.pos += (est.pos_world_m - truth.pos_world_m).norm_squared();
         self.vel += (est.vel_world_mps - truth.vel_world_mps).norm_squared();

@@ -55,7 +55,7 @@ pub struct Outcome {
     pub sim_time_s: f64,
 }
 
-/// Estimate minus truth at the estimate's sample time (SPEC §6 `estimator`).
+/// Estimate minus truth at the estimate's sample time (docs/design.md §6 `estimator`).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct EstimatorErrors {
     pub position_rms_m: f64,
@@ -67,7 +67,7 @@ pub struct EstimatorErrors {
 
 /// One process's exit summary.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct ProcSummary {
+pub struct NodeSummary {
     pub process: String,
     pub rt: RtSummary,
     /// Period of the loop, µs (event loops: the expected input period).
@@ -84,7 +84,7 @@ pub struct ProcSummary {
     pub abort_reason: Option<String>,
 }
 
-impl ProcSummary {
+impl NodeSummary {
     pub fn write(&self, path: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
         // Write then rename, so the launcher never reads half a file.
@@ -93,7 +93,7 @@ impl ProcSummary {
         std::fs::rename(&tmp, path)
     }
 
-    pub fn read(path: &Path) -> std::io::Result<ProcSummary> {
+    pub fn read(path: &Path) -> std::io::Result<NodeSummary> {
         let text = std::fs::read_to_string(path)?;
         serde_json::from_str(&text).map_err(std::io::Error::other)
     }

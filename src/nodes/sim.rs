@@ -1,33 +1,16 @@
-//! `incline-sim`: the plant in real time (SPEC §5, first row).
-//!
-//! The physics runs in simulated steps of `sim.physics.dt_s` (4 kHz), advanced in
-//! real-time ticks of a [`PeriodicLoop`] (1 ms): at each tick the plant catches up to
-//! the tick's deadline. The simulated clock is mapped onto CLOCK_MONOTONIC as
-//! `t_mono = start + t_sim`, so every sensor message carries the monotonic instant
-//! it represents. The first `sim.estimator_warmup_s` hold the vehicle still (the
-//! estimator converges, as in `incline sim`); the mission starts after it.
-//!
-//! Each tick, in order: step the physics to the deadline under the motor command
-//! taken at the previous tick (a 1 kHz zero-order hold), publishing mocap (120 Hz)
-//! and IMU (500 Hz) samples as the sensors release them; publish the ground truth;
-//! take the newest motor command for the next interval; compare a new state
-//! estimate with the truth at its sample time; record timing.
-//!
-//! Motor-command paths (`--motor-path`):
-//! - `mavlink` (default): the rotor speeds are what the PX4-style autopilot stand-in
-//!   ([`StandInLink`], listening on `sim.autopilot_url`) applies from the bridge's
-//!   SET_ACTUATOR_CONTROL_TARGET; every IMU sample also goes to it (HIGHRES_IMU), and
-//!   it is polled once per tick (and every few ms before the start). Disarmed: rotors
-//!   stopped; its offboard-loss failsafe applies when it engages (ticks counted as
-//!   `failsafe_ticks`). Once it is armed in OFFBOARD the sim prints `armed <s>`.
-//!   The controller's `motor_command` topic still gives the mission phase the judge
-//!   follows, never the rotor speeds.
-//! - `shm`: the newest `motor_command` is held while it is fresh; when none has been
-//!   published for `COMMAND_TIMEOUT` (never, after the mission started, or stale
-//!   after a controller death) the rotors are stopped (disarmed) until a fresh
-//!   command arrives. Ticks in failsafe are counted (`failsafe_ticks`).
+//! `incline-sim`: the plant in real time (docs/design.md §5).
+//! - physics in steps of `sim.physics.dt_s` (4 kHz), caught up at each 1 ms tick of a
+//!   `PeriodicLoop`; `t_mono = start + t_sim`, so sensor messages carry the
+//!   monotonic instant they represent;
+//! - the first `sim.estimator_warmup_s` hold the vehicle still, then the mission;
+//! - each tick: step to the deadline under the command taken at the previous tick
+//!   (publishing mocap 120 Hz and IMU 500 Hz), publish the ground truth, take the
+//!   next command, compare a new estimate with the truth at its sample time;
+//! - `--motor-path mavlink` (default): rotor speeds from the autopilot stand-in
+//!   ([`StandInSocket`]) fed by the bridge; `motor_command` gives only the phase;
+//! - `--motor-path shm`: the newest fresh `motor_command`; none for
+//!   [`COMMAND_TIMEOUT`]: rotors stopped (failsafe ticks counted).
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use incline_controller::{Phase, Scenario, VehicleState};
@@ -37,19 +20,21 @@ use incline_runtime::msg::{
 };
 use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
-use incline_runtime::stats::{interval_channel, HopLatency, IntervalExchange, Latency, LoopStats};
+use incline_runtime::stats::{HopLatency, Latency, LoopStats};
 use incline_sim::sensors::{SensorTruth, Sensors};
-use incline_sim::{Plant, PlantParams};
+use incline_sim::Plant;
 use nalgebra::Vector3;
 
-use super::judge::{ErrorSums, Judge};
-use super::summary::ProcSummary;
-use super::{
-    announce, die_with_parent, topic, warmup_steps, Control, MotorPath, ProcArgs, ProcError,
+use super::autopilot_socket::StandInSocket;
+use super::lifecycle::{
+    announce, die_with_parent, finish_hlog, start_hlog, warmup_steps, LauncherCommands, MotorPath,
+    NodeArgs, NodeError,
 };
-use crate::autopilot_link::StandInLink;
-use crate::closed_loop::{initial_state, truth_state};
+use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
+use crate::referee::{ErrorSums, Referee};
+use crate::topics;
+use crate::world::{true_state, World};
 
 /// No fresh motor command for this long: stop the rotors.
 pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(50);
@@ -78,7 +63,7 @@ pub struct SimNode {
     k: u64,
     plant: Plant,
     sensors: Sensors,
-    judge: Judge,
+    referee: Referee,
     held: SensorTruth,
     active: Active,
     had_command: bool,
@@ -89,7 +74,7 @@ pub struct SimNode {
     cmd_sub: Subscriber<MotorCommand>,
     est_sub: Subscriber<StateEstimate>,
     /// The autopilot stand-in on the MAVLink path.
-    link: Option<StandInLink>,
+    autopilot: Option<StandInSocket>,
     tick_woke_ns: u64,
     pub stats: LoopStats,
     cmd_hop: HopLatency,
@@ -111,8 +96,8 @@ impl SimNode {
         self.stats.record_tick(tick);
         self.tick_woke_ns = tick.woke_ns;
         if self.done {
-            if let Some(link) = self.link.as_mut() {
-                link.poll(tick.woke_ns);
+            if let Some(ap) = self.autopilot.as_mut() {
+                ap.poll(tick.woke_ns);
             }
             return true;
         }
@@ -141,10 +126,10 @@ impl SimNode {
             let a = self.active;
             self.plant.step(&a.rotor_speed_radps, a.armed);
             let t_s = (self.k - self.warmup) as f64 * self.dt_s;
-            if let Some(p) = self.judge.on_step(t_s, a.phase, &self.plant) {
+            if let Some(p) = self.referee.on_step(t_s, a.phase, &self.plant) {
                 self.events.send(SimEvent::Phase(p, t_s));
             }
-            if self.judge.done() {
+            if self.referee.done() {
                 self.done = true;
                 self.events.send(SimEvent::Done(t_s));
             }
@@ -169,13 +154,13 @@ impl SimNode {
                 let t_s = (self.k - self.warmup) as f64 * self.dt_s;
                 self.truths[self.truth_next] = (
                     sample,
-                    truth_state(&self.plant, t_s),
+                    true_state(&self.plant, t_s),
                     self.plant.forces().tension_n,
                 );
                 self.truth_next = (self.truth_next + 1) % TRUTH_RING;
             }
-            if let Some(link) = self.link.as_mut() {
-                link.on_imu(self.tick_woke_ns, &imu);
+            if let Some(ap) = self.autopilot.as_mut() {
+                ap.on_imu(self.tick_woke_ns, &imu);
             }
             self.publish_errors += u64::from(self.imu_pub.publish(imu).is_err());
         }
@@ -204,7 +189,7 @@ impl SimNode {
     }
 
     fn take_command(&mut self, tick: &Tick) {
-        if self.link.is_some() {
+        if self.autopilot.is_some() {
             self.take_autopilot_command(tick);
             return;
         }
@@ -243,10 +228,10 @@ impl SimNode {
 
     /// The MAVLink path: the stand-in's rotor speeds; the phase from `motor_command`.
     fn take_autopilot_command(&mut self, tick: &Tick) {
-        let Some(link) = self.link.as_mut() else {
+        let Some(ap) = self.autopilot.as_mut() else {
             return;
         };
-        link.poll(monotonic_ns());
+        ap.poll(monotonic_ns());
         if let Ok(Some(f)) = self.cmd_sub.latest() {
             if f.is_new {
                 self.cmd_hop.record(&f.msg.header, tick.woke_ns);
@@ -258,7 +243,7 @@ impl SimNode {
         if self.k <= self.warmup {
             return;
         }
-        let in_failsafe = link.state().failsafe.is_some();
+        let in_failsafe = ap.state().failsafe.is_some();
         if in_failsafe {
             self.failsafe_ticks += 1;
             if !self.in_failsafe {
@@ -266,7 +251,7 @@ impl SimNode {
             }
         }
         self.in_failsafe = in_failsafe;
-        match link.rotor_command() {
+        match ap.rotor_command() {
             Some(w) => {
                 self.active.rotor_speed_radps = w;
                 self.active.armed = true;
@@ -281,19 +266,19 @@ impl SimNode {
 
     /// True while the stand-in is armed in OFFBOARD (always false on the shm path).
     pub fn autopilot_engaged(&self) -> bool {
-        self.link.as_ref().is_some_and(|l| {
+        self.autopilot.as_ref().is_some_and(|l| {
             let st = l.state();
             st.armed && st.mode == incline_bridge::codec::Px4Mode::Offboard && st.failsafe.is_none()
         })
     }
 
     /// Before the start: sleeps until a datagram arrives or `timeout`, then serves
-    /// the stand-in (without a link, just sleeps).
-    pub fn serve_link(&mut self, timeout: Duration) {
-        match self.link.as_mut() {
-            Some(link) => {
-                link.wait_readable(timeout);
-                link.poll(monotonic_ns());
+    /// the stand-in (without one, just sleeps).
+    pub fn serve_autopilot(&mut self, timeout: Duration) {
+        match self.autopilot.as_mut() {
+            Some(ap) => {
+                ap.wait_readable(timeout);
+                ap.poll(monotonic_ns());
             }
             None => std::thread::sleep(timeout),
         }
@@ -303,7 +288,7 @@ impl SimNode {
         let Ok(Some(e)) = self.est_sub.take_new() else {
             return;
         };
-        if self.k <= self.warmup || !self.judge.flying_tethered() {
+        if self.k <= self.warmup || !self.referee.flying_tethered() {
             return;
         }
         let sample = e.msg.header.sample_time_ns;
@@ -312,25 +297,25 @@ impl SimNode {
         }
     }
 
-    pub fn summary(&self, rt: &super::summary::RtSummary, tick_us: u64) -> ProcSummary {
+    pub fn summary(&self, rt: &RtSummary, tick_us: u64) -> NodeSummary {
         // On the MAVLink path the plant takes the stand-in's setpoint: its age at the
         // poll that applied it is the sensor sample → plant latency.
-        let end_to_end = match &self.link {
+        let end_to_end = match &self.autopilot {
             Some(l) => l.setpoint_age(),
             None => self.end_to_end.summary(),
         };
-        let mut s = ProcSummary {
+        let mut s = NodeSummary {
             process: "sim".into(),
             rt: rt.clone(),
             period_us: tick_us as f64,
             timing: self.stats.summary(),
             end_to_end_us: Some(end_to_end),
-            outcome: Some(self.judge.outcome(&self.plant)),
+            outcome: Some(self.referee.outcome(&self.plant)),
             estimator_errors: Some(self.errors.summary()),
             ..Default::default()
         };
         s.hops
-            .insert(topic::MOTOR_COMMAND.into(), self.cmd_hop.summary());
+            .insert(topics::MOTOR_COMMAND.into(), self.cmd_hop.summary());
         for (k, v) in [
             ("failsafe_ticks", self.failsafe_ticks),
             ("failsafe_events", self.failsafe_events),
@@ -344,7 +329,7 @@ impl SimNode {
         ] {
             s.counters.insert(k.into(), v);
         }
-        if let Some(l) = &self.link {
+        if let Some(l) = &self.autopilot {
             let st = l.standin().stats();
             let c = l.counters();
             for (k, v) in [
@@ -386,46 +371,30 @@ fn spawn_printer(rx: OffloadReceiver<SimEvent>) -> std::io::Result<std::thread::
 struct Built {
     plant: Plant,
     sensors: Sensors,
-    judge: Judge,
+    referee: Referee,
     initial: Active,
 }
 
 fn build(cfg: &Config, scenario: Scenario) -> anyhow::Result<Built> {
-    let point = Vector3::from(cfg.landing.point_m);
-    let truth = cfg.analysis()?;
-    let ctl = cfg.controller(scenario)?;
-    let params = PlantParams {
-        vehicle: cfg.vehicle.clone(),
-        slope: cfg.slope.clone(),
-        tether: cfg.tether.clone(),
-        physics: cfg.sim.physics.clone(),
-        anchor_world_m: truth.anchor_world_m,
-        plane_point_world_m: point,
-        tethered: true,
-    };
-    let state = initial_state(cfg, &ctl, &truth, scenario);
+    let world = World::new(cfg, scenario)?;
     let initial = Active {
-        rotor_speed_radps: state.rotor_speed_radps,
+        rotor_speed_radps: world.plant.state.rotor_speed_radps,
         armed: scenario.starts_flying(),
         phase: scenario.initial_phase(),
     };
-    let mut plant = Plant::new(params, state);
-    if scenario == Scenario::Full {
-        plant.arm_hook(cfg.sim.hook_capture_radius_m);
-    }
     Ok(Built {
-        plant,
+        referee: Referee::new(cfg, &world),
+        plant: world.plant,
         sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
-        judge: Judge::new(cfg, &truth, &ctl, scenario),
         initial,
     })
 }
 
 /// The `incline-sim` main: setup, wait for the start, the loop, the summary.
-pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
-    let control = Control::spawn();
+    let control = LauncherCommands::spawn();
     let scenario = args.scenario.scenario();
     let built = build(&cfg, scenario)?;
     let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
@@ -441,13 +410,13 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
     let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
 
-    let link = match args.motor_path {
-        MotorPath::Mavlink => Some(StandInLink::from_config(&cfg).map_err(anyhow::Error::from)?),
+    let autopilot = match args.motor_path {
+        MotorPath::Mavlink => Some(StandInSocket::from_config(&cfg).map_err(anyhow::Error::from)?),
         MotorPath::Shm => None,
     };
     let rt_cfg = args.rt_config(70, Some(0));
     let rt = rt_cfg.apply();
-    let rt_summary = super::summary::RtSummary::from(&rt);
+    let rt_summary = RtSummary::from(&rt);
     let ctx = Context::with_name(&args.prefix, "sim")?;
     let s0 = built.plant.state;
     let mut node = SimNode {
@@ -461,19 +430,19 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
             rate_body_radps: Vector3::zeros(),
             accel_world_mps2: Vector3::zeros(),
         },
-        truths: [(0, truth_state(&built.plant, 0.0), 0.0); TRUTH_RING],
+        truths: [(0, true_state(&built.plant, 0.0), 0.0); TRUTH_RING],
         plant: built.plant,
         sensors: built.sensors,
-        judge: built.judge,
+        referee: built.referee,
         active: built.initial,
         had_command: false,
         in_failsafe: false,
-        mocap_pub: ctx.publisher(topic::MOCAP)?,
-        imu_pub: ctx.publisher(topic::IMU)?,
-        truth_pub: ctx.publisher(topic::GROUND_TRUTH)?,
-        cmd_sub: ctx.subscriber(topic::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
-        est_sub: ctx.subscriber(topic::ESTIMATE, Duration::from_millis(100))?,
-        link,
+        mocap_pub: ctx.publisher(topics::MOCAP)?,
+        imu_pub: ctx.publisher(topics::IMU)?,
+        truth_pub: ctx.publisher(topics::GROUND_TRUTH)?,
+        cmd_sub: ctx.subscriber(topics::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
+        est_sub: ctx.subscriber(topics::ESTIMATE, Duration::from_millis(100))?,
+        autopilot,
         tick_woke_ns: 0,
         stats: LoopStats::new(Duration::from_nanos(tick_ns)),
         cmd_hop: HopLatency::new(),
@@ -496,7 +465,7 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
         if let Some(t) = control.start_ns() {
             break Some(t);
         }
-        node.serve_link(Duration::from_millis(5));
+        node.serve_autopilot(Duration::from_millis(5));
         if !armed_announced && node.autopilot_engaged() {
             armed_announced = true;
             announce(&format!("armed {:.3}", ready_at.elapsed().as_secs_f64()));
@@ -522,7 +491,7 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
         }
         // The scenario is over: the plant stands still until the launcher says stop.
         while !control.stop_requested() {
-            node.serve_link(Duration::from_millis(10));
+            node.serve_autopilot(Duration::from_millis(10));
         }
     }
     let summary = node.summary(&rt_summary, args.tick_us);
@@ -535,25 +504,4 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     }
     drop(rt);
     Ok(())
-}
-
-type HlogWriter = Option<std::thread::JoinHandle<std::io::Result<u64>>>;
-
-/// Starts the interval-log writer when a path is given (before the thread goes RT).
-pub(crate) fn start_hlog(
-    path: Option<&PathBuf>,
-) -> Result<(Option<IntervalExchange>, HlogWriter), ProcError> {
-    let Some(path) = path else {
-        return Ok((None, None));
-    };
-    let (exchange, sink) = interval_channel(8, monotonic_ns());
-    let writer = sink.spawn_writer(path).map_err(anyhow::Error::from)?;
-    Ok((Some(exchange), Some(writer)))
-}
-
-pub(crate) fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
-    drop(exchange);
-    if let Some(w) = writer {
-        let _ = w.join();
-    }
 }

@@ -1,6 +1,6 @@
 //! `incline plot`: the panels of the paper's Fig. 3 from an MCAP recording.
 //!
-//! Place in the data flow: after the run. It reads back what [`crate::record`]
+//! Place in the data flow: after the run. It reads back what [`crate::recording`]
 //! wrote (`/truth/flat`, `/reference`, `/truth`, `/control`, `/tether`, `/timing`,
 //! `/phase`) and draws, against time: φ and φ_d, φ̇ and φ̇_d, δ and δ_d, δ̇ and δ̇_d,
 //! ϑ_A and ϑ_A,d, ω (body x, y, z), the four commanded rotor forces f_i = k_f w_i²,
@@ -146,7 +146,7 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, PlotError> {
     if let Ok(Some(summary)) = mcap::Summary::read(bytes) {
         for idx in &summary.metadata_indexes {
             if let Ok(md) = mcap::read::metadata(bytes, idx) {
-                if md.name == crate::record::METADATA_NAME {
+                if md.name == crate::recording::METADATA_NAME {
                     rec.params = md.metadata;
                 }
             }

@@ -1,33 +1,11 @@
-//! The real-time processes of `incline up` (SPEC §5): what `incline-sim`,
-//! `incline-estimator` and `incline-controller` share, and each one's node (setup
-//! plus a loop body that the binaries call and the tests drive).
-//!
-//! Data flow over iceoryx2 topics of one run prefix:
-//! sim → `mocap`, `imu` → estimator → `estimate` → controller → `motor_command` →
-//! either `incline-bridge` → MAVLink (UDP) → the sim's autopilot stand-in
-//! ([`MotorPath::Mavlink`], the default) or the sim directly ([`MotorPath::Shm`]); the
-//! sim also publishes `ground_truth`.
-//!
-//! Supervision protocol with the launcher ([`crate::up`]), over the child's pipes:
-//! - the child prints `ready` on stdout once its ports exist;
-//! - the launcher writes `start <CLOCK_MONOTONIC ns>` on the child's stdin: the sim's
-//!   clock origin (the estimator warm-up begins there, the mission one
-//!   `sim.estimator_warmup_s` later);
-//! - `stop`, or the end of stdin (the launcher exited or was killed), SIGINT or SIGTERM
-//!   make the child leave its loop, write its summary (JSON, [`summary`]) and exit;
-//! - the sim prints `phase <name> <t_s>` when the mission phase changes and `done`
-//!   when the scenario has reached its end condition; on the MAVLink path it prints
-//!   `armed <s>` once its autopilot stand-in is armed in OFFBOARD (s since `ready`).
-//!
-//! Each child also asks the kernel for SIGTERM when the launcher dies
-//! (PR_SET_PDEATHSIG), so no process outlives a `kill -9` of the launcher.
-
-pub mod controller;
-pub mod estimator;
-pub mod judge;
-pub mod recorder;
-pub mod sim;
-pub mod summary;
+//! What every node process shares:
+//! - [`NodeArgs`]: the command line of `incline-sim`, `-estimator`, `-controller`;
+//! - [`die_with_parent`]: SIGTERM when the launcher dies, exit if it is gone;
+//! - [`LauncherCommands`]: the launcher's `start`/`stop` on stdin, as two atomics;
+//! - [`announce`]: one protocol line on stdout (`ready`, `phase`, `done`, `armed`);
+//! - [`start_hlog`]/[`finish_hlog`]: the loop's interval log;
+//! - [`exit_code`]: config errors exit 2, others 1;
+//! - the run's clock: [`warmup_steps`], [`step_ns`], [`mission_start_ns`].
 
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
@@ -35,46 +13,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use incline_controller::Scenario;
 use incline_runtime::rt::{self, RtConfig};
 
 use crate::config::{Config, ConfigError};
-
-/// Topic names (the service is `"{prefix}/{topic}"`).
-pub mod topic {
-    pub const MOCAP: &str = "mocap";
-    pub const IMU: &str = "imu";
-    pub const ESTIMATE: &str = "estimate";
-    pub const MOTOR_COMMAND: &str = "motor_command";
-    pub const GROUND_TRUTH: &str = "ground_truth";
-    pub const CONTROLLER_STATUS: &str = "controller_status";
-}
-
-/// The scenario on a child's command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum ScenarioArg {
-    Landing,
-    Takeoff,
-    /// Approach, hook, stretch, land, motors off, takeoff, tethered hover.
-    Full,
-}
-
-impl ScenarioArg {
-    pub fn scenario(self) -> Scenario {
-        match self {
-            ScenarioArg::Landing => Scenario::Landing,
-            ScenarioArg::Takeoff => Scenario::Takeoff,
-            ScenarioArg::Full => Scenario::Full,
-        }
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            ScenarioArg::Landing => "landing",
-            ScenarioArg::Takeoff => "takeoff",
-            ScenarioArg::Full => "full",
-        }
-    }
-}
+use crate::scenario::ScenarioArg;
+use incline_runtime::stats::{interval_channel, IntervalExchange};
 
 /// Where the plant's rotor speeds come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -98,7 +41,7 @@ impl MotorPath {
 
 /// Command line shared by the three process binaries.
 #[derive(Clone, Debug, clap::Parser)]
-pub struct ProcArgs {
+pub struct NodeArgs {
     /// TOML configuration file (the launcher writes the run's effective config).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -148,7 +91,7 @@ pub struct ProcArgs {
     pub resume: bool,
 }
 
-impl ProcArgs {
+impl NodeArgs {
     pub fn load_config(&self) -> Result<Config, ConfigError> {
         Config::load(self.config.as_deref(), &self.sets)
     }
@@ -209,23 +152,23 @@ pub fn announce(line: &str) {
 /// The launcher's commands as a child sees them: a normal thread reads stdin and
 /// sets two atomics that the loops check without locking or allocating.
 #[derive(Clone, Debug)]
-pub struct Control {
+pub struct LauncherCommands {
     start_ns: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
 }
 
-impl Control {
+impl LauncherCommands {
     /// Installs the SIGINT/SIGTERM flag and starts the stdin reader. Call before the
     /// loop thread goes real-time (the reader inherits the normal scheduler).
-    pub fn spawn() -> Control {
+    pub fn spawn() -> LauncherCommands {
         rt::termination_flag();
-        let c = Control {
+        let c = LauncherCommands {
             start_ns: Arc::new(AtomicU64::new(0)),
             stop: Arc::new(AtomicBool::new(false)),
         };
         let reader = c.clone();
         let _ = std::thread::Builder::new()
-            .name("control".into())
+            .name("launcher-commands".into())
             .spawn(move || {
                 let stdin = std::io::stdin();
                 for line in stdin.lock().lines() {
@@ -273,16 +216,9 @@ impl Control {
             std::thread::sleep(Duration::from_millis(10));
         }
     }
-
-    /// Sleeps (10 ms steps) until stop.
-    pub fn wait_stop(&self) {
-        while !self.stop_requested() {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
 }
 
-/// Sim steps of the estimator warm-up (as `closed_loop`: the vehicle is held still).
+/// Sim steps of the estimator warm-up (as in `closed_loop`: the vehicle is held still).
 pub fn warmup_steps(cfg: &Config) -> u64 {
     (cfg.sim.estimator_warmup_s / cfg.sim.physics.dt_s).round() as u64
 }
@@ -298,32 +234,54 @@ pub fn mission_start_ns(cfg: &Config, start_ns: u64) -> u64 {
     start_ns + step_ns(cfg, warmup_steps(cfg))
 }
 
-/// Runs a process main: config errors exit with 2, other errors with 1.
-pub fn exit_code(result: Result<(), ProcError>) -> std::process::ExitCode {
+/// The exit code of a node main: config errors exit with 2, other errors with 1.
+pub fn exit_code(result: Result<(), NodeError>) -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(ProcError::Config(e)) => {
+        Err(NodeError::Config(e)) => {
             eprintln!("incline: config error: {e}");
             std::process::ExitCode::from(2)
         }
-        Err(ProcError::Other(e)) => {
+        Err(NodeError::Other(e)) => {
             eprintln!("incline: {e:#}");
             std::process::ExitCode::from(1)
         }
     }
 }
 
-/// Why a process main failed.
+/// Why a node main failed.
 #[derive(Debug, thiserror::Error)]
-pub enum ProcError {
+pub enum NodeError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     #[error(transparent)]
     Other(#[from] anyhow::Error),
 }
 
-impl From<incline_runtime::ipc::IpcError> for ProcError {
+impl From<incline_runtime::ipc::IpcError> for NodeError {
     fn from(e: incline_runtime::ipc::IpcError) -> Self {
-        ProcError::Other(e.into())
+        NodeError::Other(e.into())
+    }
+}
+
+type HlogWriter = Option<std::thread::JoinHandle<std::io::Result<u64>>>;
+
+/// Starts the interval-log writer when a path is given (before the thread goes RT).
+pub fn start_hlog(
+    path: Option<&PathBuf>,
+) -> Result<(Option<IntervalExchange>, HlogWriter), NodeError> {
+    let Some(path) = path else {
+        return Ok((None, None));
+    };
+    let (exchange, sink) = interval_channel(8, rt::monotonic_ns());
+    let writer = sink.spawn_writer(path).map_err(anyhow::Error::from)?;
+    Ok((Some(exchange), Some(writer)))
+}
+
+/// Closes the interval log and waits for its writer.
+pub fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
+    drop(exchange);
+    if let Some(w) = writer {
+        let _ = w.join();
     }
 }

@@ -1,24 +1,14 @@
-//! `incline-controller`: the 500 Hz law as its own real-time process (SPEC §5,
-//! fourth row).
-//!
-//! A [`PeriodicLoop`] at `sim.control_period_s` (SCHED_FIFO, pinned, dma latency held;
-//! each degrades with a warning), phased `--phase-us` after the IMU instants so a
-//! fresh estimate is waiting. The controller is built exactly as in `incline sim`.
-//! Each tick, in order ([`ControllerNode::tick`]): take the newest state estimate;
-//! mission time = its sample time − mission start; step the law; reject a
-//! non-finite output; publish the motor command with the estimate's sample time
-//! (so sensor → motor latency is measurable downstream); record timing.
-//!
-//! Stale estimate (none newer than [`ESTIMATE_TIMEOUT`]): the last command is held
-//! for [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted.
-//! Nothing in the loop allocates, logs or blocks.
-//!
-//! On the MAVLink motor path ([`MotorPath::Mavlink`]) the bridge arms the autopilot
-//! only after it has streamed fresh commands for a while, so from `ready` until the
-//! mission's first tick the loop publishes the scenario's initial command (the
-//! plant's initial rotor speeds; the sim holds the vehicle still meanwhile) without
-//! stepping the law: the mission clock starts only at the mission start, as on the
-//! shared-memory path.
+//! `incline-controller`: the 500 Hz law as its own real-time process (docs/design.md §5).
+//! - a `PeriodicLoop` at `sim.control_period_s`, phased `--phase-us` after the IMU
+//!   instants so a fresh estimate is waiting; the controller comes from [`World`];
+//! - each tick ([`ControllerNode::tick`]): newest estimate → mission time = its sample
+//!   time − mission start → step the law → reject a non-finite output → publish the
+//!   command stamped with the estimate's sample time, then the status;
+//! - stale estimate (older than [`ESTIMATE_TIMEOUT`]): the last command is held for
+//!   [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted;
+//! - MAVLink path: from `ready` to the mission's first tick it publishes the
+//!   scenario's initial command ([`ControllerNode::hold_tick`]) so the bridge can arm;
+//! - nothing in the loop allocates, logs or blocks.
 
 use std::time::Duration;
 
@@ -28,13 +18,14 @@ use incline_runtime::msg::{ControllerStatus, Header, MotorCommand, StateEstimate
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
 
-use super::sim::{finish_hlog, start_hlog};
-use super::summary::{ProcSummary, RtSummary};
-use super::{
-    announce, die_with_parent, mission_start_ns, topic, Control, MotorPath, ProcArgs, ProcError,
+use super::lifecycle::{
+    announce, die_with_parent, finish_hlog, mission_start_ns, start_hlog, LauncherCommands,
+    MotorPath, NodeArgs, NodeError,
 };
-use crate::closed_loop::{estimate_state, initial_state};
+use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
+use crate::topics;
+use crate::world::{estimate_state, tethered_flight, World};
 
 /// An estimate older than this (by its publish time) is stale.
 pub const ESTIMATE_TIMEOUT: Duration = Duration::from_millis(20);
@@ -64,14 +55,14 @@ pub struct ControllerNode {
 }
 
 impl ControllerNode {
-    /// The controller of `cfg` for `scenario` (as `closed_loop::run` builds it), with
+    /// The controller of `cfg` for `scenario` (from [`World`], as `incline sim`), with
     /// its ports on `ctx`. Call on the loop's thread.
     pub fn new(
         ctx: &Context,
         cfg: &Config,
         scenario: Scenario,
         mission_start_ns: u64,
-    ) -> Result<ControllerNode, ProcError> {
+    ) -> Result<ControllerNode, NodeError> {
         Self::with_resume(ctx, cfg, scenario, mission_start_ns, false)
     }
 
@@ -82,12 +73,15 @@ impl ControllerNode {
         scenario: Scenario,
         mission_start_ns: u64,
         resume: bool,
-    ) -> Result<ControllerNode, ProcError> {
-        let ctl = cfg.controller(scenario).map_err(anyhow::Error::from)?;
-        let ctl = if resume { ctl.resuming() } else { ctl };
+    ) -> Result<ControllerNode, NodeError> {
+        let world = World::new(cfg, scenario).map_err(anyhow::Error::from)?;
+        let s0 = *world.initial_state();
+        let ctl = if resume {
+            world.controller.resuming()
+        } else {
+            world.controller
+        };
         let period = Duration::from_secs_f64(cfg.sim.control_period_s);
-        let truth = cfg.analysis().map_err(anyhow::Error::from)?;
-        let s0 = initial_state(cfg, &ctl, &truth, scenario);
         let flying = scenario.starts_flying();
         let hold_cmd = MotorCommand {
             rotor_speed_radps: if flying {
@@ -101,9 +95,9 @@ impl ControllerNode {
         };
         Ok(ControllerNode {
             ctl,
-            est_sub: ctx.subscriber(topic::ESTIMATE, ESTIMATE_TIMEOUT)?,
-            cmd_pub: ctx.publisher(topic::MOTOR_COMMAND)?,
-            status_pub: ctx.publisher(topic::CONTROLLER_STATUS)?,
+            est_sub: ctx.subscriber(topics::ESTIMATE, ESTIMATE_TIMEOUT)?,
+            cmd_pub: ctx.publisher(topics::MOTOR_COMMAND)?,
+            status_pub: ctx.publisher(topics::CONTROLLER_STATUS)?,
             mission_start_ns,
             period_us: cfg.sim.control_period_s * 1e6,
             last_cmd: MotorCommand::default(),
@@ -151,7 +145,7 @@ impl ControllerNode {
                     thrust_n: out.thrust_n,
                     nominal_tension_n: out.nominal_tension_n,
                     phase: out.phase as u8,
-                    tethered: u8::from(crate::closed_loop::tethered_flight(out.phase)),
+                    tethered: u8::from(tethered_flight(out.phase)),
                     _pad: [0; 6],
                 });
                 if out.rotor_speed_radps.iter().all(|w| w.is_finite()) {
@@ -241,7 +235,12 @@ impl ControllerNode {
     /// estimate that arrives during the warm-up), on the control period's grid, not
     /// before the mission start. Waits (event-driven) for that estimate; without one
     /// by the mission start + 1 s, the grid starts at the mission start.
-    pub fn first_deadline(&mut self, period_ns: u64, phase_ns: u64, control: &Control) -> u64 {
+    pub fn first_deadline(
+        &mut self,
+        period_ns: u64,
+        phase_ns: u64,
+        control: &LauncherCommands,
+    ) -> u64 {
         let give_up = self.mission_start_ns + 1_000_000_000;
         let mut anchor = self.mission_start_ns;
         while !control.stop_requested() && monotonic_ns() < give_up {
@@ -262,8 +261,8 @@ impl ControllerNode {
         self.ctl.phase()
     }
 
-    pub fn summary(&self, rt: &RtSummary) -> ProcSummary {
-        let mut s = ProcSummary {
+    pub fn summary(&self, rt: &RtSummary) -> NodeSummary {
+        let mut s = NodeSummary {
             process: "controller".into(),
             rt: rt.clone(),
             period_us: self.period_us,
@@ -272,7 +271,7 @@ impl ControllerNode {
             ..Default::default()
         };
         s.hops
-            .insert(topic::ESTIMATE.into(), self.est_hop.summary());
+            .insert(topics::ESTIMATE.into(), self.est_hop.summary());
         for (k, v) in [
             ("stale_ticks", self.stale_ticks),
             ("stopped_on_stale_ticks", self.stopped_on_stale_ticks),
@@ -296,10 +295,10 @@ impl ControllerNode {
 }
 
 /// The `incline-controller` main.
-pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
-    let control = Control::spawn();
+    let control = LauncherCommands::spawn();
     let scenario = args.scenario.scenario();
     let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
     let rt_cfg = args.rt_config(80, Some(1));
@@ -359,7 +358,7 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
 fn hold_until_mission(
     node: &mut ControllerNode,
     cfg: &Config,
-    control: &Control,
+    control: &LauncherCommands,
     rt_cfg: &incline_runtime::rt::RtConfig,
     phase_ns: u64,
 ) -> Option<u64> {

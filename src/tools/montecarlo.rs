@@ -183,7 +183,7 @@ pub fn draw(rng: &mut ChaCha8Rng, bounds: &ErrorBounds, level: f64) -> ModelErro
 }
 
 /// The verdict on one report.
-pub fn judge(r: &Report, b: &SuccessBounds) -> Verdict {
+pub fn verdict(r: &Report, b: &SuccessBounds) -> Verdict {
     let Some(t) = r.touchdown.as_ref() else {
         return Verdict::NoTouchdown;
     };
@@ -265,13 +265,13 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                 let run_result = run(&cfg, opts.scenario, |_| {});
                 let out = match run_result {
                     Ok(r) => McRun {
-                        verdict_within_model_error: judge(&r, &opts.success.widened_by(&me)),
-                        safe: judge(&r, &opts.success.safe_only()) == Verdict::Ok,
+                        verdict_within_model_error: verdict(&r, &opts.success.widened_by(&me)),
+                        safe: verdict(&r, &opts.success.safe_only()) == Verdict::Ok,
                         index: i,
                         level,
                         seed,
                         model_error: me,
-                        verdict: judge(&r, &opts.success),
+                        verdict: verdict(&r, &opts.success),
                         position_error_m: r.touchdown.as_ref().map(|t| t.position_error_m),
                         attitude_error_deg: r.touchdown.as_ref().map(|t| t.attitude_error_deg),
                         speed_mps: r.touchdown.as_ref().map(|t| t.speed_mps),
@@ -352,11 +352,7 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
         })
         .collect();
     McReport {
-        scenario: match opts.scenario {
-            Scenario::Landing => "landing",
-            Scenario::Takeoff => "takeoff",
-            Scenario::Full => "full",
-        },
+        scenario: crate::scenario::name(opts.scenario),
         runs_per_level: opts.runs_per_level,
         seed: opts.seed,
         bounds_at_level_1: opts.bounds,
@@ -459,12 +455,12 @@ mod tests {
         assert_eq!((w.speed_mps, w.slide_m), (b.speed_mps, b.slide_m));
         // 7 cm and 4° off: a failure, within this run's model error, and safe.
         let r = landed(0.07, 4.0);
-        assert_eq!(judge(&r, &b), Verdict::Position);
-        assert_eq!(judge(&r, &w), Verdict::Ok);
-        assert_eq!(judge(&r, &b.safe_only()), Verdict::Ok);
+        assert_eq!(verdict(&r, &b), Verdict::Position);
+        assert_eq!(verdict(&r, &w), Verdict::Ok);
+        assert_eq!(verdict(&r, &b.safe_only()), Verdict::Ok);
         // A slide after the cut is unsafe however the bounds are widened.
         let mut slid = landed(0.001, 0.1);
         slid.after_motors_off.as_mut().unwrap().slide_m = 0.01;
-        assert_eq!(judge(&slid, &b.safe_only()), Verdict::Stay);
+        assert_eq!(verdict(&slid, &b.safe_only()), Verdict::Stay);
     }
 }

@@ -1,6 +1,6 @@
-//! `incline bench` (SPEC §6): the timing benchmark of the real-time stack.
+//! `incline bench` (docs/design.md §6): the timing benchmark of the real-time stack.
 //!
-//! It sits on top of the launcher ([`crate::up`]): it runs the whole stack (sim,
+//! It sits on top of the launcher ([`crate::launch`]): it runs the whole stack (sim,
 //! estimator, controller, bridge) in the landing scenario held in its tethered hover
 //! (`controller.hover_before_s` raised past the duration) for a fixed mission time,
 //! with the launcher's timer baseline (same priority, pinning and dma-latency setting
@@ -29,9 +29,9 @@ use incline_runtime::stats::{LatencySummary, LoopSummary};
 use serde::Serialize;
 
 use crate::config::Config;
-use crate::proc::summary::RtSummary;
-use crate::proc::ScenarioArg;
-use crate::up::{self, Baseline, Failure, Latencies, UpOptions, UpReport};
+use crate::launch::{self as up, Baseline, Failure, Latencies, UpOptions, UpReport};
+use crate::nodes::summary::RtSummary;
+use crate::scenario::ScenarioArg;
 
 /// Default mission time of a benchmark, s.
 pub const DEFAULT_DURATION_S: f64 = 20.0;
@@ -107,7 +107,7 @@ pub struct CyclictestResult {
     pub when: &'static str,
 }
 
-/// The `incline bench` report (SPEC §6).
+/// The `incline bench` report (docs/design.md §6).
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
     pub duration_s: f64,
@@ -259,7 +259,7 @@ pub fn expected_loops(motor_path: &str) -> Vec<&'static str> {
 }
 
 /// The benchmark's loops and its gross failures from the launcher's report.
-pub fn judge(r: &UpReport) -> (BTreeMap<String, BenchLoop>, Vec<String>) {
+pub fn assess(r: &UpReport) -> (BTreeMap<String, BenchLoop>, Vec<String>) {
     let b = &r.baseline.wakeup_lateness_us;
     let mut gross = Vec::new();
     let timing: BTreeMap<String, BenchLoop> = r
@@ -503,7 +503,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
     if let Some(l) = load {
         l.stop();
     }
-    let (mut timing, gross) = judge(&r);
+    let (mut timing, gross) = assess(&r);
     if let Some(c) = &cyclictest {
         let div = |x: f64, b: f64| (b >= MIN_BASELINE_US).then(|| x / b);
         for t in timing.values_mut().filter(|t| t.summary.ticks > 0) {

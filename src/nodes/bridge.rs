@@ -1,32 +1,21 @@
-//! The MAVLink hop as processes run it (SPEC §5), around the pure state machines of
-//! `incline-bridge`:
-//!
-//! - [`run_bridge`]: the body of the `incline-bridge` process. controller →
-//!   `MotorCommand` (shm, [`topics::MOTOR_COMMAND`]) → [`Bridge`] →
-//!   SET_ACTUATOR_CONTROL_TARGET (+ HEARTBEAT, OFFBOARD/arm, TIMESYNC, ATT_POS_MOCAP
-//!   from [`topics::MOCAP`]) → UDP/serial → autopilot; autopilot → HIGHRES_IMU,
-//!   HEARTBEAT → `ImuSample` ([`topics::IMU`]) and `LinkStatus`
-//!   ([`topics::LINK_STATUS`]) on shm. Event-driven: it sleeps in one poll(2) on the
-//!   motor-command and mocap event sockets and the UDP socket, with a short timeout so
-//!   the watchdog, heartbeats, TIMESYNC and command retries still run when nothing
-//!   arrives.
-//! - [`StandInLink`]: the sim's side, the PX4-style [`StandIn`] behind a real socket
-//!   (`sim.autopilot_url`), driven by the sim once per physics tick
-//!   ([`StandInLink::poll`], [`StandInLink::on_imu`], [`StandInLink::rotor_command`]).
-//!
-//! Times are CLOCK_MONOTONIC ns ([`monotonic_ns`]); signing time stamps add the
-//! Unix-minus-monotonic offset taken once at start.
+//! The `incline-bridge` process body ([`run_bridge`]), around the IO-free state
+//! machine `incline_bridge::link::Bridge`:
+//! - controller → `MotorCommand` (`topics::MOTOR_COMMAND`) → SET_ACTUATOR_CONTROL_TARGET
+//!   (+ HEARTBEAT, OFFBOARD/arm, TIMESYNC, ATT_POS_MOCAP from `topics::MOCAP`) → UDP or
+//!   serial → autopilot;
+//! - autopilot → HIGHRES_IMU, HEARTBEAT → `ImuSample` (`--imu-topic`) and `LinkStatus`
+//!   (`topics::LINK_STATUS`);
+//! - event-driven: one poll(2) on the command and mocap event sockets and the UDP
+//!   socket, with a short timeout so watchdog, heartbeats, TIMESYNC and retries run;
+//! - times are CLOCK_MONOTONIC ns; signing time stamps add the Unix offset taken once.
 
-use std::net::{SocketAddr, UdpSocket};
-use std::os::fd::AsRawFd;
-use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::path::PathBuf;
+use std::time::Duration;
 
 use incline_bridge::codec::{DecodeStats, SigningKey};
 use incline_bridge::link::{Bridge, BridgeParams, Inbound, Sequence};
-use incline_bridge::standin::{StandIn, StandInParams, StandInState};
-use incline_bridge::transport::{self, Address, Transport, TransportError};
-use incline_runtime::ipc::{self, Context, IpcError, Wakeable};
+use incline_bridge::transport;
+use incline_runtime::ipc::{self, Context};
 use incline_runtime::msg::{ImuSample, LinkStatus, MocapPose, MotorCommand};
 use incline_runtime::rt::monotonic_ns;
 use incline_runtime::stats::{
@@ -34,78 +23,9 @@ use incline_runtime::stats::{
 };
 use serde::Serialize;
 
-/// Shared-memory topics of the bridge process.
-pub mod topics {
-    /// `MotorCommand` from the controller (read).
-    pub const MOTOR_COMMAND: &str = "motor_command";
-    /// `MocapPose` from the sim's motion capture (read, forwarded as ATT_POS_MOCAP).
-    pub const MOCAP: &str = "mocap";
-    /// `ImuSample` decoded from the autopilot's HIGHRES_IMU (written; the default of
-    /// `--imu-topic`).
-    pub const IMU: &str = "imu";
-    /// `LinkStatus` (written, 10 Hz and on change).
-    pub const LINK_STATUS: &str = "link_status";
-}
-
-/// Errors of the bridge process and the stand-in link set-up.
-#[derive(Debug, thiserror::Error)]
-pub enum LinkError {
-    #[error(transparent)]
-    Ipc(#[from] IpcError),
-    #[error(transparent)]
-    Transport(#[from] TransportError),
-    #[error("{what}: {source}")]
-    Io {
-        what: String,
-        source: std::io::Error,
-    },
-}
-
-/// Unix time minus CLOCK_MONOTONIC now, ns: what `with_signing` needs so signing time
-/// stamps are Unix time (receivers that saw an earlier run refuse older ones).
-pub fn unix_minus_monotonic_ns() -> u64 {
-    let unix = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
-        .unwrap_or(0);
-    unix.saturating_sub(monotonic_ns())
-}
-
-/// A UDP socket's descriptor for [`ipc::wait_any`] (a clone of the transport's socket:
-/// same open file, so readiness is the transport's).
-#[derive(Debug)]
-struct SocketWake(UdpSocket);
-
-impl Wakeable for SocketWake {
-    fn event_fd(&self) -> i32 {
-        self.0.as_raw_fd()
-    }
-    /// Reports whether a datagram waits (the caller drains the transport itself).
-    fn on_wake(&mut self) -> Result<usize, IpcError> {
-        let mut b = [0u8; 1];
-        Ok(usize::from(self.0.peek_from(&mut b).is_ok()))
-    }
-}
-
-/// Opens `url` like [`Transport::open`], keeping a clone of a UDP socket to sleep on.
-fn open_link(url: &str) -> Result<(Transport, Option<SocketWake>), TransportError> {
-    let (socket, peer) = match Address::parse(url)? {
-        Address::UdpOut(peer) => {
-            let local = if peer.is_ipv4() {
-                "0.0.0.0:0"
-            } else {
-                "[::]:0"
-            };
-            (UdpSocket::bind(local)?, Some(peer))
-        }
-        Address::UdpIn(addr) => (UdpSocket::bind(addr)?, None),
-        Address::Serial { .. } => return Ok((Transport::open(url)?, None)),
-    };
-    let wake = socket.try_clone()?;
-    // Shared with the transport (one open file): receives never block.
-    wake.set_nonblocking(true)?;
-    Ok((Transport::from_udp(socket, peer), Some(SocketWake(wake))))
-}
+use super::mavlink_io::{open_socket, write_atomically, RECV_BUF};
+pub use super::mavlink_io::{unix_minus_monotonic_ns, SocketError};
+use crate::topics;
 
 /// Longest sleep while motor commands are fresh (the watchdog resolution), and while
 /// they are stale or absent (heartbeat, TIMESYNC and retry resolution).
@@ -113,8 +33,6 @@ const ACTIVE_WAIT: Duration = Duration::from_millis(1);
 const IDLE_WAIT: Duration = Duration::from_millis(5);
 /// Mocap older than this is not forwarded.
 const MOCAP_STALE: Duration = Duration::from_millis(50);
-/// Largest datagram read.
-const RECV_BUF: usize = 65_536;
 /// Watchdog events kept for the timing report.
 const MAX_WATCHDOG_EVENTS: usize = 256;
 
@@ -240,16 +158,6 @@ pub struct BridgeReport {
     pub link_lost: bool,
 }
 
-fn write_atomically(path: &Path, contents: &str) -> Result<(), LinkError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, contents)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|source| LinkError::Io {
-            what: format!("writing {}", path.display()),
-            source,
-        })
-}
-
 /// What LinkStatus reports that, when it changes, is published at once.
 fn status_key(b: &Bridge) -> (bool, bool, bool, u32, u64) {
     let ap = b.autopilot();
@@ -271,7 +179,7 @@ pub fn run_bridge(
     params: &BridgeParams,
     opts: &BridgeOptions,
     stop: &dyn Fn() -> bool,
-) -> Result<BridgeReport, LinkError> {
+) -> Result<BridgeReport, SocketError> {
     let start_ns = monotonic_ns();
     let key: Option<SigningKey> = params
         .signing_key_file
@@ -279,7 +187,7 @@ pub fn run_bridge(
         .map(transport::load_signing_key)
         .transpose()?;
     let signing = key.is_some();
-    let (mut link, mut wake) = open_link(&params.autopilot_url)?;
+    let (mut link, mut wake) = open_socket(&params.autopilot_url)?;
     let ctx = Context::with_name(prefix, "bridge")?;
     let command_timeout = Duration::from_secs_f64(params.command_timeout_s);
     let mut commands = ctx.subscriber::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
@@ -429,7 +337,7 @@ pub fn run_bridge(
         let seq = bridge.sequence();
         if std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence) {
             if opts.log_events {
-                eprintln!("incline-bridge: sequence {}", describe(&seq));
+                eprintln!("incline-bridge: sequence {}", sequence_name(&seq));
             }
             last_sequence = seq;
         }
@@ -463,12 +371,12 @@ pub fn run_bridge(
         io,
         decode: DecodeCounts::from(bridge.decode_stats()),
         watchdog_events,
-        final_sequence: describe(&bridge.sequence()),
+        final_sequence: sequence_name(&bridge.sequence()),
         link_lost: bridge.link_lost(),
     })
 }
 
-fn describe(seq: &Sequence) -> String {
+fn sequence_name(seq: &Sequence) -> String {
     match seq {
         Sequence::Idle => "idle".into(),
         Sequence::Streaming { .. } => "streaming setpoints before OFFBOARD".into(),
@@ -477,160 +385,5 @@ fn describe(seq: &Sequence) -> String {
         Sequence::Active { .. } => "active (armed, OFFBOARD)".into(),
         Sequence::Disarming { .. } => "disarming".into(),
         Sequence::Failed(why) => format!("failed: {why:?}"),
-    }
-}
-
-/// Counters of a [`StandInLink`].
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
-pub struct StandInLinkCounters {
-    pub datagrams_received: u64,
-    pub frames_sent: u64,
-    /// Sends dropped because no companion was heard yet (`udpin`).
-    pub sends_dropped: u64,
-    pub send_errors: u64,
-    pub recv_errors: u64,
-}
-
-/// The sim's autopilot: the PX4-style [`StandIn`] listening on a socket. The sim calls
-/// [`poll`](Self::poll) once per physics tick, [`on_imu`](Self::on_imu) per IMU
-/// sample, and applies [`rotor_command`](Self::rotor_command). Never blocks (except
-/// [`wait_readable`](Self::wait_readable), which a loop with nothing else to wait on
-/// may use), never fails after [`open`](Self::open): socket errors are counted.
-#[derive(Debug)]
-pub struct StandInLink {
-    transport: Transport,
-    wake: Option<SocketWake>,
-    standin: StandIn,
-    buf: Vec<u8>,
-    last_setpoint_usec: u64,
-    setpoint_age: Latency,
-    counters: StandInLinkCounters,
-}
-
-impl StandInLink {
-    /// Opens `params.autopilot_url` (normally `udpin:…`: replies go to the companion
-    /// once it has sent something).
-    pub fn open(params: StandInParams) -> Result<Self, LinkError> {
-        let (transport, wake) = open_link(&params.autopilot_url)?;
-        Ok(Self {
-            transport,
-            wake,
-            standin: StandIn::new(params),
-            buf: vec![0u8; RECV_BUF],
-            last_setpoint_usec: 0,
-            setpoint_age: Latency::default(),
-            counters: StandInLinkCounters::default(),
-        })
-    }
-
-    /// The stand-in of a run's configuration: listens on `sim.autopilot_url`, uses the
-    /// bridge's throttle map (the two must be equal) and, when
-    /// `bridge.signing_key_file` is set, the same key (signing link 0).
-    pub fn from_config(cfg: &crate::config::Config) -> Result<Self, LinkError> {
-        let params = StandInParams {
-            autopilot_url: cfg.sim.autopilot_url.clone(),
-            map: cfg.bridge.map.clone(),
-            companion_system_id: cfg.bridge.system_id,
-            system_id: cfg.bridge.autopilot_system_id,
-            component_id: cfg.bridge.autopilot_component_id,
-            ..StandInParams::default()
-        };
-        let link = Self::open(params)?;
-        Ok(match cfg.bridge.signing_key_file.as_deref() {
-            Some(path) => {
-                let key = transport::load_signing_key(path)?;
-                link.with_signing(key, 0, unix_minus_monotonic_ns())
-            }
-            None => link,
-        })
-    }
-
-    /// Signs everything sent and requires signed frames (see `StandIn::with_signing`).
-    pub fn with_signing(mut self, key: SigningKey, link_id: u8, unix_offset_ns: u64) -> Self {
-        self.standin = self.standin.with_signing(key, link_id, unix_offset_ns);
-        self
-    }
-
-    /// The bound local address (UDP).
-    pub fn local_addr(&self) -> Option<SocketAddr> {
-        self.transport.local_addr()
-    }
-
-    /// Handles every datagram waiting (received at `now_ns`), advances the stand-in to
-    /// `now_ns` and sends what it has. Returns the datagrams handled.
-    pub fn poll(&mut self, now_ns: u64) -> usize {
-        let mut n = 0;
-        loop {
-            match self.transport.recv(&mut self.buf, None) {
-                Ok(Some(len)) => {
-                    n += 1;
-                    self.counters.datagrams_received += 1;
-                    self.standin.on_datagram(now_ns, &self.buf[..len]);
-                }
-                Ok(None) => break,
-                Err(_) => {
-                    self.counters.recv_errors += 1;
-                    break;
-                }
-            }
-        }
-        let usec = self.standin.state().setpoint_time_usec;
-        if usec != self.last_setpoint_usec {
-            self.last_setpoint_usec = usec;
-            self.setpoint_age
-                .record_span(usec.saturating_mul(1000), now_ns);
-        }
-        self.flush(now_ns);
-        n
-    }
-
-    fn flush(&mut self, now_ns: u64) {
-        for frame in self.standin.tick(now_ns).frames() {
-            match self.transport.send(frame) {
-                Ok(true) => self.counters.frames_sent += 1,
-                Ok(false) => self.counters.sends_dropped += 1,
-                Err(_) => self.counters.send_errors += 1,
-            }
-        }
-    }
-
-    /// Sends an IMU sample of the plant as HIGHRES_IMU now (time_usec = its sample
-    /// time), with whatever else is due at `now_ns`.
-    pub fn on_imu(&mut self, now_ns: u64, imu: &ImuSample) {
-        self.standin.on_imu(now_ns, imu);
-        self.flush(now_ns);
-    }
-
-    /// Rotor speeds the plant applies, rad/s; `None` while disarmed.
-    pub fn rotor_command(&self) -> Option<[f64; 4]> {
-        self.standin.rotor_command()
-    }
-
-    pub fn state(&self) -> StandInState {
-        self.standin.state()
-    }
-
-    pub fn standin(&self) -> &StandIn {
-        &self.standin
-    }
-
-    pub fn counters(&self) -> StandInLinkCounters {
-        self.counters
-    }
-
-    /// Age of each new setpoint when [`poll`](Self::poll) applied it: poll time − the
-    /// setpoint's time_usec (the motor command's sensor sample time), µs. Meaningful
-    /// when `now_ns` is CLOCK_MONOTONIC; includes the wait until the next poll.
-    pub fn setpoint_age(&self) -> LatencySummary {
-        self.setpoint_age.summary()
-    }
-
-    /// Sleeps until a datagram waits or `timeout` passes (ms resolution); true when
-    /// one waits. Serial links return false at once.
-    pub fn wait_readable(&mut self, timeout: Duration) -> bool {
-        match &mut self.wake {
-            Some(w) => ipc::wait_any(&mut [w], timeout).is_ok_and(|bits| bits != 0),
-            None => false,
-        }
     }
 }

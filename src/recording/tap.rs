@@ -1,40 +1,13 @@
-//! `incline up --record`: every shared-memory topic of a real run into an MCAP file
-//! that `incline plot`, Foxglove and Python's `mcap` reader open.
-//!
-//! Place in the data flow: a passive listener beside the four processes, inside the
-//! launcher ([`crate::up`]). It subscribes to `mocap`, `imu`, `estimate`,
-//! `motor_command`, `ground_truth` and the bridge's IMU and `link_status` topics,
-//! and hands each sample to [`record::Recorder`] with the same channel names,
-//! schemas and metadata as `incline sim --record` ([`record::SimRecorder`]), plus the
-//! derived channels the plot needs: `/truth/flat` and `/tether` per ground-truth
-//! sample, `/control` per motor command, `/phase` when the commanded phase changes.
-//! The controller publishes its flat reference and nominal tension on
-//! `controller_status` (for recording only): they become `/reference` (while it flies
-//! on the tether) and the `/tether` nominal, as in `incline sim --record`; an `up`
-//! recording has no `/timing` (a sim-only view).
-//!
-//! Two threads, so the file never slows the taking of samples:
-//! - the *tap* thread owns the iceoryx2 ports (they are not `Send`). They are
-//!   *passive* subscribers ([`Context::passive_subscriber`]): no event listener, so
-//!   the processes' publishes wake nobody extra and cost what they cost without a
-//!   recording. Every [`TAP_PERIOD`] it takes every buffered sample of every topic
-//!   ([`Subscriber::drain_each`]) and queues it (bounded [`offload`] queue, never
-//!   blocks). It runs at a low SCHED_FIFO priority, below every real-time process,
-//!   so it cannot delay them but is not starved by the normal threads.
-//! - the *writer* thread (normal scheduler) encodes JSON, derives the plot's
-//!   channels and writes the zstd-compressed MCAP.
-//!
-//! The processes never wait for the recorder: their publishers overwrite the oldest
-//! sample of a full subscriber buffer (iceoryx2 safe overflow). The buffer is the
-//! run's (the creator's service setting, [`incline_runtime::ipc::TopicConfig`]: 16
-//! samples, 16 ms of the 1 kHz truth, 32 ms of the 500 Hz topics: a sim catching up
-//! after a stall of about that long loses nothing). Loss is counted, never hidden: a sample
-//! the tap did not take shows as a gap in the sequence numbers and is reported per
-//! topic ([`TopicStats::missed`]).
-//!
-//! Log times are the samples' own `sample_time_ns` (CLOCK_MONOTONIC; the sim maps
-//! its clock as `t_mono = start + t_sim`); metadata `time_origin_ns` is the mission
-//! start, so the plot's time axis is mission time as in the `up` report.
+//! `incline up --record`: every shared-memory topic of a real run into MCAP, with
+//! the channels, schemas and metadata of `incline sim --record`:
+//! - a passive listener inside the launcher: passive subscribers (no event
+//!   listener), so the processes' publishes cost what they cost without it;
+//! - the *tap* thread (low SCHED_FIFO, below every node) drains every topic each
+//!   [`TAP_PERIOD`] into a bounded queue; the *writer* thread encodes, derives the
+//!   plot's channels (`/truth/flat`, `/tether`, `/control`, `/phase`, `/reference`)
+//!   and writes the file;
+//! - loss is counted per topic ([`TopicStats::missed`], gaps in sequence numbers);
+//! - log times are the samples' `sample_time_ns`; `time_origin_ns` is the mission start.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -56,13 +29,10 @@ use incline_runtime::rt::RtConfig;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 use serde::Serialize;
 
-use super::topic;
-use crate::autopilot_link::topics as bridge_topics;
+use super::mcap::{RecordError, Recorder, METADATA_NAME};
+use super::schema::{ControlSample, FlatState, PhaseChange, ReferenceSample, TetherSample};
 use crate::config::Config;
-use crate::record::{
-    ControlSample, FlatState, PhaseChange, RecordError, Recorder, ReferenceSample, TetherSample,
-    METADATA_NAME,
-};
+use crate::topics;
 
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
 /// controller (80) and bridge (60).
@@ -100,7 +70,7 @@ impl Default for RecorderOptions {
     fn default() -> Self {
         Self {
             priority: Some(DEFAULT_PRIORITY),
-            autopilot_imu_topic: bridge_topics::IMU.into(),
+            autopilot_imu_topic: topics::AUTOPILOT_IMU.into(),
         }
     }
 }
@@ -393,14 +363,14 @@ fn tap_loop(
     let setup = || -> Result<_, IpcError> {
         let ctx = Context::with_name(prefix, "recorder")?;
         let taps = (
-            Tap::<MocapPose>::new(&ctx, topic::MOCAP, Sample::Mocap)?,
-            Tap::<ImuSample>::new(&ctx, topic::IMU, Sample::Imu)?,
+            Tap::<MocapPose>::new(&ctx, topics::MOCAP, Sample::Mocap)?,
+            Tap::<ImuSample>::new(&ctx, topics::IMU, Sample::Imu)?,
             Tap::<ImuSample>::new(&ctx, &opts.autopilot_imu_topic, Sample::AutopilotImu)?,
-            Tap::<StateEstimate>::new(&ctx, topic::ESTIMATE, Sample::Estimate)?,
-            Tap::<MotorCommand>::new(&ctx, topic::MOTOR_COMMAND, Sample::Command)?,
-            Tap::<GroundTruth>::new(&ctx, topic::GROUND_TRUTH, Sample::Truth)?,
-            Tap::<LinkStatus>::new(&ctx, bridge_topics::LINK_STATUS, Sample::Link)?,
-            Tap::<ControllerStatus>::new(&ctx, topic::CONTROLLER_STATUS, Sample::Status)?,
+            Tap::<StateEstimate>::new(&ctx, topics::ESTIMATE, Sample::Estimate)?,
+            Tap::<MotorCommand>::new(&ctx, topics::MOTOR_COMMAND, Sample::Command)?,
+            Tap::<GroundTruth>::new(&ctx, topics::GROUND_TRUTH, Sample::Truth)?,
+            Tap::<LinkStatus>::new(&ctx, topics::LINK_STATUS, Sample::Link)?,
+            Tap::<ControllerStatus>::new(&ctx, topics::CONTROLLER_STATUS, Sample::Status)?,
         );
         Ok((ctx, taps))
     };
@@ -479,7 +449,7 @@ impl Derive {
     fn new(cfg: &Config) -> Result<Self, RecordError> {
         let a = cfg.analysis()?;
         // The keys of `SimRecorder` (the plot reads them), time_origin_ns at finish.
-        let metadata = crate::record::run_metadata(cfg, &a);
+        let metadata = super::mcap::run_metadata(cfg, &a);
         Ok(Derive {
             anchor_world_m: a.anchor_world_m,
             world_from_anchor: a.frames.world_from_anchor,

@@ -1,25 +1,26 @@
-//! `incline-estimator`: the state estimator as its own process (SPEC §5, third row).
-//!
-//! Event-driven: sleeps in `wait_any` on the IMU, mocap and motor-command topics
-//! (50 ms timeout, so a stop request or a dead sim is noticed) and never polls. On
-//! each wake-up, in order: new motor speeds → `on_motor_speeds`, a new mocap frame →
-//! `on_mocap` (the library re-propagates delayed frames), a new IMU sample →
-//! `on_imu`, then the estimate is published with the IMU sample's time as its
-//! `sample_time_ns` (one estimate per IMU sample, 500 Hz). Timing: wake-up lateness
-//! against the IMU sample's publish time, compute from wake-up to publish.
+//! `incline-estimator`: the state estimator as its own process (docs/design.md §5).
+//! - event-driven: sleeps in `wait_any` on the IMU, mocap and motor-command topics
+//!   (50 ms timeout, so a stop or a dead sim is noticed), never polls;
+//! - each wake-up: new motor speeds → `on_motor_speeds`, new mocap → `on_mocap`
+//!   (delayed frames re-propagated), new IMU → `on_imu`, then one estimate per IMU
+//!   sample stamped with its sample time;
+//! - the estimator's believed model comes from [`World`] (as `incline sim`);
+//! - timing: lateness against the IMU's publish time, compute from wake-up to publish.
 
 use std::time::Duration;
 
-use incline_estimator::{Estimator, TetherModel as EstimatorTether};
+use incline_estimator::Estimator;
 use incline_runtime::ipc::{Context, Publisher, Subscriber, Wakeable};
 use incline_runtime::msg::{ImuSample, MocapPose, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, EventLoop};
 use incline_runtime::stats::{HopLatency, IntervalExchange, LoopStats};
 
-use super::sim::{finish_hlog, start_hlog};
-use super::summary::{ProcSummary, RtSummary};
-use super::{announce, die_with_parent, topic, Control, ProcArgs, ProcError};
-use crate::closed_loop::initial_state;
+use super::lifecycle::{
+    announce, die_with_parent, finish_hlog, start_hlog, LauncherCommands, NodeArgs, NodeError,
+};
+use super::summary::{NodeSummary, RtSummary};
+use crate::topics;
+use crate::world::World;
 
 /// Longest sleep between checks of the stop flag.
 pub const WAKE_TIMEOUT: Duration = Duration::from_millis(50);
@@ -89,16 +90,17 @@ impl EstimatorNode {
         }
     }
 
-    pub fn summary(&self, rt: &RtSummary) -> ProcSummary {
-        let mut s = ProcSummary {
+    pub fn summary(&self, rt: &RtSummary) -> NodeSummary {
+        let mut s = NodeSummary {
             process: "estimator".into(),
             rt: rt.clone(),
             period_us: 2000.0,
             timing: self.stats.summary(),
             ..Default::default()
         };
-        s.hops.insert(topic::IMU.into(), self.imu_hop.summary());
-        s.hops.insert(topic::MOCAP.into(), self.mocap_hop.summary());
+        s.hops.insert(topics::IMU.into(), self.imu_hop.summary());
+        s.hops
+            .insert(topics::MOCAP.into(), self.mocap_hop.summary());
         let c = self.estimator.counters();
         for (k, v) in [
             ("imu_received", self.imu_sub.received()),
@@ -125,25 +127,16 @@ impl EstimatorNode {
 }
 
 /// The `incline-estimator` main.
-pub fn main(args: ProcArgs) -> Result<(), ProcError> {
+pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
-    let control = Control::spawn();
+    let control = LauncherCommands::spawn();
     let scenario = args.scenario.scenario();
-    let truth = cfg.analysis().map_err(anyhow::Error::from)?;
-    let ctl = cfg.controller(scenario).map_err(anyhow::Error::from)?;
-    let mut estimator = Estimator::new(
-        &cfg.estimator,
-        EstimatorTether {
-            anchor_world_m: ctl.model().anchor_world_m,
-            world_from_anchor: ctl.model().world_from_anchor,
-            length_m: ctl.model().length_m,
-            mass_kg: cfg.vehicle.mass_kg,
-            thrust_coeff: cfg.vehicle.thrust_coeff,
-        },
-    );
-    // The rotors spin at the plant's initial speeds until the first command.
-    estimator.on_motor_speeds(&initial_state(&cfg, &ctl, &truth, scenario).rotor_speed_radps);
+    // The believed model; the rotors spin at the plant's initial speeds until the
+    // first command.
+    let estimator = World::new(&cfg, scenario)
+        .map_err(anyhow::Error::from)?
+        .estimator(&cfg);
     let (mut hlog, hlog_writer): (Option<IntervalExchange>, _) = start_hlog(args.hlog.as_ref())?;
 
     let rt = args.rt_config(75, Some(0)).apply();
@@ -151,10 +144,10 @@ pub fn main(args: ProcArgs) -> Result<(), ProcError> {
     let ctx = Context::with_name(&args.prefix, "estimator")?;
     let mut node = EstimatorNode {
         estimator,
-        imu_sub: ctx.subscriber(topic::IMU, Duration::from_millis(100))?,
-        mocap_sub: ctx.subscriber(topic::MOCAP, Duration::from_millis(200))?,
-        cmd_sub: ctx.subscriber(topic::MOTOR_COMMAND, Duration::from_millis(100))?,
-        est_pub: ctx.publisher(topic::ESTIMATE)?,
+        imu_sub: ctx.subscriber(topics::IMU, Duration::from_millis(100))?,
+        mocap_sub: ctx.subscriber(topics::MOCAP, Duration::from_millis(200))?,
+        cmd_sub: ctx.subscriber(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
+        est_pub: ctx.publisher(topics::ESTIMATE)?,
         stats: LoopStats::new(Duration::from_millis(2)),
         imu_hop: HopLatency::new(),
         mocap_hop: HopLatency::new(),

@@ -1,0 +1,470 @@
+//! `incline up` (docs/design.md §6): the launcher of the real-time processes.
+//! - sweeps earlier runs' remains, writes the run's effective config, spawns the
+//!   nodes (each in its own process group) with a unique service prefix: `sim`,
+//!   `estimator`, `controller`, and on the MAVLink path `bridge`;
+//! - waits for `ready`, measures the timer baseline meanwhile, waits (landing) for
+//!   the stand-in armed in OFFBOARD, then sends one `start` instant to all;
+//! - supervises ([`supervisor`]) until the sim's `done`, Ctrl-C/SIGTERM,
+//!   `--duration` or a death; restarts the estimator/controller per [`restart_policy`];
+//! - stops everything, removes dead processes' shared memory, reads each summary and
+//!   prints and writes the report ([`report`]).
+//! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
+//!   `INCLINE_UP_RT=off`, `INCLINE_UP_BASELINE_S`, `INCLINE_BIN_DIR`.
+
+pub mod report;
+pub mod supervisor;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use incline_runtime::ipc::{cleanup_stale, cleanup_stale_runs, leftover_files, unique_prefix};
+use incline_runtime::rt::{self, monotonic_ns, timer_baseline, RtConfig};
+use incline_runtime::stats::LatencySummary;
+
+use crate::config::Config;
+use crate::nodes::summary::{NodeSummary, RtSummary};
+use crate::nodes::{mission_start_ns, MotorPath};
+use crate::report::Analysis;
+use crate::scenario::ScenarioArg;
+
+use report::{build_report, print_report, BridgeTiming, RunFacts};
+pub use report::{Baseline, EstimatorFigures, Failure, Latencies, LoopTiming, UpReport};
+use supervisor::{spawn, spawn_bridge, End, Supervisor};
+
+/// Every run's service prefix starts with this.
+pub const RUN_TAG: &str = "incline-up";
+/// The processes, in start order: (name, binary).
+pub const PROCESSES: [(&str, &str); 3] = [
+    ("sim", "incline-sim"),
+    ("estimator", "incline-estimator"),
+    ("controller", "incline-controller"),
+];
+/// The MAVLink bridge (fourth process on the MAVLink path): (name, binary).
+pub const BRIDGE: (&str, &str) = ("bridge", "incline-bridge");
+const BRIDGE_PRIORITY: u8 = 60;
+const BRIDGE_CPU: usize = 1;
+/// The stand-in not armed in OFFBOARD this long after everything was ready: failure.
+const ARM_TIMEOUT: Duration = Duration::from_secs(15);
+/// A process that has not printed `ready` by then is a failure.
+const READY_TIMEOUT: Duration = Duration::from_secs(30);
+/// Grace period between `stop` and SIGKILL.
+const STOP_GRACE: Duration = Duration::from_secs(5);
+/// Supervision poll period (also the bound on death detection).
+const POLL: Duration = Duration::from_millis(5);
+/// A restarted process that has not printed `ready` by then ends the run.
+const RESTART_READY_TIMEOUT: Duration = Duration::from_secs(10);
+/// The controller's real-time setting (its process defaults), used for the baseline.
+const CONTROLLER_PRIORITY: u8 = 80;
+const CONTROLLER_CPU: usize = 1;
+const SPIN_US: u32 = 50;
+
+/// What `incline up` was asked to do.
+#[derive(Clone, Debug)]
+pub struct UpOptions {
+    pub scenario: ScenarioArg,
+    pub report: Option<PathBuf>,
+    /// Stop after this many seconds of mission time even if the scenario goes on.
+    pub duration_s: Option<f64>,
+    /// Write one HdrHistogram interval log per process here.
+    pub hlog_dir: Option<PathBuf>,
+    /// Record every shared-memory topic into this MCAP file ([`crate::recording::tap`]).
+    pub record: Option<PathBuf>,
+    /// The motor-command path (`None`: [`motor_path`], from the environment).
+    pub motor_path: Option<MotorPath>,
+    /// The processes restarted when they die (`None`: [`restart_policy`]).
+    pub restart: Option<RestartList>,
+}
+
+/// The processes restarted when they die during the run, without `--restart`:
+/// `INCLINE_UP_RESTART` (same syntax as [`parse_restart`]), default both restartable
+/// ones. The sim and the bridge are never restarted (their death ends the run).
+pub fn restart_policy() -> Vec<&'static str> {
+    let v = std::env::var("INCLINE_UP_RESTART").unwrap_or_else(|_| "estimator,controller".into());
+    parse_restart(&v).unwrap_or_else(|e| {
+        eprintln!("incline up: INCLINE_UP_RESTART: {e}; restarting none");
+        Vec::new()
+    })
+}
+
+/// The processes a restart policy names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RestartList(pub Vec<&'static str>);
+
+/// `--restart`: a comma-separated list of `estimator`, `controller`, or `none`.
+pub fn parse_restart_list(v: &str) -> Result<RestartList, String> {
+    parse_restart(v).map(RestartList)
+}
+
+fn parse_restart(v: &str) -> Result<Vec<&'static str>, String> {
+    let mut out = Vec::new();
+    for w in v
+        .split(',')
+        .map(str::trim)
+        .filter(|w| !w.is_empty() && *w != "none")
+    {
+        match w {
+            "estimator" => out.push("estimator"),
+            "controller" => out.push("controller"),
+            other => {
+                return Err(format!(
+                    "{other:?} cannot be restarted (only estimator, controller, or none)"
+                ))
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The motor-command path (`INCLINE_UP_MOTOR_PATH`, default MAVLink).
+pub fn motor_path() -> MotorPath {
+    match std::env::var("INCLINE_UP_MOTOR_PATH").as_deref() {
+        Ok("shm") => MotorPath::Shm,
+        _ => MotorPath::Mavlink,
+    }
+}
+
+fn rt_off() -> bool {
+    std::env::var("INCLINE_UP_RT").is_ok_and(|v| v == "off" || v == "0")
+}
+
+/// The controller's real-time setting as the launcher passes it (for the baseline).
+pub fn controller_rt_config() -> RtConfig {
+    if rt_off() {
+        RtConfig {
+            spin_us: SPIN_US,
+            ..RtConfig::default()
+        }
+    } else {
+        RtConfig {
+            spin_us: SPIN_US,
+            ..RtConfig::realtime(CONTROLLER_PRIORITY, Some(CONTROLLER_CPU))
+        }
+    }
+}
+
+fn bin_dir() -> anyhow::Result<PathBuf> {
+    if let Some(d) = std::env::var_os("INCLINE_BIN_DIR") {
+        return Ok(PathBuf::from(d));
+    }
+    let exe = std::env::current_exe().context("locating the incline binary")?;
+    Ok(exe
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from(".")))
+}
+
+/// Runs `incline up`, prints the outcome and the timing table, writes the report.
+pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
+    let report = run(cfg, opts)?;
+    print_report(&report);
+    if let Some(p) = &opts.report {
+        std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing report {}", p.display()))?;
+    }
+    Ok(match report.ended {
+        "interrupted" => ExitCode::from(130),
+        _ if report.success => ExitCode::SUCCESS,
+        _ => ExitCode::from(1),
+    })
+}
+
+/// Runs the processes and builds the report (see the module doc).
+pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
+    let wall = Instant::now();
+    rt::termination_flag();
+    let swept = cleanup_stale_runs(RUN_TAG)?;
+    if swept.removed > 0 {
+        eprintln!(
+            "incline up: removed the remains of {} dead process(es) of earlier runs",
+            swept.removed
+        );
+    }
+    let prefix = unique_prefix(RUN_TAG);
+    let run_dir = std::env::temp_dir().join(RUN_TAG).join(&prefix);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let config_path = run_dir.join("config.toml");
+    let path = opts.motor_path.unwrap_or_else(motor_path);
+    let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
+    // A restarted controller needs the bridge to take the autopilot back into
+    // OFFBOARD if its offboard-loss failsafe engaged during the outage.
+    let mut run_cfg = cfg.clone();
+    if path == MotorPath::Mavlink && restartable.contains(&"controller") {
+        run_cfg.bridge.auto_reengage = true;
+    }
+    std::fs::write(
+        &config_path,
+        toml::to_string(&run_cfg).context("serializing the configuration")?,
+    )?;
+    if let Some(d) = &opts.hlog_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let bins = bin_dir()?;
+    let (tx, lines) = mpsc::channel();
+    let mut sup = Supervisor {
+        procs: Vec::new(),
+        lines,
+        failures: Vec::new(),
+        mission_start_ns: None,
+        done: false,
+        armed_after_s: None,
+        tx: tx.clone(),
+        prefix: prefix.clone(),
+        restartable,
+        restarts: BTreeMap::new(),
+        pending_restart: Vec::new(),
+        start_ns: None,
+    };
+    for (i, (name, bin)) in PROCESSES.iter().enumerate() {
+        let summary_path = run_dir.join(format!("{name}.json"));
+        let mut args = vec![
+            "--config".to_string(),
+            config_path.display().to_string(),
+            "--prefix".into(),
+            prefix.clone(),
+            "--scenario".into(),
+            opts.scenario.name().into(),
+            "--summary".into(),
+            summary_path.display().to_string(),
+            "--parent-pid".into(),
+            std::process::id().to_string(),
+            "--spin-us".into(),
+            SPIN_US.to_string(),
+            "--motor-path".into(),
+            path.name().into(),
+        ];
+        if rt_off() {
+            args.extend(["--priority", "0", "--cpu", "-1", "--no-dma"].map(String::from));
+        }
+        if let Some(d) = &opts.hlog_dir {
+            args.push("--hlog".into());
+            args.push(d.join(format!("{name}.hlog")).display().to_string());
+        }
+        let p = spawn(i, name, &bins.join(bin), &args, summary_path, tx.clone())?;
+        sup.procs.push(p);
+    }
+    drop(tx);
+    if path == MotorPath::Mavlink {
+        let mut args = vec![
+            "--config".to_string(),
+            config_path.display().to_string(),
+            "--prefix".into(),
+            prefix.clone(),
+            "--ready-file".into(),
+            run_dir.join("bridge.ready").display().to_string(),
+            "--timing-out".into(),
+            run_dir.join("bridge-timing.json").display().to_string(),
+            "--imu-topic".into(),
+            crate::topics::AUTOPILOT_IMU.into(),
+            "--parent-pid".into(),
+            std::process::id().to_string(),
+        ];
+        if !rt_off() {
+            args.extend([
+                "--rt-priority".into(),
+                BRIDGE_PRIORITY.to_string(),
+                "--cpu".into(),
+                BRIDGE_CPU.to_string(),
+            ]);
+        }
+        let p = spawn_bridge(
+            &bins.join(BRIDGE.1),
+            &args,
+            run_dir.join("bridge.ready"),
+            run_dir.join("bridge-timing.json"),
+        )?;
+        sup.procs.push(p);
+    }
+    println!(
+        "incline up: run {prefix}: {}",
+        sup.procs
+            .iter()
+            .map(|p| format!("{} pid {}", p.name, p.child.id()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+
+    let mut end = None;
+    // Ready.
+    let ready_by = Instant::now() + READY_TIMEOUT;
+    while end.is_none() && !sup.procs.iter().all(|p| p.ready) {
+        if !sup.poll(POLL) {
+            end = Some(End::Failed);
+        } else if rt::termination_requested() {
+            end = Some(End::Interrupted);
+        } else if Instant::now() > ready_by {
+            for p in sup.procs.iter().filter(|p| !p.ready) {
+                sup.failures.push(Failure {
+                    process: p.name.into(),
+                    at_s: 0.0,
+                    what: format!("{} not ready within {} s", p.name, READY_TIMEOUT.as_secs()),
+                    detected_after_ms: READY_TIMEOUT.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
+                });
+            }
+            end = Some(End::Failed);
+        }
+    }
+
+    // Timer baseline with the controller's priority, pinning and dma-latency setting,
+    // while the processes wait. Cyclictest-style: it sleeps to each absolute deadline
+    // and does not spin, so it measures the kernel timer the loops are up against
+    // (the controller spins its last SPIN_US and so can beat it: a ratio below 1).
+    let base_cfg = RtConfig {
+        spin_us: 0,
+        ..controller_rt_config()
+    };
+    let base_period = Duration::from_secs_f64(cfg.sim.control_period_s);
+    let base_s: f64 = std::env::var("INCLINE_UP_BASELINE_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2.0);
+    let mut baseline = LatencySummary::default();
+    if end.is_none() {
+        println!(
+            "incline up: all ready; timer baseline ({base_s} s at {:.0} Hz) ...",
+            1.0 / cfg.sim.control_period_s
+        );
+        let probe = std::thread::spawn(move || {
+            timer_baseline(base_period, Duration::from_secs_f64(base_s), &base_cfg)
+        });
+        while end.is_none() && !probe.is_finished() {
+            if !sup.poll(POLL) {
+                end = Some(End::Failed);
+            } else if rt::termination_requested() {
+                end = Some(End::Interrupted);
+            }
+        }
+        baseline = probe.join().unwrap_or_default();
+    }
+
+    // The mission must not start before the autopilot accepts the commands.
+    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.scenario().starts_flying() {
+        let arm_by = Instant::now() + ARM_TIMEOUT;
+        while end.is_none() && sup.armed_after_s.is_none() {
+            if !sup.poll(POLL) {
+                end = Some(End::Failed);
+            } else if rt::termination_requested() {
+                end = Some(End::Interrupted);
+            } else if Instant::now() > arm_by {
+                sup.failures.push(Failure {
+                    process: BRIDGE.0.into(),
+                    at_s: 0.0,
+                    what: format!(
+                        "the autopilot stand-in was not armed in OFFBOARD within {} s",
+                        ARM_TIMEOUT.as_secs()
+                    ),
+                    detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
+                });
+                end = Some(End::Failed);
+            }
+        }
+    }
+
+    // Run (the recorder subscribes first, so it sees the whole mission).
+    let recorder = match &opts.record {
+        Some(p) if end.is_none() => Some(crate::recording::tap::spawn(
+            &prefix,
+            p,
+            cfg,
+            &crate::recording::tap::RecorderOptions {
+                priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
+                autopilot_imu_topic: crate::topics::AUTOPILOT_IMU.into(),
+            },
+        )?),
+        _ => None,
+    };
+    if end.is_none() {
+        let start_ns = monotonic_ns() + 50_000_000;
+        sup.mission_start_ns = Some(mission_start_ns(cfg, start_ns));
+        if let Some(r) = &recorder {
+            r.set_mission_start_ns(mission_start_ns(cfg, start_ns));
+        }
+        sup.send(&format!("start {start_ns}"));
+        sup.start_ns = Some(start_ns);
+        println!(
+            "incline up: {} started (estimator warm-up {:.1} s)",
+            opts.scenario.name(),
+            cfg.sim.estimator_warmup_s
+        );
+        // The sim ends the scenario; this is only a backstop.
+        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, opts.scenario.scenario());
+        while end.is_none() {
+            if !sup.poll(POLL) || !sup.restart_pending() {
+                end = Some(End::Failed);
+            } else if sup.done {
+                end = Some(End::Finished);
+            } else if rt::termination_requested() {
+                end = Some(End::Interrupted);
+            } else if opts.duration_s.is_some_and(|d| sup.mission_time_s() >= d) {
+                end = Some(End::Duration);
+            } else if sup.mission_time_s() > backstop_s {
+                end = Some(End::Timeout);
+            }
+        }
+    }
+    let end = end.unwrap_or(End::Failed);
+    match end {
+        End::Interrupted => println!("incline up: interrupted; stopping"),
+        End::Failed => println!("incline up: a process failed; stopping the others"),
+        _ => {}
+    }
+    sup.stop_all();
+    // After the processes' last samples, before their services are cleaned up.
+    let recording = recorder
+        .map(|r| r.finish())
+        .transpose()
+        .context("writing the recording")?;
+    // Whatever dead processes left behind in shared memory.
+    let _ = cleanup_stale(&prefix);
+    let leftovers: Vec<String> = leftover_files(&prefix)
+        .unwrap_or_default()
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect();
+    let summaries: BTreeMap<&'static str, NodeSummary> = sup
+        .procs
+        .iter()
+        .filter(|p| p.ready_file.is_none())
+        .filter_map(|p| NodeSummary::read(&p.summary_path).ok().map(|s| (p.name, s)))
+        .collect();
+    let bridge = sup
+        .procs
+        .iter()
+        .find(|p| p.ready_file.is_some())
+        .and_then(|p| BridgeTiming::read(&p.summary_path));
+    let _ = std::fs::remove_dir_all(&run_dir);
+
+    let analysis = Analysis::from(&cfg.analysis()?);
+    let base = Baseline {
+        wakeup_lateness_us: baseline,
+        period_us: cfg.sim.control_period_s * 1e6,
+        duration_s: base_s,
+        rt: RtSummary {
+            fifo_priority: base_cfg.priority,
+            cpu: base_cfg.cpu,
+            dma_latency_held: base_cfg.dma_latency_zero,
+            memory_locked: base_cfg.lock_memory,
+            spin_us: base_cfg.spin_us,
+            warnings: Vec::new(),
+        },
+    };
+    let failures = std::mem::take(&mut sup.failures);
+    let run = RunFacts {
+        end,
+        prefix,
+        motor_path: path,
+        armed_after_s: sup.armed_after_s,
+        control_period_s: cfg.sim.control_period_s,
+        restarts: std::mem::take(&mut sup.restarts),
+    };
+    let mut report = build_report(
+        opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
+    );
+    report.recording = recording;
+    Ok(report)
+}

@@ -1,0 +1,433 @@
+//! The `incline up` report: its types, how it is built from the processes'
+//! summaries and the bridge's timing file, and how it is printed.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
+use serde::Serialize;
+
+use crate::nodes::summary::{
+    AfterMotorsOffRecord, NodeSummary, Outcome, PhaseSpan, RtSummary, TakeoffRecord,
+    TouchdownRecord,
+};
+use crate::nodes::MotorPath;
+use crate::report::Analysis;
+use crate::scenario::ScenarioArg;
+
+use super::supervisor::End;
+use super::*;
+
+/// One process's death or misbehaviour (docs/design.md §6 `failures`).
+#[derive(Clone, Debug, Serialize)]
+pub struct Failure {
+    pub process: String,
+    /// Mission time at detection, s (negative: before the mission started).
+    pub at_s: f64,
+    pub what: String,
+    /// Upper bound: time since the supervisor last saw the process alive, ms.
+    pub detected_after_ms: f64,
+    /// Restarted by the restart policy and ready again (its start sent) this long
+    /// after the death was detected, ms; `None`: not restarted.
+    pub recovered_after_ms: Option<f64>,
+}
+
+/// One loop's line of `timing`, with its ratio to the timer baseline.
+#[derive(Clone, Debug, Serialize)]
+pub struct LoopTiming {
+    #[serde(flatten)]
+    pub summary: LoopSummary,
+    pub period_us: f64,
+    pub ratio_p50: f64,
+    pub ratio_p99: f64,
+    pub rt: RtSummary,
+}
+
+/// The timer probe of this run (docs/design.md §6: measured in the same run, same setting).
+#[derive(Clone, Debug, Serialize)]
+pub struct Baseline {
+    #[serde(flatten)]
+    pub wakeup_lateness_us: LatencySummary,
+    pub period_us: f64,
+    pub duration_s: f64,
+    pub rt: RtSummary,
+}
+
+/// Latency per hop (at its consumer) and end to end.
+#[derive(Clone, Debug, Serialize, Default)]
+pub struct Latencies {
+    pub imu: HopSummary,
+    pub mocap: HopSummary,
+    pub estimate: HopSummary,
+    pub motor_command: HopSummary,
+    /// Bridge: motor command published → SET_ACTUATOR_CONTROL_TARGET sent on UDP
+    /// (MAVLink path only; zero counts otherwise).
+    pub motor_command_to_udp: HopSummary,
+    /// Bridge ↔ autopilot TIMESYNC round trip.
+    pub timesync_rtt: LatencySummary,
+    /// Sensor (IMU) sample → motor command taken by the plant (on the MAVLink path:
+    /// → the stand-in's setpoint applied by the plant).
+    pub end_to_end: LatencySummary,
+}
+
+#[derive(Clone, Debug, Serialize, Default)]
+pub struct EstimatorFigures {
+    pub source: &'static str,
+    pub position_rms_m: f64,
+    pub velocity_rms_mps: f64,
+    pub attitude_rms_deg: f64,
+    pub tension_rms_n: f64,
+}
+
+/// The `incline up` report: the keys of `incline sim`'s report plus timing.
+#[derive(Clone, Debug, Serialize)]
+pub struct UpReport {
+    pub scenario: &'static str,
+    /// `mavlink` (controller → bridge → MAVLink → stand-in) or `shm`.
+    pub motor_path: &'static str,
+    /// Ready → stand-in armed in OFFBOARD, as the sim reported it, s.
+    pub autopilot_armed_after_s: Option<f64>,
+    pub success: bool,
+    pub landed: bool,
+    pub touchdown: Option<TouchdownRecord>,
+    pub after_motors_off: Option<AfterMotorsOffRecord>,
+    pub takeoff: Option<TakeoffRecord>,
+    pub min_tension_n: f64,
+    pub max_rotor_speed_radps: f64,
+    pub phases: Vec<PhaseSpan>,
+    pub estimator: EstimatorFigures,
+    pub analysis: Analysis,
+    pub abort_reason: Option<String>,
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+    /// How the run ended: finished, interrupted, failed, duration, timeout.
+    pub ended: &'static str,
+    pub prefix: String,
+    pub timing: BTreeMap<String, LoopTiming>,
+    pub baseline: Baseline,
+    pub latency_us: Latencies,
+    pub counters: BTreeMap<String, BTreeMap<String, u64>>,
+    pub failures: Vec<Failure>,
+    pub restarts: BTreeMap<String, u64>,
+    /// iceoryx2 files of the run still present after the cleanup (should be empty).
+    pub leftover_files: Vec<String>,
+    /// `--record`: the file, per-topic samples written and missed.
+    pub recording: Option<crate::recording::tap::RecordStats>,
+}
+
+/// What the report takes from the bridge's timing file (`BridgeReport`).
+#[derive(Clone, Debug, Default, serde::Deserialize)]
+#[serde(default)]
+pub(super) struct BridgeTiming {
+    motor_command_to_udp_send_us: HopSummary,
+    timesync_rtt_us: LatencySummary,
+    event_loop: LoopSummary,
+    /// Its top-level counters (every unsigned integer field).
+    #[serde(skip)]
+    counters: BTreeMap<String, u64>,
+}
+
+impl BridgeTiming {
+    pub(super) fn read(path: &Path) -> Option<BridgeTiming> {
+        let text = std::fs::read_to_string(path).ok()?;
+        let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+        let mut t: BridgeTiming = serde_json::from_value(v.clone()).ok()?;
+        if let Some(obj) = v.as_object() {
+            for (k, x) in obj {
+                if let Some(n) = x.as_u64() {
+                    t.counters.insert(k.clone(), n);
+                }
+            }
+            for group in ["io", "decode"] {
+                for (k, x) in obj
+                    .get(group)
+                    .and_then(|g| g.as_object())
+                    .into_iter()
+                    .flatten()
+                {
+                    if let Some(n) = x.as_u64() {
+                        t.counters.insert(format!("{group}_{k}"), n);
+                    }
+                }
+            }
+        }
+        Some(t)
+    }
+}
+
+/// Facts of the run the report needs besides the summaries.
+pub(super) struct RunFacts {
+    pub(super) end: End,
+    pub(super) prefix: String,
+    pub(super) motor_path: MotorPath,
+    pub(super) armed_after_s: Option<f64>,
+    pub(super) control_period_s: f64,
+    pub(super) restarts: BTreeMap<String, u64>,
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(super) fn build_report(
+    opts: &UpOptions,
+    run: RunFacts,
+    summaries: BTreeMap<&'static str, NodeSummary>,
+    bridge: Option<BridgeTiming>,
+    baseline: Baseline,
+    analysis: Analysis,
+    failures: Vec<Failure>,
+    leftovers: Vec<String>,
+    wall: Instant,
+) -> UpReport {
+    let outcome: Outcome = summaries
+        .get("sim")
+        .and_then(|s| s.outcome.clone())
+        .unwrap_or_default();
+    let errors = summaries
+        .get("sim")
+        .and_then(|s| s.estimator_errors.clone())
+        .unwrap_or_default();
+    let abort_reason = summaries
+        .get("controller")
+        .and_then(|s| s.abort_reason.clone());
+    let RunFacts {
+        end,
+        prefix,
+        motor_path,
+        armed_after_s,
+        control_period_s,
+        restarts,
+    } = run;
+    let ratio = |x: f64, b: f64| if b > 0.0 { x / b } else { 0.0 };
+    let mut timing: BTreeMap<String, LoopTiming> = summaries
+        .iter()
+        .map(|(name, s)| {
+            let l = s.timing.wakeup_lateness_us;
+            (
+                name.to_string(),
+                LoopTiming {
+                    summary: s.timing,
+                    period_us: s.period_us,
+                    ratio_p50: ratio(l.p50, baseline.wakeup_lateness_us.p50),
+                    ratio_p99: ratio(l.p99, baseline.wakeup_lateness_us.p99),
+                    rt: s.rt.clone(),
+                },
+            )
+        })
+        .collect();
+    if let Some(b) = &bridge {
+        let l = b.event_loop.wakeup_lateness_us;
+        let (fifo_priority, cpu) = if rt_off() {
+            (None, None)
+        } else {
+            (Some(BRIDGE_PRIORITY), Some(BRIDGE_CPU))
+        };
+        timing.insert(
+            BRIDGE.0.into(),
+            LoopTiming {
+                summary: b.event_loop,
+                period_us: control_period_s * 1e6,
+                ratio_p50: ratio(l.p50, baseline.wakeup_lateness_us.p50),
+                ratio_p99: ratio(l.p99, baseline.wakeup_lateness_us.p99),
+                rt: RtSummary {
+                    fifo_priority,
+                    cpu,
+                    dma_latency_held: fifo_priority.is_some(),
+                    memory_locked: false,
+                    spin_us: 0,
+                    warnings: Vec::new(),
+                },
+            },
+        );
+    }
+    let hop = |proc_name: &str, topic: &str| {
+        summaries
+            .get(proc_name)
+            .and_then(|s| s.hops.get(topic).copied())
+            .unwrap_or_default()
+    };
+    let latency_us = Latencies {
+        imu: hop("estimator", crate::topics::IMU),
+        mocap: hop("estimator", crate::topics::MOCAP),
+        estimate: hop("controller", crate::topics::ESTIMATE),
+        motor_command: hop("sim", crate::topics::MOTOR_COMMAND),
+        motor_command_to_udp: bridge
+            .as_ref()
+            .map(|b| b.motor_command_to_udp_send_us)
+            .unwrap_or_default(),
+        timesync_rtt: bridge
+            .as_ref()
+            .map(|b| b.timesync_rtt_us)
+            .unwrap_or_default(),
+        end_to_end: summaries
+            .get("sim")
+            .and_then(|s| s.end_to_end_us)
+            .unwrap_or_default(),
+    };
+    let landed = outcome.landed;
+    // A failure the restart policy recovered from does not fail the run.
+    let success = end == End::Finished
+        && failures.iter().all(|f| f.recovered_after_ms.is_some())
+        && abort_reason.is_none()
+        && (opts.scenario == ScenarioArg::Takeoff || landed)
+        && (opts.scenario == ScenarioArg::Landing
+            || outcome
+                .takeoff
+                .as_ref()
+                .is_some_and(|t| t.hovering && t.liftoff_time_s.is_some()));
+    UpReport {
+        scenario: opts.scenario.name(),
+        motor_path: motor_path.name(),
+        autopilot_armed_after_s: armed_after_s,
+        success,
+        landed,
+        touchdown: outcome.touchdown,
+        after_motors_off: outcome.after_motors_off,
+        takeoff: outcome.takeoff,
+        min_tension_n: outcome.min_tension_n,
+        max_rotor_speed_radps: outcome.max_rotor_speed_radps,
+        phases: {
+            let mut p = outcome.phases;
+            crate::report::name_failed_phases(&mut p, abort_reason.as_deref());
+            p
+        },
+        estimator: EstimatorFigures {
+            source: "estimator",
+            position_rms_m: errors.position_rms_m,
+            velocity_rms_mps: errors.velocity_rms_mps,
+            attitude_rms_deg: errors.attitude_rms_deg,
+            tension_rms_n: errors.tension_rms_n,
+        },
+        analysis,
+        abort_reason,
+        sim_time_s: outcome.sim_time_s,
+        wall_time_s: wall.elapsed().as_secs_f64(),
+        ended: end.name(),
+        prefix,
+        timing,
+        baseline,
+        latency_us,
+        counters: summaries
+            .iter()
+            .map(|(n, s)| (n.to_string(), s.counters.clone()))
+            .chain(bridge.map(|b| (BRIDGE.0.to_string(), b.counters)))
+            .collect(),
+        failures,
+        restarts: PROCESSES
+            .iter()
+            .chain((motor_path == MotorPath::Mavlink).then_some(&BRIDGE))
+            .map(|(n, _)| (n.to_string(), restarts.get(*n).copied().unwrap_or(0)))
+            .collect(),
+        leftover_files: leftovers,
+        recording: None,
+    }
+}
+
+/// The outcome and the timing table.
+pub fn print_report(r: &UpReport) {
+    println!(
+        "incline up: {} {} ({}, motor path {}), {:.2} s mission time, {:.1} s wall",
+        r.scenario,
+        if r.success { "SUCCEEDED" } else { "FAILED" },
+        r.ended,
+        r.motor_path,
+        r.sim_time_s,
+        r.wall_time_s
+    );
+    for f in &r.failures {
+        println!(
+            "  failure: {} (at {:.2} s, detected within {:.0} ms{})",
+            f.what,
+            f.at_s,
+            f.detected_after_ms,
+            f.recovered_after_ms
+                .map(|ms| format!(", restarted in {ms:.0} ms"))
+                .unwrap_or_default()
+        );
+    }
+    crate::report::print_outcome(
+        &r.phases,
+        r.touchdown.as_ref(),
+        r.after_motors_off.as_ref(),
+        r.takeoff.as_ref(),
+    );
+    println!(
+        "  min tension {:.3} N, max rotor speed {:.1} rad/s; estimator rms: position {:.2} mm, velocity {:.2} mm/s, attitude {:.3}°",
+        r.min_tension_n,
+        r.max_rotor_speed_radps,
+        r.estimator.position_rms_m * 1e3,
+        r.estimator.velocity_rms_mps * 1e3,
+        r.estimator.attitude_rms_deg
+    );
+    if let Some(a) = &r.abort_reason {
+        println!("  aborted: {a}");
+    }
+    let b = &r.baseline;
+    println!(
+        "timing (µs)            rate Hz   late p50     p99   p99.9     max  compute p50    p99  misses  ×base p50   p99"
+    );
+    for (name, t) in &r.timing {
+        let s = &t.summary;
+        let l = s.wakeup_lateness_us;
+        println!(
+            "  {:<18} {:>9.2} {:>10.1} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>6.1} {:>7} {:>10.2} {:>5.2}",
+            format!("{name} ({:.0} µs)", t.period_us),
+            s.rate_hz,
+            l.p50,
+            l.p99,
+            l.p999,
+            l.max,
+            s.compute_us.p50,
+            s.compute_us.p99,
+            s.deadline_misses,
+            t.ratio_p50,
+            t.ratio_p99
+        );
+    }
+    println!(
+        "  {:<18} {:>9} {:>10.1} {:>7.1} {:>7.1} {:>7.1}   (timer probe, FIFO {:?}, CPU {:?}, dma {}, spin {} µs)",
+        "baseline",
+        "",
+        b.wakeup_lateness_us.p50,
+        b.wakeup_lateness_us.p99,
+        b.wakeup_lateness_us.p999,
+        b.wakeup_lateness_us.max,
+        b.rt.fifo_priority,
+        b.rt.cpu,
+        b.rt.dma_latency_held,
+        b.rt.spin_us
+    );
+    println!("latency (µs)                          hop p50    p99   sample→here p50    p99");
+    let l = &r.latency_us;
+    for (name, h) in [
+        ("imu → estimator", &l.imu),
+        ("mocap → estimator", &l.mocap),
+        ("estimate → controller", &l.estimate),
+        ("motor command → sim", &l.motor_command),
+        ("motor command → UDP (bridge)", &l.motor_command_to_udp),
+    ] {
+        println!(
+            "  {:<34} {:>7.1} {:>6.1} {:>17.1} {:>6.1}",
+            name,
+            h.receive_minus_publish.p50,
+            h.receive_minus_publish.p99,
+            h.receive_minus_sample.p50,
+            h.receive_minus_sample.p99
+        );
+    }
+    println!(
+        "  end to end (IMU sample → plant)    p50 {:.1}  p99 {:.1}  max {:.1}",
+        l.end_to_end.p50, l.end_to_end.p99, l.end_to_end.max
+    );
+    if r.motor_path == "mavlink" {
+        println!(
+            "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
+            l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count
+        );
+    }
+    if let Some(rec) = &r.recording {
+        println!("  recording {}", rec.summary_line());
+    }
+    if !r.leftover_files.is_empty() {
+        println!("  WARNING: leftover iceoryx2 files: {:?}", r.leftover_files);
+    }
+}

@@ -1,0 +1,362 @@
+//! The supervisor of `incline up`: the spawned processes, their output lines,
+//! deaths and restarts, and the stop sequence.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use incline_runtime::ipc::cleanup_stale;
+use incline_runtime::rt::monotonic_ns;
+
+use super::*;
+
+pub(super) struct Proc {
+    pub(super) name: &'static str,
+    /// How it was started (a restart reuses them, plus `--resume`).
+    pub(super) bin: PathBuf,
+    pub(super) args: Vec<String>,
+    pub(super) child: Child,
+    pub(super) stdin: Option<ChildStdin>,
+    pub(super) summary_path: PathBuf,
+    /// The bridge: ready once this file exists; stopped with SIGTERM.
+    pub(super) ready_file: Option<PathBuf>,
+    pub(super) ready: bool,
+    pub(super) status: Option<ExitStatus>,
+    pub(super) seen_alive: Instant,
+    pub(super) stop_sent: bool,
+}
+
+pub(super) enum Line {
+    Text(usize, String),
+    Eof,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub(super) enum End {
+    Finished,
+    Interrupted,
+    Failed,
+    Duration,
+    Timeout,
+}
+
+impl End {
+    pub(super) fn name(self) -> &'static str {
+        match self {
+            End::Finished => "finished",
+            End::Interrupted => "interrupted",
+            End::Failed => "failed",
+            End::Duration => "duration",
+            End::Timeout => "timeout",
+        }
+    }
+}
+
+pub(super) struct Supervisor {
+    pub(super) procs: Vec<Proc>,
+    pub(super) lines: mpsc::Receiver<Line>,
+    pub(super) failures: Vec<Failure>,
+    pub(super) mission_start_ns: Option<u64>,
+    pub(super) done: bool,
+    /// The sim's `armed <s>`.
+    pub(super) armed_after_s: Option<f64>,
+    /// Output lines of (re)started processes.
+    pub(super) tx: mpsc::Sender<Line>,
+    pub(super) prefix: String,
+    /// The restart policy, restarts so far, and dead processes waiting for theirs.
+    pub(super) restartable: Vec<&'static str>,
+    pub(super) restarts: BTreeMap<String, u64>,
+    pub(super) pending_restart: Vec<usize>,
+    /// The run's `start` instant once sent.
+    pub(super) start_ns: Option<u64>,
+}
+
+pub(super) fn exit_description(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with code {c}"),
+        (None, Some(9)) => "was killed (SIGKILL)".into(),
+        (None, Some(s)) => format!("was killed by signal {s}"),
+        _ => "ended".into(),
+    }
+}
+
+impl Supervisor {
+    pub(super) fn mission_time_s(&self) -> f64 {
+        match self.mission_start_ns {
+            Some(t) => (monotonic_ns() as i64 - t as i64) as f64 * 1e-9,
+            None => 0.0,
+        }
+    }
+
+    /// Handles output lines and exits for up to `wait`; returns false when a process
+    /// died (not after a stop).
+    pub(super) fn poll(&mut self, wait: Duration) -> bool {
+        match self.lines.recv_timeout(wait) {
+            Ok(Line::Text(i, text)) => self.on_line(i, &text),
+            Ok(Line::Eof) | Err(_) => {}
+        }
+        while let Ok(l) = self.lines.try_recv() {
+            if let Line::Text(i, text) = l {
+                self.on_line(i, &text);
+            }
+        }
+        for p in &mut self.procs {
+            if !p.ready && p.ready_file.as_ref().is_some_and(|f| f.exists()) {
+                p.ready = true;
+            }
+        }
+        let mut healthy = true;
+        let now = Instant::now();
+        for i in 0..self.procs.len() {
+            let p = &mut self.procs[i];
+            if p.status.is_some() {
+                continue;
+            }
+            match p.child.try_wait() {
+                Ok(None) => p.seen_alive = now,
+                Ok(Some(st)) => {
+                    p.status = Some(st);
+                    if !p.stop_sent {
+                        healthy = false;
+                        let what = format!("{} {}", p.name, exit_description(&st));
+                        let after = now.duration_since(p.seen_alive).as_secs_f64() * 1e3;
+                        let name = p.name;
+                        eprintln!("incline up: process {what}");
+                        let at_s = self.mission_time_s();
+                        self.failures.push(Failure {
+                            process: name.into(),
+                            at_s,
+                            what,
+                            detected_after_ms: after,
+                            recovered_after_ms: None,
+                        });
+                        if self.start_ns.is_some() && self.restartable.contains(&name) {
+                            healthy = true;
+                            self.pending_restart.push(i);
+                        }
+                    }
+                }
+                Err(_) => {}
+            }
+        }
+        healthy
+    }
+
+    /// Restarts the dead processes the policy covers (see [`restart_policy`]): removes
+    /// their iceoryx2 remains, starts them with the same arguments plus `--resume`,
+    /// waits for `ready`, sends them the run's `start`. False when that fails or
+    /// another process died meanwhile.
+    pub(super) fn restart_pending(&mut self) -> bool {
+        while let Some(i) = self.pending_restart.pop() {
+            let detected = Instant::now();
+            let _ = cleanup_stale(&self.prefix);
+            let old = &self.procs[i];
+            let (name, bin, summary_path) = (old.name, old.bin.clone(), old.summary_path.clone());
+            let mut args = old.args.clone();
+            if !args.iter().any(|a| a == "--resume") {
+                args.push("--resume".into());
+            }
+            let p = match spawn(i, name, &bin, &args, summary_path, self.tx.clone()) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("incline up: restarting {name}: {e:#}");
+                    return false;
+                }
+            };
+            println!("incline up: restarting {name} (pid {})", p.child.id());
+            self.procs[i] = p;
+            let ready_by = detected + RESTART_READY_TIMEOUT;
+            while !self.procs[i].ready {
+                if !self.poll(POLL) {
+                    return false;
+                }
+                if self.procs[i].status.is_some() || Instant::now() > ready_by {
+                    eprintln!("incline up: restarted {name} did not become ready");
+                    return false;
+                }
+            }
+            if let (Some(start), Some(s)) = (self.start_ns, self.procs[i].stdin.as_mut()) {
+                let _ = writeln!(s, "start {start}").and_then(|_| s.flush());
+            }
+            let ms = detected.elapsed().as_secs_f64() * 1e3;
+            *self.restarts.entry(name.to_string()).or_insert(0) += 1;
+            if let Some(f) = self.failures.iter_mut().rev().find(|f| f.process == name) {
+                f.recovered_after_ms = Some(ms);
+            }
+            println!(
+                "incline up: {name} restarted and started {ms:.0} ms after its death was detected (t = {:.2} s)",
+                self.mission_time_s()
+            );
+        }
+        true
+    }
+
+    pub(super) fn on_line(&mut self, i: usize, text: &str) {
+        let name = self.procs[i].name;
+        let mut words = text.split_whitespace();
+        match words.next() {
+            Some("ready") => self.procs[i].ready = true,
+            Some("phase") => {
+                let phase = words.next().unwrap_or("?");
+                let t = words.next().unwrap_or("?");
+                println!("incline up: t = {t} s  phase {phase}");
+            }
+            Some("done") if name == "sim" => self.done = true,
+            Some("armed") if name == "sim" => {
+                let t = words
+                    .next()
+                    .and_then(|w| w.parse::<f64>().ok())
+                    .unwrap_or(0.0);
+                println!("incline up: autopilot stand-in armed in OFFBOARD {t:.2} s after ready");
+                self.armed_after_s = Some(t);
+            }
+            _ => println!("[{name}] {text}"),
+        }
+    }
+
+    pub(super) fn send(&mut self, line: &str) {
+        for p in &mut self.procs {
+            if let Some(s) = p.stdin.as_mut() {
+                let _ = writeln!(s, "{line}").and_then(|_| s.flush());
+            }
+        }
+    }
+
+    /// Asks every process to stop, waits, kills what is left.
+    pub(super) fn stop_all(&mut self) {
+        for p in &mut self.procs {
+            p.stop_sent = true;
+            if let Some(mut s) = p.stdin.take() {
+                let _ = writeln!(s, "stop").and_then(|_| s.flush());
+            } else if p.ready_file.is_some() && p.status.is_none() {
+                terminate(&p.child);
+            }
+        }
+        let deadline = Instant::now() + STOP_GRACE;
+        while Instant::now() < deadline && self.procs.iter().any(|p| p.status.is_none()) {
+            self.poll(POLL);
+        }
+        for p in &mut self.procs {
+            if p.status.is_none() {
+                let _ = p.child.kill();
+                p.status = p.child.wait().ok();
+                self.failures.push(Failure {
+                    process: p.name.into(),
+                    at_s: 0.0,
+                    what: format!(
+                        "{} did not stop within {} s; killed",
+                        p.name,
+                        STOP_GRACE.as_secs()
+                    ),
+                    detected_after_ms: STOP_GRACE.as_secs_f64() * 1e3,
+                    recovered_after_ms: None,
+                });
+            }
+        }
+    }
+}
+
+impl Drop for Supervisor {
+    /// Whatever happened (an error, a panic), no child outlives the launcher.
+    fn drop(&mut self) {
+        for p in &mut self.procs {
+            if p.status.is_none() {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+            }
+        }
+    }
+}
+
+extern "C" {
+    // From the C library every Rust program on Linux links (kill(2)).
+    fn kill(pid: i32, sig: i32) -> i32;
+}
+
+/// SIGTERM to a child that is not reaped yet (so the pid is still ours).
+pub(super) fn terminate(child: &Child) {
+    // SAFETY: kill(2) has no memory preconditions; the pid is an unreaped child.
+    unsafe {
+        kill(child.id() as i32, 15);
+    }
+}
+
+/// Spawns the bridge (no stdin/stdout protocol: ready file, SIGTERM, exit status).
+pub(super) fn spawn_bridge(
+    bin: &Path,
+    args: &[String],
+    ready_file: PathBuf,
+    timing_path: PathBuf,
+) -> anyhow::Result<Proc> {
+    use std::os::unix::process::CommandExt;
+    let child = Command::new(bin)
+        .args(args)
+        .process_group(0)
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting bridge ({})", bin.display()))?;
+    Ok(Proc {
+        name: BRIDGE.0,
+        bin: bin.to_path_buf(),
+        args: args.to_vec(),
+        child,
+        stdin: None,
+        summary_path: timing_path,
+        ready_file: Some(ready_file),
+        ready: false,
+        status: None,
+        seen_alive: Instant::now(),
+        stop_sent: false,
+    })
+}
+
+pub(super) fn spawn(
+    idx: usize,
+    name: &'static str,
+    bin: &Path,
+    args: &[String],
+    summary_path: PathBuf,
+    tx: mpsc::Sender<Line>,
+) -> anyhow::Result<Proc> {
+    use std::os::unix::process::CommandExt;
+    let mut child = Command::new(bin)
+        .args(args)
+        .process_group(0)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting {name} ({})", bin.display()))?;
+    let stdout = child.stdout.take().context("child stdout")?;
+    std::thread::Builder::new()
+        .name(format!("{name}-out"))
+        .spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(Line::Text(idx, line)).is_err() {
+                    return;
+                }
+            }
+            let _ = tx.send(Line::Eof);
+        })?;
+    Ok(Proc {
+        name,
+        bin: bin.to_path_buf(),
+        args: args.to_vec(),
+        stdin: child.stdin.take(),
+        child,
+        summary_path,
+        ready_file: None,
+        ready: false,
+        status: None,
+        seen_alive: Instant::now(),
+        stop_sent: false,
+    })
+}

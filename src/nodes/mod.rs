@@ -1,0 +1,29 @@
+//! The process bodies of `incline up`, one file each, and what they share:
+//! - [`sim`]: `incline-sim`, the plant in real time, with [`autopilot_socket`];
+//! - [`estimator`]: `incline-estimator`, the ESKF woken by its inputs;
+//! - [`controller`]: `incline-controller`, the 500 Hz law;
+//! - [`bridge`]: `incline-bridge`, motor commands to MAVLink and back;
+//! - [`lifecycle`]: arguments, launcher commands, parent watch, exit codes;
+//! - [`summary`]: the JSON each process leaves the launcher at exit.
+//!
+//! Protocol with the launcher, over the child's pipes:
+//! - the child prints `ready` on stdout once its ports exist;
+//! - the launcher writes `start <CLOCK_MONOTONIC ns>` on stdin: the sim's clock
+//!   origin (warm-up begins there, the mission `sim.estimator_warmup_s` later);
+//! - `stop`, end of stdin, SIGINT or SIGTERM: leave the loop, write the summary, exit;
+//! - the sim prints `phase <name> <t_s>`, `done <t_s>`, and `armed <s>` (MAVLink path);
+//! - each child asks for SIGTERM when the launcher dies (PR_SET_PDEATHSIG).
+
+pub mod autopilot_socket;
+pub mod bridge;
+pub mod controller;
+pub mod estimator;
+pub mod lifecycle;
+mod mavlink_io;
+pub mod sim;
+pub mod summary;
+
+pub use lifecycle::{
+    announce, die_with_parent, exit_code, finish_hlog, mission_start_ns, start_hlog, step_ns,
+    warmup_steps, LauncherCommands, MotorPath, NodeArgs, NodeError,
+};

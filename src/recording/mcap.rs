@@ -1,0 +1,195 @@
+//! The MCAP writer: one channel per topic, JSON messages with a JSON Schema per
+//! channel (Foxglove, the `mcap` CLI and Python's `mcap` open it). `log_time` is when
+//! the recorder got the message, `publish_time` the header's publish time. It knows
+//! nothing of the simulation: the sim recorder and the shm tap both feed it.
+
+use crate::config::Config;
+use nalgebra::Vector3;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::Path;
+
+use super::schema::{to_json, Recordable};
+
+/// Why a recording could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("mcap: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("{path}: {source}")]
+    Create {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("landing analysis: {0}")]
+    Analysis(#[from] incline_controller::analysis::AnalysisError),
+}
+
+/// An MCAP file being written: one channel per topic, added on its first message.
+pub struct Recorder<W: Write + Seek> {
+    writer: mcap::Writer<W>,
+    /// (topic, channel id, next sequence number); a handful of topics: linear search.
+    channels: Vec<(&'static str, u16, u32)>,
+    buf: Vec<u8>,
+}
+
+impl<W: Write + Seek> std::fmt::Debug for Recorder<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder")
+            .field("channels", &self.channels)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Recorder<BufWriter<File>> {
+    /// Creates (truncates) the file at `path`.
+    pub fn create(path: &Path) -> Result<Self, RecordError> {
+        let file = File::create(path).map_err(|source| RecordError::Create {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::new(BufWriter::new(file))
+    }
+}
+
+impl<W: Write + Seek> Recorder<W> {
+    /// Starts an MCAP stream on `w` (zstd-compressed chunks, profile "").
+    pub fn new(w: W) -> Result<Self, RecordError> {
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .library(concat!("incline ", env!("CARGO_PKG_VERSION")));
+        Ok(Recorder {
+            writer: opts.create(w)?,
+            channels: Vec::with_capacity(16),
+            buf: Vec::with_capacity(2048),
+        })
+    }
+
+    /// Writes `msg` on its default topic, received at `log_time_ns`.
+    pub fn write<T: Recordable>(&mut self, log_time_ns: u64, msg: &T) -> Result<(), RecordError> {
+        self.write_on(T::TOPIC, log_time_ns, msg)
+    }
+
+    /// Writes `msg` on `topic`; a topic keeps the type of its first message.
+    pub fn write_on<T: Recordable>(
+        &mut self,
+        topic: &'static str,
+        log_time_ns: u64,
+        msg: &T,
+    ) -> Result<(), RecordError> {
+        let idx = match self.channels.iter().position(|c| c.0 == topic) {
+            Some(i) => i,
+            None => {
+                let schema =
+                    self.writer
+                        .add_schema(T::SCHEMA_NAME, "jsonschema", &T::json_schema())?;
+                let id = self
+                    .writer
+                    .add_channel(schema, topic, "json", &BTreeMap::new())?;
+                self.channels.push((topic, id, 0));
+                self.channels.len() - 1
+            }
+        };
+        let (_, channel_id, seq) = &mut self.channels[idx];
+        *seq += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: *channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: msg.header().publish_time_ns,
+        };
+        to_json(msg, &mut self.buf);
+        self.writer.write_to_known_channel(&header, &self.buf)?;
+        Ok(())
+    }
+
+    /// A metadata record (e.g. the vehicle parameters the plots need).
+    pub fn metadata(&mut self, name: &str, entries: &[(&str, String)]) -> Result<(), RecordError> {
+        let metadata = entries
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
+        self.writer.write_metadata(&mcap::records::Metadata {
+            name: name.to_string(),
+            metadata,
+        })?;
+        Ok(())
+    }
+
+    /// Writes the summary and footer; returns the sink.
+    pub fn finish(mut self) -> Result<W, RecordError> {
+        self.writer.finish()?;
+        Ok(self.writer.into_inner())
+    }
+}
+
+/// Metadata record holding the vehicle and tether parameters of a recording.
+pub const METADATA_NAME: &str = "incline.params";
+
+/// The parameters of a run that the plot reads, as [`METADATA_NAME`] entries (the
+/// recorder adds `time_origin_ns`).
+pub fn run_metadata(
+    cfg: &Config,
+    a: &incline_controller::analysis::LandingAnalysis,
+) -> Vec<(&'static str, String)> {
+    let v3 = |v: Vector3<f64>| format!("[{}, {}, {}]", v.x, v.y, v.z);
+    vec![
+        ("thrust_coeff", cfg.vehicle.thrust_coeff.to_string()),
+        ("mass_kg", cfg.vehicle.mass_kg.to_string()),
+        ("tether_length_m", cfg.tether.length_m.to_string()),
+        ("slope_tilt_deg", cfg.slope.tilt_deg.to_string()),
+        ("anchor_world_m", v3(a.anchor_world_m)),
+        ("phi_star_deg", a.phi_rad.to_degrees().to_string()),
+        ("theta_a_star_deg", a.theta_a_rad.to_degrees().to_string()),
+        ("control_period_s", cfg.sim.control_period_s.to_string()),
+        ("seed", cfg.sim.seed.to_string()),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recording::schema::PhaseChange;
+    use incline_runtime::msg::{Header, MocapPose};
+
+    fn json(v: &[u8]) -> serde_json::Value {
+        serde_json::from_slice(v).expect("valid JSON")
+    }
+
+    #[test]
+    fn recorder_writes_a_readable_mcap_with_one_channel_per_topic() {
+        let mut rec = Recorder::new(std::io::Cursor::new(Vec::new())).unwrap();
+        for k in 1..=3u64 {
+            let m = MocapPose {
+                header: Header {
+                    sample_time_ns: k * 1000,
+                    publish_time_ns: k * 1000 + 5,
+                    seq: k,
+                },
+                ..Default::default()
+            };
+            rec.write(k * 1000 + 7, &m).unwrap();
+        }
+        rec.write(9, &PhaseChange::default()).unwrap();
+        let bytes = rec.finish().unwrap().into_inner();
+        let msgs: Vec<_> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .collect();
+        assert_eq!(msgs.len(), 4);
+        let mocap: Vec<_> = msgs
+            .iter()
+            .filter(|m| m.channel.topic == "/mocap")
+            .collect();
+        assert_eq!(mocap.len(), 3);
+        assert_eq!(mocap[1].log_time, 2007);
+        assert_eq!(mocap[1].publish_time, 2005);
+        let schema = mocap[0].channel.schema.as_ref().unwrap();
+        assert_eq!(schema.name, "incline::MocapPose/v1");
+        assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(mocap[0].channel.message_encoding, "json");
+        assert_eq!(json(&mocap[2].data)["header"]["seq"], 3);
+    }
+}
