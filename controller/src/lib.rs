@@ -25,5 +25,6 @@ pub mod reference;
 pub mod tethered;
 
 pub use mission::{
-    ControlOutput, Controller, ControllerParams, LandingParams, Phase, Scenario, VehicleState,
+    ControlOutput, Controller, ControllerParams, LandingParams, Phase, Scenario, UnknownScenario,
+    VehicleState,
 };

@@ -188,6 +188,18 @@ pub enum Scenario {
 }
 
 impl Scenario {
+    /// Every scenario, in declaration order.
+    pub const ALL: [Scenario; 3] = [Scenario::Landing, Scenario::Takeoff, Scenario::Full];
+
+    /// The configuration / command-line name: "landing", "takeoff", "full".
+    pub fn name(self) -> &'static str {
+        match self {
+            Scenario::Landing => "landing",
+            Scenario::Takeoff => "takeoff",
+            Scenario::Full => "full",
+        }
+    }
+
     /// The phase the mission starts in.
     pub fn initial_phase(self) -> Phase {
         match self {
@@ -200,6 +212,27 @@ impl Scenario {
     /// Whether the vehicle is in the air (rotors at hover speed) when it starts.
     pub fn starts_flying(self) -> bool {
         self != Scenario::Takeoff
+    }
+}
+
+/// A scenario name that is none of [`Scenario::ALL`]'s.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown scenario `{0}`: expected one of landing, takeoff, full")]
+pub struct UnknownScenario(pub String);
+
+impl std::str::FromStr for Scenario {
+    type Err = UnknownScenario;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Scenario::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| UnknownScenario(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for Scenario {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -1164,6 +1197,19 @@ mod tests {
         }
         assert_eq!(Phase::from_index(0), None);
         assert_eq!(Phase::from_index(Phase::ALL.len() as u8 + 1), None);
+    }
+
+    #[test]
+    fn every_scenario_round_trips_through_its_name() {
+        for s in Scenario::ALL {
+            assert_eq!(s.name().parse::<Scenario>(), Ok(s));
+            assert_eq!(s.to_string(), s.name());
+        }
+        let e = "land".parse::<Scenario>().unwrap_err().to_string();
+        assert!(
+            e.contains("`land`") && e.contains("landing, takeoff, full"),
+            "{e}"
+        );
     }
 
     fn landing_controller() -> Controller {
