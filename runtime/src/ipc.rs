@@ -36,11 +36,11 @@ use iceoryx2::prelude::{
     NodeBuilder, NodeName, SemanticString, ServiceName, SignalHandlingMode, ZeroCopySend,
 };
 
+use crate::clock::monotonic_ns;
 use crate::msg::{
     ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
-    StateEstimate, WireType,
+    StateEstimate, Topic, WireType,
 };
-use crate::rt::monotonic_ns;
 
 /// Where iceoryx2 0.10 (Linux) keeps node monitors, node details and service
 /// descriptions (subdirectories `nodes/` and `services/`, plus event sockets).
@@ -436,6 +436,47 @@ impl Context {
             .open_or_create()
             .map_err(|e| svc_err(format!("event: {e:?}")))?;
         Ok((full, pubsub, event))
+    }
+
+    /// A publisher on a typed topic (see [`crate::msg::topics`]) with
+    /// [`TopicConfig::default`]: the message type comes from the topic.
+    pub fn publisher_for<T: Message>(&self, topic: Topic<T>) -> Result<Publisher<T>, IpcError> {
+        self.publisher_with(topic.name(), &TopicConfig::default())
+    }
+
+    pub fn publisher_for_with<T: Message>(
+        &self,
+        topic: Topic<T>,
+        cfg: &TopicConfig,
+    ) -> Result<Publisher<T>, IpcError> {
+        self.publisher_with(topic.name(), cfg)
+    }
+
+    /// A subscriber on a typed topic, stale `stale_after` after the newest sample.
+    pub fn subscriber_for<T: Message>(
+        &self,
+        topic: Topic<T>,
+        stale_after: Duration,
+    ) -> Result<Subscriber<T>, IpcError> {
+        self.subscriber_with(topic.name(), stale_after, &TopicConfig::default())
+    }
+
+    pub fn subscriber_for_with<T: Message>(
+        &self,
+        topic: Topic<T>,
+        stale_after: Duration,
+        cfg: &TopicConfig,
+    ) -> Result<Subscriber<T>, IpcError> {
+        self.subscriber_with(topic.name(), stale_after, cfg)
+    }
+
+    /// [`Context::passive_subscriber`] on a typed topic.
+    pub fn passive_subscriber_for<T: Message>(
+        &self,
+        topic: Topic<T>,
+        stale_after: Duration,
+    ) -> Result<Subscriber<T>, IpcError> {
+        self.passive_subscriber(topic.name(), stale_after)
     }
 
     /// A publisher on `topic` with [`TopicConfig::default`].

@@ -8,12 +8,19 @@
 
 pub mod model;
 pub mod msg;
+pub mod params;
 
+pub use params::ParamError;
+
+#[cfg(feature = "ipc")]
+pub mod clock;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 #[cfg(feature = "ipc")]
 pub mod offload;
 #[cfg(feature = "ipc")]
 pub mod rt;
+#[cfg(feature = "ipc")]
+pub mod sched;
 #[cfg(feature = "ipc")]
 pub mod stats;

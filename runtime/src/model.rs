@@ -208,51 +208,7 @@ pub fn theta_a(world_from_anchor: &Matrix3<f64>, z_r_world: &Vector3<f64>) -> f6
     (-x).atan2(-z)
 }
 
-/// A parameter outside its documented range: `key` is the field's name within its
-/// section (the configuration loader prefixes the section).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{key}: {reason}")]
-pub struct ParamError {
-    pub key: String,
-    pub reason: String,
-}
-
-impl ParamError {
-    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self {
-            key: key.into(),
-            reason: reason.into(),
-        }
-    }
-    /// The same error one level down: `section.key`.
-    pub fn within(self, section: &str) -> Self {
-        Self {
-            key: format!("{section}.{}", self.key),
-            reason: self.reason,
-        }
-    }
-}
-
-/// Checks `lo <= v <= hi` (and finiteness) for the field `key`.
-pub fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ParamError> {
-    if v.is_finite() && v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(ParamError::new(key, format!("{v} is outside [{lo}, {hi}]")))
-    }
-}
-
-/// Checks `v > 0` (and finiteness) for the field `key`.
-pub fn check_positive(key: &str, v: f64) -> Result<(), ParamError> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(ParamError::new(
-            key,
-            format!("{v} must be a finite number > 0"),
-        ))
-    }
-}
+pub use crate::params::{check_positive, check_range, ParamError};
 
 impl VehicleParams {
     pub fn validate(&self) -> Result<(), ParamError> {

@@ -147,6 +147,115 @@ pub struct LinkStatus {
     pub frames_received: u64,
 }
 
+/// A topic's name with the message type it carries, like the `# TOPICS` line of a PX4
+/// `.msg` file: the one home of every topic name (see [`topics`]). The name is checked
+/// when the constant is built (non-empty ASCII letters, digits, `_`, `-`, `.`), so a bad
+/// name is a compile error.
+pub struct Topic<T> {
+    name: &'static str,
+    _msg: core::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> Topic<T> {
+    /// Panics (at compile time for a `const`) on an invalid name.
+    pub const fn new(name: &'static str) -> Self {
+        assert!(
+            topic_name_ok(name),
+            "topic names are non-empty [A-Za-z0-9_.-]"
+        );
+        Self {
+            name,
+            _msg: core::marker::PhantomData,
+        }
+    }
+
+    /// The name under the run's prefix (`"{prefix}/{name}"` in shared memory).
+    pub const fn name(&self) -> &'static str {
+        self.name
+    }
+}
+
+const fn topic_name_ok(name: &str) -> bool {
+    let b = name.as_bytes();
+    if b.is_empty() {
+        return false;
+    }
+    let mut i = 0;
+    while i < b.len() {
+        let c = b[i];
+        if !(c.is_ascii_alphanumeric() || c == b'_' || c == b'-' || c == b'.') {
+            return false;
+        }
+        i += 1;
+    }
+    true
+}
+
+// Manual impls: no bounds on `T` (the type is only a marker).
+impl<T> Clone for Topic<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Topic<T> {}
+impl<T> PartialEq for Topic<T> {
+    fn eq(&self, other: &Self) -> bool {
+        self.name == other.name
+    }
+}
+impl<T> Eq for Topic<T> {}
+impl<T> core::fmt::Debug for Topic<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Topic<{}>({:?})", core::any::type_name::<T>(), self.name)
+    }
+}
+impl<T> core::fmt::Display for Topic<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name)
+    }
+}
+impl<T> AsRef<str> for Topic<T> {
+    fn as_ref(&self) -> &str {
+        self.name
+    }
+}
+
+/// Every topic of an incline run (publisher → subscribers, rate).
+pub mod topics {
+    use super::*;
+
+    /// Sim's motion capture → estimator, bridge (ATT_POS_MOCAP), recorder; 120 Hz.
+    pub const MOCAP: Topic<MocapPose> = Topic::new("mocap");
+    /// IMU samples the estimator runs on (sim's IMU, or the bridge's with
+    /// `--imu-topic imu`); 1 kHz.
+    pub const IMU: Topic<ImuSample> = Topic::new("imu");
+    /// IMU decoded by the bridge from the autopilot's HIGHRES_IMU when the sim's IMU
+    /// drives the estimator (recorded, compared).
+    pub const IMU_AUTOPILOT: Topic<ImuSample> = Topic::new("imu_autopilot");
+    /// Estimator → controller, recorder; at IMU rate.
+    pub const ESTIMATE: Topic<StateEstimate> = Topic::new("estimate");
+    /// Controller → bridge (and sim without a bridge); 500 Hz.
+    pub const MOTOR_COMMAND: Topic<MotorCommand> = Topic::new("motor_command");
+    /// Controller → recorder: the reference behind each command; 500 Hz.
+    pub const CONTROLLER_STATUS: Topic<ControllerStatus> = Topic::new("controller_status");
+    /// Sim → recorder, launcher: what the plant did; at physics rate.
+    pub const GROUND_TRUTH: Topic<GroundTruth> = Topic::new("ground_truth");
+    /// Bridge → recorder, launcher: the autopilot link; 10 Hz and on change.
+    pub const LINK_STATUS: Topic<LinkStatus> = Topic::new("link_status");
+
+    /// Every name above, for tools that list or tap all topics.
+    pub const NAMES: [&str; 8] = [
+        MOCAP.name(),
+        IMU.name(),
+        IMU_AUTOPILOT.name(),
+        ESTIMATE.name(),
+        MOTOR_COMMAND.name(),
+        CONTROLLER_STATUS.name(),
+        GROUND_TRUTH.name(),
+        LINK_STATUS.name(),
+    ];
+}
+
 macro_rules! wire {
     ($t:ty, $name:literal) => {
         impl WireType for $t {
@@ -206,6 +315,27 @@ mod tests {
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
         assert_eq!(size_of::<ControllerStatus>(), 24 + 10 * 8 + 8);
         assert_eq!(align_of::<StateEstimate>(), 8);
+    }
+
+    #[test]
+    fn topic_names_are_unique_and_match_the_constants() {
+        for (i, a) in topics::NAMES.iter().enumerate() {
+            assert!(topic_name_ok(a), "{a}");
+            for b in &topics::NAMES[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        assert_eq!(topics::IMU.name(), "imu");
+        assert_eq!(topics::IMU_AUTOPILOT.to_string(), "imu_autopilot");
+        assert_ne!(topics::IMU, topics::IMU_AUTOPILOT);
+    }
+
+    #[test]
+    fn bad_topic_names_are_refused() {
+        for bad in ["", "a b", "a/b", "ü"] {
+            assert!(!topic_name_ok(bad), "{bad:?}");
+            assert!(std::panic::catch_unwind(|| Topic::<ImuSample>::new(bad)).is_err());
+        }
     }
 
     #[test]

@@ -19,42 +19,10 @@ use thread_priority::{
     ThreadSchedulePolicy,
 };
 
+pub use crate::clock::{monotonic_ns, sleep_until_ns, Tick};
 use crate::ipc::{IpcError, Message, Subscriber};
+pub use crate::sched::{demote_current_thread, pin_to_cpu};
 use crate::stats::{LatencySummary, LoopStats};
-
-/// CLOCK_MONOTONIC now, ns. The one clock of every incline timestamp (SPEC §5).
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: ts is a valid timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so no drift), resuming
-/// after signals.
-pub fn sleep_until_ns(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    loop {
-        // SAFETY: ts is valid; the remainder pointer may be null with TIMER_ABSTIME.
-        let rc = unsafe {
-            libc::clock_nanosleep(
-                libc::CLOCK_MONOTONIC,
-                libc::TIMER_ABSTIME,
-                &ts,
-                std::ptr::null_mut(),
-            )
-        };
-        if rc != libc::EINTR {
-            return;
-        }
-    }
-}
 
 /// How a real-time thread wants to run. Each field degrades separately: whatever the
 /// OS refuses is reported in [`RtReport::warnings`] and the loop runs without it.
@@ -209,50 +177,6 @@ fn set_fifo(priority: u8) -> Result<(), String> {
     Ok(())
 }
 
-/// Puts the calling thread back on the normal scheduler (SCHED_OTHER, nice 0) and
-/// lets it run on every CPU: for helper threads (log writers, recorders) spawned by a
-/// real-time thread, which inherit its FIFO priority and pinning.
-pub fn demote_current_thread() -> Result<(), String> {
-    // SAFETY: sched_param and cpu_set_t are plain data; SCHED_OTHER needs priority 0.
-    unsafe {
-        let param = libc::sched_param { sched_priority: 0 };
-        if libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) != 0 {
-            return Err(format!(
-                "sched_setscheduler: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        let cpus = libc::sysconf(libc::_SC_NPROCESSORS_ONLN).max(1) as usize;
-        for cpu in 0..cpus.min(8 * std::mem::size_of::<libc::cpu_set_t>()) {
-            libc::CPU_SET(cpu, &mut set);
-        }
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(format!(
-                "sched_setaffinity: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-    }
-    Ok(())
-}
-
-/// Pins the calling thread to `cpu`.
-pub fn pin_to_cpu(cpu: usize) -> Result<(), std::io::Error> {
-    // SAFETY: cpu_set_t is plain data; CPU_SET checks nothing, so bound `cpu` first.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if cpu >= 8 * std::mem::size_of::<libc::cpu_set_t>() {
-            return Err(std::io::Error::from_raw_os_error(libc::EINVAL));
-        }
-        libc::CPU_SET(cpu, &mut set);
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-    }
-    Ok(())
-}
-
 fn lock_memory() -> Result<(), std::io::Error> {
     // SAFETY: mlockall has no memory-safety preconditions.
     if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
@@ -288,22 +212,6 @@ impl DmaLatencyGuard {
         file.write_all(&0i32.to_ne_bytes())?;
         Ok(Self { _file: file })
     }
-}
-
-/// One wake-up of a [`PeriodicLoop`].
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct Tick {
-    /// The deadline this tick serves, ns (CLOCK_MONOTONIC).
-    pub deadline_ns: u64,
-    /// When the loop got the CPU back, ns.
-    pub woke_ns: u64,
-    /// `woke_ns − deadline_ns`, always below one period (see `missed`).
-    pub lateness_ns: u64,
-    /// Deadlines skipped before this one because the loop was more than a period late
-    /// (no burst catch-up).
-    pub missed: u64,
-    /// Index of this tick, 0-based, counting served deadlines only.
-    pub index: u64,
 }
 
 /// A fixed-rate loop on absolute deadlines: sleep with clock_nanosleep(TIMER_ABSTIME)

@@ -20,8 +20,8 @@ use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
+use crate::clock::Tick;
 use crate::msg::Header;
-use crate::rt::Tick;
 
 /// Lowest and highest value the histograms track, ns, and their precision.
 pub const HIST_LOWEST_NS: u64 = 1;
@@ -431,7 +431,7 @@ impl IntervalLogSink {
             .name("hlog-writer".into())
             .spawn(move || {
                 // Off the real-time path even when spawned by a FIFO thread.
-                let _ = crate::rt::demote_current_thread();
+                let _ = crate::sched::demote_current_thread();
                 self.run(file)
             })
     }

@@ -453,3 +453,31 @@ fn subscriber_follows_a_publisher_that_was_killed_and_restarted() {
         (vec![std::process::id()], vec![])
     );
 }
+
+#[test]
+fn a_typed_topic_reaches_the_same_service_as_its_name() {
+    use incline_runtime::msg::topics;
+    watchdog("typed", 60);
+    let prefix = test_prefix("typed");
+    let ctx = Context::new(&prefix).unwrap();
+    let mut publ = ctx.publisher_for(topics::MOTOR_COMMAND).unwrap();
+    // A string-named subscriber on the same name sees the typed publisher's samples.
+    let mut by_name = ctx
+        .subscriber::<MotorCommand>(topics::MOTOR_COMMAND.name(), Duration::MAX)
+        .unwrap();
+    let mut typed = ctx
+        .subscriber_for(topics::MOTOR_COMMAND, Duration::MAX)
+        .unwrap();
+    let mut other = ctx
+        .passive_subscriber_for(topics::CONTROLLER_STATUS, Duration::MAX)
+        .unwrap();
+    assert_eq!(publ.service(), format!("{prefix}/motor_command"));
+    publ.publish(cmd(5.0, 0)).unwrap();
+    assert_eq!(typed.wait(WAIT).unwrap(), 1);
+    assert_eq!(by_name.wait(WAIT).unwrap(), 1);
+    assert_eq!(
+        typed.latest().unwrap().unwrap().msg.rotor_speed_radps[0],
+        5.0
+    );
+    assert_eq!(other.drain().unwrap(), 0, "another topic stays empty");
+}
