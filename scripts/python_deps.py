@@ -3,7 +3,8 @@ import importlib.util
 import subprocess
 import sys
 
-NEEDED = {"pymavlink": "pymavlink==2.4.50", "mcap": "mcap==1.6.0"}
+NEEDED = {"pymavlink": "pymavlink==2.4.50", "mcap": "mcap==1.6.0",
+          "websockets": "websockets==17.4", "foxglove_schemas_protobuf": "foxglove-schemas-protobuf==0.4.0"}
 
 missing = [spec for mod, spec in NEEDED.items() if importlib.util.find_spec(mod) is None]
 if missing:
