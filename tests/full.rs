@@ -43,6 +43,7 @@ fn full_maneuver_runs_every_phase_in_order_on_the_defaults() {
     assert!(a.slide_m < 1e-3 && !a.lifted);
     let k = r.takeoff.as_ref().unwrap();
     assert!(k.hovering && k.final_position_error_m < 0.01);
+    assert_eq!(r.controller_rejected_nonfinite, 0);
 }
 
 #[test]
@@ -63,6 +64,7 @@ fn full_maneuver_succeeds_on_tilts_0_to_60_at_three_azimuths() {
                 t.position_error_m < 0.01 && t.attitude_error_deg < 1.0,
                 "tilt {tilt} az {az}: {t:?}"
             );
+            assert_eq!(r.controller_rejected_nonfinite, 0, "tilt {tilt} az {az}");
         }
     }
 }

@@ -64,6 +64,10 @@ fn assert_landed_within_bounds(r: &Report, what: &str, min_tension_n: f64) {
         r.min_tension_n
     );
     assert!(r.abort_reason.is_none());
+    assert_eq!(
+        r.controller_rejected_nonfinite, 0,
+        "{what}: the controller produced non-finite commands"
+    );
 }
 
 #[test]
@@ -93,6 +97,7 @@ fn lands_without_friction_with_the_estimator_in_the_loop() {
         assert!(t.position_error_m < 0.01 && t.attitude_error_deg < 1.0 && t.speed_mps < 0.05);
         let a = r.after_motors_off.as_ref().unwrap();
         assert!(!a.lifted && a.slide_m < 5e-3, "seed {seed}: {a:?}");
+        assert_eq!(r.controller_rejected_nonfinite, 0, "seed {seed}");
     }
 }
 
@@ -150,6 +155,7 @@ fn takes_off_from_the_slope_into_a_tethered_hover() {
     assert!(t.final_speed_mps < 0.01);
     assert!(t.final_theta_a_error_deg < 1.0);
     assert!(r.min_tension_n > 0.5, "tension {}", r.min_tension_n);
+    assert_eq!(r.controller_rejected_nonfinite, 0);
     let names: Vec<_> = r.phases.iter().map(|p| p.name.as_str()).collect();
     assert_eq!(
         names,
@@ -233,4 +239,5 @@ fn takes_off_on_the_true_state_too() {
     .unwrap();
     assert!(r.success, "{r:#?}");
     assert!(r.takeoff.as_ref().unwrap().final_position_error_m < 0.005);
+    assert_eq!(r.controller_rejected_nonfinite, 0);
 }

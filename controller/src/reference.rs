@@ -3,7 +3,7 @@
 //! and a feasibility check (tension, thrust, rotor limits) run before it flies.
 
 use crate::tethered::{nominal_setpoint, FlatReference, TetherModel};
-use nalgebra::{Rotation3, Vector2, Vector3, Vector4};
+use nalgebra::{Matrix3, Vector2, Vector3, Vector4};
 
 /// A flat output y = [φ, δ, ϑ_A, ψ_R], rad.
 pub type FlatOutput = Vector4<f64>;
@@ -28,6 +28,28 @@ fn angle_diff(a: f64, b: f64) -> f64 {
         d - std::f64::consts::TAU
     } else {
         d
+    }
+}
+
+/// The rotation vector (axis · angle) of a rotation matrix, finite for every
+/// orthonormal input: the angle is `atan2(|v|, (tr − 1)/2)` with `v` the vee of the
+/// skew part, so rounding that puts `(tr − 1)/2` above 1 (which makes an `acos` NaN)
+/// only costs precision at the last bit. Angles up to π − ε.
+pub fn rotation_vector(r: &Matrix3<f64>) -> Vector3<f64> {
+    let v = 0.5
+        * Vector3::new(
+            r[(2, 1)] - r[(1, 2)],
+            r[(0, 2)] - r[(2, 0)],
+            r[(1, 0)] - r[(0, 1)],
+        );
+    let sin = v.norm();
+    let cos = 0.5 * (r[(0, 0)] + r[(1, 1)] + r[(2, 2)] - 1.0);
+    let angle = sin.atan2(cos);
+    if sin < 1e-12 {
+        // θ / sin θ → 1.
+        v
+    } else {
+        v * (angle / sin)
     }
 }
 
@@ -77,10 +99,8 @@ impl Spline {
                 nominal_setpoint(model, &self.flat_sample(t_s - h)),
                 nominal_setpoint(model, &self.flat_sample(t_s + h)),
             ) {
-                let rel = Rotation3::from_matrix_unchecked(
-                    a.world_from_body.transpose() * b.world_from_body,
-                );
-                r.rate_body_radps = rel.scaled_axis() / (2.0 * h);
+                let rel = a.world_from_body.transpose() * b.world_from_body;
+                r.rate_body_radps = rotation_vector(&rel) / (2.0 * h);
             }
         }
         r
@@ -268,6 +288,50 @@ mod tests {
             ),
             "{fast:?}"
         );
+    }
+
+    #[test]
+    fn rotation_vector_is_finite_where_an_unclamped_acos_is_not() {
+        use nalgebra::Rotation3;
+        for w in [
+            Vector3::new(0.3, -0.2, 0.9),
+            Vector3::new(1e-4, 2e-5, -3e-4),
+            Vector3::new(0.0, 2.5, 0.0),
+            Vector3::new(1e-9, 0.0, 0.0),
+        ] {
+            let r = Rotation3::from_scaled_axis(w).into_inner();
+            let got = rotation_vector(&r);
+            assert!((got - w).norm() < 1e-9 * (1.0 + w.norm()), "{w} -> {got}");
+        }
+        // An identity perturbed by rounding: trace just above 3.
+        let mut r = Matrix3::identity();
+        r[(0, 0)] += 4e-16;
+        r[(1, 1)] += 4e-16;
+        assert!(
+            (0.5 * (r.trace() - 1.0)) > 1.0,
+            "the test hits the acos domain edge"
+        );
+        let got = rotation_vector(&r);
+        assert!(
+            got.iter().all(|v| v.is_finite()) && got.norm() < 1e-12,
+            "{got}"
+        );
+    }
+
+    #[test]
+    fn every_sample_of_a_landing_spline_is_finite() {
+        let start = Vector4::new(35f64.to_radians(), 0.0, 15.2f64.to_radians(), 0.785);
+        let end = Vector4::new(-21.3f64.to_radians(), 0.0, 30f64.to_radians(), 0.785);
+        let s = Spline::new(start, end, 8.0);
+        let m = model();
+        for i in 0..=4000 {
+            let r = s.sample(&m, i as f64 * 2e-3);
+            assert!(
+                r.rate_body_radps.iter().all(|v| v.is_finite()),
+                "t = {}",
+                i as f64 * 2e-3
+            );
+        }
     }
 
     #[test]

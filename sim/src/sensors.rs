@@ -88,22 +88,15 @@ impl Default for SensorParams {
     }
 }
 
-/// An invalid [`SensorParams`] field: `key` is the field name.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("invalid sensor parameter `{key}`: {reason}")]
-pub struct SensorParamsError {
-    pub key: &'static str,
-    pub reason: String,
-}
+/// An invalid [`SensorParams`] field: `key` is the field name (the runtime's one
+/// parameter-error type).
+pub use incline_runtime::model::ParamError as SensorParamsError;
 
 fn check(ok: bool, key: &'static str, reason: &str) -> Result<(), SensorParamsError> {
     if ok {
         Ok(())
     } else {
-        Err(SensorParamsError {
-            key,
-            reason: reason.to_string(),
-        })
+        Err(SensorParamsError::new(key, reason))
     }
 }
 
