@@ -1,16 +1,22 @@
-//! The 15-state error-state Kalman filter: nominal state, IMU propagation, mocap
-//! correction, and the fixed-size history used for latency compensation.
+//! The 15-state error-state Kalman filter: nominal state, IMU integration, covariance
+//! propagation over a chunk of IMU steps, mocap correction, and the IMU buffer of the
+//! delayed horizon.
 //!
-//! Error state `δx = [δp, δv, δθ, δb_g, δb_a]` with the attitude error on the right
-//! (body frame): `R_true = R̂ Exp(δθ)`. The IMU measures `ω_m = ω + b_g + n_g` and the
-//! specific force `a_m = Rᵀ(p̈ + g z_W) + b_a + n_a`.
+//! - Error state `δx = [δp, δv, δθ, δb_g, δb_a]`, attitude error on the right (body
+//!   frame): `R_true = R̂ Exp(δθ)`.
+//! - IMU model: `ω_m = ω + b_g + n_g`, `a_m = Rᵀ(p̈ + g z_W) + b_a + n_a`.
+//! - [`Transition`]: the error transition Φ of several IMU steps, kept as its nine
+//!   non-trivial 3×3 blocks; `Φ P Φᵀ` is then block-sparse (≈ 2 k multiply-adds
+//!   instead of 2 × 15³).
+//! - [`correct_pose`]: the update in square-root form, `W = L⁻¹ H P` with `S = L Lᵀ`,
+//!   `δx = Wᵀ L⁻¹ r`, `P ← P − Wᵀ W` (symmetric by construction).
 
 use incline_runtime::model::GRAVITY_MPS2;
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 pub(crate) type Mat15 = SMatrix<f64, 15, 15>;
 type Mat6 = SMatrix<f64, 6, 6>;
-type Mat15x6 = SMatrix<f64, 15, 6>;
+type Mat6x15 = SMatrix<f64, 6, 15>;
 type Vec6 = SVector<f64, 6>;
 
 /// Error-state indices.
@@ -20,7 +26,8 @@ pub(crate) const ITH: usize = 6;
 pub(crate) const IBG: usize = 9;
 pub(crate) const IBA: usize = 12;
 
-/// IMU samples of history kept for delayed measurements (128 ms at 500 Hz).
+/// IMU samples buffered behind the newest one for delayed measurements (128 ms at
+/// 500 Hz): mocap frames captured before the oldest are dropped as too old.
 pub const HISTORY_CAPACITY: usize = 64;
 
 /// The nominal (full) state.
@@ -68,18 +75,24 @@ pub(crate) struct FilterState {
     pub cov: Mat15,
 }
 
-/// Propagates `s` over `dt_s` with the IMU sample `u` (held over the interval).
-pub(crate) fn propagate(s: &FilterState, u: &ImuInput, dt_s: f64, q: &ProcessNoise) -> FilterState {
-    if dt_s <= 0.0 {
-        return *s;
-    }
-    let x = &s.x;
+/// What one integration step needs for the error transition.
+struct StepTerms {
+    /// Attitude at mid-interval.
+    r_mid: Matrix3<f64>,
+    /// Bias-corrected specific force, body.
+    f_body: Vector3<f64>,
+    /// Rotation of the step, `Exp(ω dt)`.
+    dq: UnitQuaternion<f64>,
+}
+
+/// Integrates the nominal state over `dt_s` with `u` held (mid-interval attitude for
+/// the specific force: second order in the rotation).
+fn integrate(x: &Nominal, u: &ImuInput, dt_s: f64) -> (Nominal, StepTerms) {
     let omega = u.gyro_body_radps - x.gyro_bias_radps;
     let f_body = u.accel_body_mps2 - x.accel_bias_mps2;
-    let dq = UnitQuaternion::from_scaled_axis(omega * dt_s);
-    // Mid-interval attitude for the specific force (second order in the rotation).
-    let q_mid = x.world_from_body * UnitQuaternion::from_scaled_axis(omega * (0.5 * dt_s));
-    let r_mid = q_mid.to_rotation_matrix().into_inner();
+    let half = UnitQuaternion::from_scaled_axis(omega * (0.5 * dt_s));
+    let dq = half * half;
+    let r_mid = (x.world_from_body * half).to_rotation_matrix().into_inner();
     let acc_world = r_mid * f_body - Vector3::z() * GRAVITY_MPS2;
     let next = Nominal {
         pos_world_m: x.pos_world_m + x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s),
@@ -88,27 +101,124 @@ pub(crate) fn propagate(s: &FilterState, u: &ImuInput, dt_s: f64, q: &ProcessNoi
         gyro_bias_radps: x.gyro_bias_radps,
         accel_bias_mps2: x.accel_bias_mps2,
     };
+    (next, StepTerms { r_mid, f_body, dq })
+}
 
-    // Error-state transition Φ (first order, exact rotation block).
-    let mut phi = Mat15::identity();
-    let i3 = Matrix3::identity();
-    phi.fixed_view_mut::<3, 3>(IP, IV).copy_from(&(i3 * dt_s));
-    phi.fixed_view_mut::<3, 3>(IV, ITH)
-        .copy_from(&(-r_mid * f_body.cross_matrix() * dt_s));
-    phi.fixed_view_mut::<3, 3>(IV, IBA)
-        .copy_from(&(-r_mid * dt_s));
-    phi.fixed_view_mut::<3, 3>(ITH, ITH)
-        .copy_from(&dq.to_rotation_matrix().into_inner().transpose());
-    phi.fixed_view_mut::<3, 3>(ITH, IBG)
-        .copy_from(&(-i3 * dt_s));
-    let mut cov = phi * s.cov * phi.transpose();
-    for k in 0..3 {
-        cov[(IV + k, IV + k)] += q.accel_psd * dt_s;
-        cov[(ITH + k, ITH + k)] += q.gyro_psd * dt_s;
-        cov[(IBG + k, IBG + k)] += q.gyro_walk_psd * dt_s;
-        cov[(IBA + k, IBA + k)] += q.accel_walk_psd * dt_s;
+/// The nominal state integrated over `dt_s` (the output predictor's step).
+pub(crate) fn integrate_nominal(x: &Nominal, u: &ImuInput, dt_s: f64) -> Nominal {
+    if dt_s <= 0.0 {
+        return *x;
     }
-    FilterState { x: next, cov }
+    integrate(x, u, dt_s).0
+}
+
+/// Error transition Φ over a chunk of IMU steps (first order per step, exact
+/// rotation block). Its block rows are
+/// `p: [I, T I, Φ_pθ, Φ_pg, Φ_pa]`, `v: [0, I, Φ_vθ, Φ_vg, Φ_va]`,
+/// `θ: [0, 0, Φ_θθ, Φ_θg, 0]`, and identity for both biases.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Transition {
+    /// T: integrated time of the chunk, s.
+    pub dt_s: f64,
+    p_th: Matrix3<f64>,
+    p_bg: Matrix3<f64>,
+    p_ba: Matrix3<f64>,
+    v_th: Matrix3<f64>,
+    v_bg: Matrix3<f64>,
+    v_ba: Matrix3<f64>,
+    th_th: Matrix3<f64>,
+    th_bg: Matrix3<f64>,
+}
+
+impl Transition {
+    pub fn identity() -> Self {
+        let z = Matrix3::zeros();
+        Self {
+            dt_s: 0.0,
+            p_th: z,
+            p_bg: z,
+            p_ba: z,
+            v_th: z,
+            v_bg: z,
+            v_ba: z,
+            th_th: Matrix3::identity(),
+            th_bg: z,
+        }
+    }
+
+    /// Φ ← Φ_k Φ with one step's `Φ_k`: `Φ_pv = I dt`, `Φ_vθ = −R_mid [f]× dt`,
+    /// `Φ_va = −R_mid dt`, `Φ_θθ = Exp(ω dt)ᵀ`, `Φ_θg = −I dt`.
+    fn step(&mut self, t: &StepTerms, dt_s: f64) {
+        // The p row takes the old v row.
+        self.p_th += self.v_th * dt_s;
+        self.p_bg += self.v_bg * dt_s;
+        self.p_ba += self.v_ba * dt_s;
+        self.dt_s += dt_s;
+        // The v row takes the old θ and b_a rows.
+        let v_theta = -(t.r_mid * t.f_body.cross_matrix()) * dt_s;
+        self.v_th += v_theta * self.th_th;
+        self.v_bg += v_theta * self.th_bg;
+        self.v_ba -= t.r_mid * dt_s;
+        // The θ row takes the old θ and b_g rows.
+        let rd_t = t.dq.to_rotation_matrix().into_inner().transpose();
+        self.th_th = rd_t * self.th_th;
+        self.th_bg = rd_t * self.th_bg;
+        for k in 0..3 {
+            self.th_bg[(k, k)] -= dt_s;
+        }
+    }
+
+    /// Φ X, touching only the non-trivial blocks.
+    fn left_mul(&self, x: &Mat15) -> Mat15 {
+        let mut out = *x;
+        let p = x.fixed_rows::<3>(IP);
+        let v = x.fixed_rows::<3>(IV);
+        let th = x.fixed_rows::<3>(ITH);
+        let bg = x.fixed_rows::<3>(IBG);
+        let ba = x.fixed_rows::<3>(IBA);
+        let m_p = p + v * self.dt_s + self.p_th * th + self.p_bg * bg + self.p_ba * ba;
+        let m_v = v + self.v_th * th + self.v_bg * bg + self.v_ba * ba;
+        let m_th = self.th_th * th + self.th_bg * bg;
+        out.fixed_rows_mut::<3>(IP).copy_from(&m_p);
+        out.fixed_rows_mut::<3>(IV).copy_from(&m_v);
+        out.fixed_rows_mut::<3>(ITH).copy_from(&m_th);
+        out
+    }
+
+    /// `P ← Φ P Φᵀ + Q(T)`, with the white noises integrated over the chunk
+    /// (velocity noise also into the position block: `q T³/3`, `q T²/2`).
+    pub fn propagate_cov(&self, cov: &mut Mat15, q: &ProcessNoise) {
+        let phi_p = self.left_mul(cov);
+        let mut next = self.left_mul(&phi_p.transpose());
+        next = (next + next.transpose()) * 0.5;
+        let t = self.dt_s;
+        for k in 0..3 {
+            next[(IP + k, IP + k)] += q.accel_psd * t * t * t / 3.0;
+            let pv = q.accel_psd * t * t * 0.5;
+            next[(IP + k, IV + k)] += pv;
+            next[(IV + k, IP + k)] += pv;
+            next[(IV + k, IV + k)] += q.accel_psd * t;
+            next[(ITH + k, ITH + k)] += q.gyro_psd * t;
+            next[(IBG + k, IBG + k)] += q.gyro_walk_psd * t;
+            next[(IBA + k, IBA + k)] += q.accel_walk_psd * t;
+        }
+        *cov = next;
+    }
+}
+
+/// Propagates `s` over `dt_s` with the IMU sample `u` (held over the interval): one
+/// step of [`Transition`].
+#[cfg(test)]
+pub(crate) fn propagate(s: &FilterState, u: &ImuInput, dt_s: f64, q: &ProcessNoise) -> FilterState {
+    if dt_s <= 0.0 {
+        return *s;
+    }
+    let (x, terms) = integrate(&s.x, u, dt_s);
+    let mut tr = Transition::identity();
+    tr.step(&terms, dt_s);
+    let mut cov = s.cov;
+    tr.propagate_cov(&mut cov, q);
+    FilterState { x, cov }
 }
 
 /// The selected rows of a 6-dof pose measurement: δp and δθ.
@@ -135,16 +245,15 @@ pub(crate) fn correct_pose(
     let dth = (s.x.world_from_body.inverse() * world_from_body).scaled_axis();
     let r = Vec6::new(dp.x, dp.y, dp.z, dth.x, dth.y, dth.z);
 
-    // P Hᵀ is the 6 selected columns of P; H P Hᵀ the selected block.
-    let mut pht = Mat15x6::zeros();
-    for (j, &c) in MEAS_IDX.iter().enumerate() {
-        pht.set_column(j, &s.cov.column(c));
-    }
+    // H P: the δp and δθ rows of P; S = H P Hᵀ + R its selected columns.
+    let mut hp = Mat6x15::zeros();
+    hp.fixed_rows_mut::<3>(0)
+        .copy_from(&s.cov.fixed_rows::<3>(IP));
+    hp.fixed_rows_mut::<3>(3)
+        .copy_from(&s.cov.fixed_rows::<3>(ITH));
     let mut innov_cov = Mat6::zeros();
-    for (i, &row) in MEAS_IDX.iter().enumerate() {
-        for j in 0..6 {
-            innov_cov[(i, j)] = pht[(row, j)];
-        }
+    for (j, &c) in MEAS_IDX.iter().enumerate() {
+        innov_cov.set_column(j, &hp.column(c));
     }
     for k in 0..3 {
         innov_cov[(k, k)] += meas_var.0;
@@ -153,29 +262,16 @@ pub(crate) fn correct_pose(
     let Some(chol) = innov_cov.cholesky() else {
         return Correction::Singular;
     };
-    let s_inv_r = chol.solve(&r);
-    let chi2 = r.dot(&s_inv_r);
+    let l = chol.l();
+    let (Some(w), Some(y)) = (l.solve_lower_triangular(&hp), l.solve_lower_triangular(&r)) else {
+        return Correction::Singular;
+    };
+    let chi2 = y.norm_squared();
     if !(chi2.is_finite() && chi2 <= gate_chi2) {
         return Correction::Gated { chi2 };
     }
-    let gain = pht * chol.inverse();
-    let dx = gain * r;
-
-    // Joseph form: P = (I − K H) P (I − K H)ᵀ + K R Kᵀ.
-    let mut i_kh = Mat15::identity();
-    for (j, &c) in MEAS_IDX.iter().enumerate() {
-        for row in 0..15 {
-            i_kh[(row, c)] -= gain[(row, j)];
-        }
-    }
-    let mut k_r_kt = Mat15::zeros();
-    for j in 0..6 {
-        let var = if j < 3 { meas_var.0 } else { meas_var.1 };
-        let col = gain.column(j);
-        k_r_kt += col * col.transpose() * var;
-    }
-    let cov = i_kh * s.cov * i_kh.transpose() + k_r_kt;
-    s.cov = (cov + cov.transpose()) * 0.5;
+    let dx = w.tr_mul(&y);
+    s.cov -= w.tr_mul(&w);
 
     let x = &mut s.x;
     x.pos_world_m += dx.fixed_rows::<3>(IP);
@@ -186,28 +282,27 @@ pub(crate) fn correct_pose(
     Correction::Applied { chi2 }
 }
 
-/// One history node: the filter state at `time_ns`, reached from the previous node by
-/// integrating `imu` over `dt_s`.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct Node {
+/// One buffered IMU sample: it covers `(start_ns, time_ns]` (the start is the
+/// previous sample's time, or later when a gap was clamped).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct ImuStep {
+    pub start_ns: u64,
     pub time_ns: u64,
-    pub state: FilterState,
     pub imu: ImuInput,
-    pub dt_s: f64,
 }
 
-/// Fixed-capacity ring of history nodes, oldest first; allocated once.
+/// Fixed-capacity ring of IMU steps, oldest first (inline, no allocation).
 #[derive(Clone, Debug)]
-pub(crate) struct History {
-    nodes: Box<[Node]>,
+pub(crate) struct ImuRing {
+    steps: [ImuStep; HISTORY_CAPACITY],
     head: usize,
     len: usize,
 }
 
-impl History {
-    pub fn new(fill: Node) -> Self {
+impl ImuRing {
+    pub fn new() -> Self {
         Self {
-            nodes: vec![fill; HISTORY_CAPACITY].into_boxed_slice(),
+            steps: [ImuStep::default(); HISTORY_CAPACITY],
             head: 0,
             len: 0,
         }
@@ -219,32 +314,82 @@ impl History {
     pub fn len(&self) -> usize {
         self.len
     }
-    fn slot(&self, i: usize) -> usize {
-        (self.head + i) % HISTORY_CAPACITY
+    pub fn is_full(&self) -> bool {
+        self.len == HISTORY_CAPACITY
     }
-    /// The i-th node, 0 = oldest.
-    pub fn get(&self, i: usize) -> &Node {
-        &self.nodes[self.slot(i)]
+    /// The i-th step, 0 = oldest.
+    pub fn get(&self, i: usize) -> &ImuStep {
+        &self.steps[(self.head + i) % HISTORY_CAPACITY]
     }
-    pub fn get_mut(&mut self, i: usize) -> &mut Node {
-        let s = self.slot(i);
-        &mut self.nodes[s]
+    /// Appends a step; the oldest is overwritten when full (callers advance first).
+    pub fn push(&mut self, step: ImuStep) {
+        if self.is_full() {
+            self.pop_front();
+        }
+        self.steps[(self.head + self.len) % HISTORY_CAPACITY] = step;
+        self.len += 1;
     }
-    pub fn newest(&self) -> Option<&Node> {
-        (self.len > 0).then(|| self.get(self.len - 1))
-    }
-    pub fn push(&mut self, node: Node) {
-        if self.len == HISTORY_CAPACITY {
+    pub fn pop_front(&mut self) {
+        if self.len > 0 {
             self.head = (self.head + 1) % HISTORY_CAPACITY;
             self.len -= 1;
         }
-        let s = self.slot(self.len);
-        self.nodes[s] = node;
-        self.len += 1;
     }
-    /// Index of the newest node with `time_ns <= t_ns`.
-    pub fn newest_at_or_before(&self, t_ns: u64) -> Option<usize> {
-        (0..self.len).rev().find(|&i| self.get(i).time_ns <= t_ns)
+}
+
+/// The filter on the delayed horizon: its state at `time_ns`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Delayed {
+    pub state: FilterState,
+    pub time_ns: u64,
+}
+
+impl Delayed {
+    /// Integrates the nominal state through the buffered steps from `time_ns` to
+    /// `target_ns` (no later than the newest step), propagates the covariance once
+    /// over the chunk, and drops the steps wholly behind the new horizon.
+    pub fn advance(&mut self, ring: &mut ImuRing, target_ns: u64, q: &ProcessNoise) {
+        if target_ns <= self.time_ns {
+            return;
+        }
+        let mut tr = Transition::identity();
+        let mut x = self.state.x;
+        for i in 0..ring.len() {
+            let st = ring.get(i);
+            let lo = st.start_ns.max(self.time_ns);
+            let hi = st.time_ns.min(target_ns);
+            if hi > lo {
+                let dt_s = (hi - lo) as f64 * 1e-9;
+                let (next, terms) = integrate(&x, &st.imu, dt_s);
+                tr.step(&terms, dt_s);
+                x = next;
+            }
+            if st.time_ns >= target_ns {
+                break;
+            }
+        }
+        self.state.x = x;
+        if tr.dt_s > 0.0 {
+            tr.propagate_cov(&mut self.state.cov, q);
+        }
+        self.time_ns = target_ns;
+        while ring.len() > 0 && ring.get(0).time_ns <= self.time_ns {
+            ring.pop_front();
+        }
+    }
+
+    /// The output predictor's state at the newest buffered step: the delayed nominal
+    /// state integrated forward through the buffer (nominal only, no covariance).
+    pub fn predict_to_newest(&self, ring: &ImuRing) -> Nominal {
+        let mut x = self.state.x;
+        for i in 0..ring.len() {
+            let st = ring.get(i);
+            let lo = st.start_ns.max(self.time_ns);
+            if st.time_ns > lo {
+                x = integrate_nominal(&x, &st.imu, (st.time_ns - lo) as f64 * 1e-9);
+            }
+        }
+        x
     }
 }
 

@@ -3,8 +3,8 @@
 //! comparison mode, and derives the tether outputs.
 
 use crate::eskf::{
-    correct_pose, propagate, Correction, FilterState, History, ImuInput, Mat15, Node, Nominal,
-    ProcessNoise, IBA, IBG, IP, ITH, IV,
+    correct_pose, integrate_nominal, Correction, Delayed, FilterState, ImuInput, ImuRing, ImuStep,
+    Mat15, Nominal, ProcessNoise, IBA, IBG, IP, ITH, IV,
 };
 use crate::params::{EstimatorMode, EstimatorParams, ParamsError, TetherModel};
 use crate::tether::{link_state, tension_from_forces, TautDetector};
@@ -61,7 +61,13 @@ pub struct Estimator {
     noise: ProcessNoise,
     meas_var: (f64, f64),
     init_cov: Mat15,
-    history: History,
+    /// The filter on the delayed horizon (nominal state and covariance).
+    delayed: Delayed,
+    /// IMU samples after the delayed horizon, up to the newest.
+    ring: ImuRing,
+    /// Output predictor: the nominal state at `output_time_ns` (the newest IMU sample).
+    output: Nominal,
+    output_time_ns: u64,
     initialized: bool,
     pending: Option<Pose>,
     diff: DiffState,
@@ -76,6 +82,10 @@ pub struct Estimator {
     taut: TautDetector,
     counters: EstimatorCounters,
 }
+
+/// IMU steps the delayed horizon moves up by when the buffer is full (no mocap for
+/// [`crate::HISTORY_CAPACITY`] samples).
+const ADVANCE_ON_FULL: usize = 16;
 
 fn finite3(v: &[f64; 3]) -> bool {
     v.iter().all(|x| x.is_finite())
@@ -118,15 +128,6 @@ impl Estimator {
             init_cov[(IBA + k, IBA + k)] = p.init_accel_bias_sigma_mps2.powi(2);
         }
         let rest = Nominal::at_pose(Vector3::zeros(), UnitQuaternion::identity());
-        let fill = Node {
-            time_ns: 0,
-            state: FilterState {
-                x: rest,
-                cov: init_cov,
-            },
-            imu: ImuInput::default(),
-            dt_s: 0.0,
-        };
         Ok(Self {
             params: params.clone(),
             tether,
@@ -136,7 +137,16 @@ impl Estimator {
                 p.mocap_att_noise_deg.to_radians().powi(2),
             ),
             init_cov,
-            history: History::new(fill),
+            delayed: Delayed {
+                state: FilterState {
+                    x: rest,
+                    cov: init_cov,
+                },
+                time_ns: 0,
+            },
+            ring: ImuRing::new(),
+            output: rest,
+            output_time_ns: 0,
             initialized: false,
             pending: None,
             diff: DiffState {
@@ -213,7 +223,7 @@ impl Estimator {
         let t = imu.header.sample_time_ns;
         let prev_t = self.last_imu.map(|(pt, _)| pt);
         let newest_state_t = match self.params.mode {
-            EstimatorMode::Eskf if self.initialized => self.history.newest().map(|n| n.time_ns),
+            EstimatorMode::Eskf if self.initialized => Some(self.output_time_ns),
             _ => None,
         };
         if prev_t.is_some_and(|pt| t <= pt) || newest_state_t.is_some_and(|nt| t <= nt) {
@@ -231,18 +241,20 @@ impl Estimator {
         }
         let dt_s = match self.params.mode {
             EstimatorMode::Eskf => {
-                let newest = *self
-                    .history
-                    .newest()
-                    .expect("initialized history is never empty");
-                let dt_s = self.clamped_dt((t - newest.time_ns) as f64 * 1e-9);
-                let state = propagate(&newest.state, &u, dt_s, &self.noise);
-                self.history.push(Node {
+                let span_ns = self.clamped_span_ns(t - self.output_time_ns);
+                if self.ring.is_full() {
+                    // Long without mocap: move the horizon up by a chunk.
+                    let target = self.ring.get(ADVANCE_ON_FULL - 1).time_ns;
+                    self.delayed.advance(&mut self.ring, target, &self.noise);
+                }
+                self.ring.push(ImuStep {
+                    start_ns: t - span_ns,
                     time_ns: t,
-                    state,
                     imu: u,
-                    dt_s,
                 });
+                let dt_s = span_ns as f64 * 1e-9;
+                self.output = integrate_nominal(&self.output, &u, dt_s);
+                self.output_time_ns = t;
                 if let Some(p) = self.pending {
                     if p.time_ns <= t {
                         self.pending = None;
@@ -303,6 +315,16 @@ impl Estimator {
         }
     }
 
+    /// An IMU interval, clamped to `max_imu_dt_s` (counted), ns.
+    fn clamped_span_ns(&mut self, span_ns: u64) -> u64 {
+        if span_ns as f64 * 1e-9 > self.params.max_imu_dt_s {
+            self.counters.imu_gaps_clamped += 1;
+            (self.params.max_imu_dt_s * 1e9).round() as u64
+        } else {
+            span_ns
+        }
+    }
+
     fn clamped_dt(&mut self, dt_s: f64) -> f64 {
         if dt_s > self.params.max_imu_dt_s {
             self.counters.imu_gaps_clamped += 1;
@@ -317,72 +339,51 @@ impl Estimator {
         let mut x = Nominal::at_pose(pose.pos_world_m, pose.world_from_body);
         x.gyro_bias_radps = gyro_bias;
         x.accel_bias_mps2 = accel_bias;
-        self.history.clear();
-        self.history.push(Node {
-            time_ns: pose.time_ns,
+        self.delayed = Delayed {
             state: FilterState {
                 x,
                 cov: self.init_cov,
             },
-            imu: ImuInput::default(),
-            dt_s: 0.0,
-        });
+            time_ns: pose.time_ns,
+        };
+        self.ring.clear();
+        self.output = x;
+        self.output_time_ns = pose.time_ns;
         self.pending = None;
         self.consecutive_gated = 0;
         self.last_correction_ns = Some(pose.time_ns);
     }
 
-    /// Applies a frame at its capture time inside the history, then re-propagates
-    /// the newer nodes with their stored IMU samples.
+    /// Applies a frame at its capture time: the delayed horizon moves up to it, the
+    /// frame corrects the filter there, and the output predictor re-integrates the
+    /// buffered IMU samples from it to the newest one (nominal state only).
     fn apply_delayed(&mut self, pose: &Pose) {
-        let Some(j) = self.history.newest_at_or_before(pose.time_ns) else {
+        if pose.time_ns < self.delayed.time_ns {
             self.counters.too_old += 1;
             return;
-        };
-        let last = self.history.len() - 1;
-        let node_j = *self.history.get(j);
-        if j == last && node_j.time_ns < pose.time_ns {
+        }
+        if pose.time_ns > self.output_time_ns {
             // Captured after the newest IMU sample: wait for the next one.
             self.pending = Some(*pose);
             return;
         }
-        let (mut state, split) = if node_j.time_ns == pose.time_ns {
-            (node_j.state, None)
-        } else {
-            let next = *self.history.get(j + 1);
-            let dt1 = ((pose.time_ns - node_j.time_ns) as f64 * 1e-9).min(next.dt_s);
-            (
-                propagate(&node_j.state, &next.imu, dt1, &self.noise),
-                Some(next.dt_s - dt1),
-            )
-        };
-        if !self.correct(&mut state, pose) {
-            return;
-        }
-        let first_stale = match split {
-            None => {
-                self.history.get_mut(j).state = state;
-                j + 1
-            }
-            Some(dt2) => {
-                let node = self.history.get_mut(j + 1);
-                node.state = propagate(&state, &node.imu, dt2, &self.noise);
-                j + 2
-            }
-        };
-        for k in first_stale..=last {
-            let prev = self.history.get(k - 1).state;
-            let node = self.history.get_mut(k);
-            node.state = propagate(&prev, &node.imu, node.dt_s, &self.noise);
+        self.delayed
+            .advance(&mut self.ring, pose.time_ns, &self.noise);
+        let mut state = self.delayed.state;
+        if self.correct(&mut state, pose) {
+            self.delayed.state = state;
+            self.output = self.delayed.predict_to_newest(&self.ring);
         }
     }
 
     /// Applies a frame to the newest state as if it had no latency (comparison only).
     fn apply_at_newest(&mut self, pose: &Pose) {
-        let last = self.history.len() - 1;
-        let mut state = self.history.get(last).state;
+        self.delayed
+            .advance(&mut self.ring, self.output_time_ns, &self.noise);
+        let mut state = self.delayed.state;
         if self.correct(&mut state, pose) {
-            self.history.get_mut(last).state = state;
+            self.delayed.state = state;
+            self.output = state.x;
         }
     }
 
@@ -409,7 +410,7 @@ impl Estimator {
                 self.consecutive_gated += 1;
                 if self.consecutive_gated >= self.params.max_consecutive_gated {
                     // The camera has disagreed for too long: trust it, keep the biases.
-                    let x = self.history.newest().map(|n| n.state.x).unwrap_or(state.x);
+                    let x = self.output;
                     self.reinitialize(pose, x.gyro_bias_radps, x.accel_bias_mps2);
                     self.counters.resets += 1;
                 }
@@ -444,7 +445,7 @@ impl Estimator {
     /// The current nominal state.
     fn nominal(&self) -> Nominal {
         match self.params.mode {
-            EstimatorMode::Eskf => self.history.newest().map_or(self.diff.x, |n| n.state.x),
+            EstimatorMode::Eskf => self.output,
             EstimatorMode::Differentiation => self.diff.x,
         }
     }
@@ -479,7 +480,7 @@ impl Estimator {
     pub fn time_ns(&self) -> Option<u64> {
         match (self.last_imu, self.params.mode) {
             (Some((t, _)), _) => Some(t),
-            (None, EstimatorMode::Eskf) => self.history.newest().map(|n| n.time_ns),
+            (None, EstimatorMode::Eskf) => self.initialized.then_some(self.output_time_ns),
             (None, EstimatorMode::Differentiation) => self.last_mocap_ns,
         }
     }
@@ -502,9 +503,9 @@ impl Estimator {
         let mut covariance_diag = [0.0; 15];
         match self.params.mode {
             EstimatorMode::Eskf => {
-                if let Some(n) = self.history.newest() {
+                if self.initialized {
                     for (k, c) in covariance_diag.iter_mut().enumerate() {
-                        *c = n.state.cov[(k, k)];
+                        *c = self.delayed.state.cov[(k, k)];
                     }
                 }
             }
