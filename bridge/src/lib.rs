@@ -15,6 +15,7 @@
 //! Everything but [`transport`] takes time (ns, any monotonic clock) as an argument.
 
 pub mod codec;
+pub mod dds;
 pub mod link;
 pub mod map;
 pub mod standin;
