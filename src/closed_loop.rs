@@ -73,7 +73,7 @@ pub fn run(
     let period = substeps as f64 * dt;
 
     let mut report = Report {
-        scenario: crate::scenario::name(scenario),
+        scenario: scenario.name(),
         seed: cfg.sim.seed,
         analysis: Analysis::from(&truth),
         estimator: EstimatorReport {

@@ -1,8 +1,7 @@
-//! The configuration file (TOML) with `--set key=value` overrides (SPEC §6).
-//!
-//! Every section is a typed parameter struct with `deny_unknown_fields`; after
-//! deserializing, each section's `validate()` checks ranges. Every error names the
-//! dotted key it is about, and the binaries exit with code 2 on any of them.
+//! The configuration file (TOML) with `--set key=value` overrides (docs/design.md §6):
+//! - every section is a typed parameter struct with `deny_unknown_fields`;
+//! - after deserializing, each section's `validate()` checks ranges;
+//! - every error names its dotted key (one `ParamError`); the binaries exit 2.
 
 use incline_controller::{ControllerParams, LandingParams};
 use incline_estimator::EstimatorParams;
@@ -142,27 +141,8 @@ pub enum ConfigError {
     Syntax { path: String, reason: String },
     #[error("--set {arg}: expected key=value")]
     SetSyntax { arg: String },
-    #[error("{key}: {reason}")]
-    Key { key: String, reason: String },
-}
-
-impl ConfigError {
-    /// The offending key, when there is one.
-    pub fn key(&self) -> Option<&str> {
-        match self {
-            ConfigError::Key { key, .. } => Some(key),
-            _ => None,
-        }
-    }
-}
-
-impl From<ParamError> for ConfigError {
-    fn from(e: ParamError) -> Self {
-        ConfigError::Key {
-            key: e.key,
-            reason: e.reason,
-        }
-    }
+    #[error(transparent)]
+    Key(#[from] ParamError),
 }
 
 /// Parses the value of `--set k=v`: a TOML value, or else a bare string.
@@ -184,10 +164,7 @@ fn insert_dotted(
 ) -> Result<(), ConfigError> {
     let parts: Vec<&str> = key.split('.').collect();
     if parts.iter().any(|p| p.is_empty()) {
-        return Err(ConfigError::Key {
-            key: key.into(),
-            reason: "empty key segment".into(),
-        });
+        return Err(ConfigError::Key(ParamError::new(key, "empty key segment")));
     }
     let mut cur = table;
     for (i, part) in parts[..parts.len() - 1].iter().enumerate() {
@@ -197,10 +174,10 @@ fn insert_dotted(
         cur = match entry {
             toml::Value::Table(t) => t,
             _ => {
-                return Err(ConfigError::Key {
-                    key: parts[..=i].join("."),
-                    reason: "is a value, not a section".into(),
-                })
+                return Err(ConfigError::Key(ParamError::new(
+                    parts[..=i].join("."),
+                    "is a value, not a section",
+                )))
             }
         };
     }
@@ -209,7 +186,7 @@ fn insert_dotted(
 }
 
 impl Config {
-    /// The landing analysis (SPEC §3) of the configured vehicle, slope, tether and
+    /// The landing analysis (docs/design.md §3) of the configured vehicle, slope, tether and
     /// landing point: the true geometry a run is flown in and judged against.
     pub fn analysis(
         &self,
@@ -225,7 +202,8 @@ impl Config {
         )
     }
 
-    /// The mission controller of the configured model (without model errors).
+    /// The mission controller of the configured model, without model errors (runs
+    /// build theirs with `world::World`).
     pub fn controller(
         &self,
         scenario: incline_controller::Scenario,
@@ -272,10 +250,7 @@ impl Config {
             // The path includes the unknown field itself.
             let key = e.path().to_string();
             let inner = e.into_inner().to_string();
-            ConfigError::Key {
-                key,
-                reason: inner.lines().next().unwrap_or("").to_string(),
-            }
+            ConfigError::Key(ParamError::new(key, inner.lines().next().unwrap_or("")))
         })?;
         cfg.validate()?;
         Ok(cfg)
@@ -297,7 +272,7 @@ impl Config {
         self.sim
             .sensors
             .validate()
-            .map_err(|e| ParamError::new(e.key, e.reason).within("sim.sensors"))?;
+            .map_err(|e| e.within("sim.sensors"))?;
         self.estimator
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason).within("estimator"))?;
@@ -314,7 +289,8 @@ impl Config {
             0.5,
         )
         .map_err(|e| e.within("sim"))?;
-        // BridgeParams names its keys under `bridge.` itself.
+        // BridgeParams names its keys under `bridge.` itself (its own error type
+        // until the bridge crate takes the runtime's ParamError).
         self.bridge
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason))?;

@@ -19,5 +19,4 @@ pub mod referee;
 pub mod report;
 pub mod scenario;
 pub mod tools;
-pub mod topics;
 pub mod world;

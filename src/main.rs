@@ -6,7 +6,7 @@ use incline::closed_loop;
 use incline::config::{Config, ConfigError};
 use incline::recording::{Recorder, SimRecorder};
 use incline::report::{Analysis, Report};
-use incline::scenario::ScenarioArg;
+use incline_controller::Scenario;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -45,8 +45,8 @@ enum Command {
     Sim {
         #[command(flatten)]
         cfg: ConfigArgs,
-        #[arg(long, value_enum, default_value = "landing")]
-        scenario: ScenarioArg,
+        #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
+        scenario: Scenario,
         /// Write the JSON report here.
         #[arg(long)]
         report: Option<PathBuf>,
@@ -83,8 +83,8 @@ enum Command {
         /// Worker threads (default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
-        #[arg(long, value_enum, default_value = "landing")]
-        scenario: ScenarioArg,
+        #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
+        scenario: Scenario,
         /// Success bounds as a multiple of the nominal landing bounds.
         #[arg(long, default_value_t = 2.0)]
         bounds_factor: f64,
@@ -96,8 +96,8 @@ enum Command {
     Up {
         #[command(flatten)]
         cfg: ConfigArgs,
-        #[arg(long, value_enum, default_value = "landing")]
-        scenario: ScenarioArg,
+        #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
+        scenario: Scenario,
         /// Write the JSON report here.
         #[arg(long)]
         report: Option<PathBuf>,
@@ -174,7 +174,7 @@ fn main() -> ExitCode {
                 seed,
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-                scenario: scenario.scenario(),
+                scenario,
                 bounds: Default::default(),
                 success: incline::tools::montecarlo::SuccessBounds::nominal_times(bounds_factor),
             };
@@ -312,11 +312,10 @@ fn print_report(r: &Report) {
 
 fn cmd_sim(
     cfg: &Config,
-    scenario: ScenarioArg,
+    scenario: Scenario,
     report_path: Option<PathBuf>,
     record_path: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
-    let scenario = scenario.scenario();
     let r = match &record_path {
         None => closed_loop::run(cfg, scenario, |_| {})?,
         Some(p) => {

@@ -1,56 +1,39 @@
-//! The scenario on the command line: a clap wrapper over
-//! `incline_controller::Scenario` (the one scenario enum) and its names.
+//! `--scenario` on every command line: parsed by `incline_controller::Scenario`'s
+//! own `FromStr`, its possible values listed from `Scenario::ALL` (the one
+//! scenario enum and its names).
 
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use incline_controller::Scenario;
 
-/// `--scenario` of `incline sim`, `up`, `montecarlo` and the node processes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum ScenarioArg {
-    Landing,
-    Takeoff,
-    /// Approach, hook, stretch, land, motors off, takeoff, tethered hover.
-    Full,
-}
-
-impl ScenarioArg {
-    pub fn scenario(self) -> Scenario {
-        match self {
-            ScenarioArg::Landing => Scenario::Landing,
-            ScenarioArg::Takeoff => Scenario::Takeoff,
-            ScenarioArg::Full => Scenario::Full,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        name(self.scenario())
-    }
-}
-
-impl From<ScenarioArg> for Scenario {
-    fn from(s: ScenarioArg) -> Scenario {
-        s.scenario()
-    }
-}
-
-/// The scenario's name in reports and on command lines.
-pub fn name(s: Scenario) -> &'static str {
-    match s {
-        Scenario::Landing => "landing",
-        Scenario::Takeoff => "takeoff",
-        Scenario::Full => "full",
-    }
+/// The clap parser of `--scenario`.
+pub fn parser() -> impl TypedValueParser<Value = Scenario> {
+    PossibleValuesParser::new(Scenario::ALL.map(Scenario::name)).try_map(|s| s.parse::<Scenario>())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::ValueEnum;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[arg(long, value_parser = parser(), default_value = "landing")]
+        scenario: Scenario,
+    }
 
     #[test]
-    fn every_argument_names_its_scenario() {
-        for a in ScenarioArg::value_variants() {
-            let v = a.to_possible_value().unwrap();
-            assert_eq!(v.get_name(), a.name());
+    fn every_scenario_parses_by_its_name_and_others_are_refused() {
+        for s in Scenario::ALL {
+            let cli = Cli::try_parse_from(["x", "--scenario", s.name()]).unwrap();
+            assert_eq!(cli.scenario, s);
         }
+        assert_eq!(
+            Cli::try_parse_from(["x"]).unwrap().scenario,
+            Scenario::Landing
+        );
+        let err = Cli::try_parse_from(["x", "--scenario", "hover"])
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("landing"), "{err}");
     }
 }

@@ -19,11 +19,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use incline::nodes::autopilot_socket::StandInSocket;
-use incline::topics;
 use incline_bridge::codec::Px4Mode;
 use incline_bridge::map::ThrottleMap;
 use incline_bridge::standin::{OffboardLossAction, StandIn, StandInParams};
 use incline_runtime::ipc::{self, Context};
+use incline_runtime::msg::topics;
 use incline_runtime::msg::{Header, ImuSample, LinkStatus, MotorCommand};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, RtConfig};
 use incline_runtime::stats::Latency;
@@ -266,7 +266,7 @@ impl Commands {
             let _rt = rt.apply();
             let ctx = Context::new(&prefix).unwrap();
             let mut publisher = ctx
-                .publisher::<MotorCommand>(topics::MOTOR_COMMAND)
+                .publisher_for::<MotorCommand>(topics::MOTOR_COMMAND)
                 .unwrap();
             let mut l = PeriodicLoop::with_config(Duration::from_millis(2), &rt);
             let mut log = PublishLog::default();
@@ -339,10 +339,10 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     );
     let ctx = Context::new(&prefix).unwrap();
     let mut imu_in = ctx
-        .subscriber::<ImuSample>(topics::IMU, Duration::from_millis(100))
+        .subscriber_for::<ImuSample>(topics::IMU, Duration::from_millis(100))
         .unwrap();
     let mut status_in = ctx
-        .subscriber::<LinkStatus>(topics::LINK_STATUS, Duration::from_millis(500))
+        .subscriber_for::<LinkStatus>(topics::LINK_STATUS, Duration::from_millis(500))
         .unwrap();
 
     let t0 = monotonic_ns();
@@ -742,10 +742,10 @@ fn garbage_truncated_and_wrong_crc_datagrams_are_dropped_and_counted_and_the_pro
     let to = format!("127.0.0.1:{}", bridge.local_port());
     let ctx = Context::new(&prefix).unwrap();
     let mut imu_in = ctx
-        .subscriber::<ImuSample>(topics::IMU, Duration::from_secs(10))
+        .subscriber_for::<ImuSample>(topics::IMU, Duration::from_secs(10))
         .unwrap();
     let mut status_in = ctx
-        .subscriber::<LinkStatus>(topics::LINK_STATUS, Duration::from_secs(10))
+        .subscriber_for::<LinkStatus>(topics::LINK_STATUS, Duration::from_secs(10))
         .unwrap();
 
     // Valid frames from a stand-in (system 1) and from a stranger (system 42).

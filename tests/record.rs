@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use incline::config::Config;
 use incline::recording::tap::{self as recorder, RecorderOptions};
-use incline::topics as topic;
 use incline_runtime::ipc::{leftover_files, unique_prefix, Context};
+use incline_runtime::msg::topics as topic;
 use incline_runtime::msg::{GroundTruth, Header, MocapPose, MotorCommand};
 use incline_runtime::rt::monotonic_ns;
 
@@ -196,9 +196,13 @@ fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
     let cfg = Config::default();
     let path = dir().join("shm.mcap");
     let ctx = Context::new(&prefix).unwrap();
-    let mut truth = ctx.publisher::<GroundTruth>(topic::GROUND_TRUTH).unwrap();
-    let mut mocap = ctx.publisher::<MocapPose>(topic::MOCAP).unwrap();
-    let mut cmd = ctx.publisher::<MotorCommand>(topic::MOTOR_COMMAND).unwrap();
+    let mut truth = ctx
+        .publisher_for::<GroundTruth>(topic::GROUND_TRUTH)
+        .unwrap();
+    let mut mocap = ctx.publisher_for::<MocapPose>(topic::MOCAP).unwrap();
+    let mut cmd = ctx
+        .publisher_for::<MotorCommand>(topic::MOTOR_COMMAND)
+        .unwrap();
     let at = |t_ns: u64| Header {
         sample_time_ns: t_ns,
         ..Default::default()

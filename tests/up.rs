@@ -339,7 +339,7 @@ fn the_controller_loop_body_does_not_allocate() {
     let cfg = Config::default();
     let ctx = Context::new(&prefix).unwrap();
     let mut est_pub = ctx
-        .publisher::<StateEstimate>(incline::topics::ESTIMATE)
+        .publisher_for::<StateEstimate>(incline_runtime::msg::topics::ESTIMATE)
         .unwrap();
     let start = monotonic_ns();
     let mut node = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();

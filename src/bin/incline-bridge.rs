@@ -13,7 +13,7 @@ use anyhow::Context as _;
 use clap::Parser;
 use incline::config::Config;
 use incline::nodes::bridge::{run_bridge, BridgeOptions};
-use incline::topics;
+use incline_runtime::msg::topics;
 use incline_runtime::rt::{self, RtConfig};
 
 #[derive(Parser)]
@@ -38,7 +38,7 @@ struct Args {
     #[arg(long)]
     timing_out: Option<PathBuf>,
     /// Topic for the IMU decoded from the autopilot.
-    #[arg(long, default_value = topics::IMU)]
+    #[arg(long, default_value = topics::IMU.name())]
     imu_topic: String,
     /// LinkStatus period, ms (it is also published on every change).
     #[arg(long, default_value_t = 100)]

@@ -29,7 +29,7 @@ use crate::config::Config;
 use crate::nodes::summary::{NodeSummary, RtSummary};
 use crate::nodes::{mission_start_ns, MotorPath};
 use crate::report::Analysis;
-use crate::scenario::ScenarioArg;
+use incline_controller::Scenario;
 
 use report::{build_report, print_report, BridgeTiming, RunFacts};
 pub use report::{Baseline, EstimatorFigures, Failure, Latencies, LoopTiming, UpReport};
@@ -65,7 +65,7 @@ const SPIN_US: u32 = 50;
 /// What `incline up` was asked to do.
 #[derive(Clone, Debug)]
 pub struct UpOptions {
-    pub scenario: ScenarioArg,
+    pub scenario: Scenario,
     pub report: Option<PathBuf>,
     /// Stop after this many seconds of mission time even if the scenario goes on.
     pub duration_s: Option<f64>,
@@ -258,7 +258,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             "--timing-out".into(),
             run_dir.join("bridge-timing.json").display().to_string(),
             "--imu-topic".into(),
-            crate::topics::AUTOPILOT_IMU.into(),
+            incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
             "--parent-pid".into(),
             std::process::id().to_string(),
         ];
@@ -342,7 +342,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     }
 
     // The mission must not start before the autopilot accepts the commands.
-    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.scenario().starts_flying() {
+    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.starts_flying() {
         let arm_by = Instant::now() + ARM_TIMEOUT;
         while end.is_none() && sup.armed_after_s.is_none() {
             if !sup.poll(POLL) {
@@ -373,7 +373,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             cfg,
             &crate::recording::tap::RecorderOptions {
                 priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
-                autopilot_imu_topic: crate::topics::AUTOPILOT_IMU.into(),
+                autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
             },
         )?),
         _ => None,
@@ -392,7 +392,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             cfg.sim.estimator_warmup_s
         );
         // The sim ends the scenario; this is only a backstop.
-        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, opts.scenario.scenario());
+        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, opts.scenario);
         while end.is_none() {
             if !sup.poll(POLL) || !sup.restart_pending() {
                 end = Some(End::Failed);

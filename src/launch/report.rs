@@ -14,7 +14,7 @@ use crate::nodes::summary::{
 };
 use crate::nodes::MotorPath;
 use crate::report::Analysis;
-use crate::scenario::ScenarioArg;
+use incline_controller::Scenario;
 
 use super::supervisor::End;
 use super::*;
@@ -246,10 +246,10 @@ pub(super) fn build_report(
             .unwrap_or_default()
     };
     let latency_us = Latencies {
-        imu: hop("estimator", crate::topics::IMU),
-        mocap: hop("estimator", crate::topics::MOCAP),
-        estimate: hop("controller", crate::topics::ESTIMATE),
-        motor_command: hop("sim", crate::topics::MOTOR_COMMAND),
+        imu: hop("estimator", incline_runtime::msg::topics::IMU.name()),
+        mocap: hop("estimator", incline_runtime::msg::topics::MOCAP.name()),
+        estimate: hop("controller", incline_runtime::msg::topics::ESTIMATE.name()),
+        motor_command: hop("sim", incline_runtime::msg::topics::MOTOR_COMMAND.name()),
         motor_command_to_udp: bridge
             .as_ref()
             .map(|b| b.motor_command_to_udp_send_us)
@@ -268,8 +268,8 @@ pub(super) fn build_report(
     let success = end == End::Finished
         && failures.iter().all(|f| f.recovered_after_ms.is_some())
         && abort_reason.is_none()
-        && (opts.scenario == ScenarioArg::Takeoff || landed)
-        && (opts.scenario == ScenarioArg::Landing
+        && (opts.scenario == Scenario::Takeoff || landed)
+        && (opts.scenario == Scenario::Landing
             || outcome
                 .takeoff
                 .as_ref()

@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use super::mavlink_io::{open_socket, write_atomically, RECV_BUF};
 pub use super::mavlink_io::{unix_minus_monotonic_ns, SocketError};
-use crate::topics;
+use incline_runtime::msg::topics;
 
 /// Longest sleep while motor commands are fresh (the watchdog resolution), and while
 /// they are stale or absent (heartbeat, TIMESYNC and retry resolution).
@@ -52,7 +52,7 @@ pub struct BridgeOptions {
 impl Default for BridgeOptions {
     fn default() -> Self {
         Self {
-            imu_topic: topics::IMU.into(),
+            imu_topic: topics::IMU.name().into(),
             status_period: Duration::from_millis(100),
             ready_file: None,
             log_events: true,
@@ -190,10 +190,11 @@ pub fn run_bridge(
     let (mut link, mut wake) = open_socket(&params.autopilot_url)?;
     let ctx = Context::with_name(prefix, "bridge")?;
     let command_timeout = Duration::from_secs_f64(params.command_timeout_s);
-    let mut commands = ctx.subscriber::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
-    let mut mocap = ctx.subscriber::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
+    let mut commands =
+        ctx.subscriber_for::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
+    let mut mocap = ctx.subscriber_for::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
     let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
-    let mut status_out = ctx.publisher::<LinkStatus>(topics::LINK_STATUS)?;
+    let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
 
     let mut bridge = Bridge::new(params.clone());
     if let Some(k) = key {

@@ -24,8 +24,8 @@ use super::lifecycle::{
 };
 use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
-use crate::topics;
 use crate::world::{estimate_state, tethered_flight, World};
+use incline_runtime::msg::topics;
 
 /// An estimate older than this (by its publish time) is stale.
 pub const ESTIMATE_TIMEOUT: Duration = Duration::from_millis(20);
@@ -95,9 +95,9 @@ impl ControllerNode {
         };
         Ok(ControllerNode {
             ctl,
-            est_sub: ctx.subscriber(topics::ESTIMATE, ESTIMATE_TIMEOUT)?,
-            cmd_pub: ctx.publisher(topics::MOTOR_COMMAND)?,
-            status_pub: ctx.publisher(topics::CONTROLLER_STATUS)?,
+            est_sub: ctx.subscriber_for(topics::ESTIMATE, ESTIMATE_TIMEOUT)?,
+            cmd_pub: ctx.publisher_for(topics::MOTOR_COMMAND)?,
+            status_pub: ctx.publisher_for(topics::CONTROLLER_STATUS)?,
             mission_start_ns,
             period_us: cfg.sim.control_period_s * 1e6,
             last_cmd: MotorCommand::default(),
@@ -271,7 +271,7 @@ impl ControllerNode {
             ..Default::default()
         };
         s.hops
-            .insert(topics::ESTIMATE.into(), self.est_hop.summary());
+            .insert(topics::ESTIMATE.name().into(), self.est_hop.summary());
         for (k, v) in [
             ("stale_ticks", self.stale_ticks),
             ("stopped_on_stale_ticks", self.stopped_on_stale_ticks),
@@ -299,7 +299,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
     let control = LauncherCommands::spawn();
-    let scenario = args.scenario.scenario();
+    let scenario = args.scenario;
     let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
     let rt_cfg = args.rt_config(80, Some(1));
     let rt = rt_cfg.apply();

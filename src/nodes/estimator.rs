@@ -19,8 +19,8 @@ use super::lifecycle::{
     announce, die_with_parent, finish_hlog, start_hlog, LauncherCommands, NodeArgs, NodeError,
 };
 use super::summary::{NodeSummary, RtSummary};
-use crate::topics;
 use crate::world::World;
+use incline_runtime::msg::topics;
 
 /// Longest sleep between checks of the stop flag.
 pub const WAKE_TIMEOUT: Duration = Duration::from_millis(50);
@@ -98,9 +98,10 @@ impl EstimatorNode {
             timing: self.stats.summary(),
             ..Default::default()
         };
-        s.hops.insert(topics::IMU.into(), self.imu_hop.summary());
         s.hops
-            .insert(topics::MOCAP.into(), self.mocap_hop.summary());
+            .insert(topics::IMU.name().into(), self.imu_hop.summary());
+        s.hops
+            .insert(topics::MOCAP.name().into(), self.mocap_hop.summary());
         let c = self.estimator.counters();
         for (k, v) in [
             ("imu_received", self.imu_sub.received()),
@@ -131,7 +132,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
     let control = LauncherCommands::spawn();
-    let scenario = args.scenario.scenario();
+    let scenario = args.scenario;
     // The believed model; the rotors spin at the plant's initial speeds until the
     // first command.
     let estimator = World::new(&cfg, scenario)
@@ -144,10 +145,10 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let ctx = Context::with_name(&args.prefix, "estimator")?;
     let mut node = EstimatorNode {
         estimator,
-        imu_sub: ctx.subscriber(topics::IMU, Duration::from_millis(100))?,
-        mocap_sub: ctx.subscriber(topics::MOCAP, Duration::from_millis(200))?,
-        cmd_sub: ctx.subscriber(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
-        est_pub: ctx.publisher(topics::ESTIMATE)?,
+        imu_sub: ctx.subscriber_for(topics::IMU, Duration::from_millis(100))?,
+        mocap_sub: ctx.subscriber_for(topics::MOCAP, Duration::from_millis(200))?,
+        cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
+        est_pub: ctx.publisher_for(topics::ESTIMATE)?,
         stats: LoopStats::new(Duration::from_millis(2)),
         imu_hop: HopLatency::new(),
         mocap_hop: HopLatency::new(),

@@ -16,7 +16,7 @@ use std::time::Duration;
 use incline_runtime::rt::{self, RtConfig};
 
 use crate::config::{Config, ConfigError};
-use crate::scenario::ScenarioArg;
+use incline_controller::Scenario;
 use incline_runtime::stats::{interval_channel, IntervalExchange};
 
 /// Where the plant's rotor speeds come from.
@@ -51,8 +51,8 @@ pub struct NodeArgs {
     /// Service prefix of the run (see `incline_runtime::ipc::unique_prefix`).
     #[arg(long)]
     pub prefix: String,
-    #[arg(long, value_enum, default_value = "landing")]
-    pub scenario: ScenarioArg,
+    #[arg(long, value_parser = crate::scenario::parser(), default_value = "landing")]
+    pub scenario: Scenario,
     /// Write the timing summary (JSON) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,

@@ -33,8 +33,8 @@ use super::lifecycle::{
 use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
 use crate::referee::{ErrorSums, Referee};
-use crate::topics;
 use crate::world::{true_state, World};
+use incline_runtime::msg::topics;
 
 /// No fresh motor command for this long: stop the rotors.
 pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(50);
@@ -315,7 +315,7 @@ impl SimNode {
             ..Default::default()
         };
         s.hops
-            .insert(topics::MOTOR_COMMAND.into(), self.cmd_hop.summary());
+            .insert(topics::MOTOR_COMMAND.name().into(), self.cmd_hop.summary());
         for (k, v) in [
             ("failsafe_ticks", self.failsafe_ticks),
             ("failsafe_events", self.failsafe_events),
@@ -395,7 +395,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     die_with_parent(args.parent_pid);
     let cfg = args.load_config()?;
     let control = LauncherCommands::spawn();
-    let scenario = args.scenario.scenario();
+    let scenario = args.scenario;
     let built = build(&cfg, scenario)?;
     let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
     let tick_ns = args.tick_us * 1000;
@@ -437,11 +437,11 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         active: built.initial,
         had_command: false,
         in_failsafe: false,
-        mocap_pub: ctx.publisher(topics::MOCAP)?,
-        imu_pub: ctx.publisher(topics::IMU)?,
-        truth_pub: ctx.publisher(topics::GROUND_TRUTH)?,
-        cmd_sub: ctx.subscriber(topics::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
-        est_sub: ctx.subscriber(topics::ESTIMATE, Duration::from_millis(100))?,
+        mocap_pub: ctx.publisher_for(topics::MOCAP)?,
+        imu_pub: ctx.publisher_for(topics::IMU)?,
+        truth_pub: ctx.publisher_for(topics::GROUND_TRUTH)?,
+        cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
+        est_sub: ctx.subscriber_for(topics::ESTIMATE, Duration::from_millis(100))?,
         autopilot,
         tick_woke_ns: 0,
         stats: LoopStats::new(Duration::from_nanos(tick_ns)),

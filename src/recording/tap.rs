@@ -32,7 +32,7 @@ use serde::Serialize;
 use super::mcap::{RecordError, Recorder, METADATA_NAME};
 use super::schema::{ControlSample, FlatState, PhaseChange, ReferenceSample, TetherSample};
 use crate::config::Config;
-use crate::topics;
+use incline_runtime::msg::topics;
 
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
 /// controller (80) and bridge (60).
@@ -70,7 +70,7 @@ impl Default for RecorderOptions {
     fn default() -> Self {
         Self {
             priority: Some(DEFAULT_PRIORITY),
-            autopilot_imu_topic: topics::AUTOPILOT_IMU.into(),
+            autopilot_imu_topic: topics::IMU_AUTOPILOT.name().into(),
         }
     }
 }
@@ -363,14 +363,14 @@ fn tap_loop(
     let setup = || -> Result<_, IpcError> {
         let ctx = Context::with_name(prefix, "recorder")?;
         let taps = (
-            Tap::<MocapPose>::new(&ctx, topics::MOCAP, Sample::Mocap)?,
-            Tap::<ImuSample>::new(&ctx, topics::IMU, Sample::Imu)?,
+            Tap::<MocapPose>::new(&ctx, topics::MOCAP.name(), Sample::Mocap)?,
+            Tap::<ImuSample>::new(&ctx, topics::IMU.name(), Sample::Imu)?,
             Tap::<ImuSample>::new(&ctx, &opts.autopilot_imu_topic, Sample::AutopilotImu)?,
-            Tap::<StateEstimate>::new(&ctx, topics::ESTIMATE, Sample::Estimate)?,
-            Tap::<MotorCommand>::new(&ctx, topics::MOTOR_COMMAND, Sample::Command)?,
-            Tap::<GroundTruth>::new(&ctx, topics::GROUND_TRUTH, Sample::Truth)?,
-            Tap::<LinkStatus>::new(&ctx, topics::LINK_STATUS, Sample::Link)?,
-            Tap::<ControllerStatus>::new(&ctx, topics::CONTROLLER_STATUS, Sample::Status)?,
+            Tap::<StateEstimate>::new(&ctx, topics::ESTIMATE.name(), Sample::Estimate)?,
+            Tap::<MotorCommand>::new(&ctx, topics::MOTOR_COMMAND.name(), Sample::Command)?,
+            Tap::<GroundTruth>::new(&ctx, topics::GROUND_TRUTH.name(), Sample::Truth)?,
+            Tap::<LinkStatus>::new(&ctx, topics::LINK_STATUS.name(), Sample::Link)?,
+            Tap::<ControllerStatus>::new(&ctx, topics::CONTROLLER_STATUS.name(), Sample::Status)?,
         );
         Ok((ctx, taps))
     };

@@ -31,7 +31,7 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::launch::{self as up, Baseline, Failure, Latencies, UpOptions, UpReport};
 use crate::nodes::summary::RtSummary;
-use crate::scenario::ScenarioArg;
+use incline_controller::Scenario;
 
 /// Default mission time of a benchmark, s.
 pub const DEFAULT_DURATION_S: f64 = 20.0;
@@ -478,7 +478,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
     });
     let load_threads = load.as_ref().map_or(0, CpuLoad::threads);
     let up_opts = UpOptions {
-        scenario: ScenarioArg::Landing,
+        scenario: Scenario::Landing,
         report: None,
         duration_s: Some(opts.duration_s),
         hlog_dir: opts.hlog_dir.clone(),

@@ -352,7 +352,7 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
         })
         .collect();
     McReport {
-        scenario: crate::scenario::name(opts.scenario),
+        scenario: opts.scenario.name(),
         runs_per_level: opts.runs_per_level,
         seed: opts.seed,
         bounds_at_level_1: opts.bounds,
