@@ -18,10 +18,17 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::{Command, ExitCode, Stdio};
+use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
+
+mod cyclictest;
+mod table;
+
+use cyclictest::run_cyclictest;
+pub use cyclictest::{parse_cyclictest, CyclictestResult};
+pub use table::table;
 
 use anyhow::Context as _;
 use incline_runtime::rt;
@@ -90,21 +97,6 @@ pub struct BenchLoop {
     pub cyclictest_ratio_p50: Option<f64>,
     pub cyclictest_ratio_p99: Option<f64>,
     pub rt: RtSummary,
-}
-
-/// cyclictest's figures (µs, 1 µs resolution).
-#[derive(Clone, Debug, Serialize, Default)]
-pub struct CyclictestResult {
-    pub p50: f64,
-    pub p99: f64,
-    pub p999: f64,
-    pub max: f64,
-    pub mean: f64,
-    pub count: u64,
-    pub overflows: u64,
-    pub command: String,
-    /// When it ran relative to the stack.
-    pub when: &'static str,
 }
 
 /// The `incline bench` report (docs/design.md §6).
@@ -325,124 +317,6 @@ pub fn assess(r: &UpReport) -> (BTreeMap<String, BenchLoop>, Vec<String>) {
     (timing, gross)
 }
 
-/// Parses cyclictest's `-q -h N` output (one thread): the histogram and the summary
-/// lines.
-pub fn parse_cyclictest(text: &str) -> Option<CyclictestResult> {
-    let mut hist: Vec<(u64, u64)> = Vec::new();
-    let mut max = None;
-    let mut overflows = 0;
-    for line in text.lines() {
-        let line = line.trim();
-        if let Some(rest) = line.strip_prefix('#') {
-            let Some((key, value)) = rest.split_once(':') else {
-                continue;
-            };
-            let value: Option<u64> = value.split_whitespace().next().and_then(|v| v.parse().ok());
-            match key.trim() {
-                "Max Latencies" => max = value,
-                "Histogram Overflows" => overflows = value.unwrap_or(0),
-                _ => {}
-            }
-            continue;
-        }
-        let mut w = line.split_whitespace();
-        if let (Some(us), Some(n)) = (w.next(), w.next()) {
-            if let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>()) {
-                hist.push((us, n));
-            }
-        }
-    }
-    let count: u64 = hist.iter().map(|(_, n)| n).sum::<u64>() + overflows;
-    if count == 0 {
-        return None;
-    }
-    let at = |q: f64| {
-        let rank = (q * count as f64).ceil().max(1.0) as u64;
-        let mut seen = 0;
-        for &(us, n) in &hist {
-            seen += n;
-            if seen >= rank {
-                return us as f64;
-            }
-        }
-        max.map_or(f64::INFINITY, |m| m as f64)
-    };
-    let sum: u64 = hist.iter().map(|(us, n)| us * n).sum();
-    Some(CyclictestResult {
-        p50: at(0.50),
-        p99: at(0.99),
-        p999: at(0.999),
-        max: max.map_or_else(
-            || {
-                hist.iter()
-                    .rev()
-                    .find(|(_, n)| *n > 0)
-                    .map_or(0.0, |h| h.0 as f64)
-            },
-            |m| m as f64,
-        ),
-        mean: sum as f64 / (count - overflows).max(1) as f64,
-        count,
-        overflows,
-        command: String::new(),
-        when: "",
-    })
-}
-
-fn on_path(name: &str) -> bool {
-    std::env::var_os("PATH")
-        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(name).is_file()))
-}
-
-/// Runs cyclictest with the baseline's setting for `duration_s`; `Err` says why not.
-fn run_cyclictest(base: &Baseline, duration_s: f64) -> Result<CyclictestResult, String> {
-    if !on_path("cyclictest") {
-        return Err("cyclictest not installed (Debian rt-tests)".into());
-    }
-    let mut args = vec![
-        "-q".to_string(),
-        "-t".into(),
-        "1".into(),
-        "-i".into(),
-        CYCLICTEST_INTERVAL_US.to_string(),
-        "-D".into(),
-        format!("{}s", duration_s.ceil().max(1.0) as u64),
-        "-h".into(),
-        CYCLICTEST_HIST_US.to_string(),
-    ];
-    if let Some(p) = base.rt.fifo_priority {
-        args.extend(["-p".into(), p.to_string()]);
-    }
-    if let Some(c) = base.rt.cpu {
-        args.extend(["-a".into(), c.to_string()]);
-    }
-    if base.rt.memory_locked {
-        args.push("-m".into());
-    }
-    if !base.rt.dma_latency_held {
-        args.push("--laptop".into());
-    }
-    let command = format!("cyclictest {}", args.join(" "));
-    println!("incline bench: {command} ...");
-    let out = Command::new("cyclictest")
-        .args(&args)
-        .stdin(Stdio::null())
-        .output()
-        .map_err(|e| format!("starting cyclictest: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "cyclictest failed ({}): {}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    let mut r = parse_cyclictest(&String::from_utf8_lossy(&out.stdout))
-        .ok_or_else(|| "cyclictest printed no histogram".to_string())?;
-    r.command = command;
-    r.when = "right after the stack, same load";
-    Ok(r)
-}
-
 /// Runs the benchmark, prints the table, writes the report; the exit code says
 /// whether there was a gross failure.
 pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
@@ -543,158 +417,6 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::from(1)
     })
-}
-
-/// The benchmark's table (what CI prints).
-pub fn table(r: &BenchReport) -> String {
-    use std::fmt::Write as _;
-    let mut s = String::new();
-    let ratio = |x: Option<f64>| x.map_or("  n/a".to_string(), |v| format!("{v:.2}"));
-    let _ = writeln!(
-        s,
-        "incline bench: {:.1} s mission time ({}), {:.1} s wall, motor path {}, load {}",
-        r.sim_time_s,
-        r.ended,
-        r.wall_time_s,
-        r.motor_path,
-        if r.load {
-            format!("on ({} threads)", r.load_threads)
-        } else {
-            "off".into()
-        }
-    );
-    let _ = writeln!(
-        s,
-        "timing (µs)          nominal     rate | wake-up late p50    p99  p99.9    max | compute p50    p99  p99.9    max | misses | ×base p50    p99 | ×cyclictest p50    p99"
-    );
-    for (name, t) in &r.timing {
-        let l = t.summary.wakeup_lateness_us;
-        let c = t.summary.compute_us;
-        let _ = writeln!(
-            s,
-            "  {:<18} {:>7.1} {:>8.1} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} | {:>11.1} {:>6.1} {:>6.1} {:>6.1} | {:>6} | {:>9} {:>6} | {:>15} {:>6}",
-            name,
-            t.nominal_rate_hz,
-            t.summary.rate_hz,
-            l.p50,
-            l.p99,
-            l.p999,
-            l.max,
-            c.p50,
-            c.p99,
-            c.p999,
-            c.max,
-            t.summary.deadline_misses,
-            ratio(t.ratio_p50),
-            ratio(t.ratio_p99),
-            ratio(t.cyclictest_ratio_p50),
-            ratio(t.cyclictest_ratio_p99)
-        );
-    }
-    let mut notes: Vec<&str> = r
-        .timing
-        .values()
-        .filter_map(|t| t.ratio_note.as_deref())
-        .collect();
-    notes.dedup();
-    for n in notes {
-        let _ = writeln!(s, "    (n/a: {n})");
-    }
-    let _ = writeln!(
-        s,
-        "    (×base: lateness / the timer probe's, which sleeps to each deadline without spinning; \
-         timed loops that spin their last µs before the deadline beat it (< 1), event-woken loops \
-         add the publisher's wake-up)"
-    );
-    let b = &r.baseline;
-    let _ = writeln!(
-        s,
-        "  {:<18} {:>7.1} {:>8} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} |   timer probe {:.1} s, {} samples, FIFO {:?}, CPU {:?}, dma {}",
-        "baseline",
-        1e6 / b.period_us.max(1e-9),
-        "",
-        b.wakeup_lateness_us.p50,
-        b.wakeup_lateness_us.p99,
-        b.wakeup_lateness_us.p999,
-        b.wakeup_lateness_us.max,
-        b.duration_s,
-        b.wakeup_lateness_us.count,
-        b.rt.fifo_priority,
-        b.rt.cpu,
-        b.rt.dma_latency_held
-    );
-    match (&r.cyclictest, &r.cyclictest_note) {
-        (Some(c), _) => {
-            let _ = writeln!(
-                s,
-                "  {:<18} {:>7.1} {:>8} | {:>16.1} {:>6.1} {:>6.1} {:>6.1} |   {} samples, {}",
-                "cyclictest",
-                1e6 / CYCLICTEST_INTERVAL_US as f64,
-                "",
-                c.p50,
-                c.p99,
-                c.p999,
-                c.max,
-                c.count,
-                c.when
-            );
-        }
-        (None, Some(n)) => {
-            let _ = writeln!(s, "  cyclictest: {n}");
-        }
-        (None, None) => {}
-    }
-    let _ = writeln!(
-        s,
-        "latency (µs)                      hop p50    p99  p99.9    max | sample→here p50    p99"
-    );
-    let l = &r.latency_us;
-    for (name, h) in [
-        ("imu → estimator", &l.imu),
-        ("mocap → estimator", &l.mocap),
-        ("estimate → controller", &l.estimate),
-        ("motor command → sim", &l.motor_command),
-        ("motor command → UDP (bridge)", &l.motor_command_to_udp),
-    ] {
-        let t = h.receive_minus_publish;
-        let _ = writeln!(
-            s,
-            "  {:<30} {:>7.1} {:>6.1} {:>6.1} {:>6.1} | {:>15.1} {:>6.1}",
-            name,
-            t.p50,
-            t.p99,
-            t.p999,
-            t.max,
-            h.receive_minus_sample.p50,
-            h.receive_minus_sample.p99
-        );
-    }
-    let e = &l.end_to_end;
-    let _ = writeln!(
-        s,
-        "  end to end (IMU sample → motor command at the plant): p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  ({} samples)",
-        e.p50, e.p99, e.p999, e.max, e.count
-    );
-    if r.motor_path == "mavlink" {
-        let t = &l.timesync_rtt;
-        let _ = writeln!(
-            s,
-            "  TIMESYNC round trip (bridge ↔ stand-in): p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
-            t.p50, t.p99, t.max, t.count
-        );
-    }
-    if r.gross_failures.is_empty() {
-        let _ = writeln!(
-            s,
-            "incline bench: OK (every loop ≥ {:.0}% of its rate, no process died; percentiles are reported, not judged)",
-            MIN_RATE_FRACTION * 100.0
-        );
-    } else {
-        for g in &r.gross_failures {
-            let _ = writeln!(s, "incline bench: GROSS FAILURE: {g}");
-        }
-    }
-    s
 }
 
 #[cfg(test)]
