@@ -1,4 +1,4 @@
-//! The run report (SPEC §6): what happened, in the keys tools rely on.
+//! The run report (docs/design.md §6): what happened, in the keys tools rely on.
 
 use serde::{Deserialize, Serialize};
 
@@ -120,7 +120,7 @@ pub fn name_failed_phases(phases: &mut [PhaseRecord], reason: Option<&str>) {
     }
 }
 
-/// One mission phase of a run (SPEC §6 `phases`).
+/// One mission phase of a run (docs/design.md §6 `phases`).
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct PhaseRecord {
     pub name: String,

@@ -18,7 +18,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use incline::nodes::autopilot_socket::StandInSocket;
+use incline::nodes::sim::StandInSocket;
 use incline_bridge::codec::Px4Mode;
 use incline_bridge::map::ThrottleMap;
 use incline_bridge::standin::{OffboardLossAction, StandIn, StandInParams};

@@ -13,7 +13,7 @@
 use std::time::Duration;
 
 use incline_controller::{Controller, Phase, Scenario};
-use incline_runtime::ipc::{Context, IpcError, Publisher, Subscriber};
+use incline_runtime::ipc::{Context, Publisher, Subscriber};
 use incline_runtime::msg::{ControllerStatus, Header, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
@@ -32,56 +32,47 @@ pub const ESTIMATE_TIMEOUT: Duration = Duration::from_millis(20);
 /// How long the last command is held on a stale estimate before the rotors stop.
 pub const HOLD_ON_STALE: Duration = Duration::from_millis(100);
 
-pub struct ControllerNode {
+/// What one control period produced: the command to publish (none before the
+/// first estimate) and, after it, the reference behind it.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ControlStep {
+    pub command: Option<MotorCommand>,
+    pub status: Option<ControllerStatus>,
+}
+
+/// Counters of [`ControllerLogic`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ControllerCounters {
+    pub stale_ticks: u64,
+    pub stopped_on_stale_ticks: u64,
+    pub reused_estimates: u64,
+    pub rejected_nonfinite: u64,
+    pub hold_ticks: u64,
+}
+
+/// The controller process without its ports: estimates and times in, commands out.
+#[derive(Debug)]
+pub struct ControllerLogic {
     ctl: Controller,
-    est_sub: Subscriber<StateEstimate>,
-    cmd_pub: Publisher<MotorCommand>,
-    /// The reference and nominal tension behind each command (for recording).
-    status_pub: Publisher<ControllerStatus>,
     mission_start_ns: u64,
-    period_us: f64,
     last_cmd: MotorCommand,
     /// Published before the mission starts on the MAVLink path.
     hold_cmd: MotorCommand,
-    hold_ticks: u64,
     stale_since_ns: Option<u64>,
-    pub stats: LoopStats,
-    est_hop: HopLatency,
-    stale_ticks: u64,
-    stopped_on_stale_ticks: u64,
-    reused_estimates: u64,
-    rejected_nonfinite: u64,
-    publish_errors: u64,
+    counters: ControllerCounters,
 }
 
-impl ControllerNode {
-    /// The controller of `cfg` for `scenario` (from [`World`], as `incline sim`), with
-    /// its ports on `ctx`. Call on the loop's thread.
-    pub fn new(
-        ctx: &Context,
-        cfg: &Config,
-        scenario: Scenario,
-        mission_start_ns: u64,
-    ) -> Result<ControllerNode, NodeError> {
-        Self::with_resume(ctx, cfg, scenario, mission_start_ns, false)
-    }
-
-    /// [`Self::new`]; `resume`: a restarted controller (see `Controller::resuming`).
-    pub fn with_resume(
-        ctx: &Context,
-        cfg: &Config,
-        scenario: Scenario,
-        mission_start_ns: u64,
-        resume: bool,
-    ) -> Result<ControllerNode, NodeError> {
-        let world = World::new(cfg, scenario).map_err(anyhow::Error::from)?;
+impl ControllerLogic {
+    /// The believed controller of `world` (`resume`: a restarted controller, see
+    /// `Controller::resuming`); its hold command is the plant's initial state.
+    pub fn new(world: World, resume: bool, mission_start_ns: u64) -> ControllerLogic {
+        let scenario = world.scenario;
         let s0 = *world.initial_state();
         let ctl = if resume {
             world.controller.resuming()
         } else {
             world.controller
         };
-        let period = Duration::from_secs_f64(cfg.sim.control_period_s);
         let flying = scenario.starts_flying();
         let hold_cmd = MotorCommand {
             rotor_speed_radps: if flying {
@@ -93,44 +84,34 @@ impl ControllerNode {
             phase: scenario.initial_phase() as u8,
             ..Default::default()
         };
-        Ok(ControllerNode {
+        ControllerLogic {
             ctl,
-            est_sub: ctx.subscriber_for(topics::ESTIMATE, ESTIMATE_TIMEOUT)?,
-            cmd_pub: ctx.publisher_for(topics::MOTOR_COMMAND)?,
-            status_pub: ctx.publisher_for(topics::CONTROLLER_STATUS)?,
             mission_start_ns,
-            period_us: cfg.sim.control_period_s * 1e6,
             last_cmd: MotorCommand::default(),
             hold_cmd,
-            hold_ticks: 0,
             stale_since_ns: None,
-            stats: LoopStats::new(period),
-            est_hop: HopLatency::new(),
-            stale_ticks: 0,
-            stopped_on_stale_ticks: 0,
-            reused_estimates: 0,
-            rejected_nonfinite: 0,
-            publish_errors: 0,
-        })
+            counters: ControllerCounters::default(),
+        }
     }
 
-    /// One control period. Never allocates (except inside iceoryx2's publish, see
-    /// `incline_runtime::ipc`), never blocks.
-    pub fn tick(&mut self, tick: &Tick) {
-        self.stats.record_tick(tick);
+    /// One control period woken at `woke_ns` with the newest fresh estimate (`None`:
+    /// stale or none; `is_new`: not seen at an earlier tick). Never allocates.
+    pub fn on_tick(
+        &mut self,
+        woke_ns: u64,
+        estimate: Option<&StateEstimate>,
+        is_new: bool,
+    ) -> ControlStep {
         let mut status = None;
-        let cmd = match self.est_sub.latest() {
-            Ok(Some(f)) => {
+        let cmd = match estimate {
+            Some(e) => {
                 self.stale_since_ns = None;
-                if f.is_new {
-                    self.est_hop.record(&f.msg.header, tick.woke_ns);
-                } else {
-                    self.reused_estimates += 1;
+                if !is_new {
+                    self.counters.reused_estimates += 1;
                 }
-                let sample = f.msg.header.sample_time_ns;
+                let sample = e.header.sample_time_ns;
                 let t_s = (sample as i64 - self.mission_start_ns as i64) as f64 * 1e-9;
-                let state = estimate_state(&f.msg, t_s);
-                let out = self.ctl.step(&state);
+                let out = self.ctl.step(&estimate_state(e, t_s));
                 let r = &out.reference;
                 status = Some(ControllerStatus {
                     header: Header {
@@ -160,15 +141,15 @@ impl ControllerNode {
                         _pad: [0; 6],
                     }
                 } else {
-                    self.rejected_nonfinite += 1;
+                    self.counters.rejected_nonfinite += 1;
                     self.last_cmd
                 }
             }
-            _ => {
-                self.stale_ticks += 1;
-                let since = *self.stale_since_ns.get_or_insert(tick.woke_ns);
-                if tick.woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64 {
-                    self.stopped_on_stale_ticks += 1;
+            None => {
+                self.counters.stale_ticks += 1;
+                let since = *self.stale_since_ns.get_or_insert(woke_ns);
+                if woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64 {
+                    self.counters.stopped_on_stale_ticks += 1;
                     MotorCommand {
                         rotor_speed_radps: [0.0; 4],
                         armed: 0,
@@ -180,12 +161,124 @@ impl ControllerNode {
             }
         };
         // Before the first estimate there is nothing to hold: publish nothing.
-        if cmd.header.sample_time_ns != 0 {
+        let command = (cmd.header.sample_time_ns != 0).then(|| {
             self.last_cmd = cmd;
-            self.publish_errors += u64::from(self.publish(cmd).is_err());
+            cmd
+        });
+        ControlStep { command, status }
+    }
+
+    /// Before the mission (MAVLink path): the scenario's initial command stamped
+    /// `woke_ns`; the law is not stepped.
+    pub fn hold_command(&mut self, woke_ns: u64) -> MotorCommand {
+        self.counters.hold_ticks += 1;
+        MotorCommand {
+            header: Header {
+                sample_time_ns: woke_ns,
+                ..Default::default()
+            },
+            ..self.hold_cmd
+        }
+    }
+
+    pub fn set_mission_start_ns(&mut self, t_ns: u64) {
+        self.mission_start_ns = t_ns;
+    }
+
+    pub fn mission_start_ns(&self) -> u64 {
+        self.mission_start_ns
+    }
+
+    pub fn controller(&self) -> &Controller {
+        &self.ctl
+    }
+
+    pub fn counters(&self) -> ControllerCounters {
+        self.counters
+    }
+
+    /// `phase_ns` after the IMU instant `anchor_ns`, on the control period's grid, not
+    /// before the mission start.
+    pub fn grid_deadline(&self, anchor_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
+        let mut first = anchor_ns + phase_ns;
+        if first < self.mission_start_ns {
+            let behind = self.mission_start_ns - first;
+            first += behind.div_ceil(period_ns) * period_ns;
+        }
+        first
+    }
+}
+
+/// The controller process: [`ControllerLogic`] between the `estimate` subscriber and
+/// the `motor_command` and `controller_status` publishers.
+pub struct ControllerNode {
+    logic: ControllerLogic,
+    est_sub: Subscriber<StateEstimate>,
+    cmd_pub: Publisher<MotorCommand>,
+    /// The reference and nominal tension behind each command (for recording).
+    status_pub: Publisher<ControllerStatus>,
+    period_us: f64,
+    pub stats: LoopStats,
+    est_hop: HopLatency,
+    publish_errors: u64,
+}
+
+impl ControllerNode {
+    /// The controller of `cfg` for `scenario` (from [`World`], as `incline sim`), with
+    /// its ports on `ctx`. Call on the loop's thread.
+    pub fn new(
+        ctx: &Context,
+        cfg: &Config,
+        scenario: Scenario,
+        mission_start_ns: u64,
+    ) -> Result<ControllerNode, NodeError> {
+        Self::with_resume(ctx, cfg, scenario, mission_start_ns, false)
+    }
+
+    /// [`Self::new`]; `resume`: a restarted controller (see `Controller::resuming`).
+    pub fn with_resume(
+        ctx: &Context,
+        cfg: &Config,
+        scenario: Scenario,
+        mission_start_ns: u64,
+        resume: bool,
+    ) -> Result<ControllerNode, NodeError> {
+        let world = World::new(cfg, scenario).map_err(anyhow::Error::from)?;
+        let period = Duration::from_secs_f64(cfg.sim.control_period_s);
+        Ok(ControllerNode {
+            logic: ControllerLogic::new(world, resume, mission_start_ns),
+            est_sub: ctx.subscriber_for(topics::ESTIMATE, ESTIMATE_TIMEOUT)?,
+            cmd_pub: ctx.publisher_for(topics::MOTOR_COMMAND)?,
+            status_pub: ctx.publisher_for(topics::CONTROLLER_STATUS)?,
+            period_us: cfg.sim.control_period_s * 1e6,
+            stats: LoopStats::new(period),
+            est_hop: HopLatency::new(),
+            publish_errors: 0,
+        })
+    }
+
+    /// One control period. Never allocates (except inside iceoryx2's publish, see
+    /// `incline_runtime::ipc`), never blocks.
+    pub fn tick(&mut self, tick: &Tick) {
+        self.stats.record_tick(tick);
+        let latest = match self.est_sub.latest() {
+            Ok(Some(f)) => {
+                if f.is_new {
+                    self.est_hop.record(&f.msg.header, tick.woke_ns);
+                }
+                Some((f.msg, f.is_new))
+            }
+            _ => None,
+        };
+        let step = match &latest {
+            Some((e, is_new)) => self.logic.on_tick(tick.woke_ns, Some(e), *is_new),
+            None => self.logic.on_tick(tick.woke_ns, None, false),
+        };
+        if let Some(cmd) = step.command {
+            self.publish_errors += u64::from(self.cmd_pub.publish(cmd).is_err());
         }
         // After the command, so recording never delays it.
-        if let Some(st) = status {
+        if let Some(st) = step.status {
             self.publish_errors += u64::from(self.status_pub.publish(st).is_err());
         }
         self.stats.record_compute(tick, monotonic_ns());
@@ -194,26 +287,8 @@ impl ControllerNode {
     /// Before the mission (MAVLink path): publishes the scenario's initial command
     /// stamped with this tick's wake-up time; the law is not stepped.
     pub fn hold_tick(&mut self, tick: &Tick) {
-        let cmd = MotorCommand {
-            header: Header {
-                sample_time_ns: tick.woke_ns,
-                ..Default::default()
-            },
-            ..self.hold_cmd
-        };
-        self.hold_ticks += 1;
-        self.publish_errors += u64::from(self.publish(cmd).is_err());
-    }
-
-    /// `phase_ns` after the IMU instant `anchor_ns`, on the control period's grid, not
-    /// before the mission start.
-    fn grid_deadline(&self, anchor_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
-        let mut first = anchor_ns + phase_ns;
-        if first < self.mission_start_ns {
-            let behind = self.mission_start_ns - first;
-            first += behind.div_ceil(period_ns) * period_ns;
-        }
-        first
+        let cmd = self.logic.hold_command(tick.woke_ns);
+        self.publish_errors += u64::from(self.cmd_pub.publish(cmd).is_err());
     }
 
     /// [`Self::first_deadline`] without waiting: `Some` once an estimate has arrived
@@ -225,10 +300,16 @@ impl ControllerNode {
         now_ns: u64,
     ) -> Option<u64> {
         if let Ok(Some(f)) = self.est_sub.latest() {
-            return Some(self.grid_deadline(f.msg.header.sample_time_ns, period_ns, phase_ns));
+            return Some(self.logic.grid_deadline(
+                f.msg.header.sample_time_ns,
+                period_ns,
+                phase_ns,
+            ));
         }
-        (now_ns >= self.mission_start_ns + 1_000_000_000)
-            .then(|| self.grid_deadline(self.mission_start_ns, period_ns, phase_ns))
+        (now_ns >= self.logic.mission_start_ns() + 1_000_000_000).then(|| {
+            self.logic
+                .grid_deadline(self.logic.mission_start_ns(), period_ns, phase_ns)
+        })
     }
 
     /// The first deadline: `phase_ns` after an IMU instant (the sample time of an
@@ -241,8 +322,8 @@ impl ControllerNode {
         phase_ns: u64,
         control: &LauncherCommands,
     ) -> u64 {
-        let give_up = self.mission_start_ns + 1_000_000_000;
-        let mut anchor = self.mission_start_ns;
+        let give_up = self.logic.mission_start_ns() + 1_000_000_000;
+        let mut anchor = self.logic.mission_start_ns();
         while !control.stop_requested() && monotonic_ns() < give_up {
             let _ = self.est_sub.wait(Duration::from_millis(10));
             if let Ok(Some(f)) = self.est_sub.latest() {
@@ -250,15 +331,15 @@ impl ControllerNode {
                 break;
             }
         }
-        self.grid_deadline(anchor, period_ns, phase_ns)
-    }
-
-    fn publish(&mut self, cmd: MotorCommand) -> Result<u64, IpcError> {
-        self.cmd_pub.publish(cmd)
+        self.logic.grid_deadline(anchor, period_ns, phase_ns)
     }
 
     pub fn phase(&self) -> Phase {
-        self.ctl.phase()
+        self.logic.controller().phase()
+    }
+
+    pub fn set_mission_start_ns(&mut self, t_ns: u64) {
+        self.logic.set_mission_start_ns(t_ns);
     }
 
     pub fn summary(&self, rt: &RtSummary) -> NodeSummary {
@@ -267,26 +348,27 @@ impl ControllerNode {
             rt: rt.clone(),
             period_us: self.period_us,
             timing: self.stats.summary(),
-            abort_reason: self.ctl.abort_reason().map(str::to_string),
+            abort_reason: self.logic.controller().abort_reason().map(str::to_string),
             ..Default::default()
         };
         s.hops
             .insert(topics::ESTIMATE.name().into(), self.est_hop.summary());
+        let c = self.logic.counters();
         for (k, v) in [
-            ("stale_ticks", self.stale_ticks),
-            ("stopped_on_stale_ticks", self.stopped_on_stale_ticks),
-            ("reused_estimates", self.reused_estimates),
-            ("rejected_nonfinite", self.rejected_nonfinite),
+            ("stale_ticks", c.stale_ticks),
+            ("stopped_on_stale_ticks", c.stopped_on_stale_ticks),
+            ("reused_estimates", c.reused_estimates),
+            ("rejected_nonfinite", c.rejected_nonfinite),
             (
                 "controller_rejected_nonfinite",
-                self.ctl.rejected_nonfinite(),
+                self.logic.controller().rejected_nonfinite(),
             ),
             ("publish_errors", self.publish_errors),
             ("estimates_received", self.est_sub.received()),
             ("estimates_missed", self.est_sub.missed()),
             ("commands_published", self.cmd_pub.seq()),
             ("status_published", self.status_pub.seq()),
-            ("hold_commands_published", self.hold_ticks),
+            ("hold_commands_published", c.hold_ticks),
         ] {
             s.counters.insert(k.into(), v);
         }
@@ -313,11 +395,11 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     // A restarted controller joins the running mission at once (no hold).
     let first = match args.motor_path {
         _ if args.resume => control.wait_start().map(|start_ns| {
-            node.mission_start_ns = mission_start_ns(&cfg, start_ns);
+            node.set_mission_start_ns(mission_start_ns(&cfg, start_ns));
             node.first_deadline(period_ns, phase_ns, &control)
         }),
         MotorPath::Shm => control.wait_start().map(|start_ns| {
-            node.mission_start_ns = mission_start_ns(&cfg, start_ns);
+            node.set_mission_start_ns(mission_start_ns(&cfg, start_ns));
             node.first_deadline(period_ns, phase_ns, &control)
         }),
         MotorPath::Mavlink => hold_until_mission(&mut node, &cfg, &control, &rt_cfg, phase_ns),
@@ -374,10 +456,104 @@ fn hold_until_mission(
         node.hold_tick(&tick);
         if first.is_none() {
             if let Some(start_ns) = control.start_ns() {
-                node.mission_start_ns = mission_start_ns(cfg, start_ns);
+                node.set_mission_start_ns(mission_start_ns(cfg, start_ns));
                 first = node.poll_first_deadline(period_ns, phase_ns, tick.woke_ns);
             }
         }
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn logic() -> (ControllerLogic, StateEstimate) {
+        let cfg = Config::default();
+        let world = World::new(&cfg, Scenario::Landing).unwrap();
+        let s0 = *world.initial_state();
+        let q = s0.world_from_body.quaternion();
+        let est = StateEstimate {
+            pos_world_m: s0.pos_world_m.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            ..Default::default()
+        };
+        (ControllerLogic::new(world, false, 1_000 * MS), est)
+    }
+
+    fn at(mut e: StateEstimate, sample_ns: u64) -> StateEstimate {
+        e.header.sample_time_ns = sample_ns;
+        e
+    }
+
+    #[test]
+    fn commands_carry_the_estimates_sample_time_and_follow_the_status() {
+        let (mut l, est) = logic();
+        assert!(
+            l.on_tick(999 * MS, None, false).command.is_none(),
+            "nothing to hold yet"
+        );
+        let step = l.on_tick(1_001 * MS, Some(&at(est, 1_000 * MS + 700_000)), true);
+        let cmd = step.command.expect("a command");
+        assert_eq!(cmd.header.sample_time_ns, 1_000 * MS + 700_000);
+        assert_eq!(cmd.armed, 1);
+        assert_eq!(cmd.phase, Phase::Hover as u8);
+        assert!(cmd
+            .rotor_speed_radps
+            .iter()
+            .all(|w| w.is_finite() && *w > 0.0));
+        let st = step.status.expect("a status");
+        assert_eq!(st.header.sample_time_ns, cmd.header.sample_time_ns);
+        assert_eq!(st.tethered, 1);
+        l.on_tick(1_003 * MS, Some(&at(est, 1_000 * MS + 700_000)), false);
+        assert_eq!(l.counters().reused_estimates, 1);
+    }
+
+    #[test]
+    fn a_stale_estimate_holds_the_last_command_then_stops_the_rotors() {
+        let (mut l, est) = logic();
+        let last = l
+            .on_tick(1_001 * MS, Some(&at(est, 1_001 * MS)), true)
+            .command
+            .unwrap();
+        let held = l.on_tick(1_010 * MS, None, false).command.unwrap();
+        assert_eq!(held, last);
+        assert!(l.on_tick(1_110 * MS, None, false).command.unwrap().armed == 1);
+        let stopped = l.on_tick(1_111 * MS, None, false).command.unwrap();
+        assert_eq!(stopped.armed, 0);
+        assert_eq!(stopped.rotor_speed_radps, [0.0; 4]);
+        assert_eq!(stopped.header, last.header);
+        let c = l.counters();
+        assert_eq!((c.stale_ticks, c.stopped_on_stale_ticks), (3, 1));
+    }
+
+    #[test]
+    fn a_non_finite_estimate_never_reaches_a_motor() {
+        let (mut l, est) = logic();
+        l.on_tick(1_001 * MS, Some(&at(est, 1_001 * MS)), true);
+        let mut bad = at(est, 1_003 * MS);
+        bad.pos_world_m[0] = f64::NAN;
+        bad.vel_world_mps = [f64::INFINITY; 3];
+        let cmd = l.on_tick(1_003 * MS, Some(&bad), true).command.unwrap();
+        assert!(
+            cmd.rotor_speed_radps.iter().all(|w| w.is_finite()),
+            "{cmd:?}"
+        );
+    }
+
+    #[test]
+    fn the_hold_command_is_the_plants_initial_state_stamped_now() {
+        let (mut l, _) = logic();
+        let cmd = l.hold_command(5 * MS);
+        assert_eq!(cmd.header.sample_time_ns, 5 * MS);
+        assert_eq!(cmd.armed, 1);
+        assert_eq!(cmd.phase, Phase::Hover as u8);
+        assert_eq!(l.counters().hold_ticks, 1);
+        assert_eq!(
+            l.grid_deadline(990 * MS + 700_000, 2 * MS, 300_000),
+            1_001 * MS
+        );
+    }
 }

@@ -25,8 +25,69 @@ use incline_runtime::msg::topics;
 /// Longest sleep between checks of the stop flag.
 pub const WAKE_TIMEOUT: Duration = Duration::from_millis(50);
 
-pub struct EstimatorNode {
+/// The estimator process without its ports: messages in, one estimate per IMU
+/// sample out (stamped with its sample time), never a non-finite one.
+#[derive(Debug)]
+pub struct EstimatorLogic {
     estimator: Estimator,
+    nonfinite: u64,
+    /// IMU samples before the first mocap frame (no estimate).
+    uninitialized: u64,
+}
+
+impl EstimatorLogic {
+    pub fn new(estimator: Estimator) -> EstimatorLogic {
+        EstimatorLogic {
+            estimator,
+            nonfinite: 0,
+            uninitialized: 0,
+        }
+    }
+
+    /// The commanded rotor speeds (zero while disarmed) drive the thrust model.
+    pub fn on_motor_command(&mut self, c: &MotorCommand) {
+        let speeds = if c.armed != 0 {
+            c.rotor_speed_radps
+        } else {
+            [0.0; 4]
+        };
+        self.estimator.on_motor_speeds(&speeds);
+    }
+
+    pub fn on_mocap(&mut self, m: &MocapPose) {
+        self.estimator.on_mocap(m);
+    }
+
+    /// Propagates; the estimate to publish, `None` before the first mocap frame
+    /// (e.g. just restarted mid-flight) or when it is not finite (counted).
+    pub fn on_imu(&mut self, imu: &ImuSample) -> Option<StateEstimate> {
+        self.estimator.on_imu(imu);
+        let mut e = self.estimator.estimate();
+        e.header.sample_time_ns = imu.header.sample_time_ns;
+        let finite = e.pos_world_m.iter().all(|v| v.is_finite())
+            && e.vel_world_mps.iter().all(|v| v.is_finite())
+            && e.quat_world_from_body.iter().all(|v| v.is_finite())
+            && e.rate_body_radps.iter().all(|v| v.is_finite());
+        if !self.estimator.initialized() {
+            self.uninitialized += 1;
+            None
+        } else if finite {
+            Some(e)
+        } else {
+            self.nonfinite += 1;
+            None
+        }
+    }
+
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
+    }
+}
+
+/// The estimator process: [`EstimatorLogic`] woken by the `imu`, `mocap` and
+/// `motor_command` subscribers, publishing `estimate`.
+pub struct EstimatorNode {
+    logic: EstimatorLogic,
     imu_sub: Subscriber<ImuSample>,
     mocap_sub: Subscriber<MocapPose>,
     cmd_sub: Subscriber<MotorCommand>,
@@ -36,9 +97,6 @@ pub struct EstimatorNode {
     mocap_hop: HopLatency,
     events: EventLoop,
     publish_errors: u64,
-    nonfinite: u64,
-    /// IMU samples before the first mocap frame (no estimate published).
-    uninitialized: u64,
 }
 
 impl EstimatorNode {
@@ -54,36 +112,18 @@ impl EstimatorNode {
         }
         let woke = wake.woke_ns;
         if let Ok(Some(c)) = self.cmd_sub.take_new() {
-            let speeds = if c.msg.armed != 0 {
-                c.msg.rotor_speed_radps
-            } else {
-                [0.0; 4]
-            };
-            self.estimator.on_motor_speeds(&speeds);
+            self.logic.on_motor_command(&c.msg);
         }
         if let Ok(Some(m)) = self.mocap_sub.take_new() {
             self.mocap_hop.record(&m.msg.header, woke);
-            self.estimator.on_mocap(&m.msg);
+            self.logic.on_mocap(&m.msg);
         }
         if let Ok(Some(imu)) = self.imu_sub.take_new() {
             self.imu_hop.record(&imu.msg.header, woke);
             self.stats
                 .record_event(imu.msg.header.publish_time_ns, woke);
-            self.estimator.on_imu(&imu.msg);
-            let mut e = self.estimator.estimate();
-            e.header.sample_time_ns = imu.msg.header.sample_time_ns;
-            let finite = e.pos_world_m.iter().all(|v| v.is_finite())
-                && e.vel_world_mps.iter().all(|v| v.is_finite())
-                && e.quat_world_from_body.iter().all(|v| v.is_finite())
-                && e.rate_body_radps.iter().all(|v| v.is_finite());
-            if !self.estimator.initialized() {
-                // No mocap frame yet (e.g. just restarted mid-flight): nothing to
-                // publish that the controller could act on.
-                self.uninitialized += 1;
-            } else if finite {
+            if let Some(e) = self.logic.on_imu(&imu.msg) {
                 self.publish_errors += u64::from(self.est_pub.publish(e).is_err());
-            } else {
-                self.nonfinite += 1;
             }
             self.stats
                 .record_compute_ns(monotonic_ns().saturating_sub(woke));
@@ -102,7 +142,7 @@ impl EstimatorNode {
             .insert(topics::IMU.name().into(), self.imu_hop.summary());
         s.hops
             .insert(topics::MOCAP.name().into(), self.mocap_hop.summary());
-        let c = self.estimator.counters();
+        let c = self.logic.estimator().counters();
         for (k, v) in [
             ("imu_received", self.imu_sub.received()),
             ("imu_missed", self.imu_sub.missed()),
@@ -110,8 +150,8 @@ impl EstimatorNode {
             ("mocap_missed", self.mocap_sub.missed()),
             ("estimates_published", self.est_pub.seq()),
             ("publish_errors", self.publish_errors),
-            ("nonfinite_estimates", self.nonfinite),
-            ("uninitialized_imu_samples", self.uninitialized),
+            ("nonfinite_estimates", self.logic.nonfinite),
+            ("uninitialized_imu_samples", self.logic.uninitialized),
             ("wake_timeouts", self.events.timeouts()),
             ("imu_samples_accepted", c.imu_samples),
             ("mocap_applied", c.mocap_applied),
@@ -144,7 +184,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let rt_summary = RtSummary::from(&rt);
     let ctx = Context::with_name(&args.prefix, "estimator")?;
     let mut node = EstimatorNode {
-        estimator,
+        logic: EstimatorLogic::new(estimator),
         imu_sub: ctx.subscriber_for(topics::IMU, Duration::from_millis(100))?,
         mocap_sub: ctx.subscriber_for(topics::MOCAP, Duration::from_millis(200))?,
         cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
@@ -154,8 +194,6 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         mocap_hop: HopLatency::new(),
         events: EventLoop::new(WAKE_TIMEOUT),
         publish_errors: 0,
-        nonfinite: 0,
-        uninitialized: 0,
     };
     announce("ready");
     let mut last_flush = monotonic_ns();
@@ -179,4 +217,46 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     }
     drop(rt);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use incline_controller::Scenario;
+    use incline_runtime::msg::Header;
+
+    #[test]
+    fn one_finite_estimate_per_imu_sample_once_mocap_arrived() {
+        let cfg = Config::default();
+        let world = World::new(&cfg, Scenario::Landing).unwrap();
+        let s0 = *world.initial_state();
+        let mut l = EstimatorLogic::new(world.estimator(&cfg));
+        let imu_at = |t_ns: u64| ImuSample {
+            header: Header {
+                sample_time_ns: t_ns,
+                ..Default::default()
+            },
+            accel_body_mps2: (s0.world_from_body.inverse()
+                * nalgebra::Vector3::new(0.0, 0.0, incline_runtime::model::GRAVITY_MPS2))
+            .into(),
+            ..Default::default()
+        };
+        assert!(l.on_imu(&imu_at(2_000_000)).is_none(), "no mocap yet");
+        let q = s0.world_from_body.quaternion();
+        l.on_mocap(&MocapPose {
+            header: Header {
+                sample_time_ns: 2_000_000,
+                ..Default::default()
+            },
+            pos_world_m: s0.pos_world_m.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+        });
+        let e = l.on_imu(&imu_at(4_000_000)).expect("an estimate");
+        assert_eq!(e.header.sample_time_ns, 4_000_000);
+        let dp = nalgebra::Vector3::from(e.pos_world_m) - s0.pos_world_m;
+        assert!(dp.norm() < 0.01, "{dp}");
+        assert_eq!(l.uninitialized, 1);
+        assert_eq!(l.nonfinite, 0);
+    }
 }

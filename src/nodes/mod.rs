@@ -1,5 +1,8 @@
-//! The process bodies of `incline up`, one file each, and what they share:
-//! - [`sim`]: `incline-sim`, the plant in real time, with [`autopilot_socket`];
+//! The process bodies of `incline up`, and what they share. Each is IO-free logic
+//! (`SimLogic`, `EstimatorLogic`, `ControllerLogic`; the bridge's is
+//! `incline_bridge::link::Bridge`), unit-tested without shared memory, inside a
+//! node that owns the ports:
+//! - [`sim`]: `incline-sim`, the plant in real time, with the stand-in's socket;
 //! - [`estimator`]: `incline-estimator`, the ESKF woken by its inputs;
 //! - [`controller`]: `incline-controller`, the 500 Hz law;
 //! - [`bridge`]: `incline-bridge`, motor commands to MAVLink and back;
@@ -14,7 +17,6 @@
 //! - the sim prints `phase <name> <t_s>`, `done <t_s>`, and `armed <s>` (MAVLink path);
 //! - each child asks for SIGTERM when the launcher dies (PR_SET_PDEATHSIG).
 
-pub mod autopilot_socket;
 pub mod bridge;
 pub mod controller;
 pub mod estimator;

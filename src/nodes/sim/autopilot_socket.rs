@@ -12,7 +12,9 @@ use incline_runtime::msg::ImuSample;
 use incline_runtime::stats::{Latency, LatencySummary};
 use serde::Serialize;
 
-use super::mavlink_io::{open_socket, unix_minus_monotonic_ns, SocketError, SocketWake, RECV_BUF};
+use crate::nodes::mavlink_io::{
+    open_socket, unix_minus_monotonic_ns, SocketError, SocketWake, RECV_BUF,
+};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct StandInSocketCounters {

@@ -1,0 +1,388 @@
+//! The sim process without its ports: the plant, its sensors and the referee on the
+//! simulated clock mapped onto CLOCK_MONOTONIC (`t_mono = origin + t_sim`); times
+//! and commands in, sensor messages, ground truth and phase events out.
+
+use incline_controller::{Phase, Scenario, VehicleState};
+use incline_runtime::msg::{
+    GroundTruth, Header, ImuSample, MocapPose, MotorCommand, StateEstimate,
+};
+use incline_sim::sensors::{SensorTruth, Sensors};
+use incline_sim::Plant;
+use nalgebra::Vector3;
+
+use super::COMMAND_TIMEOUT;
+use crate::config::Config;
+use crate::nodes::lifecycle::warmup_steps;
+use crate::referee::{ErrorSums, Referee};
+use crate::world::{true_state, World};
+
+/// Truths kept for matching estimates to their sample time (IMU samples).
+const TRUTH_RING: usize = 32;
+
+/// What one physics step released.
+#[derive(Clone, Copy, Debug)]
+pub enum SimOutput {
+    Mocap(MocapPose),
+    Imu(ImuSample),
+    /// The commanded phase changed at this mission time, s.
+    Phase(Phase, f64),
+    /// The scenario reached its end condition at this mission time, s.
+    Done(f64),
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Active {
+    rotor_speed_radps: [f64; 4],
+    armed: bool,
+    phase: Phase,
+}
+
+/// Failsafe counters of the command paths.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FailsafeCounters {
+    pub ticks: u64,
+    pub events: u64,
+}
+
+/// See the module doc.
+pub struct SimLogic {
+    dt_s: f64,
+    warmup: u64,
+    origin_ns: u64,
+    k: u64,
+    plant: Plant,
+    sensors: Sensors,
+    referee: Referee,
+    /// What the sensors see during the warm-up: the vehicle held still.
+    held: SensorTruth,
+    active: Active,
+    had_command: bool,
+    in_failsafe: bool,
+    truths: [(u64, VehicleState, f64); TRUTH_RING],
+    truth_next: usize,
+    errors: ErrorSums,
+    failsafe: FailsafeCounters,
+    done: bool,
+}
+
+impl SimLogic {
+    /// The true plant of `World::new(cfg, scenario)`, its sensors and referee.
+    pub fn new(cfg: &Config, scenario: Scenario) -> Result<SimLogic, crate::world::WorldError> {
+        let world = World::new(cfg, scenario)?;
+        let s0 = world.plant.state;
+        Ok(SimLogic {
+            dt_s: cfg.sim.physics.dt_s,
+            warmup: warmup_steps(cfg),
+            origin_ns: 0,
+            k: 0,
+            held: SensorTruth {
+                pos_world_m: s0.pos_world_m,
+                world_from_body: s0.world_from_body,
+                rate_body_radps: Vector3::zeros(),
+                accel_world_mps2: Vector3::zeros(),
+            },
+            active: Active {
+                rotor_speed_radps: s0.rotor_speed_radps,
+                armed: scenario.starts_flying(),
+                phase: scenario.initial_phase(),
+            },
+            truths: [(0, true_state(&world.plant, 0.0), 0.0); TRUTH_RING],
+            referee: Referee::new(cfg, &world),
+            plant: world.plant,
+            sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
+            had_command: false,
+            in_failsafe: false,
+            truth_next: 0,
+            errors: ErrorSums::default(),
+            failsafe: FailsafeCounters::default(),
+            done: false,
+        })
+    }
+
+    /// The run's start (CLOCK_MONOTONIC ns): simulated time 0.
+    pub fn set_origin_ns(&mut self, origin_ns: u64) {
+        self.origin_ns = origin_ns;
+    }
+
+    /// Takes the physics steps up to `deadline_ns` under the current command; `out`
+    /// sees every sensor message (stamped on the monotonic clock) and phase event.
+    pub fn advance_to(&mut self, deadline_ns: u64, out: &mut impl FnMut(SimOutput)) {
+        let elapsed_ns = deadline_ns.saturating_sub(self.origin_ns);
+        let target = (elapsed_ns as f64 / (self.dt_s * 1e9) + 1e-6).floor() as u64;
+        while self.k < target && !self.done {
+            self.k += 1;
+            self.step_once(out);
+        }
+    }
+
+    fn sample_ns(&self, k: u64) -> u64 {
+        self.origin_ns + (k as f64 * self.dt_s * 1e9).round() as u64
+    }
+
+    /// Still holding the vehicle still for the estimator warm-up.
+    pub fn in_warmup(&self) -> bool {
+        self.k <= self.warmup
+    }
+
+    fn step_once(&mut self, out: &mut impl FnMut(SimOutput)) {
+        let t_sim_ns = (self.k as f64 * self.dt_s * 1e9).round() as u64;
+        let sensed = if self.in_warmup() {
+            self.sensors.update(t_sim_ns, &self.held)
+        } else {
+            let a = self.active;
+            self.plant.step(&a.rotor_speed_radps, a.armed);
+            let t_s = (self.k - self.warmup) as f64 * self.dt_s;
+            if let Some(p) = self.referee.on_step(t_s, a.phase, &self.plant) {
+                out(SimOutput::Phase(p, t_s));
+            }
+            if self.referee.done() {
+                self.done = true;
+                out(SimOutput::Done(t_s));
+            }
+            let s = self.plant.state;
+            let f = *self.plant.forces();
+            let truth = SensorTruth {
+                pos_world_m: s.pos_world_m,
+                world_from_body: s.world_from_body,
+                rate_body_radps: s.rate_body_radps,
+                accel_world_mps2: f.accel_world_mps2,
+            };
+            self.sensors.update(t_sim_ns, &truth)
+        };
+        if let Some(mut m) = sensed.mocap {
+            m.header.sample_time_ns += self.origin_ns;
+            out(SimOutput::Mocap(m));
+        }
+        if let Some(mut imu) = sensed.imu {
+            imu.header.sample_time_ns += self.origin_ns;
+            if !self.in_warmup() {
+                let t_s = (self.k - self.warmup) as f64 * self.dt_s;
+                self.truths[self.truth_next] = (
+                    imu.header.sample_time_ns,
+                    true_state(&self.plant, t_s),
+                    self.plant.forces().tension_n,
+                );
+                self.truth_next = (self.truth_next + 1) % TRUTH_RING;
+            }
+            out(SimOutput::Imu(imu));
+        }
+    }
+
+    /// The plant's true state now, stamped with the current physics step's time.
+    pub fn ground_truth(&self) -> GroundTruth {
+        let s = self.plant.state;
+        let f = *self.plant.forces();
+        let q = s.world_from_body.quaternion();
+        GroundTruth {
+            header: Header {
+                sample_time_ns: self.sample_ns(self.k),
+                ..Default::default()
+            },
+            pos_world_m: s.pos_world_m.into(),
+            vel_world_mps: s.vel_world_mps.into(),
+            quat_world_from_body: [q.w, q.i, q.j, q.k],
+            rate_body_radps: s.rate_body_radps.into(),
+            rotor_speed_radps: s.rotor_speed_radps,
+            tension_n: f.tension_n,
+            normal_force_n: f.normal_force_n,
+            contacts: f.contacts,
+            _pad: [0; 7],
+        }
+    }
+
+    /// The shared-memory path at the tick of `deadline_ns`: the newest fresh command
+    /// (`None`: none fresh) is held; none since the mission start for
+    /// [`COMMAND_TIMEOUT`], or none after one: rotors stopped (failsafe counted).
+    pub fn on_shm_command(&mut self, latest: Option<&MotorCommand>, deadline_ns: u64) {
+        if self.in_warmup() {
+            return;
+        }
+        match latest {
+            Some(c) => {
+                self.active = Active {
+                    rotor_speed_radps: c.rotor_speed_radps,
+                    armed: c.armed != 0,
+                    phase: Phase::from_index(c.phase).unwrap_or(self.active.phase),
+                };
+                self.had_command = true;
+                self.in_failsafe = false;
+            }
+            None => {
+                let waited_ns = deadline_ns.saturating_sub(self.sample_ns(self.warmup));
+                if self.had_command || waited_ns > COMMAND_TIMEOUT.as_nanos() as u64 {
+                    if !self.in_failsafe {
+                        self.failsafe.events += 1;
+                        self.in_failsafe = true;
+                    }
+                    self.failsafe.ticks += 1;
+                    self.active.rotor_speed_radps = [0.0; 4];
+                    self.active.armed = false;
+                }
+            }
+        }
+    }
+
+    /// The MAVLink path: the stand-in's rotor speeds (`None`: disarmed) and whether
+    /// its failsafe is engaged; `phase_from` (the controller's newest command) gives
+    /// only the phase the referee follows.
+    pub fn on_autopilot(
+        &mut self,
+        rotor_speed_radps: Option<[f64; 4]>,
+        failsafe: bool,
+        phase_from: Option<&MotorCommand>,
+    ) {
+        if self.in_warmup() {
+            return;
+        }
+        if let Some(c) = phase_from {
+            self.active.phase = Phase::from_index(c.phase).unwrap_or(self.active.phase);
+        }
+        if failsafe {
+            self.failsafe.ticks += 1;
+            if !self.in_failsafe {
+                self.failsafe.events += 1;
+            }
+        }
+        self.in_failsafe = failsafe;
+        match rotor_speed_radps {
+            Some(w) => {
+                self.active.rotor_speed_radps = w;
+                self.active.armed = true;
+                self.had_command = true;
+            }
+            None => {
+                self.active.rotor_speed_radps = [0.0; 4];
+                self.active.armed = false;
+            }
+        }
+    }
+
+    /// Compares a state estimate with the truth at its sample time (tethered flight
+    /// only).
+    pub fn on_estimate(&mut self, e: &StateEstimate) {
+        if self.in_warmup() || !self.referee.flying_tethered() {
+            return;
+        }
+        let sample = e.header.sample_time_ns;
+        if let Some((_, truth, tension)) = self.truths.iter().find(|t| t.0 == sample) {
+            self.errors.add(e, truth, *tension);
+        }
+    }
+
+    pub fn done(&self) -> bool {
+        self.done
+    }
+
+    pub fn physics_steps(&self) -> u64 {
+        self.k
+    }
+
+    pub fn failsafe(&self) -> FailsafeCounters {
+        self.failsafe
+    }
+
+    pub fn outcome(&self) -> crate::nodes::summary::Outcome {
+        self.referee.outcome(&self.plant)
+    }
+
+    pub fn estimator_errors(&self) -> crate::nodes::summary::EstimatorErrors {
+        self.errors.summary()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ORIGIN_NS: u64 = 5_000_000_000;
+
+    fn sim() -> (SimLogic, Config) {
+        let cfg = Config::default();
+        let mut s = SimLogic::new(&cfg, Scenario::Landing).unwrap();
+        s.set_origin_ns(ORIGIN_NS);
+        (s, cfg)
+    }
+
+    #[test]
+    fn sensors_release_at_their_rates_on_the_monotonic_clock() {
+        let (mut s, _) = sim();
+        let (mut imu, mut mocap, mut last_imu_ns) = (0, 0, 0);
+        s.advance_to(ORIGIN_NS + 1_000_000_000, &mut |o| match o {
+            SimOutput::Imu(m) => {
+                imu += 1;
+                assert!(m.header.sample_time_ns > last_imu_ns);
+                last_imu_ns = m.header.sample_time_ns;
+            }
+            SimOutput::Mocap(_) => mocap += 1,
+            _ => {}
+        });
+        assert!((495..=505).contains(&imu), "{imu} IMU samples in 1 s");
+        assert!((115..=125).contains(&mocap), "{mocap} mocap frames in 1 s");
+        assert!(last_imu_ns > ORIGIN_NS + 990_000_000 && last_imu_ns <= ORIGIN_NS + 1_000_000_000);
+        assert_eq!(
+            s.ground_truth().header.sample_time_ns,
+            ORIGIN_NS + 1_000_000_000
+        );
+    }
+
+    #[test]
+    fn without_commands_after_the_warmup_the_rotors_stop_and_it_is_counted() {
+        let (mut s, cfg) = sim();
+        let warmup_end = ORIGIN_NS + (cfg.sim.estimator_warmup_s * 1e9) as u64;
+        s.advance_to(warmup_end, &mut |_| {});
+        let hover = s.ground_truth().rotor_speed_radps;
+        s.on_shm_command(None, warmup_end);
+        assert_eq!(
+            s.failsafe(),
+            FailsafeCounters::default(),
+            "warm-up: no failsafe"
+        );
+        let tick_ns = 1_000_000;
+        let mut t = warmup_end;
+        while t < warmup_end + 60_000_000 {
+            t += tick_ns;
+            s.advance_to(t, &mut |_| {});
+            s.on_shm_command(None, t);
+        }
+        let f = s.failsafe();
+        assert_eq!(f.events, 1);
+        assert!(f.ticks >= 9 && f.ticks <= 11, "{f:?}");
+        let w = s.ground_truth().rotor_speed_radps;
+        assert!(
+            w.iter().zip(&hover).all(|(w, h)| w < h),
+            "{w:?} vs {hover:?}"
+        );
+    }
+
+    #[test]
+    fn a_fresh_command_ends_the_failsafe_and_drives_the_plant() {
+        let (mut s, cfg) = sim();
+        let warmup_end = ORIGIN_NS + (cfg.sim.estimator_warmup_s * 1e9) as u64;
+        s.advance_to(warmup_end + 100_000_000, &mut |_| {});
+        s.on_shm_command(None, warmup_end + 100_000_000);
+        assert_eq!(s.failsafe().events, 1);
+        let w = s.ground_truth().rotor_speed_radps;
+        let target = w.map(|x| 0.9 * x);
+        let cmd = MotorCommand {
+            rotor_speed_radps: target,
+            armed: 1,
+            phase: Phase::Hover as u8,
+            ..Default::default()
+        };
+        s.on_shm_command(Some(&cmd), warmup_end + 101_000_000);
+        s.advance_to(warmup_end + 300_000_000, &mut |_| {});
+        let w2 = s.ground_truth().rotor_speed_radps;
+        for i in 0..4 {
+            assert!(
+                (w2[i] - target[i]).abs() < 0.5 * (w[i] - target[i]).abs(),
+                "{w2:?}"
+            );
+        }
+        s.on_shm_command(None, warmup_end + 300_000_000);
+        assert_eq!(
+            s.failsafe().events,
+            2,
+            "stale after a command: failsafe again"
+        );
+    }
+}
