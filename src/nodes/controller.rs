@@ -19,8 +19,7 @@ use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
 
 use super::lifecycle::{
-    announce, die_with_parent, finish_hlog, mission_start_ns, start_hlog, LauncherCommands,
-    MotorPath, NodeArgs, NodeError,
+    announce, mission_start_ns, LauncherCommands, Lifecycle, MotorPath, NodeArgs, NodeError,
 };
 use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
@@ -378,16 +377,11 @@ impl ControllerNode {
 
 /// The `incline-controller` main.
 pub fn main(args: NodeArgs) -> Result<(), NodeError> {
-    die_with_parent(args.parent_pid);
-    let cfg = args.load_config()?;
-    let control = LauncherCommands::spawn();
-    let scenario = args.scenario;
-    let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
-    let rt_cfg = args.rt_config(80, Some(1));
-    let rt = rt_cfg.apply();
-    let rt_summary = RtSummary::from(&rt);
-    let ctx = Context::with_name(&args.prefix, "controller")?;
-    let mut node = ControllerNode::with_resume(&ctx, &cfg, scenario, 0, args.resume)?;
+    let mut life = Lifecycle::begin(&args)?;
+    let rt = life.go_realtime(&args, "controller", 80, Some(1))?;
+    let cfg: Config = life.cfg.clone();
+    let control = &life.commands;
+    let mut node = ControllerNode::with_resume(&rt.ctx, &cfg, args.scenario, 0, args.resume)?;
     announce("ready");
     let period = Duration::from_secs_f64(cfg.sim.control_period_s);
     let period_ns = period.as_nanos() as u64;
@@ -396,22 +390,22 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let first = match args.motor_path {
         _ if args.resume => control.wait_start().map(|start_ns| {
             node.set_mission_start_ns(mission_start_ns(&cfg, start_ns));
-            node.first_deadline(period_ns, phase_ns, &control)
+            node.first_deadline(period_ns, phase_ns, control)
         }),
         MotorPath::Shm => control.wait_start().map(|start_ns| {
             node.set_mission_start_ns(mission_start_ns(&cfg, start_ns));
-            node.first_deadline(period_ns, phase_ns, &control)
+            node.first_deadline(period_ns, phase_ns, control)
         }),
-        MotorPath::Mavlink => hold_until_mission(&mut node, &cfg, &control, &rt_cfg, phase_ns),
+        MotorPath::Mavlink => hold_until_mission(&mut node, &cfg, control, &rt.rt_cfg, phase_ns),
     };
     if let Some(first) = first {
-        let mut pacer = PeriodicLoop::with_config(period, &rt_cfg);
+        let mut pacer = PeriodicLoop::with_config(period, &rt.rt_cfg);
         pacer.start_at(first);
         let flush_every = (1.0 / cfg.sim.control_period_s).round().max(1.0) as u64;
-        while !control.stop_requested() {
+        while !life.commands.stop_requested() {
             let tick = pacer.wait_next();
             node.tick(&tick);
-            if let Some(x) = hlog.as_mut() {
+            if let Some(x) = life.hlog() {
                 if tick.index % flush_every == 0 {
                     node.stats.flush_interval(
                         x,
@@ -423,15 +417,9 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
             }
         }
     }
-    let summary = node.summary(&rt_summary);
+    let summary = node.summary(&rt.summary);
     drop(node);
-    drop(ctx);
-    finish_hlog(hlog, hlog_writer);
-    if let Some(p) = &args.summary {
-        summary.write(p).map_err(anyhow::Error::from)?;
-    }
-    drop(rt);
-    Ok(())
+    life.finish(rt, summary)
 }
 
 /// The MAVLink path before the mission: [`ControllerNode::hold_tick`] every control

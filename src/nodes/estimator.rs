@@ -10,14 +10,12 @@
 use std::time::Duration;
 
 use incline_estimator::Estimator;
-use incline_runtime::ipc::{Context, Publisher, Subscriber, Wakeable};
+use incline_runtime::ipc::{Publisher, Subscriber, Wakeable};
 use incline_runtime::msg::{ImuSample, MocapPose, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, EventLoop};
-use incline_runtime::stats::{HopLatency, IntervalExchange, LoopStats};
+use incline_runtime::stats::{HopLatency, LoopStats};
 
-use super::lifecycle::{
-    announce, die_with_parent, finish_hlog, start_hlog, LauncherCommands, NodeArgs, NodeError,
-};
+use super::lifecycle::{announce, Lifecycle, NodeArgs, NodeError};
 use super::summary::{NodeSummary, RtSummary};
 use crate::world::World;
 use incline_runtime::msg::topics;
@@ -169,20 +167,15 @@ impl EstimatorNode {
 
 /// The `incline-estimator` main.
 pub fn main(args: NodeArgs) -> Result<(), NodeError> {
-    die_with_parent(args.parent_pid);
-    let cfg = args.load_config()?;
-    let control = LauncherCommands::spawn();
-    let scenario = args.scenario;
+    let mut life = Lifecycle::begin(&args)?;
+    let cfg = &life.cfg;
     // The believed model; the rotors spin at the plant's initial speeds until the
     // first command.
-    let estimator = World::new(&cfg, scenario)
+    let estimator = World::new(cfg, args.scenario)
         .map_err(anyhow::Error::from)?
-        .estimator(&cfg);
-    let (mut hlog, hlog_writer): (Option<IntervalExchange>, _) = start_hlog(args.hlog.as_ref())?;
-
-    let rt = args.rt_config(75, Some(0)).apply();
-    let rt_summary = RtSummary::from(&rt);
-    let ctx = Context::with_name(&args.prefix, "estimator")?;
+        .estimator(cfg);
+    let rt = life.go_realtime(&args, "estimator", 75, Some(0))?;
+    let ctx = &rt.ctx;
     let mut node = EstimatorNode {
         logic: EstimatorLogic::new(estimator),
         imu_sub: ctx.subscriber_for(topics::IMU, Duration::from_millis(100))?,
@@ -197,9 +190,9 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     };
     announce("ready");
     let mut last_flush = monotonic_ns();
-    while !control.stop_requested() {
+    while !life.commands.stop_requested() {
         node.wake();
-        if let Some(x) = hlog.as_mut() {
+        if let Some(x) = life.hlog() {
             let now = monotonic_ns();
             if now - last_flush >= 1_000_000_000 {
                 node.stats
@@ -208,15 +201,9 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
             }
         }
     }
-    let summary = node.summary(&rt_summary);
+    let summary = node.summary(&rt.summary);
     drop(node);
-    drop(ctx);
-    finish_hlog(hlog, hlog_writer);
-    if let Some(p) = &args.summary {
-        summary.write(p).map_err(anyhow::Error::from)?;
-    }
-    drop(rt);
-    Ok(())
+    life.finish(rt, summary)
 }
 
 #[cfg(test)]

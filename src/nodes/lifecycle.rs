@@ -1,4 +1,5 @@
 //! What every node process shares:
+//! - [`Lifecycle`]: what every node main does before and after its loop;
 //! - [`NodeArgs`]: the command line of `incline-sim`, `-estimator`, `-controller`;
 //! - [`die_with_parent`]: SIGTERM when the launcher dies, exit if it is gone;
 //! - [`LauncherCommands`]: the launcher's `start`/`stop` on stdin, as two atomics;
@@ -13,8 +14,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use incline_runtime::rt::{self, RtConfig};
+use incline_runtime::ipc::Context;
+use incline_runtime::rt::{self, RtConfig, RtReport};
 
+use super::summary::{NodeSummary, RtSummary};
 use crate::config::{Config, ConfigError};
 use incline_controller::Scenario;
 use incline_runtime::stats::{interval_channel, IntervalExchange};
@@ -283,5 +286,81 @@ pub fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
     drop(exchange);
     if let Some(w) = writer {
         let _ = w.join();
+    }
+}
+
+/// A node process around its loop:
+/// - [`Lifecycle::begin`] (normal scheduler): parent watch, config, launcher
+///   commands, interval-log writer;
+/// - [`Lifecycle::go_realtime`]: the RT setting on this thread and the node's
+///   iceoryx2 context (ports are made after it, on this thread);
+/// - [`Lifecycle::finish`]: after the node is dropped, closes the context and the
+///   log and writes the summary.
+pub struct Lifecycle {
+    pub cfg: Config,
+    pub commands: LauncherCommands,
+    hlog: Option<IntervalExchange>,
+    hlog_writer: HlogWriter,
+    summary_path: Option<PathBuf>,
+}
+
+/// The real-time part of a [`Lifecycle`].
+pub struct Realtime {
+    pub rt_cfg: RtConfig,
+    /// Held until the end (the dma-latency hold lives in it).
+    report: RtReport,
+    pub summary: RtSummary,
+    pub ctx: Context,
+}
+
+impl Lifecycle {
+    pub fn begin(args: &NodeArgs) -> Result<Lifecycle, NodeError> {
+        die_with_parent(args.parent_pid);
+        let cfg = args.load_config()?;
+        let commands = LauncherCommands::spawn();
+        let (hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
+        Ok(Lifecycle {
+            cfg,
+            commands,
+            hlog,
+            hlog_writer,
+            summary_path: args.summary.clone(),
+        })
+    }
+
+    /// Applies `args`' RT setting (or the defaults) and opens the context `name`.
+    pub fn go_realtime(
+        &self,
+        args: &NodeArgs,
+        name: &str,
+        default_priority: u8,
+        default_cpu: Option<usize>,
+    ) -> Result<Realtime, NodeError> {
+        let rt_cfg = args.rt_config(default_priority, default_cpu);
+        let report = rt_cfg.apply();
+        let summary = RtSummary::from(&report);
+        let ctx = Context::with_name(&args.prefix, name)?;
+        Ok(Realtime {
+            rt_cfg,
+            report,
+            summary,
+            ctx,
+        })
+    }
+
+    /// The interval log, when `--hlog` asked for one.
+    pub fn hlog(&mut self) -> Option<&mut IntervalExchange> {
+        self.hlog.as_mut()
+    }
+
+    /// Call after dropping the node (its ports belong to `rt.ctx`).
+    pub fn finish(self, rt: Realtime, summary: NodeSummary) -> Result<(), NodeError> {
+        drop(rt.ctx);
+        finish_hlog(self.hlog, self.hlog_writer);
+        if let Some(p) = &self.summary_path {
+            summary.write(p).map_err(anyhow::Error::from)?;
+        }
+        drop(rt.report);
+        Ok(())
     }
 }

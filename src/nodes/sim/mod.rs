@@ -13,16 +13,13 @@
 
 use std::time::Duration;
 
-use incline_runtime::ipc::{Context, Publisher, Subscriber};
+use incline_runtime::ipc::{Publisher, Subscriber};
 use incline_runtime::msg::{GroundTruth, ImuSample, MocapPose, MotorCommand, StateEstimate};
 use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, Latency, LoopStats};
 
-use super::lifecycle::{
-    announce, die_with_parent, finish_hlog, start_hlog, LauncherCommands, MotorPath, NodeArgs,
-    NodeError,
-};
+use super::lifecycle::{announce, Lifecycle, MotorPath, NodeArgs, NodeError};
 use super::summary::{NodeSummary, RtSummary};
 use incline_runtime::msg::topics;
 
@@ -215,11 +212,9 @@ fn spawn_printer(rx: OffloadReceiver<SimOutput>) -> std::io::Result<std::thread:
 
 /// The `incline-sim` main: setup, wait for the start, the loop, the summary.
 pub fn main(args: NodeArgs) -> Result<(), NodeError> {
-    die_with_parent(args.parent_pid);
-    let cfg = args.load_config()?;
-    let control = LauncherCommands::spawn();
-    let scenario = args.scenario;
-    let logic = SimLogic::new(&cfg, scenario).map_err(anyhow::Error::from)?;
+    let mut life = Lifecycle::begin(&args)?;
+    let cfg = &life.cfg;
+    let logic = SimLogic::new(cfg, args.scenario).map_err(anyhow::Error::from)?;
     let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
     let tick_ns = args.tick_us * 1000;
     if tick_ns == 0 || tick_ns % dt_ns != 0 {
@@ -231,16 +226,12 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     }
     let (events, events_rx) = offload::<SimOutput>(64);
     let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
-    let (mut hlog, hlog_writer) = start_hlog(args.hlog.as_ref())?;
-
     let autopilot = match args.motor_path {
-        MotorPath::Mavlink => Some(StandInSocket::from_config(&cfg).map_err(anyhow::Error::from)?),
+        MotorPath::Mavlink => Some(StandInSocket::from_config(cfg).map_err(anyhow::Error::from)?),
         MotorPath::Shm => None,
     };
-    let rt_cfg = args.rt_config(70, Some(0));
-    let rt = rt_cfg.apply();
-    let rt_summary = RtSummary::from(&rt);
-    let ctx = Context::with_name(&args.prefix, "sim")?;
+    let rt = life.go_realtime(&args, "sim", 70, Some(0))?;
+    let ctx = &rt.ctx;
     let mut node = SimNode {
         logic,
         mocap_pub: ctx.publisher_for(topics::MOCAP)?,
@@ -259,10 +250,10 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let ready_at = std::time::Instant::now();
     let mut armed_announced = false;
     let start = loop {
-        if control.stop_requested() {
+        if life.commands.stop_requested() {
             break None;
         }
-        if let Some(t) = control.start_ns() {
+        if let Some(t) = life.commands.start_ns() {
             break Some(t);
         }
         node.serve_autopilot(Duration::from_millis(5));
@@ -273,13 +264,13 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     };
     if let Some(start_ns) = start {
         node.logic.set_origin_ns(start_ns);
-        let mut pacer = PeriodicLoop::with_config(Duration::from_nanos(tick_ns), &rt_cfg);
+        let mut pacer = PeriodicLoop::with_config(Duration::from_nanos(tick_ns), &rt.rt_cfg);
         pacer.start_at(start_ns + tick_ns);
         let flush_every = (1_000_000_000 / tick_ns).max(1);
-        while !control.stop_requested() {
+        while !life.commands.stop_requested() {
             let tick = pacer.wait_next();
             let done = node.tick(&tick);
-            if let Some(x) = hlog.as_mut() {
+            if let Some(x) = life.hlog() {
                 if tick.index % flush_every == 0 {
                     node.stats
                         .flush_interval(x, monotonic_ns(), "sim.lateness", "sim.compute");
@@ -290,18 +281,12 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
             }
         }
         // The scenario is over: the plant stands still until the launcher says stop.
-        while !control.stop_requested() {
+        while !life.commands.stop_requested() {
             node.serve_autopilot(Duration::from_millis(10));
         }
     }
-    let summary = node.summary(&rt_summary, args.tick_us);
+    let summary = node.summary(&rt.summary, args.tick_us);
     drop(node);
-    drop(ctx);
-    finish_hlog(hlog, hlog_writer);
     let _ = printer.join();
-    if let Some(p) = &args.summary {
-        summary.write(p).map_err(anyhow::Error::from)?;
-    }
-    drop(rt);
-    Ok(())
+    life.finish(rt, summary)
 }
