@@ -4,7 +4,10 @@ import subprocess
 import sys
 
 NEEDED = {"pymavlink": "pymavlink==2.4.50", "mcap": "mcap==1.6.0",
-          "websockets": "websockets==17.4", "foxglove_schemas_protobuf": "foxglove-schemas-protobuf==0.4.0"}
+          "websockets": "websockets==17.4", "foxglove_schemas_protobuf": "foxglove-schemas-protobuf==0.4.0",
+          # mocap/tests: independent NatNet and Qualisys RT clients (motioncapture needs numpy).
+          "natnet": "natnet==0.3.0", "motioncapture": "motioncapture==1.1", "numpy": "numpy==2.4.6",
+          "qtm_rt": "qtm-rt==3.1.0"}
 
 missing = [spec for mod, spec in NEEDED.items() if importlib.util.find_spec(mod) is None]
 if missing:

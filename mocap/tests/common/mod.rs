@@ -1,0 +1,199 @@
+//! Shared by the integration tests: the deterministic pose stream, the Python
+//! runner with a watchdog, and the golden fixtures.
+#![allow(dead_code)]
+
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use incline_mocap::natnet::{Extras, FrameTiming, LabeledMarker, RigidBody, RigidBodyDef};
+use serde_json::Value;
+
+pub fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+pub fn script(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests")
+        .join(name)
+}
+
+/// Fails (never skips) when the independent implementation is missing.
+pub fn require_module(module: &str, pip: &str) {
+    let ok = Command::new(python())
+        .args(["-c", &format!("import {module}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "Python module {module} is not available to `{}`: `python3 scripts/python_deps.py` \
+         installs it ({pip}); these tests check our wire format against it and must not be skipped",
+        python()
+    );
+}
+
+/// Runs a checker with a watchdog; returns (exit code, JSON report, stderr).
+pub fn run_python(args: &[&str], watchdog: Duration) -> (i32, Value, String) {
+    let mut child = Command::new(python())
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run python3");
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break Some(s);
+        }
+        if t0.elapsed() > watchdog {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    let mut err = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let Some(status) = status else {
+        panic!("{args:?} did not finish within {watchdog:?}; stderr: {err}");
+    };
+    let v: Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|e| panic!("{args:?} gave no JSON report ({e}): {out}\nstderr: {err}"));
+    (status.code().unwrap_or(-1), v, err)
+}
+
+/// The rigid bodies of frame `k`: body 1 moves and turns about the mocap's y (up);
+/// body 7 is still and loses tracking every fifth frame.
+pub fn bodies(k: u64) -> Vec<RigidBody> {
+    let kf = k as f32;
+    let half = 0.005 * kf;
+    vec![
+        RigidBody {
+            id: 1,
+            pos_m: [0.5 + 1e-3 * kf, 1.25 - 5e-4 * kf, -0.75 + 2.5e-4 * kf],
+            quat_xyzw: [0.0, half.sin(), 0.0, half.cos()],
+            mean_error_m: 1e-6 * kf,
+            params: 1,
+        },
+        RigidBody {
+            id: 7,
+            pos_m: [2.0, 0.05, 3.0],
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+            mean_error_m: 3e-4,
+            params: if k % 5 == 0 { 0 } else { 1 },
+        },
+    ]
+}
+
+/// Frame `k`'s timing: 120 Hz, 5 ms exposure-to-transmit, 1 GHz ticks.
+pub fn timing(k: u64) -> FrameTiming {
+    let t = 1_000_000_000 + k * 8_333_333;
+    FrameTiming {
+        timecode: k as u32,
+        timecode_sub: 3,
+        timestamp_s: k as f64 / 120.0,
+        camera_mid_exposure_ticks: t,
+        camera_data_received_ticks: t + 2_000_000,
+        transmit_ticks: t + 5_000_000,
+        precision_s: 1_700_000_000 + k as u32 / 120,
+        precision_frac: 12345,
+        params: 0,
+    }
+}
+
+pub fn defs() -> Vec<RigidBodyDef> {
+    vec![
+        RigidBodyDef {
+            name: "incline".into(),
+            id: 1,
+            parent_id: -1,
+            offset_m: [0.0; 3],
+            markers_m: vec![
+                [0.1, 0.0, 0.0],
+                [-0.1, 0.0, 0.02],
+                [0.0, 0.0, 0.12],
+                [0.0, 0.03, -0.1],
+            ],
+        },
+        RigidBodyDef {
+            name: "anchor".into(),
+            id: 7,
+            parent_id: -1,
+            offset_m: [0.0; 3],
+            markers_m: vec![],
+        },
+    ]
+}
+
+/// Every non-rigid-body section, so the decoder's skipping is exercised.
+pub fn extras() -> Extras {
+    let m = |id: i32| LabeledMarker {
+        id,
+        pos_m: [0.25 * id as f32, -1.5, 0.125],
+        size_m: 0.014,
+        params: 0x0a,
+        residual_m: 2.5e-4,
+    };
+    let bone = |id: i32| RigidBody {
+        id,
+        pos_m: [id as f32, 0.5, -0.5],
+        quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        mean_error_m: 1e-4,
+        params: 1,
+    };
+    Extras {
+        marker_sets: vec![
+            (
+                "incline".into(),
+                vec![[0.1, 1.0, 0.0], [-0.1, 1.0, 0.0], [0.0, 1.1, 0.1]],
+            ),
+            ("all".into(), vec![[0.1, 1.0, 0.0]]),
+        ],
+        legacy_markers: vec![[3.0, 0.1, 3.0], [3.5, 0.1, 3.0]],
+        skeletons: vec![(2, vec![bone(21), bone(22), bone(23)])],
+        assets: vec![(5, vec![bone(51)], vec![m(0x0005_0001), m(0x0005_0002)])],
+        labeled_markers: vec![m(0x0001_0001), m(0x0001_0002), m(0x0001_0003), m(77)],
+        force_plates: vec![(1, vec![vec![10.0, 10.5], vec![-1.0, -1.25], vec![0.0, 0.0]])],
+        devices: vec![(2, vec![vec![0.5; 4]]), (3, vec![])],
+    }
+}
+
+/// A float the checker printed as text (exact), or a JSON number.
+pub fn f(v: &Value) -> f64 {
+    match v {
+        Value::String(s) => s.parse().unwrap_or_else(|_| panic!("not a number: {v}")),
+        _ => v.as_f64().unwrap_or_else(|| panic!("not a number: {v}")),
+    }
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    let mut s = String::new();
+    for (i, b) in bytes.iter().enumerate() {
+        s.push_str(&format!("{b:02x}"));
+        s.push(if i % 32 == 31 { '\n' } else { ' ' });
+    }
+    s.push('\n');
+    s
+}
+
+pub fn unhex(s: &str) -> Vec<u8> {
+    s.split_whitespace()
+        .map(|h| u8::from_str_radix(h, 16).unwrap())
+        .collect()
+}
