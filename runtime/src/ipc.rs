@@ -1,4 +1,4 @@
-//! Typed zero-copy topics over iceoryx2 shared memory (SPEC §5): the pipes between
+//! Typed zero-copy topics over iceoryx2 shared memory (docs/design.md §5): the pipes between
 //! the sim, estimator, controller and bridge processes.
 //!
 //! Every process opens one [`Context`] with the run's service prefix. A topic is a
@@ -13,7 +13,8 @@
 //! Isolation and cleanup: the iceoryx2 configuration is built in code (nothing is read
 //! from the working directory), and its file prefix is derived from the service prefix,
 //! so two runs (or two tests) never share a file. iceoryx2 keeps its node and service
-//! bookkeeping under [`IOX_ROOT_DIR`] and the shared-memory segments under
+//! bookkeeping under a private per-user root ([`default_root`], or the run's own with
+//! [`Context::with_root`]; never the shared `/tmp/iceoryx2`) and the shared-memory segments under
 //! [`SHM_DIR`]; [`leftover_files`] lists what a prefix still owns, [`cleanup_stale`]
 //! removes what dead processes of a prefix left behind, and [`Context::new`] does the
 //! same before it creates its node.
@@ -41,10 +42,43 @@ use crate::msg::{
     ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
     StateEstimate, Topic, WireType,
 };
+use crate::private_dir;
 
-/// Where iceoryx2 0.10 (Linux) keeps node monitors, node details and service
-/// descriptions (subdirectories `nodes/` and `services/`, plus event sockets).
+/// iceoryx2 0.10's own default root (node monitors, node details, service
+/// descriptions, event sockets). Shared by every user of the machine and owned by
+/// the first (mode 750), so incline does not use it: see [`default_root`].
 pub const IOX_ROOT_DIR: &str = "/tmp/iceoryx2";
+
+/// Environment variable naming the iceoryx2 root of a run (a private directory,
+/// e.g. `RunDir::iox_root`): the launcher sets it for its children so every
+/// process of the run agrees without an extra argument.
+pub const ROOT_ENV: &str = "INCLINE_IPC_ROOT";
+
+/// The iceoryx2 root the string-prefix API uses: [`ROOT_ENV`] when set, else
+/// `private_dir::user_dir()/iox`; created 0700 and refused when it is not a private
+/// directory of ours.
+pub fn default_root() -> Result<PathBuf, IpcError> {
+    let root = match std::env::var_os(ROOT_ENV) {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => private_dir::user_dir()
+            .map_err(|e| IpcError::Root {
+                path: PathBuf::from("<user dir>"),
+                reason: e.to_string(),
+            })?
+            .join("iox"),
+    };
+    if !root.is_absolute() {
+        return Err(IpcError::Root {
+            path: root,
+            reason: "must be an absolute path".into(),
+        });
+    }
+    private_dir::ensure_private_dir(&root).map_err(|e| IpcError::Root {
+        path: root.clone(),
+        reason: e.to_string(),
+    })?;
+    Ok(root)
+}
 /// Where iceoryx2 0.10 (Linux) puts shared-memory segments (`shm_open`).
 pub const SHM_DIR: &str = "/dev/shm";
 
@@ -57,6 +91,8 @@ pub enum IpcError {
         prefix: String,
         reason: &'static str,
     },
+    #[error("iceoryx2 root {path:?}: {reason}")]
+    Root { path: PathBuf, reason: String },
     #[error("invalid topic {topic:?}: {reason}")]
     Topic { topic: String, reason: String },
     #[error("iceoryx2 node for prefix {prefix:?}: {reason}")]
@@ -171,11 +207,29 @@ pub fn iox_file_prefix(service_prefix: &str) -> Result<String, IpcError> {
     Ok(format!("{service_prefix}_"))
 }
 
-/// The iceoryx2 configuration of a run, built in code: default iceoryx2 locations
-/// ([`IOX_ROOT_DIR`], [`SHM_DIR`]), the run's file prefix, dead-node cleanup on.
+/// The iceoryx2 configuration of a run under [`default_root`].
 pub fn iox_config(service_prefix: &str) -> Result<Config, IpcError> {
+    iox_config_in(&default_root()?, service_prefix)
+}
+
+/// The iceoryx2 configuration of a run, built in code (iceoryx2 0.10 would otherwise
+/// look for a config file relative to the working directory): root `root` (node and
+/// service bookkeeping, event sockets), shared memory in [`SHM_DIR`], the run's file
+/// prefix, dead-node cleanup on. Every process of a run must use the same root and
+/// prefix; the service's creator fixes the service settings for all.
+pub fn iox_config_in(root: &Path, service_prefix: &str) -> Result<Config, IpcError> {
     let file_prefix = iox_file_prefix(service_prefix)?;
     let mut config = Config::default();
+    let root_str = root.to_str().ok_or_else(|| IpcError::Root {
+        path: root.to_path_buf(),
+        reason: "not UTF-8".into(),
+    })?;
+    let iox_root =
+        iceoryx2::prelude::Path::new(root_str.as_bytes()).map_err(|e| IpcError::Root {
+            path: root.to_path_buf(),
+            reason: format!("not a valid iceoryx2 path ({e:?}; at most 255 bytes)"),
+        })?;
+    config.global.set_root_path(&iox_root);
     config.global.prefix = FileName::new(file_prefix.as_bytes()).map_err(|e| IpcError::Prefix {
         prefix: service_prefix.to_owned(),
         reason: if matches!(
@@ -208,7 +262,12 @@ pub struct CleanupReport {
 /// other processes of the run are alive: only dead nodes are touched. The launcher
 /// calls it after a child crashed; [`Context::new`] calls it too.
 pub fn cleanup_stale(service_prefix: &str) -> Result<CleanupReport, IpcError> {
-    let config = iox_config(service_prefix)?;
+    cleanup_stale_in(&default_root()?, service_prefix)
+}
+
+/// [`cleanup_stale`] under the iceoryx2 root `root`.
+pub fn cleanup_stale_in(root: &Path, service_prefix: &str) -> Result<CleanupReport, IpcError> {
+    let config = iox_config_in(root, service_prefix)?;
     let mut report = CleanupReport::default();
     Node::<ipc::Service>::list(&config, |state| {
         match state {
@@ -226,21 +285,26 @@ pub fn cleanup_stale(service_prefix: &str) -> Result<CleanupReport, IpcError> {
         reason: format!("{e:?}"),
     })?;
     if report.alive == 0 {
-        remove_id_segment_if_unused(service_prefix)?;
+        remove_id_segment_if_unused_in(root, service_prefix)?;
     }
     Ok(report)
 }
 
 /// Service prefixes starting with `tag` that have iceoryx2 files on this machine,
-/// found from the node monitors under [`IOX_ROOT_DIR`]`/nodes` and the id segments in
+/// found from the node monitors under [`default_root`]`/nodes` and the id segments in
 /// [`SHM_DIR`] (the file prefix is `"{service_prefix}_"`; prefixes made by
 /// [`unique_prefix`] contain no `_`).
 pub fn prefixes_on_disk(tag: &str) -> Vec<String> {
+    match default_root() {
+        Ok(root) => prefixes_on_disk_in(&root, tag),
+        Err(_) => Vec::new(),
+    }
+}
+
+/// [`prefixes_on_disk`] under the iceoryx2 root `root`.
+pub fn prefixes_on_disk_in(root: &Path, tag: &str) -> Vec<String> {
     let mut found = Vec::new();
-    let dirs = [
-        Path::new(IOX_ROOT_DIR).join("nodes"),
-        PathBuf::from(SHM_DIR),
-    ];
+    let dirs = [root.join("nodes"), PathBuf::from(SHM_DIR)];
     for dir in &dirs {
         let Ok(entries) = std::fs::read_dir(dir) else {
             continue;
@@ -266,9 +330,14 @@ pub fn prefixes_on_disk(tag: &str) -> Vec<String> {
 /// what the launcher runs at start to remove the remains of earlier runs that were
 /// killed as a whole. Live runs are not touched.
 pub fn cleanup_stale_runs(tag: &str) -> Result<CleanupReport, IpcError> {
+    cleanup_stale_runs_in(&default_root()?, tag)
+}
+
+/// [`cleanup_stale_runs`] under the iceoryx2 root `root`.
+pub fn cleanup_stale_runs_in(root: &Path, tag: &str) -> Result<CleanupReport, IpcError> {
     let mut total = CleanupReport::default();
-    for prefix in prefixes_on_disk(tag) {
-        let r = cleanup_stale(&prefix)?;
+    for prefix in prefixes_on_disk_in(root, tag) {
+        let r = cleanup_stale_in(root, &prefix)?;
         total.alive += r.alive;
         total.removed += r.removed;
         total.failed += r.failed;
@@ -278,7 +347,12 @@ pub fn cleanup_stale_runs(tag: &str) -> Result<CleanupReport, IpcError> {
 
 /// Process ids of the live and the dead nodes of a prefix (for the launcher and tests).
 pub fn list_nodes(service_prefix: &str) -> Result<(Vec<u32>, Vec<u32>), IpcError> {
-    let config = iox_config(service_prefix)?;
+    list_nodes_in(&default_root()?, service_prefix)
+}
+
+/// [`list_nodes`] under the iceoryx2 root `root`.
+pub fn list_nodes_in(root: &Path, service_prefix: &str) -> Result<(Vec<u32>, Vec<u32>), IpcError> {
+    let config = iox_config_in(root, service_prefix)?;
     let (mut alive, mut dead) = (Vec::new(), Vec::new());
     let pid =
         |d: &Option<iceoryx2::node::NodeDetails>| d.as_ref().map(|d| d.process_id().value() as u32);
@@ -297,13 +371,18 @@ pub fn list_nodes(service_prefix: &str) -> Result<(Vec<u32>, Vec<u32>), IpcError
     Ok((alive, dead))
 }
 
-/// Every file under [`IOX_ROOT_DIR`] and [`SHM_DIR`] whose name starts with the
+/// Every file under [`default_root`] and [`SHM_DIR`] whose name starts with the
 /// prefix's iceoryx2 file prefix: empty once all processes of a run have exited
 /// cleanly (or their leftovers were removed by [`cleanup_stale`]).
 pub fn leftover_files(service_prefix: &str) -> Result<Vec<PathBuf>, IpcError> {
+    leftover_files_in(&default_root()?, service_prefix)
+}
+
+/// [`leftover_files`] under the iceoryx2 root `root`.
+pub fn leftover_files_in(root: &Path, service_prefix: &str) -> Result<Vec<PathBuf>, IpcError> {
     let file_prefix = iox_file_prefix(service_prefix)?;
     let mut found = Vec::new();
-    collect_prefixed(Path::new(IOX_ROOT_DIR), &file_prefix, 3, &mut found);
+    collect_prefixed(root, &file_prefix, 3, &mut found);
     collect_prefixed(Path::new(SHM_DIR), &file_prefix, 0, &mut found);
     found.sort();
     Ok(found)
@@ -324,12 +403,67 @@ fn collect_prefixed(dir: &Path, prefix: &str, depth: u32, out: &mut Vec<PathBuf>
     }
 }
 
+/// Removes the run directories of `tag` (see `private_dir::RunDir`) whose launcher
+/// is gone: first what their processes left in shared memory (dead nodes of every
+/// prefix under `<run>/iox`), then the directory. Returns the directories removed.
+/// Runs with a live launcher are not touched.
+pub fn sweep_dead_runs(tag: &str) -> Result<Vec<PathBuf>, IpcError> {
+    let base = private_dir::runs_dir().map_err(|e| IpcError::Root {
+        path: PathBuf::from("<runs dir>"),
+        reason: e.to_string(),
+    })?;
+    sweep_dead_runs_in(&base, tag)
+}
+
+/// Prefixes with node files under `root/nodes`.
+fn node_prefixes_in(root: &Path) -> Vec<String> {
+    let mut found: Vec<String> = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(root.join("nodes")) {
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if let Some((prefix, _)) = name.split_once('_') {
+                if iox_file_prefix(prefix).is_ok() && !found.iter().any(|p| p == prefix) {
+                    found.push(prefix.to_owned());
+                }
+            }
+        }
+    }
+    found
+}
+
+/// [`sweep_dead_runs`] under another base directory.
+pub fn sweep_dead_runs_in(base: &Path, tag: &str) -> Result<Vec<PathBuf>, IpcError> {
+    let mut removed = Vec::new();
+    for run in private_dir::dead_runs_in(base, tag) {
+        let iox = run.join("iox");
+        if iox.is_dir() {
+            // Best effort: a node still alive (a child that outlived its launcher)
+            // keeps the directory.
+            // Only prefixes with node files under this root: an id segment in
+            // SHM_DIR alone could belong to a run under another root.
+            let mut alive = 0;
+            for prefix in node_prefixes_in(&iox) {
+                alive += cleanup_stale_in(&iox, &prefix).map_or(0, |r| r.alive);
+            }
+            if alive > 0 {
+                continue;
+            }
+        }
+        if private_dir::remove_run_dir(&run).is_ok() {
+            removed.push(run);
+        }
+    }
+    Ok(removed)
+}
+
 /// One process's membership in a run: an iceoryx2 node with the run's configuration.
 /// Dropping it (after the ports made from it) removes the node's files; services are
 /// removed by the last process that leaves them.
 pub struct Context {
     // Dropped by hand in `Drop`, before the run's id segment is looked at.
     node: ManuallyDrop<Node<ipc::Service>>,
+    root: PathBuf,
     prefix: String,
     startup_cleanup: CleanupReport,
 }
@@ -352,8 +486,23 @@ impl Context {
     /// Like [`Context::new`] with a node name (shown by iceoryx2 tools and
     /// [`list_nodes`]), e.g. the process name.
     pub fn with_name(service_prefix: &str, node_name: &str) -> Result<Context, IpcError> {
-        let config = iox_config(service_prefix)?;
-        let startup_cleanup = cleanup_stale(service_prefix)?;
+        Self::with_root(&default_root()?, service_prefix, node_name)
+    }
+
+    /// Joins the run `service_prefix` whose iceoryx2 root is `root` (a private
+    /// directory, e.g. `private_dir::RunDir::iox_root`; created 0700 if missing,
+    /// refused if it is not ours and private).
+    pub fn with_root(
+        root: &Path,
+        service_prefix: &str,
+        node_name: &str,
+    ) -> Result<Context, IpcError> {
+        private_dir::ensure_private_dir(root).map_err(|e| IpcError::Root {
+            path: root.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let config = iox_config_in(root, service_prefix)?;
+        let startup_cleanup = cleanup_stale_in(root, service_prefix)?;
         let node_err = |reason: String| IpcError::Node {
             prefix: service_prefix.to_owned(),
             reason,
@@ -369,6 +518,7 @@ impl Context {
             .map_err(|e| node_err(format!("{e:?}")))?;
         Ok(Context {
             node: ManuallyDrop::new(node),
+            root: root.to_path_buf(),
             prefix: service_prefix.to_owned(),
             startup_cleanup,
         })
@@ -376,6 +526,11 @@ impl Context {
 
     pub fn prefix(&self) -> &str {
         &self.prefix
+    }
+
+    /// The iceoryx2 root this context lives under.
+    pub fn root(&self) -> &Path {
+        &self.root
     }
 
     /// Dead nodes found and removed when this context was created.
@@ -597,7 +752,7 @@ impl Drop for Context {
     fn drop(&mut self) {
         // SAFETY: the node is not used after this point.
         unsafe { ManuallyDrop::drop(&mut self.node) };
-        let _ = remove_id_segment_if_unused(&self.prefix);
+        let _ = remove_id_segment_if_unused_in(&self.root, &self.prefix);
     }
 }
 
@@ -605,7 +760,12 @@ impl Drop for Context {
 /// in [`SHM_DIR`], the node-id counter) that it never removes itself. Removes it when
 /// no node of the prefix exists anymore; returns whether it did.
 pub fn remove_id_segment_if_unused(service_prefix: &str) -> Result<bool, IpcError> {
-    let config = iox_config(service_prefix)?;
+    remove_id_segment_if_unused_in(&default_root()?, service_prefix)
+}
+
+/// [`remove_id_segment_if_unused`] under the iceoryx2 root `root`.
+pub fn remove_id_segment_if_unused_in(root: &Path, service_prefix: &str) -> Result<bool, IpcError> {
+    let config = iox_config_in(root, service_prefix)?;
     let mut nodes = 0u64;
     Node::<ipc::Service>::list(&config, |_| {
         nodes += 1;

@@ -19,6 +19,8 @@ pub mod ipc;
 #[cfg(feature = "ipc")]
 pub mod offload;
 #[cfg(feature = "ipc")]
+pub mod private_dir;
+#[cfg(feature = "ipc")]
 pub mod rt;
 #[cfg(feature = "ipc")]
 pub mod sched;

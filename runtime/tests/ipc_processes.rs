@@ -307,7 +307,9 @@ fn dropping_the_context_and_ports_leaves_no_iceoryx2_files() {
             "shared memory in use: {files:?}"
         );
         assert!(
-            files.iter().any(|f| f.starts_with("/tmp/iceoryx2")),
+            files
+                .iter()
+                .any(|f| f.starts_with(incline_runtime::ipc::default_root().unwrap())),
             "node files in use: {files:?}"
         );
     }
