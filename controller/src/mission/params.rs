@@ -1,0 +1,272 @@
+//! The mission's configuration:
+//! - [`LandingParams`]: where to land and from which tethered hover;
+//! - [`ControllerParams`]: gains, timings, limits;
+//! - their `validate` (errors name the key).
+
+use crate::attitude::AttitudeGains;
+use crate::freeflight::PositionGains;
+use crate::tethered::OuterGains;
+use incline_runtime::model::{check_positive, check_range, ParamError, GRAVITY_MPS2};
+use serde::{Deserialize, Serialize};
+
+/// The landing task: where, and from which tethered hover.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LandingParams {
+    /// p*_L, the desired landing point on the slope, world frame, m.
+    pub point_m: [f64; 3],
+    /// Elevation φ0 of the tethered hover the landing starts from (and the takeoff
+    /// ends in), degrees (-80..=80).
+    pub hover_elevation_deg: f64,
+    /// Tether tension in that hover, N (> 0).
+    pub hover_tension_n: f64,
+    /// Yaw of the vehicle relative to the downhill direction, degrees (the paper
+    /// turns the frame 45° from the link).
+    pub yaw_offset_deg: f64,
+    /// Duration of the landing spline, s (> 0).
+    pub duration_s: f64,
+    /// Duration of the takeoff spline, s (> 0).
+    pub takeoff_duration_s: f64,
+    /// The spline aims this far into the slope so that contact is certain, m (>= 0).
+    pub press_m: f64,
+}
+
+impl Default for LandingParams {
+    fn default() -> Self {
+        Self {
+            point_m: [0.0; 3],
+            hover_elevation_deg: 35.0,
+            hover_tension_n: 4.0,
+            yaw_offset_deg: 45.0,
+            duration_s: 8.0,
+            takeoff_duration_s: 8.0,
+            press_m: 0.001,
+        }
+    }
+}
+
+/// Gains, timings and limits of the controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerParams {
+    pub outer: OuterGains,
+    pub attitude: AttitudeGains,
+    /// Hover before the landing spline starts, s.
+    pub hover_before_s: f64,
+    /// Time all landers must be within `touchdown_gap_m` before the motors are cut, s.
+    pub settle_s: f64,
+    /// Lander-to-plane gap that counts as contact, m.
+    pub touchdown_gap_m: f64,
+    /// No contact this long after the spline ended: abort, s.
+    pub settle_timeout_s: f64,
+    /// Motors stay off this long before a takeoff spins up, s.
+    pub motors_off_before_takeoff_s: f64,
+    /// Thrust ramp from idle to the inclined-hover thrust before takeoff, s.
+    pub spin_up_s: f64,
+    /// f_L,min: smallest nominal tension a spline may need, N.
+    pub min_tension_n: f64,
+    /// While settling, thrust is capped at this fraction of the Cond.5 touchdown
+    /// bound (eq. 15), so contact is an equilibrium and the vehicle cannot bounce (0.5..=1).
+    pub settle_thrust_fraction: f64,
+    /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
+    pub torque_margin: f64,
+    /// Tracking error of φ or δ that aborts the landing, degrees.
+    pub abort_error_deg: f64,
+    /// Duration of the spline that flies an abort back to the hover, s.
+    pub abort_duration_s: f64,
+    /// Free-flight position loop (approach, hook, stretch, free hover).
+    pub position: PositionGains,
+    /// Mean speed of the approach, m/s.
+    pub approach_speed_mps: f64,
+    /// Mean speed while passing the hook through the anchor cable, m/s.
+    pub hook_speed_mps: f64,
+    /// The hook pass starts this far downhill of the anchor (along x_A), m.
+    pub hook_lead_m: f64,
+    /// The pass ends this much lower than l above the believed anchor: the hook
+    /// is swept below the bar even when the anchor is that much higher than
+    /// believed, and the hooked cable stays slack until the stretch, m.
+    pub hook_drop_m: f64,
+    /// The stretch reference lies this far outside the sphere of radius l, m.
+    pub stretch_margin_m: f64,
+    /// Mean speed of the stretch's first leg, to `stretch_inside_m` inside the
+    /// sphere in the hover's direction (the cable slack), m/s.
+    pub stretch_speed_mps: f64,
+    /// Where the first leg of the stretch ends, inside the sphere, m.
+    pub stretch_inside_m: f64,
+    /// Mean speed of the last leg, radially out through the sphere: the cable is
+    /// caught at this speed (a faster stretch snaps it: a 5e4 N/m cable caught at
+    /// 0.6 m/s peaks at about 50 N), m/s.
+    pub stretch_final_speed_mps: f64,
+    /// Taut when |p − p_A| >= l − this, with the position held back by the cable, m.
+    /// The believed anchor p_A is off by its placement error: keep this above it
+    /// (being held back is what tells a taut cable from a free vehicle).
+    pub taut_margin_m: f64,
+    /// Taut this long hands over to the tethered controller, s.
+    pub taut_hold_s: f64,
+    /// From the flat output at the hand-over to the tethered hover, s.
+    pub tether_transition_s: f64,
+    /// Tethered phases abort when |p − p_A| < l − this (tether slack), m. The
+    /// believed anchor p_A is off by its placement error: keep this above it.
+    pub slack_abort_m: f64,
+    /// In the full scenario, motors stay off this long before the takeoff, s.
+    pub full_motors_off_s: f64,
+    /// After the landing spline the reference creeps on into the slope at this
+    /// speed until the surface stops the vehicle, m/s.
+    pub creep_speed_mps: f64,
+    /// ... by at most this much beyond the believed surface, m (then: abort, no
+    /// touchdown).
+    pub creep_max_m: f64,
+    /// The landing spline ends this far short of the believed touchdown (along the
+    /// tether's arc) and the creep covers the rest: a surface met early by a model
+    /// error is met at the creep speed, not at the spline's, m.
+    pub land_standoff_m: f64,
+    /// Contact: the vehicle lags the creeping reference by more than this, m.
+    pub contact_error_m: f64,
+}
+
+impl Default for ControllerParams {
+    fn default() -> Self {
+        Self {
+            outer: OuterGains::default(),
+            attitude: AttitudeGains::default(),
+            hover_before_s: 1.0,
+            settle_s: 0.3,
+            touchdown_gap_m: 0.003,
+            settle_timeout_s: 3.0,
+            motors_off_before_takeoff_s: 0.5,
+            spin_up_s: 1.5,
+            min_tension_n: 0.5,
+            settle_thrust_fraction: 0.995,
+            torque_margin: 0.1,
+            abort_error_deg: 10.0,
+            abort_duration_s: 6.0,
+            position: PositionGains::default(),
+            approach_speed_mps: 0.5,
+            hook_speed_mps: 0.2,
+            hook_lead_m: 0.3,
+            hook_drop_m: 0.03,
+            stretch_margin_m: 0.15,
+            stretch_speed_mps: 0.3,
+            stretch_inside_m: 0.02,
+            stretch_final_speed_mps: 0.03,
+            taut_margin_m: 0.04,
+            taut_hold_s: 0.05,
+            tether_transition_s: 3.0,
+            slack_abort_m: 0.05,
+            full_motors_off_s: 3.5,
+            creep_speed_mps: 0.02,
+            creep_max_m: 0.06,
+            land_standoff_m: 0.04,
+            contact_error_m: 0.004,
+        }
+    }
+}
+
+impl LandingParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for (i, v) in self.point_m.iter().enumerate() {
+            check_range(&format!("point_m[{i}]"), *v, -1e4, 1e4)?;
+        }
+        check_range("hover_elevation_deg", self.hover_elevation_deg, -80.0, 80.0)?;
+        check_range("hover_tension_n", self.hover_tension_n, 0.01, 1e3)?;
+        check_range("yaw_offset_deg", self.yaw_offset_deg, -360.0, 360.0)?;
+        check_range("duration_s", self.duration_s, 0.5, 600.0)?;
+        check_range("takeoff_duration_s", self.takeoff_duration_s, 0.5, 600.0)?;
+        check_range("press_m", self.press_m, 0.0, 0.05)
+    }
+}
+
+impl ControllerParams {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for i in 0..2 {
+            check_positive(&format!("outer.kp[{i}]"), self.outer.kp[i])?;
+            check_positive(&format!("outer.kd[{i}]"), self.outer.kd[i])?;
+        }
+        check_range("outer.radial_kp", self.outer.radial_kp, 0.0, 1e4)?;
+        check_range("outer.radial_kd", self.outer.radial_kd, 0.0, 1e3)?;
+        for i in 0..3 {
+            check_positive(&format!("attitude.kr[{i}]"), self.attitude.kr[i])?;
+            check_positive(&format!("attitude.kw[{i}]"), self.attitude.kw[i])?;
+        }
+        if self.attitude.kr[0] <= 4.0 * self.outer.kp[0]
+            || self.attitude.kr[1] <= 4.0 * self.outer.kp[1]
+        {
+            return Err(ParamError::new(
+                "attitude.kr",
+                "the inner loop must be clearly faster than the outer loop (k_R > 4 k_P)",
+            ));
+        }
+        check_range("hover_before_s", self.hover_before_s, 0.0, 600.0)?;
+        check_range("settle_s", self.settle_s, 0.0, 10.0)?;
+        check_range("touchdown_gap_m", self.touchdown_gap_m, 1e-4, 0.1)?;
+        check_range("settle_timeout_s", self.settle_timeout_s, 0.1, 60.0)?;
+        check_range(
+            "motors_off_before_takeoff_s",
+            self.motors_off_before_takeoff_s,
+            0.0,
+            600.0,
+        )?;
+        check_range("spin_up_s", self.spin_up_s, 0.05, 30.0)?;
+        check_range("min_tension_n", self.min_tension_n, 0.0, 1e3)?;
+        check_range(
+            "settle_thrust_fraction",
+            self.settle_thrust_fraction,
+            0.5,
+            1.0,
+        )?;
+        check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
+        check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
+        check_range("abort_duration_s", self.abort_duration_s, 0.5, 600.0)?;
+        for i in 0..3 {
+            check_positive(&format!("position.kp[{i}]"), self.position.kp[i])?;
+            check_positive(&format!("position.kd[{i}]"), self.position.kd[i])?;
+            // Routh: s³ + k_D s² + k_P s + k_I is stable for k_I < k_P k_D.
+            let ki_max = self.position.kp[i] * self.position.kd[i];
+            check_range(
+                &format!("position.ki[{i}]"),
+                self.position.ki[i],
+                0.0,
+                0.9 * ki_max,
+            )?;
+        }
+        check_range(
+            "position.max_integral_mps2",
+            self.position.max_integral_mps2,
+            0.0,
+            GRAVITY_MPS2,
+        )?;
+        check_range(
+            "position.max_tilt_deg",
+            self.position.max_tilt_deg,
+            1.0,
+            60.0,
+        )?;
+        check_range("approach_speed_mps", self.approach_speed_mps, 0.01, 5.0)?;
+        check_range("hook_speed_mps", self.hook_speed_mps, 0.01, 2.0)?;
+        check_range("hook_lead_m", self.hook_lead_m, 0.05, 2.0)?;
+        check_range("stretch_margin_m", self.stretch_margin_m, 0.02, 1.0)?;
+        check_range("stretch_speed_mps", self.stretch_speed_mps, 0.01, 2.0)?;
+        check_range("hook_drop_m", self.hook_drop_m, 0.0, 0.2)?;
+        check_range("stretch_inside_m", self.stretch_inside_m, 0.0, 0.5)?;
+        check_range(
+            "stretch_final_speed_mps",
+            self.stretch_final_speed_mps,
+            0.005,
+            2.0,
+        )?;
+        check_range("taut_margin_m", self.taut_margin_m, 1e-4, 0.1)?;
+        check_range("taut_hold_s", self.taut_hold_s, 0.0, 2.0)?;
+        check_range("tether_transition_s", self.tether_transition_s, 0.5, 60.0)?;
+        check_range("slack_abort_m", self.slack_abort_m, 0.005, 1.0)?;
+        check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)?;
+        check_range("creep_speed_mps", self.creep_speed_mps, 1e-4, 0.2)?;
+        check_range("creep_max_m", self.creep_max_m, 1e-3, 0.5)?;
+        check_range("land_standoff_m", self.land_standoff_m, 0.0, 0.2)?;
+        check_range("contact_error_m", self.contact_error_m, 1e-4, 0.1)?;
+        check_range("outer.integral_limit", self.outer.integral_limit, 0.0, 20.0)?;
+        for i in 0..2 {
+            check_range(&format!("outer.ki[{i}]"), self.outer.ki[i], 0.0, 1e3)?;
+        }
+        Ok(())
+    }
+}
