@@ -1,0 +1,335 @@
+//! The DDS bridge against the PX4 ≥ 1.15 stand-in on a simulated clock, through their
+//! CDR bytes (no sockets): the OFFBOARD/arm sequence, the offboard-loss failsafe when
+//! the stand-in stops hearing OffboardControlMode, never re-engaging without an
+//! operator reset, the timestamp clock, and the IMU path.
+
+use incline_bridge::dds::link::{DdsBridge, DdsBridgeParams, DdsIn, DdsOut};
+use incline_bridge::dds::msgs::{VehicleCommand, VehicleStatus};
+use incline_bridge::dds::standin::{DdsStandIn, DdsStandInParams, StandInIn, StandInOut};
+use incline_bridge::dds::thrust::ThrustModel;
+use incline_bridge::link::{Sequence, SequenceFailure};
+use incline_bridge::map::{ThrottleCurve, ThrottleMap};
+use incline_runtime::msg::{Header, ImuSample, MotorCommand};
+
+const DT_NS: u64 = 2_000_000;
+/// The Agent host's clock (Unix µs-ish) minus the sim clock.
+const AGENT_OFFSET_NS: i64 = 1_700_000_000_000_000_000;
+
+fn thrust() -> ThrustModel {
+    ThrustModel {
+        thr_mdl_fac: 0.6,
+        esc: ThrottleMap {
+            curve: ThrottleCurve::Linear,
+            ..ThrottleMap::default()
+        },
+    }
+}
+
+/// Which messages cross the link.
+#[derive(Clone, Copy)]
+struct LinkFilter {
+    drop_offboard_mode: bool,
+}
+
+struct Rig {
+    b: DdsBridge,
+    s: DdsStandIn,
+    t: u64,
+    buf: Vec<u8>,
+    filter: LinkFilter,
+    /// Per tick: (t, what the bridge published).
+    sent: Vec<(u64, DdsOut)>,
+    first_offboard_ns: Option<u64>,
+}
+
+impl Rig {
+    fn new(bridge_offset_ns: i64) -> Self {
+        let mut b = DdsBridge::new(DdsBridgeParams {
+            thrust: thrust(),
+            ..DdsBridgeParams::default()
+        });
+        b.set_clock_offset_ns(bridge_offset_ns);
+        let s = DdsStandIn::new(DdsStandInParams {
+            thrust: thrust(),
+            dds_clock_offset_ns: AGENT_OFFSET_NS,
+            ..DdsStandInParams::default()
+        });
+        Self {
+            b,
+            s,
+            t: 1_000_000_000,
+            buf: Vec::new(),
+            filter: LinkFilter {
+                drop_offboard_mode: false,
+            },
+            sent: Vec::new(),
+            first_offboard_ns: None,
+        }
+    }
+
+    /// One 2 ms step; `cmd`: the controller's command this step, if any.
+    fn step(&mut self, cmd: Option<[f64; 4]>) {
+        let t = self.t;
+        if let Some(w) = cmd {
+            let c = MotorCommand {
+                header: Header {
+                    sample_time_ns: t - 500_000,
+                    publish_time_ns: t,
+                    seq: t / DT_NS,
+                },
+                rotor_speed_radps: w,
+                armed: 1,
+                ..MotorCommand::default()
+            };
+            self.b.on_motor_command(t, &c);
+        }
+        let outs: Vec<DdsOut> = self.b.tick(t).to_vec();
+        for o in outs {
+            self.sent.push((t, o));
+            let which = match o {
+                DdsOut::ActuatorMotors(_) => StandInIn::ActuatorMotors,
+                DdsOut::OffboardControlMode(_) if self.filter.drop_offboard_mode => continue,
+                DdsOut::OffboardControlMode(_) => StandInIn::OffboardControlMode,
+                DdsOut::VehicleCommand(_) => StandInIn::VehicleCommand,
+            };
+            self.buf.clear();
+            o.encode_body(&mut self.buf);
+            self.s.on_bytes(t, which, &self.buf);
+        }
+        let souts: Vec<StandInOut> = self.s.tick(t).to_vec();
+        for o in souts {
+            let which = match o {
+                StandInOut::VehicleStatus(_) => DdsIn::VehicleStatus,
+                StandInOut::SensorCombined(_) => DdsIn::SensorCombined,
+                StandInOut::VehicleCommandAck(_) => DdsIn::VehicleCommandAck,
+                StandInOut::TimesyncStatus(_) => DdsIn::TimesyncStatus,
+            };
+            self.buf.clear();
+            o.encode_body(&mut self.buf);
+            self.b.on_bytes(t, which, &self.buf);
+        }
+        if self.first_offboard_ns.is_none()
+            && self.s.nav_state() == VehicleStatus::NAVIGATION_STATE_OFFBOARD
+        {
+            self.first_offboard_ns = Some(t);
+        }
+        self.t += DT_NS;
+    }
+
+    fn run(&mut self, seconds: f64, cmd: Option<[f64; 4]>) {
+        let n = (seconds * 1e9 / DT_NS as f64).round() as u64;
+        for _ in 0..n {
+            self.step(cmd);
+        }
+    }
+
+    fn count_since(&self, t0: u64, pred: impl Fn(&DdsOut) -> bool) -> usize {
+        self.sent
+            .iter()
+            .filter(|(t, o)| *t >= t0 && pred(o))
+            .count()
+    }
+}
+
+const W: [f64; 4] = [520.0, 540.0, 560.0, 580.0];
+
+fn is_motors(o: &DdsOut) -> bool {
+    matches!(o, DdsOut::ActuatorMotors(_))
+}
+fn is_ocm(o: &DdsOut) -> bool {
+    matches!(o, DdsOut::OffboardControlMode(_))
+}
+
+#[test]
+fn sequence_reaches_active_and_the_plant_gets_the_commanded_speeds() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    assert!(
+        matches!(r.b.sequence(), Sequence::Active { .. }),
+        "{:?}",
+        r.b.sequence()
+    );
+    assert!(r.s.armed());
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_OFFBOARD);
+    let got = r.s.rotor_command().unwrap();
+    for (g, w) in got.iter().zip(W) {
+        assert!((g - w).abs() < 0.05, "{got:?} vs {W:?}");
+    }
+    // No ActuatorMotors before PX4 showed OFFBOARD; OFFBOARD only after streaming.
+    let first_motors = r.sent.iter().find(|(_, o)| is_motors(o)).unwrap().0;
+    let first_ocm = r.sent.iter().find(|(_, o)| is_ocm(o)).unwrap().0;
+    let offboard_at = r.first_offboard_ns.unwrap();
+    assert!(
+        first_motors > offboard_at,
+        "{first_motors} <= {offboard_at}"
+    );
+    assert!(offboard_at - first_ocm >= 1_000_000_000);
+    // Every command carries from_external and the PX4 OFFBOARD request values.
+    let cmds: Vec<VehicleCommand> = r
+        .sent
+        .iter()
+        .filter_map(|(_, o)| match o {
+            DdsOut::VehicleCommand(c) => Some(*c),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(cmds.len(), 2, "{cmds:?}");
+    assert_eq!(
+        (cmds[0].command, cmds[0].param1, cmds[0].param2),
+        (176, 1.0, 6.0)
+    );
+    assert_eq!((cmds[1].command, cmds[1].param1), (400, 1.0));
+    assert!(cmds.iter().all(|c| c.from_external));
+    // OffboardControlMode at 10 Hz, ActuatorMotors at the command rate, over the last second.
+    let t0 = r.t - 1_000_000_000;
+    let ocm = r.count_since(t0, is_ocm);
+    assert!((9..=11).contains(&ocm), "{ocm}");
+    assert_eq!(r.count_since(t0, is_motors), 500);
+    // Timestamps are on the Agent's clock: within a tick of now.
+    let (t_last, last) = *r.sent.iter().rev().find(|(_, o)| is_motors(o)).unwrap();
+    if let DdsOut::ActuatorMotors(m) = last {
+        let want_us = ((t_last as i64 + AGENT_OFFSET_NS) / 1000) as u64;
+        assert_eq!(m.timestamp, want_us);
+        assert!(
+            m.control[4..].iter().all(|c| c.is_nan()),
+            "unused motors stopped"
+        );
+    }
+}
+
+#[test]
+fn offboard_loss_fails_safe_after_com_of_loss_t_and_the_bridge_never_reengages() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    assert!(matches!(r.b.sequence(), Sequence::Active { .. }));
+    // The stand-in stops hearing OffboardControlMode; ActuatorMotors still arrive.
+    r.filter.drop_offboard_mode = true;
+    let cut = r.t;
+    let last_heard = r
+        .sent
+        .iter()
+        .rev()
+        .find(|(_, o)| is_ocm(o))
+        .map(|(t, _)| *t)
+        .unwrap();
+    r.run(2.0, Some(W));
+    let fs = r.s.last_failsafe().expect("failsafe engaged");
+    let loss_t_ns = (DdsStandInParams::default().offboard_loss_timeout_s * 1e9) as u64;
+    let after = fs.engaged_ns - last_heard;
+    assert!(
+        after > loss_t_ns && after <= loss_t_ns + DT_NS,
+        "engaged {after} ns after the last OffboardControlMode (COM_OF_LOSS_T {loss_t_ns})"
+    );
+    assert!(fs.engaged_ns > cut);
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_AUTO_LAND);
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::AutopilotLeftOffboard)
+    );
+    // Once Failed: no ActuatorMotors, no OffboardControlMode, no VehicleCommand for 3 s
+    // of fresh commands asking for armed motors.
+    let t_fail = r.t;
+    r.filter.drop_offboard_mode = false;
+    r.run(3.0, Some(W));
+    assert_eq!(r.count_since(t_fail, |_| true), 0);
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_AUTO_LAND);
+    // The operator's reset re-runs the sequence.
+    r.b.reset_sequence();
+    r.run(3.0, Some(W));
+    assert!(
+        matches!(r.b.sequence(), Sequence::Active { .. }),
+        "{:?}",
+        r.b.sequence()
+    );
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_OFFBOARD);
+}
+
+#[test]
+fn stale_commands_stop_both_streams_so_px4_fails_safe() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    let t_stop = r.t;
+    r.run(2.0, None);
+    assert!(r.b.commands_stale());
+    // Nothing after the watchdog (3 controller periods).
+    assert_eq!(r.count_since(t_stop + 4 * DT_NS, |_| true), 0);
+    assert!(r.s.last_failsafe().is_some());
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::AutopilotLeftOffboard)
+    );
+    r.run(2.0, Some(W));
+    assert_eq!(r.count_since(t_stop + 4 * DT_NS, is_motors), 0);
+}
+
+#[test]
+fn a_wrong_clock_gets_offboard_refused_and_no_motor_setpoint_is_ever_sent() {
+    // The bridge believes the Agent clock 2 s behind: its OffboardControlMode looks
+    // 2 s old to PX4 (COM_OF_LOSS_T 1 s).
+    let mut r = Rig::new(AGENT_OFFSET_NS - 2_000_000_000);
+    r.run(5.0, Some(W));
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::OffboardNotAccepted {
+            last_result: Some(1)
+        })
+    );
+    assert_eq!(r.count_since(0, is_motors), 0);
+    assert!(!r.s.armed());
+}
+
+#[test]
+fn a_disarm_by_someone_else_stops_the_motors_for_good() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    let pilot = VehicleCommand {
+        command: VehicleCommand::COMPONENT_ARM_DISARM,
+        param1: 0.0,
+        target_system: 1,
+        target_component: 1,
+        source_system: 255,
+        source_component: 190,
+        from_external: true,
+        ..VehicleCommand::default()
+    };
+    r.s.on_vehicle_command(r.t, &pilot);
+    r.run(0.5, Some(W));
+    let t_fail = r.t;
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::AutopilotLeftOffboard)
+    );
+    r.run(3.0, Some(W));
+    assert_eq!(r.count_since(t_fail, |_| true), 0);
+    assert!(!r.s.armed());
+}
+
+#[test]
+fn sensor_combined_becomes_an_imu_sample_on_our_clock() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(0.2, None);
+    let imu = ImuSample {
+        header: Header {
+            sample_time_ns: r.t - 1_000_000,
+            publish_time_ns: r.t,
+            seq: 1,
+        },
+        gyro_body_radps: [0.125, -0.25, 0.5],
+        accel_body_mps2: [0.5, -1.5, -9.75],
+    };
+    r.s.on_imu(r.t, &imu);
+    let mut got = None;
+    let t = r.t;
+    for o in r.s.tick(t).to_vec() {
+        if let StandInOut::SensorCombined(m) = o {
+            let mut body = Vec::new();
+            StandInOut::SensorCombined(m).encode_body(&mut body);
+            got = r.b.on_bytes(t, DdsIn::SensorCombined, &body);
+        }
+    }
+    let got = got.expect("an IMU sample");
+    assert_eq!(got.gyro_body_radps, imu.gyro_body_radps);
+    assert_eq!(got.accel_body_mps2, imu.accel_body_mps2);
+    assert_eq!(got.header.sample_time_ns, imu.header.sample_time_ns);
+    assert_eq!(got.header.publish_time_ns, t);
+}
