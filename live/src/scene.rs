@@ -835,3 +835,119 @@ pub fn message_time_ns(m: &SceneMessage) -> Option<u64> {
     }?;
     Some(ts.total_nanos())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use incline_controller::analysis::analyze;
+    use incline_runtime::model::SlopeParams;
+
+    fn geometry() -> SceneGeometry {
+        let v = VehicleParams::default();
+        let t = TetherParams::default();
+        let a = analyze(&v, &SlopeParams::default(), &t, Vector3::zeros()).unwrap();
+        SceneGeometry::new(&a, &v, &t)
+    }
+
+    fn pose(t_ns: u64) -> VehiclePose {
+        VehiclePose {
+            sample_time_ns: t_ns,
+            pos_world_m: [1.0, 2.0, 3.0],
+            quat_world_from_body: [1.0, 0.0, 0.0, 0.0],
+            tension_n: Some(2.0),
+        }
+    }
+
+    #[test]
+    fn tension_colour_goes_from_slack_blue_through_green_to_red() {
+        let scale = 4.0;
+        let slack = tension_color(Some(0.0), scale);
+        let hover = tension_color(Some(4.0), scale);
+        let over = tension_color(Some(8.0), scale);
+        let unknown = tension_color(None, scale);
+        assert!(slack.b > slack.g * 0.9 && slack.r < 0.5);
+        assert!(hover.g > 0.8 && hover.r < 1e-9 && hover.b < 1e-9);
+        assert!(over.r > 0.8 && over.g < 1e-9);
+        assert_eq!(unknown.r, unknown.g);
+        assert_eq!(tension_color(Some(f64::NAN), scale), unknown);
+        // Redder as the tension grows past the hover tension.
+        let mut last = -1.0;
+        for k in 0..=10 {
+            let c = tension_color(Some(4.0 + 0.4 * k as f64), scale);
+            assert!(c.r >= last);
+            last = c.r;
+        }
+    }
+
+    #[test]
+    fn transform_normalises_the_quaternion_and_survives_a_zero_one() {
+        let mut v = pose(5);
+        v.quat_world_from_body = [2.0, 0.0, 0.0, 0.0];
+        let t = frame_transform(&v);
+        assert_eq!(t.rotation.unwrap().w, 1.0);
+        assert_eq!(t.translation.unwrap().z, 3.0);
+        v.quat_world_from_body = [0.0; 4];
+        assert_eq!(frame_transform(&v).rotation.unwrap().w, 1.0);
+        assert_eq!(t.timestamp.unwrap().total_nanos(), 5);
+    }
+
+    #[test]
+    fn tether_runs_from_the_anchor_to_the_attachment() {
+        let mut g = geometry();
+        g.tether_attach_body_m = Vector3::new(0.0, 0.0, 0.1);
+        let mut v = pose(1);
+        // 90° about x: body z maps to world -y.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        v.quat_world_from_body = [h, h, 0.0, 0.0];
+        let u = tether_update(&g, &v);
+        let pts = &u.entities[0].lines[0].points;
+        assert_eq!(pts[0].x, g.anchor_world_m.x);
+        assert!((pts[1].y - (2.0 - 0.1)).abs() < 1e-12);
+        assert!((pts[1].z - 3.0).abs() < 1e-12);
+        assert_eq!(u.entities[0].texts[0].text, "2.00 N");
+    }
+
+    #[test]
+    fn builder_keeps_the_scene_rate_and_logs_phases_on_change_only() {
+        let mut b = SceneBuilder::new(geometry(), SceneConfig::default());
+        let mut out = Vec::new();
+        for k in 0..500u64 {
+            b.vehicle(&pose(k * 2_000_000), &mut out);
+        }
+        let count =
+            |out: &[SceneMessage], t: SceneTopic| out.iter().filter(|m| m.topic() == t).count();
+        assert_eq!(count(&out, SceneTopic::Tf), 50);
+        assert_eq!(count(&out, SceneTopic::Tether), 50);
+        assert_eq!(count(&out, SceneTopic::Slope), 1);
+        out.clear();
+        for (k, p) in [6u8, 6, 7, 7, 7, 8].iter().enumerate() {
+            b.phase(k as u64, *p, &mut out);
+        }
+        let logs: Vec<_> = out
+            .iter()
+            .filter_map(|m| match m {
+                SceneMessage::Log(l) => Some(l.clone()),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(logs.len(), 3);
+        assert_eq!(logs[2].message, "phase abort (8)");
+        assert_eq!(logs[2].level, log::Level::Warning as i32);
+        // A non-finite pose draws nothing.
+        out.clear();
+        let mut bad = pose(10_000_000_000);
+        bad.pos_world_m[0] = f64::NAN;
+        b.vehicle(&bad, &mut out);
+        assert!(out.is_empty());
+    }
+
+    #[test]
+    fn every_topic_has_a_foxglove_protobuf_schema() {
+        for t in SceneTopic::ALL {
+            let s = t.schema();
+            assert!(s.name.starts_with("foxglove."), "{}", s.name);
+            assert_eq!(s.encoding, "protobuf");
+            assert!(!s.data.is_empty());
+        }
+    }
+}

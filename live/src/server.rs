@@ -58,15 +58,14 @@ pub fn parse_addr(given: &str) -> Result<(String, u16), LiveError> {
     let port: u16 = port
         .parse()
         .map_err(|_| bad("the port is not a number 0..=65535"))?;
-    let host = host
-        .strip_prefix('[')
-        .and_then(|h| h.strip_suffix(']'))
-        .unwrap_or(host);
+    let host = match host.strip_prefix('[').and_then(|h| h.strip_suffix(']')) {
+        Some(v6) if v6.parse::<std::net::Ipv6Addr>().is_ok() => v6,
+        Some(_) => return Err(bad("not an IPv6 address in brackets")),
+        None if host.contains(':') => return Err(bad("an IPv6 address needs brackets")),
+        None => host,
+    };
     if host.is_empty() {
         return Err(bad("no host"));
-    }
-    if host.contains(':') && host.parse::<std::net::Ipv6Addr>().is_err() {
-        return Err(bad("not an IPv6 address"));
     }
     if host.chars().any(|c| c.is_whitespace() || c == '/') {
         return Err(bad("not a host name"));
@@ -593,5 +592,78 @@ fn drain_loop(sources: &Sources, stop: &AtomicBool, period: Duration) {
             return;
         }
         std::thread::sleep(period);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn addresses_parse_or_name_what_is_wrong() {
+        assert_eq!(
+            parse_addr("127.0.0.1:8765").unwrap(),
+            ("127.0.0.1".into(), 8765)
+        );
+        assert_eq!(parse_addr("[::1]:9000").unwrap(), ("::1".into(), 9000));
+        assert_eq!(parse_addr("localhost:0").unwrap(), ("localhost".into(), 0));
+        for bad in [
+            "127.0.0.1",
+            ":8765",
+            "h:99999",
+            "h:x",
+            "a b:1",
+            "::1:80",
+            "[x]:80",
+        ] {
+            let e = parse_addr(bad).unwrap_err().to_string();
+            assert!(e.starts_with("--live: bad address"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_full_queue_displaces_the_oldest_and_counts_it_without_blocking() {
+        let live = LiveServer::start(&LiveConfig {
+            addr: "127.0.0.1:0".into(),
+            queue_capacity: 8,
+            poll_period: Duration::from_secs(2),
+            ..Default::default()
+        })
+        .unwrap();
+        let tap = live
+            .json_channel("/x", "x", b"{}", |v: &u64, out| {
+                out.extend_from_slice(v.to_string().as_bytes())
+            })
+            .unwrap();
+        let bytes = live
+            .bytes_channel("/y", "y", "jsonschema", b"{}", "json", 8)
+            .unwrap();
+        // The drain thread sleeps for 2 s after its first pass (which may have run).
+        std::thread::sleep(Duration::from_millis(50));
+        let sent: usize = (0..100u64).filter(|k| tap.send(*k, k)).count();
+        let sent_bytes = (0..100u64).filter(|k| bytes.send(*k, b"1")).count();
+        assert_eq!(sent, 8);
+        assert_eq!(tap.dropped(), 92);
+        assert_eq!(sent_bytes, 8);
+        assert_eq!(bytes.dropped(), 92);
+        let stats = live.stop();
+        // Stopping drains what was queued (nobody subscribed).
+        let x = stats.iter().find(|s| s.topic == "/x").unwrap();
+        assert_eq!((x.unsubscribed, x.logged, x.dropped), (8, 0, 92));
+    }
+
+    #[test]
+    fn a_taken_port_is_a_clear_error() {
+        let a = LiveServer::start(&LiveConfig {
+            addr: "127.0.0.1:0".into(),
+            ..Default::default()
+        })
+        .unwrap();
+        let e = LiveServer::start(&LiveConfig {
+            addr: format!("127.0.0.1:{}", a.port()),
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("cannot start"), "{e}");
     }
 }
