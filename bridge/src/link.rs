@@ -7,13 +7,26 @@
 //! transport → autopilot; autopilot → transport → [`Bridge::on_datagram`] →
 //! [`Inbound`] (ImuSample, attitude) and [`Bridge::status`] (LinkStatus).
 //!
-//! OFFBOARD/arm sequence (PX4 ≤ 1.13 accepts actuator setpoints only in OFFBOARD):
-//! `Idle` → (fresh commands asking for armed motors) `Streaming` setpoints for
-//! `offboard_stream_s` → `RequestingOffboard` (DO_SET_MODE, retried) → `Arming`
-//! (COMPONENT_ARM_DISARM, retried) → `Active`. A motor command with `armed = 0`
-//! while armed gives `Disarming` → `Idle`. Retries exhausted, or the autopilot leaving
-//! OFFBOARD / disarming by itself while `Active`, give `Failed` (cleared by
-//! [`Bridge::reset_sequence`], or automatically when `auto_reengage` is set).
+//! OFFBOARD/arm sequence (PX4 1.13 accepts actuator setpoints only in OFFBOARD):
+//! - `Idle` → (fresh commands asking for armed motors) `Streaming` setpoints for
+//!   `offboard_stream_s` → `RequestingOffboard` (DO_SET_MODE, retried) → `Arming`
+//!   (COMPONENT_ARM_DISARM, retried) → `Active`;
+//! - `armed = 0` while armed: `Disarming` (non-forced, retried until landed, for at
+//!   most `disarm_timeout_s`) → `Idle`;
+//! - the motors are never taken back: once the autopilot was seen armed in OFFBOARD,
+//!   leaving OFFBOARD or disarming on its own gives `Failed` at once, and in `Failed`
+//!   no setpoint is sent, OFFBOARD is never requested and nothing is armed until the
+//!   operator calls [`Bridge::operator_reset`] (`auto_reengage` is off by default and
+//!   only for the sim's restart test);
+//! - [`Bridge::kill`]: flight termination or forced disarm, resent until acknowledged;
+//!   setpoints stop at once.
+//!
+//! Peer check: only frames with the autopilot's system AND component id change state;
+//! others are counted and dropped. STATUSTEXT is queued for the process
+//! ([`Bridge::pop_status_text`]). Link loss: `heartbeat_missed_limit` missed
+//! heartbeats of `autopilot_heartbeat_period_s` (a lossy serial link loses one now
+//! and then). HIGHRES_IMU is requested at `imu_rate_hz` with SET_MESSAGE_INTERVAL,
+//! resent until acknowledged (again after each link loss).
 //!
 //! Watchdog: a motor command older than `command_timeout_s` is stale; stale commands
 //! are never forwarded and the configured [`CommandFailsafe`] applies.
@@ -22,7 +35,9 @@ use incline_runtime::msg::{Header, ImuSample, LinkStatus, MocapPose, MotorComman
 use mavlink::dialects::common::{MavCmd, MavMessage, MavModeFlag, MavResult};
 use serde::{Deserialize, Serialize};
 
-use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey};
+use std::collections::VecDeque;
+
+use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey, StreamDecoder};
 use crate::map::ThrottleMap;
 use crate::{check_range, s_to_ns, ParamError};
 
@@ -66,9 +81,20 @@ pub struct BridgeParams {
     pub command_failsafe: CommandFailsafe,
     /// HEARTBEAT period, s (0.05..=5).
     pub heartbeat_period_s: f64,
-    /// Autopilot heartbeat timeout for link loss, s (> heartbeat period of the
-    /// autopilot; 0.1..=60).
-    pub heartbeat_timeout_s: f64,
+    /// Explicit autopilot heartbeat timeout for link loss, s (0.1..=60); unset:
+    /// `(heartbeat_missed_limit + 0.5) × autopilot_heartbeat_period_s`.
+    pub heartbeat_timeout_s: Option<f64>,
+    /// The autopilot's heartbeat period, s (PX4: 1).
+    pub autopilot_heartbeat_period_s: f64,
+    /// Heartbeats that may be missed before the link counts as lost (1..=100).
+    pub heartbeat_missed_limit: u32,
+    /// HIGHRES_IMU rate asked with SET_MESSAGE_INTERVAL, Hz (0: don't ask; ≤ 1000).
+    pub imu_rate_hz: f64,
+    /// The autopilot's COM_OF_LOSS_T, s: commands stale for 80 % of it end the
+    /// engagement (`Failed`), since PX4 may already be in its failsafe.
+    pub autopilot_com_of_loss_t_s: f64,
+    /// A non-forced disarm is retried this long (PX4 refuses it until landed), s.
+    pub disarm_timeout_s: f64,
     /// TIMESYNC request period, s (0.01..=60).
     pub timesync_period_s: f64,
     /// Run the OFFBOARD/arm sequence (false: only stream setpoints; a human arms).
@@ -80,6 +106,8 @@ pub struct BridgeParams {
     /// Sends of one command before the sequence fails (1..=100).
     pub command_attempts: u32,
     /// Leave `Failed` by itself when fresh commands ask for armed motors again.
+    /// Default false (never); only the sim's controller-restart test sets it. Never on
+    /// a vehicle: it takes the motors back from a pilot.
     pub auto_reengage: bool,
     /// Forward mocap poses as ATT_POS_MOCAP.
     pub forward_mocap: bool,
@@ -101,7 +129,12 @@ impl Default for BridgeParams {
             command_timeout_s: 0.006,
             command_failsafe: CommandFailsafe::StopSending,
             heartbeat_period_s: 1.0,
-            heartbeat_timeout_s: 1.5,
+            heartbeat_timeout_s: None,
+            autopilot_heartbeat_period_s: 1.0,
+            heartbeat_missed_limit: 3,
+            imu_rate_hz: 500.0,
+            disarm_timeout_s: 5.0,
+            autopilot_com_of_loss_t_s: 1.0,
             timesync_period_s: 1.0,
             auto_arm: true,
             offboard_stream_s: 1.0,
@@ -142,10 +175,27 @@ impl BridgeParams {
         )?;
         check_range(k("command_timeout_s"), self.command_timeout_s, 1e-5, 10.0)?;
         check_range(k("heartbeat_period_s"), self.heartbeat_period_s, 0.05, 5.0)?;
+        if let Some(t) = self.heartbeat_timeout_s {
+            check_range(k("heartbeat_timeout_s"), t, 0.1, 60.0)?;
+        }
         check_range(
-            k("heartbeat_timeout_s"),
-            self.heartbeat_timeout_s,
-            0.1,
+            k("autopilot_heartbeat_period_s"),
+            self.autopilot_heartbeat_period_s,
+            0.01,
+            10.0,
+        )?;
+        if !(1..=100).contains(&self.heartbeat_missed_limit) {
+            return Err(ParamError::new(
+                k("heartbeat_missed_limit"),
+                "must be within 1..=100",
+            ));
+        }
+        check_range(k("imu_rate_hz"), self.imu_rate_hz, 0.0, 1000.0)?;
+        check_range(k("disarm_timeout_s"), self.disarm_timeout_s, 0.1, 60.0)?;
+        check_range(
+            k("autopilot_com_of_loss_t_s"),
+            self.autopilot_com_of_loss_t_s,
+            0.01,
             60.0,
         )?;
         check_range(k("timesync_period_s"), self.timesync_period_s, 0.01, 60.0)?;
@@ -159,6 +209,24 @@ impl BridgeParams {
         }
         self.map.validate("bridge.map")
     }
+
+    /// Link-loss timeout in force, s.
+    pub fn heartbeat_timeout(&self) -> f64 {
+        self.heartbeat_timeout_s.unwrap_or(
+            (f64::from(self.heartbeat_missed_limit) + 0.5) * self.autopilot_heartbeat_period_s,
+        )
+    }
+
+    /// Why this configuration cannot talk to PX4 1.13, if it cannot: PX4 1.13 has no
+    /// MAVLink signing, so a bridge that requires signed frames drops every frame of
+    /// it (deaf). `target_px4_1_13` is the caller's statement of the target.
+    pub fn px4_1_13_problem(&self, target_px4_1_13: bool) -> Option<String> {
+        (target_px4_1_13 && self.signing_key_file.is_some()).then(|| {
+            "bridge.signing_key_file: PX4 1.13 does not sign MAVLink; with a key the bridge \
+             drops every unsigned frame from it and never sees a heartbeat"
+                .to_string()
+        })
+    }
 }
 
 /// Why the OFFBOARD/arm sequence gave up.
@@ -171,10 +239,46 @@ pub enum SequenceFailure {
     ArmNotAccepted { last_result: Option<u8> },
     /// Disarming not accepted within the attempts.
     DisarmNotAccepted { last_result: Option<u8> },
-    /// While active, the autopilot's heartbeat showed it disarmed or out of OFFBOARD
-    /// (e.g. its offboard-loss failsafe).
+    /// The autopilot, seen armed in OFFBOARD, left OFFBOARD by itself (its failsafe,
+    /// or a pilot's mode switch).
     AutopilotLeftOffboard,
+    /// The autopilot, seen armed in OFFBOARD, disarmed by itself (auto-disarm, RC
+    /// kill, a GCS).
+    AutopilotDisarmed,
+    /// Motor commands were stale for most of the autopilot's offboard-loss timeout:
+    /// its failsafe may have engaged, and PX4 would hand the motors back with the
+    /// next setpoint, so the bridge does not resume.
+    CommandsStaleBeyondOffboardLoss,
+    /// [`Bridge::kill`] was called; `acknowledged` once the autopilot accepted it or
+    /// reported itself disarmed.
+    Killed {
+        method: KillMethod,
+        acknowledged: bool,
+    },
 }
+
+/// How [`Bridge::kill`] stops the motors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KillMethod {
+    /// MAV_CMD_COMPONENT_ARM_DISARM param1 = 0, param2 = 21196 (PX4 disarms in flight).
+    ForcedDisarm,
+    /// MAV_CMD_DO_FLIGHTTERMINATION param1 = 1 (outputs to failsafe values, for good).
+    FlightTermination,
+}
+
+/// One STATUSTEXT from the autopilot.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct StatusText {
+    /// Receive time, ns.
+    pub rx_ns: u64,
+    /// MAV_SEVERITY (0 emergency .. 7 debug).
+    pub severity: u8,
+    pub text: String,
+}
+
+/// STATUSTEXTs kept for the process at most (older ones are dropped and counted).
+pub const STATUS_TEXT_QUEUE: usize = 32;
 
 /// Stage of the OFFBOARD/arm sequence.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -234,7 +338,7 @@ pub enum Inbound {
 }
 
 /// Counters of the bridge.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct BridgeStats {
     pub commands_received: u64,
     /// SET_ACTUATOR_CONTROL_TARGET frames carrying a controller command.
@@ -247,6 +351,19 @@ pub struct BridgeStats {
     pub link_lost_events: u64,
     /// Frames from a system other than the autopilot's (ignored).
     pub wrong_system_frames: u64,
+    /// Frames with the autopilot's system id but another component id (ignored).
+    pub wrong_component_frames: u64,
+    /// COMMAND_ACKs addressed to another system or component (ignored).
+    pub acks_not_for_us: u64,
+    pub status_texts_received: u64,
+    /// STATUSTEXTs dropped because the queue was full.
+    pub status_texts_dropped: u64,
+    /// SET_MESSAGE_INTERVAL commands sent.
+    pub interval_requests_sent: u64,
+    /// Kill commands sent.
+    pub kill_commands_sent: u64,
+    /// Times the autopilot took the motors (left OFFBOARD or disarmed by itself).
+    pub takeovers: u64,
     pub commands_sent: u64,
     pub acks_received: u64,
     pub imu_received: u64,
@@ -276,6 +393,16 @@ pub struct Bridge {
     link_lost: bool,
 
     seq: Sequence,
+    /// Seen armed in OFFBOARD since the last reset (so a departure is a takeover).
+    engaged: bool,
+    disarm_started_ns: Option<u64>,
+    kill_last_tx_ns: Option<u64>,
+    kill_attempts: u32,
+    interval_acked: bool,
+    interval_last_tx_ns: Option<u64>,
+    interval_attempts: u32,
+    texts: VecDeque<StatusText>,
+    stream: Option<StreamDecoder>,
 
     last_timesync_tx_ns: Option<u64>,
     outstanding_ts1: Option<i64>,
@@ -312,6 +439,15 @@ impl Bridge {
             ap: AutopilotView::default(),
             link_lost: true,
             seq: Sequence::Idle,
+            engaged: false,
+            disarm_started_ns: None,
+            kill_last_tx_ns: None,
+            kill_attempts: 0,
+            interval_acked: false,
+            interval_last_tx_ns: None,
+            interval_attempts: 0,
+            texts: VecDeque::with_capacity(STATUS_TEXT_QUEUE),
+            stream: None,
             last_timesync_tx_ns: None,
             outstanding_ts1: None,
             timesync_rtt_ns: None,
@@ -351,7 +487,26 @@ impl Bridge {
         self.stats
     }
     pub fn decode_stats(&self) -> &codec::DecodeStats {
-        self.dec.stats()
+        match &self.stream {
+            Some(s) => s.stats(),
+            None => self.dec.stats(),
+        }
+    }
+    /// True once SET_MESSAGE_INTERVAL for HIGHRES_IMU was acknowledged as accepted.
+    pub fn imu_interval_acknowledged(&self) -> bool {
+        self.interval_acked
+    }
+    /// The oldest STATUSTEXT not yet taken (the process shows and records each).
+    pub fn pop_status_text(&mut self) -> Option<StatusText> {
+        self.texts.pop_front()
+    }
+    /// STATUSTEXTs waiting, oldest first.
+    pub fn status_texts(&self) -> impl Iterator<Item = &StatusText> {
+        self.texts.iter()
+    }
+    /// True when setpoints may be sent now (never in `Failed`).
+    pub fn streaming_allowed(&self) -> bool {
+        !matches!(self.seq, Sequence::Failed(_))
     }
     /// True while motor commands are stale (watchdog engaged).
     pub fn commands_stale(&self) -> bool {
@@ -371,11 +526,32 @@ impl Bridge {
     pub fn timesync_offset_ns(&self) -> Option<i64> {
         self.timesync_offset_ns
     }
-    /// Leaves `Failed` (back to `Idle`).
-    pub fn reset_sequence(&mut self) {
+    /// The operator's reset: leaves `Failed` (back to `Idle`, forgetting that the
+    /// autopilot was engaged). The only way out of `Failed`.
+    pub fn operator_reset(&mut self) {
         if matches!(self.seq, Sequence::Failed(_)) {
             self.seq = Sequence::Idle;
+            self.engaged = false;
+            self.kill_attempts = 0;
+            self.kill_last_tx_ns = None;
         }
+    }
+    /// Same as [`operator_reset`](Self::operator_reset).
+    pub fn reset_sequence(&mut self) {
+        self.operator_reset();
+    }
+
+    /// The abort's kill path: stop sending setpoints now and send `method` (resent
+    /// every `command_retry_s` until acknowledged or the heartbeat shows disarmed).
+    pub fn kill(&mut self, t_ns: u64, method: KillMethod) {
+        self.seq = Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        });
+        self.kill_attempts = 0;
+        self.kill_last_tx_ns = None;
+        self.cmd_pending = false;
+        let _ = t_ns;
     }
 
     fn ts10us(&self, t_ns: u64) -> u64 {
@@ -406,6 +582,23 @@ impl Bridge {
         }
     }
 
+    /// Bytes read from a stream link (serial): frames cut anywhere are kept until
+    /// complete; `f` gets what they give.
+    pub fn on_stream_bytes(&mut self, t_ns: u64, bytes: &[u8], mut f: impl FnMut(Inbound)) {
+        let mut s = self
+            .stream
+            .take()
+            .unwrap_or_else(|| StreamDecoder::new(self.dec.clone()));
+        let mut frames: Vec<Frame> = Vec::new();
+        s.push(bytes, |fr| frames.push(fr));
+        self.stream = Some(s);
+        for fr in &frames {
+            if let Some(x) = self.on_frame(t_ns, fr) {
+                f(x);
+            }
+        }
+    }
+
     /// Decodes one received datagram and handles its frames; `f` gets what they give.
     pub fn on_datagram(&mut self, t_ns: u64, bytes: &[u8], mut f: impl FnMut(Inbound)) {
         let mut dec = std::mem::take(&mut self.dec);
@@ -423,9 +616,12 @@ impl Bridge {
             self.stats.wrong_system_frames += 1;
             return None;
         }
-        let from_autopilot = frame.component_id == self.p.autopilot_component_id;
+        if frame.component_id != self.p.autopilot_component_id {
+            self.stats.wrong_component_frames += 1;
+            return None;
+        }
         match &frame.msg {
-            MavMessage::HEARTBEAT(hb) if from_autopilot => {
+            MavMessage::HEARTBEAT(hb) => {
                 self.ap.last_heartbeat_ns = Some(t_ns);
                 self.ap.custom_mode = hb.custom_mode;
                 self.ap.armed = hb
@@ -441,11 +637,30 @@ impl Bridge {
                 None
             }
             MavMessage::COMMAND_ACK(ack) => {
-                if ack.target_system != 0 && ack.target_system != self.p.system_id {
+                let sys_ok = ack.target_system == 0 || ack.target_system == self.p.system_id;
+                let comp_ok =
+                    ack.target_component == 0 || ack.target_component == self.p.component_id;
+                if !(sys_ok && comp_ok) {
+                    self.stats.acks_not_for_us += 1;
                     return None;
                 }
                 self.stats.acks_received += 1;
                 self.on_ack(ack.command, ack.result);
+                None
+            }
+            MavMessage::STATUSTEXT(st) => {
+                self.stats.status_texts_received += 1;
+                if self.texts.len() == STATUS_TEXT_QUEUE {
+                    self.texts.pop_front();
+                    self.stats.status_texts_dropped += 1;
+                }
+                let raw: &[u8] = &st.text[..];
+                let end = raw.iter().position(|&b| b == 0).unwrap_or(raw.len());
+                self.texts.push_back(StatusText {
+                    rx_ns: t_ns,
+                    severity: st.severity as u8,
+                    text: String::from_utf8_lossy(&raw[..end]).into_owned(),
+                });
                 None
             }
             MavMessage::HIGHRES_IMU(imu) => {
@@ -523,6 +738,43 @@ impl Bridge {
     }
 
     fn on_heartbeat_state(&mut self, t_ns: u64) {
+        let engaged_now = self.ap.armed && self.ap.offboard;
+        if let Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        }) = self.seq
+        {
+            if !self.ap.armed {
+                self.seq = Sequence::Failed(SequenceFailure::Killed {
+                    method,
+                    acknowledged: true,
+                });
+            }
+            return;
+        }
+        let grace = match self.seq {
+            Sequence::Active { since_ns } => t_ns.saturating_sub(since_ns) <= STATE_GRACE_NS,
+            _ => false,
+        };
+        if self.engaged && !engaged_now && !grace && !matches!(self.seq, Sequence::Failed(_)) {
+            let ours = matches!(self.seq, Sequence::Disarming { .. }) && !self.ap.armed;
+            if !ours {
+                self.stats.takeovers += 1;
+                self.engaged = false;
+                self.cmd_pending = false;
+                self.seq = Sequence::Failed(if self.ap.armed {
+                    SequenceFailure::AutopilotLeftOffboard
+                } else {
+                    SequenceFailure::AutopilotDisarmed
+                });
+                return;
+            }
+        }
+        if engaged_now {
+            self.engaged = true;
+        } else if !self.ap.armed {
+            self.engaged = false;
+        }
         match self.seq {
             Sequence::RequestingOffboard { .. } if self.ap.offboard => {
                 self.enter_arming_or_active(t_ns);
@@ -534,9 +786,18 @@ impl Bridge {
                 if (!self.ap.armed || !self.ap.offboard)
                     && t_ns.saturating_sub(since_ns) > STATE_GRACE_NS =>
             {
-                self.seq = Sequence::Failed(SequenceFailure::AutopilotLeftOffboard);
+                self.stats.takeovers += 1;
+                self.engaged = false;
+                self.seq = Sequence::Failed(if self.ap.armed {
+                    SequenceFailure::AutopilotLeftOffboard
+                } else {
+                    SequenceFailure::AutopilotDisarmed
+                });
             }
-            Sequence::Disarming { .. } if !self.ap.armed => self.seq = Sequence::Idle,
+            Sequence::Disarming { .. } if !self.ap.armed => {
+                self.seq = Sequence::Idle;
+                self.engaged = false;
+            }
             _ => {}
         }
     }
@@ -555,6 +816,29 @@ impl Bridge {
 
     fn on_ack(&mut self, command: MavCmd, result: MavResult) {
         let accepted = result == MavResult::MAV_RESULT_ACCEPTED;
+        if command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL {
+            self.interval_acked |= accepted;
+            return;
+        }
+        if let Sequence::Failed(SequenceFailure::Killed { method, .. }) = self.seq {
+            let ours = matches!(
+                (method, command),
+                (
+                    KillMethod::ForcedDisarm,
+                    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM
+                ) | (
+                    KillMethod::FlightTermination,
+                    MavCmd::MAV_CMD_DO_FLIGHTTERMINATION
+                )
+            );
+            if ours && accepted {
+                self.seq = Sequence::Failed(SequenceFailure::Killed {
+                    method,
+                    acknowledged: true,
+                });
+            }
+            return;
+        }
         let in_progress = result == MavResult::MAV_RESULT_IN_PROGRESS;
         let code = Some(result as u8);
         match (&mut self.seq, command) {
@@ -592,6 +876,7 @@ impl Bridge {
             (Sequence::Disarming { last_result, .. }, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM) => {
                 if accepted {
                     self.seq = Sequence::Idle;
+                    self.engaged = false;
                 } else if !in_progress {
                     *last_result = code;
                 }
@@ -614,11 +899,14 @@ impl Bridge {
     pub fn tick(&mut self, t_ns: u64) -> &Outbox {
         self.out.begin_batch();
         // Link loss.
-        let hb_timeout = s_to_ns(self.p.heartbeat_timeout_s);
+        let hb_timeout = s_to_ns(self.p.heartbeat_timeout());
         if let Some(last) = self.ap.last_heartbeat_ns {
             if !self.link_lost && t_ns.saturating_sub(last) > hb_timeout {
                 self.link_lost = true;
                 self.stats.link_lost_events += 1;
+                // A rebooted autopilot forgets the interval: ask again when it is back.
+                self.interval_acked = false;
+                self.interval_attempts = 0;
             }
         }
 
@@ -631,8 +919,9 @@ impl Bridge {
             self.cmd_pending = false;
         }
 
-        // Actuator setpoint first: it is the latency-critical frame.
-        if let (true, true, Some(cmd)) = (fresh, self.cmd_pending, self.latest_cmd) {
+        // Actuator setpoint first: it is the latency-critical frame. Never in `Failed`.
+        let allowed = self.streaming_allowed();
+        if let (true, true, true, Some(cmd)) = (allowed, fresh, self.cmd_pending, self.latest_cmd) {
             self.cmd_pending = false;
             let throttles = if cmd.armed != 0 {
                 self.p.map.throttles(&cmd.rotor_speed_radps)
@@ -648,7 +937,7 @@ impl Bridge {
             if self.push(t_ns, &msg) {
                 self.stats.setpoints_sent += 1;
             }
-        } else if self.stale && self.p.command_failsafe == CommandFailsafe::SendIdle {
+        } else if allowed && self.stale && self.p.command_failsafe == CommandFailsafe::SendIdle {
             let period = s_to_ns(self.p.controller_period_s);
             if self
                 .last_idle_tx_ns
@@ -667,7 +956,20 @@ impl Bridge {
             }
         }
 
+        // With `send_idle` setpoints keep flowing and PX4 stays in OFFBOARD.
+        let stopping = self.p.command_failsafe == CommandFailsafe::StopSending;
+        if let (true, true, Some(since)) = (stopping, self.engaged, self.stale_since_ns) {
+            let limit = s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s);
+            let stale_for = t_ns.saturating_sub(self.cmd_rx_ns);
+            if since <= t_ns && stale_for >= limit && !matches!(self.seq, Sequence::Failed(_)) {
+                self.engaged = false;
+                self.stats.takeovers += 1;
+                self.seq = Sequence::Failed(SequenceFailure::CommandsStaleBeyondOffboardLoss);
+            }
+        }
         self.step_sequence(t_ns, fresh);
+        self.step_kill(t_ns);
+        self.step_interval(t_ns);
 
         // Heartbeat.
         let hb_period = s_to_ns(self.p.heartbeat_period_s);
@@ -701,6 +1003,66 @@ impl Bridge {
         }
 
         self.out.hand_out()
+    }
+
+    fn step_kill(&mut self, t_ns: u64) {
+        let Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        }) = self.seq
+        else {
+            return;
+        };
+        let retry = s_to_ns(self.p.command_retry_s);
+        if self
+            .kill_last_tx_ns
+            .is_some_and(|l| t_ns.saturating_sub(l) < retry)
+        {
+            return;
+        }
+        let (sys, comp) = (self.p.autopilot_system_id, self.p.autopilot_component_id);
+        let confirmation = self.kill_attempts.min(255) as u8;
+        let msg = match method {
+            KillMethod::ForcedDisarm => codec::forced_disarm_command(sys, comp, confirmation),
+            KillMethod::FlightTermination => {
+                codec::flight_termination_command(sys, comp, confirmation)
+            }
+        };
+        if self.push(t_ns, &msg) {
+            self.stats.kill_commands_sent += 1;
+        }
+        self.kill_attempts = self.kill_attempts.saturating_add(1);
+        self.kill_last_tx_ns = Some(t_ns);
+    }
+
+    fn step_interval(&mut self, t_ns: u64) {
+        if self.p.imu_rate_hz <= 0.0
+            || self.interval_acked
+            || self.link_lost
+            || self.ap.last_heartbeat_ns.is_none()
+        {
+            return;
+        }
+        let retry = s_to_ns(self.p.command_retry_s);
+        if self
+            .interval_last_tx_ns
+            .is_some_and(|l| t_ns.saturating_sub(l) < retry)
+        {
+            return;
+        }
+        let interval_us = (1e6 / self.p.imu_rate_hz) as f32;
+        let msg = codec::set_message_interval_command(
+            self.p.autopilot_system_id,
+            self.p.autopilot_component_id,
+            codec::HIGHRES_IMU_ID,
+            interval_us,
+            self.interval_attempts.min(255) as u8,
+        );
+        if self.push(t_ns, &msg) {
+            self.stats.interval_requests_sent += 1;
+        }
+        self.interval_attempts = self.interval_attempts.saturating_add(1);
+        self.interval_last_tx_ns = Some(t_ns);
     }
 
     fn send_command(&mut self, t_ns: u64, attempts: u32) {
@@ -762,6 +1124,7 @@ impl Bridge {
             } => {
                 if !fresh || !wants_armed {
                     // The controller stopped or no longer wants the motors: abort.
+                    self.disarm_started_ns = Some(t_ns);
                     self.seq = if self.ap.armed {
                         Sequence::Disarming {
                             attempts: 0,
@@ -787,6 +1150,7 @@ impl Bridge {
             }
             Sequence::Active { .. } => {
                 if fresh && !wants_armed {
+                    self.disarm_started_ns = Some(t_ns);
                     self.seq = Sequence::Disarming {
                         attempts: 0,
                         last_tx_ns: 0,
@@ -800,10 +1164,14 @@ impl Bridge {
                 last_tx_ns,
                 last_result,
             } => {
+                let started = *self.disarm_started_ns.get_or_insert(t_ns);
+                let timed_out = t_ns.saturating_sub(started) >= s_to_ns(self.p.disarm_timeout_s);
                 if fresh && wants_armed && !self.ap.armed {
                     self.seq = Sequence::Idle;
                 } else if attempts == 0 || t_ns.saturating_sub(last_tx_ns) >= retry {
-                    if attempts >= max_attempts {
+                    // PX4 refuses a non-forced disarm until it detects landing: keep
+                    // asking for disarm_timeout_s, at least command_attempts times.
+                    if attempts >= max_attempts && timed_out {
                         self.seq =
                             Sequence::Failed(SequenceFailure::DisarmNotAccepted { last_result });
                         return;
@@ -812,8 +1180,9 @@ impl Bridge {
                     self.send_command(t_ns, attempts);
                 }
             }
-            Sequence::Failed(_) => {
-                if self.p.auto_reengage && fresh && wants_armed {
+            Sequence::Failed(why) => {
+                let killed = matches!(why, SequenceFailure::Killed { .. });
+                if self.p.auto_reengage && !killed && fresh && wants_armed {
                     self.seq = Sequence::Streaming { since_ns: t_ns };
                 }
             }
@@ -892,7 +1261,7 @@ mod tests {
     #[test]
     fn validate_names_the_bad_key() {
         let p = BridgeParams {
-            heartbeat_timeout_s: -1.0,
+            heartbeat_timeout_s: Some(-1.0),
             ..BridgeParams::default()
         };
         assert_eq!(p.validate().unwrap_err().key, "bridge.heartbeat_timeout_s");
@@ -910,14 +1279,17 @@ mod tests {
         let mut d = Decoder::new();
         let ids: Vec<u32> = d
             .frames(out.as_bytes())
-            .map(|f| codec::message_id(&f.msg))
+            .map(|f| mavlink::Message::message_id(&f.msg))
             .collect();
         assert_eq!(ids, vec![0, 111]);
     }
 
     #[test]
     fn link_is_lost_until_a_heartbeat_and_after_its_timeout() {
-        let mut b = Bridge::new(BridgeParams::default());
+        let mut b = Bridge::new(BridgeParams {
+            heartbeat_timeout_s: Some(1.5),
+            ..BridgeParams::default()
+        });
         assert!(b.link_lost());
         let hb = Frame {
             system_id: 1,

@@ -2,129 +2,29 @@
 //! (no sockets): OFFBOARD/arm sequence, setpoints reaching the rotors, the bridge's
 //! stale-command watchdog and the stand-in's offboard-loss failsafe, with times.
 
-use std::collections::VecDeque;
+mod harness;
 
+use harness::{close, Harness, HOVER, LATENCY_NS, MS, STEP_NS};
 use incline_bridge::codec::Px4Mode;
 use incline_bridge::codec::{self, Decoder, SigningKey};
 use incline_bridge::link::{
     Bridge, BridgeParams, CommandFailsafe, Inbound, Sequence, SequenceFailure,
 };
-use incline_bridge::standin::{OffboardLossAction, StandIn, StandInParams};
+use incline_bridge::standin::{OffboardLossAction, Px4Params, StandIn, StandInParams};
 use incline_runtime::msg::{Header, ImuSample, MotorCommand};
-use mavlink::dialects::common::{MavMessage, MavResult};
-
-const MS: u64 = 1_000_000;
-const STEP_NS: u64 = MS / 2;
-/// One-way link latency of the in-memory link.
-const LATENCY_NS: u64 = MS / 2;
-
-struct Harness {
-    t: u64,
-    bridge: Bridge,
-    standin: StandIn,
-    to_standin: VecDeque<(u64, Vec<u8>)>,
-    to_bridge: VecDeque<(u64, Vec<u8>)>,
-    /// Every frame the stand-in received: (receive time, message id).
-    seen_by_standin: Vec<(u64, u32)>,
-    inbound: Vec<Inbound>,
-    spy: Decoder,
-    cmd_seq: u64,
-}
-
-impl Harness {
-    fn new(bp: BridgeParams, sp: StandInParams) -> Self {
-        Self::with(Bridge::new(bp), StandIn::new(sp))
-    }
-    fn with(bridge: Bridge, standin: StandIn) -> Self {
-        Self {
-            t: 0,
-            bridge,
-            standin,
-            to_standin: VecDeque::new(),
-            to_bridge: VecDeque::new(),
-            seen_by_standin: Vec::new(),
-            inbound: Vec::new(),
-            spy: Decoder::new(),
-            cmd_seq: 0,
-        }
-    }
-
-    fn command(&mut self, speeds: [f64; 4], armed: bool) {
-        self.cmd_seq += 1;
-        let cmd = MotorCommand {
-            header: Header {
-                sample_time_ns: self.t,
-                publish_time_ns: self.t,
-                seq: self.cmd_seq,
-            },
-            rotor_speed_radps: speeds,
-            armed: u8::from(armed),
-            ..MotorCommand::default()
-        };
-        self.bridge.on_motor_command(self.t, &cmd);
-    }
-
-    /// One step of the simulated clock: deliver due datagrams, tick both sides.
-    fn step(&mut self) {
-        let t = self.t;
-        while self.to_standin.front().is_some_and(|(due, _)| *due <= t) {
-            let (_, bytes) = self.to_standin.pop_front().unwrap();
-            for f in self.spy.frames(&bytes) {
-                self.seen_by_standin.push((t, codec::message_id(&f.msg)));
-            }
-            self.standin.on_datagram(t, &bytes);
-        }
-        while self.to_bridge.front().is_some_and(|(due, _)| *due <= t) {
-            let (_, bytes) = self.to_bridge.pop_front().unwrap();
-            let inbound = &mut self.inbound;
-            self.bridge.on_datagram(t, &bytes, |x| inbound.push(x));
-        }
-        let out = self.bridge.tick(t);
-        if !out.is_empty() {
-            self.to_standin
-                .push_back((t + LATENCY_NS, out.as_bytes().to_vec()));
-        }
-        let out = self.standin.tick(t);
-        if !out.is_empty() {
-            self.to_bridge
-                .push_back((t + LATENCY_NS, out.as_bytes().to_vec()));
-        }
-        self.t += STEP_NS;
-    }
-
-    /// Runs until `t_end`, with the controller sending `speeds` every 2 ms while
-    /// `controller_alive`, and the plant's IMU at 500 Hz.
-    fn run(&mut self, t_end: u64, speeds: [f64; 4], armed: bool, controller_alive: bool) {
-        while self.t < t_end {
-            if self.t % (2 * MS) == 0 {
-                if controller_alive {
-                    self.command(speeds, armed);
-                }
-                let imu = ImuSample {
-                    header: Header {
-                        sample_time_ns: self.t,
-                        publish_time_ns: self.t,
-                        seq: self.t / (2 * MS),
-                    },
-                    gyro_body_radps: [0.01, -0.02, 0.03],
-                    accel_body_mps2: [0.1, 0.2, -9.81],
-                };
-                self.standin.on_imu(self.t, &imu);
-            }
-            self.step();
-        }
-    }
-}
-
-const HOVER: [f64; 4] = [386.0, 386.0, 390.0, 390.0];
-
-fn close(a: [f64; 4], b: [f64; 4], tol: f64) -> bool {
-    a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
-}
+use mavlink::dialects::common::{MavCmd, MavMessage, MavResult};
 
 #[test]
 fn bridge_arms_the_stand_in_in_offboard_and_speeds_reach_the_rotors() {
-    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+    // IMU_INTEG_RATE raised to 1 kHz, as the README asks for a 500 Hz HIGHRES_IMU.
+    let sp = StandInParams {
+        px4: Px4Params {
+            IMU_INTEG_RATE: 1000.0,
+            ..Px4Params::default()
+        },
+        ..StandInParams::default()
+    };
+    let mut h = Harness::new(BridgeParams::default(), sp);
     h.run(500 * MS, HOVER, true, true);
     // Streaming for offboard_stream_s = 1 s first: not yet armed.
     assert!(matches!(h.bridge.sequence(), Sequence::Streaming { .. }));
@@ -148,7 +48,13 @@ fn bridge_arms_the_stand_in_in_offboard_and_speeds_reach_the_rotors() {
             .find(|(_, m)| *m == id)
             .map(|(t, _)| *t)
     };
-    let set_mode_t = first(76).expect("a COMMAND_LONG");
+    assert!(first(76).is_some(), "a COMMAND_LONG");
+    let set_mode_t = h
+        .msgs_to_standin
+        .iter()
+        .find(|(_, m)| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MODE))
+        .map(|(t, _)| *t)
+        .expect("a DO_SET_MODE");
     assert!(set_mode_t >= 1000 * MS, "DO_SET_MODE at {set_mode_t}");
     // IMU came back as ImuSample with the plant's values and sample times.
     let imu: Vec<&ImuSample> = h
@@ -162,7 +68,13 @@ fn bridge_arms_the_stand_in_in_offboard_and_speeds_reach_the_rotors() {
             }
         })
         .collect();
-    assert!(imu.len() > 500);
+    assert!(
+        imu.len() > 500,
+        "{} {:?} {}",
+        imu.len(),
+        h.standin.stats(),
+        h.standin.imu_interval_ns()
+    );
     let last = imu.last().unwrap();
     assert!((last.accel_body_mps2[2] + 9.81).abs() < 1e-5);
     assert!((last.gyro_body_radps[1] + 0.02).abs() < 1e-7);
@@ -178,8 +90,8 @@ fn bridge_arms_the_stand_in_in_offboard_and_speeds_reach_the_rotors() {
 }
 
 #[test]
-fn watchdog_stops_forwarding_and_the_stand_in_failsafe_engages_after_its_timeout() {
-    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+fn watchdog_stops_forwarding_and_the_lenient_stand_in_failsafe_engages_after_its_timeout() {
+    let mut h = Harness::new(BridgeParams::default(), StandInParams::lenient());
     h.run(1500 * MS, HOVER, true, true);
     assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
     let last_cmd_t = h.t - STEP_NS - (h.t - STEP_NS) % (2 * MS);
@@ -235,7 +147,7 @@ fn short_controller_stall_is_bridged_without_failsafe() {
 fn disarm_action_stops_the_rotors() {
     let sp = StandInParams {
         offboard_loss_action: OffboardLossAction::Disarm,
-        ..StandInParams::default()
+        ..StandInParams::lenient()
     };
     let mut h = Harness::new(BridgeParams::default(), sp);
     h.run(1500 * MS, HOVER, true, true);
@@ -245,8 +157,8 @@ fn disarm_action_stops_the_rotors() {
 }
 
 #[test]
-fn motor_command_disarmed_disarms_the_autopilot() {
-    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+fn motor_command_disarmed_disarms_the_lenient_autopilot() {
+    let mut h = Harness::new(BridgeParams::default(), StandInParams::lenient());
     h.run(1500 * MS, HOVER, true, true);
     h.run(1700 * MS, HOVER, false, true);
     assert_eq!(h.bridge.sequence(), Sequence::Idle);
@@ -304,8 +216,8 @@ fn stand_in_refuses_offboard_without_a_setpoint_stream() {
 }
 
 #[test]
-fn setpoints_are_ignored_unless_armed_in_offboard() {
-    let mut s = StandIn::new(StandInParams::default());
+fn setpoints_are_ignored_unless_armed_in_offboard_lenient() {
+    let mut s = StandIn::new(StandInParams::lenient());
     let mut enc = codec::Encoder::new(1, 191);
     let mut buf = [0u8; codec::MAX_FRAME_LEN];
     let n = enc
@@ -378,7 +290,9 @@ fn sequence_fails_after_the_retry_limit_when_nothing_acknowledges() {
         let out = b.tick(t);
         for f in spy.frames(out.as_bytes()) {
             if let MavMessage::COMMAND_LONG(c) = &f.msg {
-                set_mode_times.push((t, c.confirmation));
+                if c.command == MavCmd::MAV_CMD_DO_SET_MODE {
+                    set_mode_times.push((t, c.confirmation));
+                }
             }
         }
         t += STEP_NS;
@@ -408,8 +322,9 @@ fn signed_link_arms_with_the_same_key_and_not_with_another() {
     assert_eq!(h.bridge.decode_stats().malformed(), 0);
 
     let bridge = Bridge::new(BridgeParams::default()).with_signing(SigningKey::new([1; 32]), 0);
+    // The lenient stand-in streams every IMU sample (signing is under test here).
     let standin =
-        StandIn::new(StandInParams::default()).with_signing(SigningKey::new([2; 32]), 0, 0);
+        StandIn::new(StandInParams::lenient()).with_signing(SigningKey::new([2; 32]), 0, 0);
     let mut h = Harness::with(bridge, standin);
     h.run(1500 * MS, HOVER, true, true);
     assert!(!matches!(h.bridge.sequence(), Sequence::Active { .. }));
@@ -419,7 +334,7 @@ fn signed_link_arms_with_the_same_key_and_not_with_another() {
 
     // Signing on one side only: the signer refuses the unsigned frames.
     let bridge = Bridge::new(BridgeParams::default()).with_signing(SigningKey::new([1; 32]), 0);
-    let mut h = Harness::with(bridge, StandIn::new(StandInParams::default()));
+    let mut h = Harness::with(bridge, StandIn::new(StandInParams::lenient()));
     h.run(1500 * MS, HOVER, true, true);
     assert!(h.bridge.decode_stats().unsigned_rejected > 100);
     assert!(h.bridge.link_lost());

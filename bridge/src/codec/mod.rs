@@ -12,14 +12,19 @@
 //! never allocate. Only MAVLink 2 is sent or accepted; MAVLink 1 bytes are garbage
 //! to the decoder.
 
-use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult, MavState, MavType,
-    ATT_POS_MOCAP_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, HIGHRES_IMU_DATA,
-    SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA,
-};
+use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 
 pub use mavlink::dialects::common;
+
+pub mod frames;
+mod messages;
+mod px4;
+mod stream;
+
+pub use messages::*;
+pub use px4::Px4Mode;
+pub use stream::StreamDecoder;
 
 /// Largest MAVLink 2 frame (header, 255-byte payload, CRC, signature), bytes.
 pub const MAX_FRAME_LEN: usize = mavlink::consts::MAX_FRAME_SIZE;
@@ -98,8 +103,6 @@ impl SigningKey {
 pub enum EncodeError {
     #[error("output buffer holds {have} bytes, the frame needs {need}")]
     BufferTooSmall { need: usize, have: usize },
-    #[error("writing the frame failed: {0}")]
-    Io(#[from] std::io::Error),
 }
 
 #[derive(Clone, Debug)]
@@ -197,19 +200,6 @@ impl Encoder {
             signer.last_timestamp = ts;
         }
         Ok(bytes.len())
-    }
-
-    /// [`encode`](Self::encode) into a stack buffer, then one `write_all` to `w`.
-    pub fn write<W: std::io::Write>(
-        &mut self,
-        msg: &MavMessage,
-        timestamp_10us: u64,
-        w: &mut W,
-    ) -> Result<usize, EncodeError> {
-        let mut buf = [0u8; MAX_FRAME_LEN];
-        let n = self.encode(msg, timestamp_10us, &mut buf)?;
-        w.write_all(&buf[..n])?;
-        Ok(n)
     }
 }
 
@@ -342,7 +332,7 @@ pub struct Frame {
 /// What the decoder accepted and rejected. A malformed candidate frame is counted
 /// once; bytes inside an already rejected candidate are not counted again, but a valid
 /// frame found inside one is still accepted.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct DecodeStats {
     /// Frames accepted.
     pub frames_ok: u64,
@@ -692,273 +682,6 @@ impl Iterator for Frames<'_, '_> {
     }
 }
 
-/// PX4 flight modes as carried in HEARTBEAT.custom_mode (main mode in bits 16..24,
-/// sub mode in bits 24..32, PX4's `px4_custom_mode`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Px4Mode {
-    Manual,
-    Altctl,
-    Posctl,
-    Acro,
-    Offboard,
-    Stabilized,
-    AutoLoiter,
-    AutoLand,
-}
-
-impl Px4Mode {
-    pub const MAIN_MANUAL: u8 = 1;
-    pub const MAIN_ALTCTL: u8 = 2;
-    pub const MAIN_POSCTL: u8 = 3;
-    pub const MAIN_AUTO: u8 = 4;
-    pub const MAIN_ACRO: u8 = 5;
-    pub const MAIN_OFFBOARD: u8 = 6;
-    pub const MAIN_STABILIZED: u8 = 7;
-    pub const SUB_AUTO_LOITER: u8 = 3;
-    pub const SUB_AUTO_LAND: u8 = 6;
-
-    /// (main mode, sub mode).
-    pub fn main_sub(self) -> (u8, u8) {
-        match self {
-            Self::Manual => (Self::MAIN_MANUAL, 0),
-            Self::Altctl => (Self::MAIN_ALTCTL, 0),
-            Self::Posctl => (Self::MAIN_POSCTL, 0),
-            Self::Acro => (Self::MAIN_ACRO, 0),
-            Self::Offboard => (Self::MAIN_OFFBOARD, 0),
-            Self::Stabilized => (Self::MAIN_STABILIZED, 0),
-            Self::AutoLoiter => (Self::MAIN_AUTO, Self::SUB_AUTO_LOITER),
-            Self::AutoLand => (Self::MAIN_AUTO, Self::SUB_AUTO_LAND),
-        }
-    }
-    pub fn from_main_sub(main: u8, sub: u8) -> Option<Self> {
-        Some(match (main, sub) {
-            (Self::MAIN_MANUAL, _) => Self::Manual,
-            (Self::MAIN_ALTCTL, _) => Self::Altctl,
-            (Self::MAIN_POSCTL, _) => Self::Posctl,
-            (Self::MAIN_ACRO, _) => Self::Acro,
-            (Self::MAIN_OFFBOARD, _) => Self::Offboard,
-            (Self::MAIN_STABILIZED, _) => Self::Stabilized,
-            (Self::MAIN_AUTO, Self::SUB_AUTO_LOITER) => Self::AutoLoiter,
-            (Self::MAIN_AUTO, Self::SUB_AUTO_LAND) => Self::AutoLand,
-            _ => return None,
-        })
-    }
-    /// HEARTBEAT.custom_mode value (OFFBOARD: 6 << 16 = 393216).
-    pub fn custom_mode(self) -> u32 {
-        let (main, sub) = self.main_sub();
-        (u32::from(main) << 16) | (u32::from(sub) << 24)
-    }
-    pub fn from_custom_mode(custom_mode: u32) -> Option<Self> {
-        Self::from_main_sub((custom_mode >> 16) as u8, (custom_mode >> 24) as u8)
-    }
-    /// The standard base-mode flags PX4 reports with this mode (besides
-    /// custom-mode-enabled and armed).
-    fn base_flags(self) -> MavModeFlag {
-        match self {
-            Self::Manual | Self::Acro => MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
-            Self::Altctl | Self::Posctl | Self::Stabilized => {
-                MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-                    | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED
-            }
-            Self::Offboard | Self::AutoLoiter | Self::AutoLand => {
-                MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED
-                    | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED
-                    | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED
-            }
-        }
-    }
-}
-
-/// HEARTBEAT of the companion computer (MAV_TYPE_ONBOARD_CONTROLLER, no autopilot).
-pub fn heartbeat_onboard() -> MavMessage {
-    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    })
-}
-
-/// HEARTBEAT of a PX4 quadrotor in `mode`.
-pub fn heartbeat_px4(mode: Px4Mode, armed: bool, system_status: MavState) -> MavMessage {
-    let mut base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mode.base_flags();
-    if armed {
-        base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
-    }
-    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: mode.custom_mode(),
-        mavtype: MavType::MAV_TYPE_QUADROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-        base_mode,
-        system_status,
-        mavlink_version: 3,
-    })
-}
-
-/// SET_ACTUATOR_CONTROL_TARGET, group 0: `controls[0..4]` = per-motor normalized
-/// [0, 1] values (PX4 quad-× order), the other four 0. `time_usec`: µs.
-pub fn actuator_control_target(
-    time_usec: u64,
-    target_system: u8,
-    target_component: u8,
-    motors: [f32; 4],
-) -> MavMessage {
-    let mut controls = [0.0f32; 8];
-    controls[..4].copy_from_slice(&motors);
-    MavMessage::SET_ACTUATOR_CONTROL_TARGET(SET_ACTUATOR_CONTROL_TARGET_DATA {
-        time_usec,
-        controls,
-        group_mlx: 0,
-        target_system,
-        target_component,
-    })
-}
-
-/// COMMAND_LONG MAV_CMD_DO_SET_MODE to a PX4 mode: param1 = custom-mode-enabled
-/// base mode, param2 = PX4 main mode (OFFBOARD: 6), param3 = sub mode.
-pub fn set_mode_command(
-    target_system: u8,
-    target_component: u8,
-    mode: Px4Mode,
-    confirmation: u8,
-) -> MavMessage {
-    let (main, sub) = mode.main_sub();
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: f32::from(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits()),
-        param2: f32::from(main),
-        param3: f32::from(sub),
-        command: MavCmd::MAV_CMD_DO_SET_MODE,
-        target_system,
-        target_component,
-        confirmation,
-        ..COMMAND_LONG_DATA::DEFAULT
-    })
-}
-
-/// COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 = 1 arm, 0 disarm).
-pub fn arm_command(
-    target_system: u8,
-    target_component: u8,
-    arm: bool,
-    confirmation: u8,
-) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: if arm { 1.0 } else { 0.0 },
-        command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-        target_system,
-        target_component,
-        confirmation,
-        ..COMMAND_LONG_DATA::DEFAULT
-    })
-}
-
-/// COMMAND_ACK of `command` to the system/component that sent it.
-pub fn command_ack(
-    command: MavCmd,
-    result: MavResult,
-    target_system: u8,
-    target_component: u8,
-) -> MavMessage {
-    MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-        command,
-        result,
-        progress: 0,
-        result_param2: 0,
-        target_system,
-        target_component,
-    })
-}
-
-/// ATT_POS_MOCAP in PX4's frames: `pos_ned_m` local NED, `quat_ned_from_frd`
-/// [w, x, y, z]; covariance unknown (NaN in the first element, as MAVLink specifies).
-pub fn att_pos_mocap(
-    time_usec: u64,
-    pos_ned_m: [f32; 3],
-    quat_ned_from_frd: [f32; 4],
-) -> MavMessage {
-    let mut covariance = [0.0f32; 21];
-    covariance[0] = f32::NAN;
-    MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
-        time_usec,
-        q: quat_ned_from_frd,
-        x: pos_ned_m[0],
-        y: pos_ned_m[1],
-        z: pos_ned_m[2],
-        covariance,
-    })
-}
-
-/// TIMESYNC: a request has `tc1 = 0` and `ts1` = the requester's time, ns; a
-/// response has `tc1` = the responder's time and `ts1` mirrored.
-pub fn timesync(tc1: i64, ts1: i64, target_system: u8, target_component: u8) -> MavMessage {
-    MavMessage::TIMESYNC(TIMESYNC_DATA {
-        tc1,
-        ts1,
-        target_system,
-        target_component,
-    })
-}
-
-/// HIGHRES_IMU with gyro (rad/s) and specific force (m/s²) in the FRD body frame;
-/// only those six fields are marked updated, the rest are 0.
-pub fn highres_imu(
-    time_usec: u64,
-    accel_frd_mps2: [f32; 3],
-    gyro_frd_radps: [f32; 3],
-) -> MavMessage {
-    use mavlink::dialects::common::HighresImuUpdatedFlags as F;
-    MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
-        time_usec,
-        xacc: accel_frd_mps2[0],
-        yacc: accel_frd_mps2[1],
-        zacc: accel_frd_mps2[2],
-        xgyro: gyro_frd_radps[0],
-        ygyro: gyro_frd_radps[1],
-        zgyro: gyro_frd_radps[2],
-        fields_updated: F::HIGHRES_IMU_UPDATED_XACC
-            | F::HIGHRES_IMU_UPDATED_YACC
-            | F::HIGHRES_IMU_UPDATED_ZACC
-            | F::HIGHRES_IMU_UPDATED_XGYRO
-            | F::HIGHRES_IMU_UPDATED_YGYRO
-            | F::HIGHRES_IMU_UPDATED_ZGYRO,
-        id: 0,
-        ..HIGHRES_IMU_DATA::DEFAULT
-    })
-}
-
-/// Converts between incline's world frame (z up, body z down: R = diag(1,−1,−1) at
-/// yaw 0) and PX4's NED/FRD: NED = world rotated by π about x_W, so a level vehicle at
-/// yaw 0 has the identity attitude in NED. The map is its own inverse.
-pub mod frames {
-    /// Position: (x, −y, −z).
-    pub fn ned_from_world(p: [f64; 3]) -> [f64; 3] {
-        [p[0], -p[1], -p[2]]
-    }
-    /// Quaternion [w, x, y, z]: q_ned = (π about x) ⊗ q_world, scalar part made >= 0.
-    pub fn quat_ned_from_world(q: [f64; 4]) -> [f64; 4] {
-        let r = [-q[1], q[0], -q[3], q[2]];
-        if r[0] < 0.0 {
-            [-r[0], -r[1], -r[2], -r[3]]
-        } else {
-            r
-        }
-    }
-    pub fn world_from_ned(p: [f64; 3]) -> [f64; 3] {
-        ned_from_world(p)
-    }
-    pub fn quat_world_from_ned(q: [f64; 4]) -> [f64; 4] {
-        quat_ned_from_world(q)
-    }
-}
-
-/// Message id of a message (for tests and logs).
-pub fn message_id(msg: &MavMessage) -> u32 {
-    msg.message_id()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1092,6 +815,7 @@ mod tests {
             Px4Mode::Stabilized,
             Px4Mode::AutoLoiter,
             Px4Mode::AutoLand,
+            Px4Mode::AutoRtl,
         ] {
             assert_eq!(Px4Mode::from_custom_mode(m.custom_mode()), Some(m));
         }
