@@ -627,6 +627,18 @@ impl NatNetServer {
         Ok(())
     }
 
+    /// Sends raw bytes where frames go (fault injection for client tests).
+    pub fn send_raw_to_clients(&mut self, bytes: &[u8]) -> io::Result<()> {
+        if let Some(g) = self.multicast {
+            self.data.send_to(bytes, g)?;
+        } else {
+            for (a, _) in &self.clients {
+                self.cmd.send_to(bytes, a)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Serves until `stop`: answers requests and, every 1/`rate_hz` s (absolute
     /// deadlines), sends the bodies `next(frame_index)` gives, stamped with
     /// monotonic ticks (latency fields: exposure = send time − `latency`).
