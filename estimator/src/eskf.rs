@@ -16,7 +16,6 @@ use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 pub(crate) type Mat15 = SMatrix<f64, 15, 15>;
 type Mat6 = SMatrix<f64, 6, 6>;
-type Mat6x15 = SMatrix<f64, 6, 15>;
 type Vec6 = SVector<f64, 6>;
 
 /// Error-state indices.
@@ -73,6 +72,36 @@ pub(crate) struct ProcessNoise {
 pub(crate) struct FilterState {
     pub x: Nominal,
     pub cov: Mat15,
+}
+
+/// A 15×15 matrix as 15 contiguous rows.
+type Rows15 = [[f64; 15]; 15];
+
+/// `y += a x` over 15 entries.
+#[inline(always)]
+fn axpy15(y: &mut [f64; 15], a: f64, x: &[f64; 15]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += a * xi;
+    }
+}
+
+/// The rows of a symmetric matrix (its columns, which are contiguous).
+fn rows_of_symmetric(m: &Mat15) -> Rows15 {
+    let mut rows = [[0.0; 15]; 15];
+    for (c, row) in rows.iter_mut().enumerate() {
+        row.copy_from_slice(m.column(c).as_slice());
+    }
+    rows
+}
+
+fn transpose(m: &Rows15) -> Rows15 {
+    let mut t = [[0.0; 15]; 15];
+    for (r, row) in m.iter().enumerate() {
+        for (c, v) in row.iter().enumerate() {
+            t[c][r] = *v;
+        }
+    }
+    t
 }
 
 /// What one integration step needs for the error transition.
@@ -168,29 +197,44 @@ impl Transition {
         }
     }
 
-    /// Φ X, touching only the non-trivial blocks.
-    fn left_mul(&self, x: &Mat15) -> Mat15 {
+    /// Rows of Φ X from the rows of X, touching only the non-trivial blocks (each
+    /// output row is a combination of ≤ 10 input rows of 15).
+    fn left_mul_rows(&self, x: &Rows15) -> Rows15 {
         let mut out = *x;
-        let p = x.fixed_rows::<3>(IP);
-        let v = x.fixed_rows::<3>(IV);
-        let th = x.fixed_rows::<3>(ITH);
-        let bg = x.fixed_rows::<3>(IBG);
-        let ba = x.fixed_rows::<3>(IBA);
-        let m_p = p + v * self.dt_s + self.p_th * th + self.p_bg * bg + self.p_ba * ba;
-        let m_v = v + self.v_th * th + self.v_bg * bg + self.v_ba * ba;
-        let m_th = self.th_th * th + self.th_bg * bg;
-        out.fixed_rows_mut::<3>(IP).copy_from(&m_p);
-        out.fixed_rows_mut::<3>(IV).copy_from(&m_v);
-        out.fixed_rows_mut::<3>(ITH).copy_from(&m_th);
+        for i in 0..3 {
+            let (mut p, mut v, mut th) = (x[IP + i], x[IV + i], [0.0; 15]);
+            axpy15(&mut p, self.dt_s, &x[IV + i]);
+            for k in 0..3 {
+                let (r_th, r_bg, r_ba) = (&x[ITH + k], &x[IBG + k], &x[IBA + k]);
+                axpy15(&mut p, self.p_th[(i, k)], r_th);
+                axpy15(&mut p, self.p_bg[(i, k)], r_bg);
+                axpy15(&mut p, self.p_ba[(i, k)], r_ba);
+                axpy15(&mut v, self.v_th[(i, k)], r_th);
+                axpy15(&mut v, self.v_bg[(i, k)], r_bg);
+                axpy15(&mut v, self.v_ba[(i, k)], r_ba);
+                axpy15(&mut th, self.th_th[(i, k)], r_th);
+                axpy15(&mut th, self.th_bg[(i, k)], r_bg);
+            }
+            out[IP + i] = p;
+            out[IV + i] = v;
+            out[ITH + i] = th;
+        }
         out
     }
 
     /// `P ← Φ P Φᵀ + Q(T)`, with the white noises integrated over the chunk
     /// (velocity noise also into the position block: `q T³/3`, `q T²/2`).
     pub fn propagate_cov(&self, cov: &mut Mat15, q: &ProcessNoise) {
-        let phi_p = self.left_mul(cov);
-        let mut next = self.left_mul(&phi_p.transpose());
-        next = (next + next.transpose()) * 0.5;
+        // P is symmetric: its columns (contiguous) are its rows.
+        let phi_p = self.left_mul_rows(&rows_of_symmetric(cov));
+        // Φ (Φ P)ᵀ = Φ P Φᵀ; symmetrized on the way back.
+        let out = self.left_mul_rows(&transpose(&phi_p));
+        let mut next = Mat15::zeros();
+        for r in 0..15 {
+            for c in 0..15 {
+                next[(r, c)] = 0.5 * (out[r][c] + out[c][r]);
+            }
+        }
         let t = self.dt_s;
         for k in 0..3 {
             next[(IP + k, IP + k)] += q.accel_psd * t * t * t / 3.0;
@@ -245,15 +289,16 @@ pub(crate) fn correct_pose(
     let dth = (s.x.world_from_body.inverse() * world_from_body).scaled_axis();
     let r = Vec6::new(dp.x, dp.y, dp.z, dth.x, dth.y, dth.z);
 
-    // H P: the δp and δθ rows of P; S = H P Hᵀ + R its selected columns.
-    let mut hp = Mat6x15::zeros();
-    hp.fixed_rows_mut::<3>(0)
-        .copy_from(&s.cov.fixed_rows::<3>(IP));
-    hp.fixed_rows_mut::<3>(3)
-        .copy_from(&s.cov.fixed_rows::<3>(ITH));
+    // H P: the δp and δθ rows of P (= its columns); S = H P Hᵀ + R.
+    let mut hp = [[0.0; 15]; 6];
+    for (row, &c) in hp.iter_mut().zip(&MEAS_IDX) {
+        row.copy_from_slice(s.cov.column(c).as_slice());
+    }
     let mut innov_cov = Mat6::zeros();
-    for (j, &c) in MEAS_IDX.iter().enumerate() {
-        innov_cov.set_column(j, &hp.column(c));
+    for (i, row) in hp.iter().enumerate() {
+        for (j, &c) in MEAS_IDX.iter().enumerate() {
+            innov_cov[(i, j)] = row[c];
+        }
     }
     for k in 0..3 {
         innov_cov[(k, k)] += meas_var.0;
@@ -263,15 +308,39 @@ pub(crate) fn correct_pose(
         return Correction::Singular;
     };
     let l = chol.l();
-    let (Some(w), Some(y)) = (l.solve_lower_triangular(&hp), l.solve_lower_triangular(&r)) else {
-        return Correction::Singular;
-    };
-    let chi2 = y.norm_squared();
+    // Forward substitution: W = L⁻¹ H P (rows), y = L⁻¹ r.
+    let mut w = hp;
+    let mut y = [0.0; 6];
+    for i in 0..6 {
+        let mut yi = r[i];
+        for k in 0..i {
+            let (done, rest) = w.split_at_mut(i);
+            axpy15(&mut rest[0], -l[(i, k)], &done[k]);
+            yi -= l[(i, k)] * y[k];
+        }
+        let inv = 1.0 / l[(i, i)];
+        w[i].iter_mut().for_each(|v| *v *= inv);
+        y[i] = yi * inv;
+    }
+    let chi2: f64 = y.iter().map(|v| v * v).sum();
     if !(chi2.is_finite() && chi2 <= gate_chi2) {
         return Correction::Gated { chi2 };
     }
-    let dx = w.tr_mul(&y);
-    s.cov -= w.tr_mul(&w);
+    // δx = Wᵀ y; P ← P − Wᵀ W (column by column; exactly symmetric).
+    let mut dx_arr = [0.0; 15];
+    for (row, yi) in w.iter().zip(&y) {
+        axpy15(&mut dx_arr, *yi, row);
+    }
+    let dx = SVector::<f64, 15>::from(dx_arr);
+    for c in 0..15 {
+        let mut col = [0.0; 15];
+        for row in &w {
+            axpy15(&mut col, row[c], row);
+        }
+        for (p, d) in s.cov.column_mut(c).iter_mut().zip(&col) {
+            *p -= d;
+        }
+    }
 
     let x = &mut s.x;
     x.pos_world_m += dx.fixed_rows::<3>(IP);
@@ -544,5 +613,119 @@ mod tests {
         correct_pose(&mut a, &Vector3::zeros(), &meas, (1e-6, 1e-6), 1e9);
         correct_pose(&mut b, &Vector3::zeros(), &flipped, (1e-6, 1e-6), 1e9);
         assert!((a.x.world_from_body.inverse() * b.x.world_from_body).angle() < 1e-12);
+    }
+
+    fn moving_state() -> FilterState {
+        let mut cov = Mat15::identity() * 1e-4;
+        for r in 0..15 {
+            for c in 0..15 {
+                if r != c {
+                    cov[(r, c)] = 1e-6 * ((r * 7 + c * 7) % 5) as f64;
+                }
+            }
+        }
+        FilterState {
+            x: Nominal {
+                pos_world_m: Vector3::new(0.1, 0.2, 0.3),
+                vel_world_mps: Vector3::new(0.5, -0.4, 0.2),
+                world_from_body: UnitQuaternion::from_euler_angles(0.3, -0.2, 0.5),
+                gyro_bias_radps: Vector3::new(0.01, -0.02, 0.03),
+                accel_bias_mps2: Vector3::new(0.1, 0.05, -0.1),
+            },
+            cov,
+        }
+    }
+
+    fn imu_k(k: u64) -> ImuInput {
+        let a = k as f64;
+        ImuInput {
+            gyro_body_radps: Vector3::new(1.0 + 0.1 * a, -0.5, 0.3 * a.cos()),
+            accel_body_mps2: Vector3::new(0.5, 1.0 - 0.2 * a, -9.0),
+        }
+    }
+
+    #[test]
+    fn one_chunk_advance_equals_step_by_step_propagation_without_noise() {
+        let zero = ProcessNoise {
+            gyro_psd: 0.0,
+            accel_psd: 0.0,
+            gyro_walk_psd: 0.0,
+            accel_walk_psd: 0.0,
+        };
+        let base = moving_state();
+        let mut ring = ImuRing::new();
+        let mut stepwise = base;
+        for k in 1..=5u64 {
+            ring.push(ImuStep {
+                start_ns: (k - 1) * 2_000_000,
+                time_ns: k * 2_000_000,
+                imu: imu_k(k),
+            });
+        }
+        // Stop inside the 4th sample's interval (a capture instant).
+        let target = 7_300_000;
+        for k in 1..=4u64 {
+            let dt = if k == 4 { 1.3e-3 } else { 2e-3 };
+            stepwise = propagate(&stepwise, &imu_k(k), dt, &zero);
+        }
+        let mut d = Delayed {
+            state: base,
+            time_ns: 0,
+        };
+        d.advance(&mut ring, target, &zero);
+        assert_eq!(d.time_ns, target);
+        assert_eq!(ring.len(), 2, "samples 4 (partly) and 5 remain");
+        assert!((d.state.x.pos_world_m - stepwise.x.pos_world_m).norm() < 1e-15);
+        let rel = (d.state.cov - stepwise.cov).norm() / stepwise.cov.norm();
+        assert!(rel < 1e-12, "relative covariance difference {rel}");
+        // The output predictor reaches the newest sample from the horizon.
+        let mut ahead = stepwise.x;
+        ahead = integrate_nominal(&ahead, &imu_k(4), 0.7e-3);
+        ahead = integrate_nominal(&ahead, &imu_k(5), 2e-3);
+        let out = d.predict_to_newest(&ring);
+        assert!((out.pos_world_m - ahead.pos_world_m).norm() < 1e-15);
+        assert!((out.world_from_body.inverse() * ahead.world_from_body).angle() < 1e-15);
+    }
+
+    #[test]
+    fn square_root_update_matches_the_joseph_form() {
+        let mut s = moving_state();
+        let before = s;
+        let meas_p = s.x.pos_world_m + Vector3::new(2e-3, -1e-3, 5e-4);
+        let meas_q =
+            s.x.world_from_body * UnitQuaternion::from_scaled_axis(Vector3::new(0.01, 0.0, -0.02));
+        let var = (2.5e-7, 3e-6);
+        assert!(matches!(
+            correct_pose(&mut s, &meas_p, &meas_q, var, 1e9),
+            Correction::Applied { .. }
+        ));
+        // Reference: K = P Hᵀ S⁻¹ and P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ, dense.
+        let mut h = SMatrix::<f64, 6, 15>::zeros();
+        for (i, &c) in MEAS_IDX.iter().enumerate() {
+            h[(i, c)] = 1.0;
+        }
+        let mut r_mat = Mat6::zeros();
+        for k in 0..3 {
+            r_mat[(k, k)] = var.0;
+            r_mat[(3 + k, 3 + k)] = var.1;
+        }
+        let p = before.cov;
+        let s_mat = h * p * h.transpose() + r_mat;
+        let k = p * h.transpose() * s_mat.try_inverse().unwrap();
+        let i_kh = Mat15::identity() - k * h;
+        let joseph = i_kh * p * i_kh.transpose() + k * r_mat * k.transpose();
+        let rel = (s.cov - joseph).norm() / joseph.norm();
+        assert!(rel < 1e-9, "relative covariance difference {rel}");
+        let dp = meas_p - before.x.pos_world_m;
+        let dth = (before.x.world_from_body.inverse() * meas_q).scaled_axis();
+        let innov = Vec6::new(dp.x, dp.y, dp.z, dth.x, dth.y, dth.z);
+        let dx = k * innov;
+        assert!(
+            (s.x.vel_world_mps - before.x.vel_world_mps - dx.fixed_rows::<3>(IV)).norm() < 1e-12
+        );
+        assert!(
+            (s.x.accel_bias_mps2 - before.x.accel_bias_mps2 - dx.fixed_rows::<3>(IBA)).norm()
+                < 1e-12
+        );
     }
 }

@@ -7,7 +7,7 @@ use crate::eskf::{
     Mat15, Nominal, ProcessNoise, IBA, IBG, IP, ITH, IV,
 };
 use crate::params::{EstimatorMode, EstimatorParams, ParamsError, TetherModel};
-use crate::tether::{link_state, tension_from_forces, TautDetector};
+use crate::tether::{link_state, LinkState, TautDetector};
 use incline_runtime::msg::{Header, ImuSample, MocapPose, StateEstimate};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
@@ -79,6 +79,10 @@ pub struct Estimator {
     speed_radps: [f64; 4],
     have_speeds: bool,
     tension_n: f64,
+    /// Low-passed force the tension does not explain (perpendicular to the link), N.
+    residual_n: f64,
+    /// Link state of the output predictor's state (refreshed when it changes).
+    link: Option<LinkState>,
     taut: TautDetector,
     counters: EstimatorCounters,
 }
@@ -163,6 +167,8 @@ impl Estimator {
             speed_radps: [0.0; 4],
             have_speeds: false,
             tension_n: 0.0,
+            residual_n: 0.0,
+            link: link_state(&tether, &rest.pos_world_m, &rest.vel_world_mps),
             taut: TautDetector::default(),
             counters: EstimatorCounters::default(),
         })
@@ -349,6 +355,7 @@ impl Estimator {
         self.ring.clear();
         self.output = x;
         self.output_time_ns = pose.time_ns;
+        self.refresh_link();
         self.pending = None;
         self.consecutive_gated = 0;
         self.last_correction_ns = Some(pose.time_ns);
@@ -373,6 +380,7 @@ impl Estimator {
         if self.correct(&mut state, pose) {
             self.delayed.state = state;
             self.output = self.delayed.predict_to_newest(&self.ring);
+            self.refresh_link();
         }
     }
 
@@ -384,6 +392,7 @@ impl Estimator {
         if self.correct(&mut state, pose) {
             self.delayed.state = state;
             self.output = state.x;
+            self.refresh_link();
         }
     }
 
@@ -438,6 +447,7 @@ impl Estimator {
         d.x.world_from_body = pose.world_from_body;
         d.last_pose = Some(*pose);
         self.initialized = true;
+        self.refresh_link();
         self.last_correction_ns = Some(pose.time_ns);
         self.counters.mocap_applied += 1;
     }
@@ -456,8 +466,9 @@ impl Estimator {
         for (w, c) in self.speed_radps.iter_mut().zip(self.speed_cmd_radps) {
             *w += (c - *w) * beta;
         }
+        self.refresh_link();
         let x = self.nominal();
-        let Some(link) = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps) else {
+        let Some(link) = self.link else {
             return;
         };
         self.taut.update(
@@ -469,10 +480,37 @@ impl Estimator {
         let Some((_, u)) = self.last_imu else { return };
         let r = x.world_from_body.to_rotation_matrix().into_inner();
         let f_body = u.accel_body_mps2 - x.accel_bias_mps2;
-        let raw = tension_from_forces(&self.tether, &link.dir_world, &r, &f_body, self.thrust_n());
+        // m R (a_m − b_a) + f_R z_R = −f_L d + (contact and unmodelled forces).
+        let force = r * f_body * self.tether.mass_kg + r.column(2) * self.thrust_n();
+        let along = link.dir_world.dot(&force);
+        let raw = (-along).max(0.0);
+        let residual = (force - link.dir_world * along).norm();
         let tc = self.params.tension_time_constant_s;
         let alpha = if tc > 0.0 { dt_s / (tc + dt_s) } else { 1.0 };
         self.tension_n += (raw - self.tension_n) * alpha;
+        self.residual_n += (residual - self.residual_n) * alpha;
+    }
+
+    fn refresh_link(&mut self) {
+        let x = self.nominal();
+        self.link = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps);
+    }
+
+    /// The low-passed force that the tension along the link does not explain
+    /// (`|(I − d dᵀ)(m R (a_m − b_a) + f_R z_R)|`), N: near zero in flight, the contact
+    /// force's component across the link when the vehicle touches the ground.
+    pub fn unexplained_force_n(&self) -> f64 {
+        self.residual_n
+    }
+
+    /// True when the tension estimate means something: the link is taut and no
+    /// force other than thrust, gravity and tension acts (unexplained force below
+    /// `tension_max_unexplained_force_n`). False in contact (the contact force is not
+    /// modelled) and while slack.
+    pub fn tension_valid(&self) -> bool {
+        self.initialized
+            && self.taut.is_taut()
+            && self.residual_n < self.params.tension_max_unexplained_force_n
     }
 
     /// Time of the newest state: the newest IMU sample (or the initializing mocap
@@ -520,7 +558,7 @@ impl Estimator {
         let rate = self.last_imu.map_or(Vector3::zeros(), |(_, u)| {
             u.gyro_body_radps - x.gyro_bias_radps
         });
-        let link = link_state(&self.tether, &x.pos_world_m, &x.vel_world_mps);
+        let link = self.link;
         let q = x.world_from_body.quaternion();
         StateEstimate {
             header: Header {

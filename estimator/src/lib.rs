@@ -27,4 +27,5 @@ pub mod tether;
 
 pub use eskf::HISTORY_CAPACITY;
 pub use estimator::{Estimator, EstimatorCounters};
+pub use incline_runtime::ParamError;
 pub use params::{EstimatorMode, EstimatorParams, ParamsError, TetherModel};

@@ -80,6 +80,10 @@ pub struct EstimatorParams {
     /// Rotor speed time constant τ_m applied to the commanded speeds before the thrust
     /// `f_R = k_f Σ w_i²` enters the tension estimate, s (>= 0; 0: use the command).
     pub motor_time_constant_s: f64,
+    /// The tension estimate is flagged invalid while the force that thrust, gravity
+    /// and the tension do not explain (across the link, low-passed) exceeds this:
+    /// contact with the ground, N (> 0).
+    pub tension_max_unexplained_force_n: f64,
 }
 
 impl Default for EstimatorParams {
@@ -111,26 +115,20 @@ impl Default for EstimatorParams {
             tension_time_constant_s: 0.02,
             diff_velocity_time_constant_s: 0.025,
             motor_time_constant_s: 0.02,
+            tension_max_unexplained_force_n: 3.0,
         }
     }
 }
 
-/// An invalid parameter: `key` is the field name (config key under `estimator.`).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("invalid estimator parameter `{key}`: {reason}")]
-pub struct ParamsError {
-    pub key: &'static str,
-    pub reason: String,
-}
+/// An invalid parameter: `key` is the field name (config key under `estimator.`);
+/// the workspace's one `{key, reason}` type.
+pub use incline_runtime::ParamError as ParamsError;
 
 fn positive(v: f64, key: &'static str) -> Result<(), ParamsError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(ParamsError {
-            key,
-            reason: format!("{v} must be finite and > 0"),
-        })
+        Err(ParamsError::new(key, format!("{v} must be finite and > 0")))
     }
 }
 
@@ -138,10 +136,10 @@ fn non_negative(v: f64, key: &'static str) -> Result<(), ParamsError> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {
-        Err(ParamsError {
+        Err(ParamsError::new(
             key,
-            reason: format!("{v} must be finite and >= 0"),
-        })
+            format!("{v} must be finite and >= 0"),
+        ))
     }
 }
 
@@ -176,10 +174,7 @@ impl EstimatorParams {
         )?;
         positive(self.gate_chi2, "gate_chi2")?;
         if self.max_consecutive_gated == 0 {
-            return Err(ParamsError {
-                key: "max_consecutive_gated",
-                reason: "must be >= 1".into(),
-            });
+            return Err(ParamsError::new("max_consecutive_gated", "must be >= 1"));
         }
         positive(self.mocap_timeout_s, "mocap_timeout_s")?;
         positive(self.max_imu_dt_s, "max_imu_dt_s")?;
@@ -190,18 +185,23 @@ impl EstimatorParams {
         non_negative(self.taut_on_margin_m, "taut_on_margin_m")?;
         non_negative(self.taut_off_margin_m, "taut_off_margin_m")?;
         if self.taut_off_margin_m < self.taut_on_margin_m {
-            return Err(ParamsError {
-                key: "taut_off_margin_m",
-                reason: format!(
+            return Err(ParamsError::new(
+                "taut_off_margin_m",
+                format!(
                     "{} must be >= taut_on_margin_m ({}) for hysteresis",
                     self.taut_off_margin_m, self.taut_on_margin_m
                 ),
-            });
+            ));
         }
         non_negative(self.tension_time_constant_s, "tension_time_constant_s")?;
         non_negative(
             self.diff_velocity_time_constant_s,
             "diff_velocity_time_constant_s",
+        )?;
+        non_negative(self.motor_time_constant_s, "motor_time_constant_s")?;
+        positive(
+            self.tension_max_unexplained_force_n,
+            "tension_max_unexplained_force_n",
         )?;
         Ok(())
     }
@@ -227,19 +227,16 @@ impl TetherModel {
     /// Checks the model; the error names the offending field.
     pub fn validate(&self) -> Result<(), ParamsError> {
         if !self.anchor_world_m.iter().all(|x| x.is_finite()) {
-            return Err(ParamsError {
-                key: "anchor_world_m",
-                reason: "must be finite".into(),
-            });
+            return Err(ParamsError::new("anchor_world_m", "must be finite"));
         }
         let r = &self.world_from_anchor;
         if !r.iter().all(|x| x.is_finite())
             || (r.transpose() * r - Matrix3::identity()).norm() > 1e-6
         {
-            return Err(ParamsError {
-                key: "world_from_anchor",
-                reason: "must be a rotation matrix".into(),
-            });
+            return Err(ParamsError::new(
+                "world_from_anchor",
+                "must be a rotation matrix",
+            ));
         }
         positive(self.length_m, "length_m")?;
         positive(self.mass_kg, "mass_kg")?;

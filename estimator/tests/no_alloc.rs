@@ -1,20 +1,28 @@
 //! The hot paths allocate nothing: `Estimator::on_imu`, `on_mocap`,
 //! `on_motor_speeds`, `estimate` and `Sensors::update` are run under a counting
-//! global allocator. (One test in this binary, so no other thread allocates.)
+//! global allocator that counts the allocations of the test's own thread (libtest's
+//! main thread may allocate while it waits, which made a global count flaky under load).
 
 mod common;
 use common::*;
 use incline_estimator::{Estimator, EstimatorParams};
 use incline_sim::sensors::{SensorParams, Sensors};
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::cell::Cell;
 
 struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(|c| c.get())
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // `try_with`: the thread-local may already be gone while a thread exits.
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
         // SAFETY: forwarded unchanged to the system allocator.
         unsafe { System.alloc(layout) }
     }
@@ -36,7 +44,7 @@ fn sensor_steps_and_estimator_updates_do_not_allocate() {
     };
     let mut sensors = Sensors::new(&sp, 3);
     let mut est = Estimator::new(&EstimatorParams::default(), tether());
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = allocations();
     let mut checksum = 0.0;
     for k in 0..=(3.0e9 as u64 / STEP_NS) {
         let t_ns = k * STEP_NS;
@@ -45,7 +53,7 @@ fn sensor_steps_and_estimator_updates_do_not_allocate() {
         feed(&mut est, out.mocap.as_ref(), out.imu.as_ref());
         checksum += est.estimate().pos_world_m[0];
     }
-    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    let after = allocations();
     assert!(checksum.is_finite());
     assert!(est.counters().gated_outliers > 0, "the gating path ran");
     assert_eq!(after - before, 0, "allocations in the hot path");

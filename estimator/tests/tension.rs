@@ -192,3 +192,46 @@ fn tension_estimate_with_sensor_noise_and_biases_stays_within_a_tenth_of_a_newto
     eprintln!("static tension RMS {rms:.4} N");
     assert!(rms < 0.1, "tension RMS {rms} N");
 }
+
+#[test]
+fn tension_is_flagged_invalid_on_the_ground_with_the_motors_off_and_while_slack() {
+    let h = inclined_hover(1.0);
+    let mut est = hover_estimator(&h, &EstimatorParams::default(), 0.5);
+    assert!(est.tension_valid(), "hovering on the taut link");
+    assert!(
+        est.unexplained_force_n() < 0.05,
+        "{}",
+        est.unexplained_force_n()
+    );
+    // Motors off, vehicle at rest on the slope: the accelerometer still reads g up,
+    // so the ground carries what the thrust did; the tension estimate is meaningless.
+    est.on_motor_speeds(&[0.0; 4]);
+    let f_body: [f64; 3] = (h.world_from_body.inverse() * (Vector3::z() * GRAVITY_MPS2)).into();
+    let t0 = est.estimate().header.sample_time_ns;
+    let mut first_invalid_ms = None;
+    for k in 1..=100u64 {
+        est.on_imu(&ImuSample {
+            header: Header {
+                sample_time_ns: t0 + k * 2_000_000,
+                publish_time_ns: 0,
+                seq: 0,
+            },
+            gyro_body_radps: [0.0; 3],
+            accel_body_mps2: f_body,
+        });
+        if !est.tension_valid() && first_invalid_ms.is_none() {
+            first_invalid_ms = Some(k * 2);
+        }
+    }
+    let ms = first_invalid_ms.expect("flagged invalid");
+    assert!(ms <= 40, "flagged after {ms} ms");
+    assert!(!est.tension_valid());
+    assert!(
+        est.unexplained_force_n() > 5.0,
+        "{}",
+        est.unexplained_force_n()
+    );
+    // Slack link: no tension to estimate.
+    let slack = hover_estimator(&inclined_hover(0.97), &EstimatorParams::default(), 0.3);
+    assert!(!slack.tension_valid());
+}
