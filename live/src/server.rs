@@ -333,6 +333,8 @@ impl Source for SceneSource {
         let mut n = 0;
         while let Some((t, input)) = self.queue.pop() {
             n += 1;
+            // Inputs count as logged once the builder took them.
+            self.counters.logged.fetch_add(1, Ordering::Relaxed);
             self.out.clear();
             match input {
                 SceneInput::Vehicle(v) => self.builder.vehicle(&v, &mut self.out),
