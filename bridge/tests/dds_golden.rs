@@ -12,12 +12,15 @@ use std::process::Command;
 use incline_bridge::dds::msgs::*;
 use serde_json::{json, Value};
 
+/// Decodes a payload and says whether it re-encodes to the same bytes.
+type Check = Box<dyn Fn(&[u8]) -> bool>;
+
 struct Case {
     name: &'static str,
     ty: &'static str,
     payload: Vec<u8>,
     fields: Value,
-    check: Box<dyn Fn(&[u8]) -> bool>,
+    check: Check,
 }
 
 fn case<M: Px4Msg + PartialEq + std::fmt::Debug + Copy + 'static>(

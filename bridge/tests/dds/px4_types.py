@@ -163,7 +163,8 @@ def build(type_name, fields):
 
 def to_json(obj):
     out = {}
-    for k, v in obj.__dict__.items():
+    for k in type(obj).__dataclass_fields__:
+        v = getattr(obj, k)
         if isinstance(v, float) and v != v:
             v = None
         elif isinstance(v, list):
