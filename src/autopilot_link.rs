@@ -351,25 +351,39 @@ pub fn run_bridge(
             }
         }
 
-        // 4. What the autopilot sent.
+        // 4. What the autopilot sent (serial: a byte stream, frames cut anywhere).
         loop {
             match link.recv(&mut buf, None) {
                 Ok(Some(n)) => {
                     io.datagrams_received += 1;
                     let rx_ns = monotonic_ns();
-                    bridge.on_datagram(rx_ns, &buf[..n], |inbound| match inbound {
+                    let handle = |inbound| match inbound {
                         Inbound::Imu(imu) => match imu_out.publish(imu) {
                             Ok(_) => io.imu_published += 1,
                             Err(_) => io.publish_errors += 1,
                         },
                         Inbound::Attitude(_) => io.attitude_received += 1,
-                    });
+                    };
+                    if link.is_stream() {
+                        bridge.on_stream_bytes(rx_ns, &buf[..n], handle);
+                    } else {
+                        bridge.on_datagram(rx_ns, &buf[..n], handle);
+                    }
                 }
                 Ok(None) => break,
                 Err(_) => {
                     io.recv_errors += 1;
                     break;
                 }
+            }
+        }
+        let _ = link.flush();
+        while let Some(text) = bridge.pop_status_text() {
+            if opts.log_events {
+                eprintln!(
+                    "incline-bridge: autopilot says [{}] {}",
+                    text.severity, text.text
+                );
             }
         }
         let now_ns = monotonic_ns();
@@ -533,6 +547,11 @@ impl StandInLink {
             companion_system_id: cfg.bridge.system_id,
             system_id: cfg.bridge.autopilot_system_id,
             component_id: cfg.bridge.autopilot_component_id,
+            // As bridge/README.md sets it on the vehicle, for a 500 Hz HIGHRES_IMU.
+            px4: incline_bridge::standin::Px4Params {
+                IMU_INTEG_RATE: 1000.0,
+                ..Default::default()
+            },
             ..StandInParams::default()
         };
         let link = Self::open(params)?;
@@ -565,7 +584,11 @@ impl StandInLink {
                 Ok(Some(len)) => {
                     n += 1;
                     self.counters.datagrams_received += 1;
-                    self.standin.on_datagram(now_ns, &self.buf[..len]);
+                    if self.transport.is_stream() {
+                        self.standin.on_stream_bytes(now_ns, &self.buf[..len]);
+                    } else {
+                        self.standin.on_datagram(now_ns, &self.buf[..len]);
+                    }
                 }
                 Ok(None) => break,
                 Err(_) => {

@@ -319,9 +319,10 @@ fn stand_in_arms_and_follows_the_bridge_process_then_fails_safe_when_commands_st
     let wd = Watchdog::new("stand_in_follows", Duration::from_secs(90));
     let prefix = ipc::unique_prefix("incline-bp-standin");
     let dir = temp_dir("standin");
+    // The lenient stand-in: this test times its all-motors descend failsafe.
     let params = StandInParams {
         autopilot_url: "udpin:127.0.0.1:0".into(),
-        ..StandInParams::default()
+        ..StandInParams::lenient()
     };
     let loss_timeout_ns = (params.offboard_loss_timeout_s * 1e9) as u64;
     let descend = params.map.speed(params.descend_throttle);

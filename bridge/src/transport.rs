@@ -2,13 +2,18 @@
 //! from an address in the mavlink crate's syntax. The codec never sees a socket.
 //!
 //! - `udpout:host:port` — send to host:port from an ephemeral local port (the
-//!   autopilot answers to it). Default of the bridge.
+//!   autopilot answers to it). Default of the bridge. The socket is connected: the OS
+//!   drops datagrams from any other source.
 //! - `udpin:host:port` — bind host:port; replies go to whoever sent the last datagram.
 //!   As in the mavlink crate, sends are dropped (reported) until a first datagram
 //!   has arrived. Default of the stand-in.
-//! - `serial:/dev/ttyX:baud` — raw 8N1 serial port; bytes are a stream (use
-//!   [`Decoder::stream_frames`](crate::codec::Decoder::stream_frames)).
+//! - `serial:/dev/ttyX:baud` — raw 8N1 serial port; bytes are a stream (feed reads to
+//!   `Bridge::on_stream_bytes` / a [`StreamDecoder`](crate::codec::StreamDecoder)).
+//!   Writes never leave half a frame: what the port does not take is queued (bounded,
+//!   whole frames dropped and counted when full) and written when it is writable
+//!   ([`Transport::flush`], [`Transport::wants_write`]).
 
+use std::collections::VecDeque;
 use std::io::{self, ErrorKind, Read, Write};
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::path::Path;
@@ -84,8 +89,28 @@ enum Kind {
         socket: UdpSocket,
         peer: Option<SocketAddr>,
         learn_peer: bool,
+        connected: bool,
     },
-    Serial(std::fs::File),
+    Serial {
+        file: std::fs::File,
+        /// Bytes accepted but not yet written (the tail of a partly written frame
+        /// first).
+        pending: VecDeque<u8>,
+    },
+}
+
+/// Bytes a serial transport queues at most (~0.1 s at 921600 baud).
+pub const SERIAL_QUEUE_BYTES: usize = 8192;
+
+/// Counters of the serial write path.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct WriteStats {
+    /// Writes the port took only in part (the rest was queued).
+    pub partial_writes: u64,
+    /// Whole frames dropped because the queue was full.
+    pub frames_dropped_queue_full: u64,
+    /// Largest queue seen, bytes.
+    pub max_queued_bytes: u64,
 }
 
 /// An open link.
@@ -93,6 +118,7 @@ enum Kind {
 pub struct Transport {
     kind: Kind,
     sends_dropped: u64,
+    write_stats: WriteStats,
 }
 
 impl Transport {
@@ -103,6 +129,7 @@ impl Transport {
                 socket: UdpSocket::bind(addr)?,
                 peer: None,
                 learn_peer: true,
+                connected: false,
             },
             Address::UdpOut(addr) => {
                 let local: SocketAddr = if addr.is_ipv4() {
@@ -113,44 +140,125 @@ impl Transport {
                 .parse()
                 .map_err(|_| TransportError::BadAddress(address.to_string()))?;
                 let socket = UdpSocket::bind(local)?;
+                socket.connect(addr)?;
                 Kind::Udp {
                     socket,
                     peer: Some(addr),
                     learn_peer: false,
+                    connected: true,
                 }
             }
-            Address::Serial { path, baud } => Kind::Serial(serial::open(&path, baud)?),
+            Address::Serial { path, baud } => Kind::Serial {
+                file: serial::open(&path, baud)?,
+                pending: VecDeque::with_capacity(SERIAL_QUEUE_BYTES),
+            },
         };
         Ok(Self {
             kind,
             sends_dropped: 0,
+            write_stats: WriteStats::default(),
         })
     }
 
     /// Wraps a bound UDP socket; `peer` is where to send (None: learn from the first
-    /// datagram received).
+    /// datagram received). With a peer the socket is connected to it, so the OS
+    /// drops datagrams from other sources (also for clones of the socket); when
+    /// connecting fails it stays unconnected ([`is_connected`](Self::is_connected)).
     pub fn from_udp(socket: UdpSocket, peer: Option<SocketAddr>) -> Self {
         let learn_peer = peer.is_none();
+        let connected = peer.is_some_and(|p| socket.connect(p).is_ok());
         Self {
             kind: Kind::Udp {
                 socket,
                 peer,
                 learn_peer,
+                connected,
             },
             sends_dropped: 0,
+            write_stats: WriteStats::default(),
+        }
+    }
+
+    /// Wraps an open byte stream (a serial port or a pseudo-terminal, non-blocking).
+    pub fn from_stream(file: std::fs::File) -> Self {
+        Self {
+            kind: Kind::Serial {
+                file,
+                pending: VecDeque::with_capacity(SERIAL_QUEUE_BYTES),
+            },
+            sends_dropped: 0,
+            write_stats: WriteStats::default(),
+        }
+    }
+
+    /// True when the UDP socket is connected to its peer (others' datagrams are
+    /// dropped by the OS).
+    pub fn is_connected(&self) -> bool {
+        matches!(
+            self.kind,
+            Kind::Udp {
+                connected: true,
+                ..
+            }
+        )
+    }
+
+    /// Counters of the serial write path.
+    pub fn write_stats(&self) -> WriteStats {
+        self.write_stats
+    }
+
+    /// True while queued bytes wait for the port (poll for POLLOUT, then
+    /// [`flush`](Self::flush)).
+    pub fn wants_write(&self) -> bool {
+        matches!(&self.kind, Kind::Serial { pending, .. } if !pending.is_empty())
+    }
+
+    /// Bytes queued for the port.
+    pub fn queued_bytes(&self) -> usize {
+        match &self.kind {
+            Kind::Serial { pending, .. } => pending.len(),
+            Kind::Udp { .. } => 0,
+        }
+    }
+
+    /// Writes queued bytes as far as the port takes them (never blocks).
+    pub fn flush(&mut self) -> io::Result<()> {
+        if let Kind::Serial { file, pending } = &mut self.kind {
+            while !pending.is_empty() {
+                let (a, _) = pending.as_slices();
+                match file.write(a) {
+                    Ok(0) => break,
+                    Ok(n) => {
+                        pending.drain(..n);
+                    }
+                    Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                    Err(e) => return Err(e),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits until the port can take bytes or `timeout` passed; true when writable.
+    pub fn wait_writable(&self, timeout: Duration) -> io::Result<bool> {
+        match &self.kind {
+            Kind::Serial { file, .. } => serial::wait(file, libc::POLLOUT, timeout),
+            Kind::Udp { .. } => Ok(true),
         }
     }
 
     pub fn local_addr(&self) -> Option<SocketAddr> {
         match &self.kind {
             Kind::Udp { socket, .. } => socket.local_addr().ok(),
-            Kind::Serial(_) => None,
+            Kind::Serial { .. } => None,
         }
     }
 
     /// True for byte-stream transports (serial), false for datagrams.
     pub fn is_stream(&self) -> bool {
-        matches!(self.kind, Kind::Serial(_))
+        matches!(self.kind, Kind::Serial { .. })
     }
 
     /// Sends dropped because no peer was known yet (`udpin` before its first datagram).
@@ -158,11 +266,24 @@ impl Transport {
         self.sends_dropped
     }
 
-    /// Sends one datagram (or writes the bytes to the stream). Ok(false): dropped
-    /// because the peer is not known yet.
+    /// Sends one datagram, or one whole frame to the stream. Ok(false): dropped
+    /// (no peer known yet, or the serial queue is full: counted in
+    /// [`write_stats`](Self::write_stats)); a stream frame is written whole or not at
+    /// all, the part the port does not take now is queued.
     pub fn send(&mut self, bytes: &[u8]) -> io::Result<bool> {
         match &mut self.kind {
-            Kind::Udp { socket, peer, .. } => match peer {
+            Kind::Udp {
+                socket,
+                peer,
+                connected,
+                ..
+            } => match peer {
+                Some(_) if *connected => match socket.send(bytes) {
+                    Ok(_) => Ok(true),
+                    // An ICMP "port unreachable" from an earlier datagram.
+                    Err(e) if e.kind() == ErrorKind::ConnectionRefused => Ok(false),
+                    Err(e) => Err(e),
+                },
                 Some(p) => {
                     socket.send_to(bytes, *p)?;
                     Ok(true)
@@ -172,8 +293,31 @@ impl Transport {
                     Ok(false)
                 }
             },
-            Kind::Serial(f) => {
-                f.write_all(bytes)?;
+            Kind::Serial { file, pending } => {
+                if pending.is_empty() {
+                    let mut written = 0;
+                    while written < bytes.len() {
+                        match file.write(&bytes[written..]) {
+                            Ok(0) => break,
+                            Ok(n) => written += n,
+                            Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                            Err(e) if written == 0 => return Err(e),
+                            Err(_) => break,
+                        }
+                    }
+                    if written < bytes.len() {
+                        self.write_stats.partial_writes += 1;
+                        pending.extend(&bytes[written..]);
+                    }
+                } else if pending.len() + bytes.len() <= SERIAL_QUEUE_BYTES {
+                    pending.extend(bytes);
+                } else {
+                    self.write_stats.frames_dropped_queue_full += 1;
+                    return Ok(false);
+                }
+                self.write_stats.max_queued_bytes =
+                    self.write_stats.max_queued_bytes.max(pending.len() as u64);
                 Ok(true)
             }
         }
@@ -187,6 +331,7 @@ impl Transport {
                 socket,
                 peer,
                 learn_peer,
+                ..
             } => {
                 match timeout.filter(|d| !d.is_zero()) {
                     Some(d) => {
@@ -202,17 +347,24 @@ impl Transport {
                         }
                         Ok(Some(n))
                     }
-                    Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            ErrorKind::WouldBlock
+                                | ErrorKind::TimedOut
+                                | ErrorKind::ConnectionRefused
+                        ) =>
+                    {
                         Ok(None)
                     }
                     Err(e) => Err(e),
                 }
             }
-            Kind::Serial(f) => {
-                if !serial::wait_readable(f, timeout.unwrap_or(Duration::ZERO))? {
+            Kind::Serial { file, .. } => {
+                if !serial::wait(file, libc::POLLIN, timeout.unwrap_or(Duration::ZERO))? {
                     return Ok(None);
                 }
-                match f.read(buf) {
+                match file.read(buf) {
                     Ok(0) => Ok(None),
                     Ok(n) => Ok(Some(n)),
                     Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
@@ -241,6 +393,7 @@ mod serial {
             230400 => libc::B230400,
             460800 => libc::B460800,
             500000 => libc::B500000,
+            576000 => libc::B576000,
             921600 => libc::B921600,
             1000000 => libc::B1000000,
             1500000 => libc::B1500000,
@@ -285,11 +438,11 @@ mod serial {
         Ok(file)
     }
 
-    /// Waits until `f` is readable or `timeout` passed; true when readable.
-    pub fn wait_readable(f: &File, timeout: Duration) -> io::Result<bool> {
+    /// Waits until `f` is ready for `events` (POLLIN / POLLOUT) or `timeout` passed.
+    pub fn wait(f: &File, events: libc::c_short, timeout: Duration) -> io::Result<bool> {
         let mut pfd = libc::pollfd {
             fd: f.as_raw_fd(),
-            events: libc::POLLIN,
+            events,
             revents: 0,
         };
         let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
@@ -303,7 +456,7 @@ mod serial {
                 Err(e)
             };
         }
-        Ok(r > 0 && pfd.revents & libc::POLLIN != 0)
+        Ok(r > 0 && pfd.revents & events != 0)
     }
 }
 
