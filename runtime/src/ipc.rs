@@ -207,6 +207,14 @@ pub fn iox_file_prefix(service_prefix: &str) -> Result<String, IpcError> {
     Ok(format!("{service_prefix}_"))
 }
 
+/// Longest root path plus iceoryx2 file prefix (`"{service_prefix}_"`), bytes.
+/// iceoryx2 0.10 puts each event socket at `{root}/{file prefix}{id}.event` with an id
+/// of up to 39 decimal digits, and a unix socket path has at most 107 bytes:
+/// 107 − 1 − 39 − 6 = 61. Beyond it the listener fails with `ResourceCreationFailed`
+/// depending on the id, so it is refused up front. A run under its own root
+/// (`RunDir::iox_root`) can use a short prefix: the root already isolates it.
+pub const MAX_ROOT_AND_FILE_PREFIX: usize = 61;
+
 /// The iceoryx2 configuration of a run under [`default_root`].
 pub fn iox_config(service_prefix: &str) -> Result<Config, IpcError> {
     iox_config_in(&default_root()?, service_prefix)
@@ -229,6 +237,18 @@ pub fn iox_config_in(root: &Path, service_prefix: &str) -> Result<Config, IpcErr
             path: root.to_path_buf(),
             reason: format!("not a valid iceoryx2 path ({e:?}; at most 255 bytes)"),
         })?;
+    if root_str.len() + file_prefix.len() > MAX_ROOT_AND_FILE_PREFIX {
+        return Err(IpcError::Root {
+            path: root.to_path_buf(),
+            reason: format!(
+                "root ({} bytes) and file prefix {file_prefix:?} ({} bytes) exceed {MAX_ROOT_AND_FILE_PREFIX} bytes: \
+                 iceoryx2's event sockets under the root would pass the 108-byte unix socket path limit; \
+                 use a shorter root or prefix",
+                root_str.len(),
+                file_prefix.len()
+            ),
+        });
+    }
     config.global.set_root_path(&iox_root);
     config.global.prefix = FileName::new(file_prefix.as_bytes()).map_err(|e| IpcError::Prefix {
         prefix: service_prefix.to_owned(),
@@ -405,7 +425,7 @@ fn collect_prefixed(dir: &Path, prefix: &str, depth: u32, out: &mut Vec<PathBuf>
 
 /// Removes the run directories of `tag` (see `private_dir::RunDir`) whose launcher
 /// is gone: first what their processes left in shared memory (dead nodes of every
-/// prefix under `<run>/iox`), then the directory. Returns the directories removed.
+/// prefix under the run's iceoryx2 root), then the directory. Returns the directories removed.
 /// Runs with a live launcher are not touched.
 pub fn sweep_dead_runs(tag: &str) -> Result<Vec<PathBuf>, IpcError> {
     let base = private_dir::runs_dir().map_err(|e| IpcError::Root {
@@ -436,7 +456,7 @@ fn node_prefixes_in(root: &Path) -> Vec<String> {
 pub fn sweep_dead_runs_in(base: &Path, tag: &str) -> Result<Vec<PathBuf>, IpcError> {
     let mut removed = Vec::new();
     for run in private_dir::dead_runs_in(base, tag) {
-        let iox = run.join("iox");
+        let iox = run.join(private_dir::IOX_SUBDIR);
         if iox.is_dir() {
             // Best effort: a node still alive (a child that outlived its launcher)
             // keeps the directory.

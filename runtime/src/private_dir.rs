@@ -3,7 +3,7 @@
 //! - [`user_dir`]: `$XDG_RUNTIME_DIR/incline` when that is a private directory of ours,
 //!   else `/tmp/incline-<uid>`; created 0700, refused when it is a symlink, not a
 //!   directory, not ours or not 0700 (nothing planted by another user is followed).
-//! - [`RunDir`]: `user_dir()/runs/<tag>-<pid>-<nanos>`, 0700, removed on drop;
+//! - [`RunDir`]: `user_dir()/runs/<tag>-<pid>-<n>`, 0700, removed on drop;
 //!   [`dead_runs`] lists the run directories whose process is gone (for the sweep
 //!   at the next start, see `ipc::sweep_dead_runs`).
 //! - [`ensure_private_dir`]: the check behind both, for any path.
@@ -11,6 +11,9 @@
 use std::io;
 use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
+
+/// Subdirectory of a run directory that is its iceoryx2 root.
+pub const IOX_SUBDIR: &str = "i";
 
 /// Subdirectory of [`user_dir`] that holds the run directories.
 pub const RUNS_SUBDIR: &str = "runs";
@@ -110,7 +113,7 @@ pub struct RunDir {
 }
 
 impl RunDir {
-    /// `runs_dir()/<tag>-<pid>-<nanos>`, mode 0700. `tag` must be non-empty ASCII
+    /// `runs_dir()/<tag>-<pid>-<n>` (n < 100000), mode 0700. `tag` must be non-empty ASCII
     /// letters, digits, `_` or `.` (no `-`: it separates the pid).
     pub fn create(tag: &str) -> io::Result<RunDir> {
         Self::create_in(&runs_dir()?, tag)
@@ -129,11 +132,13 @@ impl RunDir {
             ));
         }
         check_private(base)?;
+        // Short names: iceoryx2's event sockets live under the run and a unix socket
+        // path has at most 107 bytes (see `ipc::MAX_ROOT_AND_FILE_PREFIX`).
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.subsec_nanos())
             .unwrap_or(0);
-        let path = base.join(format!("{tag}-{}-{nanos}", std::process::id()));
+        let path = base.join(format!("{tag}-{}-{}", std::process::id(), nanos % 100_000));
         // A plain create: an existing entry (whatever it is) is an error, not reused.
         std::fs::DirBuilder::new()
             .mode(0o700)
@@ -147,10 +152,11 @@ impl RunDir {
         &self.path
     }
 
-    /// The iceoryx2 root of this run (`<run>/iox`, created private): pass it to
-    /// `ipc::Context::with_root` in every process of the run.
+    /// The iceoryx2 root of this run (`<run>/i`, created private): pass it to
+    /// `ipc::Context::with_root` in every process of the run (or set
+    /// `ipc::ROOT_ENV` to it for them), with a short service prefix.
     pub fn iox_root(&self) -> io::Result<PathBuf> {
-        let p = self.path.join("iox");
+        let p = self.path.join(IOX_SUBDIR);
         ensure_private_dir(&p)?;
         Ok(p)
     }

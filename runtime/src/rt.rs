@@ -91,6 +91,7 @@ impl RtConfig {
             memory_locked: false,
             dma_latency_held: false,
             warnings: Vec::new(),
+            applied: RtApplied::default(),
             dma_guard: None,
         };
         if let Some(p) = self.priority {
@@ -134,6 +135,8 @@ impl RtConfig {
         for w in &report.warnings {
             eprintln!("incline-rt: warning: {w}");
         }
+        report.applied =
+            RtApplied::query(report.dma_guard.as_ref(), self.spin_us, &report.warnings);
         report
     }
 }
@@ -149,11 +152,85 @@ pub struct RtReport {
     pub memory_locked: bool,
     pub dma_latency_held: bool,
     pub warnings: Vec<String>,
+    /// What the kernel says is in effect after the changes (not the request).
+    pub applied: RtApplied,
     #[serde(skip)]
     dma_guard: Option<DmaLatencyGuard>,
 }
 
+/// The real-time setting in effect for a thread and its process, read back from the
+/// kernel (sched_getscheduler/getparam, sched_getaffinity, `VmLck` of
+/// /proc/self/status, the value /dev/cpu_dma_latency reports while our request is
+/// held). The first six fields carry the same names and meaning as the launcher's
+/// per-process summary, so a report can carry this type as it is.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, serde::Deserialize)]
+pub struct RtApplied {
+    /// The SCHED_FIFO/SCHED_RR priority in effect, `None` on the normal scheduler.
+    pub fifo_priority: Option<u8>,
+    /// The one CPU the thread is pinned to, `None` when it may run on several.
+    pub cpu: Option<usize>,
+    /// True when this process holds a /dev/cpu_dma_latency request and the kernel
+    /// reports 0 µs as the effective limit.
+    pub dma_latency_held: bool,
+    /// True when the kernel counts locked memory for the process (`VmLck` > 0).
+    pub memory_locked: bool,
+    pub spin_us: u32,
+    /// Refusals met while applying (as printed to stderr).
+    pub warnings: Vec<String>,
+    /// "SCHED_FIFO", "SCHED_OTHER", ...
+    pub policy: String,
+    /// Kernel priority (1..=99 for FIFO/RR, 0 otherwise) and nice value.
+    pub priority: i32,
+    pub nice: i32,
+    /// Every CPU the thread may run on.
+    pub cpus: Vec<usize>,
+    /// Locked memory, kB (`VmLck`).
+    pub locked_kb: u64,
+    /// The effective dma latency limit the kernel reports, µs (`None`: not readable).
+    pub dma_latency_us: Option<i32>,
+}
+
+impl RtApplied {
+    /// Reads the calling thread's setting back from the kernel. `dma` is the request
+    /// this process holds, if any (the limit only counts as held with one).
+    pub fn query(dma: Option<&DmaLatencyGuard>, spin_us: u32, warnings: &[String]) -> Self {
+        let sched = crate::sched::current_sched();
+        let realtime = sched.policy == libc::SCHED_FIFO || sched.policy == libc::SCHED_RR;
+        let cpus = crate::sched::current_affinity().unwrap_or_default();
+        let locked_kb = vm_locked_kb().unwrap_or(0);
+        let dma_latency_us = dma.and_then(DmaLatencyGuard::effective_us);
+        Self {
+            fifo_priority: realtime
+                .then(|| u8::try_from(sched.priority).ok())
+                .flatten(),
+            cpu: (cpus.len() == 1).then(|| cpus[0]),
+            dma_latency_held: dma.is_some() && dma_latency_us == Some(0),
+            memory_locked: locked_kb > 0,
+            spin_us,
+            warnings: warnings.to_vec(),
+            policy: sched.policy_name().to_owned(),
+            priority: sched.priority,
+            nice: sched.nice,
+            cpus,
+            locked_kb,
+            dma_latency_us,
+        }
+    }
+}
+
+/// `VmLck` of /proc/self/status, kB.
+fn vm_locked_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmLck:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
 impl RtReport {
+    /// What is in effect (read back from the kernel right after applying).
+    pub fn applied(&self) -> &RtApplied {
+        &self.applied
+    }
+
     /// True when everything that was asked for is in effect.
     pub fn complete(&self) -> bool {
         self.warnings.is_empty()
@@ -211,6 +288,15 @@ impl DmaLatencyGuard {
             .open("/dev/cpu_dma_latency")?;
         file.write_all(&0i32.to_ne_bytes())?;
         Ok(Self { _file: file })
+    }
+
+    /// The effective limit the kernel reports now, µs (a 4-byte read of the file).
+    pub fn effective_us(&self) -> Option<i32> {
+        use std::io::Read;
+        let mut f = std::fs::File::open("/dev/cpu_dma_latency").ok()?;
+        let mut b = [0u8; 4];
+        f.read_exact(&mut b).ok()?;
+        Some(i32::from_ne_bytes(b))
     }
 }
 
@@ -389,6 +475,15 @@ impl EventLoop {
 /// what cyclictest measures (the kernel's wake-up lateness); with a spin the probe
 /// measures how well the spin hides it.
 pub fn timer_baseline(period: Duration, duration: Duration, cfg: &RtConfig) -> LatencySummary {
+    timer_baseline_applied(period, duration, cfg).0
+}
+
+/// [`timer_baseline`] and what the probe thread really ran with.
+pub fn timer_baseline_applied(
+    period: Duration,
+    duration: Duration,
+    cfg: &RtConfig,
+) -> (LatencySummary, RtApplied) {
     let cfg = *cfg;
     let handle = std::thread::Builder::new()
         .name("timer-baseline".into())
@@ -396,7 +491,7 @@ pub fn timer_baseline(period: Duration, duration: Duration, cfg: &RtConfig) -> L
             if cfg.priority.is_none() {
                 let _ = demote_current_thread();
             }
-            let _rt = cfg.apply();
+            let rt = cfg.apply();
             let mut stats = LoopStats::new(period);
             let mut l = PeriodicLoop::with_config(period, &cfg);
             let end = monotonic_ns() + u64::try_from(duration.as_nanos()).unwrap_or(u64::MAX / 2);
@@ -407,11 +502,11 @@ pub fn timer_baseline(period: Duration, duration: Duration, cfg: &RtConfig) -> L
                     break;
                 }
             }
-            stats.summary().wakeup_lateness_us
+            (stats.summary().wakeup_lateness_us, rt.applied.clone())
         });
     match handle {
         Ok(h) => h.join().unwrap_or_default(),
-        Err(_) => LatencySummary::default(),
+        Err(_) => Default::default(),
     }
 }
 

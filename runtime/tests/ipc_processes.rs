@@ -460,8 +460,11 @@ fn subscriber_follows_a_publisher_that_was_killed_and_restarted() {
 fn a_typed_topic_reaches_the_same_service_as_its_name() {
     use incline_runtime::msg::topics;
     watchdog("typed", 60);
-    let prefix = test_prefix("typed");
-    let ctx = Context::new(&prefix).unwrap();
+    // A root of its own: creating nodes in the shared test root sweeps other tests'
+    // freshly killed children early (iceoryx2 cleans dead nodes on node creation).
+    let root = std::env::temp_dir().join(format!("incline-typed-{}", std::process::id()));
+    let prefix = "typed";
+    let ctx = Context::with_root(&root, prefix, "typed").unwrap();
     let mut publ = ctx.publisher_for(topics::MOTOR_COMMAND).unwrap();
     // A string-named subscriber on the same name sees the typed publisher's samples.
     let mut by_name = ctx
@@ -482,4 +485,23 @@ fn a_typed_topic_reaches_the_same_service_as_its_name() {
         5.0
     );
     assert_eq!(other.drain().unwrap(), 0, "another topic stays empty");
+    drop((publ, by_name, typed, other, ctx));
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_root_too_long_for_the_event_sockets_is_refused_naming_the_limit() {
+    let base = std::env::temp_dir().join(format!("incline-long-{}", std::process::id()));
+    let deep = base.join("x".repeat(20));
+    std::fs::create_dir_all(&base).unwrap();
+    let err = Context::with_root(&deep, &test_prefix("long"), "n").unwrap_err();
+    assert!(err.to_string().contains("108-byte"), "{err}");
+    // A short prefix under the same root fits.
+    let ctx = Context::with_root(&deep, "r", "n").unwrap();
+    let mut p = ctx.publisher::<MotorCommand>("m").unwrap();
+    let mut s = ctx.subscriber::<MotorCommand>("m", Duration::MAX).unwrap();
+    p.publish(cmd(1.0, 0)).unwrap();
+    assert_eq!(s.wait(WAIT).unwrap(), 1);
+    drop((p, s, ctx));
+    std::fs::remove_dir_all(&base).unwrap();
 }

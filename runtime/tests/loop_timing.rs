@@ -261,3 +261,44 @@ fn timer_baseline_measures_every_tick_with_the_default_setting() {
     assert!(s.count >= 50, "{s:?}");
     assert!(s.p50 <= s.p99 && s.p99 <= s.max);
 }
+
+#[test]
+fn rt_report_carries_what_the_kernel_applied_not_what_was_asked() {
+    use incline_runtime::rt::RtConfig;
+    std::thread::spawn(|| {
+        // Nothing asked: the normal scheduler, reported as such.
+        let plain = RtConfig::default().apply();
+        let a = plain.applied();
+        assert_eq!(a.policy, "SCHED_OTHER");
+        assert_eq!(a.fifo_priority, None);
+        assert!(!a.dma_latency_held);
+        assert!(!a.cpus.is_empty());
+
+        // FIFO 10 on CPU 0 with the dma hold: each item is reported as in effect
+        // exactly when the kernel took it (root: all; an ordinary user: none of
+        // FIFO and dma, with a warning each).
+        let rt = RtConfig::realtime(10, Some(0)).apply();
+        let a = rt.applied().clone();
+        let fifo_refused = rt.warnings.iter().any(|w| w.contains("SCHED_FIFO"));
+        if fifo_refused {
+            assert_eq!(a.fifo_priority, None);
+            assert_eq!(a.policy, "SCHED_OTHER");
+        } else {
+            assert_eq!(a.fifo_priority, Some(10));
+            assert_eq!(a.policy, "SCHED_FIFO");
+            assert_eq!(a.priority, 10);
+        }
+        assert_eq!(a.cpu == Some(0), rt.cpu == Some(0));
+        let dma_refused = rt.warnings.iter().any(|w| w.contains("cpu_dma_latency"));
+        assert_eq!(
+            a.dma_latency_held,
+            !dma_refused && a.dma_latency_us == Some(0)
+        );
+        assert_eq!(a.spin_us, 50);
+        let json = serde_json::to_value(&rt).unwrap();
+        assert_eq!(json["applied"]["policy"], a.policy.as_str());
+        // Leave the test binary's other threads alone: this thread ends here.
+    })
+    .join()
+    .unwrap();
+}

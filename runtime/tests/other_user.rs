@@ -47,7 +47,8 @@ fn round_trips(tag: &str) -> Result<(), String> {
     let run = RunDir::create(tag).map_err(|e| format!("run dir: {e}"))?;
     let root = run.iox_root().map_err(|e| e.to_string())?;
     {
-        let ctx = Context::with_root(&root, &prefix, "run").map_err(|e| e.to_string())?;
+        // The run's own root isolates it: a short prefix keeps the socket paths short.
+        let ctx = Context::with_root(&root, "r", "run").map_err(|e| e.to_string())?;
         let mut p = ctx.publisher_for(topics::IMU).map_err(|e| e.to_string())?;
         let mut s = ctx
             .subscriber_for(topics::IMU, Duration::MAX)
@@ -57,7 +58,7 @@ fn round_trips(tag: &str) -> Result<(), String> {
             return Err("no sample on the run's root".into());
         }
     }
-    let left = leftover_files_in(&root, &prefix).map_err(|e| e.to_string())?;
+    let left = leftover_files_in(&root, "r").map_err(|e| e.to_string())?;
     if !left.is_empty() {
         return Err(format!("run leftovers: {left:?}"));
     }
@@ -81,6 +82,13 @@ fn child_entry_point() {
             Ok(()) => println!("CHILD-OK"),
             Err(e) => println!("CHILD-FAIL {e}"),
         },
+        "rt" => {
+            let rt = incline_runtime::rt::RtConfig::realtime(80, Some(0)).apply();
+            println!(
+                "CHILD-RT {}",
+                serde_json::to_string(rt.applied()).expect("json")
+            );
+        }
         "planted" => match private_dir::user_dir() {
             Ok(d) => println!("CHILD-ACCEPTED {}", d.display()),
             Err(e) => println!("CHILD-REFUSED {e}"),
@@ -142,6 +150,25 @@ fn root_then_an_ordinary_user_then_root_each_get_working_shared_memory() {
     let out = run_as_user("roundtrip");
     assert!(out.contains("CHILD-OK"), "ordinary user after root: {out}");
     round_trips("oroot").expect("root after the user");
+
+    // An ordinary user asking for FIFO 80 gets the normal scheduler, and the
+    // applied setting says so (it used to repeat the request).
+    let out = run_as_user("rt");
+    let json = out
+        .lines()
+        .find_map(|l| l.strip_prefix("CHILD-RT "))
+        .unwrap_or_else(|| panic!("no rt line: {out}"));
+    let applied: serde_json::Value = serde_json::from_str(json).unwrap();
+    assert_eq!(
+        applied["fifo_priority"],
+        serde_json::Value::Null,
+        "{applied}"
+    );
+    assert_eq!(applied["policy"], "SCHED_OTHER", "{applied}");
+    assert!(
+        !applied["warnings"].as_array().unwrap().is_empty(),
+        "{applied}"
+    );
 
     // A per-user directory planted by someone else (here root, as a link to a
     // directory it owns) is refused, not followed.
