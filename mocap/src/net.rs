@@ -349,71 +349,110 @@ pub enum PoseEvent {
     Missing,
 }
 
-/// Client + frame map + gate for one rigid body.
+/// The client of whichever protocol `mocap.source` names.
+#[derive(Debug)]
+pub enum MocapClient {
+    NatNet(NatNetClient),
+    Qtm(QtmClient),
+}
+
+/// Client + frame map + gate for one rigid body: what the mocap client process
+/// calls in its loop.
 #[derive(Debug)]
 pub struct PoseReceiver {
-    pub client: NatNetClient,
+    pub client: MocapClient,
     pub map: FrameMap,
     pub gate: Gate,
     pub rigid_body_id: i32,
-    pub last_frame_number: Option<i32>,
+    pub last_frame_number: Option<i64>,
+    /// Frames without the configured rigid body.
+    pub missing: u64,
 }
 
 impl PoseReceiver {
-    /// Connects as `config` says (NatNet sources only; `config.validate()` first).
+    /// Connects as `config` says (`config.validate()` first).
     pub fn connect(config: &MocapConfig) -> io::Result<Self> {
         let source = config
             .source()
             .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
-        if source.protocol != crate::config::Protocol::NatNet {
-            return Err(io::Error::new(
-                io::ErrorKind::Unsupported,
-                "PoseReceiver speaks NatNet; use qualisys::QtmClient for qtm://",
-            ));
-        }
-        let client = NatNetClient::connect(
-            source.resolve()?,
-            config.multicast_interface,
-            Duration::from_secs_f64(config.connect_timeout_s),
-            Duration::from_secs_f64(config.keepalive_s),
-        )?;
+        let timeout = Duration::from_secs_f64(config.connect_timeout_s);
+        let client = match source.protocol {
+            crate::config::Protocol::NatNet => MocapClient::NatNet(NatNetClient::connect(
+                source.resolve()?,
+                config.multicast_interface,
+                timeout,
+                Duration::from_secs_f64(config.keepalive_s),
+            )?),
+            crate::config::Protocol::Qualisys => {
+                MocapClient::Qtm(QtmClient::connect(source.resolve()?, timeout)?)
+            }
+        };
         Ok(Self {
             client,
             map: config.frame_map(),
             gate: Gate::new(config.gate),
             rigid_body_id: config.rigid_body_id,
             last_frame_number: None,
+            missing: 0,
         })
     }
 
+    /// Malformed packets dropped by the client so far.
+    pub fn malformed(&self) -> u64 {
+        match &self.client {
+            MocapClient::NatNet(c) => c.stats.malformed,
+            MocapClient::Qtm(c) => c.stats.malformed,
+        }
+    }
+
     /// The next frame's verdict for our rigid body; `None` if no frame came within
-    /// `timeout`.
+    /// `timeout`. The sample time is the receive time minus the latency the server
+    /// reports (NatNet: mid-exposure to transmit; QTM reports none).
     pub fn next(&mut self, timeout: Duration) -> io::Result<Option<PoseEvent>> {
-        let clock_hz = self.client.info.clock_hz;
         let id = self.rigid_body_id;
-        let Some((frame, recv_ns)) = self.client.recv_frame(timeout)? else {
-            return Ok(None);
+        // (frame number, receive ns, latency ns, body: (pos m, quat wxyz, valid)).
+        let (frame_number, recv_ns, latency_ns, body) = match &mut self.client {
+            MocapClient::NatNet(c) => {
+                let clock_hz = c.info.clock_hz;
+                let Some((frame, recv_ns)) = c.recv_frame(timeout)? else {
+                    return Ok(None);
+                };
+                let latency_ns = (frame.timing.latency_s(clock_hz) * 1e9) as u64;
+                let body = frame.rigid_bodies.iter().find(|b| b.id == id).map(|b| {
+                    let q = b.quat_xyzw.map(f64::from);
+                    (
+                        b.pos_m.map(f64::from),
+                        [q[3], q[0], q[1], q[2]],
+                        b.tracking_valid(),
+                    )
+                });
+                (frame.frame_number as i64, recv_ns, latency_ns, body)
+            }
+            MocapClient::Qtm(c) => {
+                let Some((frame, recv_ns)) = c.recv_frame(timeout)? else {
+                    return Ok(None);
+                };
+                let body = usize::try_from(id - 1)
+                    .ok()
+                    .and_then(|i| frame.bodies.get(i))
+                    .map(|b| {
+                        let (p, q) = b.pose_m_wxyz();
+                        (p, q, b.tracked())
+                    });
+                (frame.frame_number as i64, recv_ns, 0, body)
+            }
         };
-        self.last_frame_number = Some(frame.frame_number);
-        let latency_ns = (frame.timing.latency_s(clock_hz) * 1e9) as u64;
-        let Some(b) = frame.rigid_bodies.iter().find(|b| b.id == id).copied() else {
+        self.last_frame_number = Some(frame_number);
+        let Some((pos_m, quat_wxyz, valid)) = body else {
+            self.missing += 1;
             return Ok(Some(PoseEvent::Missing));
         };
-        let (pos, quat) = self.map.apply(&MocapFramePose {
-            pos_m: b.pos_m.map(f64::from),
-            quat_wxyz: [
-                b.quat_xyzw[3],
-                b.quat_xyzw[0],
-                b.quat_xyzw[1],
-                b.quat_xyzw[2],
-            ]
-            .map(f64::from),
-        });
+        let (pos, quat) = self.map.apply(&MocapFramePose { pos_m, quat_wxyz });
         let c = Candidate {
             sample_time_ns: recv_ns.saturating_sub(latency_ns),
             pos_world_m: pos,
             quat_world_from_body: quat,
-            tracking_valid: b.tracking_valid(),
+            tracking_valid: valid,
         };
         Ok(Some(match self.gate.check(&c, monotonic_ns()) {
             Ok(p) => PoseEvent::Accepted(p),
@@ -696,4 +735,431 @@ fn set_multicast_if(s: &UdpSocket, iface: Ipv4Addr) -> io::Result<()> {
     } else {
         Ok(())
     }
+}
+
+// ---------------------------------------------------------------------------
+// Qualisys RT over TCP
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+
+use crate::qualisys::{self, Body6d, Frame6d};
+
+/// Writes all of `bytes` to a non-blocking stream, waiting out short stalls (up to
+/// `patience`); a peer that cannot take them in time is an error.
+fn write_all_patient(s: &mut TcpStream, mut bytes: &[u8], patience: Duration) -> io::Result<()> {
+    let deadline = Instant::now() + patience;
+    while !bytes.is_empty() {
+        match s.write(bytes) {
+            Ok(0) => return Err(io::ErrorKind::WriteZero.into()),
+            Ok(n) => bytes = &bytes[n..],
+            Err(e) if e.kind() == io::ErrorKind::WouldBlock => {
+                if Instant::now() >= deadline {
+                    return Err(io::ErrorKind::TimedOut.into());
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+#[derive(Debug)]
+struct QtmConn {
+    stream: TcpStream,
+    rx: Vec<u8>,
+    /// Streaming 6D (false) or 6D residual (true), over TCP or to a UDP port.
+    streaming: Option<(bool, Option<SocketAddr>)>,
+    closed: bool,
+}
+
+/// A Qualisys RT server (the emulator's QTM): 6D and 6D-residual frames to every
+/// client that asked for them (TCP, or UDP when the client gave a port).
+#[derive(Debug)]
+pub struct QtmServer {
+    listener: TcpListener,
+    udp: UdpSocket,
+    conns: Vec<QtmConn>,
+    names: Vec<String>,
+    version: String,
+    last: Vec<Body6d>,
+    last_stamp: (i64, u32),
+    out: Vec<u8>,
+    pub stats: ServerStats,
+}
+
+impl QtmServer {
+    /// Listens on `addr` (port 0 picks one); `names` are the 6DOF bodies, index 1..
+    pub fn bind(addr: SocketAddr, names: Vec<String>) -> io::Result<Self> {
+        let listener = TcpListener::bind(addr)?;
+        listener.set_nonblocking(true)?;
+        Ok(Self {
+            listener,
+            udp: UdpSocket::bind((Ipv4Addr::UNSPECIFIED, 0))?,
+            conns: Vec::new(),
+            names,
+            version: "1.25".into(),
+            last: Vec::new(),
+            last_stamp: (0, 0),
+            out: Vec::with_capacity(1024),
+            stats: ServerStats::default(),
+        })
+    }
+
+    pub fn local_addr(&self) -> io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    pub fn clients(&self) -> usize {
+        self.conns.len()
+    }
+
+    /// Accepts new clients and answers every complete command (non-blocking).
+    pub fn poll_requests(&mut self) -> io::Result<()> {
+        loop {
+            match self.listener.accept() {
+                Ok((stream, _)) => {
+                    stream.set_nonblocking(true)?;
+                    stream.set_nodelay(true)?;
+                    let mut c = QtmConn {
+                        stream,
+                        rx: Vec::new(),
+                        streaming: None,
+                        closed: false,
+                    };
+                    self.stats.connects += 1;
+                    qualisys::encode_text(
+                        qualisys::PACKET_COMMAND,
+                        qualisys::WELCOME,
+                        &mut self.out,
+                    );
+                    if write_all_patient(&mut c.stream, &self.out, Duration::from_millis(100))
+                        .is_err()
+                    {
+                        c.closed = true;
+                    }
+                    self.conns.push(c);
+                }
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                Err(e) => return Err(e),
+            }
+        }
+        let mut buf = [0u8; 4096];
+        for i in 0..self.conns.len() {
+            loop {
+                match self.conns[i].stream.read(&mut buf) {
+                    Ok(0) => {
+                        self.conns[i].closed = true;
+                        break;
+                    }
+                    Ok(n) => self.conns[i].rx.extend_from_slice(&buf[..n]),
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                    Err(_) => {
+                        self.conns[i].closed = true;
+                        break;
+                    }
+                }
+            }
+            loop {
+                let rx = std::mem::take(&mut self.conns[i].rx);
+                let step = match qualisys::split_packet(&rx) {
+                    Ok(Some((kind, body, used))) => {
+                        self.stats.requests += 1;
+                        if kind == qualisys::PACKET_COMMAND {
+                            match qualisys::text(body) {
+                                Ok(t) => {
+                                    let t = t.to_string();
+                                    self.answer(i, &t);
+                                }
+                                Err(_) => self.stats.malformed += 1,
+                            }
+                        } else {
+                            self.stats.malformed += 1;
+                        }
+                        Some(used)
+                    }
+                    Ok(None) => None,
+                    Err(_) => {
+                        // Unsynchronizable stream: drop the client.
+                        self.stats.malformed += 1;
+                        self.conns[i].closed = true;
+                        None
+                    }
+                };
+                let mut rx = rx;
+                match step {
+                    Some(used) => {
+                        rx.drain(..used);
+                        self.conns[i].rx = rx;
+                    }
+                    None => {
+                        self.conns[i].rx = rx;
+                        break;
+                    }
+                }
+            }
+        }
+        self.conns.retain(|c| !c.closed);
+        Ok(())
+    }
+
+    fn reply(&mut self, i: usize) {
+        let c = &mut self.conns[i];
+        if write_all_patient(&mut c.stream, &self.out, Duration::from_millis(100)).is_err() {
+            c.closed = true;
+            self.stats.send_errors += 1;
+        }
+    }
+
+    fn answer(&mut self, i: usize, line: &str) {
+        use qualisys::Command;
+        match qualisys::parse_command(line) {
+            Command::Version(v) => {
+                self.version = v.clone();
+                qualisys::encode_text(
+                    qualisys::PACKET_COMMAND,
+                    &format!("Version set to {v}"),
+                    &mut self.out,
+                );
+            }
+            Command::QtmVersion => qualisys::encode_text(
+                qualisys::PACKET_COMMAND,
+                "QTM Version is 2024.2 (incline emulate)",
+                &mut self.out,
+            ),
+            Command::ByteOrder => qualisys::encode_text(
+                qualisys::PACKET_COMMAND,
+                "Byte order is little endian",
+                &mut self.out,
+            ),
+            // RT from file started: frames are flowing.
+            Command::GetState => qualisys::encode_event(8, &mut self.out),
+            Command::GetParameters(what) => {
+                if what.iter().any(|w| w == "6d" || w == "all") {
+                    let names: Vec<&str> = self.names.iter().map(String::as_str).collect();
+                    qualisys::encode_6d_parameters(&self.version, &names, &mut self.out);
+                } else {
+                    qualisys::encode_text(
+                        qualisys::PACKET_ERROR,
+                        "Parameters not available",
+                        &mut self.out,
+                    );
+                }
+            }
+            Command::StreamFrames {
+                components,
+                udp_port,
+            } => {
+                let res = components.iter().any(|c| c == "6dres");
+                if !(res || components.iter().any(|c| c == "6d")) {
+                    qualisys::encode_text(
+                        qualisys::PACKET_ERROR,
+                        "Only 6D and 6DRes are served",
+                        &mut self.out,
+                    );
+                } else {
+                    let udp = match (udp_port, self.conns[i].stream.peer_addr()) {
+                        (Some(p), Ok(a)) => Some(SocketAddr::new(a.ip(), p)),
+                        _ => None,
+                    };
+                    self.conns[i].streaming = Some((res, udp));
+                    // No text answer: the first data packet is the acknowledgement.
+                    return;
+                }
+            }
+            Command::StreamFramesStop => {
+                self.conns[i].streaming = None;
+                return;
+            }
+            Command::GetCurrentFrame(components) => {
+                let res = components.iter().any(|c| c == "6dres");
+                let (t, k) = self.last_stamp;
+                qualisys::encode_data_6d(t, k, &self.last, res, &mut self.out);
+            }
+            Command::Other(_) => {
+                qualisys::encode_text(qualisys::PACKET_ERROR, "Parse error", &mut self.out)
+            }
+        }
+        self.reply(i);
+    }
+
+    /// Sends one frame to every streaming client.
+    pub fn send_frame(&mut self, timestamp_us: i64, frame_number: u32, bodies: &[Body6d]) {
+        self.last.clear();
+        self.last.extend_from_slice(bodies);
+        self.last_stamp = (timestamp_us, frame_number);
+        for i in 0..self.conns.len() {
+            let Some((res, udp)) = self.conns[i].streaming else {
+                continue;
+            };
+            qualisys::encode_data_6d(timestamp_us, frame_number, bodies, res, &mut self.out);
+            match udp {
+                Some(a) => match self.udp.send_to(&self.out, a) {
+                    Ok(_) => self.stats.frames_sent += 1,
+                    Err(_) => self.stats.send_errors += 1,
+                },
+                None => {
+                    let c = &mut self.conns[i];
+                    if write_all_patient(&mut c.stream, &self.out, Duration::from_millis(20))
+                        .is_ok()
+                    {
+                        self.stats.frames_sent += 1;
+                    } else {
+                        c.closed = true;
+                        self.stats.send_errors += 1;
+                    }
+                }
+            }
+        }
+        self.conns.retain(|c| !c.closed);
+    }
+}
+
+/// A Qualisys RT client: version handshake, body names, then 6D-residual frames
+/// over TCP.
+#[derive(Debug)]
+pub struct QtmClient {
+    stream: TcpStream,
+    rx: Vec<u8>,
+    frame: Frame6d,
+    out: Vec<u8>,
+    /// 6DOF body names, index 0 = body 1.
+    pub names: Vec<String>,
+    pub stats: ClientStats,
+}
+
+impl QtmClient {
+    pub fn connect(addr: SocketAddr, timeout: Duration) -> io::Result<Self> {
+        let stream = TcpStream::connect_timeout(&addr, timeout)?;
+        stream.set_nodelay(true)?;
+        let mut c = Self {
+            stream,
+            rx: Vec::new(),
+            frame: Frame6d::default(),
+            out: Vec::new(),
+            names: Vec::new(),
+            stats: ClientStats::default(),
+        };
+        let deadline = Instant::now() + timeout;
+        let (_, welcome) = c.next_text(deadline)?;
+        if !welcome.starts_with("QTM RT Interface connected") {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("unexpected greeting {welcome:?}"),
+            ));
+        }
+        c.command("Version 1.25")?;
+        let (kind, ans) = c.next_text(deadline)?;
+        if kind != qualisys::PACKET_COMMAND || !ans.starts_with("Version set") {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("version refused: {ans:?}"),
+            ));
+        }
+        c.command("GetParameters 6D")?;
+        let (kind, xml) = c.next_text(deadline)?;
+        if kind != qualisys::PACKET_XML {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("no 6D parameters: {xml:?}"),
+            ));
+        }
+        c.names = qualisys::body_names(&xml);
+        c.command("StreamFrames AllFrames 6DRes")?;
+        Ok(c)
+    }
+
+    fn command(&mut self, text: &str) -> io::Result<()> {
+        qualisys::encode_text(qualisys::PACKET_COMMAND, text, &mut self.out);
+        self.stream.write_all(&self.out)
+    }
+
+    /// Reads until one whole packet is buffered; returns (type, body bytes) owned.
+    fn next_packet(&mut self, deadline: Instant) -> io::Result<Option<(u32, Vec<u8>)>> {
+        let mut buf = [0u8; 8192];
+        loop {
+            match qualisys::split_packet(&self.rx) {
+                Ok(Some((kind, body, used))) => {
+                    let b = body.to_vec();
+                    self.rx.drain(..used);
+                    self.stats.packets += 1;
+                    return Ok(Some((kind, b)));
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    self.stats.malformed += 1;
+                    return Err(io::Error::new(io::ErrorKind::InvalidData, e.to_string()));
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            self.stream.set_read_timeout(Some(deadline - now))?;
+            match self.stream.read(&mut buf) {
+                Ok(0) => return Err(io::ErrorKind::UnexpectedEof.into()),
+                Ok(n) => self.rx.extend_from_slice(&buf[..n]),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    return Ok(None)
+                }
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    fn next_text(&mut self, deadline: Instant) -> io::Result<(u32, String)> {
+        loop {
+            let Some((kind, body)) = self.next_packet(deadline)? else {
+                return Err(timed_out_qtm());
+            };
+            match kind {
+                qualisys::PACKET_COMMAND | qualisys::PACKET_XML | qualisys::PACKET_ERROR => {
+                    let t = qualisys::text(&body)
+                        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string()))?;
+                    return Ok((kind, t.to_string()));
+                }
+                _ => self.stats.ignored += 1,
+            }
+        }
+    }
+
+    /// The next frame within `timeout` (with its receive time, CLOCK_MONOTONIC ns).
+    pub fn recv_frame(&mut self, timeout: Duration) -> io::Result<Option<(&Frame6d, u64)>> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let Some((kind, body)) = self.next_packet(deadline)? else {
+                return Ok(None);
+            };
+            let t = monotonic_ns();
+            if kind != qualisys::PACKET_DATA {
+                self.stats.ignored += 1;
+                continue;
+            }
+            // Re-frame the body for the whole-packet decoder.
+            let mut pkt = Vec::with_capacity(body.len() + 8);
+            pkt.extend_from_slice(&((body.len() + 8) as u32).to_le_bytes());
+            pkt.extend_from_slice(&qualisys::PACKET_DATA.to_le_bytes());
+            pkt.extend_from_slice(&body);
+            match qualisys::decode_data_into(&pkt, &mut self.frame) {
+                Ok(()) => {
+                    self.stats.frames += 1;
+                    return Ok(Some((&self.frame, t)));
+                }
+                Err(_) => self.stats.malformed += 1,
+            }
+        }
+    }
+}
+
+fn timed_out_qtm() -> io::Error {
+    io::Error::new(io::ErrorKind::TimedOut, "QTM server did not answer in time")
 }

@@ -125,13 +125,20 @@ impl Body6d {
             .all(|x| x.is_finite())
     }
 
-    /// Position in m and world_from_body as a quaternion `[w, x, y, z]`.
+    /// Position in m and world_from_body as a quaternion `[w, x, y, z]` (NaN when
+    /// untracked).
     pub fn pose_m_wxyz(&self) -> ([f64; 3], [f64; 4]) {
         let r = self.rot_colmajor.map(f64::from);
         // Column-major: element (row i, col j) = r[3 j + i].
         let m = nalgebra::Matrix3::new(r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8]);
-        let q = nalgebra::UnitQuaternion::from_matrix(&m);
-        let c = q.into_inner();
+        if !self.tracked() {
+            return ([f64::NAN; 3], [f64::NAN; 4]);
+        }
+        // Closed form (Shepperd), then normalized: no iteration, any angle incl. 180°.
+        let r = nalgebra::Rotation3::from_matrix_unchecked(m);
+        let c = nalgebra::UnitQuaternion::from_rotation_matrix(&r).into_inner();
+        let n = c.norm();
+        let c = if n > 0.0 { c / n } else { c };
         (
             self.pos_mm.map(|x| f64::from(x) * 1e-3),
             [c.w, c.i, c.j, c.k],
@@ -385,6 +392,20 @@ mod tests {
         let q = q.map(|x| s * x);
         assert!(
             (q[0] - h).abs() < 1e-6 && (q[3] - h).abs() < 1e-6 && q[1].abs() < 1e-6,
+            "{q:?}"
+        );
+    }
+
+    #[test]
+    fn a_half_turn_about_x_converts_exactly() {
+        let b = Body6d {
+            pos_mm: [0.0; 3],
+            rot_colmajor: [1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0],
+            residual_mm: 0.0,
+        };
+        let (_, q) = b.pose_m_wxyz();
+        assert!(
+            q[0].abs() < 1e-9 && (q[1].abs() - 1.0).abs() < 1e-9,
             "{q:?}"
         );
     }

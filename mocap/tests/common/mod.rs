@@ -7,7 +7,14 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use std::net::{Ipv4Addr, SocketAddr};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread;
+
 use incline_mocap::natnet::{Extras, FrameTiming, LabeledMarker, RigidBody, RigidBodyDef};
+use incline_mocap::net::QtmServer;
+use incline_mocap::qualisys::Body6d;
 use serde_json::Value;
 
 pub fn python() -> String {
@@ -196,4 +203,56 @@ pub fn unhex(s: &str) -> Vec<u8> {
     s.split_whitespace()
         .map(|h| u8::from_str_radix(h, 16).unwrap())
         .collect()
+}
+
+/// Frame k: body 1 moves (mm) and turns about z; body 2 untracked on odd frames.
+pub fn qtm_bodies(k: u32) -> Vec<Body6d> {
+    let a = 0.01 * k as f32;
+    let (c, s) = (a.cos(), a.sin());
+    vec![
+        Body6d {
+            pos_mm: [500.0 + k as f32, -250.5, 1200.25 + 0.5 * k as f32],
+            rot_colmajor: [c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0],
+            residual_mm: 0.25 + 0.001 * k as f32,
+        },
+        if k % 2 == 1 {
+            Body6d {
+                pos_mm: [f32::NAN; 3],
+                rot_colmajor: [f32::NAN; 9],
+                residual_mm: f32::NAN,
+            }
+        } else {
+            Body6d {
+                pos_mm: [0.0, 1000.0, 0.0],
+                rot_colmajor: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                residual_mm: 0.5,
+            }
+        },
+    ]
+}
+
+pub fn serve_qtm() -> (SocketAddr, Arc<AtomicBool>, thread::JoinHandle<QtmServer>) {
+    let mut server = QtmServer::bind(
+        SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
+        vec!["incline".into(), "anchor".into()],
+    )
+    .unwrap();
+    let addr = server.local_addr().unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let h = thread::spawn(move || {
+        let period = Duration::from_secs_f64(1.0 / 120.0);
+        let start = Instant::now();
+        let mut k = 0u32;
+        while !stop2.load(Ordering::Relaxed) {
+            server.poll_requests().unwrap();
+            if Instant::now() >= start + period.mul_f64(k as f64) {
+                server.send_frame(1_000_000 + 8333 * k as i64, k, &qtm_bodies(k));
+                k += 1;
+            }
+            thread::sleep(Duration::from_millis(1));
+        }
+        server
+    });
+    (addr, stop, h)
 }
