@@ -44,14 +44,22 @@ struct Rig {
 
 impl Rig {
     fn new(bridge_offset_ns: i64) -> Self {
+        Self::with_clocks(Some(bridge_offset_ns), AGENT_OFFSET_NS)
+    }
+
+    /// `bridge_offset_ns`: what the process tells the bridge (`None`: estimate);
+    /// `wire_offset_ns`: the DDS clock minus PX4's (0 = `UXRCE_DDS_SYNCT = 0`).
+    fn with_clocks(bridge_offset_ns: Option<i64>, wire_offset_ns: i64) -> Self {
         let mut b = DdsBridge::new(DdsBridgeParams {
             thrust: thrust(),
             ..DdsBridgeParams::default()
         });
-        b.set_clock_offset_ns(bridge_offset_ns);
+        if let Some(o) = bridge_offset_ns {
+            b.set_clock_offset_ns(o);
+        }
         let s = DdsStandIn::new(DdsStandInParams {
             thrust: thrust(),
-            dds_clock_offset_ns: AGENT_OFFSET_NS,
+            dds_clock_offset_ns: wire_offset_ns,
             ..DdsStandInParams::default()
         });
         Self {
@@ -332,4 +340,22 @@ fn sensor_combined_becomes_an_imu_sample_on_our_clock() {
     assert_eq!(got.accel_body_mps2, imu.accel_body_mps2);
     assert_eq!(got.header.sample_time_ns, imu.header.sample_time_ns);
     assert_eq!(got.header.publish_time_ns, t);
+}
+
+#[test]
+fn without_agent_timesync_the_clock_is_estimated_from_px4_timestamps() {
+    // UXRCE_DDS_SYNCT = 0: PX4 boot time on the wire, nothing told to the bridge.
+    let mut r = Rig::with_clocks(None, 0);
+    r.run(3.0, Some(W));
+    assert!(
+        matches!(r.b.sequence(), Sequence::Active { .. }),
+        "{:?}",
+        r.b.sequence()
+    );
+    let off = r.b.clock_offset_ns().unwrap();
+    assert!((-1_000..=0).contains(&off), "estimated offset {off} ns");
+    assert!(r
+        .s
+        .rotor_command()
+        .is_some_and(|g| (g[0] - W[0]).abs() < 0.05));
 }
