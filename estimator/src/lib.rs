@@ -7,18 +7,28 @@
 //! library; it reads no clock, does no IO and does not allocate after construction.
 //!
 //! - [`EstimatorMode::Eskf`]: a 15-state error-state Kalman filter (δp, δv, δθ, δb_g,
-//!   δb_a; attitude error in the body frame) propagated with every IMU sample and
-//!   corrected with every mocap pose at its capture time: a fixed history of
-//!   [`HISTORY_CAPACITY`] IMU steps lets a delayed frame be applied in the past and the
-//!   newer steps be re-propagated. Innovations are chi-square gated; non-finite inputs
-//!   are dropped and counted ([`EstimatorCounters`]); without mocap the filter coasts
-//!   on the IMU and flags the estimate `degraded` after a timeout.
+//!   δb_a; attitude error in the body frame) on a delayed horizon, as PX4's EKF2:
+//!   - every IMU sample is buffered ([`HISTORY_CAPACITY`]) and moves the output
+//!     predictor (nominal state only) to its sample time: the estimate at IMU rate;
+//!   - a mocap frame moves the filter's horizon up to its capture time through the
+//!     buffer (nominal per sample, covariance once per chunk, block-sparse), corrects
+//!     it there, and the output predictor re-integrates the buffer from it;
+//!   - without mocap the horizon follows when the buffer is full;
+//!   - innovations are chi-square gated; non-finite and out-of-range inputs are
+//!     dropped and counted ([`EstimatorCounters`]); after `mocap_timeout_s` without a
+//!     correction the estimate is flagged `degraded`;
+//!   - `covariance_diag` is the filter's, at the horizon (one mocap latency plus at
+//!     most one frame period behind the estimate's time while mocap flows).
 //! - [`EstimatorMode::Differentiation`]: the paper's own estimator (Tognon et al.,
-//!   IROS 2016, Sec. VI) for comparison — mocap position and attitude, velocity by
+//!   IROS 2016, Sec. VI) for comparison: mocap position and attitude, velocity by
 //!   filtered numerical differentiation, rate from the gyro.
-//! - Tether outputs ([`tether`]): link angles φ, δ and rates (SPEC §1, §4 `J_q`), a
-//!   taut flag with hysteresis, and the tension `f̂_L = −d·(m R (a_m − b_a) + f_R z_R)`
-//!   from the translational dynamics of SPEC §2, low-pass filtered.
+//! - Tether outputs ([`tether`]): link angles φ, δ and rates (docs/design.md §1, §4
+//!   `J_q`), a taut flag with hysteresis, and the tension
+//!   `f̂_L = −d·(m R (a_m − b_a) + f_R z_R)` from the translational dynamics of
+//!   docs/design.md §2, low-pass filtered; [`Estimator::tension_valid`] is false while
+//!   slack or when a force it does not explain acts (ground contact).
+//! - Cost (`examples/estimator_cost.rs`, callgrind): per IMU sample ≈ 1.5 k
+//!   instructions (`on_imu`) + 0.2 k (`estimate`), per mocap frame ≈ 21.5 k.
 
 mod eskf;
 mod estimator;

@@ -18,7 +18,7 @@ pub enum EstimatorMode {
 }
 
 /// Parameters of the estimator. Field names are the config keys (`estimator.<field>`);
-/// unknown keys are errors, missing ones take the defaults (matched to SPEC §2).
+/// unknown keys are errors, missing ones take the defaults (matched to docs/design.md §2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EstimatorParams {

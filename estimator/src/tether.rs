@@ -1,6 +1,8 @@
-//! Link quantities from the estimated state: elevation φ and azimuth δ of the link
-//! (SPEC §1), their rates, the taut detector with hysteresis, and the tension
-//! estimate from the force balance of SPEC §2.
+//! Link quantities from the estimated state:
+//! - [`link_state`]: elevation φ and azimuth δ of the link (docs/design.md §1) and
+//!   their rates;
+//! - [`TautDetector`]: taut/slack with hysteresis;
+//! - [`tension_from_forces`]: the tension from the force balance of docs/design.md §2.
 
 use crate::params::TetherModel;
 use incline_runtime::model::link_angles;
@@ -40,8 +42,14 @@ pub fn link_state(
     let d_a = r_a.transpose() * dir_world;
     let (phi, delta) = link_angles(&d_a);
     let v_a = r_a.transpose() * vel_world_mps;
-    let (sp, cp) = phi.sin_cos();
-    let (sd, cd) = delta.sin_cos();
+    // d_A = [cos δ cos φ, −sin δ, cos δ sin φ]: the sines and cosines without trig.
+    let cd = d_a.x.hypot(d_a.z);
+    let sd = -d_a.y;
+    let (sp, cp) = if cd > 1e-9 {
+        (d_a.z / cd, d_a.x / cd)
+    } else {
+        phi.sin_cos()
+    };
     // Unit columns of J_q (without the factors r cos δ and r).
     let e_phi = Vector3::new(-sp, 0.0, cp);
     let e_delta = Vector3::new(-sd * cp, -cd, -sd * sp);

@@ -1,4 +1,4 @@
-//! Accuracy of the ESKF on a smooth 3-D trajectory with the SPEC §2 sensors, against
+//! Accuracy of the ESKF on a smooth 3-D trajectory with the docs/design.md §2 sensors, against
 //! the paper's numerical-differentiation estimator on the same data.
 
 mod common;

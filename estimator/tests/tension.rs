@@ -1,5 +1,5 @@
 //! Tether outputs on a static tethered hover built by hand: the paper's inclined
-//! hovering on a 30° slope (SPEC §3), with the thrust and tension of the force balance.
+//! hovering on a 30° slope (docs/design.md §3), with the thrust and tension of the force balance.
 
 use incline_estimator::{Estimator, EstimatorParams, TetherModel};
 use incline_runtime::model::{SlopeFrames, GRAVITY_MPS2};
@@ -15,7 +15,7 @@ struct Hover {
     phi_rad: f64,
 }
 
-/// Inclined hover of SPEC §3 (eq. 12): d̃ = sqrt(1 − k²) x_S + k z_S, z_R = −z_S.
+/// Inclined hover of docs/design.md §3 (eq. 12): d̃ = sqrt(1 − k²) x_S + k z_S, z_R = −z_S.
 fn inclined_hover(distance_scale: f64) -> Hover {
     let frames = SlopeFrames::new(30f64.to_radians(), 0.0);
     let (x_s, y_s, z_s) = (frames.x_s(), frames.y_s(), frames.z_s());
@@ -87,7 +87,7 @@ fn hover_estimator(h: &Hover, params: &EstimatorParams, seconds: f64) -> Estimat
 #[test]
 fn static_inclined_hover_gives_the_nominal_tension_and_link_angles() {
     let h = inclined_hover(1.0);
-    // SPEC §3 check values for the paper's experiment.
+    // docs/design.md §3 check values for the paper's experiment.
     assert!((h.tension_n - 4.96).abs() < 0.01 && (h.thrust_n - 9.25).abs() < 0.01);
     let est = hover_estimator(&h, &EstimatorParams::default(), 1.0);
     let s = est.estimate();
