@@ -96,7 +96,7 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         .context("bridge")?;
     eprintln!(
         "incline-bridge: exit: {} setpoints sent, {} frames dropped, shm→UDP p50 {:.1} µs p99 {:.1} µs, TIMESYNC RTT p50 {:.1} µs",
-        report.setpoints_sent,
+        report.stats.setpoints_sent,
         report.decode.malformed,
         report.motor_command_to_udp_send_us.receive_minus_publish.p50,
         report.motor_command_to_udp_send_us.receive_minus_publish.p99,

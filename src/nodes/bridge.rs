@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use incline_bridge::codec::{DecodeStats, SigningKey};
-use incline_bridge::link::{Bridge, BridgeParams, Inbound, Sequence};
+use incline_bridge::link::{Bridge, BridgeParams, BridgeStats, Inbound, Sequence};
 use incline_bridge::transport;
 use incline_runtime::ipc::{self, Context};
 use incline_runtime::msg::{ImuSample, LinkStatus, MocapPose, MotorCommand};
@@ -71,40 +71,12 @@ pub struct WatchdogEvent {
     pub after_last_command_ms: f64,
 }
 
-/// [`DecodeStats`] for the report.
+/// The codec's [`DecodeStats`] and their total of malformed frames.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
-pub struct DecodeCounts {
-    pub frames_ok: u64,
+pub struct DecodeReport {
+    #[serde(flatten)]
+    pub stats: DecodeStats,
     pub malformed: u64,
-    pub bad_magic: u64,
-    pub truncated: u64,
-    pub bad_flags: u64,
-    pub unknown_msg_id: u64,
-    pub bad_crc: u64,
-    pub bad_payload: u64,
-    pub unsigned_rejected: u64,
-    pub bad_signature: u64,
-    pub stale_timestamp: u64,
-    pub bytes_skipped: u64,
-}
-
-impl From<&DecodeStats> for DecodeCounts {
-    fn from(d: &DecodeStats) -> Self {
-        Self {
-            frames_ok: d.frames_ok,
-            malformed: d.malformed(),
-            bad_magic: d.bad_magic,
-            truncated: d.truncated,
-            bad_flags: d.bad_flags,
-            unknown_msg_id: d.unknown_msg_id,
-            bad_crc: d.bad_crc,
-            bad_payload: d.bad_payload,
-            unsigned_rejected: d.unsigned_rejected,
-            bad_signature: d.bad_signature,
-            stale_timestamp: d.stale_timestamp,
-            bytes_skipped: d.bytes_skipped,
-        }
-    }
 }
 
 /// Counters of the process around the state machine.
@@ -138,21 +110,13 @@ pub struct BridgeReport {
     pub timesync_offset_ns: Option<i64>,
     /// The event loop woken by motor commands: lateness = wake − publish.
     pub event_loop: LoopSummary,
-    pub commands_received: u64,
+    /// The state machine's counters (flattened: `setpoints_sent`, ...).
+    #[serde(flatten)]
+    pub stats: BridgeStats,
     /// Commands the subscriber never saw (overwritten before the bridge woke).
     pub commands_missed: u64,
-    pub setpoints_sent: u64,
-    pub failsafe_setpoints_sent: u64,
-    pub stale_events: u64,
-    pub link_lost_events: u64,
-    pub wrong_system_frames: u64,
-    pub commands_sent: u64,
-    pub acks_received: u64,
-    pub imu_received: u64,
-    pub mocap_sent: u64,
-    pub timesync_responses: u64,
     pub io: BridgeIoCounters,
-    pub decode: DecodeCounts,
+    pub decode: DecodeReport,
     pub watchdog_events: Vec<WatchdogEvent>,
     pub final_sequence: String,
     pub link_lost: bool,
@@ -260,25 +224,39 @@ pub fn run_bridge(
             }
         }
 
-        // 4. What the autopilot sent.
+        // 4. What the autopilot sent (serial: a byte stream, frames cut anywhere).
         loop {
             match link.recv(&mut buf, None) {
                 Ok(Some(n)) => {
                     io.datagrams_received += 1;
                     let rx_ns = monotonic_ns();
-                    bridge.on_datagram(rx_ns, &buf[..n], |inbound| match inbound {
+                    let handle = |inbound| match inbound {
                         Inbound::Imu(imu) => match imu_out.publish(imu) {
                             Ok(_) => io.imu_published += 1,
                             Err(_) => io.publish_errors += 1,
                         },
                         Inbound::Attitude(_) => io.attitude_received += 1,
-                    });
+                    };
+                    if link.is_stream() {
+                        bridge.on_stream_bytes(rx_ns, &buf[..n], handle);
+                    } else {
+                        bridge.on_datagram(rx_ns, &buf[..n], handle);
+                    }
                 }
                 Ok(None) => break,
                 Err(_) => {
                     io.recv_errors += 1;
                     break;
                 }
+            }
+        }
+        let _ = link.flush();
+        while let Some(text) = bridge.pop_status_text() {
+            if opts.log_events {
+                eprintln!(
+                    "incline-bridge: autopilot says [{}] {}",
+                    text.severity, text.text
+                );
             }
         }
         let now_ns = monotonic_ns();
@@ -357,20 +335,13 @@ pub fn run_bridge(
         timesync_rtt_us: rtt.summary(),
         timesync_offset_ns: bridge.timesync_offset_ns(),
         event_loop: event_loop.summary(),
-        commands_received: stats.commands_received,
+        stats,
         commands_missed: commands.missed(),
-        setpoints_sent: stats.setpoints_sent,
-        failsafe_setpoints_sent: stats.failsafe_setpoints_sent,
-        stale_events: stats.stale_events,
-        link_lost_events: stats.link_lost_events,
-        wrong_system_frames: stats.wrong_system_frames,
-        commands_sent: stats.commands_sent,
-        acks_received: stats.acks_received,
-        imu_received: stats.imu_received,
-        mocap_sent: stats.mocap_sent,
-        timesync_responses: stats.timesync_responses,
         io,
-        decode: DecodeCounts::from(bridge.decode_stats()),
+        decode: DecodeReport {
+            stats: *bridge.decode_stats(),
+            malformed: bridge.decode_stats().malformed(),
+        },
         watchdog_events,
         final_sequence: sequence_name(&bridge.sequence()),
         link_lost: bridge.link_lost(),

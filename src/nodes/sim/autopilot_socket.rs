@@ -68,6 +68,11 @@ impl StandInSocket {
             companion_system_id: cfg.bridge.system_id,
             system_id: cfg.bridge.autopilot_system_id,
             component_id: cfg.bridge.autopilot_component_id,
+            // As bridge/README.md sets it on the vehicle, for a 500 Hz HIGHRES_IMU.
+            px4: incline_bridge::standin::Px4Params {
+                IMU_INTEG_RATE: 1000.0,
+                ..Default::default()
+            },
             ..StandInParams::default()
         };
         let link = Self::open(params)?;
@@ -100,7 +105,11 @@ impl StandInSocket {
                 Ok(Some(len)) => {
                     n += 1;
                     self.counters.datagrams_received += 1;
-                    self.standin.on_datagram(now_ns, &self.buf[..len]);
+                    if self.transport.is_stream() {
+                        self.standin.on_stream_bytes(now_ns, &self.buf[..len]);
+                    } else {
+                        self.standin.on_datagram(now_ns, &self.buf[..len]);
+                    }
                 }
                 Ok(None) => break,
                 Err(_) => {
