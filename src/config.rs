@@ -275,7 +275,7 @@ impl Config {
             .map_err(|e| e.within("sim.sensors"))?;
         self.estimator
             .validate()
-            .map_err(|e| ParamError::new(e.key, e.reason).within("estimator"))?;
+            .map_err(|e| e.within("estimator"))?;
         self.model_error
             .validate()
             .map_err(|e| e.within("model_error"))?;
