@@ -190,6 +190,22 @@ impl SimLogic {
         }
     }
 
+    /// The IMU of the vehicle at rest in its current attitude (specific force
+    /// `Rᵀ g z_W`, no rotation, no noise), stamped `t_ns`: what the autopilot reads
+    /// before the run starts and after it ended. Never published on shared memory.
+    pub fn at_rest_imu(&self, t_ns: u64) -> ImuSample {
+        let r = self.plant.state.world_from_body;
+        let f = r.inverse() * Vector3::new(0.0, 0.0, incline_runtime::model::GRAVITY_MPS2);
+        ImuSample {
+            header: Header {
+                sample_time_ns: t_ns,
+                ..Default::default()
+            },
+            gyro_body_radps: [0.0; 3],
+            accel_body_mps2: f.into(),
+        }
+    }
+
     /// The shared-memory path at the tick of `deadline_ns`: the newest fresh command
     /// (`None`: none fresh) is held; none since the mission start for
     /// [`COMMAND_TIMEOUT`], or none after one: rotors stopped (failsafe counted).
@@ -323,6 +339,18 @@ mod tests {
             s.ground_truth().header.sample_time_ns,
             ORIGIN_NS + 1_000_000_000
         );
+    }
+
+    #[test]
+    fn at_rest_the_imu_reads_gravity_in_the_body_frame() {
+        let (s, _) = sim();
+        let imu = s.at_rest_imu(7);
+        assert_eq!(imu.header.sample_time_ns, 7);
+        let f = Vector3::from(imu.accel_body_mps2);
+        assert!((f.norm() - incline_runtime::model::GRAVITY_MPS2).abs() < 1e-9);
+        // In the world frame it points straight up, whatever the attitude.
+        let up_world = s.plant.state.world_from_body * f;
+        assert!((up_world.normalize() - Vector3::z()).norm() < 1e-9);
     }
 
     #[test]

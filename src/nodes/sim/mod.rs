@@ -129,11 +129,15 @@ impl SimNode {
 
     /// Before the start: sleeps until a datagram arrives or `timeout`, then serves
     /// the stand-in (without one, just sleeps).
+    /// Its IMU reads the vehicle at rest meanwhile (an autopilot's IMU runs from
+    /// power-on; PX4 refuses to arm without it).
     pub fn serve_autopilot(&mut self, timeout: Duration) {
         match self.autopilot.as_mut() {
             Some(ap) => {
                 ap.wait_readable(timeout);
-                ap.poll(monotonic_ns());
+                let now = monotonic_ns();
+                ap.poll(now);
+                ap.on_imu(now, &self.logic.at_rest_imu(now));
             }
             None => std::thread::sleep(timeout),
         }
