@@ -8,27 +8,57 @@ use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 
 /// `J_q = l [∂d_A/∂φ, ∂d_A/∂δ]` (anchor frame).
 pub fn jacobian(q: &Vector2<f64>, length_m: f64) -> Matrix3x2<f64> {
-    let (sp, cp) = q.x.sin_cos();
-    let (sd, cd) = q.y.sin_cos();
-    length_m * Matrix3x2::new(-cd * sp, -sd * cp, 0.0, -cd, cd * cp, -sd * sp)
+    LinkTrig::new(q).jacobian(length_m)
 }
 
-/// `J̇_q q̇` (anchor frame).
+/// J̇_q q̇ (F_A), the velocity-product term of the link acceleration.
 pub fn jacobian_dot_times_rate(
     q: &Vector2<f64>,
     q_dot: &Vector2<f64>,
     length_m: f64,
 ) -> Vector3<f64> {
-    let (sp, cp) = q.x.sin_cos();
-    let (sd, cd) = q.y.sin_cos();
-    let (pd, dd) = (q_dot.x, q_dot.y);
-    let sq = pd * pd + dd * dd;
-    length_m
-        * Vector3::new(
-            -cd * cp * sq + 2.0 * sd * sp * pd * dd,
-            sd * dd * dd,
-            -cd * sp * sq - 2.0 * sd * cp * pd * dd,
-        )
+    LinkTrig::new(q).jacobian_dot_times_rate(q_dot, length_m)
+}
+
+/// sin and cos of φ and δ, computed once for every term that needs them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkTrig {
+    pub sp: f64,
+    pub cp: f64,
+    pub sd: f64,
+    pub cd: f64,
+}
+
+impl LinkTrig {
+    pub fn new(q: &Vector2<f64>) -> Self {
+        let (sp, cp) = q.x.sin_cos();
+        let (sd, cd) = q.y.sin_cos();
+        Self { sp, cp, sd, cd }
+    }
+
+    /// The link direction in F_A (as `link_dir_anchor`).
+    pub fn dir_anchor(&self) -> Vector3<f64> {
+        Vector3::new(self.cd * self.cp, -self.sd, self.cd * self.sp)
+    }
+
+    /// J_q (as [`jacobian`]).
+    pub fn jacobian(&self, length_m: f64) -> Matrix3x2<f64> {
+        let Self { sp, cp, sd, cd } = *self;
+        length_m * Matrix3x2::new(-cd * sp, -sd * cp, 0.0, -cd, cd * cp, -sd * sp)
+    }
+
+    /// J̇_q q̇ (as [`jacobian_dot_times_rate`]).
+    pub fn jacobian_dot_times_rate(&self, q_dot: &Vector2<f64>, length_m: f64) -> Vector3<f64> {
+        let Self { sp, cp, sd, cd } = *self;
+        let (pd, dd) = (q_dot.x, q_dot.y);
+        let sq = pd * pd + dd * dd;
+        length_m
+            * Vector3::new(
+                -cd * cp * sq + 2.0 * sd * sp * pd * dd,
+                sd * dd * dd,
+                -cd * sp * sq - 2.0 * sd * cp * pd * dd,
+            )
+    }
 }
 
 /// The link seen from the anchor: generalized coordinates and their rates.
@@ -92,8 +122,27 @@ pub fn nominal_tension(
     length_m: f64,
 ) -> Option<(f64, f64)> {
     // Everything in F_A, where P_xz picks components x and z.
-    let d_a = link_dir_anchor(q.x, q.y);
-    let acc_a = jacobian(q, length_m) * q_ddot + jacobian_dot_times_rate(q, q_dot, length_m);
+    nominal_tension_trig(
+        &LinkTrig::new(q),
+        q_dot,
+        q_ddot,
+        theta_a_rad,
+        mass_kg,
+        length_m,
+    )
+}
+
+/// [`nominal_tension`] with the link's trigonometry already computed.
+pub fn nominal_tension_trig(
+    trig: &LinkTrig,
+    q_dot: &Vector2<f64>,
+    q_ddot: &Vector2<f64>,
+    theta_a_rad: f64,
+    mass_kg: f64,
+    length_m: f64,
+) -> Option<(f64, f64)> {
+    let d_a = trig.dir_anchor();
+    let acc_a = trig.jacobian(length_m) * q_ddot + trig.jacobian_dot_times_rate(q_dot, length_m);
     let a = -mass_kg * Vector2::new(acc_a.x, acc_a.z + GRAVITY_MPS2);
     let (s, c) = theta_a_rad.sin_cos();
     let t = Matrix2::new(d_a.x, -s, d_a.z, -c);

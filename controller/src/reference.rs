@@ -53,6 +53,15 @@ pub fn rotation_vector(r: &Matrix3<f64>) -> Vector3<f64> {
     }
 }
 
+/// Half the central-difference interval of the feed-forward rate, s.
+const RATE_STEP_S: f64 = 1e-3;
+
+/// The last nominal attitude [`Spline::sample_cached`] computed (at its `t + h`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RateCache {
+    entry: Option<(Spline, TetherModel, f64, Matrix3<f64>)>,
+}
+
 /// Rest-to-rest spline from `start` to `end` in `duration_s`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Spline {
@@ -92,14 +101,34 @@ impl Spline {
     /// The reference sample at `t_s`, with the feed-forward body rate of the nominal
     /// attitude (central difference over ±1 ms).
     pub fn sample(&self, model: &TetherModel, t_s: f64) -> FlatReference {
+        self.sample_cached(model, t_s, &mut RateCache::default())
+    }
+
+    /// [`Spline::sample`], reusing the nominal attitude at `t − h` when the previous
+    /// call (same spline and model) computed it as its `t + h` (steps 2 h apart, the
+    /// 500 Hz loop): one nominal setpoint per step instead of two.
+    pub fn sample_cached(
+        &self,
+        model: &TetherModel,
+        t_s: f64,
+        cache: &mut RateCache,
+    ) -> FlatReference {
         let mut r = self.flat_sample(t_s);
-        let h = 1e-3;
+        let h = RATE_STEP_S;
         if t_s > 0.0 && t_s < self.duration_s {
-            if let (Some(a), Some(b)) = (
-                nominal_setpoint(model, &self.flat_sample(t_s - h)),
-                nominal_setpoint(model, &self.flat_sample(t_s + h)),
-            ) {
-                let rel = a.world_from_body.transpose() * b.world_from_body;
+            let before = match cache.entry {
+                Some((spline, m, t, att))
+                    if (t - (t_s - h)).abs() < 1e-9 && spline == *self && m == *model =>
+                {
+                    Some(att)
+                }
+                _ => nominal_setpoint(model, &self.flat_sample(t_s - h)).map(|a| a.world_from_body),
+            };
+            let after =
+                nominal_setpoint(model, &self.flat_sample(t_s + h)).map(|b| b.world_from_body);
+            cache.entry = after.map(|b| (*self, *model, t_s + h, b));
+            if let (Some(a), Some(b)) = (before, after) {
+                let rel = a.transpose() * b;
                 r.rate_body_radps = rotation_vector(&rel) / (2.0 * h);
             }
         }

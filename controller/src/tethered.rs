@@ -9,7 +9,7 @@
 //! when the link goes slack (zero nominal tension on a horizontal surface, or a
 //! disturbance) it keeps the vehicle on the sphere instead of letting it drift.
 
-use crate::kinematics::{jacobian, jacobian_dot_times_rate, nominal_tension, LinkState};
+use crate::kinematics::{nominal_tension_trig, LinkState, LinkTrig};
 use incline_runtime::model::GRAVITY_MPS2;
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -103,8 +103,22 @@ pub fn outer_loop(
     link: &LinkState,
     reference: &FlatReference,
 ) -> Option<AttitudeSetpoint> {
-    let (f_ln, _) = nominal_tension(
-        &reference.q,
+    let ref_trig = LinkTrig::new(&reference.q);
+    let link_trig = LinkTrig::new(&link.q);
+    outer_loop_trig(model, gains, link, &link_trig, reference, &ref_trig)
+}
+
+/// [`outer_loop`] with the trigonometry of the link's and the reference's q given.
+fn outer_loop_trig(
+    model: &TetherModel,
+    gains: &OuterGains,
+    link: &LinkState,
+    link_trig: &LinkTrig,
+    reference: &FlatReference,
+    ref_trig: &LinkTrig,
+) -> Option<AttitudeSetpoint> {
+    let (f_ln, _) = nominal_tension_trig(
+        ref_trig,
         &reference.q_dot,
         &reference.q_ddot,
         reference.theta_a_rad,
@@ -119,7 +133,7 @@ pub fn outer_loop(
         + reference.q_ddot_correction;
     let l = model.length_m;
     let acc_anchor =
-        jacobian(&link.q, l) * q_ddot_star + jacobian_dot_times_rate(&link.q, &link.q_dot, l);
+        link_trig.jacobian(l) * q_ddot_star + link_trig.jacobian_dot_times_rate(&link.q_dot, l);
     let a_radial = gains.radial_kp * (l - link.radius_m) - gains.radial_kd * link.radius_rate_mps;
     let m = model.mass_kg;
     let d = link.dir_world;
@@ -145,7 +159,8 @@ pub fn nominal_setpoint(
     reference: &FlatReference,
 ) -> Option<AttitudeSetpoint> {
     let l = model.length_m;
-    let dir = crate::kinematics::link_dir_world(&reference.q, &model.world_from_anchor);
+    let trig = LinkTrig::new(&reference.q);
+    let dir = model.world_from_anchor * trig.dir_anchor();
     let link = LinkState {
         q: reference.q,
         q_dot: reference.q_dot,
@@ -153,7 +168,14 @@ pub fn nominal_setpoint(
         radius_m: l,
         radius_rate_mps: 0.0,
     };
-    outer_loop(model, &OuterGains::default(), &link, reference)
+    outer_loop_trig(
+        model,
+        &OuterGains::default(),
+        &link,
+        &trig,
+        reference,
+        &trig,
+    )
 }
 
 #[cfg(test)]

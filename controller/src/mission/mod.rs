@@ -26,7 +26,8 @@ use crate::attitude::attitude_control;
 use crate::freeflight::{position_control, PositionSpline};
 use crate::kinematics::{link_dir_world, link_state};
 use crate::reference::{
-    check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, Spline,
+    check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, RateCache,
+    Spline,
 };
 use crate::tethered::{attitude_from_z_and_yaw, outer_loop, FlatReference, TetherModel};
 use incline_runtime::model::{theta_a, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
@@ -67,6 +68,13 @@ pub fn tethered_hover(
         thrust_vec.norm(),
     )
 }
+
+type LinkMemo = (
+    Vector3<f64>,
+    Vector3<f64>,
+    Vector3<f64>,
+    crate::kinematics::LinkState,
+);
 
 /// The 500 Hz tethered controller with its mission.
 #[derive(Debug, Clone)]
@@ -111,6 +119,10 @@ pub struct Controller {
     /// the touchdown target and enters `Land` (see [`Controller::resuming`]).
     resume: bool,
     last_output: Option<ControlOutput>,
+    /// The feed-forward rate's last nominal attitude (see [`Spline::sample_cached`]).
+    rate_cache: RateCache,
+    /// The last [`Controller::link`]: (position, velocity, anchor) and its link.
+    link_memo: std::cell::Cell<Option<LinkMemo>>,
     rejected_nonfinite: u64,
     abort_reason: Option<&'static str>,
     last_plan: Option<FeasibilityReport>,
@@ -208,6 +220,8 @@ impl Controller {
             started: false,
             resume: false,
             last_output: None,
+            rate_cache: RateCache::default(),
+            link_memo: std::cell::Cell::new(None),
             rejected_nonfinite: 0,
             abort_reason: None,
             last_plan: None,
@@ -343,13 +357,28 @@ impl Controller {
 
     /// The link seen from the believed anchor for state `s`.
     fn link(&self, s: &VehicleState) -> crate::kinematics::LinkState {
-        link_state(
+        // The phase machine and the step ask for the same state's link: computed
+        // once per (position, velocity, anchor).
+        if let Some((pos, vel, anchor, link)) = self.link_memo.get() {
+            if pos == s.pos_world_m && vel == s.vel_world_mps && anchor == self.model.anchor_world_m
+            {
+                return link;
+            }
+        }
+        let link = link_state(
             &s.pos_world_m,
             &s.vel_world_mps,
             &self.model.anchor_world_m,
             &self.model.world_from_anchor,
             self.model.length_m,
-        )
+        );
+        self.link_memo.set(Some((
+            s.pos_world_m,
+            s.vel_world_mps,
+            self.model.anchor_world_m,
+            link,
+        )));
+        link
     }
 
     fn link_radius_m(&self, s: &VehicleState) -> f64 {
@@ -622,7 +651,11 @@ impl Controller {
             .last_t_s
             .map_or(0.0, |t0| (s.t_s - t0).clamp(0.0, 0.01));
         self.last_t_s = Some(s.t_s);
-        let mut reference = self.spline.sample(&self.model, s.t_s - self.spline_start_s);
+        let mut reference = self.spline.sample_cached(
+            &self.model,
+            s.t_s - self.spline_start_s,
+            &mut self.rate_cache,
+        );
         if self.phase == Phase::Settle {
             let p = &self.params;
             reference.q.x = self.creep_reference_phi(s.t_s);
@@ -632,11 +665,13 @@ impl Controller {
                 reference.q_dot.x = self.approach_sign * p.creep_speed_mps / self.model.length_m;
             }
         }
+        // The link of this state, computed at most once per step.
+        let mut link_once = None;
         if matches!(
             self.phase,
             Phase::Hover | Phase::Land | Phase::Takeoff | Phase::TetheredHover | Phase::Abort
         ) {
-            let link = self.link(s);
+            let link = *link_once.get_or_insert_with(|| self.link(s));
             self.q_integral += (reference.q - link.q) * dt;
         }
         // Frozen (not reset) while in contact, so it cannot wind up against the slope.
@@ -692,7 +727,7 @@ impl Controller {
                 self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
             }
             _ => {
-                let link = self.link(s);
+                let link = *link_once.get_or_insert_with(|| self.link(s));
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
                     Some(sp) if self.phase == Phase::Settle && self.settle_capped(s.t_s) => {
                         // In contact: thrust below the Cond.5 bound, and the attitude
