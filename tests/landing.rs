@@ -241,3 +241,17 @@ fn takes_off_on_the_true_state_too() {
     assert!(r.takeoff.as_ref().unwrap().final_position_error_m < 0.005);
     assert_eq!(r.controller_rejected_nonfinite, 0);
 }
+
+#[test]
+fn lands_within_bounds_with_ground_effect_on() {
+    // Cheeseman–Bennett ground effect in the plant (+2.6 % thrust at the touchdown
+    // height of the default vehicle), unknown to the controller.
+    for tilt in [0.0, 30.0, 60.0] {
+        let r = land(&[
+            &format!("slope.tilt_deg={tilt}"),
+            "sim.physics.ground_effect=true",
+        ]);
+        let min_tension = if tilt == 0.0 { -1e-9 } else { 0.5 };
+        assert_landed_within_bounds(&r, &format!("tilt {tilt}°, ground effect"), min_tension);
+    }
+}

@@ -28,6 +28,24 @@ pub struct PhysicsParams {
     pub friction_stiffness_npm: f64,
     /// Tangential damping of one foot, N s/m (>= 0).
     pub friction_damping_nspm: f64,
+    /// Ground effect on (see [`ground_effect_gain`]): each rotor's thrust grows as
+    /// its hub nears the slope plane.
+    pub ground_effect: bool,
+    /// Rotor radius of the ground-effect model, m (0.01..=1; 0.127 is a 10-inch
+    /// propeller).
+    pub rotor_radius_m: f64,
+}
+
+/// Cheeseman–Bennett ground effect (Cheeseman & Bennett, "The effect of the ground
+/// on a helicopter rotor in forward flight", ARC R&M 3021, 1955), hovering form:
+/// `T_IGE / T_OGE = 1 / (1 − (R / 4z)²)` for a rotor of radius `R` whose hub is `z`
+/// from the ground plane (along its normal). The model's pole at z = R/4 lies
+/// outside its range of validity, so z is held at R/2 or more (gain ≤ 4/3).
+/// 10-inch rotor (R = 0.127 m) 0.2 m above the slope: +2.6 %.
+pub fn ground_effect_gain(rotor_radius_m: f64, height_m: f64) -> f64 {
+    let z = height_m.max(0.5 * rotor_radius_m);
+    let k = rotor_radius_m / (4.0 * z);
+    1.0 / (1.0 - k * k)
 }
 
 impl Default for PhysicsParams {
@@ -40,6 +58,8 @@ impl Default for PhysicsParams {
             contact_damping_nspm: 60.0,
             friction_stiffness_npm: 2.0e4,
             friction_damping_nspm: 60.0,
+            ground_effect: false,
+            rotor_radius_m: 0.127,
         }
     }
 }
@@ -109,10 +129,14 @@ pub struct Plant {
     p: PlantParams,
     frames: SlopeFrames,
     inertia: Matrix3<f64>,
-    inertia_inv: Matrix3<f64>,
+    /// Diagonals of the (diagonal) inertia and of its inverse.
+    inertia_diag: Vector3<f64>,
+    inertia_inv_diag: Vector3<f64>,
     rotors_body_m: [Vector3<f64>; 4],
     feet_body_m: [Vector3<f64>; 4],
     max_speed_radps: f64,
+    /// Rotor lag factor per physics step, 1 − exp(−dt/τ).
+    rotor_alpha: f64,
     pub state: PlantState,
     last: PlantForces,
     /// Capture radius of the hanging hook while not yet tethered, m.
@@ -127,10 +151,20 @@ impl Plant {
         Self {
             frames,
             inertia,
-            inertia_inv: inertia.try_inverse().unwrap_or_else(Matrix3::identity),
+            inertia_diag: inertia.diagonal(),
+            inertia_inv_diag: inertia
+                .try_inverse()
+                .unwrap_or_else(Matrix3::identity)
+                .diagonal(),
             rotors_body_m: params.vehicle.rotor_positions_body_m(),
             feet_body_m: params.vehicle.lander_positions_body_m(),
             max_speed_radps: params.vehicle.max_speed_radps(),
+            // First-order rotor lag, exact for a constant command over the step.
+            rotor_alpha: if params.vehicle.motor_time_constant_s > 0.0 {
+                1.0 - (-params.physics.dt_s / params.vehicle.motor_time_constant_s).exp()
+            } else {
+                1.0
+            },
             p: params,
             state,
             last: PlantForces::default(),
@@ -211,8 +245,23 @@ impl Plant {
         // Rotors: thrust −f z_R at each rotor, drag torque about z_R.
         let mut thrust = 0.0;
         let mut torque_body = Vector3::zeros();
+        let n = self.frames.z_s();
+        // Height of the body origin above the slope plane and the plane normal in
+        // the body frame, for the ground effect.
+        let (height0, n_body) = if ph.ground_effect {
+            (
+                n.dot(&(state.pos_world_m - self.p.plane_point_world_m)),
+                rm.transpose() * n,
+            )
+        } else {
+            (0.0, Vector3::zeros())
+        };
         for i in 0..4 {
-            let f = v.thrust_coeff * state.rotor_speed_radps[i] * state.rotor_speed_radps[i];
+            let mut f = v.thrust_coeff * state.rotor_speed_radps[i] * state.rotor_speed_radps[i];
+            if ph.ground_effect {
+                let hub_height = height0 + n_body.dot(&self.rotors_body_m[i]);
+                f *= ground_effect_gain(ph.rotor_radius_m, hub_height);
+            }
             thrust += f;
             let ri = &self.rotors_body_m[i];
             torque_body += Vector3::new(
@@ -222,6 +271,7 @@ impl Plant {
             );
         }
         let mut force = -v.mass_kg * GRAVITY_MPS2 * Vector3::z() - thrust * z_r;
+        let body_from_world = r.inverse();
 
         // Tether: unilateral spring-damper along d from the anchor.
         let mut tension = 0.0;
@@ -238,14 +288,13 @@ impl Plant {
                 if f > 0.0 {
                     tension = f;
                     force -= f * d;
-                    torque_body += att_body.cross(&(r.inverse() * (-f * d)));
+                    torque_body += att_body.cross(&(body_from_world * (-f * d)));
                 }
             }
         }
 
         // Contact: each foot below the plane pushes back along n_S; friction through
         // a stiction spring capped by the Coulomb cone.
-        let n = self.frames.z_s();
         let mut normal_total = 0.0;
         let mut friction_total = 0.0;
         let mut contacts = 0u8;
@@ -280,14 +329,17 @@ impl Plant {
             *stick_slot = Some(new_stick);
             let f_foot = fn_ * n + ft;
             force += f_foot;
-            torque_body += fb.cross(&(r.inverse() * f_foot));
+            torque_body += fb.cross(&(body_from_world * f_foot));
             normal_total += fn_;
             friction_total += ft.norm();
             contacts += 1;
         }
 
         let accel = force / v.mass_kg;
-        let ang_accel = self.inertia_inv * ((self.inertia * w).cross(w) + torque_body);
+        // The inertia is diagonal (VehicleParams::inertia_kgm2): component products.
+        let ang_accel = self
+            .inertia_inv_diag
+            .component_mul(&(self.inertia_diag.component_mul(w).cross(w) + torque_body));
         (
             PlantForces {
                 accel_world_mps2: accel,
@@ -316,12 +368,7 @@ impl Plant {
         s.world_from_body *= UnitQuaternion::from_scaled_axis(s.rate_body_radps * dt);
         s.world_from_body.renormalize_fast();
         s.stick_world_m = sticks;
-        // First-order rotor lag, exact for a constant command over the step.
-        let alpha = if v.motor_time_constant_s > 0.0 {
-            1.0 - (-dt / v.motor_time_constant_s).exp()
-        } else {
-            1.0
-        };
+        let alpha = self.rotor_alpha;
         for (speed, &cmd) in s.rotor_speed_radps.iter_mut().zip(rotor_cmd_radps) {
             let target = if armed {
                 let c = if cmd.is_finite() { cmd } else { 0.0 };
@@ -385,6 +432,7 @@ impl PhysicsParams {
             self.friction_damping_nspm,
             0.0,
             1e5,
-        )
+        )?;
+        check_range("rotor_radius_m", self.rotor_radius_m, 0.01, 1.0)
     }
 }

@@ -268,3 +268,42 @@ fn the_hanging_cable_catches_the_bar_only_when_swept_across_it_from_above() {
         assert!(plant.forces().tension_n.abs() < 1e-9, "hook at {rel:?}");
     }
 }
+
+#[test]
+fn ground_effect_follows_cheeseman_bennett_and_is_off_by_default() {
+    use incline_sim::plant::ground_effect_gain;
+    // 10-inch rotor 0.2 m above the ground: +2.6 %; negligible far away; held finite
+    // at and below the model's pole.
+    let g = ground_effect_gain(0.127, 0.2);
+    assert!((g - 1.0259).abs() < 1e-4, "{g}");
+    assert!(ground_effect_gain(0.127, 5.0) - 1.0 < 1e-4);
+    assert!((ground_effect_gain(0.127, 0.0) - 4.0 / 3.0).abs() < 1e-12);
+    assert!(ground_effect_gain(0.127, 0.1) > g);
+
+    // In the plant: the same rotor speeds give more thrust near the slope, by the
+    // gain at each hub's height (level vehicle on a level plane: all hubs at h_R).
+    let vehicle = VehicleParams::default();
+    let slope = SlopeParams {
+        tilt_deg: 0.0,
+        ..Default::default()
+    };
+    let (mut plant, _) = hover_plant(
+        vehicle.clone(),
+        slope.clone(),
+        TetherParams::default(),
+        Vector3::zeros(),
+    );
+    let off = plant.evaluate(&plant.state).0.thrust_n;
+    assert!(!PhysicsParams::default().ground_effect);
+    let mut params = plant.params().clone();
+    params.physics.ground_effect = true;
+    plant = Plant::new(params, plant.state);
+    let on = plant.evaluate(&plant.state).0.thrust_n;
+    let h = plant.state.pos_world_m.z;
+    let expected = ground_effect_gain(0.127, h);
+    assert!(
+        (on / off - expected).abs() < 1e-9,
+        "{on} / {off} vs {expected} at {h} m"
+    );
+    assert!(on > off * 1.02);
+}
