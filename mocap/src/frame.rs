@@ -9,7 +9,8 @@
 //!   level facing world +x with the rigid body's axes equal to the mocap world's
 //!   (Motive's "create from selected markers" on a level vehicle); otherwise an
 //!   explicit `rigid_body_from_body` rotation.
-//! - Pure: [`FrameMap::apply`] takes a mocap pose and gives ours.
+//! - Pure: [`FrameMap::apply`] takes a mocap pose and gives ours;
+//!   [`FrameMap::to_mocap`] is its inverse (the emulator's side).
 
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -110,6 +111,28 @@ impl FrameMap {
         let c = q_w.into_inner();
         let s = if c.w < 0.0 { -1.0 } else { 1.0 };
         ([pos.x, pos.y, pos.z], [s * c.w, s * c.i, s * c.j, s * c.k])
+    }
+}
+
+impl FrameMap {
+    /// The inverse of [`Self::apply`]: what the mocap would report for our pose
+    /// (the emulator serves the plant's pose this way).
+    pub fn to_mocap(
+        &self,
+        pos_world_m: [f64; 3],
+        quat_world_from_body: [f64; 4],
+    ) -> MocapFramePose {
+        let p = self.world_from_mocap.inverse()
+            * (Vector3::from(pos_world_m) - self.mocap_origin_world_m);
+        let [w, x, y, z] = quat_world_from_body;
+        let q_w = UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z));
+        let q_m = self.world_from_mocap.inverse() * q_w * self.rigid_body_from_body.inverse();
+        let c = q_m.into_inner();
+        let s = if c.w < 0.0 { -1.0 } else { 1.0 };
+        MocapFramePose {
+            pos_m: [p.x, p.y, p.z],
+            quat_wxyz: [s * c.w, s * c.i, s * c.j, s * c.k],
+        }
     }
 }
 
@@ -222,6 +245,33 @@ mod tests {
         });
         // mocap_from_rb = Rx(180°) = diag(1,-1,-1): our level body.
         assert!(close(&q, &[0.0, 1.0, 0.0, 0.0], 1e-12), "{q:?}");
+    }
+
+    #[test]
+    fn to_mocap_inverts_apply_for_every_config() {
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.5, 2.0).into_inner();
+        let ours = ([1.0, -2.0, 0.75], [q.w, q.i, q.j, q.k]);
+        for up in [UpAxis::Y, UpAxis::Z] {
+            for body in [None, Some([10.0, -20.0, 30.0])] {
+                let m = FrameMap::new(up, [1.0, 2.0, 45.0], [3.0, -1.0, 0.2], body);
+                let back = m.apply(&m.to_mocap(ours.0, ours.1));
+                assert!(close(&back.0, &ours.0, 1e-12), "{up:?} {back:?}");
+                let s = if ours.1[0] * back.1[0] < 0.0 {
+                    -1.0
+                } else {
+                    1.0
+                };
+                assert!(
+                    close(&back.1.map(|x| s * x), &ours.1, 1e-12),
+                    "{up:?} {back:?}"
+                );
+            }
+        }
+        // Y up: our altitude is Motive's y.
+        let m = FrameMap::new(UpAxis::Y, [0.0; 3], [0.0; 3], None);
+        let p = m.to_mocap([0.0, 0.0, 2.0], [0.0, 1.0, 0.0, 0.0]);
+        assert!(close(&p.pos_m, &[0.0, 2.0, 0.0], 1e-12));
+        assert!(close(&p.quat_wxyz, &[1.0, 0.0, 0.0, 0.0], 1e-12), "{p:?}");
     }
 
     #[test]

@@ -491,6 +491,24 @@ pub struct RigidBody {
 }
 
 impl RigidBody {
+    /// A tracked (or not) body from a pose in the mocap's frames (f64, `[w, x, y, z]`).
+    pub fn from_pose(
+        id: i32,
+        pos_m: [f64; 3],
+        quat_wxyz: [f64; 4],
+        mean_error_m: f32,
+        tracked: bool,
+    ) -> Self {
+        let [w, x, y, z] = quat_wxyz;
+        Self {
+            id,
+            pos_m: pos_m.map(|v| v as f32),
+            quat_xyzw: [x as f32, y as f32, z as f32, w as f32],
+            mean_error_m,
+            params: tracked as u16,
+        }
+    }
+
     pub fn tracking_valid(&self) -> bool {
         self.params & 0x01 != 0
     }

@@ -117,6 +117,30 @@ pub struct Body6d {
 }
 
 impl Body6d {
+    /// A body from a pose in QTM's frame (m, `[w, x, y, z]`); `None` = untracked (NaN).
+    pub fn from_pose(pose: Option<([f64; 3], [f64; 4])>, residual_mm: f32) -> Self {
+        let Some((p, [w, x, y, z])) = pose else {
+            return Self {
+                pos_mm: [f32::NAN; 3],
+                rot_colmajor: [f32::NAN; 9],
+                residual_mm: f32::NAN,
+            };
+        };
+        let q = nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z));
+        let m = q.to_rotation_matrix().into_inner();
+        let mut rot = [0f32; 9];
+        for j in 0..3 {
+            for i in 0..3 {
+                rot[3 * j + i] = m[(i, j)] as f32;
+            }
+        }
+        Self {
+            pos_mm: p.map(|v| (v * 1e3) as f32),
+            rot_colmajor: rot,
+            residual_mm,
+        }
+    }
+
     /// QTM marks an untracked body with NaN.
     pub fn tracked(&self) -> bool {
         self.pos_mm
@@ -394,6 +418,20 @@ mod tests {
             (q[0] - h).abs() < 1e-6 && (q[3] - h).abs() < 1e-6 && q[1].abs() < 1e-6,
             "{q:?}"
         );
+    }
+
+    #[test]
+    fn from_pose_and_pose_m_wxyz_round_trip() {
+        let q = nalgebra::UnitQuaternion::from_euler_angles(0.2, -0.4, 1.1).into_inner();
+        let b = Body6d::from_pose(Some(([0.5, -1.25, 2.0], [q.w, q.i, q.j, q.k])), 0.3);
+        assert_eq!(b.pos_mm, [500.0, -1250.0, 2000.0]);
+        let (p, r) = b.pose_m_wxyz();
+        assert!((p[1] + 1.25).abs() < 1e-9);
+        let s = if r[0] * q.w < 0.0 { -1.0 } else { 1.0 };
+        for (a, c) in r.iter().zip([q.w, q.i, q.j, q.k]) {
+            assert!((s * a - c).abs() < 1e-6, "{r:?}");
+        }
+        assert!(!Body6d::from_pose(None, 0.0).tracked());
     }
 
     #[test]
