@@ -38,19 +38,21 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-/// Waits until one of `fds` is readable or `timeout` passes; the readable index.
+/// Waits until one of `fds` (at most two) is readable or `timeout` passes; the
+/// readable index. No allocation.
 fn poll_readable(fds: &[i32], timeout: Duration) -> io::Result<Option<usize>> {
-    let mut p: Vec<libc::pollfd> = fds
-        .iter()
-        .map(|&fd| libc::pollfd {
-            fd,
-            events: libc::POLLIN,
-            revents: 0,
-        })
-        .collect();
+    let mut p = [libc::pollfd {
+        fd: -1,
+        events: libc::POLLIN,
+        revents: 0,
+    }; 2];
+    let n_fds = fds.len().min(2);
+    for (slot, &fd) in p.iter_mut().zip(fds) {
+        slot.fd = fd;
+    }
     let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
-    // SAFETY: `p` is a valid array of `p.len()` pollfd structs for the whole call.
-    let n = unsafe { libc::poll(p.as_mut_ptr(), p.len() as libc::nfds_t, ms) };
+    // SAFETY: `p` is a valid array of at least `n_fds` pollfd structs for the call.
+    let n = unsafe { libc::poll(p.as_mut_ptr(), n_fds as libc::nfds_t, ms) };
     if n < 0 {
         let e = io::Error::last_os_error();
         return if e.kind() == io::ErrorKind::Interrupted {
@@ -59,7 +61,9 @@ fn poll_readable(fds: &[i32], timeout: Duration) -> io::Result<Option<usize>> {
             Err(e)
         };
     }
-    Ok(p.iter().position(|x| x.revents & libc::POLLIN != 0))
+    Ok(p[..n_fds]
+        .iter()
+        .position(|x| x.revents & libc::POLLIN != 0))
 }
 
 /// What a client received and dropped.
@@ -243,11 +247,12 @@ impl NatNetClient {
                 return Ok(None);
             }
             let wait = (deadline - now).min(self.keepalive);
-            let mut fds = vec![self.cmd.as_raw_fd()];
-            if let Some(d) = &self.data {
-                fds.push(d.as_raw_fd());
-            }
-            let Some(i) = poll_readable(&fds, wait)? else {
+            let fds = [
+                self.cmd.as_raw_fd(),
+                self.data.as_ref().map_or(-1, |d| d.as_raw_fd()),
+            ];
+            let n_fds = if self.data.is_some() { 2 } else { 1 };
+            let Some(i) = poll_readable(&fds[..n_fds], wait)? else {
                 continue;
             };
             let sock = if i == 0 {
@@ -1077,16 +1082,15 @@ impl QtmClient {
         self.stream.write_all(&self.out)
     }
 
-    /// Reads until one whole packet is buffered; returns (type, body bytes) owned.
-    fn next_packet(&mut self, deadline: Instant) -> io::Result<Option<(u32, Vec<u8>)>> {
+    /// Reads until one whole packet is buffered at the front of `rx`; returns its
+    /// type and total size (the caller drains it). No allocation once `rx` has grown.
+    fn next_packet(&mut self, deadline: Instant) -> io::Result<Option<(u32, usize)>> {
         let mut buf = [0u8; 8192];
         loop {
             match qualisys::split_packet(&self.rx) {
-                Ok(Some((kind, body, used))) => {
-                    let b = body.to_vec();
-                    self.rx.drain(..used);
+                Ok(Some((kind, _, used))) => {
                     self.stats.packets += 1;
-                    return Ok(Some((kind, b)));
+                    return Ok(Some((kind, used)));
                 }
                 Ok(None) => {}
                 Err(e) => {
@@ -1118,16 +1122,21 @@ impl QtmClient {
 
     fn next_text(&mut self, deadline: Instant) -> io::Result<(u32, String)> {
         loop {
-            let Some((kind, body)) = self.next_packet(deadline)? else {
+            let Some((kind, used)) = self.next_packet(deadline)? else {
                 return Err(timed_out_qtm());
             };
-            match kind {
-                qualisys::PACKET_COMMAND | qualisys::PACKET_XML | qualisys::PACKET_ERROR => {
-                    let t = qualisys::text(&body)
-                        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string()))?;
-                    return Ok((kind, t.to_string()));
-                }
-                _ => self.stats.ignored += 1,
+            let t = match kind {
+                qualisys::PACKET_COMMAND | qualisys::PACKET_XML | qualisys::PACKET_ERROR => Some(
+                    qualisys::text(&self.rx[8..used])
+                        .map(str::to_string)
+                        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string())),
+                ),
+                _ => None,
+            };
+            self.rx.drain(..used);
+            match t {
+                Some(t) => return Ok((kind, t?)),
+                None => self.stats.ignored += 1,
             }
         }
     }
@@ -1136,25 +1145,20 @@ impl QtmClient {
     pub fn recv_frame(&mut self, timeout: Duration) -> io::Result<Option<(&Frame6d, u64)>> {
         let deadline = Instant::now() + timeout;
         loop {
-            let Some((kind, body)) = self.next_packet(deadline)? else {
+            let Some((kind, used)) = self.next_packet(deadline)? else {
                 return Ok(None);
             };
             let t = monotonic_ns();
+            let ok = kind == qualisys::PACKET_DATA
+                && qualisys::decode_data_into(&self.rx[..used], &mut self.frame).is_ok();
+            self.rx.drain(..used);
             if kind != qualisys::PACKET_DATA {
                 self.stats.ignored += 1;
-                continue;
-            }
-            // Re-frame the body for the whole-packet decoder.
-            let mut pkt = Vec::with_capacity(body.len() + 8);
-            pkt.extend_from_slice(&((body.len() + 8) as u32).to_le_bytes());
-            pkt.extend_from_slice(&qualisys::PACKET_DATA.to_le_bytes());
-            pkt.extend_from_slice(&body);
-            match qualisys::decode_data_into(&pkt, &mut self.frame) {
-                Ok(()) => {
-                    self.stats.frames += 1;
-                    return Ok(Some((&self.frame, t)));
-                }
-                Err(_) => self.stats.malformed += 1,
+            } else if ok {
+                self.stats.frames += 1;
+                return Ok(Some((&self.frame, t)));
+            } else {
+                self.stats.malformed += 1;
             }
         }
     }
