@@ -547,6 +547,8 @@ impl StandInLink {
             companion_system_id: cfg.bridge.system_id,
             system_id: cfg.bridge.autopilot_system_id,
             component_id: cfg.bridge.autopilot_component_id,
+            // The sim's plant (and its IMU) starts with the run, after arming.
+            prearm_imu_check: false,
             // As bridge/README.md sets it on the vehicle, for a 500 Hz HIGHRES_IMU.
             px4: incline_bridge::standin::Px4Params {
                 IMU_INTEG_RATE: 1000.0,

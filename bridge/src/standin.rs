@@ -221,6 +221,9 @@ pub struct StandInParams {
     pub rc_connected: bool,
     /// A lockstep (SITL) build: SET_ACTUATOR_CONTROL_TARGET has no handler.
     pub lockstep: bool,
+    /// Pre-arm check that IMU data arrived in the last 0.5 s (a real PX4's sensors
+    /// always run; a sim that holds its plant until armed turns this off).
+    pub prearm_imu_check: bool,
     /// Our system id (1..=255).
     pub system_id: u8,
     /// Our component id (1..=255), 1 = MAV_COMP_ID_AUTOPILOT1.
@@ -251,6 +254,7 @@ impl Default for StandInParams {
             px4: Px4Params::default(),
             rc_connected: false,
             lockstep: false,
+            prearm_imu_check: true,
             system_id: 1,
             component_id: 1,
             companion_system_id: 1,
@@ -855,9 +859,10 @@ impl StandIn {
         if self.terminated {
             return Some("Arming denied! Flight termination active");
         }
-        if self
-            .imu_last_rx_ns
-            .is_none_or(|l| t_ns.saturating_sub(l) > PREARM_IMU_MAX_AGE_NS)
+        if self.p.prearm_imu_check
+            && self
+                .imu_last_rx_ns
+                .is_none_or(|l| t_ns.saturating_sub(l) > PREARM_IMU_MAX_AGE_NS)
         {
             return Some("Preflight Fail: No valid data from Accel 0");
         }
