@@ -1009,6 +1009,25 @@ impl<T: Message> Subscriber<T> {
         }
     }
 
+    /// [`Subscriber::wait`] with an absolute deadline (ns, CLOCK_MONOTONIC): the shape
+    /// of a loop woken by each fresh sample with its period as a deadline, e.g. the
+    /// controller on the estimate (`deadline = last wake + period`; 0 samples means
+    /// the deadline passed without one, so the caller runs its stale handling). The
+    /// sleep is the listener's event socket with the remaining time as its timeout
+    /// (no polling, no allocation); a deadline already past only drains.
+    pub fn wait_until(&mut self, deadline_ns: u64) -> Result<usize, IpcError> {
+        let now = monotonic_ns();
+        if now >= deadline_ns {
+            return self.on_wake_now();
+        }
+        self.wait(Duration::from_nanos(deadline_ns - now))
+    }
+
+    fn on_wake_now(&mut self) -> Result<usize, IpcError> {
+        self.consume_events()?;
+        self.drain()
+    }
+
     fn consume_events(&self) -> Result<(), IpcError> {
         match self.listener.as_ref() {
             Some(l) => l.try_wait(|_| {}).map(|_| ()).map_err(IpcError::Wait),

@@ -505,3 +505,30 @@ fn a_root_too_long_for_the_event_sockets_is_refused_naming_the_limit() {
     drop((p, s, ctx));
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+#[test]
+fn wait_until_returns_on_a_sample_or_at_the_deadline() {
+    use incline_runtime::clock::monotonic_ns;
+    watchdog("wait_until", 60);
+    // A root of its own, as the typed-topic test.
+    let root = std::env::temp_dir().join(format!("incline-until-{}", std::process::id()));
+    let ctx = Context::with_root(&root, "until", "until").unwrap();
+    let mut publ = ctx.publisher::<MotorCommand>("m").unwrap();
+    let mut sub = ctx.subscriber::<MotorCommand>("m", Duration::MAX).unwrap();
+    // Nothing published: returns 0 no earlier than the deadline.
+    let deadline = monotonic_ns() + 20_000_000;
+    assert_eq!(sub.wait_until(deadline).unwrap(), 0);
+    assert!(monotonic_ns() >= deadline);
+    // A sample already waiting: returned at once, long before a far deadline.
+    publ.publish(cmd(1.0, 0)).unwrap();
+    let far = monotonic_ns() + 60_000_000_000;
+    assert_eq!(sub.wait_until(far).unwrap(), 1);
+    assert!(monotonic_ns() < far);
+    // A deadline in the past only drains.
+    publ.publish(cmd(2.0, 0)).unwrap();
+    assert_eq!(sub.wait_until(0).unwrap(), 1);
+    assert_eq!(sub.wait_until(0).unwrap(), 0);
+    assert_eq!(sub.latest().unwrap().unwrap().msg.rotor_speed_radps[0], 2.0);
+    drop((publ, sub, ctx));
+    std::fs::remove_dir_all(&root).unwrap();
+}

@@ -33,9 +33,13 @@ thread_local! {
     static COUNTING: Cell<bool> = const { Cell::new(false) };
 }
 
-fn note() {
+/// Size of the last counted allocation, bytes (for the report of what allocates).
+static LAST_SIZE: AtomicU64 = AtomicU64::new(0);
+
+fn note_size(size: usize) {
     if COUNTING.with(|c| c.get()) {
         ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        LAST_SIZE.store(size as u64, Ordering::Relaxed);
     }
 }
 
@@ -67,15 +71,15 @@ fn counted<R>(on: bool, f: impl FnOnce() -> R) -> (R, u64, u64) {
 // SAFETY: forwards to the system allocator unchanged.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
+        note_size(layout.size());
         unsafe { System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
+        note_size(layout.size());
         unsafe { System.alloc_zeroed(layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
+        note_size(new_size);
         unsafe { System.realloc(ptr, layout, new_size) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -196,6 +200,11 @@ fn steady_state_loop_body_does_not_allocate() {
     assert!(hop.summary().receive_minus_publish.count >= 1200);
     assert_eq!(other, 0, "allocations in the loop body outside publish");
     assert_eq!(publishes, 2000);
+    eprintln!(
+        "publish: {in_publish} allocations in {publishes} publishes (last one {} bytes), \
+         {freed_in_publish} freed; loop body outside publish: {other}",
+        LAST_SIZE.load(Ordering::Relaxed)
+    );
     assert!(
         in_publish <= publishes,
         "{in_publish} allocations in {publishes} publishes: more than iceoryx2's one per loan"
