@@ -455,7 +455,7 @@ impl Controller {
 
     /// How far the reference creeps beyond the end of the landing spline, m.
     fn creep_limit_m(&self) -> f64 {
-        self.params.land_standoff_m + self.params.creep_max_m
+        self.params.land_standoff_m + self.params.creep_budget_m(self.model.length_m)
     }
 
     /// φ of the creeping touchdown reference at `t_s`.

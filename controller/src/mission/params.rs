@@ -122,6 +122,23 @@ pub struct ControllerParams {
     pub land_standoff_m: f64,
     /// Contact: the vehicle lags the creeping reference by more than this, m.
     pub contact_error_m: f64,
+    /// How far the believed slope tilt may be off, degrees (0..=30): sizes the creep
+    /// budget (see [`ControllerParams::creep_budget_m`]).
+    pub tilt_uncertainty_deg: f64,
+    /// How far the believed anchor may be off, m (0..=0.5): sizes the creep budget.
+    pub anchor_uncertainty_m: f64,
+}
+
+impl ControllerParams {
+    /// How far the reference may creep beyond the believed surface: `creep_max_m`,
+    /// or more when the configured uncertainty needs it. A tilt error Δϑ moves the
+    /// surface along the tether's arc by about l·Δϑ, an anchor error by up to
+    /// 2.5× its size (the link meets the slope at a shallow angle), m.
+    pub fn creep_budget_m(&self, length_m: f64) -> f64 {
+        self.creep_max_m.max(
+            length_m * self.tilt_uncertainty_deg.to_radians() + 2.5 * self.anchor_uncertainty_m,
+        )
+    }
 }
 
 impl Default for ControllerParams {
@@ -158,6 +175,8 @@ impl Default for ControllerParams {
             creep_max_m: 0.06,
             land_standoff_m: 0.04,
             contact_error_m: 0.004,
+            tilt_uncertainty_deg: 3.0,
+            anchor_uncertainty_m: 0.02,
         }
     }
 }
@@ -262,11 +281,40 @@ impl ControllerParams {
         check_range("creep_speed_mps", self.creep_speed_mps, 1e-4, 0.2)?;
         check_range("creep_max_m", self.creep_max_m, 1e-3, 0.5)?;
         check_range("land_standoff_m", self.land_standoff_m, 0.0, 0.2)?;
+        check_range("tilt_uncertainty_deg", self.tilt_uncertainty_deg, 0.0, 30.0)?;
+        check_range("anchor_uncertainty_m", self.anchor_uncertainty_m, 0.0, 0.5)?;
         check_range("contact_error_m", self.contact_error_m, 1e-4, 0.1)?;
         check_range("outer.integral_limit", self.outer.integral_limit, 0.0, 20.0)?;
         for i in 0..2 {
             check_range(&format!("outer.ki[{i}]"), self.outer.ki[i], 0.0, 1e3)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_creep_budget_covers_the_configured_uncertainty() {
+        let p = ControllerParams::default();
+        // 3° on a 1 m tether is 5.2 cm of arc, and the 2 cm anchor error up to 5 cm:
+        // more than the fixed 6 cm.
+        let b = p.creep_budget_m(1.0);
+        assert!((b - (3f64.to_radians() + 0.05)).abs() < 1e-12, "{b}");
+        assert!(b > p.creep_max_m);
+        // No uncertainty: the fixed budget.
+        let exact = ControllerParams {
+            tilt_uncertainty_deg: 0.0,
+            anchor_uncertainty_m: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(exact.creep_budget_m(1.0), exact.creep_max_m);
+        let bad = ControllerParams {
+            tilt_uncertainty_deg: f64::NAN,
+            ..Default::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().key, "tilt_uncertainty_deg");
     }
 }
