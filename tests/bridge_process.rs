@@ -748,11 +748,12 @@ fn garbage_truncated_and_wrong_crc_datagrams_are_dropped_and_counted_and_the_pro
         .subscriber::<LinkStatus>(topics::LINK_STATUS, Duration::from_secs(10))
         .unwrap();
 
-    // Valid frames from a stand-in (system 1) and from a stranger (system 42).
-    let mut ap = StandIn::new(StandInParams::default());
+    // Valid frames from a stand-in (system 1) and from a stranger (system 42); the
+    // lenient stand-in sends a HIGHRES_IMU for every sample.
+    let mut ap = StandIn::new(StandInParams::lenient());
     let mut stranger = StandIn::new(StandInParams {
         system_id: 42,
-        ..StandInParams::default()
+        ..StandInParams::lenient()
     });
     let valid = |s: &mut StandIn, t_ns: u64| -> Vec<Vec<u8>> {
         s.on_imu(t_ns, &imu_at(t_ns, 1));
