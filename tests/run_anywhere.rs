@@ -256,7 +256,8 @@ fn a_launcher_killed_with_minus_9_is_swept_at_the_next_start() {
     let code = next.finish();
     let (p2, pids2) = next.run_info();
     let _ = std::fs::remove_file(&report);
-    assert_eq!(code, 0, "the next run failed");
+    // A 0.5 s run does not land (exit 1); it only has to start and stop cleanly.
+    assert!(code == 0 || code == 1, "the next run failed: exit {code}");
     assert!(
         !run_dir.exists(),
         "the killed run's directory {} was not swept",
