@@ -42,6 +42,11 @@ pub struct SimSection {
     pub hook_capture_radius_m: f64,
     /// Where the autopilot stand-in listens (mavlink address syntax).
     pub autopilot_url: String,
+    /// The PX4 ≥ 1.15 stand-in behind uXRCE-DDS (`bridge.autopilot = "px4-dds"`);
+    /// `domain_id`, `px4_release`, `namespace`, `loopback_only` and `thrust` must
+    /// equal `bridge.dds`'s; `dds_clock_offset_ns` is set by the process
+    /// (CLOCK_REALTIME − CLOCK_MONOTONIC: `UXRCE_DDS_SYNCT = 1`, Agent on this host).
+    pub autopilot_dds: incline_bridge::dds::standin::DdsStandInParams,
     pub physics: PhysicsParams,
     pub sensors: SensorParams,
 }
@@ -57,6 +62,7 @@ impl Default for SimSection {
             estimator_warmup_s: 1.0,
             hook_capture_radius_m: 0.03,
             autopilot_url: "udpin:127.0.0.1:14580".into(),
+            autopilot_dds: Default::default(),
             physics: PhysicsParams::default(),
             sensors: SensorParams::default(),
         }
@@ -256,6 +262,37 @@ impl Config {
         Ok(cfg)
     }
 
+    /// `sim.autopilot_dds` in range and, with `bridge.autopilot = "px4-dds"`, on the
+    /// same DDS link as `bridge.dds`.
+    fn validate_dds(&self) -> Result<(), ParamError> {
+        let (s, b) = (&self.sim.autopilot_dds, &self.bridge.dds);
+        s.validate("sim.autopilot_dds")
+            .map_err(|e| ParamError::new(e.key, e.reason))?;
+        if self.bridge.autopilot != incline_bridge::link::AutopilotProtocol::Px4Dds {
+            return Ok(());
+        }
+        let same = |key: &str, bridge_key: &str, equal: bool| {
+            if equal {
+                Ok(())
+            } else {
+                Err(ParamError::new(
+                    format!("sim.autopilot_dds.{key}"),
+                    format!("must equal bridge.dds.{bridge_key} (both ends of the DDS link)"),
+                ))
+            }
+        };
+        same("domain_id", "domain_id", s.domain_id == b.domain_id)?;
+        same("px4_release", "px4_release", s.px4_release == b.px4_release)?;
+        same("namespace", "namespace", s.namespace == b.namespace)?;
+        same(
+            "loopback_only",
+            "loopback_only",
+            s.loopback_only == b.loopback_only,
+        )?;
+        same("thrust", "thrust", s.thrust == b.thrust)?;
+        same("system_id", "target_system", s.system_id == b.target_system)
+    }
+
     /// Range checks of every section; the error names the dotted key.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.vehicle.validate().map_err(|e| e.within("vehicle"))?;
@@ -294,6 +331,7 @@ impl Config {
         self.bridge
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason))?;
+        self.validate_dds()?;
         incline_runtime::model::check_range(
             "control_period_s",
             self.sim.control_period_s,

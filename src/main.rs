@@ -118,6 +118,10 @@ enum Command {
         /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
+        /// The bridge's protocol on the MAVLink motor path: px4-mavlink (PX4 ≤ 1.13)
+        /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
+        #[arg(long, value_parser = incline::launch::parse_autopilot)]
+        autopilot: Option<incline_bridge::link::AutopilotProtocol>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -189,6 +193,7 @@ fn main() -> ExitCode {
             record,
             motor_path,
             restart,
+            autopilot,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::UpOptions {
                 scenario,
@@ -198,6 +203,7 @@ fn main() -> ExitCode {
                 record,
                 motor_path,
                 restart,
+                autopilot,
             };
             incline::launch::main(&c, &opts)
         }),

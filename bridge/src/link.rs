@@ -52,10 +52,34 @@ pub enum CommandFailsafe {
     SendIdle,
 }
 
+/// Which autopilot protocol the bridge process speaks (config `bridge.autopilot`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AutopilotProtocol {
+    /// MAVLink 2 SET_ACTUATOR_CONTROL_TARGET (PX4 ≤ 1.13): this struct's keys. Default.
+    #[default]
+    #[serde(rename = "px4-mavlink")]
+    Px4Mavlink,
+    /// uXRCE-DDS ActuatorMotors (PX4 ≥ 1.15): the keys of `bridge.dds`.
+    #[serde(rename = "px4-dds")]
+    Px4Dds,
+}
+
+impl AutopilotProtocol {
+    pub fn name(self) -> &'static str {
+        match self {
+            AutopilotProtocol::Px4Mavlink => "px4-mavlink",
+            AutopilotProtocol::Px4Dds => "px4-dds",
+        }
+    }
+}
+
 /// Bridge parameters (config table `bridge`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BridgeParams {
+    /// The protocol: `"px4-mavlink"` (default; the keys below) or `"px4-dds"`
+    /// (`bridge.dds`).
+    pub autopilot: AutopilotProtocol,
     /// Where to send MAVLink, mavlink address syntax (`udpout:host:port`,
     /// `udpin:host:port`, `serial:/dev/ttyX:baud`).
     pub autopilot_url: String,
@@ -113,11 +137,14 @@ pub struct BridgeParams {
     pub forward_mocap: bool,
     /// Rotor speed → throttle.
     pub map: ThrottleMap,
+    /// The uXRCE-DDS bridge (`autopilot = "px4-dds"`).
+    pub dds: crate::dds::link::DdsBridgeParams,
 }
 
 impl Default for BridgeParams {
     fn default() -> Self {
         Self {
+            autopilot: AutopilotProtocol::Px4Mavlink,
             autopilot_url: "udpout:127.0.0.1:14580".into(),
             signing_key_file: None,
             signing_link_id: 0,
@@ -143,6 +170,7 @@ impl Default for BridgeParams {
             auto_reengage: false,
             forward_mocap: true,
             map: ThrottleMap::default(),
+            dds: crate::dds::link::DdsBridgeParams::default(),
         }
     }
 }
@@ -207,7 +235,8 @@ impl BridgeParams {
                 "must be within 1..=100",
             ));
         }
-        self.map.validate("bridge.map")
+        self.map.validate("bridge.map")?;
+        self.dds.validate("bridge.dds")
     }
 
     /// Link-loss timeout in force, s.

@@ -13,13 +13,15 @@ use anyhow::Context as _;
 use clap::Parser;
 use incline::config::Config;
 use incline::nodes::bridge::{run_bridge, BridgeOptions};
+use incline::nodes::bridge_dds::run_dds_bridge;
+use incline_bridge::link::AutopilotProtocol;
 use incline_runtime::msg::topics;
 use incline_runtime::rt::{self, RtConfig};
 
 #[derive(Parser)]
 #[command(
     name = "incline-bridge",
-    about = "MAVLink bridge: shm motor commands → autopilot, IMU and link status → shm"
+    about = "Motor bridge: shm motor commands → autopilot (MAVLink, or uXRCE-DDS with bridge.autopilot = \"px4-dds\"), IMU and link status → shm"
 )]
 struct Args {
     /// Service prefix of the run (shared by every process of it).
@@ -92,6 +94,9 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         ready_file: args.ready_file.clone(),
         log_events: true,
     };
+    if cfg.bridge.autopilot == AutopilotProtocol::Px4Dds {
+        return run_dds(args, cfg, &opts);
+    }
     let report = run_bridge(&args.prefix, &cfg.bridge, &opts, &rt::termination_requested)
         .context("bridge")?;
     eprintln!(
@@ -101,6 +106,27 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         report.motor_command_to_udp_send_us.receive_minus_publish.p50,
         report.motor_command_to_udp_send_us.receive_minus_publish.p99,
         report.timesync_rtt_us.p50,
+    );
+    if let Some(path) = &args.timing_out {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `bridge.autopilot = "px4-dds"`: the uXRCE-DDS bridge (PX4 ≥ 1.15).
+fn run_dds(args: &Args, cfg: &Config, opts: &BridgeOptions) -> anyhow::Result<()> {
+    let report = run_dds_bridge(&args.prefix, &cfg.bridge, opts, &rt::termination_requested)
+        .context("DDS bridge")?;
+    let hop = &report.motor_command_to_dds_write_us.receive_minus_publish;
+    eprintln!(
+        "incline-bridge: exit: {} ActuatorMotors sent, {} withheld, {} malformed, shm→DDS write p50 {:.1} µs p99 {:.1} µs, sequence {}",
+        report.stats.motors_sent,
+        report.stats.motors_withheld,
+        report.stats.malformed,
+        hop.p50,
+        hop.p99,
+        report.final_sequence,
     );
     if let Some(path) = &args.timing_out {
         let json = serde_json::to_string_pretty(&report)?;

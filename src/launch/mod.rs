@@ -8,6 +8,8 @@
 //!   `--duration` or a death; restarts the estimator/controller per [`restart_policy`];
 //! - stops everything, removes dead processes' shared memory, reads each summary and
 //!   prints and writes the report ([`report`]).
+//! - `--autopilot px4-dds`: the bridge speaks uXRCE-DDS to the sim's DDS stand-in,
+//!   on a private domain derived from the run (loopback only), so runs don't mix;
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
 //!   `INCLINE_UP_RT=off`, `INCLINE_UP_BASELINE_S`, `INCLINE_BIN_DIR`.
 
@@ -29,6 +31,7 @@ use crate::config::Config;
 use crate::nodes::summary::{NodeSummary, RtSummary};
 use crate::nodes::{mission_start_ns, MotorPath};
 use crate::report::Analysis;
+use incline_bridge::link::AutopilotProtocol;
 use incline_controller::Scenario;
 
 use report::{build_report, print_report, BridgeTiming, RunFacts};
@@ -77,6 +80,46 @@ pub struct UpOptions {
     pub motor_path: Option<MotorPath>,
     /// The processes restarted when they die (`None`: [`restart_policy`]).
     pub restart: Option<RestartList>,
+    /// The bridge's protocol (`None`: the config's `bridge.autopilot`).
+    pub autopilot: Option<AutopilotProtocol>,
+}
+
+/// `--autopilot`: `px4-mavlink` or `px4-dds`.
+pub fn parse_autopilot(v: &str) -> Result<AutopilotProtocol, String> {
+    match v {
+        "px4-mavlink" => Ok(AutopilotProtocol::Px4Mavlink),
+        "px4-dds" => Ok(AutopilotProtocol::Px4Dds),
+        other => Err(format!("{other:?}: expected px4-mavlink or px4-dds")),
+    }
+}
+
+/// A DDS domain (1..=232) of its own for the run with service prefix `prefix`.
+pub fn run_domain_id(prefix: &str) -> u16 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    prefix.hash(&mut h);
+    std::process::id().hash(&mut h);
+    1 + (h.finish() % 232) as u16
+}
+
+/// The run's DDS link: `autopilot` if given, and on `px4-dds` both ends on the run's
+/// own domain, loopback only. Errors name the key.
+fn dds_run_config(
+    cfg: &mut Config,
+    autopilot: Option<AutopilotProtocol>,
+    prefix: &str,
+) -> Result<(), crate::config::ConfigError> {
+    if let Some(a) = autopilot {
+        cfg.bridge.autopilot = a;
+    }
+    if cfg.bridge.autopilot == AutopilotProtocol::Px4Dds {
+        let domain = run_domain_id(prefix);
+        cfg.bridge.dds.domain_id = domain;
+        cfg.bridge.dds.loopback_only = true;
+        cfg.sim.autopilot_dds.domain_id = domain;
+        cfg.sim.autopilot_dds.loopback_only = true;
+    }
+    cfg.validate()
 }
 
 /// The processes restarted when they die during the run, without `--restart`:
@@ -194,6 +237,14 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let mut run_cfg = cfg.clone();
     if path == MotorPath::Mavlink && restartable.contains(&"controller") {
         run_cfg.bridge.auto_reengage = true;
+    }
+    dds_run_config(&mut run_cfg, opts.autopilot, &prefix)?;
+    let autopilot = run_cfg.bridge.autopilot;
+    if path == MotorPath::Mavlink && autopilot == AutopilotProtocol::Px4Dds {
+        println!(
+            "incline up: bridge over uXRCE-DDS (PX4 ≥ 1.15 stand-in), domain {}, loopback",
+            run_cfg.bridge.dds.domain_id
+        );
     }
     std::fs::write(
         &config_path,
@@ -458,6 +509,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         end,
         prefix,
         motor_path: path,
+        autopilot: (path == MotorPath::Mavlink).then_some(autopilot),
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,
         restarts: std::mem::take(&mut sup.restarts),

@@ -14,6 +14,7 @@ use crate::nodes::summary::{
 };
 use crate::nodes::MotorPath;
 use crate::report::Analysis;
+use incline_bridge::link::AutopilotProtocol;
 use incline_controller::Scenario;
 
 use super::supervisor::End;
@@ -64,6 +65,12 @@ pub struct Latencies {
     /// Bridge: motor command published → SET_ACTUATOR_CONTROL_TARGET sent on UDP
     /// (MAVLink path only; zero counts otherwise).
     pub motor_command_to_udp: HopSummary,
+    /// Bridge: motor command published → ActuatorMotors DDS write returned
+    /// (`--autopilot px4-dds` only; zero counts otherwise).
+    pub motor_command_to_dds_write: HopSummary,
+    /// Stand-in: ActuatorMotors DDS write (its timestamp) → read by the sim's DDS
+    /// stand-in (publish = write; includes the wait for the sim's next 1 ms tick).
+    pub dds_write_to_standin_read: HopSummary,
     /// Bridge ↔ autopilot TIMESYNC round trip.
     pub timesync_rtt: LatencySummary,
     /// Sensor (IMU) sample → motor command taken by the plant (on the MAVLink path:
@@ -84,8 +91,10 @@ pub struct EstimatorFigures {
 #[derive(Clone, Debug, Serialize)]
 pub struct UpReport {
     pub scenario: &'static str,
-    /// `mavlink` (controller → bridge → MAVLink → stand-in) or `shm`.
+    /// `mavlink` (controller → bridge → autopilot stand-in) or `shm`.
     pub motor_path: &'static str,
+    /// The bridge's protocol on the `mavlink` path: `px4-mavlink` or `px4-dds`.
+    pub autopilot: Option<&'static str>,
     /// Ready → stand-in armed in OFFBOARD, as the sim reported it, s.
     pub autopilot_armed_after_s: Option<f64>,
     pub success: bool,
@@ -121,6 +130,7 @@ pub struct UpReport {
 #[serde(default)]
 pub(super) struct BridgeTiming {
     motor_command_to_udp_send_us: HopSummary,
+    motor_command_to_dds_write_us: HopSummary,
     timesync_rtt_us: LatencySummary,
     event_loop: LoopSummary,
     /// Its top-level counters (every unsigned integer field).
@@ -161,6 +171,7 @@ pub(super) struct RunFacts {
     pub(super) end: End,
     pub(super) prefix: String,
     pub(super) motor_path: MotorPath,
+    pub(super) autopilot: Option<AutopilotProtocol>,
     pub(super) armed_after_s: Option<f64>,
     pub(super) control_period_s: f64,
     pub(super) restarts: BTreeMap<String, u64>,
@@ -193,6 +204,7 @@ pub(super) fn build_report(
         end,
         prefix,
         motor_path,
+        autopilot,
         armed_after_s,
         control_period_s,
         restarts,
@@ -254,6 +266,11 @@ pub(super) fn build_report(
             .as_ref()
             .map(|b| b.motor_command_to_udp_send_us)
             .unwrap_or_default(),
+        motor_command_to_dds_write: bridge
+            .as_ref()
+            .map(|b| b.motor_command_to_dds_write_us)
+            .unwrap_or_default(),
+        dds_write_to_standin_read: hop("sim", crate::nodes::sim::autopilot::ACTUATOR_MOTORS_HOP),
         timesync_rtt: bridge
             .as_ref()
             .map(|b| b.timesync_rtt_us)
@@ -277,6 +294,7 @@ pub(super) fn build_report(
     UpReport {
         scenario: opts.scenario.name(),
         motor_path: motor_path.name(),
+        autopilot: autopilot.map(AutopilotProtocol::name),
         autopilot_armed_after_s: armed_after_s,
         success,
         landed,
@@ -325,11 +343,12 @@ pub(super) fn build_report(
 /// The outcome and the timing table.
 pub fn print_report(r: &UpReport) {
     println!(
-        "incline up: {} {} ({}, motor path {}), {:.2} s mission time, {:.1} s wall",
+        "incline up: {} {} ({}, motor path {}{}), {:.2} s mission time, {:.1} s wall",
         r.scenario,
         if r.success { "SUCCEEDED" } else { "FAILED" },
         r.ended,
         r.motor_path,
+        r.autopilot.map(|a| format!(" {a}")).unwrap_or_default(),
         r.sim_time_s,
         r.wall_time_s
     );
@@ -398,13 +417,23 @@ pub fn print_report(r: &UpReport) {
     );
     println!("latency (µs)                          hop p50    p99   sample→here p50    p99");
     let l = &r.latency_us;
-    for (name, h) in [
+    let dds = r.autopilot == Some("px4-dds");
+    let mut rows = vec![
         ("imu → estimator", &l.imu),
         ("mocap → estimator", &l.mocap),
         ("estimate → controller", &l.estimate),
         ("motor command → sim", &l.motor_command),
-        ("motor command → UDP (bridge)", &l.motor_command_to_udp),
-    ] {
+    ];
+    if dds {
+        rows.push((
+            "motor command → DDS write (bridge)",
+            &l.motor_command_to_dds_write,
+        ));
+        rows.push(("DDS write → stand-in read", &l.dds_write_to_standin_read));
+    } else {
+        rows.push(("motor command → UDP (bridge)", &l.motor_command_to_udp));
+    }
+    for (name, h) in rows {
         println!(
             "  {:<34} {:>7.1} {:>6.1} {:>17.1} {:>6.1}",
             name,
@@ -418,7 +447,7 @@ pub fn print_report(r: &UpReport) {
         "  end to end (IMU sample → plant)    p50 {:.1}  p99 {:.1}  max {:.1}",
         l.end_to_end.p50, l.end_to_end.p99, l.end_to_end.max
     );
-    if r.motor_path == "mavlink" {
+    if r.motor_path == "mavlink" && !dds {
         println!(
             "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
             l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count

@@ -6,6 +6,8 @@
 //! - [`estimator`]: `incline-estimator`, the ESKF woken by its inputs;
 //! - [`controller`]: `incline-controller`, the 500 Hz law;
 //! - [`bridge`]: `incline-bridge`, motor commands to MAVLink and back;
+//! - [`bridge_dds`]: `incline-bridge` with `bridge.autopilot = "px4-dds"`, to
+//!   uXRCE-DDS (PX4 ≥ 1.15) and back;
 //! - [`lifecycle`]: arguments, launcher commands, parent watch, exit codes;
 //! - [`summary`]: the JSON each process leaves the launcher at exit.
 //!
@@ -18,6 +20,7 @@
 //! - each child asks for SIGTERM when the launcher dies (PR_SET_PDEATHSIG).
 
 pub mod bridge;
+pub mod bridge_dds;
 pub mod controller;
 pub mod estimator;
 pub mod lifecycle;

@@ -214,7 +214,7 @@ impl Px4View {
 }
 
 /// Counters of the DDS bridge.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct DdsBridgeStats {
     pub commands_received: u64,
     /// ActuatorMotors carrying a controller command.

@@ -171,7 +171,7 @@ pub struct DdsFailsafeEvent {
 }
 
 /// Counters of the DDS stand-in.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct DdsStandInStats {
     pub offboard_modes_received: u64,
     pub motors_received: u64,
@@ -204,6 +204,7 @@ pub struct DdsStandIn {
     failsafe: Option<DdsFailsafeEvent>,
     last_failsafe: Option<DdsFailsafeEvent>,
     last_ocm: Option<OffboardControlMode>,
+    last_motors: Option<(u64, ActuatorMotors)>,
     speeds_radps: Option<[f64; 4]>,
     last_status_tx_ns: Option<u64>,
     last_timesync_tx_ns: Option<u64>,
@@ -224,6 +225,7 @@ impl DdsStandIn {
             failsafe: None,
             last_failsafe: None,
             last_ocm: None,
+            last_motors: None,
             speeds_radps: None,
             last_status_tx_ns: None,
             last_timesync_tx_ns: None,
@@ -248,6 +250,14 @@ impl DdsStandIn {
     }
     pub fn last_failsafe(&self) -> Option<DdsFailsafeEvent> {
         self.last_failsafe
+    }
+    /// The last ActuatorMotors received (applied or not) and its receive time, ns.
+    pub fn last_actuator_motors(&self) -> Option<(u64, ActuatorMotors)> {
+        self.last_motors
+    }
+    /// A DDS wire timestamp (µs) on the stand-in's clock, ns.
+    pub fn local_ns_of_wire_us(&self, wire_us: u64) -> u64 {
+        (self.px4_of_wire_us(wire_us).max(0) as u64).saturating_mul(1000)
     }
 
     fn px4_us(t_ns: u64) -> u64 {
@@ -318,6 +328,7 @@ impl DdsStandIn {
 
     pub fn on_actuator_motors(&mut self, t_ns: u64, m: &ActuatorMotors) {
         self.stats.motors_received += 1;
+        self.last_motors = Some((t_ns, *m));
         if m.control[..4].iter().any(|c| c.is_infinite()) {
             self.stats.motors_invalid += 1;
             return;

@@ -7,7 +7,9 @@
 //!   (publishing mocap 120 Hz and IMU 500 Hz), publish the ground truth, take the
 //!   next command, compare a new estimate with the truth at its sample time;
 //! - `--motor-path mavlink` (default): rotor speeds from the autopilot stand-in
-//!   ([`StandInSocket`]) fed by the bridge; `motor_command` gives only the phase;
+//!   ([`Autopilot`]: [`StandInSocket`] over MAVLink, or [`DdsStandInSocket`] over
+//!   uXRCE-DDS with `bridge.autopilot = "px4-dds"`) fed by the bridge;
+//!   `motor_command` gives only the phase;
 //! - `--motor-path shm`: the newest fresh `motor_command`; none for
 //!   [`COMMAND_TIMEOUT`]: rotors stopped (failsafe ticks counted).
 
@@ -23,9 +25,13 @@ use super::lifecycle::{announce, Lifecycle, MotorPath, NodeArgs, NodeError};
 use super::summary::{NodeSummary, RtSummary};
 use incline_runtime::msg::topics;
 
+pub mod autopilot;
+pub mod autopilot_dds;
 pub mod autopilot_socket;
 pub mod logic;
 
+pub use autopilot::Autopilot;
+pub use autopilot_dds::DdsStandInSocket;
 pub use autopilot_socket::StandInSocket;
 pub use logic::{SimLogic, SimOutput};
 
@@ -42,8 +48,8 @@ pub struct SimNode {
     truth_pub: Publisher<GroundTruth>,
     cmd_sub: Subscriber<MotorCommand>,
     est_sub: Subscriber<StateEstimate>,
-    /// The autopilot stand-in on the MAVLink path.
-    autopilot: Option<StandInSocket>,
+    /// The autopilot stand-in on the MAVLink path (MAVLink or DDS).
+    autopilot: Option<Autopilot>,
     pub stats: LoopStats,
     cmd_hop: HopLatency,
     end_to_end: Latency,
@@ -111,7 +117,7 @@ impl SimNode {
         match self.autopilot.as_mut() {
             Some(ap) => {
                 ap.poll(monotonic_ns());
-                let failsafe = ap.state().failsafe.is_some();
+                let failsafe = ap.failsafe();
                 self.logic
                     .on_autopilot(ap.rotor_command(), failsafe, latest.as_ref());
             }
@@ -121,20 +127,14 @@ impl SimNode {
 
     /// True while the stand-in is armed in OFFBOARD (always false on the shm path).
     pub fn autopilot_engaged(&self) -> bool {
-        self.autopilot.as_ref().is_some_and(|l| {
-            let st = l.state();
-            st.armed && st.mode == incline_bridge::codec::Px4Mode::Offboard && st.failsafe.is_none()
-        })
+        self.autopilot.as_ref().is_some_and(Autopilot::engaged)
     }
 
     /// Before the start: sleeps until a datagram arrives or `timeout`, then serves
     /// the stand-in (without one, just sleeps).
     pub fn serve_autopilot(&mut self, timeout: Duration) {
         match self.autopilot.as_mut() {
-            Some(ap) => {
-                ap.wait_readable(timeout);
-                ap.poll(monotonic_ns());
-            }
+            Some(ap) => ap.serve(timeout, monotonic_ns),
             None => std::thread::sleep(timeout),
         }
     }
@@ -172,26 +172,7 @@ impl SimNode {
             s.counters.insert(k.into(), v);
         }
         if let Some(l) = &self.autopilot {
-            let st = l.standin().stats();
-            let c = l.counters();
-            for (k, v) in [
-                ("standin_setpoints_received", st.setpoints_received),
-                ("standin_setpoints_ignored", st.setpoints_ignored),
-                ("standin_setpoints_invalid", st.setpoints_invalid),
-                ("standin_commands_received", st.commands_received),
-                ("standin_commands_rejected", st.commands_rejected),
-                ("standin_imu_sent", st.imu_sent),
-                ("standin_timesync_replies", st.timesync_replies),
-                ("standin_mocap_received", st.mocap_received),
-                ("standin_failsafes", st.failsafes),
-                ("standin_datagrams_received", c.datagrams_received),
-                ("standin_frames_sent", c.frames_sent),
-                ("standin_sends_dropped", c.sends_dropped),
-                ("standin_send_errors", c.send_errors),
-                ("standin_malformed", l.standin().decode_stats().malformed()),
-            ] {
-                s.counters.insert(k.into(), v);
-            }
+            l.add_to_summary(&mut s);
         }
         s
     }
@@ -226,11 +207,12 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     }
     let (events, events_rx) = offload::<SimOutput>(64);
     let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
+    let rt = life.go_realtime(&args, "sim", 70, Some(0))?;
+    // After go_realtime: the DDS participant's threads inherit the sim's setting.
     let autopilot = match args.motor_path {
-        MotorPath::Mavlink => Some(StandInSocket::from_config(cfg).map_err(anyhow::Error::from)?),
+        MotorPath::Mavlink => Some(Autopilot::from_config(cfg)?),
         MotorPath::Shm => None,
     };
-    let rt = life.go_realtime(&args, "sim", 70, Some(0))?;
     let ctx = &rt.ctx;
     let mut node = SimNode {
         logic,

@@ -1,0 +1,299 @@
+//! The `incline-bridge` process body on PX4 ≥ 1.15 ([`run_dds_bridge`],
+//! `bridge.autopilot = "px4-dds"`), around the IO-free state machine
+//! `incline_bridge::dds::link::DdsBridge`:
+//! - controller → `MotorCommand` (`topics::MOTOR_COMMAND`) → ActuatorMotors (+
+//!   OffboardControlMode 10 Hz, VehicleCommand OFFBOARD/arm) → DDS (`rt/fmu/in/...`)
+//!   → Agent → PX4 (or the sim's DDS stand-in);
+//! - `rt/fmu/out/sensor_combined` → `ImuSample` (`--imu-topic`); vehicle_status,
+//!   acks, timesync → `LinkStatus` (`topics::LINK_STATUS`);
+//! - woken by motor commands (1 ms timeout): ActuatorMotors first, then the DDS
+//!   readers are drained;
+//! - times are CLOCK_MONOTONIC ns; the DDS clock is CLOCK_REALTIME
+//!   (`UXRCE_DDS_SYNCT = 1` with the Agent on this host), the offset taken once.
+//!
+//! Safety is the state machine's: ActuatorMotors only while PX4 reports OFFBOARD;
+//! PX4 leaving OFFBOARD or disarming on its own ends the engagement for good
+//! (`Failed`: nothing more is published); stale commands stop everything so PX4's
+//! own offboard-loss failsafe engages.
+
+use std::time::Duration;
+
+use incline_bridge::dds::link::{DdsBridge, DdsBridgeStats};
+use incline_bridge::dds::participant::{BridgeIo, DdsError};
+use incline_bridge::link::{BridgeParams, Sequence};
+use incline_runtime::ipc::{self, Context};
+use incline_runtime::msg::{Header, ImuSample, LinkStatus, MotorCommand};
+use incline_runtime::rt::monotonic_ns;
+use incline_runtime::stats::{HopLatency, HopSummary, LoopStats, LoopSummary};
+use serde::Serialize;
+
+use super::bridge::{BridgeOptions, WatchdogEvent};
+use super::mavlink_io::{unix_minus_monotonic_ns, write_atomically, SocketError};
+use incline_runtime::msg::topics;
+
+/// Longest sleep: the watchdog, OffboardControlMode and retry resolution, and the
+/// longest a received DDS sample waits before it is read.
+const WAIT: Duration = Duration::from_millis(1);
+const MAX_WATCHDOG_EVENTS: usize = 256;
+
+/// Set-up failures of the DDS bridge process.
+#[derive(Debug, thiserror::Error)]
+pub enum DdsNodeError {
+    #[error(transparent)]
+    Dds(#[from] DdsError),
+    #[error(transparent)]
+    Ipc(#[from] incline_runtime::ipc::IpcError),
+    #[error(transparent)]
+    Socket(#[from] SocketError),
+}
+
+/// Counters of the process around the state machine.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct DdsIoCounters {
+    pub samples_received: u64,
+    pub imu_published: u64,
+    pub status_published: u64,
+    pub publish_errors: u64,
+    /// DDS writes that failed.
+    pub write_errors: u64,
+}
+
+/// What the DDS bridge process writes to `--timing-out` at exit (the keys the
+/// launcher reads are shared with the MAVLink bridge's `BridgeReport`).
+#[derive(Clone, Debug, Serialize)]
+pub struct DdsBridgeReport {
+    pub process: &'static str,
+    pub autopilot: &'static str,
+    pub domain_id: u16,
+    pub actuator_motors_topic: String,
+    pub wall_time_s: f64,
+    /// Per motor command forwarded: publish − sample, DDS write returned − publish
+    /// (the shared-memory hop, the wake-up, the encoding and the rustdds write).
+    pub motor_command_to_dds_write_us: HopSummary,
+    /// The event loop woken by motor commands: lateness = wake − publish.
+    pub event_loop: LoopSummary,
+    /// DDS clock minus CLOCK_MONOTONIC, ns.
+    pub clock_offset_ns: Option<i64>,
+    #[serde(flatten)]
+    pub stats: DdsBridgeStats,
+    pub commands_missed: u64,
+    pub io: DdsIoCounters,
+    pub watchdog_events: Vec<WatchdogEvent>,
+    pub final_sequence: String,
+    /// 1 when the engagement ended in `Failed` (PX4 left OFFBOARD or disarmed on its
+    /// own; nothing was published after), else 0.
+    pub sequence_failed: u64,
+    pub link_lost: bool,
+}
+
+/// What LinkStatus reports that, when it changes, is published at once.
+fn status_key(b: &DdsBridge) -> (bool, bool, bool, u8, u64) {
+    let v = b.view();
+    (
+        v.armed(),
+        v.offboard(),
+        b.link_lost(),
+        v.status.map_or(0, |s| s.nav_state),
+        b.stats().malformed,
+    )
+}
+
+/// LinkStatus of the DDS link: `last_heartbeat_ns` = the last vehicle_status,
+/// `custom_mode` = its `nav_state`, `timesync_rtt_ns` from timesync_status,
+/// `frames_*` = DDS samples.
+fn link_status(b: &DdsBridge, t_ns: u64, seq: u64, received: u64) -> LinkStatus {
+    let v = b.view();
+    LinkStatus {
+        header: Header {
+            sample_time_ns: v.last_status_ns.unwrap_or(0),
+            publish_time_ns: t_ns,
+            seq,
+        },
+        last_heartbeat_ns: v.last_status_ns.unwrap_or(0),
+        custom_mode: v.status.map_or(0, |s| u32::from(s.nav_state)),
+        armed: u8::from(v.armed()),
+        offboard: u8::from(v.offboard()),
+        link_lost: u8::from(b.link_lost()),
+        _pad: 0,
+        timesync_rtt_ns: v
+            .timesync
+            .map_or(0, |s| u64::from(s.round_trip_time) * 1000),
+        frames_dropped: b.stats().malformed,
+        frames_received: received,
+    }
+}
+
+/// Runs the DDS bridge process until `stop()` is true (checked at least every
+/// millisecond): see the module doc. `params.dds` must be validated (the config
+/// does). Errors are set-up and shared-memory failures; failed DDS writes are
+/// counted and the loop goes on.
+pub fn run_dds_bridge(
+    prefix: &str,
+    params: &BridgeParams,
+    opts: &BridgeOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<DdsBridgeReport, DdsNodeError> {
+    let start_ns = monotonic_ns();
+    let p = params.dds.clone();
+    let mut io = BridgeIo::new(&p)?;
+    let ctx = Context::with_name(prefix, "bridge")?;
+    let command_timeout = Duration::from_secs_f64(p.command_timeout_s);
+    let mut commands =
+        ctx.subscriber_for::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
+    let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
+    let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
+
+    let mut bridge = DdsBridge::new(p.clone());
+    bridge.set_clock_offset_ns(i64::try_from(unix_minus_monotonic_ns()).unwrap_or(i64::MAX));
+
+    let mut hop = HopLatency::new();
+    let mut event_loop = LoopStats::new(Duration::from_secs_f64(p.controller_period_s));
+    let mut counters = DdsIoCounters::default();
+    let mut watchdog_events = Vec::with_capacity(MAX_WATCHDOG_EVENTS);
+    let mut last_command_ns: Option<u64> = None;
+    let mut was_stale = false;
+    let mut was_link_lost = bridge.link_lost();
+    let mut last_sequence = bridge.sequence();
+    let mut last_status_ns = 0u64;
+    let mut last_status_key = None;
+    let mut status_seq = 0u64;
+    let status_period_ns = u64::try_from(opts.status_period.as_nanos()).unwrap_or(u64::MAX);
+
+    if let Some(path) = &opts.ready_file {
+        let ready = serde_json::json!({
+            "pid": std::process::id(),
+            "local_addr": format!("dds domain {}", p.domain_id),
+        });
+        write_atomically(path, &ready.to_string())?;
+    }
+    if opts.log_events {
+        eprintln!(
+            "incline-bridge: uXRCE-DDS (PX4 {:?}) on domain {}{}: {}",
+            p.px4_release,
+            p.domain_id,
+            if p.loopback_only { ", loopback" } else { "" },
+            io.topics.actuator_motors
+        );
+    }
+
+    while !stop() {
+        // 1. Sleep until a command arrives or the timeout.
+        ipc::wait_any(&mut [&mut commands], WAIT)?;
+        let woke_ns = monotonic_ns();
+
+        // 2. The newest command, then ActuatorMotors first.
+        let command = commands.take_new()?.map(|f| f.msg);
+        if let Some(cmd) = &command {
+            bridge.on_motor_command(woke_ns, cmd);
+            event_loop.record_event(cmd.header.publish_time_ns, woke_ns);
+            last_command_ns = Some(woke_ns);
+        }
+        let motors_before = bridge.stats().motors_sent;
+        let tick_ns = monotonic_ns();
+        io.publish(bridge.tick(tick_ns));
+        let sent_ns = monotonic_ns();
+        if let Some(cmd) = &command {
+            if bridge.stats().motors_sent > motors_before {
+                hop.record(&cmd.header, sent_ns);
+            }
+        }
+
+        // 3. What PX4 published (vehicle_status, sensor_combined, acks, ...).
+        let rx_ns = monotonic_ns();
+        counters.samples_received += io.poll(rx_ns, &mut bridge, |imu| match imu_out.publish(imu) {
+            Ok(_) => counters.imu_published += 1,
+            Err(_) => counters.publish_errors += 1,
+        }) as u64;
+        let now_ns = monotonic_ns();
+
+        // 4. Link status, watchdog and sequence bookkeeping.
+        let key = status_key(&bridge);
+        if last_status_key != Some(key) || now_ns.saturating_sub(last_status_ns) >= status_period_ns
+        {
+            status_seq += 1;
+            let st = link_status(&bridge, now_ns, status_seq, counters.samples_received);
+            match status_out.publish(st) {
+                Ok(_) => counters.status_published += 1,
+                Err(_) => counters.publish_errors += 1,
+            }
+            last_status_key = Some(key);
+            last_status_ns = now_ns;
+        }
+        let stale = bridge.commands_stale();
+        if stale && !was_stale {
+            let stale_since_ns = now_ns;
+            let last = last_command_ns.unwrap_or(stale_since_ns);
+            let ev = WatchdogEvent {
+                stale_at_ns: stale_since_ns,
+                last_command_ns: last,
+                after_last_command_ms: stale_since_ns.saturating_sub(last) as f64 * 1e-6,
+            };
+            if watchdog_events.len() < MAX_WATCHDOG_EVENTS {
+                watchdog_events.push(ev);
+            }
+            if opts.log_events {
+                eprintln!(
+                    "incline-bridge: motor commands stale {:.1} ms after the last one: not forwarding ({:?})",
+                    ev.after_last_command_ms, p.command_failsafe
+                );
+            }
+        } else if !stale && was_stale && opts.log_events {
+            eprintln!("incline-bridge: motor commands fresh again");
+        }
+        was_stale = stale;
+        let link_lost = bridge.link_lost();
+        if link_lost != was_link_lost && opts.log_events {
+            eprintln!(
+                "incline-bridge: autopilot link {}",
+                if link_lost {
+                    "lost (no vehicle_status)"
+                } else {
+                    "up"
+                }
+            );
+        }
+        was_link_lost = link_lost;
+        let seq = bridge.sequence();
+        if std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence) {
+            if opts.log_events {
+                eprintln!("incline-bridge: sequence {}", sequence_name(&seq));
+            }
+            last_sequence = seq;
+        }
+        if command.is_some() {
+            event_loop.record_compute_ns(now_ns.saturating_sub(woke_ns));
+        }
+    }
+
+    counters.write_errors = io.write_errors;
+    Ok(DdsBridgeReport {
+        process: "bridge",
+        autopilot: "px4-dds",
+        domain_id: p.domain_id,
+        actuator_motors_topic: io.topics.actuator_motors.clone(),
+        wall_time_s: monotonic_ns().saturating_sub(start_ns) as f64 * 1e-9,
+        motor_command_to_dds_write_us: hop.summary(),
+        event_loop: event_loop.summary(),
+        clock_offset_ns: bridge.clock_offset_ns(),
+        stats: bridge.stats(),
+        commands_missed: commands.missed(),
+        io: counters,
+        watchdog_events,
+        final_sequence: sequence_name(&bridge.sequence()),
+        sequence_failed: u64::from(matches!(bridge.sequence(), Sequence::Failed(_))),
+        link_lost: bridge.link_lost(),
+    })
+}
+
+/// The sequence as the logs and the report name it (as the MAVLink bridge's).
+pub fn sequence_name(seq: &Sequence) -> String {
+    match seq {
+        Sequence::Idle => "idle".into(),
+        Sequence::Streaming { .. } => "streaming OffboardControlMode before OFFBOARD".into(),
+        Sequence::RequestingOffboard { .. } => "requesting OFFBOARD".into(),
+        Sequence::Arming { .. } => "arming".into(),
+        Sequence::Active { .. } => "active (armed, OFFBOARD)".into(),
+        Sequence::Disarming { .. } => "disarming".into(),
+        Sequence::Failed(why) => format!("failed: {why:?}"),
+    }
+}
