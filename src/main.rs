@@ -122,6 +122,10 @@ enum Command {
         /// (sim.autopilot_url, bridge.autopilot_url) moves to a free port.
         #[arg(long, value_name = "NAME")]
         instance: Option<String>,
+        /// The bridge's protocol on the MAVLink motor path: px4-mavlink (PX4 ≤ 1.13)
+        /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
+        #[arg(long, value_parser = incline::launch::parse_autopilot)]
+        autopilot: Option<incline_bridge::link::AutopilotProtocol>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -194,6 +198,7 @@ fn main() -> ExitCode {
             motor_path,
             restart,
             instance,
+            autopilot,
         } => load(&cfg).map(|mut c| {
             if let Some(name) = &instance {
                 match incline::launch::move_to_free_ports(&mut c) {
@@ -214,6 +219,7 @@ fn main() -> ExitCode {
                 record,
                 motor_path,
                 restart,
+                autopilot,
             };
             incline::launch::main(&c, &opts)
         }),
