@@ -8,11 +8,13 @@
 //! - [`nodes`]: the process bodies of `incline up` and their shared lifecycle;
 //! - [`launch`]: `incline up`, the launcher and supervisor;
 //! - [`recording`]: MCAP writer, the sim recorder, the shared-memory tap;
+//! - [`live`]: `--live`, the Foxglove WebSocket view of a run;
 //! - [`tools`]: `plot`, `montecarlo`, `bench`.
 
 pub mod closed_loop;
 pub mod config;
 pub mod launch;
+pub mod live;
 pub mod nodes;
 pub mod recording;
 pub mod referee;

@@ -4,7 +4,8 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use incline::closed_loop;
 use incline::config::{Config, ConfigError};
-use incline::recording::{Recorder, SimRecorder};
+use incline::live::{Channels, LiveSink};
+use incline::recording::{scene_geometry, Recorder, SimRecorder};
 use incline::report::{Analysis, Report};
 use incline_controller::Scenario;
 use std::path::PathBuf;
@@ -53,6 +54,8 @@ enum Command {
         /// Record every topic into this MCAP file (opens in Foxglove; `incline plot` draws it).
         #[arg(long, value_name = "FILE.mcap")]
         record: Option<PathBuf>,
+        #[command(flatten)]
+        live: incline::live::LiveArgs,
     },
     /// Draw the paper's Fig. 3 panels (and a timing panel) from an MCAP recording.
     Plot {
@@ -118,6 +121,8 @@ enum Command {
         /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
+        #[command(flatten)]
+        live: incline::live::LiveArgs,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -151,7 +156,8 @@ fn main() -> ExitCode {
             scenario,
             report,
             record,
-        } => load(&cfg).map(|c| cmd_sim(&c, scenario, report, record)),
+            live,
+        } => load(&cfg).map(|c| cmd_sim(&c, scenario, report, record, live.live)),
         Command::Plot {
             input,
             output,
@@ -189,6 +195,7 @@ fn main() -> ExitCode {
             record,
             motor_path,
             restart,
+            live,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::UpOptions {
                 scenario,
@@ -198,6 +205,7 @@ fn main() -> ExitCode {
                 record,
                 motor_path,
                 restart,
+                live: live.live,
             };
             incline::launch::main(&c, &opts)
         }),
@@ -315,17 +323,40 @@ fn cmd_sim(
     scenario: Scenario,
     report_path: Option<PathBuf>,
     record_path: Option<PathBuf>,
+    live_addr: Option<String>,
 ) -> anyhow::Result<ExitCode> {
-    let r = match &record_path {
-        None => closed_loop::run(cfg, scenario, |_| {})?,
-        Some(p) => {
-            let mut rec = SimRecorder::new(Recorder::create(p)?, cfg)?;
-            let r = closed_loop::run(cfg, scenario, |s| rec.observe(s))?;
-            rec.finish()
-                .with_context(|| format!("writing recording {}", p.display()))?;
-            r
+    let live = live_addr
+        .as_deref()
+        .map(|a| incline::live::start("incline sim", a))
+        .transpose()?;
+    let r = if record_path.is_none() && live.is_none() {
+        closed_loop::run(cfg, scenario, |_| {})?
+    } else {
+        let file = match &record_path {
+            Some(p) => Some(Recorder::create(p)?.with_scene(scene_geometry(cfg)?)?),
+            None => None,
+        };
+        let sink = match &live {
+            Some(l) => Some(LiveSink::new(l.clone(), cfg, Channels::Sim, None)?),
+            None => None,
+        };
+        let mut rec = SimRecorder::new((file, sink), cfg)?;
+        if live.is_some() {
+            rec = rec.real_time();
         }
+        let r = closed_loop::run(cfg, scenario, |s| rec.observe(s))?;
+        rec.finish().with_context(|| match &record_path {
+            Some(p) => format!("writing recording {}", p.display()),
+            None => "live view".to_string(),
+        })?;
+        r
     };
+    if let (Some(l), Some(addr)) = (live, &live_addr) {
+        println!(
+            "incline sim: live view {}",
+            incline::live::stop(l, addr).summary_line()
+        );
+    }
     print_report(&r);
     if let Some(p) = report_path {
         std::fs::write(&p, serde_json::to_string_pretty(&r)? + "\n")

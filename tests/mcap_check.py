@@ -116,6 +116,7 @@ def main(path, profile):
     expected = PROFILES[profile]
     failures = []
     stats = {}
+    other = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -130,6 +131,10 @@ def main(path, profile):
         if profile == "up" and origin == 0:
             failures.append("metadata incline.params has no mission start (time_origin_ns)")
         for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != "json":
+                # The 3D scene (Foxglove protobuf schemas): live/tests/mcap_check.py.
+                other[channel.topic] = other.get(channel.topic, 0) + 1
+                continue
             s = stats.setdefault(
                 channel.topic,
                 {"n": 0, "first": None, "last": None, "schema": schema, "channel": channel,
@@ -190,6 +195,8 @@ def main(path, profile):
             failures.append(f"{topic}: {rate:.2f} Hz, expected {nominal} Hz ± {TOLERANCE:.0%}")
     for topic in sorted(set(stats) - set(expected)):
         print(f"{topic:<16} (not checked) {stats[topic]['n']:>6}")
+    for topic in sorted(other):
+        print(f"{topic:<16} (not JSON, not checked here) {other[topic]:>6}")
     if failures:
         print("mcap_check: FAILED", file=sys.stderr)
         for f in failures:

@@ -7,7 +7,10 @@
 //! - supervises ([`supervisor`]) until the sim's `done`, Ctrl-C/SIGTERM,
 //!   `--duration` or a death; restarts the estimator/controller per [`restart_policy`];
 //! - stops everything, removes dead processes' shared memory, reads each summary and
-//!   prints and writes the report ([`report`]).
+//!   prints and writes the report ([`report`]);
+//! - `--record` and `--live` read the run through one passive shared-memory tap
+//!   ([`crate::recording::tap`]); the live server starts first (a bad address fails
+//!   before any process is spawned).
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
 //!   `INCLINE_UP_RT=off`, `INCLINE_UP_BASELINE_S`, `INCLINE_BIN_DIR`.
 
@@ -77,6 +80,9 @@ pub struct UpOptions {
     pub motor_path: Option<MotorPath>,
     /// The processes restarted when they die (`None`: [`restart_policy`]).
     pub restart: Option<RestartList>,
+    /// `--live`: serve the run to Foxglove over WebSocket on this address
+    /// ([`crate::live`]).
+    pub live: Option<String>,
 }
 
 /// The processes restarted when they die during the run, without `--restart`:
@@ -183,6 +189,24 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             swept.removed
         );
     }
+    // The live view first: its channels are advertised before the mission starts.
+    let live = match &opts.live {
+        Some(addr) => {
+            let server = crate::live::start("incline up", addr)?;
+            let sink = crate::live::LiveSink::new(
+                server.clone(),
+                cfg,
+                crate::live::Channels::Up,
+                Some(crate::live::monotonic_to_unix_ns()),
+            )?;
+            Some((server, addr.clone(), sink))
+        }
+        None => None,
+    };
+    let (live_server, live_sink) = match live {
+        Some((server, addr, sink)) => (Some((server, addr)), Some(sink)),
+        None => (None, None),
+    };
     let prefix = unique_prefix(RUN_TAG);
     let run_dir = std::env::temp_dir().join(RUN_TAG).join(&prefix);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
@@ -365,18 +389,22 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         }
     }
 
-    // Run (the recorder subscribes first, so it sees the whole mission).
-    let recorder = match &opts.record {
-        Some(p) if end.is_none() => Some(crate::recording::tap::spawn(
+    // Run (the recorder and the live view subscribe first, so they see the whole
+    // mission).
+    let recorder = if end.is_none() && (opts.record.is_some() || live_sink.is_some()) {
+        Some(crate::recording::tap::spawn_to(
             &prefix,
-            p,
+            opts.record.as_deref(),
+            live_sink,
             cfg,
             &crate::recording::tap::RecorderOptions {
                 priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
                 autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
             },
-        )?),
-        _ => None,
+        )?)
+    } else {
+        drop(live_sink);
+        None
     };
     if end.is_none() {
         let start_ns = monotonic_ns() + 50_000_000;
@@ -418,7 +446,10 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let recording = recorder
         .map(|r| r.finish())
         .transpose()
-        .context("writing the recording")?;
+        .context("writing the recording")?
+        .filter(|_| opts.record.is_some());
+    // Everything the tap took has reached the live server's queues.
+    let live_report = live_server.map(|(server, addr)| crate::live::stop(server, &addr));
     // Whatever dead processes left behind in shared memory.
     let _ = cleanup_stale(&prefix);
     let leftovers: Vec<String> = leftover_files(&prefix)
@@ -466,5 +497,6 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
     );
     report.recording = recording;
+    report.live = live_report;
     Ok(report)
 }

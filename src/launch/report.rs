@@ -114,6 +114,8 @@ pub struct UpReport {
     pub leftover_files: Vec<String>,
     /// `--record`: the file, per-topic samples written and missed.
     pub recording: Option<crate::recording::tap::RecordStats>,
+    /// `--live`: messages handed to the WebSocket clients and dropped, per channel.
+    pub live: Option<crate::live::LiveReport>,
 }
 
 /// What the report takes from the bridge's timing file (`BridgeReport`).
@@ -319,6 +321,7 @@ pub(super) fn build_report(
             .collect(),
         leftover_files: leftovers,
         recording: None,
+        live: None,
     }
 }
 
@@ -426,6 +429,9 @@ pub fn print_report(r: &UpReport) {
     }
     if let Some(rec) = &r.recording {
         println!("  recording {}", rec.summary_line());
+    }
+    if let Some(live) = &r.live {
+        println!("  live view {}", live.summary_line());
     }
     if !r.leftover_files.is_empty() {
         println!("  WARNING: leftover iceoryx2 files: {:?}", r.leftover_files);

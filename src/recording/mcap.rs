@@ -2,6 +2,8 @@
 //! channel (Foxglove, the `mcap` CLI and Python's `mcap` open it). `log_time` is when
 //! the recorder got the message, `publish_time` the header's publish time. It knows
 //! nothing of the simulation: the sim recorder and the shm tap both feed it.
+//! With [`Recorder::with_scene`] it also writes the 3D scene channels (`/tf`,
+//! `/scene/*`, `/phase/log`) in Foxglove's well-known protobuf schemas.
 
 use crate::config::Config;
 use nalgebra::Vector3;
@@ -11,6 +13,11 @@ use std::io::{BufWriter, Seek, Write};
 use std::path::Path;
 
 use super::schema::{to_json, Recordable};
+use super::sink::Sink;
+use incline_live::{
+    McapScene, SceneBuilder, SceneConfig, SceneGeometry, SceneMessage, VehiclePose,
+};
+use incline_runtime::msg::ControllerStatus;
 
 /// Why a recording could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -24,6 +31,8 @@ pub enum RecordError {
     },
     #[error("landing analysis: {0}")]
     Analysis(#[from] incline_controller::analysis::AnalysisError),
+    #[error(transparent)]
+    Live(#[from] incline_live::LiveError),
 }
 
 /// An MCAP file being written: one channel per topic, added on its first message.
@@ -32,6 +41,16 @@ pub struct Recorder<W: Write + Seek> {
     /// (topic, channel id, next sequence number); a handful of topics: linear search.
     channels: Vec<(&'static str, u16, u32)>,
     buf: Vec<u8>,
+    scene: Option<Scene>,
+    /// Messages written, scene messages included.
+    messages: u64,
+}
+
+/// The scene channels of a recording and the builder that feeds them.
+struct Scene {
+    channels: McapScene,
+    builder: SceneBuilder,
+    out: Vec<SceneMessage>,
 }
 
 impl<W: Write + Seek> std::fmt::Debug for Recorder<W> {
@@ -64,7 +83,34 @@ impl<W: Write + Seek> Recorder<W> {
             writer: opts.create(w)?,
             channels: Vec::with_capacity(16),
             buf: Vec::with_capacity(2048),
+            scene: None,
+            messages: 0,
         })
+    }
+
+    /// Adds the 3D scene channels of a run with this geometry; the scene is then
+    /// built from [`Sink::vehicle`] and [`Sink::status`].
+    pub fn with_scene(mut self, geometry: SceneGeometry) -> Result<Self, RecordError> {
+        self.scene = Some(Scene {
+            channels: McapScene::register(&mut self.writer)?,
+            builder: SceneBuilder::new(geometry, SceneConfig::default()),
+            out: Vec::with_capacity(16),
+        });
+        Ok(self)
+    }
+
+    /// Messages written so far (scene messages included).
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    fn write_scene(&mut self, log_time_ns: u64) -> Result<(), RecordError> {
+        if let Some(s) = &mut self.scene {
+            s.channels.write(&mut self.writer, log_time_ns, &s.out)?;
+            self.messages += s.out.len() as u64;
+            s.out.clear();
+        }
+        Ok(())
     }
 
     /// Writes `msg` on its default topic, received at `log_time_ns`.
@@ -102,6 +148,7 @@ impl<W: Write + Seek> Recorder<W> {
         };
         to_json(msg, &mut self.buf);
         self.writer.write_to_known_channel(&header, &self.buf)?;
+        self.messages += 1;
         Ok(())
     }
 
@@ -123,6 +170,43 @@ impl<W: Write + Seek> Recorder<W> {
         self.writer.finish()?;
         Ok(self.writer.into_inner())
     }
+}
+
+impl<W: Write + Seek> Sink for Recorder<W> {
+    fn put<T: Recordable + Copy + Send + 'static>(
+        &mut self,
+        topic: &'static str,
+        log_time_ns: u64,
+        msg: &T,
+    ) -> Result<(), RecordError> {
+        self.write_on(topic, log_time_ns, msg)
+    }
+    fn vehicle(&mut self, log_time_ns: u64, v: &VehiclePose) -> Result<(), RecordError> {
+        if let Some(s) = &mut self.scene {
+            s.builder.vehicle(v, &mut s.out);
+        }
+        self.write_scene(log_time_ns)
+    }
+    fn status(&mut self, log_time_ns: u64, st: &ControllerStatus) -> Result<(), RecordError> {
+        if let Some(s) = &mut self.scene {
+            s.builder.status(st, &mut s.out);
+        }
+        self.write_scene(log_time_ns)
+    }
+    fn metadata(&mut self, name: &str, entries: &[(&str, String)]) -> Result<(), RecordError> {
+        Recorder::metadata(self, name, entries)
+    }
+    fn close(self) -> Result<(), RecordError> {
+        let mut w = self.finish()?;
+        w.flush().map_err(mcap::McapError::Io)?;
+        Ok(())
+    }
+}
+
+/// The scene's fixed geometry of a run of `cfg` (its landing analysis).
+pub fn scene_geometry(cfg: &Config) -> Result<SceneGeometry, RecordError> {
+    let a = cfg.analysis()?;
+    Ok(SceneGeometry::new(&a, &cfg.vehicle, &cfg.tether))
 }
 
 /// Metadata record holding the vehicle and tether parameters of a recording.

@@ -1,11 +1,13 @@
-//! `incline up --record`: every shared-memory topic of a real run into MCAP, with
-//! the channels, schemas and metadata of `incline sim --record`:
+//! `incline up --record` and `--live`: every shared-memory topic of a real run into
+//! MCAP and/or the live view, with the channels, schemas and metadata of
+//! `incline sim --record`:
 //! - a passive listener inside the launcher: passive subscribers (no event
 //!   listener), so the processes' publishes cost what they cost without it;
 //! - the *tap* thread (low SCHED_FIFO, below every node) drains every topic each
 //!   [`TAP_PERIOD`] into a bounded queue; the *writer* thread encodes, derives the
 //!   plot's channels (`/truth/flat`, `/tether`, `/control`, `/phase`, `/reference`)
-//!   and writes the file;
+//!   and the 3D scene, and hands them to its [`Sink`]s (the file, the live view's
+//!   queues);
 //! - loss is counted per topic ([`TopicStats::missed`], gaps in sequence numbers);
 //! - log times are the samples' `sample_time_ns`; `time_origin_ns` is the mission start.
 
@@ -29,9 +31,12 @@ use incline_runtime::rt::RtConfig;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 use serde::Serialize;
 
-use super::mcap::{RecordError, Recorder, METADATA_NAME};
+use super::mcap::{scene_geometry, RecordError, Recorder, METADATA_NAME};
 use super::schema::{ControlSample, FlatState, PhaseChange, ReferenceSample, TetherSample};
+use super::sink::Sink;
 use crate::config::Config;
+use crate::live::LiveSink;
+use incline_live::VehiclePose;
 use incline_runtime::msg::topics;
 
 /// SCHED_FIFO priority of the tap thread: below the sim (70), estimator (75),
@@ -153,11 +158,14 @@ enum Sample {
     Status(ControllerStatus),
 }
 
+/// The channel of the autopilot's IMU (as the bridge relays it).
+pub const AUTOPILOT_IMU_CHANNEL: &str = "/autopilot/imu";
+
 /// MCAP channel of each tapped topic, in the tap's order.
 const CHANNELS: [&str; 8] = [
     "/mocap",
     "/imu",
-    "/autopilot/imu",
+    AUTOPILOT_IMU_CHANNEL,
     "/estimate",
     "/motor_command",
     "/truth",
@@ -227,6 +235,7 @@ struct WriterReport {
 /// A running recorder; [`RecorderHandle::finish`] ends it and returns the statistics.
 #[derive(Debug)]
 pub struct RecorderHandle {
+    /// Empty without a file (live view only).
     path: PathBuf,
     stop: Arc<AtomicBool>,
     origin_ns: Arc<AtomicU64>,
@@ -242,8 +251,23 @@ pub fn spawn(
     cfg: &Config,
     opts: &RecorderOptions,
 ) -> Result<RecorderHandle, RecorderError> {
+    spawn_to(prefix, Some(path), None, cfg, opts)
+}
+
+/// [`spawn`] into the file at `path` (with the 3D scene channels) and/or the live
+/// view `live`: one tap, one writer deriving each message once for both.
+pub fn spawn_to(
+    prefix: &str,
+    path: Option<&Path>,
+    live: Option<LiveSink>,
+    cfg: &Config,
+    opts: &RecorderOptions,
+) -> Result<RecorderHandle, RecorderError> {
     let derive = Derive::new(cfg)?;
-    let rec = Recorder::create(path)?;
+    let rec = match path {
+        Some(p) => Some(Recorder::create(p)?.with_scene(scene_geometry(cfg)?)?),
+        None => None,
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let origin_ns = Arc::new(AtomicU64::new(0));
     let (queue, samples) = offload::<Sample>(QUEUE_CAPACITY);
@@ -270,11 +294,11 @@ pub fn spawn(
         let (origin_ns, prefix) = (origin_ns.clone(), prefix.to_owned());
         std::thread::Builder::new()
             .name("recorder-write".into())
-            .spawn(move || write_loop(rec, samples, derive, &origin_ns, &prefix))
+            .spawn(move || write_loop((rec, live), samples, derive, &origin_ns, &prefix))
             .map_err(|e| RecorderError::Thread(e.to_string()))?
     };
     Ok(RecorderHandle {
-        path: path.to_path_buf(),
+        path: path.map(Path::to_path_buf).unwrap_or_default(),
         stop,
         origin_ns,
         tap: Some(tap),
@@ -301,7 +325,11 @@ impl RecorderHandle {
             .map(|(c, s)| (c.to_string(), s))
             .collect();
         Ok(RecordStats {
-            file_bytes: std::fs::metadata(&self.path).map_or(0, |m| m.len()),
+            file_bytes: if self.path.as_os_str().is_empty() {
+                0
+            } else {
+                std::fs::metadata(&self.path).map_or(0, |m| m.len())
+            },
             path: std::mem::take(&mut self.path),
             missed: topics.values().map(|s| s.missed).sum(),
             topics,
@@ -464,28 +492,29 @@ impl Derive {
         })
     }
 
-    /// Writes one sample and its derived channels; returns the messages written.
+    /// Writes one sample, its derived channels and its part of the 3D scene.
     fn write(
         &mut self,
-        rec: &mut Recorder<BufWriter<File>>,
+        rec: &mut impl Sink,
         sample: &Sample,
         origin_ns: u64,
-    ) -> Result<u64, RecordError> {
-        let mut n = 1;
+    ) -> Result<(), RecordError> {
         match sample {
-            Sample::Mocap(m) => rec.write(m.header.sample_time_ns, m)?,
-            Sample::Imu(m) => rec.write(m.header.sample_time_ns, m)?,
-            Sample::AutopilotImu(m) => rec.write_on(CHANNELS[2], m.header.sample_time_ns, m)?,
-            Sample::Link(m) => rec.write(m.header.sample_time_ns, m)?,
+            Sample::Mocap(m) => rec.record(m.header.sample_time_ns, m)?,
+            Sample::Imu(m) => rec.record(m.header.sample_time_ns, m)?,
+            Sample::AutopilotImu(m) => rec.put(CHANNELS[2], m.header.sample_time_ns, m)?,
+            Sample::Link(m) => rec.record(m.header.sample_time_ns, m)?,
             Sample::Status(m) => {
                 let t = m.header.sample_time_ns;
-                rec.write(t, m)?;
+                rec.record(t, m)?;
+                // The scene's reference trail and phase log.
+                rec.status(t, m)?;
                 let tethered = m.tethered != 0;
                 self.nominal_tension_n = tethered.then_some(m.nominal_tension_n);
                 // The tethered controller's flat reference (in free flight the
                 // controller tracks a position path, not y_d).
                 if tethered {
-                    rec.write(
+                    rec.record(
                         t,
                         &ReferenceSample {
                             header: m.header,
@@ -497,16 +526,16 @@ impl Derive {
                             rate_body_radps: [0.0; 3],
                         },
                     )?;
-                    n += 1;
                 }
             }
             Sample::Estimate(m) => {
-                rec.write(m.header.sample_time_ns, m)?;
+                rec.record(m.header.sample_time_ns, m)?;
                 self.estimated_tension_n = Some(m.tension_n);
             }
             Sample::Truth(m) => {
                 let t = m.header.sample_time_ns;
-                rec.write(t, m)?;
+                rec.record(t, m)?;
+                rec.vehicle(t, &VehiclePose::from(m))?;
                 let [w, i, j, k] = m.quat_world_from_body;
                 let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, i, j, k));
                 let flat = FlatState::of(
@@ -518,7 +547,7 @@ impl Derive {
                     &self.world_from_anchor,
                     self.length_m,
                 );
-                rec.write(t, &flat)?;
+                rec.record(t, &flat)?;
                 // The estimate held since it arrived (the estimator runs at the IMU
                 // rate, the truth at the sim's tick rate).
                 let tether = TetherSample {
@@ -527,12 +556,11 @@ impl Derive {
                     nominal_n: self.nominal_tension_n,
                     estimated_n: self.estimated_tension_n,
                 };
-                rec.write(t, &tether)?;
-                n += 2;
+                rec.record(t, &tether)?;
             }
             Sample::Command(m) => {
                 let t = m.header.sample_time_ns;
-                rec.write(t, m)?;
+                rec.record(t, m)?;
                 let armed = m.armed != 0;
                 let f = m.rotor_speed_radps.map(|w| {
                     if armed {
@@ -551,8 +579,7 @@ impl Derive {
                     torque_body_nm: [wrench[1], wrench[2], wrench[3]],
                     rotor_force_n: f,
                 };
-                rec.write(t, &control)?;
-                n += 1;
+                rec.record(t, &control)?;
                 let at_origin = !self.phase_at_origin && origin_ns > 0 && t >= origin_ns;
                 if self.last_phase != Some(m.phase) || at_origin {
                     self.phase_at_origin |= at_origin;
@@ -563,27 +590,29 @@ impl Derive {
                             name: p.name(),
                             index: m.phase,
                         };
-                        rec.write(t, &change)?;
-                        n += 1;
+                        rec.record(t, &change)?;
                     }
                 }
             }
         }
-        Ok(n)
+        Ok(())
     }
 }
 
 fn write_loop(
-    mut rec: Recorder<BufWriter<File>>,
+    mut out: (Option<Recorder<BufWriter<File>>>, Option<LiveSink>),
     samples: OffloadReceiver<Sample>,
     mut derive: Derive,
     origin_ns: &AtomicU64,
     prefix: &str,
 ) -> Result<WriterReport, RecordError> {
-    let mut messages = 0u64;
+    let mut samples_in = 0u64;
     loop {
         match samples.recv_timeout(Duration::from_millis(100)) {
-            Ok(s) => messages += derive.write(&mut rec, &s, origin_ns.load(Ordering::Acquire))?,
+            Ok(s) => {
+                samples_in += 1;
+                derive.write(&mut out, &s, origin_ns.load(Ordering::Acquire))?;
+            }
             Err(Recv::Timeout) => {}
             // The tap has stopped and everything it queued is written.
             Err(Recv::Closed) => break,
@@ -597,9 +626,10 @@ fn write_loop(
     meta.push(("source", "incline up (shared memory)".to_string()));
     meta.push(("prefix", prefix.to_string()));
     let entries: Vec<(&str, String)> = meta.iter().map(|(k, v)| (*k, v.clone())).collect();
-    rec.metadata(METADATA_NAME, &entries)?;
-    let mut w = rec.finish()?;
-    std::io::Write::flush(&mut w).map_err(mcap::McapError::Io)?;
+    out.metadata(METADATA_NAME, &entries)?;
+    // Without a file: the samples handed to the live view.
+    let messages = out.0.as_ref().map_or(samples_in, Recorder::messages);
+    out.close()?;
     Ok(WriterReport {
         messages,
         cpu_s: thread_cpu_s(),

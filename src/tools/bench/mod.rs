@@ -359,6 +359,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         record: None,
         motor_path: None,
         restart: None,
+        live: None,
     };
     println!(
         "incline bench: {:.0} s of tethered hover through the real-time stack{}",

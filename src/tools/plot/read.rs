@@ -53,6 +53,10 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, PlotError> {
     let mut raw: Vec<(u64, String, Value)> = Vec::new();
     for m in mcap::MessageStream::new(bytes)? {
         let m = m?;
+        // The 3D scene channels (protobuf) are not plotted.
+        if m.channel.message_encoding != "json" {
+            continue;
+        }
         let topic = m.channel.topic.clone();
         let v: Value = serde_json::from_slice(&m.data).map_err(|source| PlotError::Json {
             topic: topic.clone(),
