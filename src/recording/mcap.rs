@@ -243,6 +243,53 @@ mod tests {
     }
 
     #[test]
+    fn scene_channels_are_foxglove_protobuf_and_counted() {
+        let cfg = Config::default();
+        let mut rec = Recorder::new(std::io::Cursor::new(Vec::new()))
+            .unwrap()
+            .with_scene(scene_geometry(&cfg).unwrap())
+            .unwrap();
+        for k in 0..100u64 {
+            let t = k * 2_000_000;
+            let v = VehiclePose {
+                sample_time_ns: t,
+                pos_world_m: [0.5, 0.0, 0.8],
+                quat_world_from_body: [1.0, 0.0, 0.0, 0.0],
+                tension_n: Some(3.0),
+            };
+            Sink::vehicle(&mut rec, t, &v).unwrap();
+            let s = ControllerStatus {
+                header: incline_runtime::msg::Header {
+                    sample_time_ns: t,
+                    ..Default::default()
+                },
+                q_rad: [0.5, 0.0],
+                phase: 2,
+                tethered: 1,
+                ..Default::default()
+            };
+            Sink::status(&mut rec, t, &s).unwrap();
+        }
+        let written = rec.messages();
+        let bytes = rec.finish().unwrap().into_inner();
+        let mut counts = BTreeMap::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            assert_eq!(m.channel.message_encoding, "protobuf");
+            let schema = m.channel.schema.as_ref().unwrap();
+            assert!(schema.name.starts_with("foxglove."), "{}", schema.name);
+            *counts.entry(m.channel.topic.clone()).or_insert(0u64) += 1;
+        }
+        // 0.2 s at 500 Hz: the moving parts at 50 Hz, the fixed ones once, one phase.
+        assert_eq!(counts["/tf"], 10);
+        assert_eq!(counts["/scene/tether"], 10);
+        assert_eq!(counts["/scene/reference"], 10);
+        assert_eq!(counts["/scene/slope"], 1);
+        assert_eq!(counts["/phase/log"], 1);
+        assert_eq!(written, counts.values().sum::<u64>());
+    }
+
+    #[test]
     fn recorder_writes_a_readable_mcap_with_one_channel_per_topic() {
         let mut rec = Recorder::new(std::io::Cursor::new(Vec::new())).unwrap();
         for k in 1..=3u64 {
