@@ -123,6 +123,10 @@ enum Command {
         restart: Option<incline::launch::RestartList>,
         #[command(flatten)]
         live: incline::live::LiveArgs,
+        /// The bridge's protocol on the MAVLink motor path: px4-mavlink (PX4 ≤ 1.13)
+        /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
+        #[arg(long, value_parser = incline::launch::parse_autopilot)]
+        autopilot: Option<incline_bridge::link::AutopilotProtocol>,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -196,6 +200,7 @@ fn main() -> ExitCode {
             motor_path,
             restart,
             live,
+            autopilot,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::UpOptions {
                 scenario,
@@ -206,6 +211,7 @@ fn main() -> ExitCode {
                 motor_path,
                 restart,
                 live: live.live,
+                autopilot,
             };
             incline::launch::main(&c, &opts)
         }),

@@ -360,6 +360,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         motor_path: None,
         restart: None,
         live: None,
+        autopilot: None,
     };
     println!(
         "incline bench: {:.0} s of tethered hover through the real-time stack{}",
