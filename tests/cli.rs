@@ -1,4 +1,4 @@
-//! The `incline` command line as a user runs it (SPEC §6).
+//! The `incline` command line as a user runs it (docs/design.md §6).
 
 use std::process::Command;
 

@@ -1,6 +1,6 @@
 //! incline's MAVLink motor bridge and the sim's PX4-style autopilot stand-in.
 //!
-//! Data flow (SPEC §5): controller → (MotorCommand, shm) → **bridge** → MAVLink 2 →
+//! Data flow (docs/design.md §5): controller → (MotorCommand, shm) → **bridge** → MAVLink 2 →
 //! autopilot (a real PX4 ≤ 1.13, or the sim's **stand-in**) → HIGHRES_IMU,
 //! HEARTBEAT → bridge → (ImuSample, LinkStatus, shm).
 //!

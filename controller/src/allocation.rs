@@ -1,4 +1,4 @@
-//! Control allocation for the quad-× layout (SPEC §4): `[f_R, τ] = A [f_1..f_4]`,
+//! Control allocation for the quad-× layout (docs/design.md §4): `[f_R, τ] = A [f_1..f_4]`,
 //! `w_i = sqrt(f_i / k_f)` clamped to [w_min, w_max]. On saturation thrust and
 //! roll/pitch are kept and yaw is given up first, then roll/pitch, then thrust.
 

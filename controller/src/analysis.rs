@@ -1,4 +1,4 @@
-//! Landing and takeoff conditions (paper Sec. III–IV, SPEC §3): the inclined-hovering
+//! Landing and takeoff conditions (paper Sec. III–IV, docs/design.md §3): the inclined-hovering
 //! configuration d̃ (eq. 12), the anchor placement (eq. 13), the flat output y* at
 //! touchdown, the tension and thrust of the inclined hover, the Cond.5 touchdown
 //! thrust bound (eq. 15, 16) and whether the free-flight method could land there (eq. 7).
@@ -16,7 +16,7 @@ pub enum AnalysisError {
     LinkTooShort(f64),
 }
 
-/// Everything SPEC §3 derives for a vehicle, slope, tether and landing point.
+/// Everything docs/design.md §3 derives for a vehicle, slope, tether and landing point.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LandingAnalysis {
     pub frames: SlopeFrames,

@@ -1,4 +1,4 @@
-//! Inner (attitude) loop on SO(3) (paper Sec. V-B, SPEC §4).
+//! Inner (attitude) loop on SO(3) (paper Sec. V-B, docs/design.md §4).
 //!
 //! `e_R = ½ vee(R*ᵀ R − Rᵀ R*)`, `e_ω = ω − Rᵀ R* ω_d`,
 //! `ω̇* = −k_R e_R − k_ω e_ω − [ω]× Rᵀ R* ω_d`, `τ = ω × J ω + J ω̇*`.

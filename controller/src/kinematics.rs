@@ -1,4 +1,4 @@
-//! Tether kinematics and the flatness map (paper Sec. II and V-A, SPEC §4).
+//! Tether kinematics and the flatness map (paper Sec. II and V-A, docs/design.md §4).
 //!
 //! `p_R = p_A + l R_A d_A(q)` with q = [φ, δ]; `ṗ_R = R_A J_q q̇`;
 //! `p̈_R = R_A (J_q q̈ + J̇_q q̇)`; nominal tension from the flat output (eq. 18).

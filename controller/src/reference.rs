@@ -1,4 +1,4 @@
-//! Reference generation (paper Sec. V-C, SPEC §4): a rest-to-rest spline of the flat
+//! Reference generation (paper Sec. V-C, docs/design.md §4): a rest-to-rest spline of the flat
 //! output y = [φ, δ, ϑ_A, ψ_R] whose derivatives up to the 4th vanish at both ends,
 //! and a feasibility check (tension, thrust, rotor limits) run before it flies.
 

@@ -1,5 +1,5 @@
 //! The physical model shared by the plant, the controller and the analysis: vehicle,
-//! slope and tether parameters (SPEC §2) and the frames built from them (SPEC §1).
+//! slope and tether parameters (docs/design.md §2) and the frames built from them (docs/design.md §1).
 //!
 //! Conventions: world z up, gravity `-g z_W`; body z points opposite to the thrust.
 
@@ -138,7 +138,7 @@ impl Default for TetherParams {
     }
 }
 
-/// Slope frame F_S and anchor frame F_A (SPEC §1).
+/// Slope frame F_S and anchor frame F_A (docs/design.md §1).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SlopeFrames {
     /// [x_S y_S z_S]: slope to world. x_S points downhill, z_S = n_S.

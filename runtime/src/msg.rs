@@ -1,4 +1,4 @@
-//! Every shared-memory message of incline, in one place (SPEC §5).
+//! Every shared-memory message of incline, in one place (docs/design.md §5).
 //!
 //! Each message is `#[repr(C)]`, `Copy`, fixed size and starts with a [`Header`]:
 //! the CLOCK_MONOTONIC time of the sensor sample it derives from, its own publish

@@ -470,7 +470,7 @@ impl EventLoop {
 /// Measures the machine's timer: a cyclictest-style thread with `cfg`'s priority,
 /// pinning, memory lock and dma-latency setting runs the same [`PeriodicLoop`] as the
 /// incline loops for `duration` and records the wake-up lateness. The baseline the
-/// loop timings are compared with (SPEC §6). With `priority: None` the probe runs on
+/// loop timings are compared with (docs/design.md §6). With `priority: None` the probe runs on
 /// the normal scheduler even when the caller is a FIFO thread. Pass `spin_us: 0` for
 /// what cyclictest measures (the kernel's wake-up lateness); with a spin the probe
 /// measures how well the spin hides it.

@@ -1,4 +1,4 @@
-//! Timing instrumentation of the incline loops and hops (SPEC §6 `timing` and
+//! Timing instrumentation of the incline loops and hops (docs/design.md §6 `timing` and
 //! `latency_us`): preallocated HdrHistograms that the real-time loops record into
 //! without allocating, serde summaries for the reports, and HdrHistogram interval
 //! logs written by a normal thread.
@@ -36,7 +36,7 @@ pub fn new_histogram() -> Histogram<u64> {
         .expect("constant histogram bounds are valid")
 }
 
-/// Percentiles of one latency, µs (SPEC §6: `p50`, `p99`, `p999`, `max`).
+/// Percentiles of one latency, µs (docs/design.md §6: `p50`, `p99`, `p999`, `max`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatencySummary {
     pub p50: f64,
@@ -65,7 +65,7 @@ impl LatencySummary {
     }
 }
 
-/// One loop's line of the timing table (SPEC §6 `timing`).
+/// One loop's line of the timing table (docs/design.md §6 `timing`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LoopSummary {
     /// Served ticks per second of wall time between the first and the last tick.
@@ -272,7 +272,7 @@ impl Latency {
     }
 }
 
-/// Per-hop latencies of one topic as seen by one consumer (SPEC §6 `latency_us`).
+/// Per-hop latencies of one topic as seen by one consumer (docs/design.md §6 `latency_us`).
 #[derive(Debug, Default)]
 pub struct HopLatency {
     /// publish − sample: processing time upstream of the hop.

@@ -128,12 +128,12 @@ fn loop_summary_reports_rate_lateness_compute_and_misses() {
         "compute_us",
         "deadline_misses",
     ] {
-        assert!(json.get(key).is_some(), "SPEC §6 key {key}");
+        assert!(json.get(key).is_some(), "docs/design.md §6 key {key}");
     }
     for key in ["p50", "p99", "p999", "max"] {
         assert!(
             json["wakeup_lateness_us"].get(key).is_some(),
-            "SPEC §6 key {key}"
+            "docs/design.md §6 key {key}"
         );
     }
 }

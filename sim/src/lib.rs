@@ -1,4 +1,4 @@
-//! The simulated plant of incline (SPEC §2): what replaces the hardware in tests.
+//! The simulated plant of incline (docs/design.md §2): what replaces the hardware in tests.
 //!
 //! [`plant`] integrates the tethered rigid body with rotors and slope contact;
 //! [`sensors`] turns its truth into motion capture and IMU samples with noise,

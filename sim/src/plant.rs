@@ -1,4 +1,4 @@
-//! The tethered quadrotor plant (SPEC §2): a rigid body with four lagged rotors, a
+//! The tethered quadrotor plant (docs/design.md §2): a rigid body with four lagged rotors, a
 //! unilateral stiff-damped tether, and lander contact with a slope plane with
 //! Coulomb friction (stick-slip through a tangential spring per foot).
 //!

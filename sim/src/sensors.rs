@@ -1,4 +1,4 @@
-//! Sensor models of the simulated plant (SPEC §2): motion capture and IMU.
+//! Sensor models of the simulated plant (docs/design.md §2): motion capture and IMU.
 //!
 //! Data flow: the plant calls [`Sensors::update`] at every physics step with the true
 //! state ([`SensorTruth`]); what becomes available at that instant comes back as a
@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 /// Frames that can be in flight (captured, not yet released) at once.
 pub const MOCAP_QUEUE_CAPACITY: usize = 32;
 
-/// Parameters of the motion capture and the IMU (defaults: SPEC §2 table).
+/// Parameters of the motion capture and the IMU (defaults: docs/design.md §2 table).
 ///
 /// Noise densities are continuous-time; the discrete standard deviation at a rate f
 /// is `density · sqrt(f)`.
