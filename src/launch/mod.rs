@@ -12,7 +12,10 @@
 //! - supervises ([`supervisor`]) until the sim's `done`, Ctrl-C/SIGTERM,
 //!   `--duration` or a death; restarts the estimator/controller per [`restart_policy`];
 //! - stops everything, removes dead processes' shared memory, reads each summary and
-//!   prints and writes the report ([`report`]).
+//!   prints and writes the report ([`report`]);
+//! - `--record` and `--live` read the run through one passive shared-memory tap
+//!   ([`crate::recording::tap`]); the live server starts first (a bad address fails
+//!   before any process is spawned);
 //! - `--autopilot px4-dds`: the bridge speaks uXRCE-DDS to the sim's DDS stand-in,
 //!   on a private domain derived from the run (loopback only), so runs don't mix;
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
@@ -86,6 +89,9 @@ pub struct UpOptions {
     pub motor_path: Option<MotorPath>,
     /// The processes restarted when they die (`None`: [`restart_policy`]).
     pub restart: Option<RestartList>,
+    /// `--live`: serve the run to Foxglove over WebSocket on this address
+    /// ([`crate::live`]).
+    pub live: Option<String>,
     /// The bridge's protocol (`None`: the config's `bridge.autopilot`).
     pub autopilot: Option<AutopilotProtocol>,
 }
@@ -233,6 +239,24 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let prefix = private.prefix.clone();
     let iox_root = private.iox_root.clone();
     let run_dir = private.dir.path().to_path_buf();
+    // The live view first: its channels are advertised before the mission starts.
+    let live = match &opts.live {
+        Some(addr) => {
+            let server = crate::live::start("incline up", addr)?;
+            let sink = crate::live::LiveSink::new(
+                server.clone(),
+                cfg,
+                crate::live::Channels::Up,
+                Some(crate::live::monotonic_to_unix_ns()),
+            )?;
+            Some((server, addr.clone(), sink))
+        }
+        None => None,
+    };
+    let (live_server, live_sink) = match live {
+        Some((server, addr, sink)) => (Some((server, addr)), Some(sink)),
+        None => (None, None),
+    };
     let config_path = run_dir.join("config.toml");
     let path = opts.motor_path.unwrap_or_else(motor_path);
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
@@ -428,18 +452,22 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         }
     }
 
-    // Run (the recorder subscribes first, so it sees the whole mission).
-    let recorder = match &opts.record {
-        Some(p) if end.is_none() => Some(crate::recording::tap::spawn(
+    // Run (the recorder and the live view subscribe first, so they see the whole
+    // mission).
+    let recorder = if end.is_none() && (opts.record.is_some() || live_sink.is_some()) {
+        Some(crate::recording::tap::spawn_to(
             &prefix,
-            p,
+            opts.record.as_deref(),
+            live_sink,
             cfg,
             &crate::recording::tap::RecorderOptions {
                 priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
                 autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
             },
-        )?),
-        _ => None,
+        )?)
+    } else {
+        drop(live_sink);
+        None
     };
     if end.is_none() {
         let start_ns = monotonic_ns() + 50_000_000;
@@ -481,7 +509,10 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let recording = recorder
         .map(|r| r.finish())
         .transpose()
-        .context("writing the recording")?;
+        .context("writing the recording")?
+        .filter(|_| opts.record.is_some());
+    // Everything the tap took has reached the live server's queues.
+    let live_report = live_server.map(|(server, addr)| crate::live::stop(server, &addr));
     // Whatever dead processes left behind in shared memory.
     let _ = cleanup_stale_in(&iox_root, &prefix);
     let leftovers: Vec<String> = leftover_files_in(&iox_root, &prefix)
@@ -526,6 +557,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
     );
     report.recording = recording;
+    report.live = live_report;
     Ok(report)
 }
 
