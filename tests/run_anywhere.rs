@@ -70,6 +70,8 @@ fn public_bin_dir() -> PathBuf {
 fn root_landing(tag: &str) {
     let report = report_path(tag);
     let mut up = Launcher::start(&[
+        "--instance",
+        tag,
         "--scenario",
         "landing",
         "--report",
@@ -98,7 +100,7 @@ fn an_ordinary_user_lands_after_root_and_root_after_the_user() {
     let report = std::env::temp_dir().join(format!("incline-ra-user-{}.json", std::process::id()));
     let _ = std::fs::remove_file(&report);
     let cmd = format!(
-        "cd /tmp && INCLINE_BIN_DIR={b} {b}/incline up --scenario landing --report {r}",
+        "cd /tmp && INCLINE_BIN_DIR={b} {b}/incline up --instance user --scenario landing --report {r}",
         b = bins.display(),
         r = report.display()
     );
@@ -227,7 +229,8 @@ fn a_taken_port_is_named_by_its_key_and_exits_2() {
 fn a_launcher_killed_with_minus_9_is_swept_at_the_next_start() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("kill -9 sweep", 180);
-    let mut up = Launcher::start(&["--scenario", "landing"]);
+    // Free ports: other runs on the machine may hold the default one.
+    let mut up = Launcher::start(&["--instance", "killed", "--scenario", "landing"]);
     assert!(up.wait_for("started"), "never started");
     let (prefix, pids) = up.run_info();
     let run_dir = private_dir::runs_dir().unwrap().join(&prefix);
@@ -246,6 +249,8 @@ fn a_launcher_killed_with_minus_9_is_swept_at_the_next_start() {
     );
     let report = report_path("ra-after-kill");
     let mut next = Launcher::start(&[
+        "--instance",
+        "next",
         "--scenario",
         "landing",
         "--duration",
