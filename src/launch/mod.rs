@@ -599,12 +599,11 @@ impl PrivateRun {
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| tag.to_string());
         // iceoryx2's event sockets: root + prefix must stay within the unix socket limit.
-        let prefix =
-            if iox_root.as_os_str().len() + prefix.len() + 1 <= ipc::MAX_ROOT_AND_FILE_PREFIX {
-                prefix
-            } else {
-                format!("r{}", std::process::id())
-            };
+        let prefix = if iox_root.as_os_str().len() + prefix.len() < ipc::MAX_ROOT_AND_FILE_PREFIX {
+            prefix
+        } else {
+            format!("r{}", std::process::id())
+        };
         ipc::iox_file_prefix(&prefix)?;
         // The children inherit it; the launcher's own iceoryx2 users (the recorder)
         // find the root the same way.
