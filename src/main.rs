@@ -121,6 +121,10 @@ enum Command {
         /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
+        /// Run beside other `incline up`s: the autopilot stand-in's UDP port
+        /// (sim.autopilot_url, bridge.autopilot_url) moves to a free port.
+        #[arg(long, value_name = "NAME")]
+        instance: Option<String>,
         #[command(flatten)]
         live: incline::live::LiveArgs,
         /// The bridge's protocol on the MAVLink motor path: px4-mavlink (PX4 ≤ 1.13)
@@ -199,9 +203,21 @@ fn main() -> ExitCode {
             record,
             motor_path,
             restart,
+            instance,
             live,
             autopilot,
-        } => load(&cfg).map(|c| {
+        } => load(&cfg).map(|mut c| {
+            if let Some(name) = &instance {
+                match incline::launch::move_to_free_ports(&mut c) {
+                    Ok(changes) => {
+                        println!("incline up: instance {name}: {}", changes.join(", "))
+                    }
+                    Err(e) => {
+                        eprintln!("incline up: instance {name}: {e:#}");
+                        return Ok(ExitCode::from(2));
+                    }
+                }
+            }
             let opts = incline::launch::UpOptions {
                 scenario,
                 report,

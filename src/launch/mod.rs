@@ -1,7 +1,12 @@
 //! `incline up` (docs/design.md §6): the launcher of the real-time processes.
-//! - sweeps earlier runs' remains, writes the run's effective config, spawns the
-//!   nodes (each in its own process group) with a unique service prefix: `sim`,
-//!   `estimator`, `controller`, and on the MAVLink path `bridge`;
+//! - [`PrivateRun`]: sweeps dead earlier runs of this user, makes the run's private
+//!   directory (`private_dir::RunDir`, its iceoryx2 root inside, handed to every
+//!   child as `INCLINE_IPC_ROOT`), removed at the end;
+//! - [`check_addresses`]: every listening address of the config is free, or an error
+//!   naming the key and the address (exit 2); [`move_to_free_ports`] for `--instance`;
+//! - writes the run's effective config, spawns the nodes (each in its own process
+//!   group) with the run's service prefix: `sim`, `estimator`, `controller`, and on
+//!   the MAVLink path `bridge`;
 //! - waits for `ready`, measures the timer baseline meanwhile, waits (landing) for
 //!   the stand-in armed in OFFBOARD, then sends one `start` instant to all;
 //! - supervises ([`supervisor`]) until the sim's `done`, Ctrl-C/SIGTERM,
@@ -26,12 +31,13 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use incline_runtime::ipc::{cleanup_stale, cleanup_stale_runs, leftover_files, unique_prefix};
-use incline_runtime::rt::{self, monotonic_ns, timer_baseline, RtConfig};
+use incline_runtime::ipc::{self, cleanup_stale_in, leftover_files_in};
+use incline_runtime::private_dir::RunDir;
+use incline_runtime::rt::{self, monotonic_ns, timer_baseline_applied, RtApplied, RtConfig};
 use incline_runtime::stats::LatencySummary;
 
 use crate::config::Config;
-use crate::nodes::summary::{NodeSummary, RtSummary};
+use crate::nodes::summary::NodeSummary;
 use crate::nodes::{mission_start_ns, MotorPath};
 use crate::report::Analysis;
 use incline_bridge::link::AutopilotProtocol;
@@ -41,8 +47,8 @@ use report::{build_report, print_report, BridgeTiming, RunFacts};
 pub use report::{Baseline, EstimatorFigures, Failure, Latencies, LoopTiming, UpReport};
 use supervisor::{spawn, spawn_bridge, End, Supervisor};
 
-/// Every run's service prefix starts with this.
-pub const RUN_TAG: &str = "incline-up";
+/// Every run's directory (and so its service prefix) starts with this.
+pub const RUN_TAG: &str = "up";
 /// The processes, in start order: (name, binary).
 pub const PROCESSES: [(&str, &str); 3] = [
     ("sim", "incline-sim"),
@@ -208,6 +214,10 @@ fn bin_dir() -> anyhow::Result<PathBuf> {
 
 /// Runs `incline up`, prints the outcome and the timing table, writes the report.
 pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
+    if let Err(e) = check_addresses(cfg) {
+        eprintln!("incline up: {e}");
+        return Ok(ExitCode::from(2));
+    }
     let report = run(cfg, opts)?;
     print_report(&report);
     if let Some(p) = &opts.report {
@@ -225,13 +235,10 @@ pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
 pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let wall = Instant::now();
     rt::termination_flag();
-    let swept = cleanup_stale_runs(RUN_TAG)?;
-    if swept.removed > 0 {
-        eprintln!(
-            "incline up: removed the remains of {} dead process(es) of earlier runs",
-            swept.removed
-        );
-    }
+    let private = PrivateRun::create(RUN_TAG)?;
+    let prefix = private.prefix.clone();
+    let iox_root = private.iox_root.clone();
+    let run_dir = private.dir.path().to_path_buf();
     // The live view first: its channels are advertised before the mission starts.
     let live = match &opts.live {
         Some(addr) => {
@@ -250,9 +257,6 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         Some((server, addr, sink)) => (Some((server, addr)), Some(sink)),
         None => (None, None),
     };
-    let prefix = unique_prefix(RUN_TAG);
-    let run_dir = std::env::temp_dir().join(RUN_TAG).join(&prefix);
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
     let path = opts.motor_path.unwrap_or_else(motor_path);
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
@@ -398,13 +402,14 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2.0);
     let mut baseline = LatencySummary::default();
+    let mut baseline_applied = RtApplied::default();
     if end.is_none() {
         println!(
             "incline up: all ready; timer baseline ({base_s} s at {:.0} Hz) ...",
             1.0 / cfg.sim.control_period_s
         );
         let probe = std::thread::spawn(move || {
-            timer_baseline(base_period, Duration::from_secs_f64(base_s), &base_cfg)
+            timer_baseline_applied(base_period, Duration::from_secs_f64(base_s), &base_cfg)
         });
         while end.is_none() && !probe.is_finished() {
             if !sup.poll(POLL) {
@@ -413,8 +418,15 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
                 end = Some(End::Interrupted);
             }
         }
-        baseline = probe.join().unwrap_or_default();
+        (baseline, baseline_applied) = probe.join().unwrap_or_default();
     }
+
+    // What the bridge runs with, from the kernel (it is a separate binary).
+    let bridge_rt = sup
+        .procs
+        .iter()
+        .find(|p| p.ready_file.is_some() && p.status.is_none())
+        .map(|p| applied_of_process(p.child.id()));
 
     // The mission must not start before the autopilot accepts the commands.
     if end.is_none() && path == MotorPath::Mavlink && opts.scenario.starts_flying() {
@@ -502,8 +514,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     // Everything the tap took has reached the live server's queues.
     let live_report = live_server.map(|(server, addr)| crate::live::stop(server, &addr));
     // Whatever dead processes left behind in shared memory.
-    let _ = cleanup_stale(&prefix);
-    let leftovers: Vec<String> = leftover_files(&prefix)
+    let _ = cleanup_stale_in(&iox_root, &prefix);
+    let leftovers: Vec<String> = leftover_files_in(&iox_root, &prefix)
         .unwrap_or_default()
         .iter()
         .map(|p| p.display().to_string())
@@ -519,21 +531,16 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .iter()
         .find(|p| p.ready_file.is_some())
         .and_then(|p| BridgeTiming::read(&p.summary_path));
-    let _ = std::fs::remove_dir_all(&run_dir);
+    if let Err(e) = private.remove() {
+        eprintln!("incline up: {e}");
+    }
 
     let analysis = Analysis::from(&cfg.analysis()?);
     let base = Baseline {
         wakeup_lateness_us: baseline,
         period_us: cfg.sim.control_period_s * 1e6,
         duration_s: base_s,
-        rt: RtSummary {
-            fifo_priority: base_cfg.priority,
-            cpu: base_cfg.cpu,
-            dma_latency_held: base_cfg.dma_latency_zero,
-            memory_locked: base_cfg.lock_memory,
-            spin_us: base_cfg.spin_us,
-            warnings: Vec::new(),
-        },
+        rt: baseline_applied,
     };
     let failures = std::mem::take(&mut sup.failures);
     let run = RunFacts {
@@ -544,6 +551,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,
         restarts: std::mem::take(&mut sup.restarts),
+        bridge_rt,
     };
     let mut report = build_report(
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
@@ -551,4 +559,306 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     report.recording = recording;
     report.live = live_report;
     Ok(report)
+}
+
+/// A run's private state: its directory under the user's runs directory
+/// (`private_dir::RunDir`, 0700, never a shared fixed path), the iceoryx2 root inside
+/// it and the service prefix (the directory's name). Shared by every launcher
+/// (`up`, `bench`, `fly`).
+#[derive(Debug)]
+pub struct PrivateRun {
+    pub dir: RunDir,
+    pub iox_root: PathBuf,
+    pub prefix: String,
+}
+
+impl PrivateRun {
+    /// Sweeps the dead runs of `tag` (a launcher killed with -9 leaves its directory
+    /// and shared memory; they go at the next start), creates the run's directory
+    /// and points this process and its future children at its iceoryx2 root
+    /// (`INCLINE_IPC_ROOT`). Call before the run's threads exist.
+    pub fn create(tag: &str) -> anyhow::Result<PrivateRun> {
+        match ipc::sweep_dead_runs(tag) {
+            Ok(swept) if !swept.is_empty() => eprintln!(
+                "incline: removed {} dead run(s) of earlier launchers: {}",
+                swept.len(),
+                swept
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            Ok(_) => {}
+            Err(e) => eprintln!("incline: sweeping earlier runs: {e}"),
+        }
+        let dir = RunDir::create(tag).context("creating the run directory")?;
+        let iox_root = dir.iox_root().context("creating the run's iceoryx2 root")?;
+        let prefix = dir
+            .path()
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| tag.to_string());
+        // iceoryx2's event sockets: root + prefix must stay within the unix socket limit.
+        let prefix = if iox_root.as_os_str().len() + prefix.len() < ipc::MAX_ROOT_AND_FILE_PREFIX {
+            prefix
+        } else {
+            format!("r{}", std::process::id())
+        };
+        ipc::iox_file_prefix(&prefix)?;
+        // The children inherit it; the launcher's own iceoryx2 users (the recorder)
+        // find the root the same way.
+        std::env::set_var(ipc::ROOT_ENV, &iox_root);
+        Ok(PrivateRun {
+            dir,
+            iox_root,
+            prefix,
+        })
+    }
+
+    /// Removes the run's directory; an error names what is left.
+    pub fn remove(self) -> anyhow::Result<()> {
+        let path = self.dir.path().to_path_buf();
+        drop(self.dir);
+        if path.exists() {
+            anyhow::bail!("the run directory {} was not removed", path.display());
+        }
+        Ok(())
+    }
+}
+
+/// A listening address of the config that something else holds.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AddressInUse {
+    pub key: &'static str,
+    pub url: String,
+    pub reason: String,
+}
+
+impl std::fmt::Display for AddressInUse {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: {} is already in use (another incline up? --instance NAME picks free ports): {}",
+            self.key, self.url, self.reason
+        )
+    }
+}
+
+impl std::error::Error for AddressInUse {}
+
+/// Every address of the config, by key.
+pub fn addresses(cfg: &Config) -> Vec<(&'static str, String)> {
+    vec![
+        ("sim.autopilot_url", cfg.sim.autopilot_url.clone()),
+        ("bridge.autopilot_url", cfg.bridge.autopilot_url.clone()),
+    ]
+}
+
+/// `udpin:` / `tcpin:` addresses: the ones a process of the run binds.
+fn listen_address(url: &str) -> Option<(&str, &str)> {
+    let (scheme, addr) = url.split_once(':')?;
+    matches!(scheme, "udpin" | "tcpin").then_some((scheme, addr))
+}
+
+/// Every listening address of the config is free (binds it for a moment).
+pub fn check_addresses(cfg: &Config) -> Result<(), AddressInUse> {
+    for (key, url) in addresses(cfg) {
+        let Some((scheme, addr)) = listen_address(&url) else {
+            continue;
+        };
+        let r = if scheme == "udpin" {
+            std::net::UdpSocket::bind(addr).map(drop)
+        } else {
+            std::net::TcpListener::bind(addr).map(drop)
+        };
+        if let Err(e) = r {
+            if e.kind() == std::io::ErrorKind::AddrInUse {
+                return Err(AddressInUse {
+                    key,
+                    url,
+                    reason: e.to_string(),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `--instance`: moves the stand-in's loopback UDP port (`sim.autopilot_url` and the
+/// bridge's `bridge.autopilot_url` that sends to it) to a free port. Returns the
+/// changes as `key: old -> new`.
+pub fn move_to_free_ports(c: &mut Config) -> anyhow::Result<Vec<String>> {
+    let Some(listen) = c
+        .sim
+        .autopilot_url
+        .strip_prefix("udpin:")
+        .map(str::to_owned)
+    else {
+        return Ok(Vec::new());
+    };
+    let host = listen
+        .rsplit_once(':')
+        .map_or("127.0.0.1", |(h, _)| h)
+        .to_owned();
+    let port = std::net::UdpSocket::bind((host.as_str(), 0))
+        .and_then(|s| s.local_addr())
+        .with_context(|| format!("sim.autopilot_url: no free UDP port on {host}"))?
+        .port();
+    let mut changes = Vec::new();
+    let new_listen = format!("udpin:{host}:{port}");
+    changes.push(format!(
+        "sim.autopilot_url: {} -> {new_listen}",
+        c.sim.autopilot_url
+    ));
+    let sends_to_it = c
+        .bridge
+        .autopilot_url
+        .strip_prefix("udpout:")
+        .is_some_and(|a| a == listen);
+    if sends_to_it {
+        let new_send = format!("udpout:{host}:{port}");
+        changes.push(format!(
+            "bridge.autopilot_url: {} -> {new_send}",
+            c.bridge.autopilot_url
+        ));
+        c.bridge.autopilot_url = new_send;
+    }
+    c.sim.autopilot_url = new_listen;
+    Ok(changes)
+}
+
+/// The real-time setting of another process's most urgent thread, from
+/// /proc/<pid>/task/*/stat (policy, priority, nice), `sched_getaffinity` and `VmLck`.
+/// Its dma-latency request is not visible from outside (`dma_latency_us: None`).
+pub fn applied_of_process(pid: u32) -> RtApplied {
+    let mut best: Option<(i32, i32, i32, u32)> = None; // (rt priority, policy, nice, tid)
+    if let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) {
+        for t in tasks.flatten() {
+            let Ok(tid) = t.file_name().to_string_lossy().parse::<u32>() else {
+                continue;
+            };
+            let Ok(stat) = std::fs::read_to_string(t.path().join("stat")) else {
+                continue;
+            };
+            // Fields after the command name "(...)": index 0 is field 3 (state).
+            let Some((_, rest)) = stat.rsplit_once(") ") else {
+                continue;
+            };
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let num = |i: usize| f.get(i).and_then(|x| x.parse::<i32>().ok()).unwrap_or(0);
+            let (nice, rt_prio, policy) = (num(16), num(37), num(38));
+            if best.is_none_or(|b| rt_prio > b.0) {
+                best = Some((rt_prio, policy, nice, tid));
+            }
+        }
+    }
+    let Some((priority, policy, nice, tid)) = best else {
+        return RtApplied {
+            policy: "unknown (process gone)".into(),
+            ..RtApplied::default()
+        };
+    };
+    let cpus = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .map(|l| parse_cpu_list(l.trim()))
+        })
+        .unwrap_or_default();
+    let locked_kb = std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmLck:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0);
+    // Linux policy numbers (sched.h).
+    const SCHED_FIFO: i32 = 1;
+    const SCHED_RR: i32 = 2;
+    let realtime = policy == SCHED_FIFO || policy == SCHED_RR;
+    RtApplied {
+        fifo_priority: realtime.then(|| u8::try_from(priority).ok()).flatten(),
+        cpu: (cpus.len() == 1).then(|| cpus[0]),
+        dma_latency_held: false,
+        memory_locked: locked_kb > 0,
+        spin_us: 0,
+        warnings: Vec::new(),
+        policy: match policy {
+            0 => "SCHED_OTHER",
+            SCHED_FIFO => "SCHED_FIFO",
+            SCHED_RR => "SCHED_RR",
+            3 => "SCHED_BATCH",
+            5 => "SCHED_IDLE",
+            _ => "other",
+        }
+        .into(),
+        priority: if realtime { priority } else { 0 },
+        nice,
+        cpus,
+        locked_kb,
+        dma_latency_us: None,
+    }
+}
+
+/// "0-2,5" → [0, 1, 2, 5] (the kernel's CPU list syntax).
+fn parse_cpu_list(s: &str) -> Vec<usize> {
+    let mut out = Vec::new();
+    for part in s.split(',').filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                    out.extend(a..=b);
+                }
+            }
+            None => out.extend(part.parse::<usize>().ok()),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_lists_parse_like_the_kernel_writes_them() {
+        assert_eq!(parse_cpu_list("0-2,5"), vec![0, 1, 2, 5]);
+        assert_eq!(parse_cpu_list("1"), vec![1]);
+        assert!(parse_cpu_list("").is_empty());
+    }
+
+    #[test]
+    fn this_process_reads_back_as_it_runs() {
+        let a = applied_of_process(std::process::id());
+        assert!(!a.cpus.is_empty(), "{a:?}");
+        assert!(
+            !a.policy.is_empty() && !a.policy.starts_with("unknown"),
+            "{a:?}"
+        );
+    }
+
+    #[test]
+    fn a_taken_listening_address_is_named_by_its_key() {
+        let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        let mut cfg = Config::default();
+        cfg.sim.autopilot_url = format!("udpin:127.0.0.1:{port}");
+        cfg.bridge.autopilot_url = format!("udpout:127.0.0.1:{port}");
+        let e = check_addresses(&cfg).unwrap_err();
+        assert_eq!(e.key, "sim.autopilot_url");
+        assert!(e.to_string().starts_with(&format!(
+            "sim.autopilot_url: udpin:127.0.0.1:{port} is already in use"
+        )));
+        let changes = move_to_free_ports(&mut cfg).unwrap();
+        assert_eq!(changes.len(), 2, "{changes:?}");
+        assert_ne!(cfg.sim.autopilot_url, format!("udpin:127.0.0.1:{port}"));
+        assert_eq!(
+            cfg.sim.autopilot_url.strip_prefix("udpin:"),
+            cfg.bridge.autopilot_url.strip_prefix("udpout:")
+        );
+        drop(held);
+        check_addresses(&cfg).unwrap();
+    }
 }

@@ -177,6 +177,8 @@ pub(super) struct RunFacts {
     pub(super) armed_after_s: Option<f64>,
     pub(super) control_period_s: f64,
     pub(super) restarts: BTreeMap<String, u64>,
+    /// The bridge's setting read from the kernel while it ran.
+    pub(super) bridge_rt: Option<RtSummary>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -210,6 +212,7 @@ pub(super) fn build_report(
         armed_after_s,
         control_period_s,
         restarts,
+        bridge_rt,
     } = run;
     let ratio = |x: f64, b: f64| if b > 0.0 { x / b } else { 0.0 };
     let mut timing: BTreeMap<String, LoopTiming> = summaries
@@ -230,11 +233,6 @@ pub(super) fn build_report(
         .collect();
     if let Some(b) = &bridge {
         let l = b.event_loop.wakeup_lateness_us;
-        let (fifo_priority, cpu) = if rt_off() {
-            (None, None)
-        } else {
-            (Some(BRIDGE_PRIORITY), Some(BRIDGE_CPU))
-        };
         timing.insert(
             BRIDGE.0.into(),
             LoopTiming {
@@ -242,14 +240,7 @@ pub(super) fn build_report(
                 period_us: control_period_s * 1e6,
                 ratio_p50: ratio(l.p50, baseline.wakeup_lateness_us.p50),
                 ratio_p99: ratio(l.p99, baseline.wakeup_lateness_us.p99),
-                rt: RtSummary {
-                    fifo_priority,
-                    cpu,
-                    dma_latency_held: fifo_priority.is_some(),
-                    memory_locked: false,
-                    spin_us: 0,
-                    warnings: Vec::new(),
-                },
+                rt: bridge_rt.clone().unwrap_or_default(),
             },
         );
     }
@@ -418,6 +409,11 @@ pub fn print_report(r: &UpReport) {
         b.rt.dma_latency_held,
         b.rt.spin_us
     );
+    println!("real-time setting in effect (read back from the kernel, not the request)");
+    for (name, t) in &r.timing {
+        println!("  {:<18} {}", name, applied_line(&t.rt));
+    }
+    println!("  {:<18} {}", "baseline", applied_line(&b.rt));
     println!("latency (µs)                          hop p50    p99   sample→here p50    p99");
     let l = &r.latency_us;
     let dds = r.autopilot == Some("px4-dds");
@@ -465,4 +461,36 @@ pub fn print_report(r: &UpReport) {
     if !r.leftover_files.is_empty() {
         println!("  WARNING: leftover iceoryx2 files: {:?}", r.leftover_files);
     }
+}
+
+/// One line of what a process ran with: policy and priority, nice, CPUs, locked
+/// memory, dma latency (all as the kernel reported them).
+pub fn applied_line(a: &RtSummary) -> String {
+    let cpus = if a.cpus.is_empty() {
+        "?".to_string()
+    } else if a.cpus.len() == 1 {
+        a.cpus[0].to_string()
+    } else {
+        format!("{} CPUs", a.cpus.len())
+    };
+    let dma = match a.dma_latency_us {
+        Some(us) => format!("{us} µs{}", if a.dma_latency_held { " (held)" } else { "" }),
+        None => "not held".into(),
+    };
+    let policy = if a.policy.is_empty() {
+        "unknown"
+    } else {
+        a.policy.as_str()
+    };
+    format!(
+        "{policy} prio {}, nice {}, CPU {cpus}, locked {} kB, dma latency {dma}{}",
+        a.priority,
+        a.nice,
+        a.locked_kb,
+        if a.warnings.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} refused)", a.warnings.len())
+        }
+    )
 }

@@ -338,7 +338,7 @@ impl Lifecycle {
     ) -> Result<Realtime, NodeError> {
         let rt_cfg = args.rt_config(default_priority, default_cpu);
         let report = rt_cfg.apply();
-        let summary = RtSummary::from(&report);
+        let summary = report.applied().clone();
         let ctx = Context::with_name(&args.prefix, name)?;
         Ok(Realtime {
             rt_cfg,

@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use incline_runtime::rt::RtReport;
 use incline_runtime::stats::{HopSummary, LatencySummary, LoopSummary};
 use serde::{Deserialize, Serialize};
 
@@ -16,29 +15,9 @@ pub use crate::report::{
     Touchdown as TouchdownRecord,
 };
 
-/// The real-time setting a loop actually ran with.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct RtSummary {
-    pub fifo_priority: Option<u8>,
-    pub cpu: Option<usize>,
-    pub dma_latency_held: bool,
-    pub memory_locked: bool,
-    pub spin_us: u32,
-    pub warnings: Vec<String>,
-}
-
-impl From<&RtReport> for RtSummary {
-    fn from(r: &RtReport) -> Self {
-        Self {
-            fifo_priority: r.fifo_priority,
-            cpu: r.cpu,
-            dma_latency_held: r.dma_latency_held,
-            memory_locked: r.memory_locked,
-            spin_us: r.requested.spin_us,
-            warnings: r.warnings.clone(),
-        }
-    }
-}
+/// The real-time setting a loop actually ran with, read back from the kernel
+/// (policy, priority, nice, CPUs, locked memory, dma latency; not the request).
+pub use incline_runtime::rt::RtApplied as RtSummary;
 
 /// The run's outcome, judged by the sim from the true plant state at every physics
 /// step (mission time: 0 at the end of the estimator warm-up).

@@ -146,6 +146,11 @@ pub fn assert_clean(prefix: &str, pids: &[(String, u32)]) {
     }
     let left = leftover_files(prefix).unwrap();
     assert!(left.is_empty(), "leftover iceoryx2 files: {left:?}");
+    // The run's private directory (its iceoryx2 root inside) is removed too.
+    let dir = incline_runtime::private_dir::runs_dir()
+        .unwrap()
+        .join(prefix);
+    assert!(!dir.exists(), "the run directory {} is left", dir.display());
 }
 
 /// The JSON report at `p` (removed after reading).
