@@ -47,6 +47,10 @@ pub struct SimSection {
     /// equal `bridge.dds`'s; `dds_clock_offset_ns` is set by the process
     /// (CLOCK_REALTIME − CLOCK_MONOTONIC: `UXRCE_DDS_SYNCT = 1`, Agent on this host).
     pub autopilot_dds: incline_bridge::dds::standin::DdsStandInParams,
+    /// A pilot's RC mode switch to POSCTL on the MAVLink stand-in at this mission
+    /// time, s (unset: none). For the takeover tests: PX4 leaves OFFBOARD and the
+    /// bridge must let go.
+    pub pilot_takeover_at_s: Option<f64>,
     pub physics: PhysicsParams,
     pub sensors: SensorParams,
 }
@@ -63,6 +67,7 @@ impl Default for SimSection {
             hook_capture_radius_m: 0.03,
             autopilot_url: "udpin:127.0.0.1:14580".into(),
             autopilot_dds: Default::default(),
+            pilot_takeover_at_s: None,
             physics: PhysicsParams::default(),
             sensors: SensorParams::default(),
         }
@@ -326,6 +331,9 @@ impl Config {
             0.5,
         )
         .map_err(|e| e.within("sim"))?;
+        if let Some(t) = self.sim.pilot_takeover_at_s {
+            check_range("pilot_takeover_at_s", t, 0.0, 3600.0).map_err(|e| e.within("sim"))?;
+        }
         // BridgeParams names its keys under `bridge.` itself (its own error type
         // until the bridge crate takes the runtime's ParamError).
         self.bridge

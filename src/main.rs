@@ -117,8 +117,9 @@ enum Command {
         /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].
         #[arg(long, value_enum)]
         motor_path: Option<incline::nodes::MotorPath>,
-        /// Processes restarted when they die: estimator, controller (comma-separated)
-        /// or none [default: $INCLINE_UP_RESTART or estimator,controller].
+        /// Processes restarted when they die: estimator, controller, bridge (comma-separated)
+        /// or none [default: $INCLINE_UP_RESTART or estimator,controller]; a restarted bridge
+        /// resumes only if the autopilot is still armed in OFFBOARD.
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
         /// Run beside other `incline up`s: the autopilot stand-in's UDP port

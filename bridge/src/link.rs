@@ -19,7 +19,15 @@
 //!   operator calls [`Bridge::operator_reset`] (`auto_reengage` is off by default and
 //!   only for the sim's restart test);
 //! - [`Bridge::kill`]: flight termination or forced disarm, resent until acknowledged;
-//!   setpoints stop at once.
+//!   setpoints stop at once;
+//! - hands-off (after an operator reset that followed a takeover or a kill, and in a
+//!   bridge restarted mid-flight, [`Bridge::resuming`]): the bridge never requests a
+//!   mode and never arms; it streams setpoints only while the autopilot's heartbeat
+//!   says armed in OFFBOARD and fresh commands ask for armed motors (the motors are
+//!   the companion's again only when someone else put the autopilot there). A
+//!   resuming bridge asks for a heartbeat at once (MAV_CMD_REQUEST_MESSAGE) and, when
+//!   the first one says not armed in OFFBOARD, stops for good
+//!   (`Failed(NotResumable)`).
 //!
 //! Peer check: only frames with the autopilot's system AND component id change state;
 //! others are counted and dropped. STATUSTEXT is queued for the process
@@ -129,10 +137,15 @@ pub struct BridgeParams {
     pub command_retry_s: f64,
     /// Sends of one command before the sequence fails (1..=100).
     pub command_attempts: u32,
-    /// Leave `Failed` by itself when fresh commands ask for armed motors again.
+    /// Leave `Failed(CommandsStaleBeyondOffboardLoss)` by itself when fresh commands
+    /// ask for armed motors again (never after a takeover, a kill or in hands-off).
     /// Default false (never); only the sim's controller-restart test sets it. Never on
-    /// a vehicle: it takes the motors back from a pilot.
+    /// a vehicle.
     pub auto_reengage: bool,
+    /// How the operator's `kill` stops the motors: `forced_disarm` (default;
+    /// PX4 1.13 ships flight termination disabled by CBRK_FLIGHTTERM) or
+    /// `flight_termination`.
+    pub kill_method: KillMethod,
     /// Forward mocap poses as ATT_POS_MOCAP.
     pub forward_mocap: bool,
     /// Rotor speed → throttle.
@@ -168,6 +181,7 @@ impl Default for BridgeParams {
             command_retry_s: 0.2,
             command_attempts: 5,
             auto_reengage: false,
+            kill_method: KillMethod::ForcedDisarm,
             forward_mocap: true,
             map: ThrottleMap::default(),
             dds: crate::dds::link::DdsBridgeParams::default(),
@@ -278,12 +292,31 @@ pub enum SequenceFailure {
     /// its failsafe may have engaged, and PX4 would hand the motors back with the
     /// next setpoint, so the bridge does not resume.
     CommandsStaleBeyondOffboardLoss,
+    /// A resuming bridge ([`Bridge::resuming`]) found the autopilot not armed in
+    /// OFFBOARD in its first heartbeat: it does not take the motors.
+    NotResumable { armed: bool, offboard: bool },
     /// [`Bridge::kill`] was called; `acknowledged` once the autopilot accepted it or
     /// reported itself disarmed.
     Killed {
         method: KillMethod,
         acknowledged: bool,
     },
+}
+
+impl SequenceFailure {
+    /// True when the motors were taken from the bridge (a takeover, stale commands
+    /// beyond the offboard-loss timeout, a refused resume) or killed: after an operator
+    /// reset the bridge is hands-off.
+    pub fn motors_were_taken(&self) -> bool {
+        matches!(
+            self,
+            SequenceFailure::AutopilotLeftOffboard
+                | SequenceFailure::AutopilotDisarmed
+                | SequenceFailure::CommandsStaleBeyondOffboardLoss
+                | SequenceFailure::NotResumable { .. }
+                | SequenceFailure::Killed { .. }
+        )
+    }
 }
 
 /// How [`Bridge::kill`] stops the motors.
@@ -393,6 +426,19 @@ pub struct BridgeStats {
     pub kill_commands_sent: u64,
     /// Times the autopilot took the motors (left OFFBOARD or disarmed by itself).
     pub takeovers: u64,
+    /// Operator resets applied (left `Failed`), and those ignored (not in `Failed`).
+    pub operator_resets: u64,
+    pub operator_resets_ignored: u64,
+    /// [`Bridge::kill`] calls.
+    pub kills: u64,
+    /// Hands-off: times the bridge found the autopilot armed in OFFBOARD and streamed
+    /// again (without asking for a mode or arming).
+    pub hands_off_engagements: u64,
+    /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent by a resuming bridge.
+    pub heartbeat_requests_sent: u64,
+    /// DO_SET_MODE(OFFBOARD) and COMPONENT_ARM_DISARM(arm) commands sent.
+    pub offboard_requests_sent: u64,
+    pub arm_requests_sent: u64,
     pub commands_sent: u64,
     pub acks_received: u64,
     pub imu_received: u64,
@@ -424,6 +470,13 @@ pub struct Bridge {
     seq: Sequence,
     /// Seen armed in OFFBOARD since the last reset (so a departure is a takeover).
     engaged: bool,
+    /// Never request a mode or arm; stream only while the autopilot is armed in
+    /// OFFBOARD (see the module doc).
+    hands_off: bool,
+    /// A resuming bridge before its first heartbeat: the decision is still open.
+    resume_pending: bool,
+    heartbeat_request_last_tx_ns: Option<u64>,
+    heartbeat_request_attempts: u32,
     disarm_started_ns: Option<u64>,
     kill_last_tx_ns: Option<u64>,
     kill_attempts: u32,
@@ -469,6 +522,10 @@ impl Bridge {
             link_lost: true,
             seq: Sequence::Idle,
             engaged: false,
+            hands_off: false,
+            resume_pending: false,
+            heartbeat_request_last_tx_ns: None,
+            heartbeat_request_attempts: 0,
             disarm_started_ns: None,
             kill_last_tx_ns: None,
             kill_attempts: 0,
@@ -503,8 +560,22 @@ impl Bridge {
         self
     }
 
+    /// A bridge started while the vehicle may be flying (restarted by the supervisor,
+    /// docs/design.md §5): hands-off from the start; it asks for a heartbeat at once and
+    /// sends no setpoint before one says armed in OFFBOARD; if the first says otherwise
+    /// it stops (`Failed(NotResumable)`).
+    pub fn resuming(mut self) -> Self {
+        self.hands_off = true;
+        self.resume_pending = true;
+        self
+    }
+
     pub fn params(&self) -> &BridgeParams {
         &self.p
+    }
+    /// True when the bridge never requests a mode or arms (see the module doc).
+    pub fn hands_off(&self) -> bool {
+        self.hands_off
     }
     pub fn sequence(&self) -> Sequence {
         self.seq
@@ -533,9 +604,14 @@ impl Bridge {
     pub fn status_texts(&self) -> impl Iterator<Item = &StatusText> {
         self.texts.iter()
     }
-    /// True when setpoints may be sent now (never in `Failed`).
+    /// True when setpoints may be sent now (never in `Failed`; hands-off: only in
+    /// `Active`).
     pub fn streaming_allowed(&self) -> bool {
-        !matches!(self.seq, Sequence::Failed(_))
+        match self.seq {
+            Sequence::Failed(_) => false,
+            Sequence::Active { .. } | Sequence::Disarming { .. } => true,
+            _ => !self.hands_off,
+        }
     }
     /// True while motor commands are stale (watchdog engaged).
     pub fn commands_stale(&self) -> bool {
@@ -556,18 +632,28 @@ impl Bridge {
         self.timesync_offset_ns
     }
     /// The operator's reset: leaves `Failed` (back to `Idle`, forgetting that the
-    /// autopilot was engaged). The only way out of `Failed`.
-    pub fn operator_reset(&mut self) {
-        if matches!(self.seq, Sequence::Failed(_)) {
-            self.seq = Sequence::Idle;
-            self.engaged = false;
-            self.kill_attempts = 0;
-            self.kill_last_tx_ns = None;
-        }
+    /// autopilot was engaged). The only way out of `Failed`. After a failure in which
+    /// the motors were taken ([`SequenceFailure::motors_were_taken`]) the bridge is
+    /// hands-off from then on: it takes the motors back only when the autopilot is
+    /// armed in OFFBOARD again, and never arms or requests a mode itself. Returns
+    /// false (and changes nothing) when the bridge was not in `Failed`.
+    pub fn operator_reset(&mut self) -> bool {
+        let Sequence::Failed(why) = self.seq else {
+            self.stats.operator_resets_ignored += 1;
+            return false;
+        };
+        self.stats.operator_resets += 1;
+        self.hands_off |= why.motors_were_taken();
+        self.resume_pending = false;
+        self.seq = Sequence::Idle;
+        self.engaged = false;
+        self.kill_attempts = 0;
+        self.kill_last_tx_ns = None;
+        true
     }
     /// Same as [`operator_reset`](Self::operator_reset).
     pub fn reset_sequence(&mut self) {
-        self.operator_reset();
+        let _ = self.operator_reset();
     }
 
     /// The abort's kill path: stop sending setpoints now and send `method` (resent
@@ -577,9 +663,11 @@ impl Bridge {
             method,
             acknowledged: false,
         });
+        self.stats.kills += 1;
         self.kill_attempts = 0;
         self.kill_last_tx_ns = None;
         self.cmd_pending = false;
+        self.resume_pending = false;
         let _ = t_ns;
     }
 
@@ -768,6 +856,16 @@ impl Bridge {
 
     fn on_heartbeat_state(&mut self, t_ns: u64) {
         let engaged_now = self.ap.armed && self.ap.offboard;
+        if std::mem::replace(&mut self.resume_pending, false)
+            && !engaged_now
+            && !matches!(self.seq, Sequence::Failed(_))
+        {
+            self.seq = Sequence::Failed(SequenceFailure::NotResumable {
+                armed: self.ap.armed,
+                offboard: self.ap.offboard,
+            });
+            return;
+        }
         if let Sequence::Failed(SequenceFailure::Killed {
             method,
             acknowledged: false,
@@ -996,6 +1094,7 @@ impl Bridge {
                 self.seq = Sequence::Failed(SequenceFailure::CommandsStaleBeyondOffboardLoss);
             }
         }
+        self.step_heartbeat_request(t_ns);
         self.step_sequence(t_ns, fresh);
         self.step_kill(t_ns);
         self.step_interval(t_ns);
@@ -1099,9 +1198,13 @@ impl Bridge {
         let confirmation = attempts.min(255) as u8;
         let msg = match self.seq {
             Sequence::RequestingOffboard { .. } => {
+                self.stats.offboard_requests_sent += 1;
                 codec::set_mode_command(sys, comp, Px4Mode::Offboard, confirmation)
             }
-            Sequence::Arming { .. } => codec::arm_command(sys, comp, true, confirmation),
+            Sequence::Arming { .. } => {
+                self.stats.arm_requests_sent += 1;
+                codec::arm_command(sys, comp, true, confirmation)
+            }
             Sequence::Disarming { .. } => codec::arm_command(sys, comp, false, confirmation),
             _ => return,
         };
@@ -1111,6 +1214,9 @@ impl Bridge {
     }
 
     fn step_sequence(&mut self, t_ns: u64, fresh: bool) {
+        if self.hands_off && self.step_hands_off(t_ns, fresh) {
+            return;
+        }
         if !self.p.auto_arm {
             return;
         }
@@ -1210,12 +1316,77 @@ impl Bridge {
                 }
             }
             Sequence::Failed(why) => {
-                let killed = matches!(why, SequenceFailure::Killed { .. });
-                if self.p.auto_reengage && !killed && fresh && wants_armed {
+                // Only the controller's own outage; never after a takeover or a kill.
+                let stale = why == SequenceFailure::CommandsStaleBeyondOffboardLoss;
+                if self.p.auto_reengage && stale && fresh && wants_armed {
                     self.seq = Sequence::Streaming { since_ns: t_ns };
                 }
             }
         }
+    }
+
+    /// The hands-off rule for `Idle` and `Failed` (true: handled; other stages, which
+    /// hands-off enters only through `Active`, go the normal way): streaming again
+    /// needs fresh commands asking for armed motors and a heartbeat, newer than the
+    /// link-loss timeout, saying armed in OFFBOARD. Nothing is ever requested.
+    fn step_hands_off(&mut self, t_ns: u64, fresh: bool) -> bool {
+        match self.seq {
+            Sequence::Idle => {
+                let ap = self.ap;
+                if fresh
+                    && self.wants_armed()
+                    && !self.resume_pending
+                    && !self.link_lost
+                    && ap.last_heartbeat_ns.is_some()
+                    && ap.armed
+                    && ap.offboard
+                {
+                    // No grace: the heartbeat already says engaged.
+                    self.seq = Sequence::Active {
+                        since_ns: t_ns.saturating_sub(STATE_GRACE_NS + 1),
+                    };
+                    self.engaged = true;
+                    self.stats.hands_off_engagements += 1;
+                }
+                true
+            }
+            Sequence::Failed(_)
+            | Sequence::Streaming { .. }
+            | Sequence::RequestingOffboard { .. }
+            | Sequence::Arming { .. } => {
+                if !matches!(self.seq, Sequence::Failed(_)) {
+                    self.seq = Sequence::Idle;
+                }
+                true
+            }
+            Sequence::Active { .. } | Sequence::Disarming { .. } => false,
+        }
+    }
+
+    /// A resuming bridge asks for a heartbeat (MAV_CMD_REQUEST_MESSAGE) until one
+    /// arrives, every `command_retry_s`.
+    fn step_heartbeat_request(&mut self, t_ns: u64) {
+        if !self.resume_pending {
+            return;
+        }
+        let retry = s_to_ns(self.p.command_retry_s);
+        if self
+            .heartbeat_request_last_tx_ns
+            .is_some_and(|l| t_ns.saturating_sub(l) < retry)
+        {
+            return;
+        }
+        let msg = codec::request_message_command(
+            self.p.autopilot_system_id,
+            self.p.autopilot_component_id,
+            codec::HEARTBEAT_ID,
+            self.heartbeat_request_attempts.min(255) as u8,
+        );
+        if self.push(t_ns, &msg) {
+            self.stats.heartbeat_requests_sent += 1;
+        }
+        self.heartbeat_request_attempts = self.heartbeat_request_attempts.saturating_add(1);
+        self.heartbeat_request_last_tx_ns = Some(t_ns);
     }
 
     fn set_attempt(&mut self, n: u32, t_ns: u64) {

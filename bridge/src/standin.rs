@@ -391,6 +391,22 @@ pub struct StandInStats {
     pub failsafes: u64,
     pub statustexts_sent: u64,
     pub auto_disarms: u64,
+    /// COMPONENT_ARM_DISARM(arm) and DO_SET_MODE(OFFBOARD) commands received.
+    pub arm_requests: u64,
+    pub offboard_requests: u64,
+    /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) received.
+    pub heartbeat_requests: u64,
+    /// Pilot mode switches ([`StandIn::pilot_set_mode`]).
+    pub pilot_mode_switches: u64,
+    /// After the last pilot switch out of OFFBOARD had been reported in a HEARTBEAT:
+    /// setpoints received, arm and OFFBOARD requests received.
+    pub setpoints_after_pilot_reported: u64,
+    pub arm_requests_after_pilot: u64,
+    pub offboard_requests_after_pilot: u64,
+    /// Longest interval between two setpoints received while armed in OFFBOARD, µs
+    /// (a companion's outage, e.g. a restarted bridge; PX4's failsafe engages at
+    /// COM_OF_LOSS_T).
+    pub max_setpoint_gap_us: u64,
 }
 
 /// The mavlink main loop period of PX4 (1.5 ms), ns.
@@ -443,6 +459,10 @@ pub struct StandIn {
     budget_bytes: f64,
     budget_t_ns: Option<u64>,
     pending_texts: Vec<(MavSeverity, String)>,
+    /// The pilot switched out of OFFBOARD at this time; `pilot_reported` once a
+    /// HEARTBEAT said so.
+    pilot_since_ns: Option<u64>,
+    pilot_reported: bool,
 }
 
 impl StandIn {
@@ -488,6 +508,8 @@ impl StandIn {
             budget_bytes: 0.0,
             budget_t_ns: None,
             pending_texts: Vec::new(),
+            pilot_since_ns: None,
+            pilot_reported: false,
             p: params,
         }
     }
@@ -518,6 +540,10 @@ impl StandIn {
     /// Last ATT_POS_MOCAP received: (time_usec, position NED m, quaternion NED/FRD).
     pub fn last_mocap(&self) -> Option<(u64, [f32; 3], [f32; 4])> {
         self.last_mocap
+    }
+    /// When the pilot switched out of OFFBOARD (cleared when they switch back), ns.
+    pub fn pilot_since_ns(&self) -> Option<u64> {
+        self.pilot_since_ns
     }
     /// HIGHRES_IMU interval in force, ns (0: every sample).
     pub fn imu_interval_ns(&self) -> u64 {
@@ -646,7 +672,14 @@ impl StandIn {
     }
 
     /// A mode switch by the pilot (RC): main_state and nav_state change at once.
-    pub fn pilot_set_mode(&mut self, _t_ns: u64, mode: Px4Mode) {
+    pub fn pilot_set_mode(&mut self, t_ns: u64, mode: Px4Mode) {
+        self.stats.pilot_mode_switches += 1;
+        if mode == Px4Mode::Offboard {
+            self.pilot_since_ns = None;
+        } else {
+            self.pilot_since_ns = Some(t_ns);
+        }
+        self.pilot_reported = false;
         self.main_state = mode;
         self.mode = mode;
         self.failsafe = None;
@@ -705,6 +738,9 @@ impl StandIn {
                     return;
                 }
                 self.stats.setpoints_received += 1;
+                if self.pilot_reported {
+                    self.stats.setpoints_after_pilot_reported += 1;
+                }
                 let motors = [
                     sp.controls[0],
                     sp.controls[1],
@@ -717,6 +753,13 @@ impl StandIn {
                 }
                 // Recency from arrival: PX4 stamps offboard_control_mode with its own
                 // clock, time_usec is not looked at.
+                if let (Some(l), true) = (
+                    self.last_setpoint_ns,
+                    self.armed && self.main_state == Px4Mode::Offboard,
+                ) {
+                    let gap_us = t_ns.saturating_sub(l) / 1000;
+                    self.stats.max_setpoint_gap_us = self.stats.max_setpoint_gap_us.max(gap_us);
+                }
                 self.last_setpoint_ns = Some(t_ns);
                 if self.armed && self.mode == Px4Mode::Offboard && self.failsafe.is_none() {
                     self.setpoint = Some(motors.map(|c| c.clamp(0.0, 1.0)));
@@ -764,6 +807,14 @@ impl StandIn {
         match command {
             MavCmd::MAV_CMD_DO_SET_MODE => {
                 let base = p[0] as u8;
+                let offboard =
+                    Px4Mode::from_main_sub(p[1] as u8, p[2] as u8) == Some(Px4Mode::Offboard);
+                if offboard {
+                    self.stats.offboard_requests += 1;
+                    if self.pilot_since_ns.is_some() {
+                        self.stats.offboard_requests_after_pilot += 1;
+                    }
+                }
                 if base & MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() == 0 {
                     return MavResult::MAV_RESULT_UNSUPPORTED;
                 }
@@ -795,6 +846,10 @@ impl StandIn {
             }
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
                 if p[0] == 1.0 {
+                    self.stats.arm_requests += 1;
+                    if self.pilot_since_ns.is_some() {
+                        self.stats.arm_requests_after_pilot += 1;
+                    }
                     if self.armed {
                         return MavResult::MAV_RESULT_ACCEPTED;
                     }
@@ -831,6 +886,15 @@ impl StandIn {
                         "Flight termination active",
                     );
                 }
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_REQUEST_MESSAGE if self.px4() => {
+                if p[0] as u32 != codec::HEARTBEAT_ID {
+                    return MavResult::MAV_RESULT_UNSUPPORTED;
+                }
+                // Sent from the next mavlink loop (within 1.5 ms).
+                self.stats.heartbeat_requests += 1;
+                self.last_heartbeat_tx_ns = None;
                 MavResult::MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL if self.px4() => {
@@ -1067,7 +1131,9 @@ impl StandIn {
                     MavState::MAV_STATE_STANDBY
                 };
                 let hb = codec::heartbeat_px4(self.mode, self.armed, status);
-                self.push(t_ns, &hb);
+                if self.push(t_ns, &hb) && self.pilot_since_ns.is_some() {
+                    self.pilot_reported = true;
+                }
                 if self.px4() {
                     let landed_state = if !self.armed || self.landed {
                         MavLandedState::MAV_LANDED_STATE_ON_GROUND

@@ -761,3 +761,126 @@ fn heartbeat_px4_reports_nav_state_not_main_state() {
         )]
     );
 }
+
+// --- Hands-off: after an operator reset that followed a takeover, and restarted ----
+
+fn mode_or_arm_requests_after(h: &Harness, t0: u64) -> Vec<MavCmd> {
+    commands_after(h, t0)
+        .into_iter()
+        .filter(|c| {
+            matches!(
+                c,
+                MavCmd::MAV_CMD_DO_SET_MODE | MavCmd::MAV_CMD_COMPONENT_ARM_DISARM
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn operator_reset_after_a_pilot_takeover_never_arms_requests_a_mode_or_streams() {
+    let mut h = active();
+    let switch_t = h.t;
+    h.standin.pilot_set_mode(switch_t, Px4Mode::Posctl);
+    h.run(switch_t + 2000 * MS, HOVER, true, true);
+    assert_eq!(
+        h.bridge.sequence(),
+        Sequence::Failed(SequenceFailure::AutopilotLeftOffboard)
+    );
+    let reset_t = h.t;
+    assert!(h.bridge.operator_reset());
+    assert!(h.bridge.hands_off());
+    assert_eq!(h.bridge.stats().operator_resets, 1);
+    // The controller keeps asking for armed motors: PX4 is in POSCTL, so nothing.
+    h.run(reset_t + 5000 * MS, HOVER, true, true);
+    assert_eq!(h.bridge.sequence(), Sequence::Idle);
+    assert!(setpoint_times(&h).iter().all(|t| *t <= reset_t));
+    assert_eq!(mode_or_arm_requests_after(&h, switch_t), vec![]);
+    assert_eq!(h.standin.state().mode, Px4Mode::Posctl);
+    assert!(h.standin.state().armed);
+    assert_eq!(h.bridge.stats().hands_off_engagements, 0);
+    // A second reset has nothing to reset.
+    assert!(!h.bridge.operator_reset());
+    assert_eq!(h.bridge.stats().operator_resets_ignored, 1);
+}
+
+#[test]
+fn operator_reset_before_any_engagement_runs_the_sequence_again() {
+    // Arming refused (no IMU: PX4's pre-arm check) is no takeover: the reset is not
+    // hands-off and the sequence may run again.
+    let mut h = Harness::new(
+        BridgeParams {
+            command_attempts: 2,
+            ..BridgeParams::default()
+        },
+        StandInParams::default(),
+    );
+    let mut t = 0;
+    while t < 3000 * MS {
+        h.command(HOVER, true);
+        for _ in 0..(2 * MS / STEP_NS) {
+            h.step();
+        }
+        t = h.t;
+    }
+    assert!(matches!(
+        h.bridge.sequence(),
+        Sequence::Failed(SequenceFailure::ArmNotAccepted { .. })
+    ));
+    assert!(h.bridge.operator_reset());
+    assert!(!h.bridge.hands_off());
+    h.run(h.t + 3000 * MS, HOVER, true, true);
+    assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+}
+
+#[test]
+fn restarted_bridge_resumes_without_a_command_when_px4_is_still_armed_in_offboard() {
+    let mut h = active();
+    h.run(h.t + 500 * MS, HOVER, true, true);
+    // The bridge process dies; 50 ms later its successor starts, hands-off.
+    let last_old = *setpoint_times(&h).last().unwrap();
+    let died = h.t;
+    h.to_standin.clear();
+    h.bridge = Bridge::new(BridgeParams::default()).resuming();
+    assert!(h.bridge.hands_off());
+    h.run(died + 50 * MS, HOVER, true, false);
+    let restart_t = h.t;
+    h.run(restart_t + 2000 * MS, HOVER, true, true);
+    // It asked for a heartbeat (PX4 sends HEARTBEAT at 1 Hz), got one at once, and
+    // streamed again: no mode request, no arming.
+    assert!(h.bridge.stats().heartbeat_requests_sent >= 1);
+    assert_eq!(
+        h.standin.stats().heartbeat_requests,
+        h.bridge.stats().heartbeat_requests_sent
+    );
+    assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+    assert_eq!(h.bridge.stats().hands_off_engagements, 1);
+    assert_eq!(mode_or_arm_requests_after(&h, died), vec![]);
+    let first_new = setpoint_times(&h)
+        .into_iter()
+        .find(|t| *t > restart_t)
+        .expect("setpoints again");
+    let gap_ms = (first_new - last_old) as f64 * 1e-6;
+    println!("setpoint gap across the restart: {gap_ms:.1} ms (simulated clock)");
+    // Well inside COM_OF_LOSS_T: PX4 never entered its failsafe.
+    assert!(gap_ms < 100.0, "{gap_ms} ms");
+    assert_eq!(h.standin.stats().failsafes, 0);
+    assert_eq!(h.standin.state().mode, Px4Mode::Offboard);
+}
+
+#[test]
+fn restarted_bridge_stops_when_the_first_heartbeat_is_not_armed_in_offboard() {
+    // PX4 disarmed in POSCTL (e.g. the pilot landed meanwhile).
+    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+    h.bridge = Bridge::new(BridgeParams::default()).resuming();
+    h.run(2000 * MS, HOVER, true, true);
+    assert_eq!(
+        h.bridge.sequence(),
+        Sequence::Failed(SequenceFailure::NotResumable {
+            armed: false,
+            offboard: false
+        })
+    );
+    assert!(setpoint_times(&h).is_empty());
+    assert_eq!(mode_or_arm_requests_after(&h, 0), vec![]);
+    assert!(!h.standin.state().armed);
+}

@@ -40,7 +40,7 @@ use iceoryx2::prelude::{
 use crate::clock::monotonic_ns;
 use crate::msg::{
     ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
-    StateEstimate, Topic, WireType,
+    OperatorCommand, StateEstimate, Topic, WireType,
 };
 use crate::private_dir;
 
@@ -143,7 +143,8 @@ message!(
     MotorCommand,
     GroundTruth,
     LinkStatus,
-    ControllerStatus
+    ControllerStatus,
+    OperatorCommand
 );
 
 /// Settings of one topic. The process that creates a service fixes them for everybody

@@ -147,6 +147,65 @@ pub struct LinkStatus {
     pub frames_received: u64,
 }
 
+/// What an operator asked for (`incline up`'s stdin, see `src/launch/operator.rs`).
+/// Stored as a `u8` in [`OperatorCommand::kind`]: an unknown value is ignored by
+/// every reader, so shared memory never holds an invalid enum.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum OperatorKind {
+    /// The bridge leaves `Failed` (after a takeover or a kill); it takes the motors
+    /// back only when the autopilot is armed in OFFBOARD again (docs/design.md §5).
+    ResetBridge = 1,
+    /// The mission's abort: the controller flies back to the tethered hover.
+    Abort = 2,
+    /// The bridge's forced kill path (`bridge.kill_method`).
+    Kill = 3,
+}
+
+impl OperatorKind {
+    pub const ALL: [OperatorKind; 3] = [
+        OperatorKind::ResetBridge,
+        OperatorKind::Abort,
+        OperatorKind::Kill,
+    ];
+    pub fn from_u8(v: u8) -> Option<OperatorKind> {
+        Self::ALL.into_iter().find(|k| *k as u8 == v)
+    }
+    /// The word an operator types.
+    pub fn word(self) -> &'static str {
+        match self {
+            OperatorKind::ResetBridge => "reset",
+            OperatorKind::Abort => "abort",
+            OperatorKind::Kill => "kill",
+        }
+    }
+}
+
+/// One operator command (launcher → bridge, controller). `header.seq` numbers the
+/// commands of the launcher; readers take every one (not only the newest) and ignore
+/// commands published before they started (a restarted process does not replay the
+/// last one).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OperatorCommand {
+    pub header: Header,
+    /// [`OperatorKind`] as `u8` (0: none).
+    pub kind: u8,
+    pub _pad: [u8; 7],
+}
+
+impl OperatorCommand {
+    pub fn new(kind: OperatorKind) -> Self {
+        Self {
+            kind: kind as u8,
+            ..Self::default()
+        }
+    }
+    pub fn kind(&self) -> Option<OperatorKind> {
+        OperatorKind::from_u8(self.kind)
+    }
+}
+
 /// A topic's name with the message type it carries, like the `# TOPICS` line of a PX4
 /// `.msg` file: the one home of every topic name (see [`topics`]). The name is checked
 /// when the constant is built (non-empty ASCII letters, digits, `_`, `-`, `.`), so a bad
@@ -242,9 +301,11 @@ pub mod topics {
     pub const GROUND_TRUTH: Topic<GroundTruth> = Topic::new("ground_truth");
     /// Bridge → recorder, launcher: the autopilot link; 10 Hz and on change.
     pub const LINK_STATUS: Topic<LinkStatus> = Topic::new("link_status");
+    /// Launcher (operator's stdin) → bridge, controller: `reset`, `abort`, `kill`.
+    pub const OPERATOR: Topic<OperatorCommand> = Topic::new("operator");
 
     /// Every name above, for tools that list or tap all topics.
-    pub const NAMES: [&str; 8] = [
+    pub const NAMES: [&str; 9] = [
         MOCAP.name(),
         IMU.name(),
         IMU_AUTOPILOT.name(),
@@ -253,6 +314,7 @@ pub mod topics {
         CONTROLLER_STATUS.name(),
         GROUND_TRUTH.name(),
         LINK_STATUS.name(),
+        OPERATOR.name(),
     ];
 }
 
@@ -270,6 +332,7 @@ wire!(MotorCommand, "incline::MotorCommand/v1");
 wire!(GroundTruth, "incline::GroundTruth/v1");
 wire!(LinkStatus, "incline::LinkStatus/v1");
 wire!(ControllerStatus, "incline::ControllerStatus/v1");
+wire!(OperatorCommand, "incline::OperatorCommand/v1");
 
 /// iceoryx2 compares the name returned here (with size and alignment), so it is the
 /// pinned [`WireType::TYPE_NAME`], never Rust's own type name.
@@ -294,7 +357,8 @@ zero_copy_send!(
     MotorCommand,
     GroundTruth,
     LinkStatus,
-    ControllerStatus
+    ControllerStatus,
+    OperatorCommand
 );
 
 #[cfg(test)]
@@ -314,6 +378,7 @@ mod tests {
         assert_eq!(size_of::<GroundTruth>(), 24 + 19 * 8 + 8);
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
         assert_eq!(size_of::<ControllerStatus>(), 24 + 10 * 8 + 8);
+        assert_eq!(size_of::<OperatorCommand>(), 24 + 8);
         assert_eq!(align_of::<StateEstimate>(), 8);
     }
 
@@ -328,6 +393,15 @@ mod tests {
         assert_eq!(topics::IMU.name(), "imu");
         assert_eq!(topics::IMU_AUTOPILOT.to_string(), "imu_autopilot");
         assert_ne!(topics::IMU, topics::IMU_AUTOPILOT);
+    }
+
+    #[test]
+    fn operator_kinds_round_trip_and_unknown_values_are_none() {
+        for k in OperatorKind::ALL {
+            assert_eq!(OperatorCommand::new(k).kind(), Some(k));
+        }
+        assert_eq!(OperatorKind::from_u8(0), None);
+        assert_eq!(OperatorKind::from_u8(200), None);
     }
 
     #[test]

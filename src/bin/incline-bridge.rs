@@ -55,6 +55,10 @@ struct Args {
     /// it dies (as the other processes of `incline up`).
     #[arg(long)]
     parent_pid: Option<u32>,
+    /// Restarted by the launcher mid-flight: hands-off; stream again only if the
+    /// autopilot's first heartbeat says armed in OFFBOARD (`Bridge::resuming`).
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> ExitCode {
@@ -93,8 +97,14 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         status_period: Duration::from_millis(args.status_period_ms.max(1)),
         ready_file: args.ready_file.clone(),
         log_events: true,
+        resume: args.resume,
     };
     if cfg.bridge.autopilot == AutopilotProtocol::Px4Dds {
+        if args.resume {
+            anyhow::bail!(
+                "--resume: the DDS bridge cannot resume mid-flight (not hands-off); not restarted"
+            );
+        }
         return run_dds(args, cfg, &opts);
     }
     let report = run_bridge(&args.prefix, &cfg.bridge, &opts, &rt::termination_requested)

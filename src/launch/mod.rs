@@ -21,6 +21,7 @@
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
 //!   `INCLINE_UP_RT=off`, `INCLINE_UP_BASELINE_S`, `INCLINE_BIN_DIR`.
 
+pub mod operator;
 pub mod report;
 pub mod supervisor;
 
@@ -135,8 +136,9 @@ fn dds_run_config(
 }
 
 /// The processes restarted when they die during the run, without `--restart`:
-/// `INCLINE_UP_RESTART` (same syntax as [`parse_restart`]), default both restartable
-/// ones. The sim and the bridge are never restarted (their death ends the run).
+/// `INCLINE_UP_RESTART` (same syntax as [`parse_restart`]), default the estimator and
+/// the controller. The sim is never restarted (its death ends the run); the bridge
+/// only when named (it resumes hands-off, see `incline_bridge::link::Bridge::resuming`).
 pub fn restart_policy() -> Vec<&'static str> {
     let v = std::env::var("INCLINE_UP_RESTART").unwrap_or_else(|_| "estimator,controller".into());
     parse_restart(&v).unwrap_or_else(|e| {
@@ -149,7 +151,8 @@ pub fn restart_policy() -> Vec<&'static str> {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RestartList(pub Vec<&'static str>);
 
-/// `--restart`: a comma-separated list of `estimator`, `controller`, or `none`.
+/// `--restart`: a comma-separated list of `estimator`, `controller`, `bridge`, or
+/// `none`.
 pub fn parse_restart_list(v: &str) -> Result<RestartList, String> {
     parse_restart(v).map(RestartList)
 }
@@ -164,9 +167,10 @@ fn parse_restart(v: &str) -> Result<Vec<&'static str>, String> {
         match w {
             "estimator" => out.push("estimator"),
             "controller" => out.push("controller"),
+            "bridge" => out.push("bridge"),
             other => {
                 return Err(format!(
-                    "{other:?} cannot be restarted (only estimator, controller, or none)"
+                    "{other:?} cannot be restarted (only estimator, controller, bridge, or none)"
                 ))
             }
         }
@@ -296,6 +300,11 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         restarts: BTreeMap::new(),
         pending_restart: Vec::new(),
         start_ns: None,
+        operator: Some(operator::Operator::new(
+            &prefix,
+            operator::spawn_stdin_reader(),
+        )?),
+        bridge_events: Vec::new(),
     };
     for (i, (name, bin)) in PROCESSES.iter().enumerate() {
         let summary_path = run_dir.join(format!("{name}.json"));
@@ -325,7 +334,6 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         let p = spawn(i, name, &bins.join(bin), &args, summary_path, tx.clone())?;
         sup.procs.push(p);
     }
-    drop(tx);
     if path == MotorPath::Mavlink {
         let mut args = vec![
             "--config".to_string(),
@@ -350,13 +358,16 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             ]);
         }
         let p = spawn_bridge(
+            sup.procs.len(),
             &bins.join(BRIDGE.1),
             &args,
             run_dir.join("bridge.ready"),
             run_dir.join("bridge-timing.json"),
+            tx.clone(),
         )?;
         sup.procs.push(p);
     }
+    drop(tx);
     println!(
         "incline up: run {prefix}: {}",
         sup.procs
@@ -505,6 +516,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         _ => {}
     }
     sup.stop_all();
+    // The operator's publisher goes before the leftover check.
+    let operator_log = sup.operator.take().map(|o| o.log).unwrap_or_default();
     // After the processes' last samples, before their services are cleaned up.
     let recording = recorder
         .map(|r| r.finish())
@@ -552,12 +565,14 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         control_period_s: cfg.sim.control_period_s,
         restarts: std::mem::take(&mut sup.restarts),
         bridge_rt,
+        bridge_events: std::mem::take(&mut sup.bridge_events),
     };
     let mut report = build_report(
         opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
     );
     report.recording = recording;
     report.live = live_report;
+    report.operator = operator_log;
     Ok(report)
 }
 

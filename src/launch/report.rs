@@ -110,7 +110,10 @@ pub struct UpReport {
     pub abort_reason: Option<String>,
     pub sim_time_s: f64,
     pub wall_time_s: f64,
-    /// How the run ended: finished, interrupted, failed, duration, timeout.
+    /// How the run ended: finished, interrupted, failed, duration, timeout;
+    /// `taken_over` (the autopilot took the motors from the bridge: a pilot's mode
+    /// switch, its failsafe) or `killed` (the operator's `kill`), whatever stopped
+    /// the run after that.
     pub ended: &'static str,
     pub prefix: String,
     pub timing: BTreeMap<String, LoopTiming>,
@@ -125,6 +128,17 @@ pub struct UpReport {
     pub recording: Option<crate::recording::tap::RecordStats>,
     /// `--live`: messages handed to the WebSocket clients and dropped, per channel.
     pub live: Option<crate::live::LiveReport>,
+    /// The bridge's OFFBOARD/arm sequence at its exit (MAVLink path), e.g.
+    /// `failed: AutopilotLeftOffboard`, and whether it was hands-off then (it never
+    /// arms nor requests a mode: after an operator reset that followed a takeover or
+    /// a kill, or restarted mid-flight).
+    pub bridge_sequence: Option<String>,
+    pub bridge_hands_off: bool,
+    /// The bridge's sequence events as the launcher read them (`failed
+    /// AutopilotLeftOffboard`, `failed Killed { .. }`, `engaged hands-off`, ...).
+    pub bridge_events: Vec<super::supervisor::BridgeEvent>,
+    /// The operator's inputs on stdin, in order (see `launch::operator`).
+    pub operator: Vec<super::operator::OperatorEntry>,
 }
 
 /// What the report takes from the bridge's timing file (`BridgeReport`).
@@ -135,6 +149,9 @@ pub(super) struct BridgeTiming {
     motor_command_to_dds_write_us: HopSummary,
     timesync_rtt_us: LatencySummary,
     event_loop: LoopSummary,
+    /// Its OFFBOARD/arm sequence at exit (`active (armed, OFFBOARD)`, `failed: ...`).
+    final_sequence: Option<String>,
+    hands_off: bool,
     /// Its top-level counters (every unsigned integer field).
     #[serde(skip)]
     counters: BTreeMap<String, u64>,
@@ -179,6 +196,7 @@ pub(super) struct RunFacts {
     pub(super) restarts: BTreeMap<String, u64>,
     /// The bridge's setting read from the kernel while it ran.
     pub(super) bridge_rt: Option<RtSummary>,
+    pub(super) bridge_events: Vec<super::supervisor::BridgeEvent>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -213,6 +231,7 @@ pub(super) fn build_report(
         control_period_s,
         restarts,
         bridge_rt,
+        bridge_events,
     } = run;
     let ratio = |x: f64, b: f64| if b > 0.0 { x / b } else { 0.0 };
     let mut timing: BTreeMap<String, LoopTiming> = summaries
@@ -273,9 +292,24 @@ pub(super) fn build_report(
             .and_then(|s| s.end_to_end_us)
             .unwrap_or_default(),
     };
+    let bridge_sequence = bridge.as_ref().and_then(|b| b.final_sequence.clone());
+    let bridge_hands_off = bridge.as_ref().is_some_and(|b| b.hands_off);
     let landed = outcome.landed;
     // A failure the restart policy recovered from does not fail the run.
+    // The motors taken from the bridge (a pilot, PX4's failsafe) or killed by the
+    // operator: the mission did not run to its end under incline's control.
+    let taken_over = bridge_events.iter().any(|e| e.is_takeover());
+    let killed = bridge_events.iter().any(|e| e.is_kill());
+    let not_resumable = bridge_events.iter().any(|e| e.is_not_resumable());
+    let ended = match end {
+        End::Interrupted => end.name(),
+        _ if killed => "killed",
+        _ if taken_over => "taken_over",
+        _ if not_resumable => "failed",
+        _ => end.name(),
+    };
     let success = end == End::Finished
+        && !(taken_over || killed || not_resumable)
         && failures.iter().all(|f| f.recovered_after_ms.is_some())
         && abort_reason.is_none()
         && (opts.scenario == Scenario::Takeoff || landed)
@@ -312,7 +346,7 @@ pub(super) fn build_report(
         abort_reason,
         sim_time_s: outcome.sim_time_s,
         wall_time_s: wall.elapsed().as_secs_f64(),
-        ended: end.name(),
+        ended,
         prefix,
         timing,
         baseline,
@@ -331,6 +365,10 @@ pub(super) fn build_report(
         leftover_files: leftovers,
         recording: None,
         live: None,
+        bridge_sequence,
+        bridge_events,
+        bridge_hands_off,
+        operator: Vec::new(),
     }
 }
 

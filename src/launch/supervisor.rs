@@ -73,6 +73,33 @@ pub(super) struct Supervisor {
     pub(super) pending_restart: Vec<usize>,
     /// The run's `start` instant once sent.
     pub(super) start_ns: Option<u64>,
+    /// The operator's commands from stdin (see [`super::operator`]).
+    pub(super) operator: Option<super::operator::Operator>,
+    /// The bridge's `failed <why>` lines: (mission time s, why).
+    pub(super) bridge_events: Vec<BridgeEvent>,
+}
+
+/// A line the bridge printed about its OFFBOARD/arm sequence (`failed <why>`,
+/// `engaged hands-off`), with the mission time the launcher read it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BridgeEvent {
+    pub at_s: f64,
+    pub event: String,
+}
+
+impl BridgeEvent {
+    /// The autopilot (pilot, failsafe, auto-disarm) took the motors.
+    pub fn is_takeover(&self) -> bool {
+        ["failed AutopilotLeftOffboard", "failed AutopilotDisarmed"]
+            .iter()
+            .any(|w| self.event.starts_with(w))
+    }
+    pub fn is_kill(&self) -> bool {
+        self.event.starts_with("failed Killed")
+    }
+    pub fn is_not_resumable(&self) -> bool {
+        self.event.starts_with("failed NotResumable")
+    }
 }
 
 pub(super) fn exit_description(status: &ExitStatus) -> String {
@@ -96,6 +123,10 @@ impl Supervisor {
     /// Handles output lines and exits for up to `wait`; returns false when a process
     /// died (not after a stop).
     pub(super) fn poll(&mut self, wait: Duration) -> bool {
+        let at_s = self.mission_time_s();
+        if let Some(op) = self.operator.as_mut() {
+            op.poll(at_s);
+        }
         match self.lines.recv_timeout(wait) {
             Ok(Line::Text(i, text)) => self.on_line(i, &text),
             Ok(Line::Eof) | Err(_) => {}
@@ -161,7 +192,15 @@ impl Supervisor {
             if !args.iter().any(|a| a == "--resume") {
                 args.push("--resume".into());
             }
-            let p = match spawn(i, name, &bin, &args, summary_path, self.tx.clone()) {
+            let spawned = match old.ready_file.clone() {
+                // The bridge: ready once its (new) ready file exists.
+                Some(ready) => {
+                    let _ = std::fs::remove_file(&ready);
+                    spawn_bridge(i, &bin, &args, ready, summary_path, self.tx.clone())
+                }
+                None => spawn(i, name, &bin, &args, summary_path, self.tx.clone()),
+            };
+            let p = match spawned {
                 Ok(p) => p,
                 Err(e) => {
                     eprintln!("incline up: restarting {name}: {e:#}");
@@ -199,6 +238,20 @@ impl Supervisor {
     pub(super) fn on_line(&mut self, i: usize, text: &str) {
         let name = self.procs[i].name;
         let mut words = text.split_whitespace();
+        if name == BRIDGE.0 {
+            if let Some(rest) = text.strip_prefix("sequence ") {
+                let ev = BridgeEvent {
+                    at_s: self.mission_time_s(),
+                    event: rest.to_string(),
+                };
+                println!("incline up: t = {:.2} s  bridge {}", ev.at_s, ev.event);
+                if ev.is_takeover() {
+                    println!("incline up: the autopilot took the motors; the bridge stopped streaming and will not take them back (operator: reset, then only if the autopilot is armed in OFFBOARD again)");
+                }
+                self.bridge_events.push(ev);
+                return;
+            }
+        }
         match words.next() {
             Some("ready") => self.procs[i].ready = true,
             Some("phase") => {
@@ -288,20 +341,24 @@ pub(super) fn terminate(child: &Child) {
 
 /// Spawns the bridge (no stdin/stdout protocol: ready file, SIGTERM, exit status).
 pub(super) fn spawn_bridge(
+    idx: usize,
     bin: &Path,
     args: &[String],
     ready_file: PathBuf,
     timing_path: PathBuf,
+    tx: mpsc::Sender<Line>,
 ) -> anyhow::Result<Proc> {
     use std::os::unix::process::CommandExt;
-    let child = Command::new(bin)
+    let mut child = Command::new(bin)
         .args(args)
         .process_group(0)
         .stdin(Stdio::null())
-        .stdout(Stdio::inherit())
+        .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
         .with_context(|| format!("starting bridge ({})", bin.display()))?;
+    let stdout = child.stdout.take().context("bridge stdout")?;
+    forward_lines(idx, BRIDGE.0, stdout, tx)?;
     Ok(Proc {
         name: BRIDGE.0,
         bin: bin.to_path_buf(),
@@ -335,17 +392,7 @@ pub(super) fn spawn(
         .spawn()
         .with_context(|| format!("starting {name} ({})", bin.display()))?;
     let stdout = child.stdout.take().context("child stdout")?;
-    std::thread::Builder::new()
-        .name(format!("{name}-out"))
-        .spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(Line::Text(idx, line)).is_err() {
-                    return;
-                }
-            }
-            let _ = tx.send(Line::Eof);
-        })?;
+    forward_lines(idx, name, stdout, tx)?;
     Ok(Proc {
         name,
         bin: bin.to_path_buf(),
@@ -359,4 +406,25 @@ pub(super) fn spawn(
         seen_alive: Instant::now(),
         stop_sent: false,
     })
+}
+
+/// A thread sending each line of a child's stdout to the supervisor.
+fn forward_lines(
+    idx: usize,
+    name: &str,
+    stdout: std::process::ChildStdout,
+    tx: mpsc::Sender<Line>,
+) -> std::io::Result<()> {
+    std::thread::Builder::new()
+        .name(format!("{name}-out"))
+        .spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(Line::Text(idx, line)).is_err() {
+                    return;
+                }
+            }
+            let _ = tx.send(Line::Eof);
+        })?;
+    Ok(())
 }

@@ -7,6 +7,10 @@
 //!   (`topics::LINK_STATUS`);
 //! - event-driven: one poll(2) on the command and mocap event sockets and the UDP
 //!   socket, with a short timeout so watchdog, heartbeats, TIMESYNC and retries run;
+//! - the operator's commands (`topics::OPERATOR`, from `incline up`'s stdin): `reset`
+//!   → `Bridge::operator_reset` (hands-off after a takeover or a kill: the motors
+//!   only when the autopilot is armed in OFFBOARD again), `kill` → `Bridge::kill`
+//!   with `bridge.kill_method`; `abort` is the controller's; each is logged once;
 //! - times are CLOCK_MONOTONIC ns; signing time stamps add the Unix offset taken once.
 
 use std::path::PathBuf;
@@ -16,7 +20,9 @@ use incline_bridge::codec::{DecodeStats, SigningKey};
 use incline_bridge::link::{Bridge, BridgeParams, BridgeStats, Inbound, Sequence};
 use incline_bridge::transport;
 use incline_runtime::ipc::{self, Context};
-use incline_runtime::msg::{ImuSample, LinkStatus, MocapPose, MotorCommand};
+use incline_runtime::msg::{
+    ImuSample, LinkStatus, MocapPose, MotorCommand, OperatorCommand, OperatorKind,
+};
 use incline_runtime::rt::monotonic_ns;
 use incline_runtime::stats::{
     HopLatency, HopSummary, Latency, LatencySummary, LoopStats, LoopSummary,
@@ -47,6 +53,9 @@ pub struct BridgeOptions {
     pub ready_file: Option<PathBuf>,
     /// Print sequence, watchdog and link events on stderr.
     pub log_events: bool,
+    /// Restarted mid-flight: [`Bridge::resuming`] (hands-off; setpoints only if the
+    /// autopilot's first heartbeat says armed in OFFBOARD).
+    pub resume: bool,
 }
 
 impl Default for BridgeOptions {
@@ -56,6 +65,7 @@ impl Default for BridgeOptions {
             status_period: Duration::from_millis(100),
             ready_file: None,
             log_events: true,
+            resume: false,
         }
     }
 }
@@ -92,6 +102,10 @@ pub struct BridgeIoCounters {
     pub attitude_received: u64,
     pub status_published: u64,
     pub publish_errors: u64,
+    /// Operator commands taken from `topics::OPERATOR` (published after the bridge
+    /// started), and those for another process (`abort`) or unknown.
+    pub operator_commands: u64,
+    pub operator_commands_not_ours: u64,
 }
 
 /// What the bridge process writes to `--timing-out` at exit.
@@ -119,6 +133,8 @@ pub struct BridgeReport {
     pub decode: DecodeReport,
     pub watchdog_events: Vec<WatchdogEvent>,
     pub final_sequence: String,
+    /// Hands-off at exit (see `incline_bridge::link`).
+    pub hands_off: bool,
     pub link_lost: bool,
 }
 
@@ -159,8 +175,18 @@ pub fn run_bridge(
     let mut mocap = ctx.subscriber_for::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
     let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
     let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
+    // Never stale: every command counts, whatever its age (older than the bridge's
+    // start: not replayed).
+    let mut operator = ctx.subscriber_for::<OperatorCommand>(topics::OPERATOR, Duration::MAX)?;
+    let mut operator_cmds: Vec<OperatorCommand> = Vec::with_capacity(8);
 
     let mut bridge = Bridge::new(params.clone());
+    if opts.resume {
+        bridge = bridge.resuming();
+        if opts.log_events {
+            eprintln!("incline-bridge: resuming: hands-off until the autopilot's heartbeat says armed in OFFBOARD");
+        }
+    }
     if let Some(k) = key {
         bridge = bridge.with_signing(k, unix_minus_monotonic_ns());
     }
@@ -205,6 +231,14 @@ pub fn run_bridge(
         }
         if let Some(f) = mocap.take_new()? {
             bridge.on_mocap(woke_ns, &f.msg);
+        }
+        operator.drain_each(|c| {
+            if c.header.publish_time_ns >= start_ns && operator_cmds.len() < 8 {
+                operator_cmds.push(*c);
+            }
+        })?;
+        for cmd in operator_cmds.drain(..) {
+            apply_operator(&mut bridge, woke_ns, &cmd, &mut io, opts.log_events);
         }
 
         // 3. Step and send (the actuator setpoint is the first frame of the batch).
@@ -314,9 +348,24 @@ pub fn run_bridge(
         }
         was_link_lost = link_lost;
         let seq = bridge.sequence();
-        if std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence) {
+        let changed = match (seq, last_sequence) {
+            // Every failure, and a kill's acknowledgement, is an event of its own.
+            (Sequence::Failed(a), Sequence::Failed(b)) => a != b,
+            _ => std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence),
+        };
+        if changed {
             if opts.log_events {
                 eprintln!("incline-bridge: sequence {}", sequence_name(&seq));
+            }
+            // For the launcher (its supervisor reads the bridge's stdout).
+            match seq {
+                Sequence::Failed(why) => {
+                    crate::nodes::announce(&format!("sequence failed {why:?}"))
+                }
+                Sequence::Active { .. } if bridge.hands_off() => {
+                    crate::nodes::announce("sequence engaged hands-off")
+                }
+                _ => {}
             }
             last_sequence = seq;
         }
@@ -344,8 +393,53 @@ pub fn run_bridge(
         },
         watchdog_events,
         final_sequence: sequence_name(&bridge.sequence()),
+        hands_off: bridge.hands_off(),
         link_lost: bridge.link_lost(),
     })
+}
+
+/// One operator command: `reset` and `kill` are the bridge's, the rest another's.
+fn apply_operator(
+    bridge: &mut Bridge,
+    t_ns: u64,
+    cmd: &OperatorCommand,
+    io: &mut BridgeIoCounters,
+    log: bool,
+) {
+    io.operator_commands += 1;
+    let before = sequence_name(&bridge.sequence());
+    match cmd.kind() {
+        Some(OperatorKind::ResetBridge) => {
+            let applied = bridge.operator_reset();
+            if log {
+                if applied {
+                    eprintln!(
+                        "incline-bridge: operator reset accepted ({before} → {}){}",
+                        sequence_name(&bridge.sequence()),
+                        if bridge.hands_off() {
+                            "; hands-off: setpoints only while the autopilot is armed in OFFBOARD, never arming or requesting a mode"
+                        } else {
+                            ""
+                        }
+                    );
+                } else {
+                    eprintln!(
+                        "incline-bridge: operator reset ignored ({before}: nothing to reset)"
+                    );
+                }
+            }
+        }
+        Some(OperatorKind::Kill) => {
+            let method = bridge.params().kill_method;
+            bridge.kill(t_ns, method);
+            if log {
+                eprintln!(
+                    "incline-bridge: operator kill: {method:?}, setpoints stopped ({before})"
+                );
+            }
+        }
+        Some(OperatorKind::Abort) | None => io.operator_commands_not_ours += 1,
+    }
 }
 
 fn sequence_name(seq: &Sequence) -> String {

@@ -14,7 +14,9 @@ use std::time::Duration;
 
 use incline_controller::{Controller, Phase, Scenario};
 use incline_runtime::ipc::{Context, Publisher, Subscriber};
-use incline_runtime::msg::{ControllerStatus, Header, MotorCommand, StateEstimate};
+use incline_runtime::msg::{
+    ControllerStatus, Header, MotorCommand, OperatorCommand, OperatorKind, StateEstimate,
+};
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
 
@@ -192,6 +194,11 @@ impl ControllerLogic {
         &self.ctl
     }
 
+    /// The operator's abort (see `Controller::request_abort`).
+    pub fn request_abort(&mut self) {
+        self.ctl.request_abort();
+    }
+
     pub fn counters(&self) -> ControllerCounters {
         self.counters
     }
@@ -220,6 +227,10 @@ pub struct ControllerNode {
     pub stats: LoopStats,
     est_hop: HopLatency,
     publish_errors: u64,
+    /// The operator's commands (`abort` is ours); those older than the node ignored.
+    op_sub: Subscriber<OperatorCommand>,
+    created_ns: u64,
+    operator_aborts: u64,
 }
 
 impl ControllerNode {
@@ -253,6 +264,9 @@ impl ControllerNode {
             stats: LoopStats::new(period),
             est_hop: HopLatency::new(),
             publish_errors: 0,
+            op_sub: ctx.subscriber_for(topics::OPERATOR, Duration::MAX)?,
+            created_ns: monotonic_ns(),
+            operator_aborts: 0,
         })
     }
 
@@ -260,6 +274,15 @@ impl ControllerNode {
     /// `incline_runtime::ipc`), never blocks.
     pub fn tick(&mut self, tick: &Tick) {
         self.stats.record_tick(tick);
+        let mut abort = false;
+        let created = self.created_ns;
+        let _ = self.op_sub.drain_each(|c| {
+            abort |= c.kind() == Some(OperatorKind::Abort) && c.header.publish_time_ns >= created;
+        });
+        if abort {
+            self.operator_aborts += 1;
+            self.logic.request_abort();
+        }
         let latest = match self.est_sub.latest() {
             Ok(Some(f)) => {
                 if f.is_new {
@@ -368,6 +391,7 @@ impl ControllerNode {
             ("commands_published", self.cmd_pub.seq()),
             ("status_published", self.status_pub.seq()),
             ("hold_commands_published", c.hold_ticks),
+            ("operator_aborts", self.operator_aborts),
         ] {
             s.counters.insert(k.into(), v);
         }

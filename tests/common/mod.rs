@@ -30,25 +30,48 @@ pub fn report_path(tag: &str) -> PathBuf {
 pub struct Launcher {
     child: Child,
     out: BufReader<std::process::ChildStdout>,
+    /// The launcher's stdin (the operator's lines) when started with
+    /// [`Launcher::start_with_stdin`].
+    stdin: Option<std::process::ChildStdin>,
     pub seen: Vec<String>,
 }
 
 impl Launcher {
     pub fn start(args: &[&str]) -> Launcher {
+        Self::spawn(args, Stdio::inherit())
+    }
+
+    /// As [`Launcher::start`], with a pipe to the launcher's stdin ([`Launcher::type_line`]).
+    pub fn start_with_stdin(args: &[&str]) -> Launcher {
+        Self::spawn(args, Stdio::piped())
+    }
+
+    fn spawn(args: &[&str], stdin: Stdio) -> Launcher {
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .arg("up")
             .args(args)
             .env_remove("INCLINE_UP_RESTART")
+            .stdin(stdin)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
             .expect("start incline up");
         let out = BufReader::new(child.stdout.take().unwrap());
         Launcher {
+            stdin: child.stdin.take(),
             child,
             out,
             seen: Vec::new(),
         }
+    }
+
+    /// Types `line` on the launcher's stdin as an operator would.
+    pub fn type_line(&mut self, line: &str) {
+        use std::io::Write;
+        let s = self.stdin.as_mut().expect("started with start_with_stdin");
+        writeln!(s, "{line}")
+            .and_then(|_| s.flush())
+            .expect("write stdin");
     }
 
     /// Reads until a line containing `needle`; false at the end of the output.

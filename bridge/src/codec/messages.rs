@@ -226,6 +226,27 @@ pub fn set_message_interval_command(
     })
 }
 
+/// HEARTBEAT's message id (for MAV_CMD_REQUEST_MESSAGE).
+pub const HEARTBEAT_ID: u32 = 0;
+
+/// COMMAND_LONG MAV_CMD_REQUEST_MESSAGE: param1 = message id; the autopilot sends
+/// that message once, now (PX4: any message it has a stream for, HEARTBEAT included).
+pub fn request_message_command(
+    target_system: u8,
+    target_component: u8,
+    message_id: u32,
+    confirmation: u8,
+) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: message_id as f32,
+        command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+        target_system,
+        target_component,
+        confirmation,
+        ..COMMAND_LONG_DATA::DEFAULT
+    })
+}
+
 /// STATUSTEXT (one chunk: texts longer than 50 bytes are cut).
 pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
     let mut end = text.len().min(50);

@@ -125,6 +125,8 @@ pub struct Controller {
     link_memo: std::cell::Cell<Option<LinkMemo>>,
     rejected_nonfinite: u64,
     abort_reason: Option<&'static str>,
+    /// The operator asked for the abort ([`Controller::request_abort`]).
+    abort_requested: bool,
     last_plan: Option<FeasibilityReport>,
     last_infeasible: Option<Infeasible>,
 }
@@ -224,6 +226,7 @@ impl Controller {
             link_memo: std::cell::Cell::new(None),
             rejected_nonfinite: 0,
             abort_reason: None,
+            abort_requested: false,
             last_plan: None,
             last_infeasible: None,
         })
@@ -283,6 +286,14 @@ impl Controller {
             max_rotor_thrust_n: vehicle_max,
             torque_margin: self.params.torque_margin,
         }
+    }
+
+    /// The operator's abort: at the next step the mission aborts as it does on its
+    /// own (back to the tethered hover, or a free-flight hold with a slack tether),
+    /// reason "operator abort". Ignored from the touchdown on (`Settle`, `MotorsOff`,
+    /// `SpinUp`) and while already aborted.
+    pub fn request_abort(&mut self) {
+        self.abort_requested = true;
     }
 
     /// For a controller restarted during a landing (its process died and came back):
@@ -641,6 +652,14 @@ impl Controller {
                 self.plan_landing(s);
             }
         }
+        if std::mem::take(&mut self.abort_requested)
+            && !matches!(
+                self.phase,
+                Phase::Settle | Phase::MotorsOff | Phase::SpinUp | Phase::Abort | Phase::FreeHover
+            )
+        {
+            self.abort(s, "operator abort");
+        }
         let phase_before = self.phase;
         self.update_phase(s);
         if self.phase != phase_before && matches!(self.phase, Phase::Hover | Phase::Takeoff) {
@@ -862,6 +881,21 @@ mod tests {
             .rotor_speed_radps
             .iter()
             .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn operator_abort_flies_back_to_the_tethered_hover_and_names_itself() {
+        let mut ctl = landing_controller().resuming();
+        let (phi_hover, phi_land) = (ctl.hover_output()[0], ctl.landing_output()[0]);
+        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), 3.0);
+        ctl.step(&s);
+        assert_eq!(ctl.phase(), Phase::Land);
+        ctl.request_abort();
+        ctl.step(&VehicleState { t_s: 3.002, ..s });
+        assert_eq!(ctl.phase(), Phase::Abort);
+        assert_eq!(ctl.abort_reason(), Some("operator abort"));
+        // The spline ends at the hover.
+        assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
     }
 
     #[test]

@@ -58,6 +58,17 @@ impl Autopilot {
         }
     }
 
+    /// A pilot's RC mode switch (MAVLink stand-in only; false on DDS: not modelled).
+    pub fn pilot_set_mode(&mut self, now_ns: u64, mode: incline_bridge::codec::Px4Mode) -> bool {
+        match self {
+            Autopilot::Mavlink(s) => {
+                s.pilot_set_mode(now_ns, mode);
+                true
+            }
+            Autopilot::Dds(_) => false,
+        }
+    }
+
     /// True while the stand-in's offboard-loss failsafe is engaged.
     pub fn failsafe(&self) -> bool {
         match self {
@@ -116,6 +127,29 @@ impl Autopilot {
                     ("standin_timesync_replies", st.timesync_replies),
                     ("standin_mocap_received", st.mocap_received),
                     ("standin_failsafes", st.failsafes),
+                    ("standin_arm_requests", st.arm_requests),
+                    ("standin_offboard_requests", st.offboard_requests),
+                    ("standin_heartbeat_requests", st.heartbeat_requests),
+                    ("standin_pilot_mode_switches", st.pilot_mode_switches),
+                    (
+                        "standin_setpoints_after_pilot_reported",
+                        st.setpoints_after_pilot_reported,
+                    ),
+                    (
+                        "standin_arm_requests_after_pilot",
+                        st.arm_requests_after_pilot,
+                    ),
+                    (
+                        "standin_offboard_requests_after_pilot",
+                        st.offboard_requests_after_pilot,
+                    ),
+                    ("standin_armed_at_end", u64::from(l.state().armed)),
+                    (
+                        "standin_mode_at_end",
+                        u64::from(l.state().mode.custom_mode()),
+                    ),
+                    ("standin_terminated", u64::from(l.state().terminated)),
+                    ("standin_max_setpoint_gap_us", st.max_setpoint_gap_us),
                     ("standin_datagrams_received", c.datagrams_received),
                     ("standin_frames_sent", c.frames_sent),
                     ("standin_sends_dropped", c.sends_dropped),

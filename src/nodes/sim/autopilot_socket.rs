@@ -153,6 +153,12 @@ impl StandInSocket {
         self.standin.rotor_command()
     }
 
+    /// A pilot's RC mode switch ([`StandIn::pilot_set_mode`]); sent at once.
+    pub fn pilot_set_mode(&mut self, now_ns: u64, mode: incline_bridge::codec::Px4Mode) {
+        self.standin.pilot_set_mode(now_ns, mode);
+        self.flush(now_ns);
+    }
+
     pub fn state(&self) -> StandInState {
         self.standin.state()
     }

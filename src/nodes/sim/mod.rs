@@ -55,6 +55,8 @@ pub struct SimNode {
     end_to_end: Latency,
     publish_errors: u64,
     events: OffloadSender<SimOutput>,
+    /// `sim.pilot_takeover_at_s` as CLOCK_MONOTONIC ns, until done.
+    pilot_takeover_at_ns: Option<u64>,
 }
 
 impl SimNode {
@@ -89,6 +91,21 @@ impl SimNode {
         let truth = self.logic.ground_truth();
         self.publish_errors += u64::from(self.truth_pub.publish(truth).is_err());
         self.take_command(tick);
+        if let (Some(at), Some(ap)) = (self.pilot_takeover_at_ns, self.autopilot.as_mut()) {
+            if tick.deadline_ns >= at {
+                self.pilot_takeover_at_ns = None;
+                let modelled =
+                    ap.pilot_set_mode(monotonic_ns(), incline_bridge::codec::Px4Mode::Posctl);
+                eprintln!(
+                    "incline-sim: the pilot switches the autopilot to POSCTL{}",
+                    if modelled {
+                        ""
+                    } else {
+                        " (not modelled on DDS: ignored)"
+                    }
+                );
+            }
+        }
         if let Ok(Some(e)) = self.est_sub.take_new() {
             self.logic.on_estimate(&e.msg);
         }
@@ -233,6 +250,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         end_to_end: Latency::default(),
         publish_errors: 0,
         events,
+        pilot_takeover_at_ns: None,
     };
     announce("ready");
     let ready_at = std::time::Instant::now();
@@ -252,6 +270,11 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     };
     if let Some(start_ns) = start {
         node.logic.set_origin_ns(start_ns);
+        node.pilot_takeover_at_ns = life
+            .cfg
+            .sim
+            .pilot_takeover_at_s
+            .map(|t| super::mission_start_ns(&life.cfg, start_ns) + (t * 1e9).round() as u64);
         let mut pacer = PeriodicLoop::with_config(Duration::from_nanos(tick_ns), &rt.rt_cfg);
         pacer.start_at(start_ns + tick_ns);
         let flush_every = (1_000_000_000 / tick_ns).max(1);
