@@ -136,6 +136,86 @@ pub struct Config {
     pub model_error: ModelError,
     pub sim: SimSection,
     pub bridge: incline_bridge::link::BridgeParams,
+    /// The motion-capture client of `incline fly` (`mocap.source`, frames, gate).
+    pub mocap: incline_mocap::MocapConfig,
+    /// `incline emulate`: the plant as hardware behind wire protocols.
+    pub emulate: EmulateSection,
+}
+
+/// `[emulate]`: where `incline emulate` serves the vehicle's autopilot and the mocap
+/// system (docs/design.md §5). The defaults meet `incline fly`'s on localhost.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmulateSection {
+    /// Where the PX4 1.13 stand-in listens (mavlink address syntax: `udpin:HOST:PORT`
+    /// or `serial:/dev/ptmx:BAUD`-style pty, see `incline emulate --help`).
+    pub autopilot_url: String,
+    /// The mocap server: `natnet://HOST:PORT` (PORT: the NatNet command port).
+    pub mocap_url: String,
+    /// The NatNet server's stream (version, data port, multicast); `command_port` is
+    /// `mocap_url`'s port, frames follow `sim.sensors` (so `rate_hz` must equal
+    /// `sim.sensors.mocap_rate_hz`).
+    pub natnet: incline_mocap::ServerConfig,
+    /// Windows without any mocap frame, each `[start_s, duration_s]` after the plant
+    /// is released (the vehicle armed in OFFBOARD), s.
+    pub mocap_dropouts_s: Vec<[f64; 2]>,
+}
+
+impl Default for EmulateSection {
+    fn default() -> Self {
+        Self {
+            autopilot_url: "udpin:127.0.0.1:14580".into(),
+            mocap_url: "natnet://127.0.0.1:1510".into(),
+            natnet: incline_mocap::ServerConfig::default(),
+            mocap_dropouts_s: Vec::new(),
+        }
+    }
+}
+
+impl EmulateSection {
+    /// `mocap_url` as a NatNet source (host, command port); the error names the key.
+    pub fn mocap_source(&self) -> Result<incline_mocap::Source, ParamError> {
+        let s = incline_mocap::Source::parse(&self.mocap_url)
+            .map_err(|r| ParamError::new("emulate.mocap_url", r))?;
+        if s.protocol != incline_mocap::Protocol::NatNet {
+            return Err(ParamError::new(
+                "emulate.mocap_url",
+                "the emulator serves natnet:// only",
+            ));
+        }
+        Ok(s)
+    }
+
+    fn validate(&self, sensors_rate_hz: f64) -> Result<(), ParamError> {
+        if self.autopilot_url.split_once(':').is_none() {
+            return Err(ParamError::new(
+                "emulate.autopilot_url",
+                "expected <protocol>:<address>",
+            ));
+        }
+        self.mocap_source()?;
+        self.natnet
+            .validate()
+            .map_err(|e| e.within("emulate.natnet"))?;
+        if (self.natnet.rate_hz - sensors_rate_hz).abs() > 1e-9 {
+            return Err(ParamError::new(
+                "emulate.natnet.rate_hz",
+                format!(
+                    "{} must equal sim.sensors.mocap_rate_hz ({sensors_rate_hz}): frames are the sensor model's",
+                    self.natnet.rate_hz
+                ),
+            ));
+        }
+        for (i, w) in self.mocap_dropouts_s.iter().enumerate() {
+            if !(w[0].is_finite() && w[1].is_finite() && w[0] >= 0.0 && w[1] >= 0.0) {
+                return Err(ParamError::new(
+                    format!("emulate.mocap_dropouts_s[{i}]"),
+                    "start and duration must be finite and >= 0",
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A configuration problem; always names the key (or the file).
@@ -332,6 +412,8 @@ impl Config {
             .validate()
             .map_err(|e| ParamError::new(e.key, e.reason))?;
         self.validate_dds()?;
+        self.mocap.validate().map_err(|e| e.within("mocap"))?;
+        self.emulate.validate(self.sim.sensors.mocap_rate_hz)?;
         incline_runtime::model::check_range(
             "control_period_s",
             self.sim.control_period_s,

@@ -132,6 +132,50 @@ enum Command {
         #[arg(long, value_parser = incline::launch::parse_autopilot)]
         autopilot: Option<incline_bridge::link::AutopilotProtocol>,
     },
+    /// The plant as hardware: the PX4 1.13 stand-in on emulate.autopilot_url and a
+    /// NatNet server on emulate.mocap_url; no shared memory with the stack.
+    Emulate {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
+        scenario: Scenario,
+        /// Write the JSON report (the referee's outcome from the true plant) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Stop this many seconds after the plant was released (armed in OFFBOARD).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Stop once the scenario's end condition is reached.
+        #[arg(long)]
+        exit_when_done: bool,
+        /// Log every NatNet frame sent (JSON lines).
+        #[arg(long, value_name = "FILE.jsonl")]
+        frames_log: Option<PathBuf>,
+    },
+    /// The stack beside a vehicle: mocap client, estimator, controller and bridge
+    /// processes, no sim (the autopilot's IMU, the mocap's poses).
+    Fly {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// The scripted mission.
+        #[arg(long, value_parser = incline::scenario::parser())]
+        mission: Scenario,
+        /// Write the JSON report here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Stop after this many seconds of mission time.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Write HdrHistogram interval logs (one per process) into this directory.
+        #[arg(long)]
+        hlog_dir: Option<PathBuf>,
+        /// Record every shared-memory topic of the run into this MCAP file.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Processes restarted when they die: estimator, controller or none.
+        #[arg(long, value_parser = incline::launch::parse_restart_list)]
+        restart: Option<incline::launch::RestartList>,
+    },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
         #[command(flatten)]
@@ -230,6 +274,42 @@ fn main() -> ExitCode {
                 autopilot,
             };
             incline::launch::main(&c, &opts)
+        }),
+        Command::Emulate {
+            cfg,
+            scenario,
+            report,
+            duration,
+            exit_when_done,
+            frames_log,
+        } => load(&cfg).map(|c| {
+            let opts = incline::nodes::emulate::EmulateOptions {
+                scenario,
+                report,
+                duration_s: duration,
+                exit_when_done,
+                frames_log,
+            };
+            incline::nodes::emulate::main(&c, &opts)
+        }),
+        Command::Fly {
+            cfg,
+            mission,
+            report,
+            duration,
+            hlog_dir,
+            record,
+            restart,
+        } => load(&cfg).map(|c| {
+            let opts = incline::launch::fly::FlyOptions {
+                mission,
+                report,
+                duration_s: duration,
+                hlog_dir,
+                record,
+                restart,
+            };
+            incline::launch::fly::main(&c, &opts)
         }),
         Command::Bench {
             cfg,

@@ -21,6 +21,7 @@
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
 //!   `INCLINE_UP_RT=off`, `INCLINE_UP_BASELINE_S`, `INCLINE_BIN_DIR`.
 
+pub mod fly;
 pub mod report;
 pub mod supervisor;
 

@@ -8,6 +8,8 @@
 //! - [`bridge`]: `incline-bridge`, motor commands to MAVLink and back;
 //! - [`bridge_dds`]: `incline-bridge` with `bridge.autopilot = "px4-dds"`, to
 //!   uXRCE-DDS (PX4 ≥ 1.15) and back;
+//! - [`mocap`]: `incline-mocap`, the motion-capture client of `incline fly`;
+//! - [`emulate`]: `incline emulate`, the plant as hardware (no shared memory);
 //! - [`lifecycle`]: arguments, launcher commands, parent watch, exit codes;
 //! - [`summary`]: the JSON each process leaves the launcher at exit.
 //!
@@ -22,9 +24,11 @@
 pub mod bridge;
 pub mod bridge_dds;
 pub mod controller;
+pub mod emulate;
 pub mod estimator;
 pub mod lifecycle;
 mod mavlink_io;
+pub mod mocap;
 pub mod sim;
 pub mod summary;
 

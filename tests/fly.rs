@@ -1,0 +1,311 @@
+//! `incline emulate` and `incline fly` as two separate commands (issue 13): the
+//! emulator is the vehicle (PX4 1.13 stand-in over UDP, NatNet server), fly is the
+//! stack beside it (mocap client, estimator, controller, bridge). They share no
+//! memory; every run takes free ports. The touchdown is judged by the emulator's
+//! referee from the true plant, within issue 2's bounds (1 cm, 1°, 5 cm/s).
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::{read_json, report_path, watchdog};
+use serde_json::Value;
+
+/// One run at a time (the loops are pinned to the two CPUs).
+static RUNS: Mutex<()> = Mutex::new(());
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A command whose stdout lines are echoed and kept.
+struct Proc {
+    child: Child,
+    lines: Arc<Mutex<Vec<String>>>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Proc {
+    fn start(tag: &'static str, args: &[String]) -> Proc {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
+            .args(args)
+            .env_remove("INCLINE_UP_RESTART")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap_or_else(|e| panic!("start incline {}: {e}", args[0]));
+        let out = BufReader::new(child.stdout.take().unwrap());
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let keep = lines.clone();
+        let reader = std::thread::spawn(move || {
+            for l in out.lines().map_while(Result::ok) {
+                println!("[{tag}] {l}");
+                keep.lock().unwrap().push(l);
+            }
+        });
+        Proc {
+            child,
+            lines,
+            reader: Some(reader),
+        }
+    }
+
+    /// Waits for the exit (killed after `secs`); the exit code.
+    fn wait(&mut self, secs: u64) -> i32 {
+        let by = Instant::now() + Duration::from_secs(secs);
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                if let Some(r) = self.reader.take() {
+                    let _ = r.join();
+                }
+                return st.code().unwrap_or(-1);
+            }
+            if Instant::now() > by {
+                let _ = self.child.kill();
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn saw(&self, needle: &str) -> bool {
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains(needle))
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64()
+        .unwrap_or_else(|| panic!("{k} missing in {v}"))
+}
+
+/// The emulator's and fly's arguments on fresh ports.
+fn pair(scenario: &str, emu_report: &Path, fly_report: &Path) -> (Vec<String>, Vec<String>) {
+    let ap = free_udp_port();
+    let mocap = free_udp_port();
+    let emu = vec![
+        "emulate".to_string(),
+        "--scenario".into(),
+        scenario.into(),
+        "--exit-when-done".into(),
+        "--report".into(),
+        emu_report.display().to_string(),
+        "--set".into(),
+        format!("emulate.autopilot_url=udpin:127.0.0.1:{ap}"),
+        "--set".into(),
+        format!("emulate.mocap_url=natnet://127.0.0.1:{mocap}"),
+    ];
+    let fly = vec![
+        "fly".to_string(),
+        "--mission".into(),
+        scenario.into(),
+        "--report".into(),
+        fly_report.display().to_string(),
+        "--set".into(),
+        format!("bridge.autopilot_url=udpout:127.0.0.1:{ap}"),
+        "--set".into(),
+        format!("mocap.source=natnet://127.0.0.1:{mocap}"),
+    ];
+    (emu, fly)
+}
+
+#[test]
+fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("emulate+fly landing", 240);
+    let (emu_report, fly_report) = (report_path("emu-landing"), report_path("fly-landing"));
+    let (emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    let fly_code = fly.wait(180);
+    let emu_code = emu.wait(30);
+    assert_eq!(fly_code, 0, "incline fly failed");
+    assert_eq!(emu_code, 0, "incline emulate did not reach its end");
+    assert!(fly.saw("pre-arm checks passed"));
+    assert!(emu.saw("the plant is released"));
+
+    let e: Value = read_json(&emu_report);
+    let o = &e["outcome"];
+    assert_eq!(o["landed"], true, "{o}");
+    let td = &o["touchdown"];
+    assert!(f(td, "position_error_m") < 0.01, "{td}");
+    assert!(f(td, "attitude_error_deg") < 1.0, "{td}");
+    assert!(f(td, "speed_mps") < 0.05, "{td}");
+    // Over the wire: the autopilot's IMU at the rate the bridge asked, the NatNet
+    // stream at the sensor model's 120 Hz.
+    assert_eq!(e["counters"]["standin_imu_interval_us"], 2000, "{e}");
+    assert!(e["natnet"]["frames_sent"].as_u64().unwrap() > 500, "{e}");
+
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    assert_eq!(r["ended"], "finished");
+    assert!(r["failures"].as_array().unwrap().is_empty(), "{r}");
+    let phases: Vec<&str> = r["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    assert!(phases.contains(&"motors_off"), "{phases:?}");
+    // The estimator ran on the bridge's IMU and the mocap client's poses.
+    let est = &r["counters"]["estimator"];
+    assert!(est["imu_received"].as_u64().unwrap() > 1000, "{est}");
+    assert!(est["mocap_applied"].as_u64().unwrap() > 200, "{est}");
+    assert!(r["counters"]["mocap"]["published"].as_u64().unwrap() > 200);
+    for key in ["estimator", "controller", "mocap", "bridge"] {
+        assert!(r["timing"].get(key).is_some(), "timing.{key} missing");
+    }
+    let _ = std::fs::remove_file(&emu_report);
+    let _ = std::fs::remove_file(&fly_report);
+}
+
+fn num(v: &Value) -> f64 {
+    match v {
+        Value::String(s) => s.parse().unwrap_or_else(|_| panic!("not a number: {v}")),
+        _ => v.as_f64().unwrap_or_else(|| panic!("not a number: {v}")),
+    }
+}
+
+fn python_has(module: &str) {
+    let ok = Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "Python module {module} is missing: `python3 scripts/python_deps.py` installs it; \
+         this test checks the emulator's wire format against it and must not be skipped"
+    );
+}
+
+/// PyPI `natnet` (an implementation nobody here wrote) connects to the emulator's
+/// NatNet server and decodes the poses, ids, frame numbers and capture stamps the
+/// emulator logged for the frames it sent, to the bit; our frame map turns them
+/// back into the world poses of the sensor model.
+#[test]
+fn pypi_natnet_decodes_the_emulators_stream_as_the_emulator_logged_it() {
+    python_has("natnet");
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("emulate natnet check", 120);
+    let ap = free_udp_port();
+    let mocap = free_udp_port();
+    let log = std::env::temp_dir().join(format!("emulate-frames-{}.jsonl", std::process::id()));
+    let mut emu = Proc::start(
+        "emulate",
+        &[
+            "emulate".to_string(),
+            "--frames-log".into(),
+            log.display().to_string(),
+            "--set".into(),
+            format!("emulate.autopilot_url=udpin:127.0.0.1:{ap}"),
+            "--set".into(),
+            format!("emulate.mocap_url=natnet://127.0.0.1:{mocap}"),
+        ],
+    );
+    let by = Instant::now() + Duration::from_secs(30);
+    while !emu.saw("held until armed") {
+        assert!(Instant::now() < by, "the emulator did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("mocap/tests/natnet_check.py");
+    let n = 60;
+    let out = Command::new("python3")
+        .args([
+            script.to_str().unwrap(),
+            "pynatnet",
+            "127.0.0.1",
+            &mocap.to_string(),
+            &n.to_string(),
+        ])
+        .output()
+        .expect("run python3");
+    common::signal(emu.child.id(), "-TERM");
+    assert_eq!(
+        emu.wait(20),
+        130,
+        "SIGTERM ends the emulator as interrupted"
+    );
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["app"], "incline emulate");
+    let defs = r["model_defs"].as_array().expect("model definitions");
+    assert_eq!(defs[0]["name"], "incline");
+    assert_eq!(defs[0]["id"], 1);
+
+    let logged: std::collections::BTreeMap<u64, Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).unwrap();
+            (v["frame"].as_u64().unwrap(), v)
+        })
+        .collect();
+    let _ = std::fs::remove_file(&log);
+    let map = incline::config::Config::default().mocap.frame_map();
+    let frames = r["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), n);
+    for fr in frames {
+        let k = fr["frame"].as_u64().unwrap();
+        let want = logged
+            .get(&k)
+            .unwrap_or_else(|| panic!("frame {k} decoded but not logged"));
+        let b = &fr["bodies"][0];
+        assert_eq!(b["id"], 1);
+        assert_eq!(b["valid"], true);
+        let pos: Vec<f64> = (0..3).map(|i| num(&b["pos"][i])).collect();
+        let rot: Vec<f64> = (0..4).map(|i| num(&b["rot"][i])).collect();
+        for i in 0..3 {
+            assert_eq!(pos[i] as f32, num(&want["pos"][i]) as f32, "frame {k}");
+        }
+        for i in 0..4 {
+            assert_eq!(
+                rot[i] as f32,
+                num(&want["quat_xyzw"][i]) as f32,
+                "frame {k}"
+            );
+        }
+        assert_eq!(
+            fr["mid_exposure"].as_u64(),
+            want["sample_time_ns"].as_u64(),
+            "frame {k}: mid-exposure is the capture instant"
+        );
+        // Back in our world: the sensor model's pose, to f32 precision.
+        let (p, q) = map.apply(&incline_mocap::MocapFramePose {
+            pos_m: [pos[0], pos[1], pos[2]],
+            quat_wxyz: [rot[3], rot[0], rot[1], rot[2]],
+        });
+        for i in 0..3 {
+            let w = num(&want["pos_world_m"][i]);
+            assert!((p[i] - w).abs() < 1e-6, "frame {k}: {p:?}");
+        }
+        let qw: Vec<f64> = (0..4)
+            .map(|i| num(&want["quat_world_from_body"][i]))
+            .collect();
+        let dot: f64 = (0..4).map(|i| q[i] * qw[i]).sum();
+        assert!(dot.abs() > 1.0 - 1e-9, "frame {k}: {q:?} vs {qw:?}");
+    }
+}
