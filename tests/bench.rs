@@ -7,12 +7,26 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-fn watchdog(name: &'static str, secs: u64) {
+/// Aborts the test binary if the guard it returns lives longer than `secs` (a
+/// hung child process must not hang CI). Dropping the guard disarms it, so a
+/// finished test's watchdog never fires while later tests of the binary run.
+#[must_use = "the watchdog is disarmed when this guard is dropped"]
+fn watchdog(name: &'static str, secs: u64) -> Watchdog {
+    let (disarm, armed) = std::sync::mpsc::channel::<()>();
     std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
+        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+            armed.recv_timeout(Duration::from_secs(secs))
+        {
+            eprintln!("watchdog: {name} still running after {secs} s, aborting");
+            std::process::abort();
+        }
     });
+    Watchdog { _disarm: disarm }
+}
+
+/// Disarms its [`watchdog`] when dropped.
+struct Watchdog {
+    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 fn report_path() -> PathBuf {
@@ -26,7 +40,7 @@ fn num(v: &serde_json::Value, what: &str) -> f64 {
 
 #[test]
 fn short_bench_reports_baseline_and_every_loop_with_ratios() {
-    watchdog("incline bench --duration 3", 90);
+    let _watchdog = watchdog("incline bench --duration 3", 90);
     let report = report_path();
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
         .args(["bench", "--duration", "3", "--report"])

@@ -29,7 +29,7 @@ fn u(v: &serde_json::Value, k: &str) -> u64 {
 #[test]
 fn landing_over_dds_touches_down_within_issue_2_bounds() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("dds landing", 150);
+    let _watchdog = watchdog("dds landing", 150);
     let report = report_path("up-test-dds-landing");
     let mut up = Launcher::start(&[
         "--scenario",
@@ -101,7 +101,7 @@ fn landing_over_dds_touches_down_within_issue_2_bounds() {
 #[test]
 fn offboard_loss_over_dds_fails_safe_and_the_bridge_does_not_re_engage() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("dds offboard loss", 150);
+    let _watchdog = watchdog("dds offboard loss", 150);
     let report = report_path("up-test-dds-loss");
     let mut up = Launcher::start(&[
         "--scenario",

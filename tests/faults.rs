@@ -87,7 +87,7 @@ fn assert_one_failure(r: &Value, victim: &str, restarted: bool) -> (f64, Option<
 #[test]
 fn killed_controller_is_restarted_replans_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill controller", 150);
+    let _watchdog = watchdog("kill controller", 150);
     let (r, up) = kill_during_landing("controller", 0);
     let (det, rec) = assert_one_failure(&r, "controller", true);
     println!("controller: detected within {det:.1} ms, restarted after {rec:?} ms");
@@ -104,7 +104,7 @@ fn killed_controller_is_restarted_replans_and_the_landing_completes() {
 #[test]
 fn killed_estimator_is_restarted_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill estimator", 150);
+    let _watchdog = watchdog("kill estimator", 150);
     let (r, _up) = kill_during_landing("estimator", 0);
     let (det, rec) = assert_one_failure(&r, "estimator", true);
     println!("estimator: detected within {det:.1} ms, restarted after {rec:?} ms");
@@ -124,7 +124,7 @@ fn killed_estimator_is_restarted_and_the_landing_completes() {
 #[test]
 fn killed_sim_ends_the_run_and_is_named() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill sim", 120);
+    let _watchdog = watchdog("kill sim", 120);
     let (r, up) = kill_during_landing("sim", 1);
     assert_one_failure(&r, "sim", false);
     assert_eq!(r["ended"], "failed");
@@ -138,7 +138,7 @@ fn killed_sim_ends_the_run_and_is_named() {
 #[test]
 fn killed_bridge_ends_the_run_and_is_named() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill bridge", 120);
+    let _watchdog = watchdog("kill bridge", 120);
     let (r, up) = kill_during_landing("bridge", 1);
     assert_one_failure(&r, "bridge", false);
     assert_eq!(r["ended"], "failed");
@@ -151,7 +151,7 @@ fn killed_bridge_ends_the_run_and_is_named() {
 #[test]
 fn controller_stopped_for_100_ms_is_detected_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("sigstop controller", 150);
+    let _watchdog = watchdog("sigstop controller", 150);
     let report = report_path("faults-sigstop");
     let mut up = Launcher::start(&[
         "--scenario",

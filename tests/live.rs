@@ -21,12 +21,26 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn watchdog(name: &'static str, secs: u64) {
+/// Aborts the test binary if the guard it returns lives longer than `secs` (a
+/// hung child process must not hang CI). Dropping the guard disarms it, so a
+/// finished test's watchdog never fires while later tests of the binary run.
+#[must_use = "the watchdog is disarmed when this guard is dropped"]
+fn watchdog(name: &'static str, secs: u64) -> Watchdog {
+    let (disarm, armed) = std::sync::mpsc::channel::<()>();
     std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
+        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+            armed.recv_timeout(Duration::from_secs(secs))
+        {
+            eprintln!("watchdog: {name} still running after {secs} s, aborting");
+            std::process::abort();
+        }
     });
+    Watchdog { _disarm: disarm }
+}
+
+/// Disarms its [`watchdog`] when dropped.
+struct Watchdog {
+    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 fn dir() -> PathBuf {
@@ -244,7 +258,7 @@ fn f(v: &Value, path: &[&str]) -> f64 {
 #[test]
 fn up_live_serves_every_channel_at_its_rate_and_the_controller_keeps_its_timing() {
     let _one = serial();
-    watchdog("incline up --live", 300);
+    let _watchdog = watchdog("incline up --live", 300);
     let d = dir();
     // Without --live (the same recorder tap, so only the live view differs).
     let (plain_mcap, plain_report) = (d.join("plain.mcap"), d.join("plain.json"));
@@ -402,7 +416,7 @@ fn up_live_serves_every_channel_at_its_rate_and_the_controller_keeps_its_timing(
 #[test]
 fn sim_live_runs_at_real_time_pace_and_serves_every_channel() {
     let _one = serial();
-    watchdog("incline sim --live", 120);
+    let _watchdog = watchdog("incline sim --live", 120);
     let d = dir();
     let (report, client_out) = (d.join("sim.json"), d.join("sim-client.json"));
     let mut run = Run::start(&[

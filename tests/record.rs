@@ -167,12 +167,26 @@ fn plot_rejects_a_file_that_is_not_a_recording() {
     assert!(err.contains("mcap"), "{err}");
 }
 
-fn watchdog(name: &'static str, secs: u64) {
+/// Aborts the test binary if the guard it returns lives longer than `secs` (a
+/// hung child process must not hang CI). Dropping the guard disarms it, so a
+/// finished test's watchdog never fires while later tests of the binary run.
+#[must_use = "the watchdog is disarmed when this guard is dropped"]
+fn watchdog(name: &'static str, secs: u64) -> Watchdog {
+    let (disarm, armed) = std::sync::mpsc::channel::<()>();
     std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
+        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+            armed.recv_timeout(Duration::from_secs(secs))
+        {
+            eprintln!("watchdog: {name} still running after {secs} s, aborting");
+            std::process::abort();
+        }
     });
+    Watchdog { _disarm: disarm }
+}
+
+/// Disarms its [`watchdog`] when dropped.
+struct Watchdog {
+    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 /// The messages per channel of an MCAP file (read with the Rust `mcap` crate).
@@ -191,7 +205,7 @@ fn u(v: &serde_json::Value) -> u64 {
 
 #[test]
 fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
-    watchdog("shm recorder", 60);
+    let _watchdog = watchdog("shm recorder", 60);
     let prefix = unique_prefix("record-test");
     let cfg = Config::default();
     let path = dir().join("shm.mcap");
@@ -325,7 +339,7 @@ fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
 
 #[test]
 fn up_recording_holds_every_topic_at_its_rate_and_every_published_sample() {
-    watchdog("incline up --record", 150);
+    let _watchdog = watchdog("incline up --record", 150);
     let mcap_path = dir().join("up.mcap");
     let report_path = dir().join("up.json");
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))

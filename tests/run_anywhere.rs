@@ -92,7 +92,7 @@ fn an_ordinary_user_lands_after_root_and_root_after_the_user() {
         return;
     }
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("other user up", 300);
+    let _watchdog = watchdog("other user up", 300);
     ensure_user();
     root_landing("ra-root-before");
 
@@ -158,7 +158,7 @@ fn an_ordinary_user_lands_after_root_and_root_after_the_user() {
 #[test]
 fn two_landings_at_the_same_time_both_land() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("two at once", 300);
+    let _watchdog = watchdog("two at once", 300);
     let ra = report_path("ra-two-a");
     let rb = report_path("ra-two-b");
     let mut a = Launcher::start(&[
@@ -228,7 +228,7 @@ fn a_taken_port_is_named_by_its_key_and_exits_2() {
 #[test]
 fn a_launcher_killed_with_minus_9_is_swept_at_the_next_start() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill -9 sweep", 180);
+    let _watchdog = watchdog("kill -9 sweep", 180);
     // Free ports: other runs on the machine may hold the default one.
     let mut up = Launcher::start(&["--instance", "killed", "--scenario", "landing"]);
     assert!(up.wait_for("started"), "never started");

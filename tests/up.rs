@@ -26,7 +26,7 @@ static RUNS: Mutex<()> = Mutex::new(());
 #[test]
 fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("landing", 120);
+    let _watchdog = watchdog("landing", 120);
     let report = report_path("up-test-landing");
     let mut up = Launcher::start(&[
         "--scenario",
@@ -116,7 +116,7 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
 #[test]
 fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("full", 150);
+    let _watchdog = watchdog("full", 150);
     let report = report_path("up-test-full");
     let mut up = Launcher::start(&["--scenario", "full", "--report", report.to_str().unwrap()]);
     assert!(up.wait_for("incline up: run "), "no run line");
@@ -180,7 +180,7 @@ fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() 
 #[test]
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("sigint", 90);
+    let _watchdog = watchdog("sigint", 90);
     let report = report_path("up-test-sigint");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
@@ -200,7 +200,7 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 #[test]
 fn a_killed_process_is_named_and_the_next_run_starts_cleanly() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill9", 120);
+    let _watchdog = watchdog("kill9", 120);
     let report = report_path("up-test-kill9");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
@@ -301,7 +301,7 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
     );
 
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("model_errors", 120);
+    let _watchdog = watchdog("model_errors", 120);
     let report = report_path("up-test-model-errors");
     let mut args = vec![
         "--scenario",
@@ -334,7 +334,7 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
 
 #[test]
 fn the_controller_loop_body_does_not_allocate() {
-    watchdog("no_alloc", 60);
+    let _watchdog = watchdog("no_alloc", 60);
     let prefix = unique_prefix("up-test-noalloc");
     let cfg = Config::default();
     let ctx = Context::new(&prefix).unwrap();

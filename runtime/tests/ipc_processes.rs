@@ -52,7 +52,7 @@ fn child_process_entry_point() {
         return;
     };
     let prefix = std::env::var(PREFIX_VAR).expect("prefix for the child");
-    watchdog("child", 60);
+    let _watchdog = watchdog("child", 60);
     match role.as_str() {
         "pingpong" => child_pingpong(&prefix),
         "hold" => child_hold(&prefix),
@@ -118,7 +118,7 @@ fn child_hold(prefix: &str) {
 
 #[test]
 fn messages_cross_processes_in_order_and_a_burst_leaves_only_the_newest() {
-    watchdog("pingpong", 120);
+    let _watchdog = watchdog("pingpong", 120);
     let prefix = test_prefix("pingpong");
     {
         let ctx = Context::new(&prefix).expect("context");
@@ -188,7 +188,7 @@ fn messages_cross_processes_in_order_and_a_burst_leaves_only_the_newest() {
 
 #[test]
 fn value_goes_stale_after_the_timeout_and_fresh_again_on_publish() {
-    watchdog("stale", 60);
+    let _watchdog = watchdog("stale", 60);
     let prefix = test_prefix("stale");
     let ctx = Context::new(&prefix).unwrap();
     let mut publ = ctx.publisher::<MotorCommand>("m").unwrap();
@@ -214,7 +214,7 @@ fn value_goes_stale_after_the_timeout_and_fresh_again_on_publish() {
 
 #[test]
 fn a_passive_subscriber_takes_every_buffered_sample_in_order_and_is_never_woken() {
-    watchdog("passive", 60);
+    let _watchdog = watchdog("passive", 60);
     let prefix = test_prefix("passive");
     let ctx = Context::new(&prefix).unwrap();
     let mut publ = ctx.publisher::<MotorCommand>("m").unwrap();
@@ -245,7 +245,7 @@ fn a_passive_subscriber_takes_every_buffered_sample_in_order_and_is_never_woken(
 
 #[test]
 fn wait_times_out_without_a_publisher_and_wait_any_names_the_topic() {
-    watchdog("wait_any", 60);
+    let _watchdog = watchdog("wait_any", 60);
     let prefix = test_prefix("waitany");
     let ctx = Context::new(&prefix).unwrap();
     let mut a = ctx
@@ -265,7 +265,7 @@ fn wait_times_out_without_a_publisher_and_wait_any_names_the_topic() {
 
 #[test]
 fn contexts_with_different_prefixes_do_not_see_each_other() {
-    watchdog("isolation", 60);
+    let _watchdog = watchdog("isolation", 60);
     let (pa, pb) = (test_prefix("iso-a"), test_prefix("iso-b"));
     let a = Context::new(&pa).unwrap();
     let b = Context::new(&pb).unwrap();
@@ -291,7 +291,7 @@ fn contexts_with_different_prefixes_do_not_see_each_other() {
 
 #[test]
 fn dropping_the_context_and_ports_leaves_no_iceoryx2_files() {
-    watchdog("files", 60);
+    let _watchdog = watchdog("files", 60);
     let prefix = test_prefix("files");
     {
         let ctx = Context::new(&prefix).unwrap();
@@ -321,7 +321,7 @@ fn dropping_the_context_and_ports_leaves_no_iceoryx2_files() {
 
 #[test]
 fn sigkilled_process_leaves_a_dead_node_that_the_next_context_removes() {
-    watchdog("sigkill", 120);
+    let _watchdog = watchdog("sigkill", 120);
     let prefix = test_prefix("sigkill");
     let mut child = ChildGuard::spawn(ENTRY, "hold", &prefix);
     assert!(child.wait_for_line("READY"), "child did not start");
@@ -370,7 +370,7 @@ fn sigkilled_process_leaves_a_dead_node_that_the_next_context_removes() {
 
 #[test]
 fn cleanup_stale_alone_removes_a_killed_process_leftovers() {
-    watchdog("cleanup", 120);
+    let _watchdog = watchdog("cleanup", 120);
     let prefix = test_prefix("cleanup");
     let mut child = ChildGuard::spawn(ENTRY, "hold", &prefix);
     assert!(child.wait_for_line("READY"), "child did not start");
@@ -386,7 +386,7 @@ fn cleanup_stale_alone_removes_a_killed_process_leftovers() {
 
 #[test]
 fn sweeping_by_tag_removes_a_killed_run_and_spares_a_live_one() {
-    watchdog("sweep", 120);
+    let _watchdog = watchdog("sweep", 120);
     // A tag of its own, so parallel tests' prefixes are not swept.
     let tag = format!("itestsweep{}x", std::process::id());
     let (dead_run, live_run) = (
@@ -431,7 +431,7 @@ fn sweeping_by_tag_removes_a_killed_run_and_spares_a_live_one() {
 
 #[test]
 fn subscriber_follows_a_publisher_that_was_killed_and_restarted() {
-    watchdog("restart", 120);
+    let _watchdog = watchdog("restart", 120);
     let prefix = test_prefix("restart");
     let ctx = Context::new(&prefix).unwrap();
     let mut sub = ctx
@@ -459,7 +459,7 @@ fn subscriber_follows_a_publisher_that_was_killed_and_restarted() {
 #[test]
 fn a_typed_topic_reaches_the_same_service_as_its_name() {
     use incline_runtime::msg::topics;
-    watchdog("typed", 60);
+    let _watchdog = watchdog("typed", 60);
     // A root of its own: creating nodes in the shared test root sweeps other tests'
     // freshly killed children early (iceoryx2 cleans dead nodes on node creation).
     let root = std::env::temp_dir().join(format!("incline-typed-{}", std::process::id()));
@@ -509,7 +509,7 @@ fn a_root_too_long_for_the_event_sockets_is_refused_naming_the_limit() {
 #[test]
 fn wait_until_returns_on_a_sample_or_at_the_deadline() {
     use incline_runtime::clock::monotonic_ns;
-    watchdog("wait_until", 60);
+    let _watchdog = watchdog("wait_until", 60);
     // A root of its own, as the typed-topic test.
     let root = std::env::temp_dir().join(format!("incline-until-{}", std::process::id()));
     let ctx = Context::with_root(&root, "until", "until").unwrap();

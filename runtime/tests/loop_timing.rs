@@ -17,7 +17,7 @@ const PERIOD_NS: u64 = 2_000_000;
 
 #[test]
 fn ticks_land_on_a_fixed_grid_of_deadlines() {
-    common::watchdog("grid", 60);
+    let _watchdog = common::watchdog("grid", 60);
     let mut l = PeriodicLoop::new(PERIOD);
     let mut prev = l.wait_next();
     for k in 1..20u64 {
@@ -42,7 +42,7 @@ fn ticks_land_on_a_fixed_grid_of_deadlines() {
 
 #[test]
 fn an_overrun_of_several_periods_skips_deadlines_instead_of_bursting() {
-    common::watchdog("overrun", 60);
+    let _watchdog = common::watchdog("overrun", 60);
     let mut l = PeriodicLoop::with_config(
         PERIOD,
         &RtConfig {
@@ -169,7 +169,7 @@ fn hop_latency_splits_upstream_processing_from_the_transport() {
 
 #[test]
 fn interval_histograms_reach_the_log_file_and_come_back_as_spares() {
-    common::watchdog("hlog", 60);
+    let _watchdog = common::watchdog("hlog", 60);
     let base = monotonic_ns();
     let (mut ex, sink) = interval_channel(4, base);
     let path = std::env::temp_dir().join(format!(
@@ -256,7 +256,7 @@ fn log_line_truncates_on_a_character_boundary() {
 
 #[test]
 fn timer_baseline_measures_every_tick_with_the_default_setting() {
-    common::watchdog("baseline", 60);
+    let _watchdog = common::watchdog("baseline", 60);
     let s = timer_baseline(PERIOD, Duration::from_millis(200), &RtConfig::default());
     assert!(s.count >= 50, "{s:?}");
     assert!(s.p50 <= s.p99 && s.p99 <= s.max);

@@ -93,7 +93,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn steady_state_loop_body_does_not_allocate() {
-    common::watchdog("no_alloc", 120);
+    let _watchdog = common::watchdog("no_alloc", 120);
     let prefix = common::test_prefix("noalloc");
     let ctx = Context::new(&prefix).unwrap();
     let mut cmd_pub = ctx.publisher::<MotorCommand>("cmd").unwrap();

@@ -76,7 +76,7 @@ fn child_entry_point() {
     let Ok(role) = std::env::var(ROLE) else {
         return;
     };
-    common::watchdog("other-user child", 60);
+    let _watchdog = common::watchdog("other-user child", 60);
     match role.as_str() {
         "roundtrip" => match round_trips("ouser") {
             Ok(()) => println!("CHILD-OK"),
@@ -128,7 +128,7 @@ fn root_then_an_ordinary_user_then_root_each_get_working_shared_memory() {
         eprintln!("SKIPPED: needs root to create {USER} and su to it");
         return;
     }
-    common::watchdog("other_user", 120);
+    let _watchdog = common::watchdog("other_user", 120);
     if user_uid().is_none() {
         let st = Command::new("useradd")
             .args(["-m", USER])

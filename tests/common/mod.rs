@@ -11,13 +11,26 @@ use std::time::Duration;
 
 use incline_runtime::ipc::{leftover_files, unique_prefix};
 
-/// Aborts the test binary if a test is still running after `secs`.
-pub fn watchdog(name: &'static str, secs: u64) {
+/// Aborts the test binary if the guard it returns lives longer than `secs` (a
+/// hung child process must not hang CI). Dropping the guard disarms it, so a
+/// finished test's watchdog never fires while later tests of the binary run.
+#[must_use = "the watchdog is disarmed when this guard is dropped"]
+pub fn watchdog(name: &'static str, secs: u64) -> Watchdog {
+    let (disarm, armed) = std::sync::mpsc::channel::<()>();
     std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
+        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+            armed.recv_timeout(Duration::from_secs(secs))
+        {
+            eprintln!("watchdog: {name} still running after {secs} s, aborting");
+            std::process::abort();
+        }
     });
+    Watchdog { _disarm: disarm }
+}
+
+/// Disarms its [`watchdog`] when dropped.
+pub struct Watchdog {
+    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 /// A fresh report path in the temp directory.
