@@ -3,31 +3,10 @@
 //! Asserts only gross things (exit code, presence, rates far from nominal), never a
 //! percentile. Runs under a watchdog.
 
+mod common;
+use common::watchdog;
 use std::path::PathBuf;
 use std::process::Command;
-use std::time::Duration;
-
-/// Aborts the test binary if the guard it returns lives longer than `secs` (a
-/// hung child process must not hang CI). Dropping the guard disarms it, so a
-/// finished test's watchdog never fires while later tests of the binary run.
-#[must_use = "the watchdog is disarmed when this guard is dropped"]
-fn watchdog(name: &'static str, secs: u64) -> Watchdog {
-    let (disarm, armed) = std::sync::mpsc::channel::<()>();
-    std::thread::spawn(move || {
-        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
-            armed.recv_timeout(Duration::from_secs(secs))
-        {
-            eprintln!("watchdog: {name} still running after {secs} s, aborting");
-            std::process::abort();
-        }
-    });
-    Watchdog { _disarm: disarm }
-}
-
-/// Disarms its [`watchdog`] when dropped.
-struct Watchdog {
-    _disarm: std::sync::mpsc::Sender<()>,
-}
 
 fn report_path() -> PathBuf {
     std::env::temp_dir().join(format!("incline-bench-test-{}.json", std::process::id()))

@@ -6,11 +6,12 @@
 //! `incline up --record` file validate against Foxglove's schemas
 //! (foxglove-schemas-protobuf, live/tests/mcap_check.py).
 
+mod common;
+use common::watchdog;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
-use std::time::Duration;
 
 use serde_json::Value;
 
@@ -19,28 +20,6 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Aborts the test binary if the guard it returns lives longer than `secs` (a
-/// hung child process must not hang CI). Dropping the guard disarms it, so a
-/// finished test's watchdog never fires while later tests of the binary run.
-#[must_use = "the watchdog is disarmed when this guard is dropped"]
-fn watchdog(name: &'static str, secs: u64) -> Watchdog {
-    let (disarm, armed) = std::sync::mpsc::channel::<()>();
-    std::thread::spawn(move || {
-        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
-            armed.recv_timeout(Duration::from_secs(secs))
-        {
-            eprintln!("watchdog: {name} still running after {secs} s, aborting");
-            std::process::abort();
-        }
-    });
-    Watchdog { _disarm: disarm }
-}
-
-/// Disarms its [`watchdog`] when dropped.
-struct Watchdog {
-    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 fn dir() -> PathBuf {

@@ -4,6 +4,8 @@
 //! recorder accounts for every sample the processes published, and the plot is a
 //! real picture.
 
+mod common;
+use common::watchdog;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -165,28 +167,6 @@ fn plot_rejects_a_file_that_is_not_a_recording() {
     let (code, _, err) = incline(&["plot", s(&bogus), "-o", s(&dir().join("b.png"))]);
     assert_eq!(code, 1);
     assert!(err.contains("mcap"), "{err}");
-}
-
-/// Aborts the test binary if the guard it returns lives longer than `secs` (a
-/// hung child process must not hang CI). Dropping the guard disarms it, so a
-/// finished test's watchdog never fires while later tests of the binary run.
-#[must_use = "the watchdog is disarmed when this guard is dropped"]
-fn watchdog(name: &'static str, secs: u64) -> Watchdog {
-    let (disarm, armed) = std::sync::mpsc::channel::<()>();
-    std::thread::spawn(move || {
-        if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
-            armed.recv_timeout(Duration::from_secs(secs))
-        {
-            eprintln!("watchdog: {name} still running after {secs} s, aborting");
-            std::process::abort();
-        }
-    });
-    Watchdog { _disarm: disarm }
-}
-
-/// Disarms its [`watchdog`] when dropped.
-struct Watchdog {
-    _disarm: std::sync::mpsc::Sender<()>,
 }
 
 /// The messages per channel of an MCAP file (read with the Rust `mcap` crate).
