@@ -3,17 +3,10 @@
 //! Asserts only gross things (exit code, presence, rates far from nominal), never a
 //! percentile. Runs under a watchdog.
 
+mod common;
+use common::watchdog;
 use std::path::PathBuf;
 use std::process::Command;
-use std::time::Duration;
-
-fn watchdog(name: &'static str, secs: u64) {
-    std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
-    });
-}
 
 fn report_path() -> PathBuf {
     std::env::temp_dir().join(format!("incline-bench-test-{}.json", std::process::id()))
@@ -26,7 +19,7 @@ fn num(v: &serde_json::Value, what: &str) -> f64 {
 
 #[test]
 fn short_bench_reports_baseline_and_every_loop_with_ratios() {
-    watchdog("incline bench --duration 3", 90);
+    let _watchdog = watchdog("incline bench --duration 3", 90);
     let report = report_path();
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
         .args(["bench", "--duration", "3", "--report"])
