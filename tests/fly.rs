@@ -129,7 +129,7 @@ fn pair(scenario: &str, emu_report: &Path, fly_report: &Path) -> (Vec<String>, V
 #[test]
 fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("emulate+fly landing", 240);
+    let _watchdog = watchdog("emulate+fly landing", 240);
     let (emu_report, fly_report) = (report_path("emu-landing"), report_path("fly-landing"));
     let (emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
     let mut emu = Proc::start("emulate", &emu_args);
@@ -205,7 +205,7 @@ fn python_has(module: &str) {
 fn pypi_natnet_decodes_the_emulators_stream_as_the_emulator_logged_it() {
     python_has("natnet");
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("emulate natnet check", 120);
+    let _watchdog = watchdog("emulate natnet check", 120);
     let ap = free_udp_port();
     let mocap = free_udp_port();
     let log = std::env::temp_dir().join(format!("emulate-frames-{}.jsonl", std::process::id()));
