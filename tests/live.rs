@@ -6,11 +6,12 @@
 //! `incline up --record` file validate against Foxglove's schemas
 //! (foxglove-schemas-protobuf, live/tests/mcap_check.py).
 
+mod common;
+use common::watchdog;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
-use std::time::Duration;
 
 use serde_json::Value;
 
@@ -19,14 +20,6 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn watchdog(name: &'static str, secs: u64) {
-    std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
-    });
 }
 
 fn dir() -> PathBuf {
@@ -244,7 +237,7 @@ fn f(v: &Value, path: &[&str]) -> f64 {
 #[test]
 fn up_live_serves_every_channel_at_its_rate_and_the_controller_keeps_its_timing() {
     let _one = serial();
-    watchdog("incline up --live", 300);
+    let _watchdog = watchdog("incline up --live", 300);
     let d = dir();
     // Without --live (the same recorder tap, so only the live view differs).
     let (plain_mcap, plain_report) = (d.join("plain.mcap"), d.join("plain.json"));
@@ -402,7 +395,7 @@ fn up_live_serves_every_channel_at_its_rate_and_the_controller_keeps_its_timing(
 #[test]
 fn sim_live_runs_at_real_time_pace_and_serves_every_channel() {
     let _one = serial();
-    watchdog("incline sim --live", 120);
+    let _watchdog = watchdog("incline sim --live", 120);
     let d = dir();
     let (report, client_out) = (d.join("sim.json"), d.join("sim-client.json"));
     let mut run = Run::start(&[
