@@ -78,7 +78,7 @@ fn run_typing(
 #[test]
 fn operator_kill_mid_landing_forces_the_disarm_and_the_run_ends_killed() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("operator kill", 150);
+    let _dog = watchdog("operator kill", 150);
     let (code, r, up) = run_typing(
         "opkill",
         &["--duration", "4"],
@@ -116,7 +116,7 @@ fn operator_kill_mid_landing_forces_the_disarm_and_the_run_ends_killed() {
 #[test]
 fn pilot_takeover_mid_landing_stops_the_bridge_and_a_reset_does_not_hand_the_motors_back() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("pilot takeover", 150);
+    let _dog = watchdog("pilot takeover", 150);
     let (code, r, up) = run_typing(
         "takeover",
         &["--duration", "5", "--set", "sim.pilot_takeover_at_s=2.0"],
@@ -170,7 +170,7 @@ fn pilot_takeover_mid_landing_stops_the_bridge_and_a_reset_does_not_hand_the_mot
 #[test]
 fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_streaming() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("operator abort", 150);
+    let _dog = watchdog("operator abort", 150);
     let (code, r, _up) = run_typing(
         "opabort",
         &["--duration", "4"],
@@ -197,7 +197,7 @@ fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_strea
 #[test]
 fn killed_bridge_is_restarted_and_resumes_hands_off_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("restart bridge", 150);
+    let _dog = watchdog("restart bridge", 150);
     let report = report_path("restart-bridge");
     let mut up = Launcher::start(&[
         "--instance",
