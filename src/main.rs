@@ -175,6 +175,10 @@ enum Command {
         /// Processes restarted when they die: estimator, controller or none.
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
+        /// Refuse to arm (exit 1, naming the check) when the pre-arm checks have not
+        /// all passed this many seconds after every process was ready.
+        #[arg(long, default_value_t = incline::launch::fly::PREARM_TIMEOUT_S)]
+        prearm_timeout: f64,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -300,6 +304,7 @@ fn main() -> ExitCode {
             hlog_dir,
             record,
             restart,
+            prearm_timeout,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::fly::FlyOptions {
                 mission,
@@ -308,6 +313,7 @@ fn main() -> ExitCode {
                 hlog_dir,
                 record,
                 restart,
+                prearm_timeout_s: prearm_timeout,
             };
             incline::launch::fly::main(&c, &opts)
         }),

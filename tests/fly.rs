@@ -309,3 +309,83 @@ fn pypi_natnet_decodes_the_emulators_stream_as_the_emulator_logged_it() {
         assert!(dot.abs() > 1.0 - 1e-9, "frame {k}: {q:?} vs {qw:?}");
     }
 }
+
+/// `incline fly --mission landing` beside an emulator, with extra `--set`s for each
+/// (later ones override the pair's ports): fly must refuse to arm, naming the check
+/// (`expect` starts the reason), exit 1, and the emulator must never have been
+/// armed (no setpoint reached its stand-in, the plant was never released).
+fn refuses_to_arm(tag: &'static str, emu_sets: &[String], fly_sets: &[String], expect: &str) {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog(tag, 120);
+    let (emu_report, fly_report) = (report_path("emu-refuse"), report_path("fly-refuse"));
+    let (mut emu_args, mut fly_args) = pair("landing", &emu_report, &fly_report);
+    for s in emu_sets {
+        emu_args.extend(["--set".to_string(), s.clone()]);
+    }
+    for s in fly_sets {
+        fly_args.extend(["--set".to_string(), s.clone()]);
+    }
+    fly_args.extend(["--prearm-timeout".to_string(), "4".into()]);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    let code = fly.wait(90);
+    common::signal(emu.child.id(), "-TERM");
+    assert_eq!(emu.wait(20), 130);
+    assert_eq!(code, 1, "a refusal exits 1");
+    let refusal = format!("refusing to arm after 4.0 s: {expect}");
+    assert!(fly.saw(&refusal), "no line with {refusal:?}");
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], false);
+    let what = r["failures"][0]["what"].as_str().unwrap();
+    assert!(
+        what.starts_with(&format!("pre-arm check failed: {expect}")),
+        "{what}"
+    );
+    assert!(
+        r["phases"].as_array().unwrap().is_empty(),
+        "no mission: {r}"
+    );
+    let e: Value = read_json(&emu_report);
+    assert_eq!(e["released_after_s"], Value::Null, "{e}");
+    // Not one motor setpoint reached the autopilot (its only command was the
+    // bridge's SET_MESSAGE_INTERVAL).
+    assert_eq!(e["counters"]["standin_setpoints_received"], 0, "{e}");
+    assert_eq!(e["outcome"]["touchdown"], Value::Null);
+}
+
+#[test]
+fn fly_refuses_to_arm_without_mocap() {
+    // fly listens to a mocap server that does not exist; the autopilot is there.
+    refuses_to_arm(
+        "refuse: no mocap",
+        &[],
+        &[format!(
+            "mocap.source=natnet://127.0.0.1:{}",
+            free_udp_port()
+        )],
+        "mocap fresh: no mocap: no pose of rigid body 1 received from natnet://127.0.0.1:",
+    );
+}
+
+#[test]
+fn fly_refuses_to_arm_on_a_stale_mocap() {
+    // The mocap delivers every pose 200 ms after its capture (the gate allows 100).
+    refuses_to_arm(
+        "refuse: stale mocap",
+        &["sim.sensors.mocap_latency_s=0.2".into()],
+        &[],
+        "mocap fresh: mocap stale: the newest pose is",
+    );
+}
+
+#[test]
+fn fly_refuses_to_arm_without_an_autopilot_heartbeat() {
+    // The bridge sends to a port nobody serves; the mocap is there.
+    let nobody = free_udp_port();
+    refuses_to_arm(
+        "refuse: no heartbeat",
+        &[],
+        &[format!("bridge.autopilot_url=udpout:127.0.0.1:{nobody}")],
+        &format!("autopilot heartbeat: no autopilot heartbeat on udpout:127.0.0.1:{nobody}"),
+    );
+}

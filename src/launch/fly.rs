@@ -5,8 +5,9 @@
 //!   poses on `mocap`;
 //! - pre-arm checks ([`prearm`]) read those topics in the launcher: the controller
 //!   (whose commands are what the bridge arms on) is spawned only once every check
-//!   passes, so nothing arms before; a failed check is named and ends the run
-//!   (exit 1) after [`PREARM_TIMEOUT`];
+//!   passes, so nothing arms before; the launcher says which check it waits for, and
+//!   one still failing after `--prearm-timeout` (default [`PREARM_TIMEOUT_S`]) is
+//!   named and ends the run (exit 1);
 //! - then as `incline up`: the controller holds the scenario's initial command, the
 //!   bridge switches the autopilot to OFFBOARD and arms it, the launcher sends one
 //!   `start` (the mission begins [`START_LEAD`] later), supervises with the same
@@ -49,8 +50,9 @@ pub const FIRST: [(&str, &str); 2] = [
 ];
 /// Spawned once the pre-arm checks pass.
 pub const CONTROLLER: (&str, &str) = ("controller", "incline-controller");
-/// The checks must all pass within this long after everything was ready.
-pub const PREARM_TIMEOUT: Duration = Duration::from_secs(20);
+/// The checks must all pass within this long after everything was ready (default of
+/// `--prearm-timeout`).
+pub const PREARM_TIMEOUT_S: f64 = 20.0;
 /// The mission starts this long after the autopilot was seen armed in OFFBOARD.
 pub const START_LEAD: Duration = Duration::from_millis(50);
 
@@ -63,6 +65,8 @@ pub struct FlyOptions {
     pub hlog_dir: Option<PathBuf>,
     pub record: Option<PathBuf>,
     pub restart: Option<RestartList>,
+    /// Refuse to arm when the pre-arm checks have not all passed within this long, s.
+    pub prearm_timeout_s: f64,
 }
 
 /// The mission's progress from the controller's phases (mission time = launcher's
@@ -406,22 +410,35 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let checks = prearm::Prearm::new(cfg, scenario)?;
     if end.is_none() {
         println!("incline fly: pre-arm checks ...");
-        let check_by = Instant::now() + PREARM_TIMEOUT;
+        let timeout = Duration::from_secs_f64(opts.prearm_timeout_s.max(0.0));
+        let check_by = Instant::now() + timeout;
         let mut verdict = checks.check(&taps.inputs(monotonic_ns()));
+        let mut waiting_on: Option<PrearmCheck> = None;
         end = supervise_until(&mut sup, |_| {
             verdict = checks.check(&taps.inputs(monotonic_ns()));
+            // Say what it waits for whenever that changes.
+            let first = verdict.0.iter().find(|(_, r)| r.is_err());
+            if let Some((c, Err(why))) = first {
+                if waiting_on != Some(*c) {
+                    waiting_on = Some(*c);
+                    println!("incline fly: waiting for pre-arm check {}: {why}", c.name());
+                }
+            }
             verdict.passed() || Instant::now() > check_by
         });
         if end.is_none() {
             match verdict.failed() {
                 None => println!("incline fly: pre-arm checks passed: {}", verdict.summary()),
                 Some(f) => {
-                    println!("incline fly: refusing to arm: {f}");
+                    println!(
+                        "incline fly: refusing to arm after {:.1} s: {f}",
+                        timeout.as_secs_f64()
+                    );
                     sup.failures.push(Failure {
                         process: "fly".into(),
                         at_s: 0.0,
                         what: format!("pre-arm check failed: {f}"),
-                        detected_after_ms: PREARM_TIMEOUT.as_secs_f64() * 1e3,
+                        detected_after_ms: timeout.as_secs_f64() * 1e3,
                         recovered_after_ms: None,
                     });
                     end = Some(End::Failed);
