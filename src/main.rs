@@ -131,6 +131,10 @@ enum Command {
         /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
         #[arg(long, value_parser = incline::launch::parse_autopilot)]
         autopilot: Option<incline_bridge::link::AutopilotProtocol>,
+        /// What runs the controller's steps: each fresh estimate (with the control
+        /// period as its deadline) or a 500 Hz timer.
+        #[arg(long, value_enum, default_value = "estimate")]
+        controller_trigger: incline::nodes::ControllerTrigger,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -148,6 +152,9 @@ enum Command {
         /// Write HdrHistogram interval logs (one per process) into this directory.
         #[arg(long)]
         hlog_dir: Option<PathBuf>,
+        /// What runs the controller's steps [default: each estimate].
+        #[arg(long, value_enum)]
+        controller_trigger: Option<incline::nodes::ControllerTrigger>,
     },
 }
 
@@ -206,6 +213,7 @@ fn main() -> ExitCode {
             instance,
             live,
             autopilot,
+            controller_trigger,
         } => load(&cfg).map(|mut c| {
             if let Some(name) = &instance {
                 match incline::launch::move_to_free_ports(&mut c) {
@@ -228,6 +236,7 @@ fn main() -> ExitCode {
                 restart,
                 live: live.live,
                 autopilot,
+                controller_trigger: Some(controller_trigger),
             };
             incline::launch::main(&c, &opts)
         }),
@@ -237,12 +246,14 @@ fn main() -> ExitCode {
             load: with_load,
             report,
             hlog_dir,
+            controller_trigger,
         } => load(&cfg).map(|c| {
             let opts = incline::tools::bench::BenchOptions {
                 duration_s: duration,
                 load: with_load,
                 report,
                 hlog_dir,
+                controller_trigger,
             };
             incline::tools::bench::main(&c, &opts)
         }),

@@ -26,7 +26,7 @@ fn num(v: &serde_json::Value, what: &str) -> f64 {
 
 #[test]
 fn short_bench_reports_baseline_and_every_loop_with_ratios() {
-    watchdog("incline bench --duration 3", 90);
+    watchdog("incline bench --duration 3", 180);
     let report = report_path();
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
         .args(["bench", "--duration", "3", "--report"])
@@ -93,4 +93,34 @@ fn short_bench_reports_baseline_and_every_loop_with_ratios() {
     let e2e = &r["latency_us"]["end_to_end"];
     assert!(e2e["count"].as_u64().unwrap_or(0) > 0, "end-to-end samples");
     assert!(num(&e2e["p99"], "end_to_end.p99") >= num(&e2e["p50"], "end_to_end.p50"));
+    // The per-process counters, as in `incline up`'s report.
+    assert!(r["counters"]["controller"]["estimates_missed"].is_u64());
+    // Both controller triggers, each its own run, the estimate one first (the fields
+    // above are its), the timer design beside it with the ratios against it.
+    assert_eq!(r["controller_trigger"], "estimate");
+    let runs = r["triggers"].as_array().expect("triggers");
+    let names: Vec<&str> = runs
+        .iter()
+        .map(|t| t["controller_trigger"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["estimate", "timer"]);
+    for t in runs {
+        let name = &t["controller_trigger"];
+        if r["motor_path"] == "mavlink" {
+            for k in ["imu_to_motor_frame", "imu_to_standin"] {
+                assert!(t[k]["count"].as_u64() > Some(0), "{name}: {k} samples");
+                assert!(num(&t[k]["p99"], k) >= num(&t[k]["p50"], k), "{name}: {k}");
+            }
+        }
+        assert!(t["estimates_missed"].is_u64(), "{name}: estimates_missed");
+        assert!(t["mission_estimates"].as_u64() > Some(0), "{name}");
+        assert!(t["controller"]["rate_hz"].as_f64() > Some(400.0), "{name}");
+    }
+    assert!(
+        runs[1]["imu_to_motor_frame_ratio_p50"].is_null(),
+        "the timer itself"
+    );
+    if r["motor_path"] == "mavlink" {
+        assert!(runs[0]["imu_to_motor_frame_ratio_p50"].as_f64() > Some(0.0));
+    }
 }

@@ -22,6 +22,10 @@ use incline_runtime::rt::{monotonic_ns, Tick};
 
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
+/// One allocation-counting test at a time: run side by side in this process, each
+/// counted a few dozen more 48-byte allocations (the size of iceoryx2's per-publish
+/// `Rc`) than it published, alone never; the cause is not known yet.
+static COUNTING_TESTS: Mutex<()> = Mutex::new(());
 
 #[test]
 fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds() {
@@ -105,6 +109,18 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
     assert!(r["counters"]["bridge"]["setpoints_sent"].as_u64() > Some(0));
     assert!(r["counters"]["sim"]["standin_setpoints_received"].as_u64() > Some(0));
     assert_eq!(r["counters"]["sim"]["failsafe_ticks"], 0);
+    // The default trigger: each estimate wakes the controller, which steps on each
+    // (a loss would be a sequence gap: counted, not asserted, it depends on the load).
+    assert_eq!(r["controller_trigger"], "estimate");
+    let c = &r["counters"]["controller"];
+    let n = |k: &str| {
+        c[k].as_u64()
+            .unwrap_or_else(|| panic!("counters.controller.{k}"))
+    };
+    assert!(n("estimates_stepped") > 1000, "{c}");
+    assert_eq!(n("estimates_stepped"), n("mission_estimates"), "{c}");
+    assert_eq!(n("estimates_skipped"), 0, "{c}");
+    assert_eq!(n("estimates_missed"), n("estimates_lost"), "{c}");
     assert!(r["baseline"]["p50"].is_number());
     assert!(r["baseline"]["count"].as_u64() > Some(0));
     // The probe does not spin, so it has a lateness to divide by.
@@ -334,6 +350,7 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
 
 #[test]
 fn the_controller_loop_body_does_not_allocate() {
+    let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
     watchdog("no_alloc", 60);
     let prefix = unique_prefix("up-test-noalloc");
     let cfg = Config::default();
@@ -406,6 +423,132 @@ fn the_controller_loop_body_does_not_allocate() {
         "everything allocated in the tick is freed in it"
     );
     drop(node);
+    drop(est_pub);
+    drop(ctx);
+    assert!(leftover_files(&prefix).unwrap().is_empty());
+}
+
+/// One estimate at the planned tethered hover, at rest, sampled at `sample_ns`.
+fn hover_estimate(cfg: &Config, sample_ns: u64) -> StateEstimate {
+    let s = *incline::world::World::new(cfg, Scenario::Landing)
+        .unwrap()
+        .initial_state();
+    let q = s.world_from_body.quaternion();
+    StateEstimate {
+        header: Header {
+            sample_time_ns: sample_ns,
+            ..Default::default()
+        },
+        pos_world_m: s.pos_world_m.into(),
+        quat_world_from_body: [q.w, q.i, q.j, q.k],
+        ..Default::default()
+    }
+}
+
+/// `--controller-trigger estimate`: estimates that arrive two at a time (the controller
+/// was off the CPU) are each stepped on in order and only the newer command is
+/// published, so no estimate is missed; the timer steps on the newer one only. With no
+/// estimate by the deadline the stale handling runs (the last command held). The
+/// estimate-woken body allocates nothing but iceoryx2's one `Rc` per publish.
+#[test]
+fn the_estimate_trigger_steps_on_every_estimate_and_the_timer_on_the_newest() {
+    let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    watchdog("trigger", 60);
+    let prefix = unique_prefix("up-test-trigger");
+    let cfg = Config::default();
+    let ctx = Context::new(&prefix).unwrap();
+    let mut est_pub = ctx
+        .publisher_for::<StateEstimate>(incline_runtime::msg::topics::ESTIMATE)
+        .unwrap();
+    let start = monotonic_ns();
+    let mut on_estimate = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
+    on_estimate.set_trigger(incline::nodes::ControllerTrigger::Estimate);
+    let mut on_timer = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
+    // Stepped by hand: a descheduled test thread must not make an estimate stale.
+    on_estimate.set_estimate_timeout(Duration::from_secs(60));
+    on_timer.set_estimate_timeout(Duration::from_secs(60));
+    let period_ns = (cfg.sim.control_period_s * 1e9) as u64;
+    let (mut allocs, mut frees, mut measured_publishes) = (0u64, 0u64, 0u64);
+    let pairs = 200u64;
+    let hover = hover_estimate(&cfg, 0);
+    for i in 0..pairs {
+        for k in 0..2 {
+            let mut e = hover;
+            e.header.sample_time_ns = start + (2 * i + k) * period_ns;
+            est_pub.publish(e).unwrap();
+        }
+        let before = on_estimate.summary(&Default::default()).counters;
+        let (a0, d0) = (
+            ALLOCATIONS.load(Ordering::Relaxed),
+            DEALLOCATIONS.load(Ordering::Relaxed),
+        );
+        let measure = i >= 20;
+        COUNTING.with(|c| c.set(measure));
+        // Both estimates are already waiting: this returns without sleeping.
+        on_estimate.on_estimates_until(monotonic_ns() + 1_000_000_000, period_ns);
+        COUNTING.with(|c| c.set(false));
+        if measure {
+            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
+            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            let after = on_estimate.summary(&Default::default()).counters;
+            measured_publishes += after["commands_published"] - before["commands_published"]
+                + after["status_published"]
+                - before["status_published"];
+        }
+        let now = monotonic_ns();
+        on_timer.tick(&Tick {
+            deadline_ns: now,
+            woke_ns: now,
+            lateness_ns: 0,
+            missed: 0,
+            index: i,
+        });
+    }
+    let c = on_estimate.summary(&Default::default()).counters;
+    assert_eq!(c["trigger_estimate"], 1);
+    assert_eq!(c["mission_estimates"], 2 * pairs);
+    assert_eq!(
+        c["estimates_stepped"],
+        2 * pairs,
+        "every estimate stepped on"
+    );
+    assert_eq!(c["estimates_missed"], 0);
+    assert_eq!(c["commands_superseded"], pairs);
+    assert_eq!(
+        c["commands_published"], pairs,
+        "the newer command of each pair"
+    );
+    assert_eq!(c["reused_estimates"], 0);
+    let t = on_timer.summary(&Default::default()).counters;
+    assert_eq!(t["trigger_estimate"], 0);
+    assert_eq!(t["estimates_stepped"], pairs);
+    assert_eq!(t["estimates_skipped"], pairs, "the older of each pair");
+    assert_eq!(t["estimates_missed"], pairs);
+    assert_eq!(t["commands_published"], pairs);
+    assert_eq!(measured_publishes, 2 * (pairs - 20));
+    assert!(
+        allocs <= measured_publishes,
+        "{allocs} allocations for {measured_publishes} publishes: more than iceoryx2's one each"
+    );
+    assert_eq!(frees, allocs, "everything allocated is freed in the body");
+
+    // No estimate by the deadline: the stale handling holds the last command.
+    let published = c["commands_published"];
+    let deadline = monotonic_ns() + 2 * period_ns;
+    let next = on_estimate.on_estimates_until(deadline, period_ns);
+    let next = if next == deadline {
+        // Woken early (a signal): the deadline still stands.
+        on_estimate.on_estimates_until(deadline, period_ns)
+    } else {
+        next
+    };
+    assert!(next > deadline, "the next deadline follows the expired one");
+    let c = on_estimate.summary(&Default::default()).counters;
+    assert_eq!(c["deadlines_expired"], 1);
+    assert_eq!(c["commands_published"], published + 1, "the held command");
+    assert_eq!(c["estimates_stepped"], 2 * pairs);
+    drop(on_estimate);
+    drop(on_timer);
     drop(est_pub);
     drop(ctx);
     assert!(leftover_files(&prefix).unwrap().is_empty());

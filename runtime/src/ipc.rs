@@ -942,8 +942,25 @@ impl<T: Message> Subscriber<T> {
     /// The newest value unless it is older than the stale timeout; `None` when nothing
     /// was ever received or the value is stale. Drains first.
     pub fn latest(&mut self) -> Result<Option<Fresh<T>>, IpcError> {
-        self.drain()?;
+        self.latest_each(|_| {})
+    }
+
+    /// [`Self::latest`], handing every pending sample to `f` in arrival order first.
+    pub fn latest_each(&mut self, f: impl FnMut(&T)) -> Result<Option<Fresh<T>>, IpcError> {
+        self.drain_each(f)?;
         Ok(self.fresh_at(monotonic_ns()))
+    }
+
+    /// The newest value at `now_ns` unless it is stale (does not drain; `is_new` says
+    /// whether it arrived since the last `latest`/`take_new`, and is not reset).
+    pub fn peek_fresh(&self, now_ns: u64) -> Option<Fresh<T>> {
+        let msg = self.newest?;
+        let age_ns = now_ns.saturating_sub(msg.header().publish_time_ns);
+        (age_ns <= self.stale_after_ns).then_some(Fresh {
+            msg,
+            age_ns,
+            is_new: self.unread,
+        })
     }
 
     /// The newest value only if it arrived since the last call and is not stale.
@@ -981,12 +998,22 @@ impl<T: Message> Subscriber<T> {
     /// that nothing arrived within `timeout`. A passive subscriber has nothing to
     /// sleep on: it polls every millisecond.
     pub fn wait(&mut self, timeout: Duration) -> Result<usize, IpcError> {
+        self.wait_each(timeout, |_| {})
+    }
+
+    /// [`Self::wait`], handing every sample that arrived to `f` in arrival order (for
+    /// a loop that consumes each sample, not only the newest).
+    pub fn wait_each(
+        &mut self,
+        timeout: Duration,
+        mut f: impl FnMut(&T),
+    ) -> Result<usize, IpcError> {
         let deadline_ns =
             monotonic_ns().saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
         loop {
             if self.port.has_samples().unwrap_or(false) {
                 self.consume_events()?;
-                return self.drain();
+                return self.drain_each(&mut f);
             }
             let now = monotonic_ns();
             if now >= deadline_ns {
@@ -999,10 +1026,10 @@ impl<T: Message> Subscriber<T> {
             match listener.timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now)) {
                 Ok(_) => {}
                 // A signal (e.g. the termination request): let the caller look.
-                Err(ListenerWaitError::InterruptSignal) => return self.drain(),
+                Err(ListenerWaitError::InterruptSignal) => return self.drain_each(&mut f),
                 Err(e) => return Err(IpcError::Wait(e)),
             }
-            let n = self.drain()?;
+            let n = self.drain_each(&mut f)?;
             if n > 0 {
                 return Ok(n);
             }
@@ -1016,16 +1043,21 @@ impl<T: Message> Subscriber<T> {
     /// sleep is the listener's event socket with the remaining time as its timeout
     /// (no polling, no allocation); a deadline already past only drains.
     pub fn wait_until(&mut self, deadline_ns: u64) -> Result<usize, IpcError> {
-        let now = monotonic_ns();
-        if now >= deadline_ns {
-            return self.on_wake_now();
-        }
-        self.wait(Duration::from_nanos(deadline_ns - now))
+        self.wait_until_each(deadline_ns, |_| {})
     }
 
-    fn on_wake_now(&mut self) -> Result<usize, IpcError> {
-        self.consume_events()?;
-        self.drain()
+    /// [`Self::wait_until`], handing every sample that arrived to `f` in arrival order.
+    pub fn wait_until_each(
+        &mut self,
+        deadline_ns: u64,
+        mut f: impl FnMut(&T),
+    ) -> Result<usize, IpcError> {
+        let now = monotonic_ns();
+        if now >= deadline_ns {
+            self.consume_events()?;
+            return self.drain_each(&mut f);
+        }
+        self.wait_each(Duration::from_nanos(deadline_ns - now), f)
     }
 
     fn consume_events(&self) -> Result<(), IpcError> {

@@ -81,7 +81,12 @@ pub struct MotorCommand {
     pub armed: u8,
     /// Mission phase index (see the controller's mission), for recording.
     pub phase: u8,
-    pub _pad: [u8; 6],
+    /// 1: the controller's pre-mission hold (the scenario's initial command, no sensor
+    /// sample behind it: `sample_time_ns` is when it was made); 0: computed from the
+    /// estimate of the IMU sample at `sample_time_ns`. Latencies from the IMU sample
+    /// (`latency_us.imu_to_motor_frame`, ...) count only the latter.
+    pub hold: u8,
+    pub _pad: [u8; 5],
 }
 
 /// The controller's flat reference and nominal tension behind each command (500 Hz),
@@ -266,7 +271,7 @@ macro_rules! wire {
 wire!(MocapPose, "incline::MocapPose/v1");
 wire!(ImuSample, "incline::ImuSample/v1");
 wire!(StateEstimate, "incline::StateEstimate/v1");
-wire!(MotorCommand, "incline::MotorCommand/v1");
+wire!(MotorCommand, "incline::MotorCommand/v2");
 wire!(GroundTruth, "incline::GroundTruth/v1");
 wire!(LinkStatus, "incline::LinkStatus/v1");
 wire!(ControllerStatus, "incline::ControllerStatus/v1");

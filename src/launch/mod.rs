@@ -38,7 +38,7 @@ use incline_runtime::stats::LatencySummary;
 
 use crate::config::Config;
 use crate::nodes::summary::NodeSummary;
-use crate::nodes::{mission_start_ns, MotorPath};
+use crate::nodes::{mission_start_ns, ControllerTrigger, MotorPath};
 use crate::report::Analysis;
 use incline_bridge::link::AutopilotProtocol;
 use incline_controller::Scenario;
@@ -94,6 +94,9 @@ pub struct UpOptions {
     pub live: Option<String>,
     /// The bridge's protocol (`None`: the config's `bridge.autopilot`).
     pub autopilot: Option<AutopilotProtocol>,
+    /// What runs the controller's steps (`None`: [`ControllerTrigger::default`], each
+    /// estimate).
+    pub controller_trigger: Option<ControllerTrigger>,
 }
 
 /// `--autopilot`: `px4-mavlink` or `px4-dds`.
@@ -259,6 +262,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     };
     let config_path = run_dir.join("config.toml");
     let path = opts.motor_path.unwrap_or_else(motor_path);
+    let trigger = opts.controller_trigger.unwrap_or_default();
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
     // A restarted controller needs the bridge to take the autopilot back into
     // OFFBOARD if its offboard-loss failsafe engaged during the outage.
@@ -314,6 +318,8 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             SPIN_US.to_string(),
             "--motor-path".into(),
             path.name().into(),
+            "--controller-trigger".into(),
+            trigger.name().into(),
         ];
         if rt_off() {
             args.extend(["--priority", "0", "--cpu", "-1", "--no-dma"].map(String::from));
@@ -547,6 +553,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         end,
         prefix,
         motor_path: path,
+        controller_trigger: trigger,
         autopilot: (path == MotorPath::Mavlink).then_some(autopilot),
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,

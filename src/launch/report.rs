@@ -12,7 +12,7 @@ use crate::nodes::summary::{
     AfterMotorsOffRecord, NodeSummary, Outcome, PhaseSpan, RtSummary, TakeoffRecord,
     TouchdownRecord,
 };
-use crate::nodes::MotorPath;
+use crate::nodes::{ControllerTrigger, MotorPath};
 use crate::report::Analysis;
 use incline_bridge::link::AutopilotProtocol;
 use incline_controller::Scenario;
@@ -73,6 +73,12 @@ pub struct Latencies {
     pub dds_write_to_standin_read: HopSummary,
     /// Bridge ↔ autopilot TIMESYNC round trip.
     pub timesync_rtt: LatencySummary,
+    /// IMU sample → the motor frame (SET_ACTUATOR_CONTROL_TARGET) computed from it
+    /// leaving the bridge's socket (MAVLink path; the pre-mission hold excluded).
+    pub imu_to_motor_frame: LatencySummary,
+    /// IMU sample → the sim's autopilot stand-in received that frame (MAVLink path;
+    /// mission setpoints only; includes the wait for the sim to look).
+    pub imu_to_standin: LatencySummary,
     /// Sensor (IMU) sample → motor command taken by the plant (on the MAVLink path:
     /// → the stand-in's setpoint applied by the plant).
     pub end_to_end: LatencySummary,
@@ -93,6 +99,8 @@ pub struct UpReport {
     pub scenario: &'static str,
     /// `mavlink` (controller → bridge → autopilot stand-in) or `shm`.
     pub motor_path: &'static str,
+    /// `estimate` (each estimate wakes the controller) or `timer` (500 Hz).
+    pub controller_trigger: &'static str,
     /// The bridge's protocol on the `mavlink` path: `px4-mavlink` or `px4-dds`.
     pub autopilot: Option<&'static str>,
     /// Ready → stand-in armed in OFFBOARD, as the sim reported it, s.
@@ -133,6 +141,7 @@ pub struct UpReport {
 pub(super) struct BridgeTiming {
     motor_command_to_udp_send_us: HopSummary,
     motor_command_to_dds_write_us: HopSummary,
+    imu_to_motor_frame_us: LatencySummary,
     timesync_rtt_us: LatencySummary,
     event_loop: LoopSummary,
     /// Its top-level counters (every unsigned integer field).
@@ -173,6 +182,7 @@ pub(super) struct RunFacts {
     pub(super) end: End,
     pub(super) prefix: String,
     pub(super) motor_path: MotorPath,
+    pub(super) controller_trigger: ControllerTrigger,
     pub(super) autopilot: Option<AutopilotProtocol>,
     pub(super) armed_after_s: Option<f64>,
     pub(super) control_period_s: f64,
@@ -208,6 +218,7 @@ pub(super) fn build_report(
         end,
         prefix,
         motor_path,
+        controller_trigger,
         autopilot,
         armed_after_s,
         control_period_s,
@@ -268,6 +279,14 @@ pub(super) fn build_report(
             .as_ref()
             .map(|b| b.timesync_rtt_us)
             .unwrap_or_default(),
+        imu_to_motor_frame: bridge
+            .as_ref()
+            .map(|b| b.imu_to_motor_frame_us)
+            .unwrap_or_default(),
+        imu_to_standin: summaries
+            .get("sim")
+            .and_then(|s| s.imu_to_standin_us)
+            .unwrap_or_default(),
         end_to_end: summaries
             .get("sim")
             .and_then(|s| s.end_to_end_us)
@@ -287,6 +306,7 @@ pub(super) fn build_report(
     UpReport {
         scenario: opts.scenario.name(),
         motor_path: motor_path.name(),
+        controller_trigger: controller_trigger.name(),
         autopilot: autopilot.map(AutopilotProtocol::name),
         autopilot_armed_after_s: armed_after_s,
         success,
@@ -337,12 +357,13 @@ pub(super) fn build_report(
 /// The outcome and the timing table.
 pub fn print_report(r: &UpReport) {
     println!(
-        "incline up: {} {} ({}, motor path {}{}), {:.2} s mission time, {:.1} s wall",
+        "incline up: {} {} ({}, motor path {}{}, controller on {}), {:.2} s mission time, {:.1} s wall",
         r.scenario,
         if r.success { "SUCCEEDED" } else { "FAILED" },
         r.ended,
         r.motor_path,
         r.autopilot.map(|a| format!(" {a}")).unwrap_or_default(),
+        r.controller_trigger,
         r.sim_time_s,
         r.wall_time_s
     );
@@ -447,6 +468,15 @@ pub fn print_report(r: &UpReport) {
         l.end_to_end.p50, l.end_to_end.p99, l.end_to_end.max
     );
     if r.motor_path == "mavlink" && !dds {
+        for (name, x) in [
+            ("IMU sample → motor frame sent", &l.imu_to_motor_frame),
+            ("IMU sample → stand-in received", &l.imu_to_standin),
+        ] {
+            println!(
+                "  {name:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  ({} samples)",
+                x.p50, x.p99, x.p999, x.max, x.count
+            );
+        }
         println!(
             "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
             l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count

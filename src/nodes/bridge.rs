@@ -104,6 +104,9 @@ pub struct BridgeReport {
     /// Per motor command forwarded: publish − sample, UDP send − publish (the
     /// shared-memory hop, the wake-up and the encoding), UDP send − sample.
     pub motor_command_to_udp_send_us: HopSummary,
+    /// IMU sample → the SET_ACTUATOR_CONTROL_TARGET frame of a command computed from
+    /// it sent on the socket (UDP send − sample, commands with `hold == 0` only), µs.
+    pub imu_to_motor_frame_us: LatencySummary,
     /// TIMESYNC round trips, µs.
     pub timesync_rtt_us: LatencySummary,
     /// Autopilot clock minus ours, ns (last estimate).
@@ -167,6 +170,7 @@ pub fn run_bridge(
 
     let mut buf = vec![0u8; RECV_BUF];
     let mut hop = HopLatency::new();
+    let mut imu_to_frame = Latency::default();
     let mut rtt = Latency::default();
     let mut event_loop = LoopStats::new(Duration::from_secs_f64(params.controller_period_s));
     let mut io = BridgeIoCounters::default();
@@ -221,6 +225,9 @@ pub fn run_bridge(
         if let Some(cmd) = &command {
             if bridge.stats().setpoints_sent > setpoints_before {
                 hop.record(&cmd.header, sent_ns);
+                if cmd.hold == 0 {
+                    imu_to_frame.record_span(cmd.header.sample_time_ns, sent_ns);
+                }
             }
         }
 
@@ -332,6 +339,7 @@ pub fn run_bridge(
         signing,
         wall_time_s: monotonic_ns().saturating_sub(start_ns) as f64 * 1e-9,
         motor_command_to_udp_send_us: hop.summary(),
+        imu_to_motor_frame_us: imu_to_frame.summary(),
         timesync_rtt_us: rtt.summary(),
         timesync_offset_ns: bridge.timesync_offset_ns(),
         event_loop: event_loop.summary(),

@@ -1,11 +1,22 @@
 //! `incline-controller`: the 500 Hz law as its own real-time process (docs/design.md §5).
-//! - a `PeriodicLoop` at `sim.control_period_s`, phased `--phase-us` after the IMU
-//!   instants so a fresh estimate is waiting; the controller comes from [`World`];
-//! - each tick ([`ControllerNode::tick`]): newest estimate → mission time = its sample
-//!   time − mission start → step the law → reject a non-finite output → publish the
-//!   command stamped with the estimate's sample time, then the status;
+//! The controller comes from [`World`]. Two triggers (`--controller-trigger`):
+//! - `estimate` (default, [`ControllerNode::on_estimates_until`]): it sleeps on the
+//!   estimate topic's event and steps the law on every estimate in arrival order (the
+//!   command of the newest is published; an older one of the same wake-up counts as
+//!   superseded); the deadline is one control period after the last step plus half a
+//!   period of arrival jitter ([`DEADLINE_SLACK`]): no estimate by then, and the timer's
+//!   stale handling runs at the deadline, then every period until estimates return;
+//! - `timer` ([`ControllerNode::tick`]): a `PeriodicLoop` at `sim.control_period_s`,
+//!   phased `--phase-us` after the IMU instants so a fresh estimate is waiting, stepping
+//!   on the newest estimate (two between ticks: the older is never stepped on);
+//! - a step: mission time = the estimate's sample time − mission start → step the law →
+//!   reject a non-finite output → publish the command stamped with the estimate's
+//!   sample time, then the status;
 //! - stale estimate (older than [`ESTIMATE_TIMEOUT`]): the last command is held for
 //!   [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted;
+//! - `estimates_missed` (summary counter): estimates of the mission (sample time from
+//!   the first step's IMU instant on) the law never stepped on: sequence gaps plus,
+//!   with the timer, estimates superseded between two ticks;
 //! - MAVLink path: from `ready` to the mission's first tick it publishes the
 //!   scenario's initial command ([`ControllerNode::hold_tick`]) so the bridge can arm;
 //! - nothing in the loop allocates, logs or blocks.
@@ -19,7 +30,8 @@ use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
 
 use super::lifecycle::{
-    announce, mission_start_ns, LauncherCommands, Lifecycle, MotorPath, NodeArgs, NodeError,
+    announce, mission_start_ns, ControllerTrigger, LauncherCommands, Lifecycle, MotorPath,
+    NodeArgs, NodeError,
 };
 use super::summary::{NodeSummary, RtSummary};
 use crate::config::Config;
@@ -30,6 +42,10 @@ use incline_runtime::msg::topics;
 pub const ESTIMATE_TIMEOUT: Duration = Duration::from_millis(20);
 /// How long the last command is held on a stale estimate before the rotors stop.
 pub const HOLD_ON_STALE: Duration = Duration::from_millis(100);
+/// `--controller-trigger estimate`: the deadline is the control period after the last
+/// step plus this fraction of a period (the estimator's arrival jitter), so a slightly
+/// late estimate is stepped on instead of a stale-handling tick just before it.
+pub const DEADLINE_SLACK: f64 = 0.5;
 
 /// What one control period produced: the command to publish (none before the
 /// first estimate) and, after it, the reference behind it.
@@ -47,6 +63,26 @@ pub struct ControllerCounters {
     pub reused_estimates: u64,
     pub rejected_nonfinite: u64,
     pub hold_ticks: u64,
+    /// Estimates of the mission (see [`ControllerLogic::note_estimate`]) that arrived.
+    pub mission_estimates: u64,
+    /// ... that the law stepped on when they were new.
+    pub estimates_stepped: u64,
+    /// ... lost to sequence gaps (overwritten or published while nobody listened).
+    pub estimates_lost: u64,
+    /// ... superseded by a newer one before a timer tick (never stepped on).
+    pub estimates_skipped: u64,
+    /// Estimate trigger: stepped, but a newer estimate of the same wake-up was stepped
+    /// right after, so only the newer command was published.
+    pub commands_superseded: u64,
+    /// Estimate trigger: deadlines that passed without an estimate (stale handling ran).
+    pub deadlines_expired: u64,
+}
+
+impl ControllerCounters {
+    /// Estimates of the mission the law never stepped on.
+    pub fn estimates_missed(&self) -> u64 {
+        self.estimates_lost + self.estimates_skipped
+    }
 }
 
 /// The controller process without its ports: estimates and times in, commands out.
@@ -59,6 +95,10 @@ pub struct ControllerLogic {
     hold_cmd: MotorCommand,
     stale_since_ns: Option<u64>,
     counters: ControllerCounters,
+    /// Estimates sampled before this are the warm-up's: not counted, not stepped by the
+    /// estimate trigger.
+    gate_ns: u64,
+    last_seq: u64,
 }
 
 impl ControllerLogic {
@@ -81,6 +121,7 @@ impl ControllerLogic {
             },
             armed: u8::from(flying),
             phase: scenario.initial_phase() as u8,
+            hold: 1,
             ..Default::default()
         };
         ControllerLogic {
@@ -90,7 +131,46 @@ impl ControllerLogic {
             hold_cmd,
             stale_since_ns: None,
             counters: ControllerCounters::default(),
+            gate_ns: 0,
+            last_seq: 0,
         }
+    }
+
+    /// Estimates sampled from `gate_ns` on belong to the mission (the IMU instant of
+    /// the first control step).
+    pub fn set_gate_ns(&mut self, gate_ns: u64) {
+        self.gate_ns = gate_ns;
+    }
+
+    /// Books one received estimate (call for each, in arrival order): true when it
+    /// belongs to the mission; counts the sequence gaps since the previous one.
+    pub fn note_estimate(&mut self, e: &StateEstimate) -> bool {
+        if e.header.sample_time_ns < self.gate_ns {
+            return false;
+        }
+        let seq = e.header.seq;
+        // A restarted estimator begins its sequence again: no gap.
+        if self.last_seq != 0 && seq > self.last_seq + 1 {
+            self.counters.estimates_lost += seq - self.last_seq - 1;
+        }
+        self.last_seq = seq;
+        self.counters.mission_estimates += 1;
+        true
+    }
+
+    /// A timer tick found `new_in_mission` mission estimates since the previous one
+    /// and stepped on the newest (`stepped`): the others are skipped.
+    pub fn note_timer_tick(&mut self, new_in_mission: u64, stepped: bool) {
+        let stepped = u64::from(stepped && new_in_mission > 0);
+        self.counters.estimates_stepped += stepped;
+        self.counters.estimates_skipped += new_in_mission - stepped;
+    }
+
+    /// The estimate trigger: one control step on the new mission estimate `e`,
+    /// woken at `woke_ns`.
+    pub fn on_estimate(&mut self, woke_ns: u64, e: &StateEstimate) -> ControlStep {
+        self.counters.estimates_stepped += 1;
+        self.on_tick(woke_ns, Some(e), true)
     }
 
     /// One control period woken at `woke_ns` with the newest fresh estimate (`None`:
@@ -137,7 +217,8 @@ impl ControllerLogic {
                         rotor_speed_radps: out.rotor_speed_radps,
                         armed: u8::from(out.armed),
                         phase: out.phase as u8,
-                        _pad: [0; 6],
+                        hold: 0,
+                        _pad: [0; 5],
                     }
                 } else {
                     self.counters.rejected_nonfinite += 1;
@@ -220,6 +301,7 @@ pub struct ControllerNode {
     pub stats: LoopStats,
     est_hop: HopLatency,
     publish_errors: u64,
+    trigger: ControllerTrigger,
 }
 
 impl ControllerNode {
@@ -253,14 +335,102 @@ impl ControllerNode {
             stats: LoopStats::new(period),
             est_hop: HopLatency::new(),
             publish_errors: 0,
+            trigger: ControllerTrigger::Timer,
         })
+    }
+
+    /// An estimate older than this (by its publish time) is stale (default
+    /// [`ESTIMATE_TIMEOUT`]; tests that step by hand stretch it).
+    pub fn set_estimate_timeout(&mut self, timeout: Duration) {
+        self.est_sub.set_stale_after(timeout);
+    }
+
+    /// What runs the control steps (for the summary; the loop is the caller's).
+    pub fn set_trigger(&mut self, trigger: ControllerTrigger) {
+        self.trigger = trigger;
+    }
+
+    /// Estimates sampled before `gate_ns` belong to the warm-up (see
+    /// [`ControllerLogic::set_gate_ns`]).
+    pub fn set_gate_ns(&mut self, gate_ns: u64) {
+        self.logic.set_gate_ns(gate_ns);
+    }
+
+    fn publish_step(&mut self, step: ControlStep) {
+        if let Some(cmd) = step.command {
+            self.publish_errors += u64::from(self.cmd_pub.publish(cmd).is_err());
+        }
+        // After the command, so recording never delays it.
+        if let Some(st) = step.status {
+            self.publish_errors += u64::from(self.status_pub.publish(st).is_err());
+        }
+    }
+
+    /// `--controller-trigger estimate`: sleeps on the estimate topic's event until
+    /// estimates arrive or `deadline_ns` passes. Steps the law on every new mission
+    /// estimate in arrival order and publishes the newest step; at the deadline
+    /// without one, runs the stale handling of [`Self::tick`] (the newest estimate if
+    /// still fresh, reused; else hold, then stop). Returns the next deadline: the
+    /// period after the last step plus [`DEADLINE_SLACK`], or one period after a
+    /// stale-handling tick. Never allocates (except inside iceoryx2's publish), never
+    /// polls.
+    pub fn on_estimates_until(&mut self, deadline_ns: u64, period_ns: u64) -> u64 {
+        let mut woke_ns = 0u64;
+        let mut newest_publish_ns = 0u64;
+        let mut pending: Option<ControlStep> = None;
+        let (logic, hop) = (&mut self.logic, &mut self.est_hop);
+        let _ = self.est_sub.wait_until_each(deadline_ns, |e| {
+            if !logic.note_estimate(e) {
+                return;
+            }
+            if woke_ns == 0 {
+                woke_ns = monotonic_ns();
+            }
+            hop.record(&e.header, woke_ns);
+            newest_publish_ns = e.header.publish_time_ns;
+            if pending.replace(logic.on_estimate(woke_ns, e)).is_some() {
+                logic.counters.commands_superseded += 1;
+            }
+        });
+        if let Some(step) = pending {
+            self.stats.record_event(newest_publish_ns, woke_ns);
+            self.publish_step(step);
+            self.stats
+                .record_compute_ns(monotonic_ns().saturating_sub(woke_ns));
+            return woke_ns + period_ns + (period_ns as f64 * DEADLINE_SLACK) as u64;
+        }
+        let now = monotonic_ns();
+        if now < deadline_ns {
+            // Woken by warm-up estimates (or a signal): keep the deadline.
+            return deadline_ns;
+        }
+        // The deadline passed without an estimate: the timer's stale handling.
+        self.logic.counters.deadlines_expired += 1;
+        let tick = Tick {
+            deadline_ns,
+            woke_ns: now,
+            lateness_ns: now - deadline_ns,
+            missed: 0,
+            index: self.stats.ticks(),
+        };
+        self.stats.record_tick(&tick);
+        let fresh = self.est_sub.peek_fresh(now).map(|f| f.msg);
+        let step = self.logic.on_tick(now, fresh.as_ref(), false);
+        self.publish_step(step);
+        self.stats.record_compute(&tick, monotonic_ns());
+        now + period_ns
     }
 
     /// One control period. Never allocates (except inside iceoryx2's publish, see
     /// `incline_runtime::ipc`), never blocks.
     pub fn tick(&mut self, tick: &Tick) {
         self.stats.record_tick(tick);
-        let latest = match self.est_sub.latest() {
+        let mut new_in_mission = 0u64;
+        let logic = &mut self.logic;
+        let latest = match self
+            .est_sub
+            .latest_each(|e| new_in_mission += u64::from(logic.note_estimate(e)))
+        {
             Ok(Some(f)) => {
                 if f.is_new {
                     self.est_hop.record(&f.msg.header, tick.woke_ns);
@@ -269,17 +439,13 @@ impl ControllerNode {
             }
             _ => None,
         };
+        let stepped_new = latest.as_ref().is_some_and(|(_, is_new)| *is_new);
+        self.logic.note_timer_tick(new_in_mission, stepped_new);
         let step = match &latest {
             Some((e, is_new)) => self.logic.on_tick(tick.woke_ns, Some(e), *is_new),
             None => self.logic.on_tick(tick.woke_ns, None, false),
         };
-        if let Some(cmd) = step.command {
-            self.publish_errors += u64::from(self.cmd_pub.publish(cmd).is_err());
-        }
-        // After the command, so recording never delays it.
-        if let Some(st) = step.status {
-            self.publish_errors += u64::from(self.status_pub.publish(st).is_err());
-        }
+        self.publish_step(step);
         self.stats.record_compute(tick, monotonic_ns());
     }
 
@@ -364,7 +530,17 @@ impl ControllerNode {
             ),
             ("publish_errors", self.publish_errors),
             ("estimates_received", self.est_sub.received()),
-            ("estimates_missed", self.est_sub.missed()),
+            ("mission_estimates", c.mission_estimates),
+            ("estimates_stepped", c.estimates_stepped),
+            ("estimates_missed", c.estimates_missed()),
+            ("estimates_lost", c.estimates_lost),
+            ("estimates_skipped", c.estimates_skipped),
+            ("commands_superseded", c.commands_superseded),
+            ("deadlines_expired", c.deadlines_expired),
+            (
+                "trigger_estimate",
+                u64::from(self.trigger == ControllerTrigger::Estimate),
+            ),
             ("commands_published", self.cmd_pub.seq()),
             ("status_published", self.status_pub.seq()),
             ("hold_commands_published", c.hold_ticks),
@@ -398,21 +574,47 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         }),
         MotorPath::Mavlink => hold_until_mission(&mut node, &cfg, control, &rt.rt_cfg, phase_ns),
     };
+    node.set_trigger(args.controller_trigger);
     if let Some(first) = first {
-        let mut pacer = PeriodicLoop::with_config(period, &rt.rt_cfg);
-        pacer.start_at(first);
-        let flush_every = (1.0 / cfg.sim.control_period_s).round().max(1.0) as u64;
-        while !life.commands.stop_requested() {
-            let tick = pacer.wait_next();
-            node.tick(&tick);
-            if let Some(x) = life.hlog() {
-                if tick.index % flush_every == 0 {
-                    node.stats.flush_interval(
-                        x,
-                        monotonic_ns(),
-                        "controller.lateness",
-                        "controller.compute",
-                    );
+        // The IMU instant behind the first step: earlier estimates are the warm-up's.
+        node.set_gate_ns(first.saturating_sub(phase_ns));
+        match args.controller_trigger {
+            ControllerTrigger::Timer => {
+                let mut pacer = PeriodicLoop::with_config(period, &rt.rt_cfg);
+                pacer.start_at(first);
+                let flush_every = (1.0 / cfg.sim.control_period_s).round().max(1.0) as u64;
+                while !life.commands.stop_requested() {
+                    let tick = pacer.wait_next();
+                    node.tick(&tick);
+                    if let Some(x) = life.hlog() {
+                        if tick.index % flush_every == 0 {
+                            node.stats.flush_interval(
+                                x,
+                                monotonic_ns(),
+                                "controller.lateness",
+                                "controller.compute",
+                            );
+                        }
+                    }
+                }
+            }
+            ControllerTrigger::Estimate => {
+                let mut deadline = first + period_ns / 2;
+                let mut last_flush = monotonic_ns();
+                while !life.commands.stop_requested() {
+                    deadline = node.on_estimates_until(deadline, period_ns);
+                    if let Some(x) = life.hlog() {
+                        let now = monotonic_ns();
+                        if now - last_flush >= 1_000_000_000 {
+                            node.stats.flush_interval(
+                                x,
+                                now,
+                                "controller.lateness",
+                                "controller.compute",
+                            );
+                            last_flush = now;
+                        }
+                    }
                 }
             }
         }
@@ -486,6 +688,7 @@ mod tests {
         let step = l.on_tick(1_001 * MS, Some(&at(est, 1_000 * MS + 700_000)), true);
         let cmd = step.command.expect("a command");
         assert_eq!(cmd.header.sample_time_ns, 1_000 * MS + 700_000);
+        assert_eq!(cmd.hold, 0, "computed from the estimate");
         assert_eq!(cmd.armed, 1);
         assert_eq!(cmd.phase, Phase::Hover as u8);
         assert!(cmd
@@ -532,10 +735,43 @@ mod tests {
     }
 
     #[test]
+    fn mission_estimates_count_from_the_gate_with_their_gaps_and_the_timers_skips() {
+        let (mut l, est) = logic();
+        l.set_gate_ns(1_000 * MS);
+        let numbered = |seq: u64, t: u64| {
+            let mut e = at(est, t);
+            e.header.seq = seq;
+            e
+        };
+        assert!(!l.note_estimate(&numbered(1, 998 * MS)), "the warm-up's");
+        assert!(l.note_estimate(&numbered(2, 1_000 * MS)));
+        // 3 and 4 never arrived.
+        assert!(l.note_estimate(&numbered(5, 1_006 * MS)));
+        // A timer tick found both and stepped on the newest.
+        l.note_timer_tick(2, true);
+        let c = l.counters();
+        assert_eq!(c.mission_estimates, 2);
+        assert_eq!((c.estimates_lost, c.estimates_skipped), (2, 1));
+        assert_eq!(c.estimates_stepped, 1);
+        assert_eq!(c.estimates_missed(), 3);
+        // The estimate trigger steps on each.
+        assert!(l.note_estimate(&numbered(6, 1_008 * MS)));
+        let step = l.on_estimate(1_008 * MS + 50_000, &numbered(6, 1_008 * MS));
+        assert_eq!(step.command.unwrap().header.sample_time_ns, 1_008 * MS);
+        let c = l.counters();
+        assert_eq!((c.estimates_stepped, c.estimates_missed()), (2, 3));
+        assert_eq!(c.reused_estimates, 0);
+        // A restarted estimator starts its sequence again: no gap.
+        assert!(l.note_estimate(&numbered(1, 1_010 * MS)));
+        assert_eq!(l.counters().estimates_lost, 2);
+    }
+
+    #[test]
     fn the_hold_command_is_the_plants_initial_state_stamped_now() {
         let (mut l, _) = logic();
         let cmd = l.hold_command(5 * MS);
         assert_eq!(cmd.header.sample_time_ns, 5 * MS);
+        assert_eq!(cmd.hold, 1, "no sensor sample behind it");
         assert_eq!(cmd.armed, 1);
         assert_eq!(cmd.phase, Phase::Hover as u8);
         assert_eq!(l.counters().hold_ticks, 1);

@@ -42,6 +42,29 @@ impl MotorPath {
     }
 }
 
+/// What runs a control step of the controller process (docs/design.md §5).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControllerTrigger {
+    /// Each fresh estimate wakes the controller (an iceoryx2 event, no polling), which
+    /// steps the law on every estimate in arrival order; the control period is the
+    /// deadline: no estimate by then and the stale handling of the timer runs.
+    #[default]
+    Estimate,
+    /// A 500 Hz `PeriodicLoop` phased `--phase-us` after the IMU instants, stepping
+    /// on the newest estimate (an estimate that arrives between two ticks behind
+    /// another is never stepped on: counted in `estimates_missed`).
+    Timer,
+}
+
+impl ControllerTrigger {
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerTrigger::Estimate => "estimate",
+            ControllerTrigger::Timer => "timer",
+        }
+    }
+}
+
 /// Command line shared by the three process binaries.
 #[derive(Clone, Debug, clap::Parser)]
 pub struct NodeArgs {
@@ -87,6 +110,9 @@ pub struct NodeArgs {
     /// Sim and controller: the motor-command path (see [`MotorPath`]).
     #[arg(long, value_enum, default_value = "mavlink")]
     pub motor_path: MotorPath,
+    /// Controller only: what runs a control step (see [`ControllerTrigger`]).
+    #[arg(long, value_enum, default_value = "estimate")]
+    pub controller_trigger: ControllerTrigger,
     /// Restarted by the launcher during the run (its predecessor died): the
     /// controller re-plans from the current state (`Controller::resuming`) and starts
     /// its loop at once, without the pre-mission hold.

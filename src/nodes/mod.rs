@@ -30,5 +30,5 @@ pub mod summary;
 
 pub use lifecycle::{
     announce, die_with_parent, exit_code, finish_hlog, mission_start_ns, start_hlog, step_ns,
-    warmup_steps, LauncherCommands, Lifecycle, MotorPath, NodeArgs, NodeError,
+    warmup_steps, ControllerTrigger, LauncherCommands, Lifecycle, MotorPath, NodeArgs, NodeError,
 };

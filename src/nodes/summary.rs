@@ -56,6 +56,10 @@ pub struct NodeSummary {
     pub hops: BTreeMap<String, HopSummary>,
     /// Sim only: sensor sample → motor command taken by the plant.
     pub end_to_end_us: Option<LatencySummary>,
+    /// Sim only (MAVLink stand-in): IMU sample → the stand-in's receive of the setpoint
+    /// computed from it, mission setpoints only.
+    #[serde(default)]
+    pub imu_to_standin_us: Option<LatencySummary>,
     pub counters: BTreeMap<String, u64>,
     pub outcome: Option<Outcome>,
     pub estimator_errors: Option<EstimatorErrors>,

@@ -165,7 +165,8 @@ impl<S: Sink> SimRecorder<S> {
             rotor_speed_radps: out.rotor_speed_radps,
             armed: out.armed as u8,
             phase: out.phase as u8,
-            _pad: [0; 6],
+            hold: 0,
+            _pad: [0; 5],
         };
         self.rec.record(t_ns, &cmd)?;
         let control = ControlSample {

@@ -91,6 +91,15 @@ impl Autopilot {
         self.poll(now_ns());
     }
 
+    /// Sensor sample time of the setpoint in force, ns (MAVLink: its `time_usec`;
+    /// `None` on DDS, whose hop is timed by its own reader).
+    pub fn setpoint_sample_ns(&self) -> Option<u64> {
+        match self {
+            Autopilot::Mavlink(s) => Some(s.state().setpoint_time_usec.saturating_mul(1000)),
+            Autopilot::Dds(_) => None,
+        }
+    }
+
     /// Age of each new setpoint when the plant took it: poll time − its sensor
     /// sample time, µs.
     pub fn setpoint_age(&self) -> LatencySummary {

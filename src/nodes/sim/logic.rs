@@ -119,6 +119,11 @@ impl SimLogic {
         self.origin_ns + (k as f64 * self.dt_s * 1e9).round() as u64
     }
 
+    /// The mission's start on the monotonic clock (the end of the warm-up), ns.
+    pub fn mission_start_ns(&self) -> u64 {
+        self.sample_ns(self.warmup)
+    }
+
     /// Still holding the vehicle still for the estimator warm-up.
     pub fn in_warmup(&self) -> bool {
         self.k <= self.warmup

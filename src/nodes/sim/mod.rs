@@ -53,6 +53,9 @@ pub struct SimNode {
     pub stats: LoopStats,
     cmd_hop: HopLatency,
     end_to_end: Latency,
+    /// IMU sample → the stand-in's receive of a mission setpoint (MAVLink path).
+    imu_to_standin: Latency,
+    last_setpoint_sample_ns: u64,
     publish_errors: u64,
     events: OffloadSender<SimOutput>,
 }
@@ -116,7 +119,18 @@ impl SimNode {
         };
         match self.autopilot.as_mut() {
             Some(ap) => {
-                ap.poll(monotonic_ns());
+                let polled_ns = monotonic_ns();
+                ap.poll(polled_ns);
+                // Setpoints sampled from the mission start on: the controller's
+                // pre-mission hold has no sensor sample behind it.
+                if let Some(sample) = ap.setpoint_sample_ns() {
+                    if sample != self.last_setpoint_sample_ns
+                        && sample >= self.logic.mission_start_ns()
+                    {
+                        self.imu_to_standin.record_span(sample, polled_ns);
+                    }
+                    self.last_setpoint_sample_ns = sample;
+                }
                 let failsafe = ap.failsafe();
                 self.logic
                     .on_autopilot(ap.rotor_command(), failsafe, latest.as_ref());
@@ -158,6 +172,11 @@ impl SimNode {
             period_us: tick_us as f64,
             timing: self.stats.summary(),
             end_to_end_us: Some(end_to_end),
+            imu_to_standin_us: self
+                .autopilot
+                .as_ref()
+                .and_then(Autopilot::setpoint_sample_ns)
+                .map(|_| self.imu_to_standin.summary()),
             outcome: Some(self.logic.outcome()),
             estimator_errors: Some(self.logic.estimator_errors()),
             ..Default::default()
@@ -231,6 +250,8 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         stats: LoopStats::new(Duration::from_nanos(tick_ns)),
         cmd_hop: HopLatency::new(),
         end_to_end: Latency::default(),
+        imu_to_standin: Latency::default(),
+        last_setpoint_sample_ns: 0,
         publish_errors: 0,
         events,
     };

@@ -38,6 +38,7 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::launch::{self as up, Baseline, Failure, Latencies, UpOptions, UpReport};
 use crate::nodes::summary::RtSummary;
+use crate::nodes::ControllerTrigger;
 use incline_controller::Scenario;
 
 /// Default mission time of a benchmark, s.
@@ -66,6 +67,8 @@ pub struct BenchOptions {
     pub load: bool,
     pub report: Option<PathBuf>,
     pub hlog_dir: Option<PathBuf>,
+    /// The controller's trigger (`None`: the default, each estimate).
+    pub controller_trigger: Option<crate::nodes::ControllerTrigger>,
 }
 
 impl Default for BenchOptions {
@@ -75,6 +78,7 @@ impl Default for BenchOptions {
             load: false,
             report: None,
             hlog_dir: None,
+            controller_trigger: None,
         }
     }
 }
@@ -116,13 +120,82 @@ pub struct BenchReport {
     pub cyclictest_note: Option<String>,
     pub timing: BTreeMap<String, BenchLoop>,
     pub latency_us: Latencies,
+    /// Every process's counters, as in `incline up`'s report
+    /// (`counters.controller.estimates_missed`, ...).
+    pub counters: BTreeMap<String, BTreeMap<String, u64>>,
     pub motor_path: &'static str,
+    /// The trigger of the run the fields above describe (the first of `triggers`).
+    pub controller_trigger: &'static str,
+    /// Every trigger benchmarked, each its own run of the stack (same duration),
+    /// in the order run: `estimate` then `timer` unless `--controller-trigger` chose one.
+    pub triggers: Vec<TriggerRun>,
     pub ended: &'static str,
     pub sim_time_s: f64,
     pub wall_time_s: f64,
     pub failures: Vec<Failure>,
     pub prefix: String,
     pub hlog_dir: Option<String>,
+}
+
+/// One controller trigger's run of the benchmark, side by side with the others
+/// (`triggers` in the report): the chain's latencies, the controller's timing and
+/// counters, and the ratios of its latencies to the timer design's of the same
+/// benchmark (`null` for the timer itself or when it did not run).
+#[derive(Clone, Debug, Serialize)]
+pub struct TriggerRun {
+    pub controller_trigger: &'static str,
+    pub ended: &'static str,
+    pub sim_time_s: f64,
+    /// IMU sample → the motor frame leaving the bridge's socket.
+    pub imu_to_motor_frame: LatencySummary,
+    /// IMU sample → the sim's stand-in received it.
+    pub imu_to_standin: LatencySummary,
+    /// IMU sample → the plant applied it.
+    pub end_to_end: LatencySummary,
+    pub controller: Option<BenchLoop>,
+    /// This run's timer probe (the loops' ratios are against it).
+    pub baseline: LatencySummary,
+    pub estimates_missed: Option<u64>,
+    pub mission_estimates: Option<u64>,
+    /// `imu_to_motor_frame` p50 and p99 / the timer trigger's.
+    pub imu_to_motor_frame_ratio_p50: Option<f64>,
+    pub imu_to_motor_frame_ratio_p99: Option<f64>,
+    /// `imu_to_standin` p50 and p99 / the timer trigger's.
+    pub imu_to_standin_ratio_p50: Option<f64>,
+    pub imu_to_standin_ratio_p99: Option<f64>,
+}
+
+impl TriggerRun {
+    fn of(r: &UpReport, timing: &BTreeMap<String, BenchLoop>) -> TriggerRun {
+        let counter = |k: &str| r.counters.get("controller").and_then(|c| c.get(k)).copied();
+        TriggerRun {
+            controller_trigger: r.controller_trigger,
+            ended: r.ended,
+            sim_time_s: r.sim_time_s,
+            imu_to_motor_frame: r.latency_us.imu_to_motor_frame,
+            imu_to_standin: r.latency_us.imu_to_standin,
+            end_to_end: r.latency_us.end_to_end,
+            controller: timing.get("controller").cloned(),
+            baseline: r.baseline.wakeup_lateness_us,
+            estimates_missed: counter("estimates_missed"),
+            mission_estimates: counter("mission_estimates"),
+            imu_to_motor_frame_ratio_p50: None,
+            imu_to_motor_frame_ratio_p99: None,
+            imu_to_standin_ratio_p50: None,
+            imu_to_standin_ratio_p99: None,
+        }
+    }
+
+    /// Fills the ratios against `timer` (the timer trigger's run).
+    fn against(&mut self, timer: &TriggerRun) {
+        let div = |x: f64, b: f64, n: u64| (n > 0 && b >= MIN_BASELINE_US).then(|| x / b);
+        let (f, t) = (&self.imu_to_motor_frame, &timer.imu_to_motor_frame);
+        self.imu_to_motor_frame_ratio_p50 = div(f.p50, t.p50, f.count.min(t.count));
+        self.imu_to_motor_frame_ratio_p99 = div(f.p99, t.p99, f.count.min(t.count));
+        let (f, t) = (&self.imu_to_standin, &timer.imu_to_standin);
+        self.imu_to_standin_ratio_p50 = div(f.p50, t.p50, f.count.min(t.count));
+        self.imu_to_standin_ratio_p99 = div(f.p99, t.p99, f.count.min(t.count));
+    }
 }
 
 /// Busy threads at normal priority; stopped (and joined) on drop.
@@ -351,23 +424,61 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         l
     });
     let load_threads = load.as_ref().map_or(0, CpuLoad::threads);
-    let up_opts = UpOptions {
+    let triggers: Vec<ControllerTrigger> = match opts.controller_trigger {
+        Some(t) => vec![t],
+        None => vec![ControllerTrigger::Estimate, ControllerTrigger::Timer],
+    };
+    let up_opts = |trigger: ControllerTrigger| UpOptions {
         scenario: Scenario::Landing,
         report: None,
         duration_s: Some(opts.duration_s),
-        hlog_dir: opts.hlog_dir.clone(),
+        // One trigger's interval logs (the first's).
+        hlog_dir: (trigger == triggers[0])
+            .then(|| opts.hlog_dir.clone())
+            .flatten(),
         record: None,
         motor_path: None,
         restart: None,
         live: None,
         autopilot: None,
+        controller_trigger: Some(trigger),
     };
     println!(
-        "incline bench: {:.0} s of tethered hover through the real-time stack{}",
+        "incline bench: {:.0} s of tethered hover through the real-time stack{}, controller on {}",
         opts.duration_s,
-        if opts.load { ", under load" } else { "" }
+        if opts.load { ", under load" } else { "" },
+        triggers
+            .iter()
+            .map(|t| t.name())
+            .collect::<Vec<_>>()
+            .join(", then ")
     );
-    let r = up::run(&cfg, &up_opts)?;
+    let r = up::run(&cfg, &up_opts(triggers[0]))?;
+    let mut runs = vec![TriggerRun::of(&r, &assess(&r).0)];
+    let mut other_gross = Vec::new();
+    for &t in &triggers[1..] {
+        if r.ended == "interrupted" {
+            break;
+        }
+        println!("incline bench: again, controller on {}", t.name());
+        let other = up::run(&cfg, &up_opts(t))?;
+        let (timing, gross) = assess(&other);
+        other_gross.extend(
+            gross
+                .into_iter()
+                .map(|g| format!("controller on {}: {g}", t.name())),
+        );
+        runs.push(TriggerRun::of(&other, &timing));
+    }
+    if let Some(timer) = runs
+        .iter()
+        .find(|x| x.controller_trigger == "timer")
+        .cloned()
+    {
+        for x in runs.iter_mut().filter(|x| x.controller_trigger != "timer") {
+            x.against(&timer);
+        }
+    }
     let (cyclictest, cyclictest_note) = if matches!(r.ended, "interrupted" | "failed") {
         (None, Some(format!("not run: the stack {}", r.ended)))
     } else {
@@ -379,7 +490,8 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
     if let Some(l) = load {
         l.stop();
     }
-    let (mut timing, gross) = assess(&r);
+    let (mut timing, mut gross) = assess(&r);
+    gross.extend(other_gross);
     if let Some(c) = &cyclictest {
         let div = |x: f64, b: f64| (b >= MIN_BASELINE_US).then(|| x / b);
         for t in timing.values_mut().filter(|t| t.summary.ticks > 0) {
@@ -399,7 +511,10 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         cyclictest_note,
         timing,
         latency_us: r.latency_us.clone(),
+        counters: r.counters.clone(),
         motor_path: r.motor_path,
+        controller_trigger: r.controller_trigger,
+        triggers: runs,
         ended: r.ended,
         sim_time_s: r.sim_time_s,
         wall_time_s: r.wall_time_s,

@@ -140,6 +140,40 @@ pub fn table(r: &BenchReport) -> String {
             t.p50, t.p99, t.max, t.count
         );
     }
+    let _ = writeln!(
+        s,
+        "controller trigger (µs)  IMU→motor frame p50    p99  p99.9 | ×timer p50    p99 | IMU→stand-in p50    p99 | ×timer p50    p99 | controller late p50    p99 ×base p50    p99 | estimates missed"
+    );
+    for t in &r.triggers {
+        let (f, st) = (&t.imu_to_motor_frame, &t.imu_to_standin);
+        let (late, rp50, rp99) = t
+            .controller
+            .as_ref()
+            .map_or((Default::default(), None, None), |c| {
+                (c.summary.wakeup_lateness_us, c.ratio_p50, c.ratio_p99)
+            });
+        let late: LatencySummary = late;
+        let _ = writeln!(
+            s,
+            "  {:<22} {:>15.1} {:>6.1} {:>6.1} | {:>10} {:>6} | {:>16.1} {:>6.1} | {:>10} {:>6} | {:>19.1} {:>6.1} {:>9} {:>6} | {:>5} of {}",
+            t.controller_trigger,
+            f.p50,
+            f.p99,
+            f.p999,
+            ratio(t.imu_to_motor_frame_ratio_p50),
+            ratio(t.imu_to_motor_frame_ratio_p99),
+            st.p50,
+            st.p99,
+            ratio(t.imu_to_standin_ratio_p50),
+            ratio(t.imu_to_standin_ratio_p99),
+            late.p50,
+            late.p99,
+            ratio(rp50),
+            ratio(rp99),
+            t.estimates_missed.map_or("?".into(), |n| n.to_string()),
+            t.mission_estimates.map_or("?".into(), |n| n.to_string()),
+        );
+    }
     if r.gross_failures.is_empty() {
         let _ = writeln!(
             s,
