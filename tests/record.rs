@@ -4,6 +4,8 @@
 //! recorder accounts for every sample the processes published, and the plot is a
 //! real picture.
 
+mod common;
+use common::watchdog;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -167,14 +169,6 @@ fn plot_rejects_a_file_that_is_not_a_recording() {
     assert!(err.contains("mcap"), "{err}");
 }
 
-fn watchdog(name: &'static str, secs: u64) {
-    std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_secs(secs));
-        eprintln!("watchdog: {name} still running after {secs} s, aborting");
-        std::process::abort();
-    });
-}
-
 /// The messages per channel of an MCAP file (read with the Rust `mcap` crate).
 fn channel_counts(path: &Path) -> std::collections::BTreeMap<String, u64> {
     let bytes = std::fs::read(path).unwrap();
@@ -191,7 +185,7 @@ fn u(v: &serde_json::Value) -> u64 {
 
 #[test]
 fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
-    watchdog("shm recorder", 60);
+    let _watchdog = watchdog("shm recorder", 60);
     let prefix = unique_prefix("record-test");
     let cfg = Config::default();
     let path = dir().join("shm.mcap");
@@ -325,7 +319,7 @@ fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
 
 #[test]
 fn up_recording_holds_every_topic_at_its_rate_and_every_published_sample() {
-    watchdog("incline up --record", 150);
+    let _watchdog = watchdog("incline up --record", 150);
     let mcap_path = dir().join("up.mcap");
     let report_path = dir().join("up.json");
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))

@@ -30,7 +30,7 @@ static COUNTING_TESTS: Mutex<()> = Mutex::new(());
 #[test]
 fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("landing", 120);
+    let _watchdog = watchdog("landing", 120);
     let report = report_path("up-test-landing");
     let mut up = Launcher::start(&[
         "--scenario",
@@ -132,7 +132,7 @@ fn landing_through_the_processes_touches_down_within_twice_the_in_process_bounds
 #[test]
 fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("full", 150);
+    let _watchdog = watchdog("full", 150);
     let report = report_path("up-test-full");
     let mut up = Launcher::start(&["--scenario", "full", "--report", report.to_str().unwrap()]);
     assert!(up.wait_for("incline up: run "), "no run line");
@@ -196,7 +196,7 @@ fn full_maneuver_through_the_processes_flies_the_phases_of_the_in_process_run() 
 #[test]
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("sigint", 90);
+    let _watchdog = watchdog("sigint", 90);
     let report = report_path("up-test-sigint");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
@@ -216,7 +216,7 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 #[test]
 fn a_killed_process_is_named_and_the_next_run_starts_cleanly() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("kill9", 120);
+    let _watchdog = watchdog("kill9", 120);
     let report = report_path("up-test-kill9");
     let mut up = Launcher::start(&["--report", report.to_str().unwrap()]);
     assert!(up.wait_for("landing started"), "never started");
@@ -317,7 +317,7 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
     );
 
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("model_errors", 120);
+    let _watchdog = watchdog("model_errors", 120);
     let report = report_path("up-test-model-errors");
     let mut args = vec![
         "--scenario",
@@ -351,7 +351,7 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
 #[test]
 fn the_controller_loop_body_does_not_allocate() {
     let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("no_alloc", 60);
+    let _watchdog = watchdog("no_alloc", 60);
     let prefix = unique_prefix("up-test-noalloc");
     let cfg = Config::default();
     let ctx = Context::new(&prefix).unwrap();
@@ -453,7 +453,7 @@ fn hover_estimate(cfg: &Config, sample_ns: u64) -> StateEstimate {
 #[test]
 fn the_estimate_trigger_steps_on_every_estimate_and_the_timer_on_the_newest() {
     let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
-    watchdog("trigger", 60);
+    let _watchdog = watchdog("trigger", 60);
     let prefix = unique_prefix("up-test-trigger");
     let cfg = Config::default();
     let ctx = Context::new(&prefix).unwrap();
