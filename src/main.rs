@@ -94,6 +94,9 @@ enum Command {
         /// Write the JSON report (every run) here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Draw only this model error (the others zero; the same draws as without it).
+        #[arg(long, value_parser = incline::tools::montecarlo::ERROR_KINDS)]
+        only: Option<String>,
     },
     /// The real-time stack: sim, estimator and controller processes over shared memory.
     Up {
@@ -181,7 +184,9 @@ fn main() -> ExitCode {
             scenario,
             bounds_factor,
             report,
+            only,
         } => load(&cfg).map(|c| {
+            let bounds = incline::tools::montecarlo::ErrorBounds::default();
             let opts = incline::tools::montecarlo::McOptions {
                 runs_per_level: runs,
                 levels,
@@ -189,7 +194,10 @@ fn main() -> ExitCode {
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
                 scenario,
-                bounds: Default::default(),
+                bounds: match only.as_deref() {
+                    Some(kind) => bounds.only(kind).unwrap_or(bounds),
+                    None => bounds,
+                },
                 success: incline::tools::montecarlo::SuccessBounds::nominal_times(bounds_factor),
             };
             cmd_montecarlo(&c, &opts, report)

@@ -39,6 +39,47 @@ impl Default for ErrorBounds {
     }
 }
 
+/// The model errors [`ErrorBounds::only`] can keep (`incline montecarlo --only`).
+pub const ERROR_KINDS: [&str; 5] = ["mass", "inertia", "tilt", "anchor", "cable"];
+
+impl ErrorBounds {
+    /// These bounds with every error but `kind` (one of [`ERROR_KINDS`]) set to zero:
+    /// the campaign draws the same random numbers, so run i of `--only mass` has
+    /// the same mass error as run i of the full campaign and nothing else.
+    pub fn only(&self, kind: &str) -> Option<ErrorBounds> {
+        let zero = ErrorBounds {
+            mass_frac: 0.0,
+            inertia_frac: 0.0,
+            tilt_deg: 0.0,
+            anchor_m: 0.0,
+            cable_offset_m: 0.0,
+        };
+        Some(match kind {
+            "mass" => ErrorBounds {
+                mass_frac: self.mass_frac,
+                ..zero
+            },
+            "inertia" => ErrorBounds {
+                inertia_frac: self.inertia_frac,
+                ..zero
+            },
+            "tilt" => ErrorBounds {
+                tilt_deg: self.tilt_deg,
+                ..zero
+            },
+            "anchor" => ErrorBounds {
+                anchor_m: self.anchor_m,
+                ..zero
+            },
+            "cable" => ErrorBounds {
+                cable_offset_m: self.cable_offset_m,
+                ..zero
+            },
+            _ => return None,
+        })
+    }
+}
+
 /// The landing bounds a run must meet (twice the nominal ones by default).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SuccessBounds {

@@ -69,6 +69,9 @@ pub fn tethered_hover(
     )
 }
 
+/// Time constant of the low-passed hover thrust, s.
+const THRUST_LP_S: f64 = 0.2;
+
 type LinkMemo = (
     Vector3<f64>,
     Vector3<f64>,
@@ -100,6 +103,13 @@ pub struct Controller {
     spline: Spline,
     spline_start_s: f64,
     contact_since_s: Option<f64>,
+    /// Compliant settle: when contact was confirmed and the thrust measured then (N),
+    /// and since when the vehicle is at rest on the surface.
+    contact_at: Option<(f64, f64)>,
+    rest_since_s: Option<f64>,
+    /// Low-passed commanded thrust of the tethered flight (the measured hover
+    /// thrust, not the believed model's), N.
+    thrust_lp_n: Option<f64>,
     /// Free-flight reference and when it started.
     path: PositionSpline,
     path_start_s: f64,
@@ -203,6 +213,9 @@ impl Controller {
             spline,
             spline_start_s: 0.0,
             contact_since_s: None,
+            contact_at: None,
+            rest_since_s: None,
+            thrust_lp_n: None,
             path: PositionSpline {
                 start: Vector3::zeros(),
                 end: Vector3::zeros(),
@@ -445,7 +458,29 @@ impl Controller {
     /// inclined-hover thrust: a cap from a believed mass that is too small would drop
     /// it onto a surface that is not where it is believed to be.
     fn settle_capped(&self, _t_s: f64) -> bool {
-        self.contact_since_s.is_some()
+        self.contact_since_s.is_some() || self.contact_at.is_some()
+    }
+
+    /// The settle's thrust cap at `t_s`: below the Cond.5 bound of the believed
+    /// model, and once contact is confirmed ramped from the thrust measured at
+    /// contact down to `settle_end_thrust_fraction` of it (docs/design.md §4).
+    fn settle_cap_n(&self, t_s: f64) -> f64 {
+        let p = &self.params;
+        let believed = p.settle_thrust_fraction * self.analysis.max_touchdown_thrust_n;
+        match self.contact_at {
+            Some((t0, measured)) => {
+                let tau = if p.settle_ramp_s > 0.0 {
+                    ((t_s - t0) / p.settle_ramp_s).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                // Smooth in and out: no step in the load on the feet.
+                let w = tau * tau * (3.0 - 2.0 * tau);
+                let start = measured.min(believed);
+                start * (1.0 - w * (1.0 - p.settle_end_thrust_fraction))
+            }
+            None => self.thrust_lp_n.map_or(believed, |m| m.min(believed)),
+        }
     }
 
     /// Seconds the reference has been creeping beyond the end of the landing spline.
@@ -566,6 +601,26 @@ impl Controller {
                     // rest of it with the thrust below the Cond.5 bound.
                     self.enter(Phase::Settle, t);
                     self.contact_since_s = None;
+                    self.contact_at = None;
+                }
+            }
+            Phase::Settle if self.contact_at.is_some() => {
+                // Compliant settle: the thrust ramps down while the attitude loop only
+                // damps; the motors are cut once the vehicle has come to rest on the
+                // surface (speed and angular rate below their thresholds for settle_s).
+                let (t0, _) = self.contact_at.unwrap_or((t, 0.0));
+                let at_rest = s.vel_world_mps.norm() < p.settle_max_speed_mps
+                    && s.rate_body_radps.norm() < p.settle_max_rate_dps.to_radians();
+                if t - t0 >= p.settle_ramp_s && at_rest {
+                    let since = *self.rest_since_s.get_or_insert(t);
+                    if t - since >= p.settle_s {
+                        self.enter(Phase::MotorsOff, t);
+                    }
+                } else {
+                    self.rest_since_s = None;
+                    if t - t0 >= p.settle_ramp_s + p.settle_rest_timeout_s {
+                        self.abort(s, "no rest on the surface after touchdown");
+                    }
                 }
             }
             Phase::Settle => {
@@ -577,8 +632,11 @@ impl Controller {
                 let still = link.q_dot.x.abs() * l < 0.01;
                 if lag_m > p.contact_error_m && still {
                     let since = *self.contact_since_s.get_or_insert(t);
-                    if t - since >= p.settle_s {
-                        self.enter(Phase::MotorsOff, t);
+                    if t - since >= p.contact_confirm_s {
+                        // Confirmed: the thrust of the hover just before contact.
+                        let measured = self.thrust_lp_n.unwrap_or(self.land_thrust_n);
+                        self.contact_at = Some((t, measured));
+                        self.rest_since_s = None;
                     }
                 } else {
                     self.contact_since_s = None;
@@ -735,10 +793,7 @@ impl Controller {
                         // the real surface instead of being held at the believed one.
                         self.actuate(
                             s,
-                            sp.thrust_n.min(
-                                self.params.settle_thrust_fraction
-                                    * self.analysis.max_touchdown_thrust_n,
-                            ),
+                            sp.thrust_n.min(self.settle_cap_n(s.t_s)),
                             &s.world_from_body,
                             &Vector3::zeros(),
                             sp.nominal_tension_n,
@@ -766,6 +821,15 @@ impl Controller {
             return self
                 .last_output
                 .unwrap_or_else(|| self.stopped(Vector3::zeros()));
+        }
+        // The measured hover thrust: what the tethered flight actually needed (the
+        // settle starts its ramp from it, not from the believed model).
+        let flying = matches!(self.phase, Phase::Hover | Phase::Land | Phase::Abort)
+            || (self.phase == Phase::Settle && !self.settle_capped(s.t_s));
+        if flying {
+            let a = (dt / THRUST_LP_S).min(1.0);
+            let lp = self.thrust_lp_n.get_or_insert(out.thrust_n);
+            *lp += a * (out.thrust_n - *lp);
         }
         self.last_output = Some(out);
         out
@@ -862,6 +926,70 @@ mod tests {
             .rotor_speed_radps
             .iter()
             .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn the_settle_ramps_from_the_measured_thrust_not_the_believed_bound() {
+        // The controller believes 20 % too much mass: its Cond.5 bound is 20 % high.
+        let heavy = VehicleParams {
+            mass_kg: 1.2,
+            ..VehicleParams::default()
+        };
+        let mut ctl = Controller::new(
+            &heavy,
+            &SlopeParams::default(),
+            &TetherParams::default(),
+            &LandingParams::default(),
+            &ControllerParams::default(),
+            Scenario::Landing,
+        )
+        .unwrap();
+        let believed = ctl.params.settle_thrust_fraction * ctl.analysis().max_touchdown_thrust_n;
+        assert!(believed > 10.5, "{believed}");
+        // What the hover on the tether actually needed just before contact.
+        let measured = 9.2;
+        ctl.thrust_lp_n = Some(measured);
+        assert!((ctl.settle_cap_n(10.0) - measured).abs() < 1e-12);
+        ctl.contact_at = Some((10.0, measured));
+        assert!((ctl.settle_cap_n(10.0) - measured).abs() < 1e-12);
+        let p = ctl.params.clone();
+        let end = ctl.settle_cap_n(10.0 + p.settle_ramp_s);
+        assert!((end - p.settle_end_thrust_fraction * measured).abs() < 1e-12);
+        // Monotone in between, and held after.
+        let mid = ctl.settle_cap_n(10.0 + 0.5 * p.settle_ramp_s);
+        assert!(end < mid && mid < measured);
+        assert_eq!(ctl.settle_cap_n(10.0 + 5.0 * p.settle_ramp_s), end);
+    }
+
+    #[test]
+    fn the_motors_are_cut_only_at_rest_after_the_ramp() {
+        let mut ctl = landing_controller();
+        let phi = ctl.landing_output()[0];
+        let mut s = state_at(&ctl, phi, 10.0);
+        ctl.step(&s);
+        ctl.enter(Phase::Settle, 10.0);
+        ctl.contact_at = Some((10.0, 9.0));
+        let p = ctl.params.clone();
+        // Rocking (angular rate above the threshold): no cut, however long.
+        s.rate_body_radps = Vector3::new(0.0, 2.0 * p.settle_max_rate_dps.to_radians(), 0.0);
+        let mut t = 10.0;
+        while t < 10.0 + p.settle_ramp_s + 0.5 * p.settle_rest_timeout_s {
+            t += 0.002;
+            s.t_s = t;
+            ctl.step(&s);
+            assert_eq!(ctl.phase(), Phase::Settle, "t = {t}");
+        }
+        // At rest: cut settle_s later.
+        s.rate_body_radps = Vector3::zeros();
+        let rest = t;
+        while ctl.phase() == Phase::Settle {
+            t += 0.002;
+            s.t_s = t;
+            ctl.step(&s);
+            assert!(t - rest < p.settle_s + 0.01, "no cut at rest");
+        }
+        assert_eq!(ctl.phase(), Phase::MotorsOff);
+        assert!(t - rest >= p.settle_s - 1e-9);
     }
 
     #[test]

@@ -68,6 +68,21 @@ pub struct ControllerParams {
     /// While settling, thrust is capped at this fraction of the Cond.5 touchdown
     /// bound (eq. 15), so contact is an equilibrium and the vehicle cannot bounce (0.5..=1).
     pub settle_thrust_fraction: f64,
+    /// The contact test holds this long before the contact counts, s.
+    pub contact_confirm_s: f64,
+    /// Compliant settle (docs/design.md §4): once in contact, the thrust is ramped
+    /// from the thrust measured at contact down to this fraction of it (0..=1), with
+    /// the attitude loop only damping, so the load on the feet turns the vehicle
+    /// onto all of them whatever the model believed.
+    pub settle_end_thrust_fraction: f64,
+    /// Duration of that ramp, s.
+    pub settle_ramp_s: f64,
+    /// The cut waits (after the ramp) for the speed to stay below this, m/s ...
+    pub settle_max_speed_mps: f64,
+    /// ... and the angular rate below this, degrees/s, for `settle_s`.
+    pub settle_max_rate_dps: f64,
+    /// In contact this long without coming to rest: abort (fly back to the hover), s.
+    pub settle_rest_timeout_s: f64,
     /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
     pub torque_margin: f64,
     /// Tracking error of φ or δ that aborts the landing, degrees.
@@ -154,6 +169,12 @@ impl Default for ControllerParams {
             spin_up_s: 1.5,
             min_tension_n: 0.5,
             settle_thrust_fraction: 0.995,
+            contact_confirm_s: 0.1,
+            settle_end_thrust_fraction: 0.7,
+            settle_ramp_s: 0.5,
+            settle_max_speed_mps: 0.005,
+            settle_max_rate_dps: 2.0,
+            settle_rest_timeout_s: 3.0,
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
@@ -232,6 +253,22 @@ impl ControllerParams {
             self.settle_thrust_fraction,
             0.5,
             1.0,
+        )?;
+        check_range(
+            "settle_end_thrust_fraction",
+            self.settle_end_thrust_fraction,
+            0.0,
+            1.0,
+        )?;
+        check_range("settle_ramp_s", self.settle_ramp_s, 0.0, 10.0)?;
+        check_range("contact_confirm_s", self.contact_confirm_s, 0.0, 10.0)?;
+        check_range("settle_max_speed_mps", self.settle_max_speed_mps, 1e-4, 1.0)?;
+        check_range("settle_max_rate_dps", self.settle_max_rate_dps, 0.01, 90.0)?;
+        check_range(
+            "settle_rest_timeout_s",
+            self.settle_rest_timeout_s,
+            0.1,
+            60.0,
         )?;
         check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
         check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
