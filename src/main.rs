@@ -94,6 +94,9 @@ enum Command {
         /// Write the JSON report (every run) here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Draw only this model error (the others zero; the same draws as without it).
+        #[arg(long, value_parser = incline::tools::montecarlo::ERROR_KINDS)]
+        only: Option<String>,
     },
     /// The real-time stack: sim, estimator and controller processes over shared memory.
     Up {
@@ -179,6 +182,10 @@ enum Command {
         /// Processes restarted when they die: estimator, controller or none.
         #[arg(long, value_parser = incline::launch::parse_restart_list)]
         restart: Option<incline::launch::RestartList>,
+        /// Refuse to arm (exit 1, naming the check) when the pre-arm checks have not
+        /// all passed this many seconds after every process was ready.
+        #[arg(long, default_value_t = incline::launch::fly::PREARM_TIMEOUT_S)]
+        prearm_timeout: f64,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -232,7 +239,9 @@ fn main() -> ExitCode {
             scenario,
             bounds_factor,
             report,
+            only,
         } => load(&cfg).map(|c| {
+            let bounds = incline::tools::montecarlo::ErrorBounds::default();
             let opts = incline::tools::montecarlo::McOptions {
                 runs_per_level: runs,
                 levels,
@@ -240,7 +249,10 @@ fn main() -> ExitCode {
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
                 scenario,
-                bounds: Default::default(),
+                bounds: match only.as_deref() {
+                    Some(kind) => bounds.only(kind).unwrap_or(bounds),
+                    None => bounds,
+                },
                 success: incline::tools::montecarlo::SuccessBounds::nominal_times(bounds_factor),
             };
             cmd_montecarlo(&c, &opts, report)
@@ -309,6 +321,7 @@ fn main() -> ExitCode {
             hlog_dir,
             record,
             restart,
+            prearm_timeout,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::fly::FlyOptions {
                 mission,
@@ -317,6 +330,7 @@ fn main() -> ExitCode {
                 hlog_dir,
                 record,
                 restart,
+                prearm_timeout_s: prearm_timeout,
             };
             incline::launch::fly::main(&c, &opts)
         }),
