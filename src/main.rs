@@ -94,6 +94,9 @@ enum Command {
         /// Write the JSON report (every run) here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Draw only this model error (the others zero; the same draws as without it).
+        #[arg(long, value_parser = incline::tools::montecarlo::ERROR_KINDS)]
+        only: Option<String>,
     },
     /// The real-time stack: sim, estimator and controller processes over shared memory.
     Up {
@@ -132,6 +135,10 @@ enum Command {
         /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
         #[arg(long, value_parser = incline::launch::parse_autopilot)]
         autopilot: Option<incline_bridge::link::AutopilotProtocol>,
+        /// What runs the controller's steps: each fresh estimate (with the control
+        /// period as its deadline) or a 500 Hz timer.
+        #[arg(long, value_enum, default_value = "estimate")]
+        controller_trigger: incline::nodes::ControllerTrigger,
     },
     /// The plant as hardware: the PX4 1.13 stand-in on emulate.autopilot_url and a
     /// NatNet server on emulate.mocap_url; no shared memory with the stack.
@@ -197,6 +204,9 @@ enum Command {
         /// Write HdrHistogram interval logs (one per process) into this directory.
         #[arg(long)]
         hlog_dir: Option<PathBuf>,
+        /// What runs the controller's steps [default: each estimate].
+        #[arg(long, value_enum)]
+        controller_trigger: Option<incline::nodes::ControllerTrigger>,
     },
 }
 
@@ -230,7 +240,9 @@ fn main() -> ExitCode {
             scenario,
             bounds_factor,
             report,
+            only,
         } => load(&cfg).map(|c| {
+            let bounds = incline::tools::montecarlo::ErrorBounds::default();
             let opts = incline::tools::montecarlo::McOptions {
                 runs_per_level: runs,
                 levels,
@@ -238,7 +250,10 @@ fn main() -> ExitCode {
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
                 scenario,
-                bounds: Default::default(),
+                bounds: match only.as_deref() {
+                    Some(kind) => bounds.only(kind).unwrap_or(bounds),
+                    None => bounds,
+                },
                 success: incline::tools::montecarlo::SuccessBounds::nominal_times(bounds_factor),
             };
             cmd_montecarlo(&c, &opts, report)
@@ -255,6 +270,7 @@ fn main() -> ExitCode {
             instance,
             live,
             autopilot,
+            controller_trigger,
         } => load(&cfg).map(|mut c| {
             if let Some(name) = &instance {
                 match incline::launch::move_to_free_ports(&mut c) {
@@ -277,6 +293,7 @@ fn main() -> ExitCode {
                 restart,
                 live: live.live,
                 autopilot,
+                controller_trigger: Some(controller_trigger),
             };
             incline::launch::main(&c, &opts)
         }),
@@ -324,12 +341,14 @@ fn main() -> ExitCode {
             load: with_load,
             report,
             hlog_dir,
+            controller_trigger,
         } => load(&cfg).map(|c| {
             let opts = incline::tools::bench::BenchOptions {
                 duration_s: duration,
                 load: with_load,
                 report,
                 hlog_dir,
+                controller_trigger,
             };
             incline::tools::bench::main(&c, &opts)
         }),
