@@ -255,3 +255,19 @@ fn lands_within_bounds_with_ground_effect_on() {
         assert_landed_within_bounds(&r, &format!("tilt {tilt}°, ground effect"), min_tension);
     }
 }
+
+#[test]
+fn the_theta_feedback_removes_the_attitude_error_of_a_wrong_mass_belief() {
+    // issue 16: with the paper's open-loop ϑ_A a 20 % mass error tilts the touchdown
+    // by ~1.9°; the outer ϑ_A correction of the tension command brings it under 1°.
+    for mass_scale in [0.8, 1.2] {
+        let m = format!("model_error.mass_scale={mass_scale}");
+        let paper = land(&[&m, "controller.tether_feedback=\"paper\""]);
+        let closed = land(&[&m, "controller.tether_feedback=\"theta_integral\""]);
+        let att = |r: &Report| r.touchdown.as_ref().expect("touchdown").attitude_error_deg;
+        assert!(paper.landed && closed.landed, "{mass_scale}");
+        assert!(att(&paper) > 1.5, "{mass_scale}: paper {}°", att(&paper));
+        assert_landed_within_bounds(&closed, &format!("mass ×{mass_scale}, ϑ_A feedback"), 0.5);
+        assert!(att(&closed) < 0.6, "{mass_scale}: closed {}°", att(&closed));
+    }
+}

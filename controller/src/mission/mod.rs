@@ -17,7 +17,7 @@ mod params;
 mod phase;
 
 pub use io::{ControlOutput, VehicleState};
-pub use params::{ControllerParams, LandingParams};
+pub use params::{ControllerParams, LandingParams, TetherFeedback};
 pub use phase::{Phase, Scenario, UnknownScenario};
 
 use crate::allocation::Allocator;
@@ -119,6 +119,8 @@ pub struct Controller {
     slack_since_s: Option<f64>,
     /// ∫(q_d − q) dt of the tethered phases, and the time of the last step.
     q_integral: Vector2<f64>,
+    /// ∫(ϑ_A,d − ϑ_A) dt of the tethered phases (`TetherFeedback::ThetaIntegral`), rad s.
+    theta_integral: f64,
     /// ∫(p_d − p) dt of the free-flight position loop, m s.
     pos_integral: Vector3<f64>,
     last_t_s: Option<f64>,
@@ -227,6 +229,7 @@ impl Controller {
             stretch_final_leg: false,
             slack_since_s: None,
             q_integral: Vector2::zeros(),
+            theta_integral: 0.0,
             pos_integral: Vector3::zeros(),
             last_t_s: None,
             approach_sign: -1.0,
@@ -334,7 +337,15 @@ impl Controller {
     ) -> Result<(), Infeasible> {
         let mut start = self.measured_output(s);
         // Keep the planned yaw: it is free (Sec. V-C) and the measured one is noisy.
-        start[3] = self.spline.eval(s.t_s - self.spline_start_s).0[3];
+        let current = self.spline.eval(s.t_s - self.spline_start_s).0;
+        start[3] = current[3];
+        if self.params.tether_feedback == TetherFeedback::ThetaIntegral
+            && self.theta_integral != 0.0
+        {
+            // The measured ϑ_A already carries the correction: start from the
+            // uncorrected reference, or the correction would be added twice.
+            start[2] = current[2];
+        }
         let spline = Spline::new(start, target, duration_s);
         let (fmin, fmax) = (self.idle_thrust_n / 4.0, self.max_rotor_thrust_n);
         let report = check_feasibility(&spline, &self.model, &self.limits(fmin, fmax))
@@ -704,6 +715,7 @@ impl Controller {
         if self.phase != phase_before && matches!(self.phase, Phase::Hover | Phase::Takeoff) {
             // A new tethered flight starts from a fresh integral.
             self.q_integral = Vector2::zeros();
+            self.theta_integral = 0.0;
         }
         let dt = self
             .last_t_s
@@ -731,6 +743,23 @@ impl Controller {
         ) {
             let link = *link_once.get_or_insert_with(|| self.link(s));
             self.q_integral += (reference.q - link.q) * dt;
+            if self.params.tether_feedback == TetherFeedback::ThetaIntegral {
+                let z_r: Vector3<f64> = s.world_from_body.column(2).into();
+                let theta = theta_a(&self.model.world_from_anchor, &z_r);
+                self.theta_integral += (reference.theta_a_rad - theta) * dt;
+            }
+        }
+        if self.params.tether_feedback == TetherFeedback::ThetaIntegral
+            && self.params.theta_ki > 0.0
+        {
+            // Outer correction of the tension command: the reference ϑ_A moves until
+            // the measured ϑ_A meets the desired one; frozen (not reset) in contact.
+            let lim = self.params.theta_correction_max_deg.to_radians();
+            let ki = self.params.theta_ki;
+            self.theta_integral = self.theta_integral.clamp(-lim / ki, lim / ki);
+            if !matches!(self.phase, Phase::MotorsOff | Phase::SpinUp) {
+                reference.theta_a_rad += ki * self.theta_integral;
+            }
         }
         // Frozen (not reset) while in contact, so it cannot wind up against the slope.
         let g = &self.params.outer;

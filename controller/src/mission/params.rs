@@ -45,11 +45,30 @@ impl Default for LandingParams {
     }
 }
 
+/// How the tethered flight holds ϑ_A (`controller.tether_feedback`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TetherFeedback {
+    /// The paper's eq. 19: ϑ_A only through the nominal tension f_L,n(y_d) of the
+    /// believed model (open loop in ϑ_A).
+    Paper,
+    /// An outer correction of the tension command: the reference ϑ_A is shifted by
+    /// `theta_ki` ∫(ϑ_A,d − ϑ_A) dt, so f_L,n(y_d) becomes the tension the true
+    /// vehicle needs for the desired attitude (mass, anchor or cable errors).
+    ThetaIntegral,
+}
+
 /// Gains, timings and limits of the controller.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControllerParams {
     pub outer: OuterGains,
+    /// ϑ_A feedback of the tethered flight ("paper" or "theta_integral").
+    pub tether_feedback: TetherFeedback,
+    /// Integral gain of the ϑ_A correction, 1/s (>= 0).
+    pub theta_ki: f64,
+    /// Largest ϑ_A correction, degrees (anti-windup).
+    pub theta_correction_max_deg: f64,
     pub attitude: AttitudeGains,
     /// Hover before the landing spline starts, s.
     pub hover_before_s: f64,
@@ -160,6 +179,9 @@ impl Default for ControllerParams {
     fn default() -> Self {
         Self {
             outer: OuterGains::default(),
+            tether_feedback: TetherFeedback::ThetaIntegral,
+            theta_ki: 3.0,
+            theta_correction_max_deg: 15.0,
             attitude: AttitudeGains::default(),
             hover_before_s: 1.0,
             settle_s: 0.3,
@@ -236,6 +258,13 @@ impl ControllerParams {
                 "the inner loop must be clearly faster than the outer loop (k_R > 4 k_P)",
             ));
         }
+        check_range("theta_ki", self.theta_ki, 0.0, 50.0)?;
+        check_range(
+            "theta_correction_max_deg",
+            self.theta_correction_max_deg,
+            0.0,
+            45.0,
+        )?;
         check_range("hover_before_s", self.hover_before_s, 0.0, 600.0)?;
         check_range("settle_s", self.settle_s, 0.0, 10.0)?;
         check_range("touchdown_gap_m", self.touchdown_gap_m, 1e-4, 0.1)?;
