@@ -389,3 +389,36 @@ fn fly_refuses_to_arm_without_an_autopilot_heartbeat() {
         &format!("autopilot heartbeat: no autopilot heartbeat on udpout:127.0.0.1:{nobody}"),
     );
 }
+
+/// The mocap stream stops for 0.2 s in the middle of the descent (3 s after the
+/// release): the estimator rides through on the autopilot's IMU and the landing
+/// stays within issue 2's bounds.
+#[test]
+fn a_mocap_loss_of_0_2_s_mid_landing_is_ridden_through() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("mocap loss 0.2 s", 240);
+    let (emu_report, fly_report) = (report_path("emu-loss"), report_path("fly-loss"));
+    let (mut emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
+    emu_args.extend([
+        "--set".into(),
+        "emulate.mocap_dropouts_s=[[3.0, 0.2]]".into(),
+    ]);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    assert_eq!(fly.wait(180), 0, "incline fly failed");
+    assert_eq!(emu.wait(30), 0);
+    let e: Value = read_json(&emu_report);
+    let withheld = e["natnet"]["frames_dropped_by_window"].as_u64().unwrap();
+    assert!((23..=25).contains(&withheld), "0.2 s at 120 Hz: {withheld}");
+    let td = &e["outcome"]["touchdown"];
+    assert_eq!(e["outcome"]["landed"], true, "{e}");
+    assert!(f(td, "position_error_m") < 0.01, "{td}");
+    assert!(f(td, "attitude_error_deg") < 1.0, "{td}");
+    assert!(f(td, "speed_mps") < 0.05, "{td}");
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    // The gap was seen: the mocap client's gate went stale once and came back.
+    let m = &r["counters"]["mocap"];
+    assert!(m["gate_stale_events"].as_u64().unwrap() >= 1, "{m}");
+    assert!(fly.saw("[mocap] mocap stale"));
+}

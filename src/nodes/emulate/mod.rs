@@ -424,4 +424,13 @@ mod tests {
         );
         assert_eq!(c.emulate.mocap_url, c.mocap.source);
     }
+
+    #[test]
+    fn the_example_vehicle_config_loads() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/vehicle.toml");
+        let c = Config::load(Some(&path), &[]).unwrap();
+        assert!(c.bridge.autopilot_url.starts_with("serial:"));
+        assert!(c.mocap.source.starts_with("natnet://"));
+        assert!(!c.bridge.auto_reengage);
+    }
 }
