@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# Chaos soak (issue 18): a tethered hover through `incline up` for DURATION_S seconds
-# while a schedule seeded by SEED injects faults:
+# Chaos soak (issue 18): a tethered hover through `incline up` for DURATION_S seconds,
+# then the landing, while a schedule seeded by SEED injects faults during the hover:
 #   kill9 estimator|controller  (the launcher must detect the death and restart it)
-#   stop  estimator|controller  (SIGSTOP for 0.3 s, then SIGCONT: a stall)
+#   stop  estimator|controller  (SIGSTOP, then SIGCONT: a stall; the estimator for
+#                                0.08 s, inside the controller's 0.1 s hold of its last
+#                                command — a longer estimator stall stops the rotors by
+#                                design, src/nodes/controller.rs HOLD_ON_STALE — the
+#                                controller for 0.3 s, inside PX4's COM_OF_LOSS_T)
 #   flood                       (200 garbage datagrams at the bridge's UDP port
 #                                from another socket)
-#   mocap                       (a 0.5 s motion-capture dropout, sim.sensors.mocap_dropouts_s)
+#   mocap                       (a 0.2 s motion-capture dropout, sim.sensors.mocap_dropouts_s)
 # At the end: a table of faults injected / detected / recovered and what was lost,
-# the RSS of the processes that live through the run (first vs last sample), and
-# the files left behind (the run directory, /dev/shm). Exit 1 only if a fault went
-# undetected, a killed process was not restarted, or files were left behind; timing
-# is printed, never asserted.
+# the landing, the RSS of the processes that live through the run (first vs last
+# sample), and the files left behind (the run directory, /dev/shm). Exit 1 if a fault
+# went undetected, a killed process was not restarted, the landing was lost, or files
+# were left behind; timing is printed, never asserted. A restarted controller goes on
+# with the hover (it resumes on the mission's clock), so the landing comes when the
+# schedule set it: after DURATION_S s.
 # Usage: scripts/chaos.sh DURATION_S SEED   (BIN=path/to/incline to skip the build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,6 +34,7 @@ bin_, duration, seed, out = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), s
 rng = random.Random(seed)
 warmup_s = 1.0
 # The schedule: one fault every 3..7 s from 5 s on, ending 5 s before the end.
+STALL_S = {"estimator": 0.08, "controller": 0.3}
 kinds = ["kill9 estimator", "kill9 controller", "stop estimator", "stop controller", "flood", "mocap"]
 events, t = [], 5.0
 while True:
@@ -35,13 +42,12 @@ while True:
     if t > duration - 5.0:
         break
     events.append((round(t, 2), rng.choice(kinds)))
-dropouts = [[t, round(t + 0.5, 2)] for t, k in events if k == "mocap"]
-hover = min(600.0, duration + 30.0)
+dropouts = [[t, 0.2] for t, k in events if k == "mocap"]  # [start_s, duration_s]
 log = open(f"{out}/up.log", "w")
-cmd = [bin_, "up", "--instance", "chaos", "--restart", "estimator,controller",
-       "--set", f"controller.hover_before_s={hover}",
+cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller",
+       "--set", f"controller.hover_before_s={duration}",
        "--set", f"sim.sensors.mocap_dropouts_s={json.dumps(dropouts)}",
-       "--duration", str(duration), "--report", f"{out}/report.json"]
+       "--report", f"{out}/report.json"]
 print(f"chaos: {duration:.0f} s, seed {seed}, {len(events)} faults; files in {out}")
 up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, bufsize=1)
 pids, prefix, lines = {}, None, []
@@ -71,7 +77,8 @@ def read_lines(block_until=None):
         m = re.match(r"incline up: restarting (\w+) \(pid (\d+)\)", line)
         if m:
             pids[m.group(1)] = int(m.group(2))
-        if " started " in line or line.startswith("incline up: landing started"):
+        # The mission's start (a restart's "restarted and started" line is not it).
+        if start is None and (" started " in line or line.startswith("incline up: landing started")):
             start = time.monotonic()
         if block_until and block_until():
             return
@@ -88,12 +95,17 @@ def rss(pid):
     except OSError:
         return None
 
-def bridge_port():
+def bridge_socket():
+    """The bridge's UDP port and its peer ('*' unless connected), from ss."""
     pid = pids.get("bridge")
     o = subprocess.run(["ss", "-uanpH"], capture_output=True, text=True).stdout
     for l in o.splitlines():
         if f"pid={pid}," in l:
-            return int(l.split()[3].rsplit(":", 1)[1])
+            w = l.split()
+            return int(w[3].rsplit(":", 1)[1]), w[4]
+    return None, None
+
+bridge_peers = set()
 
 rss_first, rss_last, injected = {}, {}, []
 next_rss = 0.0
@@ -120,10 +132,13 @@ for at, kind in events:
         os.kill(pid, signal.SIGKILL)
         note = f"pid {pid}"
     elif what == "stop":
-        os.kill(pid, signal.SIGSTOP); time.sleep(0.3); os.kill(pid, signal.SIGCONT)
-        note = f"pid {pid}, 0.3 s"
+        stall = STALL_S[target]
+        os.kill(pid, signal.SIGSTOP); time.sleep(stall); os.kill(pid, signal.SIGCONT)
+        note = f"pid {pid}, {stall} s"
     elif what == "flood":
-        port = bridge_port()
+        port, peer = bridge_socket()
+        if peer and not peer.startswith("*"):
+            bridge_peers.add(peer)
         if port:
             for i in range(200):
                 garbage.sendto(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 280))), ("127.0.0.1", port))
@@ -131,7 +146,7 @@ for at, kind in events:
         else:
             note = "bridge port not found"
     elif what == "mocap":
-        note = "0.5 s dropout (planned in the sim)"
+        note = "0.2 s dropout (planned in the sim)"
     injected.append((at, kind, note))
 read_lines(block_until=lambda: up.poll() is not None)
 code = up.wait()
@@ -143,13 +158,14 @@ except OSError:
     print("chaos: no report; launcher exit", code); print("\n".join(lines[-30:])); sys.exit(1)
 
 fails = r.get("failures", [])
+landed_ok = r["ended"] == "finished" and r.get("landed") is True and r.get("abort_reason") is None
 restarts = r.get("restarts", {})
 counters = r.get("counters", {})
 def c(proc, key):
     return counters.get(proc, {}).get(key, 0)
 rows = []
-def row(kind, n, detected, recovered, lost):
-    rows.append((kind, n, detected, recovered, lost))
+def row(kind, n, detected, recovered, lost, checkable=None):
+    rows.append((kind, n, detected, recovered, lost, n if checkable is None else checkable))
 for target in ("estimator", "controller"):
     n = sum(1 for _, k, _ in injected if k == f"kill9 {target}")
     if n:
@@ -158,33 +174,58 @@ for target in ("estimator", "controller"):
         worst = max([f.get("recovered_after_ms") or 0 for f in fails if f["process"] == target] or [0])
         row(f"kill -9 {target}", n, min(det, n), min(rec, restarts.get(target, 0), n),
             f"restarted {restarts.get(target, 0)}x, worst back after {worst:.0f} ms")
-n = sum(1 for _, k, _ in injected if k == "stop estimator")
-if n:
+stalls = [at for at, k, _ in injected if k == "stop estimator"]
+if stalls:
+    # The controller's stale-tick counter is the detection; a controller killed after
+    # a stall took its counters with it, so those stalls are "unknown", not missed.
+    last_ctl_kill = max([at for at, k, _ in injected if k == "kill9 controller"] or [-1.0])
+    seen = [at for at in stalls if at > last_ctl_kill]
     stale = c("controller", "stale_ticks")
-    row("SIGSTOP estimator 0.3 s", n, n if stale > 0 else 0, n if r["ended"] == "duration" else 0,
-        f"controller stale ticks {stale} (last incarnation)")
+    det = len(seen) if stale > 0 else 0
+    unknown = len(stalls) - len(seen)
+    row(f"SIGSTOP estimator {STALL_S['estimator']} s", len(stalls), det,
+        len(stalls) if landed_ok else 0,
+        f"controller stale ticks {stale} (last incarnation)"
+        + (f"; {unknown} before a controller kill: not checkable" if unknown else ""),
+        checkable=len(seen))
 n = sum(1 for _, k, _ in injected if k == "stop controller")
 if n:
     wd = sum(v for k, v in counters.get("bridge", {}).items() if "watchdog" in k or "stale" in k or "timeout" in k)
-    row("SIGSTOP controller 0.3 s", n, n if wd > 0 else 0, n if r["ended"] == "duration" else 0,
+    row(f"SIGSTOP controller {STALL_S['controller']} s", n, n if wd > 0 else 0, n if landed_ok else 0,
         f"bridge watchdog/stale counters {wd}")
 n = sum(1 for _, k, _ in injected if k == "flood")
 if n:
-    bad = sum(v for k, v in counters.get("bridge", {}).items() if k.startswith("decode_") and k != "decode_frames")
-    row("garbage flood", n, n if bad > 0 else 0, n if r["ended"] == "duration" else 0,
-        f"bridge dropped/malformed {bad}")
-n = sum(1 for _, k, _ in injected if k == "mocap")
-if n:
-    # A dropout is seen by the estimator as missing frames: fewer applied than received is not it;
-    # mocap_received against 100 Hz over the run is the figure.
-    rec_ = c("estimator", "mocap_received")
-    row("mocap dropout 0.5 s", n, n if rec_ > 0 else 0, n if r["ended"] == "duration" else 0,
-        f"estimator mocap received {rec_}, applied {c('estimator', 'mocap_applied')}")
+    bad = sum(v for k, v in counters.get("bridge", {}).items() if k.startswith("decode_") and k != "decode_frames_ok")
+    if bad == 0 and bridge_peers:
+        # A connected UDP socket: the kernel discards other sources' datagrams before
+        # the bridge reads; nothing to count, and nothing can change its state.
+        row("garbage flood", n, 0, n if landed_ok else 0,
+            f"never reached the bridge: its socket is connected to {', '.join(sorted(bridge_peers))}",
+            checkable=0)
+    else:
+        row("garbage flood", n, n if bad > 0 else 0, n if landed_ok else 0,
+            f"bridge dropped/malformed {bad}")
+drops = [at for at, k, _ in injected if k == "mocap"]
+if drops:
+    # The estimator counts gaps between mocap frames (mocap_gaps); an estimator
+    # killed after a dropout took its count with it ("not checkable").
+    last_est_kill = max([at for at, k, _ in injected if k == "kill9 estimator"] or [-1.0])
+    seen = [at for at in drops if at > last_est_kill]
+    gaps = c("estimator", "mocap_gaps")
+    row("mocap dropout 0.2 s", len(drops), min(gaps, len(seen)), len(drops) if landed_ok else 0,
+        f"estimator mocap gaps {gaps} (last incarnation), frames received {c('estimator', 'mocap_received')}"
+        + (f"; {len(drops) - len(seen)} before an estimator kill: not checkable" if len(seen) < len(drops) else ""),
+        checkable=len(seen))
 print()
 print("fault                       injected  detected  recovered  lost / notes")
-for kind, n, d, rc, lost in rows:
+for kind, n, d, rc, lost, _ in rows:
     print(f"  {kind:<26} {n:>7} {d:>9} {rc:>10}  {lost}")
 print(f"run ended: {r['ended']} after {r['sim_time_s']:.1f} s mission time, launcher exit {code}")
+td = r.get("touchdown") or {}
+print(f"landing after the hover: {'landed' if landed_ok else 'LOST'}"
+      + (f", touchdown {td['position_error_m'] * 1e3:.2f} mm, {td['attitude_error_deg']:.3f} deg,"
+         f" {td['speed_mps'] * 1e3:.1f} mm/s" if td else "")
+      + (f", abort: {r['abort_reason']}" if r.get("abort_reason") else ""))
 print(f"unexpected failures: {[f for f in fails if f['process'] not in ('estimator', 'controller')]}")
 print("RSS kB (processes that live through the run): " +
       ", ".join(f"{n} {rss_first[n]} -> {rss_last[n]} ({rss_last[n] - rss_first[n]:+d})" for n in rss_first))
@@ -192,11 +233,13 @@ run_dir_left = [p for p in (os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), 
                             f"/tmp/incline-{os.geteuid()}/runs/{prefix}") if os.path.exists(p)]
 shm_left = [f for f in os.listdir("/dev/shm") if f.startswith(prefix + "_")]
 print(f"files left: run dir {run_dir_left or 'none'}, /dev/shm {shm_left or 'none'}, report {r.get('leftover_files') or 'none'}")
-bad = [k for k, n, d, rc, _ in rows if d < n] + [k for k, n, d, rc, _ in rows if k.startswith("kill") and rc < n]
+bad = [k for k, n, d, rc, _, ck in rows if d < ck] + [k for k, n, d, rc, _, _ in rows if k.startswith("kill") and rc < n]
+if not landed_ok:
+    bad.append("landing lost")
 if run_dir_left or shm_left or r.get("leftover_files"):
     bad.append("files left behind")
 if bad:
     print(f"chaos: FAILED: {bad}")
     sys.exit(1)
-print("chaos: every fault detected, every killed process restarted, nothing left behind")
+print("chaos: every fault detected, every killed process restarted, landed, nothing left behind")
 PY

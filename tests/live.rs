@@ -55,8 +55,16 @@ struct Run {
 
 impl Run {
     fn start(args: &[&str]) -> Run {
+        // `incline up` on free ports (`--instance`): other runs may hold the defaults.
+        let instance = format!("live{}", std::process::id());
+        let own: &[&str] = if args.first() == Some(&"up") {
+            &["--instance", &instance]
+        } else {
+            &[]
+        };
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .args(args)
+            .args(own)
             .env("INCLINE_UP_BASELINE_S", "0.5")
             .env_remove("INCLINE_UP_RESTART")
             .stdout(Stdio::piped())

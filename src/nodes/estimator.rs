@@ -22,6 +22,9 @@ use incline_runtime::msg::topics;
 
 /// Longest sleep between checks of the stop flag.
 pub const WAKE_TIMEOUT: Duration = Duration::from_millis(50);
+/// Mocap samples further apart than this (by sample time) count as a dropout
+/// (`mocap_gaps`; the nominal interval is 8.3 ms at 120 Hz).
+pub const MOCAP_GAP_NS: u64 = 50_000_000;
 
 /// The estimator process without its ports: messages in, one estimate per IMU
 /// sample out (stamped with its sample time), never a non-finite one.
@@ -31,6 +34,10 @@ pub struct EstimatorLogic {
     nonfinite: u64,
     /// IMU samples before the first mocap frame (no estimate).
     uninitialized: u64,
+    /// Sample time of the newest mocap frame, ns.
+    last_mocap_ns: Option<u64>,
+    /// Gaps longer than [`MOCAP_GAP_NS`] between mocap frames (dropouts seen).
+    mocap_gaps: u64,
 }
 
 impl EstimatorLogic {
@@ -39,6 +46,8 @@ impl EstimatorLogic {
             estimator,
             nonfinite: 0,
             uninitialized: 0,
+            last_mocap_ns: None,
+            mocap_gaps: 0,
         }
     }
 
@@ -53,7 +62,16 @@ impl EstimatorLogic {
     }
 
     pub fn on_mocap(&mut self, m: &MocapPose) {
+        let t = m.header.sample_time_ns;
+        if let Some(prev) = self.last_mocap_ns.replace(t) {
+            self.mocap_gaps += u64::from(t.saturating_sub(prev) > MOCAP_GAP_NS);
+        }
         self.estimator.on_mocap(m);
+    }
+
+    /// Mocap dropouts seen (gaps longer than [`MOCAP_GAP_NS`]).
+    pub fn mocap_gaps(&self) -> u64 {
+        self.mocap_gaps
     }
 
     /// Propagates; the estimate to publish, `None` before the first mocap frame
@@ -150,6 +168,7 @@ impl EstimatorNode {
             ("publish_errors", self.publish_errors),
             ("nonfinite_estimates", self.logic.nonfinite),
             ("uninitialized_imu_samples", self.logic.uninitialized),
+            ("mocap_gaps", self.logic.mocap_gaps),
             ("wake_timeouts", self.events.timeouts()),
             ("imu_samples_accepted", c.imu_samples),
             ("mocap_applied", c.mocap_applied),

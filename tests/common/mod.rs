@@ -48,9 +48,18 @@ pub struct Launcher {
 
 impl Launcher {
     pub fn start(args: &[&str]) -> Launcher {
+        // Free ports for every run (`--instance`), so that test binaries running at
+        // once, or another incline up on the machine, never collide on a port.
+        let instance = unique_prefix("t");
+        let own: &[&str] = if args.contains(&"--instance") {
+            &[]
+        } else {
+            &["--instance", &instance]
+        };
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .arg("up")
             .args(args)
+            .args(own)
             .env_remove("INCLINE_UP_RESTART")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())

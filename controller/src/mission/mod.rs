@@ -288,6 +288,8 @@ impl Controller {
     /// For a controller restarted during a landing (its process died and came back):
     /// the first step plans a spline from the measured flat output to the touchdown
     /// target (landing duration) and enters `Land`, instead of starting from the hover.
+    /// Restarted before the hover's end (mission time < `hover_before_s`), it goes on
+    /// hovering and lands when the controller that died would have.
     /// Only the landing scenario resumes; others ignore it.
     pub fn resuming(mut self) -> Self {
         self.resume = self.scenario == Scenario::Landing;
@@ -636,7 +638,13 @@ impl Controller {
                 let (pre_hook, _) = self.hook_waypoints();
                 self.fly_to(s, pre_hook, self.params.approach_speed_mps);
             }
-            if self.resume {
+            if self.resume && s.t_s < self.params.hover_before_s {
+                // Restarted during the hover before the landing: the hover goes on
+                // to the end the mission set for it (its clock is the mission's),
+                // holding the planned output, as the controller that died did.
+                self.phase_start_s = 0.0;
+                self.spline_start_s = 0.0;
+            } else if self.resume {
                 self.spline = Spline::hold(self.measured_output(s));
                 self.plan_landing(s);
             }
@@ -862,6 +870,42 @@ mod tests {
             .rotor_speed_radps
             .iter()
             .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn controller_restarted_during_the_hover_goes_on_hovering_and_lands_on_time() {
+        let params = ControllerParams {
+            hover_before_s: 30.0,
+            ..ControllerParams::default()
+        };
+        let mut ctl = Controller::new(
+            &VehicleParams::default(),
+            &SlopeParams::default(),
+            &TetherParams::default(),
+            &LandingParams::default(),
+            &params,
+            Scenario::Landing,
+        )
+        .unwrap()
+        .resuming();
+        let phi_hover = ctl.hover_output()[0];
+        let mut t = 12.0;
+        ctl.step(&state_at(&ctl, phi_hover, t));
+        assert_eq!(ctl.phase(), Phase::Hover);
+        assert!(ctl.abort_reason().is_none());
+        // The hover reference is the planned one, not a new plan from here.
+        assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
+        while t < 29.9 {
+            t += 0.1;
+            ctl.step(&state_at(&ctl, phi_hover, t));
+            assert_eq!(ctl.phase(), Phase::Hover, "left the hover at {t} s");
+        }
+        while t < 30.5 && ctl.phase() == Phase::Hover {
+            t += 0.002;
+            ctl.step(&state_at(&ctl, phi_hover, t));
+        }
+        assert_eq!(ctl.phase(), Phase::Land, "the landing began at {t} s");
+        assert!(t > 29.99 && t < 30.01, "the landing began at {t} s");
     }
 
     #[test]

@@ -215,7 +215,7 @@ impl ControllerParams {
                 "the inner loop must be clearly faster than the outer loop (k_R > 4 k_P)",
             ));
         }
-        check_range("hover_before_s", self.hover_before_s, 0.0, 600.0)?;
+        check_range("hover_before_s", self.hover_before_s, 0.0, 86_400.0)?;
         check_range("settle_s", self.settle_s, 0.0, 10.0)?;
         check_range("touchdown_gap_m", self.touchdown_gap_m, 1e-4, 0.1)?;
         check_range("settle_timeout_s", self.settle_timeout_s, 0.1, 60.0)?;

@@ -47,7 +47,7 @@ pub const MIN_RATE_FRACTION: f64 = 0.95;
 /// The hover lasts this much longer than the benchmark.
 const HOVER_MARGIN_S: f64 = 30.0;
 /// `controller.hover_before_s` upper bound (its validation range).
-const HOVER_MAX_S: f64 = 600.0;
+const HOVER_MAX_S: f64 = 86_400.0;
 /// The timer probe's length when `INCLINE_UP_BASELINE_S` is not set, s.
 const BASELINE_S: f64 = 5.0;
 /// Below this a baseline percentile is too small to divide by, µs.
