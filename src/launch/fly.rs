@@ -620,6 +620,8 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         end,
         prefix,
         motor_path: MotorPath::Mavlink,
+        // The controller is spawned without --controller-trigger: the default.
+        controller_trigger: crate::nodes::ControllerTrigger::default(),
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,
@@ -636,6 +638,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         restart: None,
         live: None,
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
+        controller_trigger: None,
     };
     let mut report = build_report(
         &up_opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
