@@ -376,9 +376,8 @@ impl ControllerNode {
     /// polls.
     pub fn on_estimates_until(&mut self, deadline_ns: u64, period_ns: u64) -> u64 {
         let mut woke_ns = 0u64;
-        let mut newest_publish_ns = 0u64;
         let mut pending: Option<ControlStep> = None;
-        let (logic, hop) = (&mut self.logic, &mut self.est_hop);
+        let (logic, hop, stats) = (&mut self.logic, &mut self.est_hop, &mut self.stats);
         let _ = self.est_sub.wait_until_each(deadline_ns, |e| {
             if !logic.note_estimate(e) {
                 return;
@@ -387,13 +386,14 @@ impl ControllerNode {
                 woke_ns = monotonic_ns();
             }
             hop.record(&e.header, woke_ns);
-            newest_publish_ns = e.header.publish_time_ns;
+            // One event per estimate stepped on: the loop's rate is the control rate
+            // even when two estimates share a wake-up.
+            stats.record_event(e.header.publish_time_ns, woke_ns);
             if pending.replace(logic.on_estimate(woke_ns, e)).is_some() {
                 logic.counters.commands_superseded += 1;
             }
         });
         if let Some(step) = pending {
-            self.stats.record_event(newest_publish_ns, woke_ns);
             self.publish_step(step);
             self.stats
                 .record_compute_ns(monotonic_ns().saturating_sub(woke_ns));
