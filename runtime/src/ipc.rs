@@ -1127,6 +1127,62 @@ const PASSIVE_POLL: Duration = Duration::from_millis(1);
 /// Most topics [`wait_any`] takes at once.
 pub const MAX_WAIT_TOPICS: usize = 8;
 
+/// [`wait_any`] with the timeout at nanosecond resolution (ppoll(2)): for a loop
+/// that sleeps on its events until shortly before a deadline. Never allocates.
+pub fn wait_any_precise(
+    topics: &mut [&mut dyn Wakeable],
+    timeout: Duration,
+) -> Result<u32, IpcError> {
+    if topics.len() > MAX_WAIT_TOPICS {
+        return Err(IpcError::TooManyTopics {
+            max: MAX_WAIT_TOPICS,
+            got: topics.len(),
+        });
+    }
+    let mut fds = [libc::pollfd {
+        fd: -1,
+        events: 0,
+        revents: 0,
+    }; MAX_WAIT_TOPICS];
+    for (slot, t) in fds.iter_mut().zip(topics.iter()) {
+        *slot = libc::pollfd {
+            fd: t.event_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+    }
+    let ts = libc::timespec {
+        tv_sec: libc::time_t::try_from(timeout.as_secs()).unwrap_or(libc::time_t::MAX),
+        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+    };
+    // SAFETY: fds points to `topics.len()` initialised pollfd entries on our stack;
+    // ts lives across the call; a null sigmask keeps the thread's mask.
+    let rc = unsafe {
+        libc::ppoll(
+            fds.as_mut_ptr(),
+            topics.len() as libc::nfds_t,
+            &ts,
+            std::ptr::null(),
+        )
+    };
+    if rc < 0 {
+        let errno = std::io::Error::last_os_error().raw_os_error().unwrap_or(0);
+        if errno != libc::EINTR {
+            return Err(IpcError::Poll(errno));
+        }
+    }
+    if rc == 0 {
+        return Ok(0);
+    }
+    let mut woken = 0u32;
+    for (i, (t, fd)) in topics.iter_mut().zip(&fds).enumerate() {
+        if fd.revents != 0 && t.on_wake()? > 0 {
+            woken |= 1 << i;
+        }
+    }
+    Ok(woken)
+}
+
 /// Sleeps (poll(2) on the event sockets, no busy polling, no allocation) until at
 /// least one of `topics` signals or `timeout` passes. Every topic is drained
 /// afterwards; bit `i` of the result is set when topic `i` received samples.

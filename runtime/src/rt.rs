@@ -343,6 +343,13 @@ impl PeriodicLoop {
         self.period_ns
     }
 
+    /// When [`Self::wait_next`] will stop sleeping for the next deadline (deadline −
+    /// spin), ns; `None` before a schedule exists. A loop may serve events until then.
+    pub fn wake_at_ns(&self) -> Option<u64> {
+        self.next_deadline_ns
+            .map(|d| d.saturating_sub(self.spin_ns))
+    }
+
     /// Ticks served so far.
     pub fn ticks(&self) -> u64 {
         self.ticks

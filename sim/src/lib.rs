@@ -8,4 +8,4 @@
 pub mod plant;
 pub mod sensors;
 
-pub use plant::{PhysicsParams, Plant, PlantForces, PlantParams, PlantState};
+pub use plant::{PhysicsParams, Plant, PlantForces, PlantParams, PlantState, RotorSegment};

@@ -123,6 +123,14 @@ pub struct PlantForces {
     pub contacts: u8,
 }
 
+/// A rotor command held for `fraction` of one physics step ([`Plant::step_segments`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RotorSegment {
+    pub rotor_cmd_radps: [f64; 4],
+    pub armed: bool,
+    pub fraction: f64,
+}
+
 /// The tethered plant.
 #[derive(Debug, Clone)]
 pub struct Plant {
@@ -357,9 +365,38 @@ impl Plant {
     /// Advances one physics step with the rotor speed command (rad/s) applied by the
     /// ESCs; `armed = false` stops the rotors.
     pub fn step(&mut self, rotor_cmd_radps: &[f64; 4], armed: bool) {
+        self.step_body();
+        let alpha = self.rotor_alpha;
+        self.lag_rotors(rotor_cmd_radps, armed, alpha);
+    }
+
+    /// One physics step during which the command changes: `segments` in time order,
+    /// each held for its `fraction` of the step (the fractions sum to 1). The rotor
+    /// lag is integrated exactly over each constant piece (`ω ← c + (ω − c)·e^{−f·dt/τ}`),
+    /// so a command applied at its arrival instant is not quantised to the step
+    /// (docs/design.md §5). One segment of fraction 1 is [`Plant::step`].
+    pub fn step_segments(&mut self, segments: &[RotorSegment]) {
+        self.step_body();
+        let (dt, tau) = (self.p.physics.dt_s, self.p.vehicle.motor_time_constant_s);
+        for seg in segments {
+            let f = seg.fraction.clamp(0.0, 1.0);
+            let alpha = if f >= 1.0 {
+                self.rotor_alpha
+            } else if tau > 0.0 {
+                -(-f * dt / tau).exp_m1()
+            } else if f > 0.0 {
+                1.0
+            } else {
+                0.0
+            };
+            self.lag_rotors(&seg.rotor_cmd_radps, seg.armed, alpha);
+        }
+    }
+
+    /// The rigid body, tether and contacts over one step at the rotor speeds now.
+    fn step_body(&mut self) {
         self.try_hook();
         let dt = self.p.physics.dt_s;
-        let v = &self.p.vehicle;
         let (forces, sticks) = self.evaluate(&self.state);
         let s = &mut self.state;
         s.vel_world_mps += forces.accel_world_mps2 * dt;
@@ -368,17 +405,22 @@ impl Plant {
         s.world_from_body *= UnitQuaternion::from_scaled_axis(s.rate_body_radps * dt);
         s.world_from_body.renormalize_fast();
         s.stick_world_m = sticks;
-        let alpha = self.rotor_alpha;
-        for (speed, &cmd) in s.rotor_speed_radps.iter_mut().zip(rotor_cmd_radps) {
+        self.last = forces;
+    }
+
+    /// The first-order rotor lag toward the clamped command with factor `alpha`.
+    #[inline]
+    fn lag_rotors(&mut self, rotor_cmd_radps: &[f64; 4], armed: bool, alpha: f64) {
+        let idle = self.p.vehicle.idle_speed_radps;
+        for (speed, &cmd) in self.state.rotor_speed_radps.iter_mut().zip(rotor_cmd_radps) {
             let target = if armed {
                 let c = if cmd.is_finite() { cmd } else { 0.0 };
-                c.clamp(v.idle_speed_radps, self.max_speed_radps)
+                c.clamp(idle, self.max_speed_radps)
             } else {
                 0.0
             };
             *speed += alpha * (target - *speed);
         }
-        self.last = forces;
     }
 
     /// Kinetic plus gravitational plus elastic (tether, contact normal) energy, J.

@@ -3,7 +3,7 @@
 
 use incline_controller::analysis::analyze;
 use incline_runtime::model::{SlopeParams, TetherParams, VehicleParams};
-use incline_sim::{PhysicsParams, Plant, PlantParams, PlantState};
+use incline_sim::{PhysicsParams, Plant, PlantParams, PlantState, RotorSegment};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 fn hover_plant(
@@ -217,6 +217,60 @@ fn rotors_follow_a_first_order_lag_within_limits() {
         "non-finite command goes to idle"
     );
     assert!((s[2] - v.idle_speed_radps).abs() < 1e-6);
+}
+
+#[test]
+fn a_command_switched_inside_a_step_lags_exactly_from_its_instant() {
+    let v = VehicleParams::default();
+    let make = || {
+        let (mut p, _) = hover_plant(
+            v.clone(),
+            SlopeParams::default(),
+            TetherParams::default(),
+            Vector3::zeros(),
+        );
+        p.state.rotor_speed_radps = [300.0; 4];
+        p
+    };
+    let dt = make().params().physics.dt_s;
+    let tau = v.motor_time_constant_s;
+    let (w0, c1, c2, f) = (300.0, 250.0, 420.0, 0.3);
+    // ω(t) of the first-order lag under c1 for f·dt, then c2 for (1 − f)·dt.
+    let w_half = c1 + (w0 - c1) * (-f * dt / tau).exp();
+    let want = c2 + (w_half - c2) * (-(1.0 - f) * dt / tau).exp();
+    let mut split = make();
+    let seg = |c: f64, fraction: f64| RotorSegment {
+        rotor_cmd_radps: [c; 4],
+        armed: true,
+        fraction,
+    };
+    split.step_segments(&[seg(c1, f), seg(c2, 1.0 - f)]);
+    let got = split.state.rotor_speed_radps[0];
+    assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    // Not what either whole-step command gives: the switch instant matters.
+    for c in [c1, c2] {
+        let mut whole = make();
+        whole.step(&[c; 4], true);
+        assert!((whole.state.rotor_speed_radps[0] - want).abs() > 0.1);
+    }
+    // One whole segment is bitwise the plain step; the body sees the same start.
+    let (mut a, mut b) = (make(), make());
+    a.step(&[c2; 4], true);
+    b.step_segments(&[seg(c2, 1.0)]);
+    assert_eq!(a.state, b.state);
+    // Three pieces compose (a switch back and forth) and disarming stops the target.
+    let mut three = make();
+    three.step_segments(&[
+        seg(c1, 0.25),
+        RotorSegment {
+            armed: false,
+            ..seg(c2, 0.5)
+        },
+        seg(c2, 0.25),
+    ]);
+    let q = |w: f64, c: f64, frac: f64| c + (w - c) * (-frac * dt / tau).exp();
+    let want3 = q(q(q(w0, c1, 0.25), 0.0, 0.5), c2, 0.25);
+    assert!((three.state.rotor_speed_radps[3] - want3).abs() < 1e-9);
 }
 
 /// A level vehicle hovering with its hanging hook at `hook_rel` from the anchor bar.

@@ -102,6 +102,16 @@ impl Autopilot {
         self.poll(now_ns());
     }
 
+    /// Sleeps until a datagram waits or `timeout` (µs resolution): `Some(true)` when
+    /// one waits, `None` when this stand-in has no descriptor to sleep on (DDS,
+    /// serial): the caller then polls at its ticks.
+    pub fn wait_datagram(&mut self, timeout: Duration) -> Option<bool> {
+        match self {
+            Autopilot::Mavlink(s) => s.wait_readable_precise(timeout),
+            Autopilot::Dds(_) => None,
+        }
+    }
+
     /// Sensor sample time of the setpoint in force, ns (MAVLink: its `time_usec`;
     /// `None` on DDS, whose hop is timed by its own reader).
     pub fn setpoint_sample_ns(&self) -> Option<u64> {

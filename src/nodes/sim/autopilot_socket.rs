@@ -178,6 +178,12 @@ impl StandInSocket {
         self.setpoint_age.summary()
     }
 
+    /// [`Self::wait_readable`] with µs resolution (ppoll); `None` on a serial link.
+    pub fn wait_readable_precise(&mut self, timeout: Duration) -> Option<bool> {
+        let w = self.wake.as_mut()?;
+        Some(ipc::wait_any_precise(&mut [w], timeout).is_ok_and(|bits| bits != 0))
+    }
+
     /// Sleeps until a datagram waits or `timeout` passes (ms resolution); true when
     /// one waits. Serial links return false at once.
     pub fn wait_readable(&mut self, timeout: Duration) -> bool {

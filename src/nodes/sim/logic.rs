@@ -7,7 +7,7 @@ use incline_runtime::msg::{
     GroundTruth, Header, ImuSample, MocapPose, MotorCommand, StateEstimate,
 };
 use incline_sim::sensors::{SensorTruth, Sensors};
-use incline_sim::Plant;
+use incline_sim::{Plant, RotorSegment};
 use nalgebra::Vector3;
 
 use super::COMMAND_TIMEOUT;
@@ -30,12 +30,15 @@ pub enum SimOutput {
     Done(f64),
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct Active {
     rotor_speed_radps: [f64; 4],
     armed: bool,
-    phase: Phase,
 }
+
+/// Command switches kept inside one physics step (more arriving in one step replace
+/// the last one: a 4 kHz step sees at most one 500 Hz command in normal operation).
+const MAX_SWITCHES: usize = 3;
 
 /// Failsafe counters of the command paths.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -55,7 +58,13 @@ pub struct SimLogic {
     referee: Referee,
     /// What the sensors see during the warm-up: the vehicle held still.
     held: SensorTruth,
+    /// The command at the start of the next physics step.
     active: Active,
+    /// The commanded phase the referee follows.
+    phase: Phase,
+    /// Commands that arrived inside the next physics step: (fraction of the step, command).
+    switches: [(f64, Active); MAX_SWITCHES],
+    n_switches: usize,
     had_command: bool,
     in_failsafe: bool,
     truths: [(u64, VehicleState, f64); TRUTH_RING],
@@ -84,8 +93,16 @@ impl SimLogic {
             active: Active {
                 rotor_speed_radps: s0.rotor_speed_radps,
                 armed: scenario.starts_flying(),
-                phase: scenario.initial_phase(),
             },
+            phase: scenario.initial_phase(),
+            switches: [(
+                0.0,
+                Active {
+                    rotor_speed_radps: [0.0; 4],
+                    armed: false,
+                },
+            ); MAX_SWITCHES],
+            n_switches: 0,
             truths: [(0, true_state(&world.plant, 0.0), 0.0); TRUTH_RING],
             referee: Referee::new(cfg, &world),
             plant: world.plant,
@@ -135,9 +152,13 @@ impl SimLogic {
             self.sensors.update(t_sim_ns, &self.held)
         } else {
             let a = self.active;
-            self.plant.step(&a.rotor_speed_radps, a.armed);
+            if self.n_switches == 0 {
+                self.plant.step(&a.rotor_speed_radps, a.armed);
+            } else {
+                self.step_with_switches();
+            }
             let t_s = (self.k - self.warmup) as f64 * self.dt_s;
-            if let Some(p) = self.referee.on_step(t_s, a.phase, &self.plant) {
+            if let Some(p) = self.referee.on_step(t_s, self.phase, &self.plant) {
                 out(SimOutput::Phase(p, t_s));
             }
             if self.referee.done() {
@@ -170,6 +191,54 @@ impl SimLogic {
                 self.truth_next = (self.truth_next + 1) % TRUTH_RING;
             }
             out(SimOutput::Imu(imu));
+        }
+    }
+
+    /// The physics step with the commands that arrived inside it, each from its
+    /// instant (docs/design.md §5); the last one is in force afterwards.
+    fn step_with_switches(&mut self) {
+        let seg = |a: &Active, fraction: f64| RotorSegment {
+            rotor_cmd_radps: a.rotor_speed_radps,
+            armed: a.armed,
+            fraction,
+        };
+        let mut segs = [seg(&self.active, 0.0); MAX_SWITCHES + 1];
+        let (mut from, mut prev) = (0.0, self.active);
+        for (i, (at, a)) in self.switches[..self.n_switches].iter().enumerate() {
+            segs[i] = seg(&prev, at - from);
+            (from, prev) = (*at, *a);
+        }
+        segs[self.n_switches] = seg(&prev, 1.0 - from);
+        self.plant.step_segments(&segs[..=self.n_switches]);
+        self.active = prev;
+        self.n_switches = 0;
+    }
+
+    /// The command in force from `at_ns` on: inside the next physics step it becomes
+    /// a switch at that instant, at or before its start it replaces the command.
+    fn apply_at(&mut self, a: Active, at_ns: u64) {
+        let start_ns = self.sample_ns(self.k);
+        let frac = at_ns.saturating_sub(start_ns) as f64 / (self.dt_s * 1e9);
+        if a == self.current() {
+            return;
+        }
+        if frac <= 0.0 {
+            self.active = a;
+            self.n_switches = 0;
+        } else if self.n_switches == MAX_SWITCHES {
+            self.switches[MAX_SWITCHES - 1].1 = a;
+        } else {
+            // Normally frac < 1 (the caller advanced the plant to `at_ns` first).
+            self.switches[self.n_switches] = (frac.min(1.0), a);
+            self.n_switches += 1;
+        }
+    }
+
+    /// The command in force now (the last switch inside the step, if any).
+    fn current(&self) -> Active {
+        match self.n_switches {
+            0 => self.active,
+            n => self.switches[n - 1].1,
         }
     }
 
@@ -211,52 +280,58 @@ impl SimLogic {
         }
     }
 
-    /// The shared-memory path at the tick of `deadline_ns`: the newest fresh command
-    /// (`None`: none fresh) is held; none since the mission start for
+    /// The shared-memory path at `now_ns` (a tick's deadline, or a command's arrival
+    /// after [`Self::advance_to`] that instant): the newest fresh command (`None`:
+    /// none fresh) is held from `now_ns` on; none since the mission start for
     /// [`COMMAND_TIMEOUT`], or none after one: rotors stopped (failsafe counted).
-    pub fn on_shm_command(&mut self, latest: Option<&MotorCommand>, deadline_ns: u64) {
+    pub fn on_shm_command(&mut self, latest: Option<&MotorCommand>, now_ns: u64) {
         if self.in_warmup() {
             return;
         }
         match latest {
             Some(c) => {
-                self.active = Active {
+                self.phase = Phase::from_index(c.phase).unwrap_or(self.phase);
+                let a = Active {
                     rotor_speed_radps: c.rotor_speed_radps,
                     armed: c.armed != 0,
-                    phase: Phase::from_index(c.phase).unwrap_or(self.active.phase),
                 };
+                self.apply_at(a, now_ns);
                 self.had_command = true;
                 self.in_failsafe = false;
             }
             None => {
-                let waited_ns = deadline_ns.saturating_sub(self.sample_ns(self.warmup));
+                let waited_ns = now_ns.saturating_sub(self.sample_ns(self.warmup));
                 if self.had_command || waited_ns > COMMAND_TIMEOUT.as_nanos() as u64 {
                     if !self.in_failsafe {
                         self.failsafe.events += 1;
                         self.in_failsafe = true;
                     }
                     self.failsafe.ticks += 1;
-                    self.active.rotor_speed_radps = [0.0; 4];
-                    self.active.armed = false;
+                    let stop = Active {
+                        rotor_speed_radps: [0.0; 4],
+                        armed: false,
+                    };
+                    self.apply_at(stop, now_ns);
                 }
             }
         }
     }
 
-    /// The MAVLink path: the stand-in's rotor speeds (`None`: disarmed) and whether
-    /// its failsafe is engaged; `phase_from` (the controller's newest command) gives
-    /// only the phase the referee follows.
+    /// The MAVLink path at a tick (`now_ns`): the stand-in's rotor speeds (`None`:
+    /// disarmed) and whether its failsafe is engaged; `phase_from` (the controller's
+    /// newest command) gives only the phase the referee follows.
     pub fn on_autopilot(
         &mut self,
         rotor_speed_radps: Option<[f64; 4]>,
         failsafe: bool,
         phase_from: Option<&MotorCommand>,
+        now_ns: u64,
     ) {
         if self.in_warmup() {
             return;
         }
         if let Some(c) = phase_from {
-            self.active.phase = Phase::from_index(c.phase).unwrap_or(self.active.phase);
+            self.phase = Phase::from_index(c.phase).unwrap_or(self.phase);
         }
         if failsafe {
             self.failsafe.ticks += 1;
@@ -265,17 +340,30 @@ impl SimLogic {
             }
         }
         self.in_failsafe = failsafe;
-        match rotor_speed_radps {
-            Some(w) => {
-                self.active.rotor_speed_radps = w;
-                self.active.armed = true;
-                self.had_command = true;
-            }
-            None => {
-                self.active.rotor_speed_radps = [0.0; 4];
-                self.active.armed = false;
-            }
+        self.on_autopilot_setpoint(rotor_speed_radps, now_ns);
+    }
+
+    /// The stand-in's rotor speeds (`None`: disarmed) in force from `now_ns` on: a
+    /// setpoint applied on its arrival, after [`Self::advance_to`] that instant
+    /// (docs/design.md §5).
+    pub fn on_autopilot_setpoint(&mut self, rotor_speed_radps: Option<[f64; 4]>, now_ns: u64) {
+        if self.in_warmup() {
+            return;
         }
+        let a = match rotor_speed_radps {
+            Some(w) => {
+                self.had_command = true;
+                Active {
+                    rotor_speed_radps: w,
+                    armed: true,
+                }
+            }
+            None => Active {
+                rotor_speed_radps: [0.0; 4],
+                armed: false,
+            },
+        };
+        self.apply_at(a, now_ns);
     }
 
     /// Compares a state estimate with the truth at its sample time (tethered flight
@@ -344,6 +432,40 @@ mod tests {
             s.ground_truth().header.sample_time_ns,
             ORIGIN_NS + 1_000_000_000
         );
+    }
+
+    #[test]
+    fn a_command_applies_from_its_arrival_instant_inside_the_physics_step() {
+        let (mut s, cfg) = sim();
+        let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
+        let tau = s.plant.params().vehicle.motor_time_constant_s;
+        let warmup_end = ORIGIN_NS + (cfg.sim.estimator_warmup_s * 1e9) as u64;
+        let t0 = warmup_end + 10 * dt_ns;
+        s.advance_to(t0, &mut |_| {});
+        let hover = s.ground_truth().rotor_speed_radps[0];
+        let cmd = |w: f64| MotorCommand {
+            rotor_speed_radps: [w; 4],
+            armed: 1,
+            phase: Phase::Hover as u8,
+            ..Default::default()
+        };
+        let (c0, c1) = (hover - 40.0, hover + 60.0);
+        // c0 from the step boundary t0, c1 from 40 % into the next step.
+        s.on_shm_command(Some(&cmd(c0)), t0);
+        let w0 = s.ground_truth().rotor_speed_radps[0];
+        let arrival = t0 + dt_ns * 2 / 5;
+        s.advance_to(arrival, &mut |_| {});
+        assert_eq!(s.physics_steps(), (t0 - ORIGIN_NS) / dt_ns, "no step yet");
+        s.on_shm_command(Some(&cmd(c1)), arrival);
+        s.advance_to(t0 + dt_ns, &mut |_| {});
+        let lag = |w: f64, c: f64, f: f64| c + (w - c) * (-f * cfg.sim.physics.dt_s / tau).exp();
+        let want = lag(lag(w0, c0, 0.4), c1, 0.6);
+        let got = s.ground_truth().rotor_speed_radps[0];
+        assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+        // The next step is under c1 alone.
+        s.advance_to(t0 + 2 * dt_ns, &mut |_| {});
+        let got2 = s.ground_truth().rotor_speed_radps[0];
+        assert!((got2 - lag(want, c1, 1.0)).abs() < 1e-9);
     }
 
     #[test]

@@ -73,27 +73,10 @@ impl SimNode {
             }
             return true;
         }
-        let (mocap_pub, imu_pub, errors) = (
-            &mut self.mocap_pub,
-            &mut self.imu_pub,
-            &mut self.publish_errors,
-        );
-        let (autopilot, events) = (&mut self.autopilot, &self.events);
-        self.logic.advance_to(tick.deadline_ns, &mut |o| match o {
-            SimOutput::Mocap(m) => *errors += u64::from(mocap_pub.publish(m).is_err()),
-            SimOutput::Imu(imu) => {
-                if let Some(ap) = autopilot.as_mut() {
-                    ap.on_imu(tick.woke_ns, &imu);
-                }
-                *errors += u64::from(imu_pub.publish(imu).is_err());
-            }
-            ev => {
-                events.send(ev);
-            }
-        });
+        self.advance(tick.deadline_ns, tick.woke_ns);
         let truth = self.logic.ground_truth();
         self.publish_errors += u64::from(self.truth_pub.publish(truth).is_err());
-        self.take_command(tick);
+        self.take_command(tick.deadline_ns, tick.woke_ns, true);
         if let (Some(at), Some(ap)) = (self.pilot_takeover_at_ns, self.autopilot.as_mut()) {
             if tick.deadline_ns >= at {
                 self.pilot_takeover_at_ns = None;
@@ -116,7 +99,66 @@ impl SimNode {
         self.logic.done()
     }
 
-    fn take_command(&mut self, tick: &Tick) {
+    /// Steps the physics to `to_ns` under the commands in force, publishing every
+    /// sensor sample on shared memory first, then (IMU) to the stand-in's socket.
+    fn advance(&mut self, to_ns: u64, woke_ns: u64) {
+        let (mocap_pub, imu_pub, errors) = (
+            &mut self.mocap_pub,
+            &mut self.imu_pub,
+            &mut self.publish_errors,
+        );
+        let (autopilot, events) = (&mut self.autopilot, &self.events);
+        self.logic.advance_to(to_ns, &mut |o| match o {
+            SimOutput::Mocap(m) => *errors += u64::from(mocap_pub.publish(m).is_err()),
+            SimOutput::Imu(imu) => {
+                // The estimator's sample first: the stand-in's HIGHRES_IMU is a
+                // syscall the shared-memory path need not wait for.
+                *errors += u64::from(imu_pub.publish(imu).is_err());
+                if let Some(ap) = autopilot.as_mut() {
+                    ap.on_imu(woke_ns, &imu);
+                }
+            }
+            ev => {
+                events.send(ev);
+            }
+        });
+    }
+
+    /// Between ticks: sleeps on the command path (the stand-in's socket, or the
+    /// `motor_command` event on the shm path) until `until_ns`, and applies every
+    /// command at its arrival instant: the plant is stepped to that instant and the
+    /// command switched inside the physics step (docs/design.md §5). No busy polling;
+    /// DDS (rustdds receives on its own threads) keeps the per-tick poll.
+    pub fn serve_commands_until(&mut self, until_ns: u64) {
+        loop {
+            if self.logic.done() {
+                return;
+            }
+            let now = monotonic_ns();
+            if now >= until_ns {
+                return;
+            }
+            let timeout = Duration::from_nanos(until_ns - now);
+            let woke = match self.autopilot.as_mut() {
+                Some(ap) => match ap.wait_datagram(timeout) {
+                    Some(w) => w,
+                    None => return,
+                },
+                None => incline_runtime::ipc::wait_any_precise(&mut [&mut self.cmd_sub], timeout)
+                    .is_ok_and(|bits| bits != 0),
+            };
+            if woke {
+                let at = monotonic_ns();
+                self.advance(at, at);
+                self.take_command(at, at, false);
+            }
+        }
+    }
+
+    /// Takes the newest command at `now_ns` (the plant is stepped to it; `woke_ns`:
+    /// when the loop woke); `at_tick`: the tick's call, which also keeps the
+    /// failsafe counts.
+    fn take_command(&mut self, now_ns: u64, woke_ns: u64, at_tick: bool) {
         // The shm path takes no command during the warm-up (the plant is held).
         if self.autopilot.is_none() && self.logic.in_warmup() {
             return;
@@ -124,10 +166,10 @@ impl SimNode {
         let latest = match self.cmd_sub.latest() {
             Ok(Some(f)) => {
                 if f.is_new {
-                    self.cmd_hop.record(&f.msg.header, tick.woke_ns);
+                    self.cmd_hop.record(&f.msg.header, woke_ns);
                     if self.autopilot.is_none() {
                         self.end_to_end
-                            .record_span(f.msg.header.sample_time_ns, tick.woke_ns);
+                            .record_span(f.msg.header.sample_time_ns, woke_ns);
                     }
                 }
                 Some(f.msg)
@@ -148,11 +190,21 @@ impl SimNode {
                     }
                     self.last_setpoint_sample_ns = sample;
                 }
-                let failsafe = ap.failsafe();
-                self.logic
-                    .on_autopilot(ap.rotor_command(), failsafe, latest.as_ref());
+                if at_tick {
+                    let failsafe = ap.failsafe();
+                    self.logic
+                        .on_autopilot(ap.rotor_command(), failsafe, latest.as_ref(), now_ns);
+                } else {
+                    self.logic.on_autopilot_setpoint(ap.rotor_command(), now_ns);
+                }
             }
-            None => self.logic.on_shm_command(latest.as_ref(), tick.deadline_ns),
+            None if at_tick => self.logic.on_shm_command(latest.as_ref(), now_ns),
+            // On arrival only a new command counts; staleness is the tick's.
+            None => {
+                if let Some(c) = latest {
+                    self.logic.on_shm_command(Some(&c), now_ns);
+                }
+            }
         }
     }
 
@@ -300,6 +352,9 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         pacer.start_at(start_ns + tick_ns);
         let flush_every = (1_000_000_000 / tick_ns).max(1);
         while !life.commands.stop_requested() {
+            if let Some(wake_at) = pacer.wake_at_ns() {
+                node.serve_commands_until(wake_at);
+            }
             let tick = pacer.wait_next();
             let done = node.tick(&tick);
             if let Some(x) = life.hlog() {
