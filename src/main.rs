@@ -32,6 +32,40 @@ struct ConfigArgs {
     sets: Vec<String>,
 }
 
+/// Where a run's results go and when it stops (`up`, `fly`, `emulate`).
+#[derive(Args, Clone)]
+struct OutputArgs {
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Stop after this many seconds of mission time (emulate: from the plant's
+    /// release, armed in OFFBOARD).
+    #[arg(long)]
+    duration: Option<f64>,
+}
+
+/// What the launchers of the real-time processes (`up`, `fly`) share.
+#[derive(Args, Clone)]
+struct RunArgs {
+    #[command(flatten)]
+    out: OutputArgs,
+    /// Write HdrHistogram interval logs (one per process) into this directory.
+    #[arg(long)]
+    hlog_dir: Option<PathBuf>,
+    /// Record every shared-memory topic of the run into this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Processes restarted when they die: estimator, controller, bridge (comma-separated)
+    /// or none [default: $INCLINE_UP_RESTART or estimator,controller]; a restarted bridge
+    /// resumes only if the autopilot is still armed in OFFBOARD.
+    #[arg(long, value_parser = incline::launch::parse_restart_list)]
+    restart: Option<incline::launch::RestartList>,
+    /// What runs the controller's steps: each fresh estimate (with the control
+    /// period as its deadline) or a 500 Hz timer.
+    #[arg(long, value_enum, default_value = "estimate")]
+    controller_trigger: incline::nodes::ControllerTrigger,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Landing conditions (docs/design.md §3) for the configured vehicle, slope and tether.
@@ -104,27 +138,12 @@ enum Command {
         cfg: ConfigArgs,
         #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
         scenario: Scenario,
-        /// Write the JSON report here.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Stop after this many seconds of mission time.
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Write HdrHistogram interval logs (one per process) into this directory.
-        #[arg(long)]
-        hlog_dir: Option<PathBuf>,
-        /// Record every shared-memory topic of the run into this MCAP file.
-        #[arg(long)]
-        record: Option<PathBuf>,
+        #[command(flatten)]
+        run: RunArgs,
         /// Motor commands to the plant over MAVLink (bridge + autopilot stand-in) or
         /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].
         #[arg(long, value_enum)]
         motor_path: Option<incline::nodes::MotorPath>,
-        /// Processes restarted when they die: estimator, controller, bridge (comma-separated)
-        /// or none [default: $INCLINE_UP_RESTART or estimator,controller]; a restarted bridge
-        /// resumes only if the autopilot is still armed in OFFBOARD.
-        #[arg(long, value_parser = incline::launch::parse_restart_list)]
-        restart: Option<incline::launch::RestartList>,
         /// Run beside other `incline up`s: the autopilot stand-in's UDP port
         /// (sim.autopilot_url, bridge.autopilot_url) moves to a free port.
         #[arg(long, value_name = "NAME")]
@@ -135,10 +154,6 @@ enum Command {
         /// or px4-dds (uXRCE-DDS, PX4 ≥ 1.15) [default: the config's bridge.autopilot].
         #[arg(long, value_parser = incline::launch::parse_autopilot)]
         autopilot: Option<incline_bridge::link::AutopilotProtocol>,
-        /// What runs the controller's steps: each fresh estimate (with the control
-        /// period as its deadline) or a 500 Hz timer.
-        #[arg(long, value_enum, default_value = "estimate")]
-        controller_trigger: incline::nodes::ControllerTrigger,
     },
     /// The plant as hardware: the PX4 1.13 stand-in on emulate.autopilot_url and a
     /// NatNet server on emulate.mocap_url; no shared memory with the stack.
@@ -147,12 +162,9 @@ enum Command {
         cfg: ConfigArgs,
         #[arg(long, value_parser = incline::scenario::parser(), default_value = "landing")]
         scenario: Scenario,
-        /// Write the JSON report (the referee's outcome from the true plant) here.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Stop this many seconds after the plant was released (armed in OFFBOARD).
-        #[arg(long)]
-        duration: Option<f64>,
+        /// The report is the referee's outcome from the true plant.
+        #[command(flatten)]
+        out: OutputArgs,
         /// Stop once the scenario's end condition is reached.
         #[arg(long)]
         exit_when_done: bool,
@@ -168,21 +180,8 @@ enum Command {
         /// The scripted mission.
         #[arg(long, value_parser = incline::scenario::parser())]
         mission: Scenario,
-        /// Write the JSON report here.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Stop after this many seconds of mission time.
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Write HdrHistogram interval logs (one per process) into this directory.
-        #[arg(long)]
-        hlog_dir: Option<PathBuf>,
-        /// Record every shared-memory topic of the run into this MCAP file.
-        #[arg(long)]
-        record: Option<PathBuf>,
-        /// Processes restarted when they die: estimator, controller or none.
-        #[arg(long, value_parser = incline::launch::parse_restart_list)]
-        restart: Option<incline::launch::RestartList>,
+        #[command(flatten)]
+        run: RunArgs,
         /// Refuse to arm (exit 1, naming the check) when the pre-arm checks have not
         /// all passed this many seconds after every process was ready.
         #[arg(long, default_value_t = incline::launch::fly::PREARM_TIMEOUT_S)]
@@ -261,16 +260,11 @@ fn main() -> ExitCode {
         Command::Up {
             cfg,
             scenario,
-            report,
-            duration,
-            hlog_dir,
-            record,
+            run,
             motor_path,
-            restart,
             instance,
             live,
             autopilot,
-            controller_trigger,
         } => load(&cfg).map(|mut c| {
             if let Some(name) = &instance {
                 match incline::launch::move_to_free_ports(&mut c) {
@@ -285,30 +279,29 @@ fn main() -> ExitCode {
             }
             let opts = incline::launch::UpOptions {
                 scenario,
-                report,
-                duration_s: duration,
-                hlog_dir,
-                record,
+                report: run.out.report,
+                duration_s: run.out.duration,
+                hlog_dir: run.hlog_dir,
+                record: run.record,
                 motor_path,
-                restart,
+                restart: run.restart,
                 live: live.live,
                 autopilot,
-                controller_trigger: Some(controller_trigger),
+                controller_trigger: Some(run.controller_trigger),
             };
             incline::launch::main(&c, &opts)
         }),
         Command::Emulate {
             cfg,
             scenario,
-            report,
-            duration,
+            out,
             exit_when_done,
             frames_log,
         } => load(&cfg).map(|c| {
             let opts = incline::nodes::emulate::EmulateOptions {
                 scenario,
-                report,
-                duration_s: duration,
+                report: out.report,
+                duration_s: out.duration,
                 exit_when_done,
                 frames_log,
             };
@@ -317,21 +310,18 @@ fn main() -> ExitCode {
         Command::Fly {
             cfg,
             mission,
-            report,
-            duration,
-            hlog_dir,
-            record,
-            restart,
+            run,
             prearm_timeout,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::fly::FlyOptions {
                 mission,
-                report,
-                duration_s: duration,
-                hlog_dir,
-                record,
-                restart,
+                report: run.out.report,
+                duration_s: run.out.duration,
+                hlog_dir: run.hlog_dir,
+                record: run.record,
+                restart: run.restart,
                 prearm_timeout_s: prearm_timeout,
+                controller_trigger: Some(run.controller_trigger),
             };
             incline::launch::fly::main(&c, &opts)
         }),

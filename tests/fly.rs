@@ -12,7 +12,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{read_json, report_path, watchdog};
+use common::{
+    assert_touchdown_within_issue_2_bounds, counter, phase_names, read_json, report_path, watchdog,
+};
 use serde_json::Value;
 
 /// One run at a time (the loops are pinned to the two CPUs).
@@ -91,11 +93,6 @@ impl Drop for Proc {
     }
 }
 
-fn f(v: &Value, k: &str) -> f64 {
-    v[k].as_f64()
-        .unwrap_or_else(|| panic!("{k} missing in {v}"))
-}
-
 /// The emulator's and fly's arguments on fresh ports.
 fn pair(scenario: &str, emu_report: &Path, fly_report: &Path) -> (Vec<String>, Vec<String>) {
     let ap = free_udp_port();
@@ -144,10 +141,7 @@ fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
     let e: Value = read_json(&emu_report);
     let o = &e["outcome"];
     assert_eq!(o["landed"], true, "{o}");
-    let td = &o["touchdown"];
-    assert!(f(td, "position_error_m") < 0.01, "{td}");
-    assert!(f(td, "attitude_error_deg") < 1.0, "{td}");
-    assert!(f(td, "speed_mps") < 0.05, "{td}");
+    assert_touchdown_within_issue_2_bounds(&o["touchdown"]);
     // Over the wire: the autopilot's IMU at the rate the bridge asked, the NatNet
     // stream at the sensor model's 120 Hz.
     assert_eq!(e["counters"]["standin_imu_interval_us"], 2000, "{e}");
@@ -157,18 +151,12 @@ fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
     assert_eq!(r["success"], true, "{r}");
     assert_eq!(r["ended"], "finished");
     assert!(r["failures"].as_array().unwrap().is_empty(), "{r}");
-    let phases: Vec<&str> = r["phases"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| p["name"].as_str().unwrap())
-        .collect();
-    assert!(phases.contains(&"motors_off"), "{phases:?}");
+    let phases = phase_names(&r);
+    assert!(phases.iter().any(|p| p == "motors_off"), "{phases:?}");
     // The estimator ran on the bridge's IMU and the mocap client's poses.
-    let est = &r["counters"]["estimator"];
-    assert!(est["imu_received"].as_u64().unwrap() > 1000, "{est}");
-    assert!(est["mocap_applied"].as_u64().unwrap() > 200, "{est}");
-    assert!(r["counters"]["mocap"]["published"].as_u64().unwrap() > 200);
+    assert!(counter(&r, "estimator", "imu_received") > 1000);
+    assert!(counter(&r, "estimator", "mocap_applied") > 200);
+    assert!(counter(&r, "mocap", "published") > 200);
     for key in ["estimator", "controller", "mocap", "bridge"] {
         assert!(r["timing"].get(key).is_some(), "timing.{key} missing");
     }
@@ -410,11 +398,8 @@ fn a_mocap_loss_of_0_2_s_mid_landing_is_ridden_through() {
     let e: Value = read_json(&emu_report);
     let withheld = e["natnet"]["frames_dropped_by_window"].as_u64().unwrap();
     assert!((23..=25).contains(&withheld), "0.2 s at 120 Hz: {withheld}");
-    let td = &e["outcome"]["touchdown"];
     assert_eq!(e["outcome"]["landed"], true, "{e}");
-    assert!(f(td, "position_error_m") < 0.01, "{td}");
-    assert!(f(td, "attitude_error_deg") < 1.0, "{td}");
-    assert!(f(td, "speed_mps") < 0.05, "{td}");
+    assert_touchdown_within_issue_2_bounds(&e["outcome"]["touchdown"]);
     let r: Value = read_json(&fly_report);
     assert_eq!(r["success"], true, "{r}");
     // The gap was seen: the mocap client's gate went stale once and came back.

@@ -8,41 +8,15 @@ mod common;
 
 use std::sync::Mutex;
 
-use common::{assert_clean, read_json, report_path, watchdog, Launcher};
+use common::{
+    assert_clean, assert_touchdown_within_issue_2_bounds, bridge_events as events, counter,
+    operator_log, phase_names, read_json, report_path, watchdog, Launcher,
+};
 use incline_bridge::codec::Px4Mode;
 use serde_json::Value;
 
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
-
-fn counter(r: &Value, process: &str, k: &str) -> u64 {
-    r["counters"][process][k]
-        .as_u64()
-        .unwrap_or_else(|| panic!("counter {process}.{k} in {}", r["counters"][process]))
-}
-
-fn events(r: &Value) -> Vec<String> {
-    r["bridge_events"]
-        .as_array()
-        .expect("bridge_events")
-        .iter()
-        .map(|e| e["event"].as_str().unwrap().to_string())
-        .collect()
-}
-
-fn operator_log(r: &Value) -> Vec<(String, String)> {
-    r["operator"]
-        .as_array()
-        .expect("operator")
-        .iter()
-        .map(|e| {
-            (
-                e["input"].as_str().unwrap().to_string(),
-                e["outcome"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect()
-}
 
 /// Runs `incline up` on instance `name` with `args`, typing each (after-line, text)
 /// pair once a line containing `after-line` appeared (`None`: at once); returns (exit
@@ -179,13 +153,8 @@ fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_strea
     assert_eq!(code, 1, "exit code");
     assert_eq!(r["abort_reason"], "operator abort");
     assert_eq!(counter(&r, "controller", "operator_aborts"), 1);
-    let phases: Vec<&str> = r["phases"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| p["name"].as_str().unwrap())
-        .collect();
-    assert!(phases.contains(&"abort"), "{phases:?}");
+    let phases = phase_names(&r);
+    assert!(phases.iter().any(|p| p == "abort"), "{phases:?}");
     // The abort is the controller's: the bridge counted it as not its own and still
     // streams (the abort is flown on the motors), the stand-in is still armed.
     assert_eq!(counter(&r, "bridge", "io_operator_commands_not_ours"), 1);
@@ -227,11 +196,7 @@ fn killed_bridge_is_restarted_and_resumes_hands_off_and_the_landing_completes() 
     assert_eq!(f[0]["process"], "bridge");
     assert!(f[0]["recovered_after_ms"].is_number());
     // The landing completed within issue 2's bounds.
-    let td = &r["touchdown"];
-    let num = |v: &Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"));
-    assert!(num(td, "position_error_m") < 0.01, "{td}");
-    assert!(num(td, "attitude_error_deg") < 1.0, "{td}");
-    assert!(num(td, "speed_mps") < 0.05, "{td}");
+    assert_touchdown_within_issue_2_bounds(&r["touchdown"]);
     // The stand-in's longest setpoint gap (the outage): printed against the 100 ms
     // goal; the assertion is only that PX4 never entered its offboard-loss failsafe.
     let gap_ms = counter(&r, "sim", "standin_max_setpoint_gap_us") as f64 * 1e-3;

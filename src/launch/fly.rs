@@ -20,22 +20,19 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use incline_controller::{Phase, Scenario};
-use incline_runtime::ipc::{cleanup_stale_in, leftover_files_in, Context, Subscriber};
+use incline_runtime::ipc::{Context, Subscriber};
 use incline_runtime::msg::{topics, ControllerStatus, LinkStatus, MocapPose, StateEstimate};
-use incline_runtime::rt::{self, monotonic_ns, timer_baseline_applied, RtApplied, RtConfig};
-use incline_runtime::stats::LatencySummary;
+use incline_runtime::rt::{self, monotonic_ns};
 
-use super::report::{build_report, print_report, BridgeTiming, RunFacts};
-use super::supervisor::{spawn, spawn_bridge, End, Supervisor};
+use super::report::{print_report, RunFacts};
+use super::supervisor::{End, Supervisor};
 use super::*;
 use crate::config::Config;
-use crate::nodes::summary::{NodeSummary, PhaseSpan};
-use crate::report::Analysis;
+use crate::nodes::summary::PhaseSpan;
 
 pub mod prearm;
 
@@ -43,6 +40,8 @@ pub use prearm::{PrearmCheck, PrearmInputs, PrearmVerdict};
 
 /// Every fly run's directory (and so its service prefix) starts with this.
 pub const FLY_TAG: &str = "fly";
+/// What fly's lines start with.
+const LABEL: &str = "incline fly";
 /// The processes started before the pre-arm checks: (name, binary).
 pub const FIRST: [(&str, &str); 2] = [
     ("mocap", "incline-mocap"),
@@ -67,6 +66,8 @@ pub struct FlyOptions {
     pub restart: Option<RestartList>,
     /// Refuse to arm when the pre-arm checks have not all passed within this long, s.
     pub prearm_timeout_s: f64,
+    /// What runs the controller's steps (`None`: [`ControllerTrigger::default`]).
+    pub controller_trigger: Option<ControllerTrigger>,
 }
 
 /// The mission's progress from the controller's phases (mission time = launcher's
@@ -197,11 +198,11 @@ pub fn main(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<ExitCode> {
     let mut own = cfg.clone();
     own.sim.autopilot_url = "udpout:127.0.0.1:1".into();
     if let Err(e) = check_addresses(&own) {
-        eprintln!("incline fly: {e}");
+        eprintln!("{LABEL}: {e}");
         return Ok(ExitCode::from(2));
     }
     let report = run(cfg, opts)?;
-    print_report(&report);
+    print_report(&report, LABEL);
     if let Some(p) = &opts.report {
         std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n")
             .with_context(|| format!("writing report {}", p.display()))?;
@@ -213,65 +214,14 @@ pub fn main(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<ExitCode> {
     })
 }
 
-fn node_args(
-    config_path: &std::path::Path,
-    prefix: &str,
-    scenario: Scenario,
-    summary: &std::path::Path,
-    hlog: Option<PathBuf>,
-) -> Vec<String> {
-    let mut args = vec![
-        "--config".to_string(),
-        config_path.display().to_string(),
-        "--prefix".into(),
-        prefix.into(),
-        "--scenario".into(),
-        scenario.name().into(),
-        "--summary".into(),
-        summary.display().to_string(),
-        "--parent-pid".into(),
-        std::process::id().to_string(),
-        "--spin-us".into(),
-        SPIN_US.to_string(),
-        "--motor-path".into(),
-        MotorPath::Mavlink.name().into(),
-    ];
-    if rt_off() {
-        args.extend(["--priority", "0", "--cpu", "-1", "--no-dma"].map(String::from));
-    }
-    if let Some(h) = hlog {
-        args.push("--hlog".into());
-        args.push(h.display().to_string());
-    }
-    args
-}
-
-/// Polls the supervisor until `done()` or a death / Ctrl-C; `None` when `done()`.
-fn supervise_until(
-    sup: &mut Supervisor,
-    mut done: impl FnMut(&mut Supervisor) -> bool,
-) -> Option<End> {
-    loop {
-        if !sup.poll(POLL) {
-            return Some(End::Failed);
-        }
-        if rt::termination_requested() {
-            return Some(End::Interrupted);
-        }
-        if done(sup) {
-            return None;
-        }
-    }
-}
-
 /// Runs the processes and builds the report (see the module doc).
 pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let wall = Instant::now();
     rt::termination_flag();
     let scenario = opts.mission;
+    let trigger = opts.controller_trigger.unwrap_or_default();
     let private = PrivateRun::create(FLY_TAG)?;
     let prefix = private.prefix.clone();
-    let iox_root = private.iox_root.clone();
     let run_dir = private.dir.path().to_path_buf();
     let config_path = run_dir.join("config.toml");
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
@@ -280,141 +230,44 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     run_cfg.bridge.autopilot = AutopilotProtocol::Px4Mavlink;
     run_cfg.bridge.auto_reengage = false;
     run_cfg.validate()?;
-    std::fs::write(
-        &config_path,
-        toml::to_string(&run_cfg).context("serializing the configuration")?,
-    )?;
-    if let Some(d) = &opts.hlog_dir {
-        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-    }
-    let hlog = |name: &str| {
-        opts.hlog_dir
-            .as_ref()
-            .map(|d| d.join(format!("{name}.hlog")))
-    };
+    write_run_config(&config_path, &run_cfg, opts.hlog_dir.as_deref())?;
     let bins = bin_dir()?;
-    let (tx, lines) = mpsc::channel();
-    let mut sup = Supervisor {
-        procs: Vec::new(),
-        lines,
-        failures: Vec::new(),
-        mission_start_ns: None,
-        done: false,
-        armed_after_s: None,
-        tx: tx.clone(),
-        prefix: prefix.clone(),
-        restartable,
-        restarts: BTreeMap::new(),
-        pending_restart: Vec::new(),
-        start_ns: None,
-        // The interactive session's reader (issue 13) comes with `fly`'s own words.
-        operator: None,
-        bridge_events: Vec::new(),
+    // The interactive session's reader (issue 13) comes with `fly`'s own words.
+    let mut sup = Supervisor::new(LABEL, &prefix, restartable, None);
+    let node_args = NodeArgs {
+        config: &config_path,
+        prefix: &prefix,
+        scenario,
+        motor_path: MotorPath::Mavlink,
+        trigger,
+        hlog_dir: opts.hlog_dir.as_deref(),
     };
     for (name, bin) in FIRST {
         let summary_path = run_dir.join(format!("{name}.json"));
-        let args = node_args(&config_path, &prefix, scenario, &summary_path, hlog(name));
-        let i = sup.procs.len();
-        let p = spawn(i, name, &bins.join(bin), &args, summary_path, tx.clone())?;
-        sup.procs.push(p);
+        let args = node_args.args(name, &summary_path);
+        sup.spawn_node(name, &bins.join(bin), &args, summary_path)?;
     }
-    {
-        let mut args = vec![
-            "--config".to_string(),
-            config_path.display().to_string(),
-            "--prefix".into(),
-            prefix.clone(),
-            "--ready-file".into(),
-            run_dir.join("bridge.ready").display().to_string(),
-            "--timing-out".into(),
-            run_dir.join("bridge-timing.json").display().to_string(),
-            // The autopilot's IMU is the estimator's.
-            "--imu-topic".into(),
-            topics::IMU.name().into(),
-            "--parent-pid".into(),
-            std::process::id().to_string(),
-        ];
-        if !rt_off() {
-            args.extend([
-                "--rt-priority".into(),
-                BRIDGE_PRIORITY.to_string(),
-                "--cpu".into(),
-                BRIDGE_CPU.to_string(),
-            ]);
-        }
-        let p = spawn_bridge(
-            sup.procs.len(),
-            &bins.join(BRIDGE.1),
-            &args,
-            run_dir.join("bridge.ready"),
-            run_dir.join("bridge-timing.json"),
-            tx.clone(),
-        )?;
-        sup.procs.push(p);
-    }
+    // The autopilot's IMU is the estimator's.
+    sup.spawn_bridge_node(&bins, &config_path, &run_dir, topics::IMU.name())?;
+    sup.print_pids(&prefix);
     println!(
-        "incline fly: run {prefix}: {}",
-        sup.procs
-            .iter()
-            .map(|p| format!("{} pid {}", p.name, p.child.id()))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    println!(
-        "incline fly: mission {}; mocap {} (rigid body {}), autopilot {}",
+        "{LABEL}: mission {}; mocap {} (rigid body {}), autopilot {}",
         scenario.name(),
         cfg.mocap.source,
         cfg.mocap.rigid_body_id,
         cfg.bridge.autopilot_url
     );
 
-    // Ready.
-    let ready_by = Instant::now() + READY_TIMEOUT;
-    let mut end = supervise_until(&mut sup, |s| {
-        s.procs.iter().all(|p| p.ready) || Instant::now() > ready_by
-    });
-    if end.is_none() && !sup.procs.iter().all(|p| p.ready) {
-        for p in sup.procs.iter().filter(|p| !p.ready) {
-            sup.failures.push(Failure {
-                process: p.name.into(),
-                at_s: 0.0,
-                what: format!("{} not ready within {} s", p.name, READY_TIMEOUT.as_secs()),
-                detected_after_ms: READY_TIMEOUT.as_secs_f64() * 1e3,
-                recovered_after_ms: None,
-            });
-        }
-        end = Some(End::Failed);
-    }
+    let mut end = wait_ready(&mut sup);
     let mut taps = Taps::open(&prefix)?;
-
     // Timer baseline while the estimator converges.
-    let base_cfg = RtConfig {
-        spin_us: 0,
-        ..controller_rt_config()
-    };
-    let base_period = Duration::from_secs_f64(cfg.sim.control_period_s);
-    let base_s: f64 = std::env::var("INCLINE_UP_BASELINE_S")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2.0);
-    let mut baseline = LatencySummary::default();
-    let mut baseline_applied = RtApplied::default();
-    if end.is_none() {
-        println!(
-            "incline fly: all ready; timer baseline ({base_s} s at {:.0} Hz) ...",
-            1.0 / cfg.sim.control_period_s
-        );
-        let probe = std::thread::spawn(move || {
-            timer_baseline_applied(base_period, Duration::from_secs_f64(base_s), &base_cfg)
-        });
-        end = supervise_until(&mut sup, |_| probe.is_finished());
-        (baseline, baseline_applied) = probe.join().unwrap_or_default();
-    }
+    let (base, base_end) = measure_baseline(&mut sup, cfg, end.is_none());
+    end = end.or(base_end);
 
     // Pre-arm checks: nothing can arm before the controller exists.
     let checks = prearm::Prearm::new(cfg, scenario)?;
     if end.is_none() {
-        println!("incline fly: pre-arm checks ...");
+        println!("{LABEL}: pre-arm checks ...");
         let timeout = Duration::from_secs_f64(opts.prearm_timeout_s.max(0.0));
         let check_by = Instant::now() + timeout;
         let mut verdict = checks.check(&taps.inputs(monotonic_ns()));
@@ -426,17 +279,17 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
             if let Some((c, Err(why))) = first {
                 if waiting_on != Some(*c) {
                     waiting_on = Some(*c);
-                    println!("incline fly: waiting for pre-arm check {}: {why}", c.name());
+                    println!("{LABEL}: waiting for pre-arm check {}: {why}", c.name());
                 }
             }
             verdict.passed() || Instant::now() > check_by
         });
         if end.is_none() {
             match verdict.failed() {
-                None => println!("incline fly: pre-arm checks passed: {}", verdict.summary()),
+                None => println!("{LABEL}: pre-arm checks passed: {}", verdict.summary()),
                 Some(f) => {
                     println!(
-                        "incline fly: refusing to arm after {:.1} s: {f}",
+                        "{LABEL}: refusing to arm after {:.1} s: {f}",
                         timeout.as_secs_f64()
                     );
                     sup.failures.push(Failure {
@@ -455,38 +308,12 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     // The controller: its hold commands let the bridge arm.
     if end.is_none() {
         let summary_path = run_dir.join(format!("{}.json", CONTROLLER.0));
-        let args = node_args(
-            &config_path,
-            &prefix,
-            scenario,
-            &summary_path,
-            hlog(CONTROLLER.0),
-        );
-        let i = sup.procs.len();
-        let p = spawn(
-            i,
-            CONTROLLER.0,
-            &bins.join(CONTROLLER.1),
-            &args,
-            summary_path,
-            tx.clone(),
-        )?;
-        println!("incline fly: controller pid {}", p.child.id());
-        sup.procs.push(p);
-        let ready_by = Instant::now() + READY_TIMEOUT;
-        end = supervise_until(&mut sup, |s| {
-            s.procs.iter().all(|p| p.ready) || Instant::now() > ready_by
-        });
-        if end.is_none() && !sup.procs.iter().all(|p| p.ready) {
-            end = Some(End::Failed);
-        }
+        let args = node_args.args(CONTROLLER.0, &summary_path);
+        let pid = sup.spawn_node(CONTROLLER.0, &bins.join(CONTROLLER.1), &args, summary_path)?;
+        println!("{LABEL}: controller pid {pid}");
+        end = wait_ready(&mut sup);
     }
-    drop(tx);
-    let bridge_rt = sup
-        .procs
-        .iter()
-        .find(|p| p.ready_file.is_some() && p.status.is_none())
-        .map(|p| applied_of_process(p.child.id()));
+    let bridge_rt = sup.bridge_rt();
 
     // Armed in OFFBOARD (the bridge's sequence on the controller's hold commands).
     let armed_from = Instant::now();
@@ -505,7 +332,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         if end.is_none() && armed {
             let t = armed_from.elapsed().as_secs_f64();
             println!(
-                "incline fly: autopilot armed in OFFBOARD {t:.2} s after the controller was ready"
+                "{LABEL}: autopilot armed in OFFBOARD {t:.2} s after the controller was ready"
             );
             sup.armed_after_s = Some(t);
         } else if end.is_none() {
@@ -525,16 +352,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
 
     // Run.
     let recorder = if end.is_none() && opts.record.is_some() {
-        Some(crate::recording::tap::spawn_to(
-            &prefix,
-            opts.record.as_deref(),
-            None,
-            cfg,
-            &crate::recording::tap::RecorderOptions {
-                priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
-                autopilot_imu_topic: topics::IMU_AUTOPILOT.name().into(),
-            },
-        )?)
+        Some(spawn_recorder(&prefix, opts.record.as_deref(), None, cfg)?)
     } else {
         None
     };
@@ -544,95 +362,46 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         // the estimator converged on the held vehicle).
         let mission_start = monotonic_ns() + START_LEAD.as_nanos() as u64;
         let start_ns = mission_start.saturating_sub(mission_start_ns(cfg, 0));
-        let mission_start = mission_start_ns(cfg, start_ns);
-        sup.mission_start_ns = Some(mission_start);
-        if let Some(r) = &recorder {
-            r.set_mission_start_ns(mission_start);
-        }
-        sup.send(&format!("start {start_ns}"));
-        sup.start_ns = Some(start_ns);
-        println!("incline fly: {} started", scenario.name());
+        start_mission(&mut sup, cfg, recorder.as_ref(), start_ns);
+        let mission_start = sup.mission_start_ns.unwrap_or(mission_start);
+        println!("{LABEL}: {} started", scenario.name());
         let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, scenario);
-        while end.is_none() {
-            if !sup.poll(POLL) || !sup.restart_pending() {
-                end = Some(End::Failed);
-                break;
-            }
-            let t = sup.mission_time_s();
+        end = supervise_mission(&mut sup, |s| {
+            let t = s.mission_time_s();
             if let Ok(Some(f)) = taps.status.take_new() {
                 if let Some(p) = Phase::from_index(f.msg.phase) {
                     let ts =
                         (f.msg.header.sample_time_ns as i64 - mission_start as i64) as f64 * 1e-9;
                     if watch.on_phase(ts, p).is_some() {
-                        println!("incline fly: t = {ts:.3} s  phase {}", p.name());
+                        println!("{LABEL}: t = {ts:.3} s  phase {}", p.name());
                     }
                 }
             }
             if watch.done(t) {
-                end = Some(End::Finished);
-            } else if rt::termination_requested() {
-                end = Some(End::Interrupted);
+                Some(End::Finished)
             } else if opts.duration_s.is_some_and(|d| t >= d) {
-                end = Some(End::Duration);
+                Some(End::Duration)
             } else if t > backstop_s {
-                end = Some(End::Timeout);
+                Some(End::Timeout)
+            } else {
+                None
             }
-        }
+        });
     }
     let end = end.unwrap_or(End::Failed);
-    match end {
-        End::Interrupted => println!("incline fly: interrupted; stopping"),
-        End::Failed => println!("incline fly: stopping every process"),
-        _ => {}
-    }
     let mission_time_s = sup.mission_time_s();
     drop(taps);
-    sup.stop_all();
-    let recording = recorder
-        .map(|r| r.finish())
-        .transpose()
-        .context("writing the recording")?
-        .filter(|_| opts.record.is_some());
-    let _ = cleanup_stale_in(&iox_root, &prefix);
-    let leftovers: Vec<String> = leftover_files_in(&iox_root, &prefix)
-        .unwrap_or_default()
-        .iter()
-        .map(|p| p.display().to_string())
-        .collect();
-    let summaries: BTreeMap<&'static str, NodeSummary> = sup
-        .procs
-        .iter()
-        .filter(|p| p.ready_file.is_none())
-        .filter_map(|p| NodeSummary::read(&p.summary_path).ok().map(|s| (p.name, s)))
-        .collect();
-    let bridge = sup
-        .procs
-        .iter()
-        .find(|p| p.ready_file.is_some())
-        .and_then(|p| BridgeTiming::read(&p.summary_path));
-    if let Err(e) = private.remove() {
-        eprintln!("incline fly: {e}");
-    }
-    let analysis = Analysis::from(&cfg.analysis()?);
-    let base = Baseline {
-        wakeup_lateness_us: baseline,
-        period_us: cfg.sim.control_period_s * 1e6,
-        duration_s: base_s,
-        rt: baseline_applied,
-    };
-    let failures = std::mem::take(&mut sup.failures);
-    let run = RunFacts {
+    let facts = RunFacts {
         end,
         prefix,
         motor_path: MotorPath::Mavlink,
-        // The controller is spawned without --controller-trigger: the default.
-        controller_trigger: crate::nodes::ControllerTrigger::default(),
+        controller_trigger: trigger,
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
         armed_after_s: sup.armed_after_s,
         control_period_s: cfg.sim.control_period_s,
-        restarts: std::mem::take(&mut sup.restarts),
+        restarts: BTreeMap::new(),
         bridge_rt,
-        bridge_events: std::mem::take(&mut sup.bridge_events),
+        bridge_events: Vec::new(),
     };
     let up_opts = UpOptions {
         scenario,
@@ -644,11 +413,19 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         restart: None,
         live: None,
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
-        controller_trigger: None,
+        controller_trigger: Some(trigger),
     };
-    let mut report = build_report(
-        &up_opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
-    );
+    let mut report = finish_run(
+        sup,
+        private,
+        recorder,
+        &up_opts,
+        facts,
+        base,
+        cfg,
+        wall,
+        || None,
+    )?;
     // No referee here: success is the mission's own (goal phase reached, no abort,
     // no unrecovered failure); the truth figures stay empty.
     report.success = end == End::Finished
@@ -662,7 +439,6 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     report.landed = watch.landed();
     report.phases = watch.phase_spans();
     report.sim_time_s = mission_time_s.max(0.0);
-    report.recording = recording;
     Ok(report)
 }
 

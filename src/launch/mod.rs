@@ -29,7 +29,6 @@ pub mod supervisor;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
@@ -47,7 +46,7 @@ use incline_controller::Scenario;
 
 use report::{build_report, print_report, BridgeTiming, RunFacts};
 pub use report::{Baseline, EstimatorFigures, Failure, Latencies, LoopTiming, UpReport};
-use supervisor::{spawn, spawn_bridge, End, Supervisor};
+use supervisor::{End, Supervisor};
 
 /// Every run's directory (and so its service prefix) starts with this.
 pub const RUN_TAG: &str = "up";
@@ -227,7 +226,7 @@ pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
     let report = run(cfg, opts)?;
-    print_report(&report);
+    print_report(&report, "incline up");
     if let Some(p) = &opts.report {
         std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n")
             .with_context(|| format!("writing report {}", p.display()))?;
@@ -245,7 +244,6 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     rt::termination_flag();
     let private = PrivateRun::create(RUN_TAG)?;
     let prefix = private.prefix.clone();
-    let iox_root = private.iox_root.clone();
     let run_dir = private.dir.path().to_path_buf();
     // The live view first: its channels are advertised before the mission starts.
     let live = match &opts.live {
@@ -283,133 +281,249 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             run_cfg.bridge.dds.domain_id
         );
     }
-    std::fs::write(
-        &config_path,
-        toml::to_string(&run_cfg).context("serializing the configuration")?,
-    )?;
-    if let Some(d) = &opts.hlog_dir {
-        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-    }
+    write_run_config(&config_path, &run_cfg, opts.hlog_dir.as_deref())?;
     let bins = bin_dir()?;
-    let (tx, lines) = mpsc::channel();
-    let mut sup = Supervisor {
-        procs: Vec::new(),
-        lines,
-        failures: Vec::new(),
-        mission_start_ns: None,
-        done: false,
-        armed_after_s: None,
-        tx: tx.clone(),
-        prefix: prefix.clone(),
-        restartable,
-        restarts: BTreeMap::new(),
-        pending_restart: Vec::new(),
-        start_ns: None,
-        operator: Some(operator::Operator::new(
+    let operator = operator::Operator::new(&prefix, operator::spawn_stdin_reader())?;
+    let mut sup = Supervisor::new("incline up", &prefix, restartable, Some(operator));
+    for (name, bin) in PROCESSES {
+        let summary_path = run_dir.join(format!("{name}.json"));
+        let args = NodeArgs {
+            config: &config_path,
+            prefix: &prefix,
+            scenario: opts.scenario,
+            motor_path: path,
+            trigger,
+            hlog_dir: opts.hlog_dir.as_deref(),
+        }
+        .args(name, &summary_path);
+        sup.spawn_node(name, &bins.join(bin), &args, summary_path)?;
+    }
+    if path == MotorPath::Mavlink {
+        sup.spawn_bridge_node(
+            &bins,
+            &config_path,
+            &run_dir,
+            incline_runtime::msg::topics::IMU_AUTOPILOT.name(),
+        )?;
+    }
+    sup.print_pids(&prefix);
+
+    let mut end = wait_ready(&mut sup);
+    let (base, base_end) = measure_baseline(&mut sup, cfg, end.is_none());
+    end = end.or(base_end);
+
+    // What the bridge runs with, from the kernel (it is a separate binary).
+    let bridge_rt = sup.bridge_rt();
+
+    // The mission must not start before the autopilot accepts the commands.
+    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.starts_flying() {
+        let arm_by = Instant::now() + ARM_TIMEOUT;
+        end = supervise_until(&mut sup, |s| {
+            s.armed_after_s.is_some() || Instant::now() > arm_by
+        });
+        if end.is_none() && sup.armed_after_s.is_none() {
+            sup.failures.push(Failure {
+                process: BRIDGE.0.into(),
+                at_s: 0.0,
+                what: format!(
+                    "the autopilot stand-in was not armed in OFFBOARD within {} s",
+                    ARM_TIMEOUT.as_secs()
+                ),
+                detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
+                recovered_after_ms: None,
+            });
+            end = Some(End::Failed);
+        }
+    }
+
+    // Run (the recorder and the live view subscribe first, so they see the whole
+    // mission).
+    let recorder = if end.is_none() && (opts.record.is_some() || live_sink.is_some()) {
+        Some(spawn_recorder(
             &prefix,
-            operator::spawn_stdin_reader(),
-        )?),
+            opts.record.as_deref(),
+            live_sink,
+            cfg,
+        )?)
+    } else {
+        drop(live_sink);
+        None
+    };
+    if end.is_none() {
+        start_mission(
+            &mut sup,
+            cfg,
+            recorder.as_ref(),
+            monotonic_ns() + 50_000_000,
+        );
+        println!(
+            "incline up: {} started (estimator warm-up {:.1} s)",
+            opts.scenario.name(),
+            cfg.sim.estimator_warmup_s
+        );
+        // The sim ends the scenario; this is only a backstop.
+        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, opts.scenario);
+        end = supervise_mission(&mut sup, |s| {
+            if s.done {
+                Some(End::Finished)
+            } else if opts.duration_s.is_some_and(|d| s.mission_time_s() >= d) {
+                Some(End::Duration)
+            } else if s.mission_time_s() > backstop_s {
+                Some(End::Timeout)
+            } else {
+                None
+            }
+        });
+    }
+    let end = end.unwrap_or(End::Failed);
+    let facts = RunFacts {
+        end,
+        prefix,
+        motor_path: path,
+        controller_trigger: trigger,
+        autopilot: (path == MotorPath::Mavlink).then_some(autopilot),
+        armed_after_s: sup.armed_after_s,
+        control_period_s: cfg.sim.control_period_s,
+        restarts: BTreeMap::new(),
+        bridge_rt,
         bridge_events: Vec::new(),
     };
-    for (i, (name, bin)) in PROCESSES.iter().enumerate() {
-        let summary_path = run_dir.join(format!("{name}.json"));
+    finish_run(
+        sup,
+        private,
+        recorder,
+        opts,
+        facts,
+        base,
+        cfg,
+        wall,
+        // Everything the tap took has reached the live server's queues.
+        move || live_server.map(|(server, addr)| crate::live::stop(server, &addr)),
+    )
+}
+
+/// Writes the run's effective config and creates the `--hlog-dir`.
+fn write_run_config(path: &Path, cfg: &Config, hlog_dir: Option<&Path>) -> anyhow::Result<()> {
+    std::fs::write(
+        path,
+        toml::to_string(cfg).context("serializing the configuration")?,
+    )?;
+    if let Some(d) = hlog_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    Ok(())
+}
+
+/// What every node process (all but the bridge) of a launcher's run is started with.
+struct NodeArgs<'a> {
+    config: &'a Path,
+    prefix: &'a str,
+    scenario: Scenario,
+    motor_path: MotorPath,
+    trigger: ControllerTrigger,
+    hlog_dir: Option<&'a Path>,
+}
+
+impl NodeArgs<'_> {
+    /// The command line of process `name`, its summary written to `summary`.
+    fn args(&self, name: &str, summary: &Path) -> Vec<String> {
         let mut args = vec![
             "--config".to_string(),
-            config_path.display().to_string(),
+            self.config.display().to_string(),
             "--prefix".into(),
-            prefix.clone(),
+            self.prefix.into(),
             "--scenario".into(),
-            opts.scenario.name().into(),
+            self.scenario.name().into(),
             "--summary".into(),
-            summary_path.display().to_string(),
+            summary.display().to_string(),
             "--parent-pid".into(),
             std::process::id().to_string(),
             "--spin-us".into(),
             SPIN_US.to_string(),
             "--motor-path".into(),
-            path.name().into(),
+            self.motor_path.name().into(),
             "--controller-trigger".into(),
-            trigger.name().into(),
+            self.trigger.name().into(),
         ];
         if rt_off() {
             args.extend(["--priority", "0", "--cpu", "-1", "--no-dma"].map(String::from));
         }
-        if let Some(d) = &opts.hlog_dir {
+        if let Some(d) = self.hlog_dir {
             args.push("--hlog".into());
             args.push(d.join(format!("{name}.hlog")).display().to_string());
         }
-        let p = spawn(i, name, &bins.join(bin), &args, summary_path, tx.clone())?;
-        sup.procs.push(p);
+        args
     }
-    if path == MotorPath::Mavlink {
-        let mut args = vec![
-            "--config".to_string(),
-            config_path.display().to_string(),
-            "--prefix".into(),
-            prefix.clone(),
-            "--ready-file".into(),
-            run_dir.join("bridge.ready").display().to_string(),
-            "--timing-out".into(),
-            run_dir.join("bridge-timing.json").display().to_string(),
-            "--imu-topic".into(),
-            incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
-            "--parent-pid".into(),
-            std::process::id().to_string(),
-        ];
-        if !rt_off() {
-            args.extend([
-                "--rt-priority".into(),
-                BRIDGE_PRIORITY.to_string(),
-                "--cpu".into(),
-                BRIDGE_CPU.to_string(),
-            ]);
-        }
-        let p = spawn_bridge(
-            sup.procs.len(),
-            &bins.join(BRIDGE.1),
-            &args,
-            run_dir.join("bridge.ready"),
-            run_dir.join("bridge-timing.json"),
-            tx.clone(),
-        )?;
-        sup.procs.push(p);
-    }
-    drop(tx);
-    println!(
-        "incline up: run {prefix}: {}",
-        sup.procs
-            .iter()
-            .map(|p| format!("{} pid {}", p.name, p.child.id()))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+}
 
-    let mut end = None;
-    // Ready.
-    let ready_by = Instant::now() + READY_TIMEOUT;
-    while end.is_none() && !sup.procs.iter().all(|p| p.ready) {
+/// Polls the supervisor until `done()`, a death or Ctrl-C; `None` when `done()`.
+fn supervise_until(
+    sup: &mut Supervisor,
+    mut done: impl FnMut(&mut Supervisor) -> bool,
+) -> Option<End> {
+    loop {
         if !sup.poll(POLL) {
-            end = Some(End::Failed);
-        } else if rt::termination_requested() {
-            end = Some(End::Interrupted);
-        } else if Instant::now() > ready_by {
-            for p in sup.procs.iter().filter(|p| !p.ready) {
-                sup.failures.push(Failure {
-                    process: p.name.into(),
-                    at_s: 0.0,
-                    what: format!("{} not ready within {} s", p.name, READY_TIMEOUT.as_secs()),
-                    detected_after_ms: READY_TIMEOUT.as_secs_f64() * 1e3,
-                    recovered_after_ms: None,
-                });
-            }
-            end = Some(End::Failed);
+            return Some(End::Failed);
+        }
+        if rt::termination_requested() {
+            return Some(End::Interrupted);
+        }
+        if done(sup) {
+            return None;
         }
     }
+}
 
-    // Timer baseline with the controller's priority, pinning and dma-latency setting,
-    // while the processes wait. Cyclictest-style: it sleeps to each absolute deadline
-    // and does not spin, so it measures the kernel timer the loops are up against
-    // (the controller spins its last SPIN_US and so can beat it: a ratio below 1).
+/// Supervises the running mission (deaths, restarts, Ctrl-C) until `end` says how
+/// it ends.
+fn supervise_mission(
+    sup: &mut Supervisor,
+    mut end: impl FnMut(&mut Supervisor) -> Option<End>,
+) -> Option<End> {
+    loop {
+        if !sup.poll(POLL) || !sup.restart_pending() {
+            return Some(End::Failed);
+        }
+        if let Some(e) = end(sup) {
+            return Some(e);
+        }
+        if rt::termination_requested() {
+            return Some(End::Interrupted);
+        }
+    }
+}
+
+/// Waits until every process said `ready` (a death, Ctrl-C, or [`READY_TIMEOUT`]
+/// ends the run, each process not ready named as a failure).
+fn wait_ready(sup: &mut Supervisor) -> Option<End> {
+    let ready_by = Instant::now() + READY_TIMEOUT;
+    let end = supervise_until(sup, |s| {
+        s.procs.iter().all(|p| p.ready) || Instant::now() > ready_by
+    });
+    if end.is_some() || sup.procs.iter().all(|p| p.ready) {
+        return end;
+    }
+    for i in 0..sup.procs.len() {
+        let name = sup.procs[i].name;
+        if !sup.procs[i].ready {
+            sup.failures.push(Failure {
+                process: name.into(),
+                at_s: 0.0,
+                what: format!("{name} not ready within {} s", READY_TIMEOUT.as_secs()),
+                detected_after_ms: READY_TIMEOUT.as_secs_f64() * 1e3,
+                recovered_after_ms: None,
+            });
+        }
+    }
+    Some(End::Failed)
+}
+
+/// Timer baseline with the controller's priority, pinning and dma-latency setting,
+/// while the processes wait (only when `measure`). Cyclictest-style: it sleeps to
+/// each absolute deadline and does not spin, so it measures the kernel timer the
+/// loops are up against (the controller spins its last SPIN_US and so can beat it:
+/// a ratio below 1). Returns the baseline and how the run ended meanwhile, if it did.
+fn measure_baseline(sup: &mut Supervisor, cfg: &Config, measure: bool) -> (Baseline, Option<End>) {
     let base_cfg = RtConfig {
         spin_us: 0,
         ..controller_rt_config()
@@ -421,105 +535,84 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .unwrap_or(2.0);
     let mut baseline = LatencySummary::default();
     let mut baseline_applied = RtApplied::default();
-    if end.is_none() {
+    let mut end = None;
+    if measure {
         println!(
-            "incline up: all ready; timer baseline ({base_s} s at {:.0} Hz) ...",
+            "{}: all ready; timer baseline ({base_s} s at {:.0} Hz) ...",
+            sup.label,
             1.0 / cfg.sim.control_period_s
         );
         let probe = std::thread::spawn(move || {
             timer_baseline_applied(base_period, Duration::from_secs_f64(base_s), &base_cfg)
         });
-        while end.is_none() && !probe.is_finished() {
-            if !sup.poll(POLL) {
-                end = Some(End::Failed);
-            } else if rt::termination_requested() {
-                end = Some(End::Interrupted);
-            }
-        }
+        end = supervise_until(sup, |_| probe.is_finished());
         (baseline, baseline_applied) = probe.join().unwrap_or_default();
     }
-
-    // What the bridge runs with, from the kernel (it is a separate binary).
-    let bridge_rt = sup
-        .procs
-        .iter()
-        .find(|p| p.ready_file.is_some() && p.status.is_none())
-        .map(|p| applied_of_process(p.child.id()));
-
-    // The mission must not start before the autopilot accepts the commands.
-    if end.is_none() && path == MotorPath::Mavlink && opts.scenario.starts_flying() {
-        let arm_by = Instant::now() + ARM_TIMEOUT;
-        while end.is_none() && sup.armed_after_s.is_none() {
-            if !sup.poll(POLL) {
-                end = Some(End::Failed);
-            } else if rt::termination_requested() {
-                end = Some(End::Interrupted);
-            } else if Instant::now() > arm_by {
-                sup.failures.push(Failure {
-                    process: BRIDGE.0.into(),
-                    at_s: 0.0,
-                    what: format!(
-                        "the autopilot stand-in was not armed in OFFBOARD within {} s",
-                        ARM_TIMEOUT.as_secs()
-                    ),
-                    detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
-                    recovered_after_ms: None,
-                });
-                end = Some(End::Failed);
-            }
-        }
-    }
-
-    // Run (the recorder and the live view subscribe first, so they see the whole
-    // mission).
-    let recorder = if end.is_none() && (opts.record.is_some() || live_sink.is_some()) {
-        Some(crate::recording::tap::spawn_to(
-            &prefix,
-            opts.record.as_deref(),
-            live_sink,
-            cfg,
-            &crate::recording::tap::RecorderOptions {
-                priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
-                autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
-            },
-        )?)
-    } else {
-        drop(live_sink);
-        None
+    let base = Baseline {
+        wakeup_lateness_us: baseline,
+        period_us: cfg.sim.control_period_s * 1e6,
+        duration_s: base_s,
+        rt: baseline_applied,
     };
-    if end.is_none() {
-        let start_ns = monotonic_ns() + 50_000_000;
-        sup.mission_start_ns = Some(mission_start_ns(cfg, start_ns));
-        if let Some(r) = &recorder {
-            r.set_mission_start_ns(mission_start_ns(cfg, start_ns));
-        }
-        sup.send(&format!("start {start_ns}"));
-        sup.start_ns = Some(start_ns);
-        println!(
-            "incline up: {} started (estimator warm-up {:.1} s)",
-            opts.scenario.name(),
-            cfg.sim.estimator_warmup_s
-        );
-        // The sim ends the scenario; this is only a backstop.
-        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, opts.scenario);
-        while end.is_none() {
-            if !sup.poll(POLL) || !sup.restart_pending() {
-                end = Some(End::Failed);
-            } else if sup.done {
-                end = Some(End::Finished);
-            } else if rt::termination_requested() {
-                end = Some(End::Interrupted);
-            } else if opts.duration_s.is_some_and(|d| sup.mission_time_s() >= d) {
-                end = Some(End::Duration);
-            } else if sup.mission_time_s() > backstop_s {
-                end = Some(End::Timeout);
-            }
-        }
+    (base, end)
+}
+
+/// The passive tap behind `--record` (and `--live`).
+fn spawn_recorder(
+    prefix: &str,
+    record: Option<&Path>,
+    live: Option<crate::live::LiveSink>,
+    cfg: &Config,
+) -> anyhow::Result<crate::recording::tap::RecorderHandle> {
+    Ok(crate::recording::tap::spawn_to(
+        prefix,
+        record,
+        live,
+        cfg,
+        &crate::recording::tap::RecorderOptions {
+            priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
+            autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
+        },
+    )?)
+}
+
+/// Sends every process the run's one `start` instant `start_ns`; the mission begins
+/// after the estimator warm-up ([`mission_start_ns`]).
+fn start_mission(
+    sup: &mut Supervisor,
+    cfg: &Config,
+    recorder: Option<&crate::recording::tap::RecorderHandle>,
+    start_ns: u64,
+) {
+    let mission_start = mission_start_ns(cfg, start_ns);
+    sup.mission_start_ns = Some(mission_start);
+    if let Some(r) = recorder {
+        r.set_mission_start_ns(mission_start);
     }
-    let end = end.unwrap_or(End::Failed);
-    match end {
-        End::Interrupted => println!("incline up: interrupted; stopping"),
-        End::Failed => println!("incline up: a process failed; stopping the others"),
+    sup.send(&format!("start {start_ns}"));
+    sup.start_ns = Some(start_ns);
+}
+
+/// The end of every launcher's run (`up`, `fly`): stops the processes, finishes
+/// the recording, then `after_recording` (the live view), removes what dead
+/// processes left in shared memory, reads every summary and the bridge's timing,
+/// removes the run's directory and builds the report. `facts` gets the
+/// supervisor's restarts and bridge events here.
+#[allow(clippy::too_many_arguments)]
+fn finish_run(
+    mut sup: Supervisor,
+    private: PrivateRun,
+    recorder: Option<crate::recording::tap::RecorderHandle>,
+    opts: &UpOptions,
+    mut facts: RunFacts,
+    base: Baseline,
+    cfg: &Config,
+    wall: Instant,
+    after_recording: impl FnOnce() -> Option<crate::live::LiveReport>,
+) -> anyhow::Result<UpReport> {
+    match facts.end {
+        End::Interrupted => println!("{}: interrupted; stopping", sup.label),
+        End::Failed => println!("{}: stopping every process", sup.label),
         _ => {}
     }
     sup.stop_all();
@@ -531,11 +624,10 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .transpose()
         .context("writing the recording")?
         .filter(|_| opts.record.is_some());
-    // Everything the tap took has reached the live server's queues.
-    let live_report = live_server.map(|(server, addr)| crate::live::stop(server, &addr));
+    let live = after_recording();
     // Whatever dead processes left behind in shared memory.
-    let _ = cleanup_stale_in(&iox_root, &prefix);
-    let leftovers: Vec<String> = leftover_files_in(&iox_root, &prefix)
+    let _ = cleanup_stale_in(&private.iox_root, &private.prefix);
+    let leftovers: Vec<String> = leftover_files_in(&private.iox_root, &private.prefix)
         .unwrap_or_default()
         .iter()
         .map(|p| p.display().to_string())
@@ -552,34 +644,17 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         .find(|p| p.ready_file.is_some())
         .and_then(|p| BridgeTiming::read(&p.summary_path));
     if let Err(e) = private.remove() {
-        eprintln!("incline up: {e}");
+        eprintln!("{}: {e}", sup.label);
     }
-
     let analysis = Analysis::from(&cfg.analysis()?);
-    let base = Baseline {
-        wakeup_lateness_us: baseline,
-        period_us: cfg.sim.control_period_s * 1e6,
-        duration_s: base_s,
-        rt: baseline_applied,
-    };
     let failures = std::mem::take(&mut sup.failures);
-    let run = RunFacts {
-        end,
-        prefix,
-        motor_path: path,
-        controller_trigger: trigger,
-        autopilot: (path == MotorPath::Mavlink).then_some(autopilot),
-        armed_after_s: sup.armed_after_s,
-        control_period_s: cfg.sim.control_period_s,
-        restarts: std::mem::take(&mut sup.restarts),
-        bridge_rt,
-        bridge_events: std::mem::take(&mut sup.bridge_events),
-    };
+    facts.restarts = std::mem::take(&mut sup.restarts);
+    facts.bridge_events = std::mem::take(&mut sup.bridge_events);
     let mut report = build_report(
-        opts, run, summaries, bridge, base, analysis, failures, leftovers, wall,
+        opts, facts, summaries, bridge, base, analysis, failures, leftovers, wall,
     );
     report.recording = recording;
-    report.live = live_report;
+    report.live = live;
     report.operator = operator_log;
     Ok(report)
 }

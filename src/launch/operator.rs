@@ -114,6 +114,8 @@ pub struct Operator {
     _ctx: Context,
     eof: bool,
     pub log: Vec<OperatorEntry>,
+    /// What its lines start with (the launcher's name).
+    pub label: &'static str,
 }
 
 impl std::fmt::Debug for Operator {
@@ -133,6 +135,7 @@ impl Operator {
             _ctx: ctx,
             eof: false,
             log: Vec::new(),
+            label: "incline up",
         })
     }
 
@@ -145,7 +148,8 @@ impl Operator {
                 OperatorInput::Command(kind) => {
                     let ok = self.publisher.publish(OperatorCommand::new(kind)).is_ok();
                     println!(
-                        "incline up: operator: {} at t = {at_s:.2} s{}",
+                        "{}: operator: {} at t = {at_s:.2} s{}",
+                        self.label,
                         kind.word(),
                         if ok {
                             ""
@@ -164,7 +168,8 @@ impl Operator {
                 }
                 OperatorInput::Unknown(line) => {
                     println!(
-                        "incline up: operator: unknown command {line:?} ignored (commands: {})",
+                        "{}: operator: unknown command {line:?} ignored (commands: {})",
+                        self.label,
                         known_words()
                     );
                     self.log.push(OperatorEntry {

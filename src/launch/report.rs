@@ -392,10 +392,11 @@ pub(super) fn build_report(
     }
 }
 
-/// The outcome and the timing table.
-pub fn print_report(r: &UpReport) {
+/// The outcome and the timing table; the first line starts with `label`
+/// (`incline up`, `incline fly`).
+pub fn print_report(r: &UpReport, label: &str) {
     println!(
-        "incline up: {} {} ({}, motor path {}{}, controller on {}), {:.2} s mission time, {:.1} s wall",
+        "{label}: {} {} ({}, motor path {}{}, controller on {}), {:.2} s mission time, {:.1} s wall",
         r.scenario,
         if r.success { "SUCCEEDED" } else { "FAILED" },
         r.ended,

@@ -57,6 +57,8 @@ impl End {
 }
 
 pub(super) struct Supervisor {
+    /// What its lines start with: `incline up`, `incline fly`.
+    pub(super) label: &'static str,
     pub(super) procs: Vec<Proc>,
     pub(super) lines: mpsc::Receiver<Line>,
     pub(super) failures: Vec<Failure>,
@@ -113,6 +115,123 @@ pub(super) fn exit_description(status: &ExitStatus) -> String {
 }
 
 impl Supervisor {
+    /// A supervisor with no process yet, printing as `label`; `operator` is the
+    /// reader of the operator's commands, if the launcher takes them.
+    pub(super) fn new(
+        label: &'static str,
+        prefix: &str,
+        restartable: Vec<&'static str>,
+        mut operator: Option<super::operator::Operator>,
+    ) -> Supervisor {
+        let (tx, lines) = mpsc::channel();
+        if let Some(op) = operator.as_mut() {
+            op.label = label;
+        }
+        Supervisor {
+            label,
+            procs: Vec::new(),
+            lines,
+            failures: Vec::new(),
+            mission_start_ns: None,
+            done: false,
+            armed_after_s: None,
+            tx,
+            prefix: prefix.to_string(),
+            restartable,
+            restarts: BTreeMap::new(),
+            pending_restart: Vec::new(),
+            start_ns: None,
+            operator,
+            bridge_events: Vec::new(),
+        }
+    }
+
+    /// Spawns a node process (the launcher protocol on its stdin/stdout).
+    pub(super) fn spawn_node(
+        &mut self,
+        name: &'static str,
+        bin: &Path,
+        args: &[String],
+        summary_path: PathBuf,
+    ) -> anyhow::Result<u32> {
+        let p = spawn(
+            self.procs.len(),
+            name,
+            bin,
+            args,
+            summary_path,
+            self.tx.clone(),
+        )?;
+        let pid = p.child.id();
+        self.procs.push(p);
+        Ok(pid)
+    }
+
+    /// Spawns the bridge process of the run (`bins`/incline-bridge) with the run's
+    /// config, its ready and timing files in `run_dir`, publishing the autopilot's
+    /// IMU on `imu_topic`.
+    pub(super) fn spawn_bridge_node(
+        &mut self,
+        bins: &Path,
+        config_path: &Path,
+        run_dir: &Path,
+        imu_topic: &str,
+    ) -> anyhow::Result<()> {
+        let mut args = vec![
+            "--config".to_string(),
+            config_path.display().to_string(),
+            "--prefix".into(),
+            self.prefix.clone(),
+            "--ready-file".into(),
+            run_dir.join("bridge.ready").display().to_string(),
+            "--timing-out".into(),
+            run_dir.join("bridge-timing.json").display().to_string(),
+            "--imu-topic".into(),
+            imu_topic.into(),
+            "--parent-pid".into(),
+            std::process::id().to_string(),
+        ];
+        if !rt_off() {
+            args.extend([
+                "--rt-priority".into(),
+                BRIDGE_PRIORITY.to_string(),
+                "--cpu".into(),
+                BRIDGE_CPU.to_string(),
+            ]);
+        }
+        let p = spawn_bridge(
+            self.procs.len(),
+            &bins.join(BRIDGE.1),
+            &args,
+            run_dir.join("bridge.ready"),
+            run_dir.join("bridge-timing.json"),
+            self.tx.clone(),
+        )?;
+        self.procs.push(p);
+        Ok(())
+    }
+
+    /// `LABEL: run PREFIX: name pid N, ...` (tests read the pids from it).
+    pub(super) fn print_pids(&self, prefix: &str) {
+        println!(
+            "{}: run {prefix}: {}",
+            self.label,
+            self.procs
+                .iter()
+                .map(|p| format!("{} pid {}", p.name, p.child.id()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+
+    /// The running bridge's real-time setting, from the kernel.
+    pub(super) fn bridge_rt(&self) -> Option<RtApplied> {
+        self.procs
+            .iter()
+            .find(|p| p.ready_file.is_some() && p.status.is_none())
+            .map(|p| applied_of_process(p.child.id()))
+    }
+
     pub(super) fn mission_time_s(&self) -> f64 {
         match self.mission_start_ns {
             Some(t) => (monotonic_ns() as i64 - t as i64) as f64 * 1e-9,
@@ -157,7 +276,7 @@ impl Supervisor {
                         let what = format!("{} {}", p.name, exit_description(&st));
                         let after = now.duration_since(p.seen_alive).as_secs_f64() * 1e3;
                         let name = p.name;
-                        eprintln!("incline up: process {what}");
+                        eprintln!("{}: process {what}", self.label);
                         let at_s = self.mission_time_s();
                         self.failures.push(Failure {
                             process: name.into(),
@@ -203,11 +322,11 @@ impl Supervisor {
             let p = match spawned {
                 Ok(p) => p,
                 Err(e) => {
-                    eprintln!("incline up: restarting {name}: {e:#}");
+                    eprintln!("{}: restarting {name}: {e:#}", self.label);
                     return false;
                 }
             };
-            println!("incline up: restarting {name} (pid {})", p.child.id());
+            println!("{}: restarting {name} (pid {})", self.label, p.child.id());
             self.procs[i] = p;
             let ready_by = detected + RESTART_READY_TIMEOUT;
             while !self.procs[i].ready {
@@ -215,7 +334,7 @@ impl Supervisor {
                     return false;
                 }
                 if self.procs[i].status.is_some() || Instant::now() > ready_by {
-                    eprintln!("incline up: restarted {name} did not become ready");
+                    eprintln!("{}: restarted {name} did not become ready", self.label);
                     return false;
                 }
             }
@@ -228,7 +347,8 @@ impl Supervisor {
                 f.recovered_after_ms = Some(ms);
             }
             println!(
-                "incline up: {name} restarted and started {ms:.0} ms after its death was detected (t = {:.2} s)",
+                "{}: {name} restarted and started {ms:.0} ms after its death was detected (t = {:.2} s)",
+                self.label,
                 self.mission_time_s()
             );
         }
@@ -244,9 +364,9 @@ impl Supervisor {
                     at_s: self.mission_time_s(),
                     event: rest.to_string(),
                 };
-                println!("incline up: t = {:.2} s  bridge {}", ev.at_s, ev.event);
+                println!("{}: t = {:.2} s  bridge {}", self.label, ev.at_s, ev.event);
                 if ev.is_takeover() {
-                    println!("incline up: the autopilot took the motors; the bridge stopped streaming and will not take them back (operator: reset, then only if the autopilot is armed in OFFBOARD again)");
+                    println!("{}: the autopilot took the motors; the bridge stopped streaming and will not take them back (operator: reset, then only if the autopilot is armed in OFFBOARD again)", self.label);
                 }
                 self.bridge_events.push(ev);
                 return;
@@ -257,7 +377,7 @@ impl Supervisor {
             Some("phase") => {
                 let phase = words.next().unwrap_or("?");
                 let t = words.next().unwrap_or("?");
-                println!("incline up: t = {t} s  phase {phase}");
+                println!("{}: t = {t} s  phase {phase}", self.label);
             }
             Some("done") if name == "sim" => self.done = true,
             Some("armed") if name == "sim" => {
@@ -265,7 +385,10 @@ impl Supervisor {
                     .next()
                     .and_then(|w| w.parse::<f64>().ok())
                     .unwrap_or(0.0);
-                println!("incline up: autopilot stand-in armed in OFFBOARD {t:.2} s after ready");
+                println!(
+                    "{}: autopilot stand-in armed in OFFBOARD {t:.2} s after ready",
+                    self.label
+                );
                 self.armed_after_s = Some(t);
             }
             _ => println!("[{name}] {text}"),

@@ -205,3 +205,59 @@ pub fn read_json(p: &Path) -> serde_json::Value {
     let _ = std::fs::remove_file(p);
     r
 }
+
+/// The number `v[k]` of a report (panics naming the key when it is missing).
+pub fn number(v: &serde_json::Value, k: &str) -> f64 {
+    v[k].as_f64()
+        .unwrap_or_else(|| panic!("{k} missing in {v}"))
+}
+
+/// The counter `counters.PROCESS.K` of a report.
+pub fn counter(r: &serde_json::Value, process: &str, k: &str) -> u64 {
+    r["counters"][process][k]
+        .as_u64()
+        .unwrap_or_else(|| panic!("counter {process}.{k} in {}", r["counters"][process]))
+}
+
+/// The names of a report's phases, in order.
+pub fn phase_names(r: &serde_json::Value) -> Vec<String> {
+    r["phases"]
+        .as_array()
+        .expect("phases")
+        .iter()
+        .map(|p| p["name"].as_str().unwrap().to_string())
+        .collect()
+}
+
+/// The bridge's sequence events of a report (`bridge_events[].event`).
+pub fn bridge_events(r: &serde_json::Value) -> Vec<String> {
+    r["bridge_events"]
+        .as_array()
+        .expect("bridge_events")
+        .iter()
+        .map(|e| e["event"].as_str().unwrap().to_string())
+        .collect()
+}
+
+/// The operator log of a report: (input, outcome) per line.
+pub fn operator_log(r: &serde_json::Value) -> Vec<(String, String)> {
+    r["operator"]
+        .as_array()
+        .expect("operator")
+        .iter()
+        .map(|e| {
+            (
+                e["input"].as_str().unwrap().to_string(),
+                e["outcome"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+/// A touchdown (`touchdown` of a report or of the emulator's outcome) within
+/// issue 2's bounds: 1 cm, 1°, 5 cm/s.
+pub fn assert_touchdown_within_issue_2_bounds(td: &serde_json::Value) {
+    assert!(number(td, "position_error_m") < 0.01, "{td}");
+    assert!(number(td, "attitude_error_deg") < 1.0, "{td}");
+    assert!(number(td, "speed_mps") < 0.05, "{td}");
+}
