@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # Chaos soak (issue 18): a tethered hover through `incline up` for DURATION_S seconds,
 # then the landing, while a schedule seeded by SEED injects faults during the hover:
-#   kill9 estimator|controller  (the launcher must detect the death and restart it)
+#   kill9 estimator|controller|bridge
+#                               (the launcher must detect the death and restart it; a
+#                                restarted bridge resumes only while PX4 is still armed
+#                                in OFFBOARD, within its COM_OF_LOSS_T)
 #   stop  estimator|controller  (SIGSTOP, then SIGCONT: a stall; the estimator for
 #                                0.08 s, inside the controller's 0.1 s hold of its last
 #                                command — a longer estimator stall stops the rotors by
@@ -35,7 +38,7 @@ rng = random.Random(seed)
 warmup_s = 1.0
 # The schedule: one fault every 3..7 s from 5 s on, ending 5 s before the end.
 STALL_S = {"estimator": 0.08, "controller": 0.3}
-kinds = ["kill9 estimator", "kill9 controller", "stop estimator", "stop controller", "flood", "mocap"]
+kinds = ["kill9 estimator", "kill9 controller", "kill9 bridge", "stop estimator", "stop controller", "flood", "mocap"]
 events, t = [], 5.0
 while True:
     t += rng.uniform(3.0, 7.0)
@@ -44,7 +47,7 @@ while True:
     events.append((round(t, 2), rng.choice(kinds)))
 dropouts = [[t, 0.2] for t, k in events if k == "mocap"]  # [start_s, duration_s]
 log = open(f"{out}/up.log", "w")
-cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller",
+cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller,bridge",
        "--set", f"controller.hover_before_s={duration}",
        "--set", f"sim.sensors.mocap_dropouts_s={json.dumps(dropouts)}",
        "--report", f"{out}/report.json"]
@@ -116,11 +119,13 @@ for at, kind in events:
         now = time.monotonic() - start
         if now >= next_rss:
             next_rss = now + 5.0
+            # Keyed by incarnation: a restarted bridge is a new process.
             for n in ("sim", "bridge"):
+                key = f"{n} (pid {pids.get(n, 0)})"
                 kb = rss(pids.get(n, 0))
                 if kb:
-                    rss_first.setdefault(n, kb)
-                    rss_last[n] = kb
+                    rss_first.setdefault(key, kb)
+                    rss_last[key] = kb
         time.sleep(0.02)
     if up.poll() is not None:
         break
@@ -166,7 +171,7 @@ def c(proc, key):
 rows = []
 def row(kind, n, detected, recovered, lost, checkable=None):
     rows.append((kind, n, detected, recovered, lost, n if checkable is None else checkable))
-for target in ("estimator", "controller"):
+for target in ("estimator", "controller", "bridge"):
     n = sum(1 for _, k, _ in injected if k == f"kill9 {target}")
     if n:
         det = sum(1 for f in fails if f["process"] == target)
@@ -226,7 +231,11 @@ print(f"landing after the hover: {'landed' if landed_ok else 'LOST'}"
       + (f", touchdown {td['position_error_m'] * 1e3:.2f} mm, {td['attitude_error_deg']:.3f} deg,"
          f" {td['speed_mps'] * 1e3:.1f} mm/s" if td else "")
       + (f", abort: {r['abort_reason']}" if r.get("abort_reason") else ""))
-print(f"unexpected failures: {[f for f in fails if f['process'] not in ('estimator', 'controller')]}")
+sim = counters.get("sim", {})
+print(f"at the autopilot: longest setpoint gap {sim.get('standin_max_setpoint_gap_us', 0) / 1e3:.1f} ms"
+      f" (COM_OF_LOSS_T 1000 ms), failsafes {sim.get('standin_failsafes', 0)},"
+      f" arm requests {sim.get('standin_arm_requests', 0)}, OFFBOARD requests {sim.get('standin_offboard_requests', 0)}")
+print(f"unexpected failures: {[f for f in fails if f['process'] not in ('estimator', 'controller', 'bridge')]}")
 print("RSS kB (processes that live through the run): " +
       ", ".join(f"{n} {rss_first[n]} -> {rss_last[n]} ({rss_last[n] - rss_first[n]:+d})" for n in rss_first))
 run_dir_left = [p for p in (os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), "incline", "runs", prefix),
@@ -236,6 +245,8 @@ print(f"files left: run dir {run_dir_left or 'none'}, /dev/shm {shm_left or 'non
 bad = [k for k, n, d, rc, _, ck in rows if d < ck] + [k for k, n, d, rc, _, _ in rows if k.startswith("kill") and rc < n]
 if not landed_ok:
     bad.append("landing lost")
+if sim.get("standin_failsafes", 0):
+    bad.append("autopilot failsafe")
 if run_dir_left or shm_left or r.get("leftover_files"):
     bad.append("files left behind")
 if bad:
