@@ -46,7 +46,7 @@ while True:
         break
     events.append((round(t, 2), rng.choice(kinds)))
 dropouts = [[t, 0.2] for t, k in events if k == "mocap"]  # [start_s, duration_s]
-log = open(f"{out}/up.log", "w")
+log = open(f"{out}/up.log", "w", buffering=1)  # line-buffered: a killed soak keeps its log
 cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller,bridge",
        "--set", f"controller.hover_before_s={duration}",
        "--set", f"sim.sensors.mocap_dropouts_s={json.dumps(dropouts)}",

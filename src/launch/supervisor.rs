@@ -185,6 +185,11 @@ impl Supervisor {
     pub(super) fn restart_pending(&mut self) -> bool {
         while let Some(i) = self.pending_restart.pop() {
             let detected = Instant::now();
+            // The restart is on the vehicle's clock (the controller holds its last
+            // command for HOLD_ON_STALE, PX4 waits COM_OF_LOSS_T): run it, and the new
+            // process's start-up until it sets its own priority, above the machine's
+            // ordinary work. The child inherits the spawning thread's policy.
+            let _boost = (!rt_off()).then(|| FifoBoost::raise(RESTART_PRIORITY));
             let _ = cleanup_stale(&self.prefix);
             let old = &self.procs[i];
             let (name, bin, summary_path) = (old.name, old.bin.clone(), old.summary_path.clone());
@@ -406,6 +411,50 @@ pub(super) fn spawn(
         seen_alive: Instant::now(),
         stop_sent: false,
     })
+}
+
+/// SCHED_FIFO priority of a restart (the supervisor thread and the process it starts,
+/// until that process applies its own setting): below every loop (bridge 60,
+/// controller 80), above the normal scheduler. A cold start under a load average of
+/// 12 took up to ~150 ms on the normal scheduler, past the controller's hold.
+const RESTART_PRIORITY: i32 = 50;
+
+/// Raises the calling thread to SCHED_FIFO for its lifetime, then restores its policy.
+/// Refused without the privilege (ordinary users): then nothing changes.
+struct FifoBoost {
+    saved: Option<(libc::c_int, libc::sched_param)>,
+}
+
+impl FifoBoost {
+    fn raise(priority: i32) -> FifoBoost {
+        // SAFETY: sched_getscheduler/getparam/setscheduler on the calling thread (pid 0)
+        // with a valid, initialised sched_param.
+        unsafe {
+            let policy = libc::sched_getscheduler(0);
+            let mut old = libc::sched_param { sched_priority: 0 };
+            if policy < 0 || libc::sched_getparam(0, &mut old) != 0 {
+                return FifoBoost { saved: None };
+            }
+            let p = libc::sched_param {
+                sched_priority: priority,
+            };
+            if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
+                return FifoBoost { saved: None };
+            }
+            FifoBoost {
+                saved: Some((policy, old)),
+            }
+        }
+    }
+}
+
+impl Drop for FifoBoost {
+    fn drop(&mut self) {
+        if let Some((policy, old)) = self.saved {
+            // SAFETY: restores the policy read in `raise` on the same thread.
+            unsafe { libc::sched_setscheduler(0, policy, &old) };
+        }
+    }
 }
 
 /// A thread sending each line of a child's stdout to the supervisor.
