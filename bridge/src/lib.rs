@@ -10,10 +10,12 @@
 //!   watchdog, heartbeat, TIMESYNC, mocap forwarding).
 //! - [`standin`]: the stand-in's pure state machine (PX4 modes, arming, offboard-loss
 //!   failsafe, HIGHRES_IMU, TIMESYNC responder).
+//! - [`budget`]: what the configured rates put on a serial link, against its baud.
 //! - [`transport`]: the only IO: UDP and serial by mavlink-style address strings.
 //!
 //! Everything but [`transport`] takes time (ns, any monotonic clock) as an argument.
 
+pub mod budget;
 pub mod codec;
 pub mod dds;
 pub mod link;

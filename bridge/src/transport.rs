@@ -225,20 +225,33 @@ impl Transport {
     /// Writes queued bytes as far as the port takes them (never blocks).
     pub fn flush(&mut self) -> io::Result<()> {
         if let Kind::Serial { file, pending } = &mut self.kind {
-            while !pending.is_empty() {
-                let (a, _) = pending.as_slices();
-                match file.write(a) {
-                    Ok(0) => break,
-                    Ok(n) => {
-                        pending.drain(..n);
-                    }
-                    Err(e) if e.kind() == ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                    Err(e) => return Err(e),
-                }
-            }
+            serial::write_queued(file, pending)?;
         }
         Ok(())
+    }
+
+    /// Writes the queue out, waiting for the port at most `timeout` in all (at exit,
+    /// so that the last frame is not left half on the wire). True when it is empty.
+    pub fn drain(&mut self, timeout: Duration) -> io::Result<bool> {
+        let by = std::time::Instant::now() + timeout;
+        while self.wants_write() {
+            let left = by.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return Ok(false);
+            }
+            self.wait_writable(left.min(Duration::from_millis(10)))?;
+            self.flush()?;
+        }
+        Ok(true)
+    }
+
+    /// A second descriptor of a stream link's port (same open file), to sleep on with
+    /// poll(2) for POLLIN; None for UDP.
+    pub fn try_clone_stream(&self) -> Option<io::Result<std::fs::File>> {
+        match &self.kind {
+            Kind::Serial { file, .. } => Some(file.try_clone()),
+            Kind::Udp { .. } => None,
+        }
     }
 
     /// Waits until the port can take bytes or `timeout` passed; true when writable.
@@ -294,6 +307,10 @@ impl Transport {
                 }
             },
             Kind::Serial { file, pending } => {
+                // Older bytes first: what the port takes of the queue now.
+                if !pending.is_empty() {
+                    serial::write_queued(file, pending)?;
+                }
                 if pending.is_empty() {
                     let mut written = 0;
                     while written < bytes.len() {
@@ -375,10 +392,16 @@ impl Transport {
     }
 }
 
+/// True when bytes wait on a stream descriptor (a serial port), without waiting.
+pub fn stream_readable(f: &std::fs::File) -> bool {
+    serial::wait(f, libc::POLLIN, Duration::ZERO).unwrap_or(false)
+}
+
 /// Raw serial port setup with termios (Linux/Unix).
 mod serial {
+    use std::collections::VecDeque;
     use std::fs::{File, OpenOptions};
-    use std::io;
+    use std::io::{self, Write as _};
     use std::os::fd::AsRawFd;
     use std::os::unix::fs::OpenOptionsExt;
     use std::time::Duration;
@@ -436,6 +459,23 @@ mod serial {
             }
         }
         Ok(file)
+    }
+
+    /// Writes `pending` from its front as far as `f` takes it now.
+    pub fn write_queued(f: &mut File, pending: &mut VecDeque<u8>) -> io::Result<()> {
+        while !pending.is_empty() {
+            let (a, _) = pending.as_slices();
+            match f.write(a) {
+                Ok(0) => break,
+                Ok(n) => {
+                    pending.drain(..n);
+                }
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
     }
 
     /// Waits until `f` is ready for `events` (POLLIN / POLLOUT) or `timeout` passed.
@@ -507,5 +547,86 @@ mod tests {
             .unwrap();
         assert_eq!(&buf[..n], b"back");
         assert_eq!(client.recv(&mut buf, None).unwrap(), None);
+    }
+
+    /// A raw non-blocking pty pair: (master, slave).
+    fn pty() -> (std::fs::File, std::fs::File) {
+        use std::os::fd::FromRawFd;
+        let (mut m, mut s) = (0, 0);
+        // SAFETY: openpty fills the two descriptors; null name/termios/winsize are
+        // allowed; tio is fully written by tcgetattr before use.
+        unsafe {
+            let null = std::ptr::null_mut();
+            assert_eq!(
+                libc::openpty(&mut m, &mut s, null, std::ptr::null(), std::ptr::null()),
+                0
+            );
+            for fd in [m, s] {
+                let mut tio: libc::termios = std::mem::zeroed();
+                assert_eq!(libc::tcgetattr(fd, &mut tio), 0);
+                libc::cfmakeraw(&mut tio);
+                assert_eq!(libc::tcsetattr(fd, libc::TCSANOW, &tio), 0);
+                let fl = libc::fcntl(fd, libc::F_GETFL);
+                libc::fcntl(fd, libc::F_SETFL, fl | libc::O_NONBLOCK);
+            }
+            (std::fs::File::from_raw_fd(m), std::fs::File::from_raw_fd(s))
+        }
+    }
+
+    #[test]
+    fn a_full_serial_port_queues_whole_frames_and_writes_them_in_order_later() {
+        let (master, mut slave) = pty();
+        let mut tx = Transport::from_stream(master);
+        // 61-byte "frames" numbered in their bytes, until the pty refuses part of one.
+        let frame = |i: u32| -> Vec<u8> { (0..61).map(|k| (i * 7 + k) as u8).collect() };
+        let mut sent = 0u32;
+        while tx.write_stats().partial_writes == 0 {
+            assert!(tx.send(&frame(sent)).unwrap());
+            sent += 1;
+            assert!(sent < 100_000, "the pty never filled");
+        }
+        assert!(tx.wants_write());
+        // Queue whole frames until full; a frame that does not fit is refused whole.
+        loop {
+            if !tx.send(&frame(sent)).unwrap() {
+                break;
+            }
+            sent += 1;
+        }
+        let w = tx.write_stats();
+        assert_eq!(w.frames_dropped_queue_full, 1);
+        assert!(tx.queued_bytes() <= SERIAL_QUEUE_BYTES);
+        // Room on the port: the next send writes the queue first (no flush needed).
+        let mut got = Vec::new();
+        let mut buf = [0u8; 4096];
+        let n = slave.read(&mut buf).unwrap();
+        got.extend_from_slice(&buf[..n]);
+        let queued = tx.queued_bytes();
+        assert!(tx.send(&frame(sent)).unwrap());
+        sent += 1;
+        assert!(
+            tx.queued_bytes() < queued,
+            "the queue was not written by send"
+        );
+        // Read everything while the queue drains.
+        let by = std::time::Instant::now() + Duration::from_secs(10);
+        while std::time::Instant::now() < by {
+            match slave.read(&mut buf) {
+                Ok(n) if n > 0 => got.extend_from_slice(&buf[..n]),
+                _ => {
+                    if !tx.wants_write() && got.len() >= 61 * sent as usize {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+            if tx.wants_write() {
+                tx.flush().unwrap();
+            }
+        }
+        let want: Vec<u8> = (0..sent).flat_map(frame).collect();
+        assert_eq!(got.len(), want.len());
+        assert!(got == want, "bytes out of order or lost");
+        assert!(tx.drain(Duration::from_millis(10)).unwrap());
     }
 }

@@ -214,21 +214,28 @@ fn pty(baud: libc::speed_t) -> (std::fs::File, std::fs::File, String) {
 /// 921600 baud 8N1 carries 92 160 bytes/s.
 const BYTES_PER_S_921600: f64 = 92_160.0;
 
-#[test]
-// Known open bug, kept visible: under heavy load one run counted 297 of the 300 noise
-// bytes as skipped and 63 malformed candidates (all 3000 frames still decoded once).
-// Not yet understood; run by hand with `--ignored` until it is fixed.
-#[ignore = "flaky under load: noise-byte accounting off by 3 once (open bug)"]
-fn serial_frames_cut_at_arbitrary_points_over_a_pty_at_921600_decode_exactly_once() {
+/// What one run over the pty gave.
+struct PtyRun {
+    frames: usize,
+    stats: codec::DecodeStats,
+    reads: usize,
+}
+
+/// 3000 frames of the autopilot's traffic (IMU, heartbeats, ACKs, STATUSTEXT) written
+/// to a pty master at the byte rate of 921600 baud in chunks cut at arbitrary points,
+/// read by the bridge's serial transport from the slave (opened by its path like a
+/// real port) and stream-decoded. With `dirty`, line noise between some frames and
+/// frames with a flipped bit. Reads until every byte written arrived (not just the
+/// last frame: trailing noise is counted too).
+fn over_pty_at_921600(dirty: bool, seed: u64) -> (PtyRun, usize, usize, usize) {
     let (mut master, _slave_keep, path) = pty(libc::B921600);
-    // The bridge's side opens the slave by its path like a real port.
     let mut rx = Transport::open(&format!("serial:{path}:921600")).unwrap();
     assert!(rx.is_stream());
-    // 3000 frames of the autopilot's traffic (IMU, heartbeats, ACKs, STATUSTEXT).
     let mut enc = Encoder::new(1, 1);
     let mut bytes = Vec::new();
     let mut f = [0u8; MAX_FRAME_LEN];
     let n_frames = 3000;
+    let (mut noise, mut corrupted, mut corrupted_bytes) = (0, 0, 0);
     for i in 0..n_frames {
         let msg = match i % 10 {
             0 => codec::heartbeat_px4(Px4Mode::Offboard, true, MavState::MAV_STATE_ACTIVE),
@@ -246,14 +253,33 @@ fn serial_frames_cut_at_arbitrary_points_over_a_pty_at_921600_decode_exactly_onc
         };
         let n = enc.encode(&msg, 0, &mut f).unwrap();
         bytes.extend_from_slice(&f[..n]);
-        // Line noise between some frames, to be skipped and counted.
+        if !dirty {
+            continue;
+        }
+        // Line noise between some frames (no 0xFD in it), to be skipped and counted.
         if i % 50 == 49 {
             bytes.extend_from_slice(&[0x00, 0x55, 0xaa, 0x13, 0x37]);
+            noise += 5;
         }
+        // A frame with one payload bit flipped (its CRC fails), dropped and counted.
+        // Only frames whose sole 0xFD is the marker, so that no other candidate
+        // starts inside it whatever the read boundaries.
+        if i % 100 == 7 {
+            let mut bad = f[..n].to_vec();
+            bad[12] ^= 0x10;
+            if bad[1..].iter().all(|&b| b != 0xfd) {
+                bytes.extend_from_slice(&bad);
+                corrupted += 1;
+                corrupted_bytes += bad.len();
+            }
+        }
+    }
+    if dirty {
+        assert!(corrupted >= 20, "{corrupted} corrupted frames");
     }
     let total = bytes.len();
     let writer = std::thread::spawn(move || {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(921_600);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let start = Instant::now();
         let mut sent = 0usize;
         while sent < total {
@@ -278,35 +304,69 @@ fn serial_frames_cut_at_arbitrary_points_over_a_pty_at_921600_decode_exactly_onc
         master
     });
     let mut dec = StreamDecoder::default();
-    let mut got = 0usize;
-    let mut reads = 0usize;
+    let (mut got, mut reads, mut received) = (0usize, 0usize, 0usize);
     let mut buf = [0u8; 4096];
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while got < n_frames && Instant::now() < deadline {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while received < total && Instant::now() < deadline {
         if let Some(k) = rx.recv(&mut buf, Some(Duration::from_millis(20))).unwrap() {
             reads += 1;
+            received += k;
             got += dec.push(&buf[..k], |_| {});
         }
     }
     let _master = writer.join().unwrap();
-    let st = *dec.stats();
+    assert_eq!(received, total, "every byte written arrived");
+    let stats = *dec.stats();
     eprintln!(
-        "{got} of {n_frames} frames ({total} bytes) over {reads} reads at 921600 baud; \
-         truncated {}, malformed {}",
-        st.truncated,
-        st.malformed()
+        "{got} of {n_frames} frames ({total} bytes, {noise} noise bytes, {corrupted} corrupted frames) \
+         over {reads} reads at 921600 baud: {stats:?}"
     );
-    assert_eq!(got, n_frames);
-    assert_eq!(st.frames_ok as usize, n_frames);
+    (
+        PtyRun {
+            frames: got,
+            stats,
+            reads,
+        },
+        noise,
+        corrupted,
+        corrupted_bytes,
+    )
+}
+
+#[test]
+fn serial_frames_cut_at_arbitrary_points_over_a_pty_at_921600_decode_exactly_once() {
+    let (run, noise, corrupted, corrupted_bytes) = over_pty_at_921600(true, 921_600);
+    let st = run.stats;
+    assert_eq!(run.frames, 3000);
+    assert_eq!(st.frames_ok, 3000);
     assert_eq!(st.truncated, 0);
-    // Every noise byte skipped; a run cut by a read boundary counts as two runs.
-    assert_eq!(st.bytes_skipped as usize, 5 * (n_frames / 50));
+    // Every noise byte and every byte of a corrupted frame skipped.
+    assert_eq!(st.bytes_skipped as usize, noise + corrupted_bytes);
+    // Each corrupted frame counted once as a bad CRC; each noise run once, or twice
+    // when a read boundary cuts it.
+    assert_eq!(st.bad_crc as usize, corrupted);
     let runs = st.bad_magic as usize;
+    assert!((noise / 5..=2 * (noise / 5)).contains(&runs), "{runs} runs");
+    assert_eq!(st.malformed(), st.bad_crc + st.bad_magic, "{st:?}");
     assert!(
-        (n_frames / 50..=2 * (n_frames / 50)).contains(&runs),
-        "{runs} runs"
+        run.reads > 100,
+        "the reads really cut frames ({})",
+        run.reads
     );
-    assert!(reads > 100, "the reads really cut frames ({reads})");
+}
+
+#[test]
+fn clean_serial_input_over_a_pty_at_921600_drops_nothing() {
+    let (run, ..) = over_pty_at_921600(false, 9_216);
+    assert_eq!(run.frames, 3000);
+    assert_eq!(run.stats.frames_ok, 3000);
+    assert_eq!(run.stats.malformed(), 0, "{:?}", run.stats);
+    assert_eq!(run.stats.bytes_skipped, 0);
+    assert!(
+        run.reads > 100,
+        "the reads really cut frames ({})",
+        run.reads
+    );
 }
 
 fn python() -> String {

@@ -14,7 +14,9 @@ use clap::Parser;
 use incline::config::Config;
 use incline::nodes::bridge::{run_bridge, BridgeOptions};
 use incline::nodes::bridge_dds::run_dds_bridge;
+use incline_bridge::budget::LinkBudget;
 use incline_bridge::link::AutopilotProtocol;
+use incline_bridge::transport::Address;
 use incline_runtime::msg::topics;
 use incline_runtime::rt::{self, RtConfig};
 
@@ -107,6 +109,7 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         }
         return run_dds(args, cfg, &opts);
     }
+    warn_serial_budget(cfg);
     let report = run_bridge(&args.prefix, &cfg.bridge, &opts, &rt::termination_requested)
         .context("bridge")?;
     eprintln!(
@@ -122,6 +125,19 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// On a serial link: the byte budget of the configured rates (mocap poses at
+/// `sim.sensors.mocap_rate_hz`, the mocap rate of the run), and a warning for each
+/// direction that does not fit (`incline_bridge::budget`).
+fn warn_serial_budget(cfg: &Config) {
+    if let Ok(Address::Serial { baud, .. }) = Address::parse(&cfg.bridge.autopilot_url) {
+        let b = LinkBudget::new(&cfg.bridge, baud, cfg.sim.sensors.mocap_rate_hz);
+        eprintln!("incline-bridge: {}", b.summary());
+        for p in b.problems() {
+            eprintln!("incline-bridge: warning: {p}");
+        }
+    }
 }
 
 /// `bridge.autopilot = "px4-dds"`: the uXRCE-DDS bridge (PX4 ≥ 1.15).

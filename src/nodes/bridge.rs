@@ -106,6 +106,13 @@ pub struct BridgeIoCounters {
     /// started), and those for another process (`abort`) or unknown.
     pub operator_commands: u64,
     pub operator_commands_not_ours: u64,
+    /// Serial links: writes the port took only in part (the rest was queued, never
+    /// half a frame lost), whole frames dropped because the queue was full, the
+    /// largest queue, and bytes still queued when the bridge exited.
+    pub serial_partial_writes: u64,
+    pub serial_frames_dropped_queue_full: u64,
+    pub serial_max_queued_bytes: u64,
+    pub serial_bytes_unsent_at_exit: u64,
 }
 
 /// What the bridge process writes to `--timing-out` at exit.
@@ -219,7 +226,12 @@ pub fn run_bridge(
     while !stop() {
         // 1. Sleep until a command, a mocap pose or a datagram arrives, or the timeout.
         let fresh = last_command_ns.is_some() && !bridge.commands_stale();
-        let timeout = if fresh { ACTIVE_WAIT } else { IDLE_WAIT };
+        // Bytes queued for a serial port: back soon to write them.
+        let timeout = if fresh || link.wants_write() {
+            ACTIVE_WAIT
+        } else {
+            IDLE_WAIT
+        };
         match &mut wake {
             Some(w) => ipc::wait_any(&mut [&mut commands, &mut mocap, w], timeout)?,
             None => ipc::wait_any(&mut [&mut commands, &mut mocap], ACTIVE_WAIT)?,
@@ -381,6 +393,15 @@ pub fn run_bridge(
         }
     }
 
+    // A serial port gets what is queued (whole frames) before the port closes.
+    if link.is_stream() {
+        let _ = link.drain(Duration::from_millis(200));
+        let w = link.write_stats();
+        io.serial_partial_writes = w.partial_writes;
+        io.serial_frames_dropped_queue_full = w.frames_dropped_queue_full;
+        io.serial_max_queued_bytes = w.max_queued_bytes;
+        io.serial_bytes_unsent_at_exit = link.queued_bytes() as u64;
+    }
     let stats = bridge.stats();
     Ok(BridgeReport {
         process: "bridge",

@@ -9,7 +9,7 @@ use std::os::fd::AsRawFd;
 use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use incline_bridge::transport::{Address, Transport, TransportError};
+use incline_bridge::transport::{self, Address, Transport, TransportError};
 use incline_runtime::ipc::{IpcError, Wakeable};
 use incline_runtime::rt::monotonic_ns;
 
@@ -40,23 +40,37 @@ pub fn unix_minus_monotonic_ns() -> u64 {
     unix.saturating_sub(monotonic_ns())
 }
 
-/// A UDP socket's descriptor for `ipc::wait_any` (a clone of the transport's socket:
-/// same open file, so readiness is the transport's).
+/// A link's descriptor for `ipc::wait_any`: a clone of the transport's UDP socket,
+/// or a second descriptor of its serial port (same open file, so readiness is the
+/// transport's).
 #[derive(Debug)]
-pub(crate) struct SocketWake(UdpSocket);
+pub(crate) enum SocketWake {
+    Udp(UdpSocket),
+    Stream(std::fs::File),
+}
 
 impl Wakeable for SocketWake {
     fn event_fd(&self) -> i32 {
-        self.0.as_raw_fd()
+        match self {
+            SocketWake::Udp(s) => s.as_raw_fd(),
+            SocketWake::Stream(f) => f.as_raw_fd(),
+        }
     }
-    /// Reports whether a datagram waits (the caller drains the transport itself).
+    /// Reports whether a datagram (or serial bytes) wait; the caller drains the
+    /// transport itself.
     fn on_wake(&mut self) -> Result<usize, IpcError> {
-        let mut b = [0u8; 1];
-        Ok(usize::from(self.0.peek_from(&mut b).is_ok()))
+        match self {
+            SocketWake::Udp(s) => {
+                let mut b = [0u8; 1];
+                Ok(usize::from(s.peek_from(&mut b).is_ok()))
+            }
+            SocketWake::Stream(f) => Ok(usize::from(transport::stream_readable(f))),
+        }
     }
 }
 
-/// Opens `url` like [`Transport::open`], keeping a clone of a UDP socket to sleep on.
+/// Opens `url` like [`Transport::open`], keeping a second descriptor of the link to
+/// sleep on (a UDP socket's clone, a serial port's duplicate).
 pub(crate) fn open_socket(url: &str) -> Result<(Transport, Option<SocketWake>), TransportError> {
     let (socket, peer) = match Address::parse(url)? {
         Address::UdpOut(peer) => {
@@ -68,12 +82,19 @@ pub(crate) fn open_socket(url: &str) -> Result<(Transport, Option<SocketWake>), 
             (UdpSocket::bind(local)?, Some(peer))
         }
         Address::UdpIn(addr) => (UdpSocket::bind(addr)?, None),
-        Address::Serial { .. } => return Ok((Transport::open(url)?, None)),
+        Address::Serial { .. } => {
+            let t = Transport::open(url)?;
+            let wake = t.try_clone_stream().transpose()?.map(SocketWake::Stream);
+            return Ok((t, wake));
+        }
     };
     let wake = socket.try_clone()?;
     // Shared with the transport (one open file): receives never block.
     wake.set_nonblocking(true)?;
-    Ok((Transport::from_udp(socket, peer), Some(SocketWake(wake))))
+    Ok((
+        Transport::from_udp(socket, peer),
+        Some(SocketWake::Udp(wake)),
+    ))
 }
 
 pub(crate) fn write_atomically(path: &Path, contents: &str) -> Result<(), SocketError> {

@@ -179,7 +179,7 @@ impl StandInSocket {
     }
 
     /// Sleeps until a datagram waits or `timeout` passes (ms resolution); true when
-    /// one waits. Serial links return false at once.
+    /// one waits (serial links: bytes wait).
     pub fn wait_readable(&mut self, timeout: Duration) -> bool {
         match &mut self.wake {
             Some(w) => ipc::wait_any(&mut [w], timeout).is_ok_and(|bits| bits != 0),
