@@ -25,7 +25,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{read_json, report_path, watchdog};
+use common::{assert_touchdown_within_issue_2_bounds, read_json, report_path, watchdog};
 use serde_json::Value;
 
 /// 921600 baud, 8N1: 10 bits a byte.
@@ -283,11 +283,6 @@ impl Drop for Proc {
     }
 }
 
-fn f(v: &Value, k: &str) -> f64 {
-    v[k].as_f64()
-        .unwrap_or_else(|| panic!("{k} missing in {v}"))
-}
-
 fn u(v: &Value, k: &str) -> u64 {
     v[k].as_u64()
         .unwrap_or_else(|| panic!("{k} missing in {v}"))
@@ -399,9 +394,7 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
     assert_eq!(o["landed"], true, "{o}");
     let td = &o["touchdown"];
     eprintln!("touchdown over the pty: {td}");
-    assert!(f(td, "position_error_m") < 0.01, "{td}");
-    assert!(f(td, "attitude_error_deg") < 1.0, "{td}");
-    assert!(f(td, "speed_mps") < 0.05, "{td}");
+    assert_touchdown_within_issue_2_bounds(td);
     let c = &e["counters"];
     assert_eq!(c["standin_imu_interval_us"], 2000, "{e}");
     // The stand-in read the bridge's stream whole: nothing malformed.
@@ -435,6 +428,4 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
     );
     // The line rate held: neither direction above 921600 baud's bytes/s.
     assert!(rs.to_autopilot_bytes as f64 / rs.elapsed_s <= LINE_BYTES_PER_S);
-    let _ = std::fs::remove_file(&emu_report);
-    let _ = std::fs::remove_file(&fly_report);
 }
