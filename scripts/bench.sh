@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release --quiet --bins --example step_cost
+cargo build --release --quiet -p incline-estimator --example estimator_cost
 bin=target/release/incline
 out=$(mktemp -d)
 
@@ -25,6 +26,24 @@ c, p = int(sys.argv[1]), int(sys.argv[2])
 s = json.load(open(sys.argv[3]))
 print(f"controller step: {c / s['controller_steps']:.0f} instructions/step")
 print(f"physics step:    {p / s['physics_steps']:.0f} instructions/step")
+PY
+  # The estimator as a landing drives it: 500 Hz IMU with estimate() after each, 120 Hz
+  # mocap released 5 ms after capture (docs/design.md §5).
+  est=target/release/examples/estimator_cost
+  "$est" 5000 stream --no-timing | tail -1 > "$out/est.json"
+  ecount() {
+    valgrind --tool=callgrind --callgrind-out-file="$out/cg" --toggle-collect="$1" \
+      "$est" 5000 stream --no-timing 2>&1 | sed -n 's/.*Collected : \([0-9]*\).*/\1/p'
+  }
+  ei=$(ecount 'estimator_cost::imu_once')
+  em=$(ecount 'estimator_cost::mocap_once')
+  ee=$(ecount 'estimator_cost::estimate_once')
+  python3 - "$ei" "$em" "$ee" "$out/est.json" <<'PY'
+import json, sys
+i, m, e = (int(x) for x in sys.argv[1:4])
+s = json.load(open(sys.argv[4]))
+print(f"estimator:       {i / s['imu_samples']:.0f} instructions per IMU sample (on_imu) + "
+      f"{e / s['estimates']:.0f} (estimate), {m / s['mocap_frames']:.0f} per mocap frame (on_mocap)")
 PY
 else
   echo "valgrind not installed: no instruction counts"
