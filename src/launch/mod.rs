@@ -58,8 +58,15 @@ pub const PROCESSES: [(&str, &str); 3] = [
 ];
 /// The MAVLink bridge (fourth process on the MAVLink path): (name, binary).
 pub const BRIDGE: (&str, &str) = ("bridge", "incline-bridge");
-const BRIDGE_PRIORITY: u8 = 60;
-const BRIDGE_CPU: usize = 1;
+/// The chain IMU → estimator → controller → bridge shares one CPU with the sim, each
+/// hop above the one before (sim 70 < estimator 75 < controller 80 < bridge 85): every
+/// publish preempts its publisher on the same CPU instead of waking another vCPU.
+/// Measured by `incline bench --duration 5` at load average 11 (two other CPUs'
+/// worth of compiles): IMU → motor frame p50 188 → 88 µs against controller and bridge
+/// on CPU 1 with the bridge at 60 (estimate → controller 48 → 16 µs, command → UDP
+/// 65 → 40 µs).
+const BRIDGE_PRIORITY: u8 = 85;
+const BRIDGE_CPU: usize = 0;
 /// The stand-in not armed in OFFBOARD this long after everything was ready: failure.
 const ARM_TIMEOUT: Duration = Duration::from_secs(15);
 /// A process that has not printed `ready` by then is a failure.
@@ -72,7 +79,7 @@ const POLL: Duration = Duration::from_millis(5);
 const RESTART_READY_TIMEOUT: Duration = Duration::from_secs(10);
 /// The controller's real-time setting (its process defaults), used for the baseline.
 const CONTROLLER_PRIORITY: u8 = 80;
-const CONTROLLER_CPU: usize = 1;
+const CONTROLLER_CPU: usize = 0;
 const SPIN_US: u32 = 50;
 
 /// What `incline up` was asked to do.

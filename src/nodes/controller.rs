@@ -585,7 +585,8 @@ impl ControllerNode {
 /// The `incline-controller` main.
 pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let mut life = Lifecycle::begin(&args)?;
-    let rt = life.go_realtime(&args, "controller", 80, Some(1))?;
+    // On the sim's and estimator's CPU, above them (see launch::BRIDGE_CPU).
+    let rt = life.go_realtime(&args, "controller", 80, Some(0))?;
     let cfg: Config = life.cfg.clone();
     let control = &life.commands;
     let mut node = ControllerNode::with_resume(&rt.ctx, &cfg, args.scenario, 0, args.resume)?;
