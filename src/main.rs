@@ -186,6 +186,8 @@ enum Command {
         /// all passed this many seconds after every process was ready.
         #[arg(long, default_value_t = incline::launch::fly::PREARM_TIMEOUT_S)]
         prearm_timeout: f64,
+        #[command(flatten)]
+        live: incline::live::LiveArgs,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -312,6 +314,7 @@ fn main() -> ExitCode {
             mission,
             run,
             prearm_timeout,
+            live,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::fly::FlyOptions {
                 mission,
@@ -322,6 +325,7 @@ fn main() -> ExitCode {
                 restart: run.restart,
                 prearm_timeout_s: prearm_timeout,
                 controller_trigger: Some(run.controller_trigger),
+                live: live.live,
             };
             incline::launch::fly::main(&c, &opts)
         }),

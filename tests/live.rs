@@ -451,6 +451,97 @@ fn sim_live_runs_at_real_time_pace_and_serves_every_channel() {
     assert!(recv_span > 0.5 * sim_s, "received over {recv_span} s");
 }
 
+/// `incline fly --live` beside `incline emulate` (two commands, free ports): the
+/// flight's channels at their rates, and the 3D scene drawn from the estimate (a
+/// vehicle has no ground truth): the last `/tf` is the last `/estimate`.
+#[test]
+fn fly_live_serves_the_flight_and_draws_the_scene_from_the_estimate() {
+    let _one = serial();
+    let _watchdog = watchdog("incline fly --live", 300);
+    let d = dir();
+    let port = || {
+        std::net::UdpSocket::bind("127.0.0.1:0")
+            .and_then(|u| u.local_addr())
+            .unwrap()
+            .port()
+    };
+    let (ap, mocap) = (port(), port());
+    let (emu_report, fly_report, client_out) = (
+        d.join("emu.json"),
+        d.join("fly.json"),
+        d.join("fly-client.json"),
+    );
+    // The emulator's output goes straight to the test's (nothing reads it here).
+    let mut emu = Command::new(env!("CARGO_BIN_EXE_incline"))
+        .args([
+            "emulate",
+            "--scenario",
+            "landing",
+            "--exit-when-done",
+            "--report",
+            s(&emu_report),
+            "--set",
+            &format!("emulate.autopilot_url=udpin:127.0.0.1:{ap}"),
+            "--set",
+            &format!("emulate.mocap_url=natnet://127.0.0.1:{mocap}"),
+        ])
+        .spawn()
+        .expect("start incline emulate");
+    let mut fly = Run::start(&[
+        "fly",
+        "--mission",
+        "landing",
+        "--report",
+        s(&fly_report),
+        "--set",
+        &format!("bridge.autopilot_url=udpout:127.0.0.1:{ap}"),
+        "--set",
+        &format!("mocap.source=natnet://127.0.0.1:{mocap}"),
+        "--live",
+        "127.0.0.1:0",
+    ]);
+    let url = fly.live_url();
+    let c = client(&url, 180.0, &client_out);
+    assert_eq!(fly.finish(), 0, "incline fly --live failed");
+    let emu_code = emu.wait().unwrap().code();
+    assert_eq!(emu_code, Some(0), "incline emulate did not reach its end");
+    let got = finish_client(c, &client_out);
+    assert_eq!(got["closed_by_server"], true);
+    let r = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    assert_rates(
+        &got,
+        &[
+            ("/estimate", Some(500.0)),
+            ("/motor_command", Some(500.0)),
+            ("/control", Some(500.0)),
+            ("/imu", Some(500.0)),
+            ("/controller_status", Some(500.0)),
+            ("/mocap", Some(120.0)),
+            ("/tf", Some(50.0)),
+            ("/scene/vehicle_pose", Some(50.0)),
+            ("/scene/tether", Some(50.0)),
+            ("/scene/slope", Some(1.0)),
+            ("/scene/vehicle", Some(1.0)),
+            ("/phase/log", None),
+        ],
+    );
+    // No truth on a vehicle: nothing on its channels, the scene follows the estimate.
+    let chans = &got["channels"];
+    assert_eq!(chans["/truth"]["count"].as_u64().unwrap_or(0), 0);
+    let est = &chans["/estimate"]["last"]["pos_world_m"];
+    let tf = &chans["/tf"]["last"]["translation"];
+    for (i, k) in ["x", "y", "z"].iter().enumerate() {
+        let (a, b) = (tf[k].as_f64().unwrap_or(f64::NAN), est[i].as_f64().unwrap());
+        assert!((a - b).abs() < 0.01, "/tf {tf} vs /estimate {est}");
+    }
+    let tether = &chans["/scene/tether"]["last"]["entities"][0];
+    assert!(tether["texts"][0]["text"].as_str().unwrap().ends_with(" N"));
+    let l = &r["live"];
+    println!("fly live report: {l}");
+    assert!(l["logged"].as_u64() > Some(10_000), "{l}");
+}
+
 #[test]
 fn bad_live_addresses_fail_with_a_clear_error_before_anything_runs() {
     let _one = serial();

@@ -68,6 +68,8 @@ pub struct FlyOptions {
     pub prearm_timeout_s: f64,
     /// What runs the controller's steps (`None`: [`ControllerTrigger::default`]).
     pub controller_trigger: Option<ControllerTrigger>,
+    /// `--live`: serve the flight to Foxglove over WebSocket on this address.
+    pub live: Option<String>,
 }
 
 /// The mission's progress from the controller's phases (mission time = launcher's
@@ -223,6 +225,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let private = PrivateRun::create(FLY_TAG)?;
     let prefix = private.prefix.clone();
     let run_dir = private.dir.path().to_path_buf();
+    let (live_server, live_sink) = start_live(opts.live.as_deref(), cfg, "incline fly")?;
     let config_path = run_dir.join("config.toml");
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
     // Never bridge.auto_reengage on a vehicle (it would take the motors back).
@@ -351,9 +354,16 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     }
 
     // Run.
-    let recorder = if end.is_none() && opts.record.is_some() {
-        Some(spawn_recorder(&prefix, opts.record.as_deref(), None, cfg)?)
+    let recorder = if end.is_none() && (opts.record.is_some() || live_sink.is_some()) {
+        Some(spawn_recorder(
+            &prefix,
+            opts.record.as_deref(),
+            live_sink,
+            cfg,
+            true,
+        )?)
     } else {
+        drop(live_sink);
         None
     };
     let mut watch = MissionWatch::new(cfg, scenario);
@@ -411,7 +421,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         record: opts.record.clone(),
         motor_path: Some(MotorPath::Mavlink),
         restart: None,
-        live: None,
+        live: opts.live.clone(),
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
         controller_trigger: Some(trigger),
     };
@@ -424,7 +434,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         base,
         cfg,
         wall,
-        || None,
+        move || live_server.map(|(server, addr)| crate::live::stop(server, &addr)),
     )?;
     // No referee here: success is the mission's own (goal phase reached, no abort,
     // no unrecovered failure); the truth figures stay empty.

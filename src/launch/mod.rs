@@ -246,23 +246,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
     let prefix = private.prefix.clone();
     let run_dir = private.dir.path().to_path_buf();
     // The live view first: its channels are advertised before the mission starts.
-    let live = match &opts.live {
-        Some(addr) => {
-            let server = crate::live::start("incline up", addr)?;
-            let sink = crate::live::LiveSink::new(
-                server.clone(),
-                cfg,
-                crate::live::Channels::Up,
-                Some(crate::live::monotonic_to_unix_ns()),
-            )?;
-            Some((server, addr.clone(), sink))
-        }
-        None => None,
-    };
-    let (live_server, live_sink) = match live {
-        Some((server, addr, sink)) => (Some((server, addr)), Some(sink)),
-        None => (None, None),
-    };
+    let (live_server, live_sink) = start_live(opts.live.as_deref(), cfg, "incline up")?;
     let config_path = run_dir.join("config.toml");
     let path = opts.motor_path.unwrap_or_else(motor_path);
     let trigger = opts.controller_trigger.unwrap_or_default();
@@ -344,6 +328,7 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
             opts.record.as_deref(),
             live_sink,
             cfg,
+            false,
         )?)
     } else {
         drop(live_sink);
@@ -400,6 +385,31 @@ pub fn run(cfg: &Config, opts: &UpOptions) -> anyhow::Result<UpReport> {
         // Everything the tap took has reached the live server's queues.
         move || live_server.map(|(server, addr)| crate::live::stop(server, &addr)),
     )
+}
+
+/// The live server for `--live ADDR` (`up`, `fly`) and the sink the passive tap feeds
+/// it through; `(None, None)` without `--live`. A bad or taken address fails here,
+/// before any process starts.
+#[allow(clippy::type_complexity)]
+pub(crate) fn start_live(
+    addr: Option<&str>,
+    cfg: &Config,
+    prog: &str,
+) -> anyhow::Result<(
+    Option<(std::sync::Arc<incline_live::LiveServer>, String)>,
+    Option<crate::live::LiveSink>,
+)> {
+    let Some(addr) = addr else {
+        return Ok((None, None));
+    };
+    let server = crate::live::start(prog, addr)?;
+    let sink = crate::live::LiveSink::new(
+        server.clone(),
+        cfg,
+        crate::live::Channels::Up,
+        Some(crate::live::monotonic_to_unix_ns()),
+    )?;
+    Ok((Some((server, addr.to_string())), Some(sink)))
 }
 
 /// Writes the run's effective config and creates the `--hlog-dir`.
@@ -558,11 +568,14 @@ fn measure_baseline(sup: &mut Supervisor, cfg: &Config, measure: bool) -> (Basel
 }
 
 /// The passive tap behind `--record` (and `--live`).
+/// `scene_from_estimate`: a run with no ground truth (`fly`) draws the scene's vehicle
+/// from the estimate.
 fn spawn_recorder(
     prefix: &str,
     record: Option<&Path>,
     live: Option<crate::live::LiveSink>,
     cfg: &Config,
+    scene_from_estimate: bool,
 ) -> anyhow::Result<crate::recording::tap::RecorderHandle> {
     Ok(crate::recording::tap::spawn_to(
         prefix,
@@ -572,6 +585,7 @@ fn spawn_recorder(
         &crate::recording::tap::RecorderOptions {
             priority: (!rt_off()).then_some(crate::recording::tap::DEFAULT_PRIORITY),
             autopilot_imu_topic: incline_runtime::msg::topics::IMU_AUTOPILOT.name().into(),
+            scene_from_estimate,
         },
     )?)
 }

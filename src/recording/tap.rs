@@ -69,6 +69,9 @@ pub struct RecorderOptions {
     pub priority: Option<u8>,
     /// The topic the bridge publishes the autopilot's IMU on (channel `/autopilot/imu`).
     pub autopilot_imu_topic: String,
+    /// Draw the 3D scene's vehicle and tether from the estimate (`incline fly`: a
+    /// vehicle has no ground truth); otherwise from the truth.
+    pub scene_from_estimate: bool,
 }
 
 impl Default for RecorderOptions {
@@ -76,6 +79,7 @@ impl Default for RecorderOptions {
         Self {
             priority: Some(DEFAULT_PRIORITY),
             autopilot_imu_topic: topics::IMU_AUTOPILOT.name().into(),
+            scene_from_estimate: false,
         }
     }
 }
@@ -263,7 +267,8 @@ pub fn spawn_to(
     cfg: &Config,
     opts: &RecorderOptions,
 ) -> Result<RecorderHandle, RecorderError> {
-    let derive = Derive::new(cfg)?;
+    let mut derive = Derive::new(cfg)?;
+    derive.scene_from_estimate = opts.scene_from_estimate;
     let rec = match path {
         Some(p) => Some(Recorder::create(p)?.with_scene(scene_geometry(cfg)?)?),
         None => None,
@@ -471,6 +476,8 @@ struct Derive {
     estimated_tension_n: Option<f64>,
     /// The outer loop's nominal tension while it flies on the tether.
     nominal_tension_n: Option<f64>,
+    /// The scene's vehicle pose from the estimate instead of the truth.
+    scene_from_estimate: bool,
 }
 
 impl Derive {
@@ -489,6 +496,7 @@ impl Derive {
             phase_at_origin: false,
             estimated_tension_n: None,
             nominal_tension_n: None,
+            scene_from_estimate: false,
         })
     }
 
@@ -530,6 +538,9 @@ impl Derive {
             }
             Sample::Estimate(m) => {
                 rec.record(m.header.sample_time_ns, m)?;
+                if self.scene_from_estimate {
+                    rec.vehicle(m.header.sample_time_ns, &VehiclePose::from(m))?;
+                }
                 self.estimated_tension_n = Some(m.tension_n);
             }
             Sample::Truth(m) => {
