@@ -210,6 +210,14 @@ pub fn run(
     report.phases = outcome.phases;
     crate::report::name_failed_phases(&mut report.phases, ctl.abort_reason());
     report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
+    report.geometry = ctl.geometry_estimate().map(|g| crate::report::Geometry {
+        anchor_error_m: (g.anchor_world_m - truth.anchor_world_m).norm(),
+        prior_anchor_error_m: (g.prior_anchor_world_m - truth.anchor_world_m).norm(),
+        tilt_deg: g.tilt_deg,
+        prior_tilt_deg: g.prior_tilt_deg,
+        true_tilt_deg: cfg.slope.tilt_deg,
+        points: g.points,
+    });
     report.abort_reason = ctl.abort_reason().map(|r| match ctl.last_infeasible() {
         Some(why) if r.contains("infeasible") => format!("{r}: {why}"),
         _ => r.to_string(),

@@ -441,6 +441,17 @@ fn print_report(r: &Report) {
         "  min tension (tethered flight) {:.3} N, max rotor speed {:.1} rad/s, state from {}",
         r.min_tension_n, r.max_rotor_speed_radps, r.estimator.source
     );
+    if let Some(g) = &r.geometry {
+        println!(
+            "  geometry survey ({} points): anchor off by {:.2} mm (believed {:.2} mm), tilt {:.2}° (believed {:.2}°, true {:.2}°)",
+            g.points,
+            g.anchor_error_m * 1e3,
+            g.prior_anchor_error_m * 1e3,
+            g.tilt_deg,
+            g.prior_tilt_deg,
+            g.true_tilt_deg
+        );
+    }
     if let Some(a) = &r.abort_reason {
         println!("  aborted: {a}");
     }

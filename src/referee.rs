@@ -118,6 +118,9 @@ impl Referee {
                     let p = plant.state.pos_world_m;
                     self.motors_off = Some((t_s, p));
                     self.after.thrust_at_cut_n = plant.forces().thrust_n;
+                    self.after.cond5_margin_n =
+                        self.analysis.max_touchdown_thrust_n - plant.forces().thrust_n;
+                    self.after.normal_force_at_cut_n = plant.forces().normal_force_n;
                     self.after.speed_at_cut_mps = plant.state.vel_world_mps.norm();
                     self.after.lateral_offset_at_cut_m = self
                         .analysis
@@ -159,7 +162,6 @@ impl Referee {
                 attitude_error_deg: z_r.dot(&-self.z_s).clamp(-1.0, 1.0).acos().to_degrees(),
                 speed_mps: s.vel_world_mps.norm(),
                 angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
-                thrust_n: f.thrust_n,
                 max_touchdown_thrust_n: self.analysis.max_touchdown_thrust_n,
             });
         }

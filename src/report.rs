@@ -14,8 +14,8 @@ pub struct Touchdown {
     pub attitude_error_deg: f64,
     pub speed_mps: f64,
     pub angular_rate_dps: f64,
-    /// Thrust at first contact and the Cond.5 bound it must respect, N.
-    pub thrust_n: f64,
+    /// The Cond.5 bound of the true model (eq. 15), N; the thrust must be below it
+    /// when the motors are cut (`after_motors_off.cond5_margin_n`).
     pub max_touchdown_thrust_n: f64,
 }
 
@@ -40,6 +40,12 @@ pub struct AfterMotorsOff {
     pub speed_at_cut_mps: f64,
     /// Thrust when the motors were cut, N (Cond.5: below `touchdown.max_touchdown_thrust_n`).
     pub thrust_at_cut_n: f64,
+    /// Cond.5 margin at the cut: the true bound minus the thrust then, N (> 0 holds).
+    #[serde(default)]
+    pub cond5_margin_n: f64,
+    /// Total normal force of the surface on the feet when the motors were cut, N.
+    #[serde(default)]
+    pub normal_force_at_cut_n: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -81,15 +87,13 @@ pub fn print_outcome(
             t.speed_mps * 1e3,
             t.angular_rate_dps
         );
-        println!(
-            "  touchdown thrust {:.3} N (Cond.5 bound {:.3} N)",
-            t.thrust_n, t.max_touchdown_thrust_n
-        );
     }
     if let Some(a) = after {
         println!(
-            "  motors cut at {:.3} N; then moved {:.3} mm in {:.1} s, {}",
+            "  motors cut at {:.3} N: Cond.5 margin {:.3} N, normal force {:.3} N; then moved {:.3} mm in {:.1} s, {}",
             a.thrust_at_cut_n,
+            a.cond5_margin_n,
+            a.normal_force_at_cut_n,
             a.slide_m * 1e3,
             a.observed_s,
             if a.lifted {
@@ -170,6 +174,20 @@ impl Analysis {
     }
 }
 
+/// What the controller's geometry survey estimated (docs/design.md §4), against the truth.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct Geometry {
+    /// |fitted anchor − true anchor| and |believed anchor − true anchor| before, m.
+    pub anchor_error_m: f64,
+    pub prior_anchor_error_m: f64,
+    /// Fitted, believed-before and true slope tilt, degrees.
+    pub tilt_deg: f64,
+    pub prior_tilt_deg: f64,
+    pub true_tilt_deg: f64,
+    /// Positions the fit used.
+    pub points: usize,
+}
+
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct Report {
     pub scenario: &'static str,
@@ -187,6 +205,8 @@ pub struct Report {
     pub estimator: EstimatorReport,
     pub analysis: Analysis,
     pub controller_rejected_nonfinite: u64,
+    /// The geometry survey's estimates (None when it did not fly).
+    pub geometry: Option<Geometry>,
     pub abort_reason: Option<String>,
     /// FNV-1a digest of the plant state at every control step (determinism check).
     pub trajectory_digest: String,

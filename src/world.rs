@@ -176,7 +176,7 @@ fn initial_state(
 /// The longest a scenario may take on the mission clock, s (it normally ends
 /// earlier, at its end condition).
 pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
-    let landing_budget = cfg.controller.hover_before_s
+    let landing_budget = cfg.controller.hover_s()
         + cfg.landing.duration_s
         + cfg.controller.settle_timeout_s
         + cfg.sim.observe_after_motors_off_s

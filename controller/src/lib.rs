@@ -11,6 +11,7 @@
 //! | [`tethered`] | Sec. V-B, eq. 19 | outer loop on the flat output |
 //! | [`attitude`] | Sec. V-B | SO(3) inner loop |
 //! | [`freeflight`] | Sec. VI (a–c) | near-hovering position loop for approach, hook, stretch |
+//! | [`geometry`] | — | online anchor (sphere fit of taut flight) and slope-tilt estimates |
 //! | [`allocation`] | — | quad-× allocation with saturation |
 //! | [`reference`] | Sec. V-C | rest-to-rest spline and feasibility check |
 //! | [`mission`] | Sec. VI (a–e) | phases: approach, hook, stretch, hover, land, settle, motors off, takeoff |
@@ -19,6 +20,7 @@ pub mod allocation;
 pub mod analysis;
 pub mod attitude;
 pub mod freeflight;
+pub mod geometry;
 pub mod kinematics;
 pub mod mission;
 pub mod reference;

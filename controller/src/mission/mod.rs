@@ -17,13 +17,14 @@ mod params;
 mod phase;
 
 pub use io::{ControlOutput, VehicleState};
-pub use params::{ControllerParams, LandingParams, TetherFeedback};
+pub use params::{ControllerParams, LandingParams, TetherFeedback, SURVEY_LEGS};
 pub use phase::{Phase, Scenario, UnknownScenario};
 
 use crate::allocation::Allocator;
 use crate::analysis::{analyze, AnalysisError, LandingAnalysis};
 use crate::attitude::attitude_control;
 use crate::freeflight::{position_control, PositionSpline};
+use crate::geometry::{tilt_from_anchor, AnchorFit};
 use crate::kinematics::{link_dir_world, link_state};
 use crate::reference::{
     check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, RateCache,
@@ -69,6 +70,61 @@ pub fn tethered_hover(
     )
 }
 
+/// What the geometry survey found (docs/design.md §4).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GeometryEstimate {
+    /// Fitted anchor (centre of the taut flight's sphere), world frame, m.
+    pub anchor_world_m: Vector3<f64>,
+    /// The anchor believed before the survey, m.
+    pub prior_anchor_world_m: Vector3<f64>,
+    /// Slope tilt implied by the fitted anchor and the landing point, and the one
+    /// believed before, degrees.
+    pub tilt_deg: f64,
+    pub prior_tilt_deg: f64,
+    /// Positions the fit used.
+    pub points: usize,
+}
+
+/// Positions of the survey are kept every this many steps.
+const FIT_STRIDE: u32 = 1;
+/// Only positions slower than this enter the fit: the estimate's error grows with
+/// the motion (measured: 1–2 mm of anchor error from the whole survey, m/s).
+const FIT_MAX_SPEED_MPS: f64 = 0.03;
+/// Noise of one estimated position for the fit's prior weight, m.
+const FIT_NOISE_M: f64 = 1e-3;
+
+/// The pressed touchdown target of a landing `analysis` on `model`: (flat output,
+/// attitude on the slope, nominal thrust at touchdown).
+fn landing_target(
+    vehicle: &VehicleParams,
+    tether: &TetherParams,
+    landing: &LandingParams,
+    analysis: &LandingAnalysis,
+    model: &TetherModel,
+    yaw: f64,
+) -> (FlatOutput, Matrix3<f64>, f64) {
+    // Touchdown target pressed `press_m` into the slope: z_S·d = (h_R − h_A − press)/l.
+    let frames = analysis.frames;
+    let k = (vehicle.lander_height_m - tether.anchor_height_m - landing.press_m) / tether.length_m;
+    let d = (1.0 - k * k).max(0.0).sqrt() * frames.x_s() + k * frames.z_s();
+    let (phi, delta) =
+        incline_runtime::model::link_angles(&(frames.world_from_anchor.transpose() * d));
+    let y_land = Vector4::new(phi, delta, analysis.theta_a_rad, yaw);
+    let land_attitude = attitude_from_z_and_yaw(&-frames.z_s(), yaw);
+    let land_thrust_n = crate::tethered::nominal_setpoint(
+        model,
+        &FlatReference {
+            q: Vector2::new(phi, delta),
+            theta_a_rad: analysis.theta_a_rad,
+            yaw_rad: yaw,
+            ..Default::default()
+        },
+    )
+    .map(|s| s.thrust_n)
+    .unwrap_or(analysis.thrust_n);
+    (y_land, land_attitude, land_thrust_n)
+}
+
 /// Time constant of the low-passed hover thrust, s.
 const THRUST_LP_S: f64 = 0.2;
 
@@ -85,6 +141,15 @@ pub struct Controller {
     params: ControllerParams,
     analysis: LandingAnalysis,
     model: TetherModel,
+    /// The believed vehicle, slope, tether and landing (the survey re-analyses them).
+    believed: (VehicleParams, SlopeParams, TetherParams, LandingParams),
+    /// The geometry survey: the leg being flown, whether it is over, its positions
+    /// and what it found.
+    survey_leg: Option<usize>,
+    survey_done: bool,
+    survey_ticks: u32,
+    fit: AnchorFit,
+    geometry_estimate: Option<GeometryEstimate>,
     inertia: Matrix3<f64>,
     allocator: Allocator,
     feet_body_m: [Vector3<f64>; 4],
@@ -171,26 +236,8 @@ impl Controller {
         if landing.hover_tension_n.is_nan() || landing.hover_tension_n <= 0.0 {
             return Err(ControllerError::BadHover(landing.hover_elevation_deg));
         }
-        // Touchdown target pressed `press_m` into the slope: z_S·d = (h_R − h_A − press)/l.
-        let frames = analysis.frames;
-        let k =
-            (vehicle.lander_height_m - tether.anchor_height_m - landing.press_m) / tether.length_m;
-        let d = (1.0 - k * k).max(0.0).sqrt() * frames.x_s() + k * frames.z_s();
-        let (phi, delta) =
-            incline_runtime::model::link_angles(&(frames.world_from_anchor.transpose() * d));
-        let y_land = Vector4::new(phi, delta, analysis.theta_a_rad, yaw);
-        let land_attitude = attitude_from_z_and_yaw(&-frames.z_s(), yaw);
-        let land_thrust_n = crate::tethered::nominal_setpoint(
-            &model,
-            &FlatReference {
-                q: Vector2::new(phi, delta),
-                theta_a_rad: analysis.theta_a_rad,
-                yaw_rad: yaw,
-                ..Default::default()
-            },
-        )
-        .map(|s| s.thrust_n)
-        .unwrap_or(analysis.thrust_n);
+        let (y_land, land_attitude, land_thrust_n) =
+            landing_target(vehicle, tether, landing, &analysis, &model, yaw);
         let phase = scenario.initial_phase();
         let spline = match scenario {
             Scenario::Landing | Scenario::Full => Spline::hold(y_hover),
@@ -200,6 +247,17 @@ impl Controller {
             params: params.clone(),
             analysis,
             model,
+            believed: (
+                vehicle.clone(),
+                slope.clone(),
+                tether.clone(),
+                landing.clone(),
+            ),
+            survey_leg: None,
+            survey_done: params.survey_s() <= 0.0 || scenario == Scenario::Takeoff,
+            survey_ticks: 0,
+            fit: AnchorFit::default(),
+            geometry_estimate: None,
             inertia: vehicle.inertia(),
             allocator: Allocator::new(vehicle),
             feet_body_m: vehicle.lander_positions_body_m(),
@@ -272,6 +330,109 @@ impl Controller {
         self.analysis.landing_point_world_m += shift;
         self.analysis.touchdown_pos_world_m += shift;
     }
+    /// What the geometry survey found, once it has flown.
+    pub fn geometry_estimate(&self) -> Option<&GeometryEstimate> {
+        self.geometry_estimate.as_ref()
+    }
+
+    /// Replaces the believed slope tilt and anchor (the survey's estimates): the
+    /// landing analysis, touchdown target, attitude and thrust follow. The anchor
+    /// frame F_A does not depend on the tilt (z_A = z_W, y_A = y_S), so the flat
+    /// outputs keep their meaning; the landing point moves with the anchor as in
+    /// [`Controller::set_anchor_belief`].
+    pub fn set_geometry_belief(
+        &mut self,
+        tilt_deg: f64,
+        anchor_world_m: Vector3<f64>,
+    ) -> Result<(), ControllerError> {
+        let (vehicle, slope, tether, landing) = &self.believed;
+        let slope = SlopeParams {
+            tilt_deg,
+            ..slope.clone()
+        };
+        let analysis = analyze(vehicle, &slope, tether, Vector3::from(landing.point_m))?;
+        let model = TetherModel {
+            anchor_world_m: analysis.anchor_world_m,
+            world_from_anchor: analysis.frames.world_from_anchor,
+            ..self.model
+        };
+        let yaw = self.y_land[3];
+        let (y_land, land_attitude, land_thrust_n) =
+            landing_target(vehicle, tether, landing, &analysis, &model, yaw);
+        self.believed.1 = slope;
+        self.analysis = analysis;
+        self.model = model;
+        self.y_land = y_land;
+        self.land_attitude = land_attitude;
+        self.land_thrust_n = land_thrust_n;
+        self.link_memo.set(None);
+        self.set_anchor_belief(anchor_world_m);
+        Ok(())
+    }
+
+    /// Flies the next leg of the geometry survey, or, after the last, fits the
+    /// anchor and the tilt, adopts them and plans the landing.
+    fn next_survey_leg(&mut self, s: &VehicleState) {
+        let k = self.survey_leg.map_or(0, |k| k + 1);
+        if k < SURVEY_LEGS.len() {
+            let a = self.params.survey_amplitude_deg.to_radians();
+            let (dphi, ddelta) = SURVEY_LEGS[k];
+            let mut y = self.y_hover;
+            y[0] += dphi * a;
+            y[1] += ddelta * a;
+            if self.plan(s, y, self.params.survey_leg_s).is_ok() {
+                self.survey_leg = Some(k);
+                return;
+            }
+            // An infeasible leg: land on the belief.
+        } else {
+            self.adopt_survey();
+        }
+        self.survey_leg = None;
+        self.survey_done = true;
+        self.plan_landing(s);
+    }
+
+    /// The survey's fit: the anchor, then the tilt it implies (within three times
+    /// the configured tilt uncertainty of the belief, at least 1°).
+    fn adopt_survey(&mut self) {
+        let p = &self.params;
+        let prior = self.model.anchor_world_m;
+        let Some(anchor) = self.fit.fit(
+            self.model.length_m,
+            &prior,
+            p.anchor_uncertainty_m.max(1e-3),
+            FIT_NOISE_M,
+        ) else {
+            return;
+        };
+        // Never believe a fit further off than the configured uncertainty allows.
+        if (anchor - prior).norm() > 3.0 * p.anchor_uncertainty_m.max(0.01) {
+            return;
+        }
+        let (vehicle, slope, tether, landing) = &self.believed;
+        let range = (3.0 * p.tilt_uncertainty_deg).max(1.0);
+        let prior_tilt = slope.tilt_deg;
+        let tilt = tilt_from_anchor(
+            vehicle,
+            slope,
+            tether,
+            &Vector3::from(landing.point_m),
+            &anchor,
+            range,
+        )
+        .unwrap_or(prior_tilt);
+        if self.set_geometry_belief(tilt, anchor).is_ok() {
+            self.geometry_estimate = Some(GeometryEstimate {
+                anchor_world_m: anchor,
+                prior_anchor_world_m: prior,
+                tilt_deg: tilt,
+                prior_tilt_deg: prior_tilt,
+                points: self.fit.len(),
+            });
+        }
+    }
+
     /// Attitude of the vehicle landed on the slope (z_R = −z_S, the planned yaw).
     pub fn landed_attitude(&self) -> Matrix3<f64> {
         self.land_attitude
@@ -320,6 +481,8 @@ impl Controller {
     /// Only the landing scenario resumes; others ignore it.
     pub fn resuming(mut self) -> Self {
         self.resume = self.scenario == Scenario::Landing;
+        // The survey of the controller that died is lost: land on the belief, on time.
+        self.survey_done |= self.resume;
         self
     }
 
@@ -612,7 +775,18 @@ impl Controller {
                     }
                 }
             }
-            Phase::Hover if in_phase >= p.hover_before_s + transition => self.plan_landing(s),
+            Phase::Hover if self.survey_leg.is_some() => {
+                if t - self.spline_start_s >= self.spline.duration_s {
+                    self.next_survey_leg(s);
+                }
+            }
+            Phase::Hover
+                if !self.survey_done && in_phase >= p.hover_s() - p.survey_s() + transition =>
+            {
+                self.fit.clear();
+                self.next_survey_leg(s);
+            }
+            Phase::Hover if in_phase >= p.hover_s() + transition => self.plan_landing(s),
             Phase::Land => {
                 let err = self.measured_output(s) - self.spline.eval(t - self.spline_start_s).0;
                 if err[0].abs().max(err[1].abs()) > p.abort_error_deg.to_radians() {
@@ -718,7 +892,7 @@ impl Controller {
                 let (pre_hook, _) = self.hook_waypoints();
                 self.fly_to(s, pre_hook, self.params.approach_speed_mps);
             }
-            if self.resume && s.t_s < self.params.hover_before_s {
+            if self.resume && s.t_s < self.params.hover_s() {
                 // Restarted during the hover before the landing: the hover goes on
                 // to the end the mission set for it (its clock is the mission's),
                 // holding the planned output, as the controller that died did.
@@ -736,6 +910,13 @@ impl Controller {
             )
         {
             self.abort(s, "operator abort");
+        }
+        if self.phase == Phase::Hover && self.survey_leg.is_some() {
+            // Taut flight of the survey: the positions for the anchor's sphere fit.
+            self.survey_ticks = self.survey_ticks.wrapping_add(1);
+            if self.survey_ticks % FIT_STRIDE == 0 && s.vel_world_mps.norm() < FIT_MAX_SPEED_MPS {
+                self.fit.push(s.pos_world_m);
+            }
         }
         let phase_before = self.phase;
         self.update_phase(s);
@@ -988,11 +1169,16 @@ mod tests {
     fn operator_abort_flies_back_to_the_tethered_hover_and_names_itself() {
         let mut ctl = landing_controller().resuming();
         let (phi_hover, phi_land) = (ctl.hover_output()[0], ctl.landing_output()[0]);
-        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), 3.0);
+        // Restarted after the hover (and its survey) would have ended.
+        let t = ctl.params.hover_s() + 2.0;
+        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), t);
         ctl.step(&s);
         assert_eq!(ctl.phase(), Phase::Land);
         ctl.request_abort();
-        ctl.step(&VehicleState { t_s: 3.002, ..s });
+        ctl.step(&VehicleState {
+            t_s: t + 0.002,
+            ..s
+        });
         assert_eq!(ctl.phase(), Phase::Abort);
         assert_eq!(ctl.abort_reason(), Some("operator abort"));
         // The spline ends at the hover.

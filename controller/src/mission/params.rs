@@ -161,9 +161,34 @@ pub struct ControllerParams {
     pub tilt_uncertainty_deg: f64,
     /// How far the believed anchor may be off, m (0..=0.5): sizes the creep budget.
     pub anchor_uncertainty_m: f64,
+    /// Geometry survey (docs/design.md §4): at the end of the hover before the
+    /// landing, the vehicle flies φ and δ this far from the hover and back, and the
+    /// anchor and the slope tilt are fitted from the taut flight; 0 turns it off, degrees (0..=10).
+    pub survey_amplitude_deg: f64,
+    /// Duration of each of the survey's five legs, s.
+    pub survey_leg_s: f64,
 }
 
+/// The survey's legs as (Δφ, Δδ) in units of its amplitude; the last returns to the hover.
+pub const SURVEY_LEGS: [(f64, f64); 5] =
+    [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (0.0, 0.0)];
+
 impl ControllerParams {
+    /// Duration of the geometry survey, s (0 when it is off).
+    pub fn survey_s(&self) -> f64 {
+        if self.survey_amplitude_deg > 0.0 {
+            SURVEY_LEGS.len() as f64 * self.survey_leg_s
+        } else {
+            0.0
+        }
+    }
+
+    /// How long the hover before the landing lasts: `hover_before_s`, or the
+    /// survey if that is longer (the survey flies the end of the hover), s.
+    pub fn hover_s(&self) -> f64 {
+        self.hover_before_s.max(self.survey_s())
+    }
+
     /// How far the reference may creep beyond the believed surface: `creep_max_m`,
     /// or more when the configured uncertainty needs it. A tilt error Δϑ moves the
     /// surface along the tether's arc by about l·Δϑ, an anchor error by up to
@@ -220,6 +245,8 @@ impl Default for ControllerParams {
             contact_error_m: 0.004,
             tilt_uncertainty_deg: 3.0,
             anchor_uncertainty_m: 0.02,
+            survey_amplitude_deg: 3.0,
+            survey_leg_s: 1.0,
         }
     }
 }
@@ -349,6 +376,8 @@ impl ControllerParams {
         check_range("land_standoff_m", self.land_standoff_m, 0.0, 0.2)?;
         check_range("tilt_uncertainty_deg", self.tilt_uncertainty_deg, 0.0, 30.0)?;
         check_range("anchor_uncertainty_m", self.anchor_uncertainty_m, 0.0, 0.5)?;
+        check_range("survey_amplitude_deg", self.survey_amplitude_deg, 0.0, 10.0)?;
+        check_range("survey_leg_s", self.survey_leg_s, 0.3, 30.0)?;
         check_range("contact_error_m", self.contact_error_m, 1e-4, 0.1)?;
         check_range("outer.integral_limit", self.outer.integral_limit, 0.0, 20.0)?;
         for i in 0..2 {
