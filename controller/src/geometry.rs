@@ -14,7 +14,7 @@ use crate::analysis::analyze;
 use incline_runtime::model::{SlopeParams, TetherParams, VehicleParams};
 use nalgebra::{Matrix3, Vector3};
 
-/// Positions kept for the fit (every `FIT_STRIDE`-th step of the survey).
+/// Positions kept for the fit (the slow ones of the survey).
 pub const FIT_CAPACITY: usize = 2560;
 
 /// Positions of taut flight and the sphere fit of their centre.

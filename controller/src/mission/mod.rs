@@ -85,8 +85,6 @@ pub struct GeometryEstimate {
     pub points: usize,
 }
 
-/// Positions of the survey are kept every this many steps.
-const FIT_STRIDE: u32 = 1;
 /// Only positions slower than this enter the fit: the estimate's error grows with
 /// the motion (measured: 1–2 mm of anchor error from the whole survey, m/s).
 const FIT_MAX_SPEED_MPS: f64 = 0.03;
@@ -147,7 +145,6 @@ pub struct Controller {
     /// and what it found.
     survey_leg: Option<usize>,
     survey_done: bool,
-    survey_ticks: u32,
     fit: AnchorFit,
     geometry_estimate: Option<GeometryEstimate>,
     inertia: Matrix3<f64>,
@@ -255,7 +252,6 @@ impl Controller {
             ),
             survey_leg: None,
             survey_done: params.survey_s() <= 0.0 || scenario == Scenario::Takeoff,
-            survey_ticks: 0,
             fit: AnchorFit::default(),
             geometry_estimate: None,
             inertia: vehicle.inertia(),
@@ -775,11 +771,14 @@ impl Controller {
                     }
                 }
             }
-            Phase::Hover if self.survey_leg.is_some() => {
-                if t - self.spline_start_s >= self.spline.duration_s {
-                    self.next_survey_leg(s);
-                }
+            Phase::Hover
+                if self.survey_leg.is_some()
+                    && t - self.spline_start_s >= self.spline.duration_s =>
+            {
+                self.next_survey_leg(s)
             }
+            // A survey leg is being flown.
+            Phase::Hover if self.survey_leg.is_some() => {}
             Phase::Hover
                 if !self.survey_done && in_phase >= p.hover_s() - p.survey_s() + transition =>
             {
@@ -913,8 +912,7 @@ impl Controller {
         }
         if self.phase == Phase::Hover && self.survey_leg.is_some() {
             // Taut flight of the survey: the positions for the anchor's sphere fit.
-            self.survey_ticks = self.survey_ticks.wrapping_add(1);
-            if self.survey_ticks % FIT_STRIDE == 0 && s.vel_world_mps.norm() < FIT_MAX_SPEED_MPS {
+            if s.vel_world_mps.norm() < FIT_MAX_SPEED_MPS {
                 self.fit.push(s.pos_world_m);
             }
         }
