@@ -186,6 +186,8 @@ enum Command {
         /// all passed this many seconds after every process was ready.
         #[arg(long, default_value_t = incline::launch::fly::PREARM_TIMEOUT_S)]
         prearm_timeout: f64,
+        #[command(flatten)]
+        live: incline::live::LiveArgs,
     },
     /// Timing benchmark: the real-time stack in a tethered hover, against the timer baseline.
     Bench {
@@ -312,6 +314,7 @@ fn main() -> ExitCode {
             mission,
             run,
             prearm_timeout,
+            live,
         } => load(&cfg).map(|c| {
             let opts = incline::launch::fly::FlyOptions {
                 mission,
@@ -322,6 +325,7 @@ fn main() -> ExitCode {
                 restart: run.restart,
                 prearm_timeout_s: prearm_timeout,
                 controller_trigger: Some(run.controller_trigger),
+                live: live.live,
             };
             incline::launch::fly::main(&c, &opts)
         }),
@@ -431,6 +435,17 @@ fn print_report(r: &Report) {
         "  min tension (tethered flight) {:.3} N, max rotor speed {:.1} rad/s, state from {}",
         r.min_tension_n, r.max_rotor_speed_radps, r.estimator.source
     );
+    if let Some(g) = &r.geometry {
+        println!(
+            "  geometry survey ({} points): anchor off by {:.2} mm (believed {:.2} mm), tilt {:.2}° (believed {:.2}°, true {:.2}°)",
+            g.points,
+            g.anchor_error_m * 1e3,
+            g.prior_anchor_error_m * 1e3,
+            g.tilt_deg,
+            g.prior_tilt_deg,
+            g.true_tilt_deg
+        );
+    }
     if let Some(a) = &r.abort_reason {
         println!("  aborted: {a}");
     }
