@@ -251,3 +251,167 @@ fn killed_bridge_is_restarted_and_resumes_hands_off_and_the_landing_completes() 
     assert_eq!(r["bridge_hands_off"], true);
     assert!(events(&r).iter().any(|e| e == "engaged hands-off"));
 }
+
+/// `python3 tests/pymavlink/flood.py HOST PORT COUNT RATE` (pymavlink builds the
+/// frames), started and ready to send on a line on its stdin.
+struct Flood {
+    child: std::process::Child,
+    out: std::io::BufReader<std::process::ChildStdout>,
+    source: String,
+}
+
+impl Flood {
+    fn start(port: u16, count: u64, rate_hz: u64) -> Flood {
+        use std::io::BufRead;
+        use std::process::{Command, Stdio};
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/pymavlink/flood.py");
+        let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+        let mut child = Command::new(&python)
+            .args([script, "127.0.0.1", &port.to_string(), &count.to_string()])
+            .arg(rate_hz.to_string())
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("run python3 (pymavlink: python3 scripts/python_deps.py installs it)");
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        let ready: Value = serde_json::from_str(&line).unwrap_or_else(|e| {
+            panic!("flood.py did not start ({e}): {line:?}; is pymavlink installed? python3 scripts/python_deps.py")
+        });
+        let source = ready["source"].as_str().unwrap().to_string();
+        Flood { child, out, source }
+    }
+
+    /// Sends the flood; its summary once it is sent.
+    fn send(mut self) -> Value {
+        use std::io::{BufRead, Write};
+        let stdin = self.child.stdin.as_mut().unwrap();
+        writeln!(stdin, "go").and_then(|_| stdin.flush()).unwrap();
+        let mut line = String::new();
+        self.out.read_line(&mut line).unwrap();
+        assert!(self.child.wait().unwrap().success(), "flood.py failed");
+        serde_json::from_str(&line).unwrap_or_else(|e| panic!("flood summary {line:?}: {e}"))
+    }
+}
+
+#[test]
+fn udpin_bridge_locked_to_px4_ignores_a_spoofed_and_garbage_flood_from_another_source_during_the_landing(
+) {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _dog = watchdog("spoof flood", 150);
+    let report = report_path("spoof-flood");
+    // The reversed set-up: the bridge listens (udpin), the stand-in sends to it (as
+    // PX4 does to its MAV_x_REMOTE_PORT); --instance moves both to a free port.
+    let mut up = Launcher::start(&[
+        "--instance",
+        "spoofflood",
+        "--scenario",
+        "landing",
+        "--set",
+        "bridge.autopilot_url=udpin:127.0.0.1:14591",
+        "--set",
+        "sim.autopilot_url=udpout:127.0.0.1:14591",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(up.wait_for("incline up: instance spoofflood:"));
+    let moved = up.seen.last().unwrap().clone();
+    let bridge_url = moved
+        .split(", ")
+        .find_map(|c| c.split_once("bridge.autopilot_url: udpin:127.0.0.1:14591 -> "))
+        .map(|(_, new)| new.to_string())
+        .unwrap_or_else(|| panic!("--instance did not move the bridge's udpin port: {moved}"));
+    let port: u16 = bridge_url.rsplit_once(':').unwrap().1.parse().unwrap();
+    assert_ne!(port, 14591);
+    assert!(
+        moved.contains(&format!(
+            "sim.autopilot_url: udpout:127.0.0.1:14591 -> udpout:127.0.0.1:{port}"
+        )),
+        "{moved}"
+    );
+    let flood = Flood::start(port, 110_000, 25_000);
+    let flood_source = flood.source.clone();
+    assert!(up.wait_for("phase land"), "the landing never began");
+    let sent = flood.send();
+    println!("flood: {sent}");
+    let code = up.finish();
+    let (prefix, pids) = up.run_info();
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+
+    // The landing completed within issue 2's bounds.
+    assert_eq!(code, 0, "exit code");
+    assert_eq!(r["success"], true);
+    let td = &r["touchdown"];
+    let num = |v: &Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"));
+    assert!(num(td, "position_error_m") < 0.01, "{td}");
+    assert!(num(td, "attitude_error_deg") < 1.0, "{td}");
+    assert!(num(td, "speed_mps") < 0.05, "{td}");
+
+    // The flood: >= 100 000 datagrams, a third of them HEARTBEATs with the
+    // autopilot's ids saying disarmed or not OFFBOARD.
+    let total = sent["total"].as_u64().unwrap();
+    let kind = |k: &str| sent["sent"][k].as_u64().unwrap();
+    assert!(total >= 100_000, "{sent}");
+    assert!(
+        sent["autopilot_heartbeats"].as_u64().unwrap() >= 30_000,
+        "{sent}"
+    );
+    assert_eq!(sent["send_errors"], 0, "{sent}");
+
+    // Counted by kind: every datagram that reached the bridge's socket (the kernel
+    // dropped the rest when its buffer was full, /proc/net/udp).
+    let b = |k: &str| counter(&r, "bridge", k);
+    let foreign = b("foreign_source_datagrams");
+    let drops = sent["kernel_drops"].as_u64();
+    println!(
+        "bridge counted {foreign} foreign-source datagrams of {total} sent (kernel drops {drops:?}): spoofed {}, other ids {}, malformed {}, spoofed heartbeats {}",
+        b("foreign_source_spoofed"),
+        b("foreign_source_other_ids"),
+        b("foreign_source_malformed"),
+        b("foreign_source_autopilot_heartbeats")
+    );
+    assert!(foreign <= total);
+    if let Some(d) = drops {
+        assert!(
+            foreign + d >= total,
+            "{foreign} counted + {d} dropped < {total} sent"
+        );
+    }
+    assert_eq!(
+        b("foreign_source_spoofed") + b("foreign_source_other_ids") + b("foreign_source_malformed"),
+        foreign
+    );
+    assert!(b("foreign_source_spoofed") <= kind("spoofed"));
+    assert!(b("foreign_source_other_ids") <= kind("other_ids"));
+    assert!(b("foreign_source_malformed") <= kind("malformed"));
+    if drops == Some(0) {
+        assert_eq!(b("foreign_source_spoofed"), kind("spoofed"));
+        assert_eq!(b("foreign_source_other_ids"), kind("other_ids"));
+        assert_eq!(b("foreign_source_malformed"), kind("malformed"));
+        assert_eq!(
+            b("foreign_source_autopilot_heartbeats"),
+            sent["autopilot_heartbeats"].as_u64().unwrap()
+        );
+    }
+
+    // No state change: the peer stayed the stand-in, nothing foreign reached the
+    // decoder of the link (no wrong ids, no malformed, no IMU or datagram beyond what
+    // the stand-in sent), the bridge never saw a takeover and never failed.
+    assert_eq!(b("takeovers"), 0);
+    assert_eq!(b("link_lost_events"), 0);
+    assert!(events(&r).is_empty(), "{:?}", events(&r));
+    assert_eq!(b("wrong_system_frames"), 0);
+    assert_eq!(b("wrong_component_frames"), 0);
+    assert_eq!(b("decode_malformed"), 0);
+    let s = |k: &str| counter(&r, "sim", k);
+    assert!(b("io_datagrams_received") <= s("standin_frames_sent"));
+    assert!(b("imu_received") <= s("standin_imu_sent"));
+    assert_eq!(b("offboard_requests_sent"), s("standin_offboard_requests"));
+    assert_eq!(b("arm_requests_sent"), s("standin_arm_requests"));
+    assert_eq!(s("standin_failsafes"), 0);
+    let peer = r["bridge_peer"].as_str().expect("bridge_peer");
+    assert!(peer.starts_with("127.0.0.1:"), "{peer}");
+    assert_ne!(peer, flood_source);
+}

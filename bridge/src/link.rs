@@ -411,10 +411,23 @@ pub struct BridgeStats {
     pub stale_events: u64,
     /// Times the autopilot heartbeat timed out.
     pub link_lost_events: u64,
+    /// Frames with the autopilot's system and component id from the peer: the only
+    /// ones that change state.
+    pub autopilot_frames: u64,
     /// Frames from a system other than the autopilot's (ignored).
     pub wrong_system_frames: u64,
     /// Frames with the autopilot's system id but another component id (ignored).
     pub wrong_component_frames: u64,
+    /// Datagrams from another UDP source than the locked peer
+    /// ([`Bridge::on_foreign_datagram`]): never decoded into state, only counted by
+    /// what they held: a frame claiming the autopilot's system and component id
+    /// (spoofed), only frames of other ids, or no valid frame at all (malformed).
+    pub foreign_source_datagrams: u64,
+    pub foreign_source_spoofed: u64,
+    pub foreign_source_other_ids: u64,
+    pub foreign_source_malformed: u64,
+    /// HEARTBEATs with the autopilot's ids among the foreign-source datagrams.
+    pub foreign_source_autopilot_heartbeats: u64,
     /// COMMAND_ACKs addressed to another system or component (ignored).
     pub acks_not_for_us: u64,
     pub status_texts_received: u64,
@@ -485,6 +498,8 @@ pub struct Bridge {
     interval_attempts: u32,
     texts: VecDeque<StatusText>,
     stream: Option<StreamDecoder>,
+    /// Classifies foreign-source datagrams; its state is never the link's.
+    foreign_dec: Decoder,
 
     last_timesync_tx_ns: Option<u64>,
     outstanding_ts1: Option<i64>,
@@ -534,6 +549,7 @@ impl Bridge {
             interval_attempts: 0,
             texts: VecDeque::with_capacity(STATUS_TEXT_QUEUE),
             stream: None,
+            foreign_dec: Decoder::new(),
             last_timesync_tx_ns: None,
             outstanding_ts1: None,
             timesync_rtt_ns: None,
@@ -727,7 +743,33 @@ impl Bridge {
         self.dec = dec;
     }
 
-    /// Handles one decoded frame received at `t_ns`.
+    /// A datagram from another UDP source than the locked peer (the transport's
+    /// [`Received::Foreign`](crate::transport::Received::Foreign)): counted by what it
+    /// holds, nothing else. Whatever ids its frames claim, it changes no state: only
+    /// the peer speaks for the autopilot.
+    pub fn on_foreign_datagram(&mut self, bytes: &[u8]) {
+        self.stats.foreign_source_datagrams += 1;
+        let (sys, comp) = (self.p.autopilot_system_id, self.p.autopilot_component_id);
+        let (mut valid, mut spoofed, mut heartbeats) = (0u64, false, 0u64);
+        for frame in self.foreign_dec.frames(bytes) {
+            valid += 1;
+            if frame.system_id == sys && frame.component_id == comp {
+                spoofed = true;
+                heartbeats += u64::from(matches!(frame.msg, MavMessage::HEARTBEAT(_)));
+            }
+        }
+        self.stats.foreign_source_autopilot_heartbeats += heartbeats;
+        if spoofed {
+            self.stats.foreign_source_spoofed += 1;
+        } else if valid > 0 {
+            self.stats.foreign_source_other_ids += 1;
+        } else {
+            self.stats.foreign_source_malformed += 1;
+        }
+    }
+
+    /// Handles one decoded frame received at `t_ns`. Its system AND component id
+    /// are checked before anything else: another id changes nothing.
     pub fn on_frame(&mut self, t_ns: u64, frame: &Frame) -> Option<Inbound> {
         if frame.system_id != self.p.autopilot_system_id {
             self.stats.wrong_system_frames += 1;
@@ -737,6 +779,7 @@ impl Bridge {
             self.stats.wrong_component_frames += 1;
             return None;
         }
+        self.stats.autopilot_frames += 1;
         match &frame.msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.ap.last_heartbeat_ns = Some(t_ns);
@@ -1529,5 +1572,42 @@ mod tests {
         b.on_frame(0, &hb);
         assert_eq!(b.stats().wrong_system_frames, 1);
         assert!(b.autopilot().last_heartbeat_ns.is_none());
+    }
+
+    #[test]
+    fn foreign_source_datagrams_change_nothing_and_are_counted_by_what_they_hold() {
+        let mut b = Bridge::new(BridgeParams::default());
+        let hb = |armed| {
+            codec::heartbeat_px4(
+                Px4Mode::Posctl,
+                armed,
+                mavlink::dialects::common::MavState::MAV_STATE_ACTIVE,
+            )
+        };
+        let mut spoof = Encoder::new(1, 1);
+        let mut other = Encoder::new(2, 1);
+        let (mut a, mut o) = (Outbox::default(), Outbox::default());
+        a.push(&mut spoof, &hb(false), 0);
+        o.push(&mut other, &hb(true), 0);
+        let spoofed = a.as_bytes().to_vec();
+        let others = o.as_bytes().to_vec();
+        let mut bad = spoofed.clone();
+        *bad.last_mut().unwrap() ^= 0xff;
+        let before = (b.autopilot(), b.sequence(), *b.decode_stats());
+        for d in [&spoofed, &others, &bad, &b"\x00garbage".to_vec()] {
+            b.on_foreign_datagram(d);
+        }
+        assert_eq!((b.autopilot(), b.sequence(), *b.decode_stats()), before);
+        let s = b.stats();
+        assert_eq!(s.foreign_source_datagrams, 4);
+        assert_eq!(s.foreign_source_spoofed, 1);
+        assert_eq!(s.foreign_source_autopilot_heartbeats, 1);
+        assert_eq!(s.foreign_source_other_ids, 1);
+        assert_eq!(s.foreign_source_malformed, 2);
+        assert_eq!(s.autopilot_frames, 0);
+        // The same spoofed heartbeat from the peer is the autopilot's.
+        b.on_datagram(5, &spoofed, |_| {});
+        assert_eq!(b.stats().autopilot_frames, 1);
+        assert_eq!(b.autopilot().last_heartbeat_ns, Some(5));
     }
 }

@@ -6,7 +6,11 @@
 //!   drops datagrams from any other source.
 //! - `udpin:host:port` — bind host:port; replies go to whoever sent the last datagram.
 //!   As in the mavlink crate, sends are dropped (reported) until a first datagram
-//!   has arrived. Default of the stand-in.
+//!   has arrived. Default of the stand-in (PX4 follows the latest sender too, which a
+//!   restarted bridge needs). The bridge locks it instead
+//!   ([`Transport::lock_on_first_peer`], [`Transport::lock_peer`]): from then on only
+//!   the locked source is the peer, every other source's datagram is foreign
+//!   ([`Received::Foreign`], counted, never the peer's) and replies go to the lock.
 //! - `serial:/dev/ttyX:baud` — raw 8N1 serial port; bytes are a stream (feed reads to
 //!   `Bridge::on_stream_bytes` / a [`StreamDecoder`](crate::codec::StreamDecoder)).
 //!   Writes never leave half a frame: what the port does not take is queued (bounded,
@@ -113,12 +117,32 @@ pub struct WriteStats {
     pub max_queued_bytes: u64,
 }
 
+/// One datagram (or stream read) taken by [`Transport::recv_any`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Received {
+    /// From the peer (or any source while none is locked), `len` bytes.
+    Peer(usize),
+    /// From another source than the locked peer: never the peer's.
+    Foreign { len: usize, from: SocketAddr },
+}
+
+/// The UDP peer lock of a `udpin` transport (docs/design.md §5).
+#[derive(Clone, Copy, Debug, Default)]
+struct PeerLock {
+    /// Waiting for [`Transport::lock_peer`]: sends are dropped, nobody is followed.
+    pending: bool,
+    locked: Option<SocketAddr>,
+    last_source: Option<SocketAddr>,
+    foreign_datagrams: u64,
+}
+
 /// An open link.
 #[derive(Debug)]
 pub struct Transport {
     kind: Kind,
     sends_dropped: u64,
     write_stats: WriteStats,
+    lock: PeerLock,
 }
 
 impl Transport {
@@ -157,6 +181,7 @@ impl Transport {
             kind,
             sends_dropped: 0,
             write_stats: WriteStats::default(),
+            lock: PeerLock::default(),
         })
     }
 
@@ -176,6 +201,7 @@ impl Transport {
             },
             sends_dropped: 0,
             write_stats: WriteStats::default(),
+            lock: PeerLock::default(),
         }
     }
 
@@ -188,7 +214,60 @@ impl Transport {
             },
             sends_dropped: 0,
             write_stats: WriteStats::default(),
+            lock: PeerLock::default(),
         }
+    }
+
+    /// `udpin` (an unconnected UDP socket without a peer): stop following senders;
+    /// sends are dropped until [`lock_peer`](Self::lock_peer) names the peer. No
+    /// effect on other transports (a connected socket has its peer already).
+    pub fn lock_on_first_peer(mut self) -> Self {
+        if let Kind::Udp {
+            peer: None,
+            learn_peer,
+            connected: false,
+            ..
+        } = &mut self.kind
+        {
+            *learn_peer = false;
+            self.lock.pending = true;
+        }
+        self
+    }
+
+    /// Locks the UDP peer to `addr`: replies go to it and datagrams from any other
+    /// source are [`Received::Foreign`] from now on.
+    pub fn lock_peer(&mut self, addr: SocketAddr) {
+        if let Kind::Udp {
+            peer, learn_peer, ..
+        } = &mut self.kind
+        {
+            *peer = Some(addr);
+            *learn_peer = false;
+            self.lock.pending = false;
+            self.lock.locked = Some(addr);
+        }
+    }
+
+    /// True while [`lock_on_first_peer`](Self::lock_on_first_peer) waits for its lock.
+    pub fn peer_lock_pending(&self) -> bool {
+        self.lock.pending
+    }
+
+    /// The locked UDP peer.
+    pub fn locked_peer(&self) -> Option<SocketAddr> {
+        self.lock.locked
+    }
+
+    /// Source of the last datagram received (UDP).
+    pub fn last_source(&self) -> Option<SocketAddr> {
+        self.lock.last_source
+    }
+
+    /// Datagrams from other sources than the locked peer (dropped by
+    /// [`recv`](Self::recv), handed out as foreign by [`recv_any`](Self::recv_any)).
+    pub fn foreign_datagrams(&self) -> u64 {
+        self.lock.foreign_datagrams
     }
 
     /// True when the UDP socket is connected to its peer (others' datagrams are
@@ -323,9 +402,28 @@ impl Transport {
         }
     }
 
-    /// Receives one datagram (or what the stream has) into `buf`, waiting at most
-    /// `timeout` (None: don't wait). Ok(None) when nothing arrived.
+    /// Receives one datagram of the peer (or what the stream has) into `buf`, waiting
+    /// at most `timeout` (None: don't wait). Ok(None) when nothing arrived. Foreign
+    /// datagrams (another source than the locked peer) are skipped, counted in
+    /// [`foreign_datagrams`](Self::foreign_datagrams); after one the wait is over.
     pub fn recv(&mut self, buf: &mut [u8], timeout: Option<Duration>) -> io::Result<Option<usize>> {
+        let mut wait = timeout;
+        loop {
+            match self.recv_any(buf, wait)? {
+                Some(Received::Peer(n)) => return Ok(Some(n)),
+                Some(Received::Foreign { .. }) => wait = None,
+                None => return Ok(None),
+            }
+        }
+    }
+
+    /// As [`recv`](Self::recv), but a foreign datagram is handed out too (as
+    /// [`Received::Foreign`], counted), so the caller can count what it was.
+    pub fn recv_any(
+        &mut self,
+        buf: &mut [u8],
+        timeout: Option<Duration>,
+    ) -> io::Result<Option<Received>> {
         match &mut self.kind {
             Kind::Udp {
                 socket,
@@ -342,10 +440,15 @@ impl Transport {
                 }
                 match socket.recv_from(buf) {
                     Ok((n, from)) => {
+                        self.lock.last_source = Some(from);
+                        if self.lock.locked.is_some_and(|p| p != from) {
+                            self.lock.foreign_datagrams += 1;
+                            return Ok(Some(Received::Foreign { len: n, from }));
+                        }
                         if *learn_peer {
                             *peer = Some(from);
                         }
-                        Ok(Some(n))
+                        Ok(Some(Received::Peer(n)))
                     }
                     Err(e)
                         if matches!(
@@ -366,7 +469,7 @@ impl Transport {
                 }
                 match file.read(buf) {
                     Ok(0) => Ok(None),
-                    Ok(n) => Ok(Some(n)),
+                    Ok(n) => Ok(Some(Received::Peer(n))),
                     Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
                     Err(e) => Err(e),
                 }
@@ -507,5 +610,52 @@ mod tests {
             .unwrap();
         assert_eq!(&buf[..n], b"back");
         assert_eq!(client.recv(&mut buf, None).unwrap(), None);
+    }
+
+    #[test]
+    fn a_locked_udpin_peer_ignores_every_other_source_and_replies_only_to_the_lock() {
+        let mut server = Transport::open("udpin:127.0.0.1:0")
+            .unwrap()
+            .lock_on_first_peer();
+        let addr = server.local_addr().unwrap();
+        assert!(server.peer_lock_pending());
+        let mut first = Transport::open(&format!("udpout:{addr}")).unwrap();
+        let mut peer = Transport::open(&format!("udpout:{addr}")).unwrap();
+        let mut buf = [0u8; 64];
+        let wait = Some(Duration::from_secs(2));
+        // Before the lock: anyone is heard, nobody is followed (sends dropped).
+        first.send(b"noise").unwrap();
+        assert_eq!(
+            server.recv_any(&mut buf, wait).unwrap(),
+            Some(Received::Peer(5))
+        );
+        assert!(!server.send(b"x").unwrap());
+        peer.send(b"autopilot").unwrap();
+        assert_eq!(server.recv(&mut buf, wait).unwrap(), Some(9));
+        let src = server.last_source().unwrap();
+        assert_eq!(src, peer.local_addr().unwrap());
+        server.lock_peer(src);
+        assert!(!server.peer_lock_pending());
+        assert_eq!(server.locked_peer(), Some(src));
+        // After it: the other source is foreign, also for the plain recv.
+        first.send(b"spoof").unwrap();
+        assert_eq!(
+            server.recv_any(&mut buf, wait).unwrap(),
+            Some(Received::Foreign {
+                len: 5,
+                from: first.local_addr().unwrap()
+            })
+        );
+        first.send(b"spoof2").unwrap();
+        peer.send(b"hb").unwrap();
+        assert_eq!(server.recv(&mut buf, wait).unwrap(), Some(2));
+        assert_eq!(&buf[..2], b"hb");
+        assert_eq!(server.foreign_datagrams(), 2);
+        // Replies go to the lock, never to the last (foreign) sender.
+        first.send(b"spoof3").unwrap();
+        assert_eq!(server.recv(&mut buf, wait).unwrap(), None);
+        assert!(server.send(b"back").unwrap());
+        assert_eq!(peer.recv(&mut buf, wait).unwrap(), Some(4));
+        assert_eq!(first.recv(&mut buf, None).unwrap(), None);
     }
 }

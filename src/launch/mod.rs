@@ -707,46 +707,48 @@ pub fn check_addresses(cfg: &Config) -> Result<(), AddressInUse> {
     Ok(())
 }
 
-/// `--instance`: moves the stand-in's loopback UDP port (`sim.autopilot_url` and the
-/// bridge's `bridge.autopilot_url` that sends to it) to a free port. Returns the
+/// `--instance`: moves the listening UDP port of the MAVLink link to a free one:
+/// the stand-in's (`sim.autopilot_url = udpin:…`, the default) or, in the reversed
+/// set-up, the bridge's (`bridge.autopilot_url = udpin:…`, the sim sending to it with
+/// `udpout:`); the other side's `udpout:` to the same address follows. Returns the
 /// changes as `key: old -> new`.
 pub fn move_to_free_ports(c: &mut Config) -> anyhow::Result<Vec<String>> {
-    let Some(listen) = c
-        .sim
-        .autopilot_url
-        .strip_prefix("udpin:")
-        .map(str::to_owned)
-    else {
-        return Ok(Vec::new());
+    let mut changes = Vec::new();
+    let (listen_key, listen_url, send_key, send_url) = if c.sim.autopilot_url.starts_with("udpin:")
+    {
+        (
+            "sim.autopilot_url",
+            &mut c.sim.autopilot_url,
+            "bridge.autopilot_url",
+            &mut c.bridge.autopilot_url,
+        )
+    } else if c.bridge.autopilot_url.starts_with("udpin:") {
+        (
+            "bridge.autopilot_url",
+            &mut c.bridge.autopilot_url,
+            "sim.autopilot_url",
+            &mut c.sim.autopilot_url,
+        )
+    } else {
+        return Ok(changes);
     };
+    let listen = listen_url["udpin:".len()..].to_owned();
     let host = listen
         .rsplit_once(':')
         .map_or("127.0.0.1", |(h, _)| h)
         .to_owned();
     let port = std::net::UdpSocket::bind((host.as_str(), 0))
         .and_then(|s| s.local_addr())
-        .with_context(|| format!("sim.autopilot_url: no free UDP port on {host}"))?
+        .with_context(|| format!("{listen_key}: no free UDP port on {host}"))?
         .port();
-    let mut changes = Vec::new();
     let new_listen = format!("udpin:{host}:{port}");
-    changes.push(format!(
-        "sim.autopilot_url: {} -> {new_listen}",
-        c.sim.autopilot_url
-    ));
-    let sends_to_it = c
-        .bridge
-        .autopilot_url
-        .strip_prefix("udpout:")
-        .is_some_and(|a| a == listen);
-    if sends_to_it {
+    changes.push(format!("{listen_key}: {listen_url} -> {new_listen}"));
+    if send_url.strip_prefix("udpout:") == Some(listen.as_str()) {
         let new_send = format!("udpout:{host}:{port}");
-        changes.push(format!(
-            "bridge.autopilot_url: {} -> {new_send}",
-            c.bridge.autopilot_url
-        ));
-        c.bridge.autopilot_url = new_send;
+        changes.push(format!("{send_key}: {send_url} -> {new_send}"));
+        *send_url = new_send;
     }
-    c.sim.autopilot_url = new_listen;
+    *listen_url = new_listen;
     Ok(changes)
 }
 
@@ -883,5 +885,28 @@ mod tests {
         );
         drop(held);
         check_addresses(&cfg).unwrap();
+    }
+
+    #[test]
+    fn instance_moves_the_bridges_listening_port_in_the_reversed_set_up() {
+        let mut cfg = Config::default();
+        cfg.bridge.autopilot_url = "udpin:127.0.0.1:14590".into();
+        cfg.sim.autopilot_url = "udpout:127.0.0.1:14590".into();
+        let changes = move_to_free_ports(&mut cfg).unwrap();
+        assert_eq!(changes.len(), 2, "{changes:?}");
+        assert!(changes[0]
+            .starts_with("bridge.autopilot_url: udpin:127.0.0.1:14590 -> udpin:127.0.0.1:"));
+        assert!(changes[1]
+            .starts_with("sim.autopilot_url: udpout:127.0.0.1:14590 -> udpout:127.0.0.1:"));
+        assert_ne!(cfg.bridge.autopilot_url, "udpin:127.0.0.1:14590");
+        assert_eq!(
+            cfg.bridge.autopilot_url.strip_prefix("udpin:"),
+            cfg.sim.autopilot_url.strip_prefix("udpout:")
+        );
+        // A sim sending elsewhere is left alone.
+        cfg.sim.autopilot_url = "udpout:127.0.0.1:9".into();
+        let changes = move_to_free_ports(&mut cfg).unwrap();
+        assert_eq!(changes.len(), 1, "{changes:?}");
+        assert_eq!(cfg.sim.autopilot_url, "udpout:127.0.0.1:9");
     }
 }

@@ -142,6 +142,9 @@ pub struct UpReport {
     /// a kill, or restarted mid-flight).
     pub bridge_sequence: Option<String>,
     pub bridge_hands_off: bool,
+    /// The UDP source the bridge locked to (`bridge.autopilot_url = udpin:…`: the
+    /// first with the autopilot's ids; every other source is counted as foreign).
+    pub bridge_peer: Option<String>,
     /// The bridge's sequence events as the launcher read them (`failed
     /// AutopilotLeftOffboard`, `failed Killed { .. }`, `engaged hands-off`, ...).
     pub bridge_events: Vec<super::supervisor::BridgeEvent>,
@@ -161,6 +164,7 @@ pub(super) struct BridgeTiming {
     /// Its OFFBOARD/arm sequence at exit (`active (armed, OFFBOARD)`, `failed: ...`).
     final_sequence: Option<String>,
     hands_off: bool,
+    autopilot_peer: Option<String>,
     /// Its top-level counters (every unsigned integer field).
     #[serde(skip)]
     counters: BTreeMap<String, u64>,
@@ -313,6 +317,7 @@ pub(super) fn build_report(
     };
     let bridge_sequence = bridge.as_ref().and_then(|b| b.final_sequence.clone());
     let bridge_hands_off = bridge.as_ref().is_some_and(|b| b.hands_off);
+    let bridge_peer = bridge.as_ref().and_then(|b| b.autopilot_peer.clone());
     let landed = outcome.landed;
     // A failure the restart policy recovered from does not fail the run.
     // The motors taken from the bridge (a pilot, PX4's failsafe) or killed by the
@@ -388,6 +393,7 @@ pub(super) fn build_report(
         bridge_sequence,
         bridge_events,
         bridge_hands_off,
+        bridge_peer,
         operator: Vec::new(),
     }
 }

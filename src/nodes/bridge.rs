@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use incline_bridge::codec::{DecodeStats, SigningKey};
 use incline_bridge::link::{Bridge, BridgeParams, BridgeStats, Inbound, Sequence};
-use incline_bridge::transport;
+use incline_bridge::transport::{self, Received};
 use incline_runtime::ipc::{self, Context};
 use incline_runtime::msg::{
     ImuSample, LinkStatus, MocapPose, MotorCommand, OperatorCommand, OperatorKind,
@@ -136,6 +136,8 @@ pub struct BridgeReport {
     pub decode: DecodeReport,
     pub watchdog_events: Vec<WatchdogEvent>,
     pub final_sequence: String,
+    /// The `udpin` peer the bridge locked to (None: not `udpin`, or never heard).
+    pub autopilot_peer: Option<String>,
     /// Hands-off at exit (see `incline_bridge::link`).
     pub hands_off: bool,
     pub link_lost: bool,
@@ -170,7 +172,10 @@ pub fn run_bridge(
         .map(transport::load_signing_key)
         .transpose()?;
     let signing = key.is_some();
-    let (mut link, mut wake) = open_socket(&params.autopilot_url)?;
+    // `udpin`: the peer is locked to the first source that speaks with the
+    // autopilot's ids; every other source is foreign (counted, no state change).
+    let (link, mut wake) = open_socket(&params.autopilot_url)?;
+    let mut link = link.lock_on_first_peer();
     let ctx = Context::with_name(prefix, "bridge")?;
     let command_timeout = Duration::from_secs_f64(params.command_timeout_s);
     let mut commands =
@@ -267,9 +272,13 @@ pub fn run_bridge(
 
         // 4. What the autopilot sent (serial: a byte stream, frames cut anywhere).
         loop {
-            match link.recv(&mut buf, None) {
-                Ok(Some(n)) => {
+            match link.recv_any(&mut buf, None) {
+                Ok(Some(Received::Foreign { len, .. })) => {
+                    bridge.on_foreign_datagram(&buf[..len]);
+                }
+                Ok(Some(Received::Peer(n))) => {
                     io.datagrams_received += 1;
+                    let accepted_before = bridge.stats().autopilot_frames;
                     let rx_ns = monotonic_ns();
                     let handle = |inbound| match inbound {
                         Inbound::Imu(imu) => match imu_out.publish(imu) {
@@ -282,6 +291,15 @@ pub fn run_bridge(
                         bridge.on_stream_bytes(rx_ns, &buf[..n], handle);
                     } else {
                         bridge.on_datagram(rx_ns, &buf[..n], handle);
+                    }
+                    if link.peer_lock_pending() && bridge.stats().autopilot_frames > accepted_before
+                    {
+                        if let Some(src) = link.last_source() {
+                            link.lock_peer(src);
+                            if opts.log_events {
+                                eprintln!("incline-bridge: autopilot peer locked to {src} (first source with the autopilot's system and component id); other sources are dropped and counted");
+                            }
+                        }
                     }
                 }
                 Ok(None) => break,
@@ -401,6 +419,7 @@ pub fn run_bridge(
         },
         watchdog_events,
         final_sequence: sequence_name(&bridge.sequence()),
+        autopilot_peer: link.locked_peer().map(|a| a.to_string()),
         hands_off: bridge.hands_off(),
         link_lost: bridge.link_lost(),
     })
