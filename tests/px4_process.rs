@@ -308,11 +308,7 @@ fn udpin_bridge_locked_to_px4_ignores_a_spoofed_and_garbage_flood_from_another_s
     // The landing completed within issue 2's bounds.
     assert_eq!(code, 0, "exit code");
     assert_eq!(r["success"], true);
-    let td = &r["touchdown"];
-    let num = |v: &Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"));
-    assert!(num(td, "position_error_m") < 0.01, "{td}");
-    assert!(num(td, "attitude_error_deg") < 1.0, "{td}");
-    assert!(num(td, "speed_mps") < 0.05, "{td}");
+    assert_touchdown_within_issue_2_bounds(&r["touchdown"]);
 
     // The flood: >= 100 000 datagrams, a third of them HEARTBEATs with the
     // autopilot's ids saying disarmed or not OFFBOARD.
