@@ -236,8 +236,15 @@ print(f"at the autopilot: longest setpoint gap {sim.get('standin_max_setpoint_ga
       f" (COM_OF_LOSS_T 1000 ms), failsafes {sim.get('standin_failsafes', 0)},"
       f" arm requests {sim.get('standin_arm_requests', 0)}, OFFBOARD requests {sim.get('standin_offboard_requests', 0)}")
 print(f"unexpected failures: {[f for f in fails if f['process'] not in ('estimator', 'controller', 'bridge')]}")
-print("RSS kB (processes that live through the run): " +
-      ", ".join(f"{n} {rss_first[n]} -> {rss_last[n]} ({rss_last[n] - rss_first[n]:+d})" for n in rss_first))
+# One line per process name: the first incarnation's first and last sample, and the
+# largest growth any incarnation showed (a restarted bridge is a new process).
+for name in ("sim", "bridge"):
+    keys = [k for k in rss_first if k.startswith(name + " ")]
+    if keys:
+        k0 = keys[0]
+        grow = max(rss_last[k] - rss_first[k] for k in keys)
+        print(f"RSS kB {name}: {k0} {rss_first[k0]} -> {rss_last[k0]} ({rss_last[k0] - rss_first[k0]:+d});"
+              f" {len(keys)} incarnation(s), largest growth {grow:+d}")
 run_dir_left = [p for p in (os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), "incline", "runs", prefix),
                             f"/tmp/incline-{os.geteuid()}/runs/{prefix}") if os.path.exists(p)]
 shm_left = [f for f in os.listdir("/dev/shm") if f.startswith(prefix + "_")]
