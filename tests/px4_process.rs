@@ -55,7 +55,7 @@ fn operator_kill_mid_landing_forces_the_disarm_and_the_run_ends_killed() {
     let _dog = watchdog("operator kill", 150);
     let (code, r, up) = run_typing(
         "opkill",
-        &["--duration", "4"],
+        &["--duration", "10"],
         &[(Some("phase land"), "arm please"), (None, "kill")],
     );
     // Not a success, not an interruption: exit 1 (docs/design.md §6).
@@ -147,7 +147,7 @@ fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_strea
     let _dog = watchdog("operator abort", 150);
     let (code, r, _up) = run_typing(
         "opabort",
-        &["--duration", "4"],
+        &["--duration", "10"],
         &[(Some("phase land"), "abort")],
     );
     assert_eq!(code, 1, "exit code");
