@@ -122,6 +122,11 @@ pub struct BridgeParams {
     pub heartbeat_missed_limit: u32,
     /// HIGHRES_IMU rate asked with SET_MESSAGE_INTERVAL, Hz (0: don't ask; ≤ 1000).
     pub imu_rate_hz: f64,
+    /// While engaged (armed in OFFBOARD), ask for a HEARTBEAT this often with
+    /// MAV_CMD_REQUEST_MESSAGE, Hz (0: never, the default; ≤ 500). PX4 1.13 streams HEARTBEAT at a
+    /// constant 1 Hz and refuses SET_MESSAGE_INTERVAL for it, but answers a request
+    /// at once: a takeover is seen within one poll instead of up to a second.
+    pub heartbeat_poll_hz: f64,
     /// The autopilot's COM_OF_LOSS_T, s: commands stale for 80 % of it end the
     /// engagement (`Failed`), since PX4 may already be in its failsafe.
     pub autopilot_com_of_loss_t_s: f64,
@@ -173,6 +178,7 @@ impl Default for BridgeParams {
             autopilot_heartbeat_period_s: 1.0,
             heartbeat_missed_limit: 3,
             imu_rate_hz: 500.0,
+            heartbeat_poll_hz: 0.0,
             disarm_timeout_s: 5.0,
             autopilot_com_of_loss_t_s: 1.0,
             timesync_period_s: 1.0,
@@ -233,6 +239,7 @@ impl BridgeParams {
             ));
         }
         check_range(k("imu_rate_hz"), self.imu_rate_hz, 0.0, 1000.0)?;
+        check_range(k("heartbeat_poll_hz"), self.heartbeat_poll_hz, 0.0, 500.0)?;
         check_range(k("disarm_timeout_s"), self.disarm_timeout_s, 0.1, 60.0)?;
         check_range(
             k("autopilot_com_of_loss_t_s"),
@@ -449,6 +456,8 @@ pub struct BridgeStats {
     pub hands_off_engagements: u64,
     /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent by a resuming bridge.
     pub heartbeat_requests_sent: u64,
+    /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent while engaged (`heartbeat_poll_hz`).
+    pub heartbeat_polls_sent: u64,
     /// DO_SET_MODE(OFFBOARD) and COMPONENT_ARM_DISARM(arm) commands sent.
     pub offboard_requests_sent: u64,
     pub arm_requests_sent: u64,
@@ -490,6 +499,7 @@ pub struct Bridge {
     resume_pending: bool,
     heartbeat_request_last_tx_ns: Option<u64>,
     heartbeat_request_attempts: u32,
+    heartbeat_poll_last_tx_ns: Option<u64>,
     disarm_started_ns: Option<u64>,
     kill_last_tx_ns: Option<u64>,
     kill_attempts: u32,
@@ -541,6 +551,7 @@ impl Bridge {
             resume_pending: false,
             heartbeat_request_last_tx_ns: None,
             heartbeat_request_attempts: 0,
+            heartbeat_poll_last_tx_ns: None,
             disarm_started_ns: None,
             kill_last_tx_ns: None,
             kill_attempts: 0,
@@ -1138,6 +1149,7 @@ impl Bridge {
             }
         }
         self.step_heartbeat_request(t_ns);
+        self.step_heartbeat_poll(t_ns);
         self.step_sequence(t_ns, fresh);
         self.step_kill(t_ns);
         self.step_interval(t_ns);
@@ -1430,6 +1442,33 @@ impl Bridge {
         }
         self.heartbeat_request_attempts = self.heartbeat_request_attempts.saturating_add(1);
         self.heartbeat_request_last_tx_ns = Some(t_ns);
+    }
+
+    /// While engaged, a HEARTBEAT asked every 1 / `heartbeat_poll_hz` s
+    /// (MAV_CMD_REQUEST_MESSAGE; PX4 1.13 refuses SET_MESSAGE_INTERVAL for HEARTBEAT,
+    /// `MavlinkReceiver::set_message_interval`, but sends a requested message at once).
+    fn step_heartbeat_poll(&mut self, t_ns: u64) {
+        let engaged = matches!(
+            self.seq,
+            Sequence::Active { .. } | Sequence::Disarming { .. }
+        );
+        if !engaged || self.p.heartbeat_poll_hz <= 0.0 {
+            self.heartbeat_poll_last_tx_ns = None;
+            return;
+        }
+        let period = s_to_ns(1.0 / self.p.heartbeat_poll_hz);
+        if !crate::due(&mut self.heartbeat_poll_last_tx_ns, t_ns, period) {
+            return;
+        }
+        let msg = codec::request_message_command(
+            self.p.autopilot_system_id,
+            self.p.autopilot_component_id,
+            codec::HEARTBEAT_ID,
+            0,
+        );
+        if self.push(t_ns, &msg) {
+            self.stats.heartbeat_polls_sent += 1;
+        }
     }
 
     fn set_attempt(&mut self, n: u32, t_ns: u64) {

@@ -403,6 +403,12 @@ pub struct StandInStats {
     pub setpoints_after_pilot_reported: u64,
     pub arm_requests_after_pilot: u64,
     pub offboard_requests_after_pilot: u64,
+    /// The last pilot switch out of OFFBOARD → the first HEARTBEAT that reported it,
+    /// and → the last setpoint received after it (when the companion stopped), µs.
+    pub pilot_switch_to_reported_us: u64,
+    pub pilot_switch_to_last_setpoint_us: u64,
+    /// SET_MESSAGE_INTERVAL for HEARTBEAT, refused (FAILED) as PX4 does.
+    pub heartbeat_interval_refused: u64,
     /// Longest interval between two setpoints received while armed in OFFBOARD, µs
     /// (a companion's outage, e.g. a restarted bridge; PX4's failsafe engages at
     /// COM_OF_LOSS_T).
@@ -738,6 +744,9 @@ impl StandIn {
                     return;
                 }
                 self.stats.setpoints_received += 1;
+                if let Some(since) = self.pilot_since_ns {
+                    self.stats.pilot_switch_to_last_setpoint_us = t_ns.saturating_sub(since) / 1000;
+                }
                 if self.pilot_reported {
                     self.stats.setpoints_after_pilot_reported += 1;
                 }
@@ -898,6 +907,12 @@ impl StandIn {
                 MavResult::MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL if self.px4() => {
+                // PX4 (MavlinkReceiver::set_message_interval, every version): HEARTBEAT
+                // is refused; its stream stays at a constant 1 Hz.
+                if p[0] as u32 == codec::HEARTBEAT_ID {
+                    self.stats.heartbeat_interval_refused += 1;
+                    return MavResult::MAV_RESULT_FAILED;
+                }
                 if p[0] as u32 != codec::HIGHRES_IMU_ID {
                     return MavResult::MAV_RESULT_UNSUPPORTED;
                 }
@@ -1131,7 +1146,10 @@ impl StandIn {
                     MavState::MAV_STATE_STANDBY
                 };
                 let hb = codec::heartbeat_px4(self.mode, self.armed, status);
-                if self.push(t_ns, &hb) && self.pilot_since_ns.is_some() {
+                if let (true, Some(since)) = (self.push(t_ns, &hb), self.pilot_since_ns) {
+                    if !self.pilot_reported {
+                        self.stats.pilot_switch_to_reported_us = t_ns.saturating_sub(since) / 1000;
+                    }
                     self.pilot_reported = true;
                 }
                 if self.px4() {

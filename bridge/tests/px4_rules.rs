@@ -884,3 +884,82 @@ fn restarted_bridge_stops_when_the_first_heartbeat_is_not_armed_in_offboard() {
     assert_eq!(mode_or_arm_requests_after(&h, 0), vec![]);
     assert!(!h.standin.state().armed);
 }
+
+#[test]
+fn set_message_interval_for_heartbeat_is_refused_but_a_requested_heartbeat_is_sent_at_once() {
+    let (mut s, mut c, t) = armed_offboard(StandInParams::default(), HOVERING);
+    // MavlinkReceiver::set_message_interval: HEARTBEAT (id 0) is an error → FAILED.
+    let ask = codec::set_message_interval_command(1, 1, codec::HEARTBEAT_ID, 20_000.0, 0);
+    assert_eq!(
+        c.command(&mut s, t, &ask),
+        Some(MavResult::MAV_RESULT_FAILED)
+    );
+    assert_eq!(s.stats().heartbeat_interval_refused, 1);
+    // MAV_CMD_REQUEST_MESSAGE(HEARTBEAT): accepted, and the heartbeat leaves with the
+    // next mavlink loop (1.5 ms), not the 1 Hz schedule.
+    let t_req = t + 100 * MS;
+    s.tick(t_req);
+    let req = codec::request_message_command(1, 1, codec::HEARTBEAT_ID, 0);
+    c.send(&mut s, t_req, &req);
+    let mut t = t_req;
+    let mut heartbeat_at = None;
+    while heartbeat_at.is_none() && t < t_req + 500 * MS {
+        let out = s.tick(t).as_bytes().to_vec();
+        if c.spy
+            .frames(&out)
+            .any(|f| matches!(f.msg, MavMessage::HEARTBEAT(_)))
+        {
+            heartbeat_at = Some(t);
+        }
+        t += MS / 2;
+    }
+    let sent_at = heartbeat_at.expect("a heartbeat after the request");
+    assert!(
+        sent_at <= t_req + incline_bridge::standin::MAVLINK_LOOP_NS,
+        "requested at {t_req}, sent at {sent_at}"
+    );
+}
+
+#[test]
+fn pilot_takeover_is_seen_within_one_heartbeat_poll_instead_of_the_1_hz_heartbeat() {
+    for (poll_hz, bound_ms) in [(50.0, 20 + 2 + 2), (0.0, 1000 + 2 + 2)] {
+        let params = BridgeParams {
+            heartbeat_poll_hz: poll_hz,
+            ..BridgeParams::default()
+        };
+        let mut h = Harness::new(params, StandInParams::default());
+        h.run(1500 * MS, HOVER, true, true);
+        assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+        // Switch at a time that is not on the 1 Hz heartbeat's schedule.
+        h.run(2300 * MS + 7 * MS, HOVER, true, true);
+        let switch_t = h.t;
+        h.standin.pilot_set_mode(switch_t, Px4Mode::Posctl);
+        h.run(switch_t + 2000 * MS, HOVER, true, true);
+        let seen = first_heartbeat(&h, switch_t, |m, _| m == Px4Mode::Posctl.custom_mode())
+            .expect("a heartbeat showing POSCTL");
+        let last_sp = setpoint_times(&h)
+            .into_iter()
+            .rfind(|t| *t >= switch_t)
+            .unwrap_or(switch_t);
+        // Poll period + the 1.5 ms mavlink loop + both link latencies; then the
+        // setpoints stop within one controller period (plus the one on its way).
+        let seen_after = seen - switch_t;
+        assert!(
+            seen_after <= bound_ms * MS,
+            "poll {poll_hz} Hz: seen {} ms after the switch",
+            seen_after / MS
+        );
+        assert!(last_sp <= seen + 2 * MS + harness::LATENCY_NS);
+        println!(
+            "heartbeat poll {poll_hz} Hz: takeover seen {:.1} ms after the switch, last setpoint {:.1} ms after it (simulated clock)",
+            seen_after as f64 / MS as f64,
+            last_sp.saturating_sub(switch_t) as f64 / MS as f64
+        );
+        assert_eq!(h.bridge.stats().takeovers, 1);
+        if poll_hz > 0.0 {
+            assert!(h.bridge.stats().heartbeat_polls_sent > 0);
+        } else {
+            assert_eq!(h.bridge.stats().heartbeat_polls_sent, 0);
+        }
+    }
+}
