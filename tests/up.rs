@@ -292,11 +292,14 @@ static GLOBAL: Counting = Counting;
 /// The controller's tick through a whole hover → land transition (the landing spline
 /// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
 /// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it.
-/// Model errors that move the touchdown by about 3 cm in `incline sim`.
-const MODEL_ERRORS: [&str; 3] = [
+/// Model errors that move the touchdown by about 3 cm in `incline sim`, with the
+/// geometry survey off (it would fit the anchor error away: this test compares up
+/// with sim under errors that matter, not the survey).
+const MODEL_ERRORS: [&str; 4] = [
     "model_error.anchor_offset_m=[0.0,0.03,0.0]",
     "model_error.mass_scale=1.1",
     "model_error.cable_offset_body_m=[0.0,0.0,0.02]",
+    "controller.survey_amplitude_deg=0",
 ];
 
 #[test]
@@ -367,8 +370,10 @@ fn the_controller_loop_body_does_not_allocate() {
     let q = s.world_from_body.quaternion();
     let period_ns = (cfg.sim.control_period_s * 1e9) as u64;
     let (mut allocs, mut frees, mut publishes, mut statuses) = (0u64, 0u64, 0u64, 0u64);
-    // 1.5 s of mission: hover, then the landing spline is planned at 1.0 s.
-    for i in 0..750u64 {
+    // The hover (with the geometry survey's legs and its fit at their end), then the
+    // landing spline planned inside the loop, and 0.5 s of the landing.
+    let ticks = ((cfg.controller.hover_s() + 0.5) / cfg.sim.control_period_s).ceil() as u64;
+    for i in 0..ticks {
         let sample = start + i * period_ns;
         let est = StateEstimate {
             header: Header {
@@ -412,8 +417,8 @@ fn the_controller_loop_body_does_not_allocate() {
         incline_controller::Phase::Land,
         "the landing began"
     );
-    assert_eq!(publishes, 700, "one command per tick");
-    assert_eq!(statuses, 700, "one controller status per tick");
+    assert_eq!(publishes, ticks - 50, "one command per tick");
+    assert_eq!(statuses, ticks - 50, "one controller status per tick");
     assert!(
         allocs <= publishes + statuses,
         "{allocs} allocations in {publishes} ticks: more than iceoryx2's one per publish"
