@@ -142,6 +142,44 @@ fn pilot_takeover_mid_landing_stops_the_bridge_and_a_reset_does_not_hand_the_mot
 }
 
 #[test]
+fn pilot_takeover_is_seen_within_one_heartbeat_poll_through_the_processes() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _dog = watchdog("pilot takeover, polled heartbeat", 150);
+    let (code, r, _up) = run_typing(
+        "takeoverpoll",
+        &[
+            "--duration",
+            "5",
+            "--set",
+            "sim.pilot_takeover_at_s=2.0",
+            "--set",
+            "bridge.heartbeat_poll_hz=50",
+        ],
+        &[],
+    );
+    assert_eq!(code, 1, "exit code");
+    assert_eq!(r["ended"], "taken_over");
+    assert_eq!(counter(&r, "bridge", "takeovers"), 1);
+    assert!(counter(&r, "bridge", "heartbeat_polls_sent") > 0);
+    // Stopped within one period of the first heartbeat that showed the switch.
+    let after = counter(&r, "sim", "standin_setpoints_after_pilot_reported");
+    assert!(
+        after <= 2,
+        "{after} setpoints after the takeover was reported"
+    );
+    assert_eq!(counter(&r, "sim", "standin_arm_requests_after_pilot"), 0);
+    assert_eq!(
+        counter(&r, "sim", "standin_offboard_requests_after_pilot"),
+        0
+    );
+    println!(
+        "heartbeat poll 50 Hz through the processes: switch -> first heartbeat showing it {} us, switch -> last setpoint received {} us, {after} setpoints after that heartbeat",
+        counter(&r, "sim", "standin_pilot_switch_to_reported_us"),
+        counter(&r, "sim", "standin_pilot_switch_to_last_setpoint_us")
+    );
+}
+
+#[test]
 fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_streaming() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     let _dog = watchdog("operator abort", 150);

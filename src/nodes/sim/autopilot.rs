@@ -169,6 +169,14 @@ impl Autopilot {
                     ),
                     ("standin_terminated", u64::from(l.state().terminated)),
                     ("standin_max_setpoint_gap_us", st.max_setpoint_gap_us),
+                    (
+                        "standin_pilot_switch_to_reported_us",
+                        st.pilot_switch_to_reported_us,
+                    ),
+                    (
+                        "standin_pilot_switch_to_last_setpoint_us",
+                        st.pilot_switch_to_last_setpoint_us,
+                    ),
                     ("standin_datagrams_received", c.datagrams_received),
                     ("standin_frames_sent", c.frames_sent),
                     ("standin_sends_dropped", c.sends_dropped),
