@@ -68,16 +68,18 @@ impl<'a> Fields<'a> {
         }
     }
 
-    /// A real number that may be absent (null).
+    /// A real number that may be absent: in the schema a number that is not required,
+    /// in a message left out when absent (or not finite). Not `["number","null"]`:
+    /// Foxglove's and Lichtblick's JSON-schema readers refuse type unions and then drop
+    /// the whole channel ("Unsupported type ["number","null"]", seen in Lichtblick 1.28).
     pub fn opt_num(&mut self, name: &'static str, v: Option<f64>) {
-        self.key(name);
         if self.schema {
-            self.out.extend_from_slice(br#"{"type":["number","null"]}"#);
-        } else {
-            match v {
-                Some(v) => self.number(v),
-                None => self.out.extend_from_slice(b"null"),
-            }
+            self.key(name);
+            self.required.pop();
+            self.out.extend_from_slice(br#"{"type":"number"}"#);
+        } else if let Some(v) = v.filter(|v| v.is_finite()) {
+            self.key(name);
+            self.number(v);
         }
     }
 
@@ -565,7 +567,7 @@ mod tests {
     }
 
     #[test]
-    fn numbers_round_trip_and_non_finite_becomes_null() {
+    fn numbers_round_trip_and_absent_or_non_finite_options_are_left_out() {
         let t = TetherSample {
             true_n: 1.234_567_890_123e-9,
             nominal_n: Some(f64::NAN),
@@ -576,7 +578,17 @@ mod tests {
         to_json(&t, &mut buf);
         let v = json(&buf);
         assert_eq!(v["true_n"].as_f64(), Some(1.234_567_890_123e-9));
-        assert!(v["nominal_n"].is_null());
-        assert!(v["estimated_n"].is_null());
+        let obj = v.as_object().unwrap();
+        assert!(!obj.contains_key("nominal_n") && !obj.contains_key("estimated_n"));
+        // The schema: plain numbers (no type unions), not required.
+        let schema = json(&TetherSample::json_schema());
+        assert_eq!(schema["properties"]["nominal_n"]["type"], "number");
+        let required: Vec<&str> = schema["required"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_str().unwrap())
+            .collect();
+        assert!(required.contains(&"true_n") && !required.contains(&"nominal_n"));
     }
 }
