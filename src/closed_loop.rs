@@ -120,6 +120,8 @@ pub fn run(
         } else {
             truth_now
         };
+        // The mocap-loss rule reads the estimate's mocap age (none on the truth).
+        ctl.set_mocap_age(use_estimator.then(|| est.mocap_age_s()).flatten());
         let out = ctl.step(&state);
         if use_estimator {
             estimator.on_motor_speeds(&out.rotor_speed_radps);

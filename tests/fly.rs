@@ -77,6 +77,18 @@ impl Proc {
         }
     }
 
+    /// Waits until a line containing `needle` was printed (panics after `secs`).
+    fn wait_for(&self, needle: &str, secs: u64) {
+        let by = Instant::now() + Duration::from_secs(secs);
+        while !self.saw(needle) {
+            assert!(
+                Instant::now() < by,
+                "no line with {needle:?} within {secs} s"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     fn saw(&self, needle: &str) -> bool {
         self.lines
             .lock()
@@ -406,4 +418,110 @@ fn a_mocap_loss_of_0_2_s_mid_landing_is_ridden_through() {
     let m = &r["counters"]["mocap"];
     assert!(m["gate_stale_events"].as_u64().unwrap() >= 1, "{m}");
     assert!(fly.saw("[mocap] mocap stale"));
+}
+
+/// The mocap stream stops for 2 s in the middle of the descent: beyond
+/// `controller.mocap_loss_abort_s` the controller flies the mission's abort back to
+/// the tethered hover (never a silent stop, never a blind touchdown); fly reports
+/// the abort and its reason and exits 1, and the true plant never touched down.
+#[test]
+fn a_mocap_loss_of_2_s_mid_landing_ends_in_the_abort_state() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("mocap loss 2 s", 240);
+    let (emu_report, fly_report) = (report_path("emu-loss2"), report_path("fly-loss2"));
+    let (mut emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
+    emu_args.extend([
+        "--set".into(),
+        "emulate.mocap_dropouts_s=[[3.0, 2.0]]".into(),
+    ]);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    assert_eq!(fly.wait(180), 1, "an aborted mission exits 1");
+    common::signal(emu.child.id(), "-TERM");
+    assert_eq!(emu.wait(20), 130);
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], false);
+    assert_eq!(
+        r["ended"], "finished",
+        "the abort was flown to its end: {r}"
+    );
+    assert_eq!(r["abort_reason"], "mocap lost");
+    let phases = phase_names(&r);
+    assert_eq!(
+        phases.last().map(String::as_str),
+        Some("abort"),
+        "{phases:?}"
+    );
+    assert!(!phases.iter().any(|p| p == "settle" || p == "motors_off"));
+    // The abort was held past its spline back to the hover.
+    let spans = r["phases"].as_array().unwrap();
+    let abort = spans.last().unwrap();
+    let dur = incline::config::Config::default()
+        .controller
+        .abort_duration_s;
+    let at = common::number(abort, "start_s");
+    println!(
+        "mocap lost at 3.0 s after the release; abort at mission time {at:.3} s, held {:.2} s",
+        common::number(abort, "end_s") - at
+    );
+    assert!(common::number(abort, "end_s") - at >= dur, "{abort}");
+    let m = &r["counters"]["mocap"];
+    assert!(m["gate_stale_events"].as_u64().unwrap() >= 1, "{m}");
+    // The true plant: no touchdown, the tether taut all along.
+    let e: Value = read_json(&emu_report);
+    let withheld = e["natnet"]["frames_dropped_by_window"].as_u64().unwrap();
+    assert!((239..=241).contains(&withheld), "2 s at 120 Hz: {withheld}");
+    assert_eq!(e["outcome"]["landed"], false, "{e}");
+    assert_eq!(e["outcome"]["touchdown"], Value::Null);
+    assert!(common::number(&e["outcome"], "min_tension_n") > 0.0, "{e}");
+}
+
+/// Ctrl-C (SIGINT) to `incline fly` in the middle of the landing: fly publishes
+/// the mission's abort, waits until the controller has flown it back to the
+/// tethered hover (bounded), then stops and writes the report: exit 130,
+/// `interrupt.safe_state_reached`, the abort in the phases, the `ctrl-c` in the
+/// operator log.
+#[test]
+fn ctrl_c_mid_landing_flies_the_abort_to_the_tethered_hover_then_writes_the_report() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("ctrl-c", 240);
+    let (emu_report, fly_report) = (report_path("emu-int"), report_path("fly-int"));
+    let (emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    fly.wait_for("phase land", 150);
+    std::thread::sleep(Duration::from_millis(500));
+    common::signal(fly.child.id(), "-INT");
+    assert_eq!(fly.wait(60), 130, "an interrupted run exits 130");
+    common::signal(emu.child.id(), "-TERM");
+    assert_eq!(emu.wait(20), 130);
+    assert!(fly.saw("interrupted: flying the mission's abort"));
+    assert!(fly.saw("safe state reached"));
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["ended"], "interrupted");
+    assert_eq!(r["success"], false);
+    assert_eq!(r["abort_reason"], "operator abort");
+    let i = &r["interrupt"];
+    assert_eq!(i["phase"], "land", "{i}");
+    assert_eq!(i["safe_state_reached"], true, "{i}");
+    assert_eq!(i["final_phase"], "abort", "{i}");
+    assert_eq!(i["cut_short"], false);
+    let waited = common::number(i, "reached_at_s") - common::number(i, "at_s");
+    let dur = incline::config::Config::default()
+        .controller
+        .abort_duration_s;
+    println!("ctrl-c: safe state reached {waited:.2} s after the interrupt");
+    assert!(
+        waited >= dur && waited <= common::number(i, "bound_s"),
+        "{i}"
+    );
+    assert_eq!(
+        common::operator_log(&r),
+        vec![("ctrl-c".to_string(), "published".to_string())]
+    );
+    assert_eq!(counter(&r, "controller", "operator_aborts"), 1);
+    assert!(r["failures"].as_array().unwrap().is_empty(), "{r}");
+    let e: Value = read_json(&emu_report);
+    assert_eq!(e["outcome"]["landed"], false, "{e}");
+    assert!(common::number(&e["outcome"], "min_tension_n") > 0.0, "{e}");
 }

@@ -523,6 +523,17 @@ impl Estimator {
         }
     }
 
+    /// Age of the newest mocap correction applied at [`Estimator::time_ns`], µs
+    /// (`u32::MAX` before any, saturating).
+    pub fn mocap_age_us(&self) -> u32 {
+        match (self.time_ns(), self.last_correction_ns) {
+            (Some(now), Some(last)) => {
+                u32::try_from(now.saturating_sub(last) / 1000).unwrap_or(u32::MAX)
+            }
+            _ => u32::MAX,
+        }
+    }
+
     /// True when no mocap correction has been applied for more than
     /// `mocap_timeout_s` (or before initialization).
     pub fn degraded(&self) -> bool {
@@ -578,7 +589,8 @@ impl Estimator {
             tension_n: self.tension_n,
             taut: self.taut.is_taut() as u8,
             degraded: self.degraded() as u8,
-            _pad: [0; 6],
+            _pad: [0; 2],
+            mocap_age_us: self.mocap_age_us(),
         }
     }
 }

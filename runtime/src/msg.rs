@@ -67,7 +67,18 @@ pub struct StateEstimate {
     pub taut: u8,
     /// 1 when the mocap has been missing beyond its timeout.
     pub degraded: u8,
-    pub _pad: [u8; 6],
+    pub _pad: [u8; 2],
+    /// Age of the newest mocap correction applied (estimate time − its capture
+    /// time), µs; `u32::MAX` before any (or beyond 71 min). The controller's
+    /// mocap-loss abort reads it (`controller.mocap_loss_abort_s`).
+    pub mocap_age_us: u32,
+}
+
+impl StateEstimate {
+    /// [`StateEstimate::mocap_age_us`] in seconds; `None` before any correction.
+    pub fn mocap_age_s(&self) -> Option<f64> {
+        (self.mocap_age_us != u32::MAX).then(|| f64::from(self.mocap_age_us) * 1e-6)
+    }
 }
 
 /// Commanded propeller speeds from the controller (500 Hz).
@@ -332,7 +343,7 @@ macro_rules! wire {
 }
 wire!(MocapPose, "incline::MocapPose/v1");
 wire!(ImuSample, "incline::ImuSample/v1");
-wire!(StateEstimate, "incline::StateEstimate/v1");
+wire!(StateEstimate, "incline::StateEstimate/v2");
 wire!(MotorCommand, "incline::MotorCommand/v2");
 wire!(GroundTruth, "incline::GroundTruth/v1");
 wire!(LinkStatus, "incline::LinkStatus/v1");

@@ -25,7 +25,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use incline_controller::{Phase, Scenario};
 use incline_runtime::ipc::{Context, Subscriber};
-use incline_runtime::msg::{topics, ControllerStatus, LinkStatus, MocapPose, StateEstimate};
+use incline_runtime::msg::{
+    topics, ControllerStatus, LinkStatus, MocapPose, OperatorKind, StateEstimate,
+};
 use incline_runtime::rt::{self, monotonic_ns};
 
 use super::report::{print_report, RunFacts};
@@ -52,6 +54,13 @@ pub const CONTROLLER: (&str, &str) = ("controller", "incline-controller");
 /// The checks must all pass within this long after everything was ready (default of
 /// `--prearm-timeout`).
 pub const PREARM_TIMEOUT_S: f64 = 20.0;
+/// Ctrl-C during the mission waits at most this long for the abort's defined state:
+/// the abort spline back to the hover plus [`MissionWatch`]'s 1 s hold after it, and
+/// 4 s of margin (a touchdown in progress settles and stops the motors within it).
+pub fn interrupt_bound_s(cfg: &Config) -> f64 {
+    cfg.controller.abort_duration_s + 5.0
+}
+
 /// The mission starts this long after the autopilot was seen armed in OFFBOARD.
 pub const START_LEAD: Duration = Duration::from_millis(50);
 
@@ -217,7 +226,7 @@ pub fn main(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<ExitCode> {
 /// Runs the processes and builds the report (see the module doc).
 pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let wall = Instant::now();
-    rt::termination_flag();
+    let termination = rt::termination_flag();
     let scenario = opts.mission;
     let trigger = opts.controller_trigger.unwrap_or_default();
     let private = PrivateRun::create(FLY_TAG)?;
@@ -232,8 +241,9 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     run_cfg.validate()?;
     write_run_config(&config_path, &run_cfg, opts.hlog_dir.as_deref())?;
     let bins = bin_dir()?;
-    // The interactive session's reader (issue 13) comes with `fly`'s own words.
-    let mut sup = Supervisor::new(LABEL, &prefix, restartable, None);
+    // The operator's `abort`, `kill`, `reset` on stdin (see `launch::operator`).
+    let operator = operator::Operator::new(&prefix, operator::spawn_stdin_reader())?;
+    let mut sup = Supervisor::new(LABEL, &prefix, restartable, Some(operator));
     let node_args = NodeArgs {
         config: &config_path,
         prefix: &prefix,
@@ -357,6 +367,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         None
     };
     let mut watch = MissionWatch::new(cfg, scenario);
+    let mut interrupt: Option<Interrupt> = None;
     if end.is_none() {
         // The mission clock starts START_LEAD from now (the warm-up is behind us:
         // the estimator converged on the held vehicle).
@@ -366,6 +377,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         let mission_start = sup.mission_start_ns.unwrap_or(mission_start);
         println!("{LABEL}: {} started", scenario.name());
         let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, scenario);
+        let bound_s = interrupt_bound_s(cfg);
         end = supervise_mission(&mut sup, |s| {
             let t = s.mission_time_s();
             if let Ok(Some(f)) = taps.status.take_new() {
@@ -376,6 +388,65 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
                         println!("{LABEL}: t = {ts:.3} s  phase {}", p.name());
                     }
                 }
+            }
+            if rt::termination_requested() {
+                if let Some(i) = interrupt.as_mut() {
+                    // The second signal: stop now.
+                    println!("{LABEL}: second interrupt; stopping now");
+                    i.cut_short = true;
+                    return Some(End::Interrupted);
+                }
+                // The first: fly the mission's own abort, then stop.
+                termination.store(false, std::sync::atomic::Ordering::SeqCst);
+                let phase = watch.current();
+                interrupt = Some(Interrupt {
+                    at_s: t,
+                    phase: phase.map(Phase::name),
+                    final_phase: None,
+                    safe_state_reached: false,
+                    reached_at_s: None,
+                    bound_s,
+                    cut_short: false,
+                });
+                if phase == Some(Phase::MotorsOff) {
+                    // Landed with the motors off: that is the safe state.
+                    println!("{LABEL}: interrupted on the ground with the motors off; stopping");
+                    return Some(End::Interrupted);
+                }
+                if let Some(op) = s.operator.as_mut() {
+                    op.publish(OperatorKind::Abort, t, "ctrl-c");
+                }
+                println!(
+                    "{LABEL}: interrupted: flying the mission's abort (back to the tethered hover; after the touchdown the landing ends with the motors off), stopping within {bound_s:.1} s; interrupt again to stop at once"
+                );
+            }
+            if let Some(i) = interrupt.as_mut() {
+                if watch.done(t) {
+                    i.safe_state_reached = true;
+                    i.reached_at_s = Some(t);
+                    println!(
+                        "{LABEL}: safe state reached at t = {t:.2} s ({}, {:.2} s after the interrupt); stopping",
+                        watch.current().map_or("?", Phase::name),
+                        t - i.at_s
+                    );
+                    return Some(End::Interrupted);
+                }
+                if t > i.at_s + bound_s {
+                    println!(
+                        "{LABEL}: the abort did not reach its defined state within {bound_s:.1} s; stopping"
+                    );
+                    s.failures.push(Failure {
+                        process: "fly".into(),
+                        at_s: t,
+                        what: format!(
+                            "interrupted: the abort did not reach its defined state within {bound_s:.1} s"
+                        ),
+                        detected_after_ms: bound_s * 1e3,
+                        recovered_after_ms: None,
+                    });
+                    return Some(End::Interrupted);
+                }
+                return None;
             }
             if watch.done(t) {
                 Some(End::Finished)
@@ -390,6 +461,9 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     }
     let end = end.unwrap_or(End::Failed);
     let mission_time_s = sup.mission_time_s();
+    if let Some(i) = interrupt.as_mut() {
+        i.final_phase = watch.current().map(Phase::name);
+    }
     drop(taps);
     let facts = RunFacts {
         end,
@@ -439,6 +513,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     report.landed = watch.landed();
     report.phases = watch.phase_spans();
     report.sim_time_s = mission_time_s.max(0.0);
+    report.interrupt = interrupt;
     Ok(report)
 }
 

@@ -45,7 +45,7 @@ use incline_bridge::link::AutopilotProtocol;
 use incline_controller::Scenario;
 
 use report::{build_report, print_report, BridgeTiming, RunFacts};
-pub use report::{Baseline, EstimatorFigures, Failure, Latencies, LoopTiming, UpReport};
+pub use report::{Baseline, EstimatorFigures, Failure, Interrupt, Latencies, LoopTiming, UpReport};
 use supervisor::{End, Supervisor};
 
 /// Every run's directory (and so its service prefix) starts with this.

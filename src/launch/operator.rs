@@ -146,23 +146,7 @@ impl Operator {
         while let Ok(input) = self.rx.try_recv() {
             match input {
                 OperatorInput::Command(kind) => {
-                    let ok = self.publisher.publish(OperatorCommand::new(kind)).is_ok();
-                    println!(
-                        "{}: operator: {} at t = {at_s:.2} s{}",
-                        self.label,
-                        kind.word(),
-                        if ok {
-                            ""
-                        } else {
-                            " NOT published (shared memory error)"
-                        }
-                    );
-                    self.log.push(OperatorEntry {
-                        at_s,
-                        input: kind.word().into(),
-                        outcome: if ok { "published" } else { "ignored" },
-                    });
-                    if ok {
+                    if self.publish(kind, at_s, kind.word()) {
                         published.push(kind);
                     }
                 }
@@ -182,6 +166,28 @@ impl Operator {
             }
         }
         published
+    }
+
+    /// Publishes `kind` on behalf of `input` (a typed word, or `ctrl-c` for the
+    /// launcher's own abort on SIGINT), prints and logs it; true when published.
+    pub fn publish(&mut self, kind: OperatorKind, at_s: f64, input: &str) -> bool {
+        let ok = self.publisher.publish(OperatorCommand::new(kind)).is_ok();
+        println!(
+            "{}: operator: {} at t = {at_s:.2} s{}",
+            self.label,
+            kind.word(),
+            if ok {
+                ""
+            } else {
+                " NOT published (shared memory error)"
+            }
+        );
+        self.log.push(OperatorEntry {
+            at_s,
+            input: input.into(),
+            outcome: if ok { "published" } else { "ignored" },
+        });
+        ok
     }
 
     /// True once the input ended.

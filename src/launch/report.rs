@@ -147,6 +147,31 @@ pub struct UpReport {
     pub bridge_events: Vec<super::supervisor::BridgeEvent>,
     /// The operator's inputs on stdin, in order (see `launch::operator`).
     pub operator: Vec<super::operator::OperatorEntry>,
+    /// `incline fly`: what Ctrl-C (SIGINT/SIGTERM) during the mission did (`null`
+    /// without one).
+    pub interrupt: Option<Interrupt>,
+}
+
+/// Ctrl-C during `incline fly`'s mission: the mission's abort is flown to its
+/// defined state before the processes stop (docs/design.md §6).
+#[derive(Clone, Debug, Serialize)]
+pub struct Interrupt {
+    /// Mission time of the signal, s.
+    pub at_s: f64,
+    /// The controller's phase then.
+    pub phase: Option<&'static str>,
+    /// The phase the run ended in (`abort`, `free_hover`, or `motors_off` when the
+    /// signal came after the touchdown).
+    pub final_phase: Option<&'static str>,
+    /// The defined state was reached (the abort flown to its hover, or the landing
+    /// to motors off plus its observation) before the bound.
+    pub safe_state_reached: bool,
+    /// Mission time it was reached, s.
+    pub reached_at_s: Option<f64>,
+    /// The bound on the wait, s after the signal; a second signal stops at once.
+    pub bound_s: f64,
+    /// A second signal cut the wait short.
+    pub cut_short: bool,
 }
 
 /// What the report takes from the bridge's timing file (`BridgeReport`).
@@ -389,6 +414,7 @@ pub(super) fn build_report(
         bridge_events,
         bridge_hands_off,
         operator: Vec::new(),
+        interrupt: None,
     }
 }
 
@@ -433,6 +459,23 @@ pub fn print_report(r: &UpReport, label: &str) {
     );
     if let Some(a) = &r.abort_reason {
         println!("  aborted: {a}");
+    }
+    if let Some(i) = &r.interrupt {
+        println!(
+            "  interrupted at {:.2} s in {}: {}",
+            i.at_s,
+            i.phase.unwrap_or("?"),
+            match (i.safe_state_reached, i.reached_at_s) {
+                (true, Some(t)) => format!(
+                    "safe state {} reached at {t:.2} s ({:.2} s later)",
+                    i.final_phase.unwrap_or("?"),
+                    t - i.at_s
+                ),
+                _ if i.phase == Some("motors_off") => "on the ground, motors off".into(),
+                _ if i.cut_short => "a second interrupt stopped the wait".into(),
+                _ => format!("safe state NOT reached within {:.1} s", i.bound_s),
+            }
+        );
     }
     let b = &r.baseline;
     println!(

@@ -192,6 +192,7 @@ impl ControllerLogic {
                 }
                 let sample = e.header.sample_time_ns;
                 let t_s = (sample as i64 - self.mission_start_ns as i64) as f64 * 1e-9;
+                self.ctl.set_mocap_age(e.mocap_age_s());
                 let out = self.ctl.step(&estimate_state(e, t_s));
                 let r = &out.reference;
                 status = Some(ControllerStatus {

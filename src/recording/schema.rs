@@ -259,6 +259,7 @@ impl Recordable for StateEstimate {
         f.num("tension_n", self.tension_n);
         f.boolean("taut", self.taut != 0);
         f.boolean("degraded", self.degraded != 0);
+        f.opt_num("mocap_age_s", self.mocap_age_s());
     }
 }
 
@@ -557,7 +558,7 @@ mod tests {
             props.keys().collect::<Vec<_>>(),
             keys.keys().collect::<Vec<_>>()
         );
-        assert_eq!(schema["title"], "incline::StateEstimate/v1");
+        assert_eq!(schema["title"], "incline::StateEstimate/v2");
         assert_eq!(value["tension_n"], 4.5);
         assert_eq!(value["taut"], true);
         assert_eq!(value["covariance_diag"].as_array().unwrap().len(), 15);

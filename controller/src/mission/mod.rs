@@ -139,6 +139,9 @@ pub struct Controller {
     abort_reason: Option<&'static str>,
     /// The operator asked for the abort ([`Controller::request_abort`]).
     abort_requested: bool,
+    /// Age of the newest mocap correction behind the next step's state, s
+    /// ([`Controller::set_mocap_age`]; `None`: not known, no mocap-loss rule).
+    mocap_age_s: Option<f64>,
     last_plan: Option<FeasibilityReport>,
     last_infeasible: Option<Infeasible>,
 }
@@ -243,6 +246,7 @@ impl Controller {
             rejected_nonfinite: 0,
             abort_reason: None,
             abort_requested: false,
+            mocap_age_s: None,
             last_plan: None,
             last_infeasible: None,
         })
@@ -310,6 +314,14 @@ impl Controller {
     /// `SpinUp`) and while already aborted.
     pub fn request_abort(&mut self) {
         self.abort_requested = true;
+    }
+
+    /// The age of the newest mocap correction behind the state of the next
+    /// [`Controller::step`] (`None`: unknown, e.g. flying on the true state). Older
+    /// than `mocap_loss_abort_s` in flight, the mission aborts as on its own
+    /// (reason "mocap lost"), in the same phases as [`Controller::request_abort`].
+    pub fn set_mocap_age(&mut self, age_s: Option<f64>) {
+        self.mocap_age_s = age_s;
     }
 
     /// For a controller restarted during a landing (its process died and came back):
@@ -729,13 +741,18 @@ impl Controller {
                 self.plan_landing(s);
             }
         }
-        if std::mem::take(&mut self.abort_requested)
-            && !matches!(
-                self.phase,
-                Phase::Settle | Phase::MotorsOff | Phase::SpinUp | Phase::Abort | Phase::FreeHover
-            )
-        {
+        let abortable = !matches!(
+            self.phase,
+            Phase::Settle | Phase::MotorsOff | Phase::SpinUp | Phase::Abort | Phase::FreeHover
+        );
+        if std::mem::take(&mut self.abort_requested) && abortable {
             self.abort(s, "operator abort");
+        } else if abortable
+            && self
+                .mocap_age_s
+                .is_some_and(|a| a > self.params.mocap_loss_abort_s)
+        {
+            self.abort(s, "mocap lost");
         }
         let phase_before = self.phase;
         self.update_phase(s);
@@ -997,6 +1014,39 @@ mod tests {
         assert_eq!(ctl.abort_reason(), Some("operator abort"));
         // The spline ends at the hover.
         assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_mocap_older_than_the_limit_aborts_the_landing_and_a_shorter_gap_does_not() {
+        let mut ctl = landing_controller().resuming();
+        let limit = ctl.params.mocap_loss_abort_s;
+        let (phi_hover, phi_land) = (ctl.hover_output()[0], ctl.landing_output()[0]);
+        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), 3.0);
+        ctl.set_mocap_age(Some(0.008));
+        ctl.step(&s);
+        assert_eq!(ctl.phase(), Phase::Land);
+        // A gap up to the limit is ridden through.
+        ctl.set_mocap_age(Some(limit));
+        ctl.step(&VehicleState { t_s: 3.002, ..s });
+        assert_eq!(ctl.phase(), Phase::Land);
+        assert!(ctl.abort_reason().is_none());
+        // Beyond it: the mission's abort, back to the tethered hover.
+        ctl.set_mocap_age(Some(limit + 0.002));
+        ctl.step(&VehicleState { t_s: 3.004, ..s });
+        assert_eq!(ctl.phase(), Phase::Abort);
+        assert_eq!(ctl.abort_reason(), Some("mocap lost"));
+        assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
+        // Unknown age (the true state): no rule.
+        let mut truth = landing_controller().resuming();
+        truth.set_mocap_age(None);
+        truth.step(&s);
+        assert_eq!(truth.phase(), Phase::Land);
+        // The key is range-checked by name.
+        let bad = ControllerParams {
+            mocap_loss_abort_s: 0.0,
+            ..ControllerParams::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().key, "mocap_loss_abort_s");
     }
 
     #[test]

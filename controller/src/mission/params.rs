@@ -108,6 +108,10 @@ pub struct ControllerParams {
     pub abort_error_deg: f64,
     /// Duration of the spline that flies an abort back to the hover, s.
     pub abort_duration_s: f64,
+    /// The newest mocap correction older than this in flight aborts the mission
+    /// (reason "mocap lost"), s (0.05..=10). Shorter losses are ridden through on
+    /// the IMU. Ignored from the touchdown on, as the operator's abort.
+    pub mocap_loss_abort_s: f64,
     /// Free-flight position loop (approach, hook, stretch, free hover).
     pub position: PositionGains,
     /// Mean speed of the approach, m/s.
@@ -200,6 +204,7 @@ impl Default for ControllerParams {
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
+            mocap_loss_abort_s: 0.5,
             position: PositionGains::default(),
             approach_speed_mps: 0.5,
             hook_speed_mps: 0.2,
@@ -302,6 +307,7 @@ impl ControllerParams {
         check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
         check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
         check_range("abort_duration_s", self.abort_duration_s, 0.5, 600.0)?;
+        check_range("mocap_loss_abort_s", self.mocap_loss_abort_s, 0.05, 10.0)?;
         for i in 0..3 {
             check_positive(&format!("position.kp[{i}]"), self.position.kp[i])?;
             check_positive(&format!("position.kd[{i}]"), self.position.kd[i])?;
