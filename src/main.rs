@@ -177,9 +177,11 @@ enum Command {
     Fly {
         #[command(flatten)]
         cfg: ConfigArgs,
-        /// The scripted mission.
+        /// The scripted mission; without it an interactive session reads `land`,
+        /// `takeoff`, `abort`, `quit` (and `reset`, `kill`) on stdin and prints the
+        /// status once a second.
         #[arg(long, value_parser = incline::scenario::parser())]
-        mission: Scenario,
+        mission: Option<Scenario>,
         #[command(flatten)]
         run: RunArgs,
         /// Refuse to arm (exit 1, naming the check) when the pre-arm checks have not

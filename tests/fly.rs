@@ -31,15 +31,36 @@ fn free_udp_port() -> u16 {
 /// A command whose stdout lines are echoed and kept.
 struct Proc {
     child: Child,
+    stdin: Option<std::process::ChildStdin>,
     lines: Arc<Mutex<Vec<String>>>,
     reader: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Proc {
     fn start(tag: &'static str, args: &[String]) -> Proc {
+        Self::spawn(tag, args, Stdio::inherit())
+    }
+
+    /// As [`Proc::start`], with a pipe to its stdin ([`Proc::type_line`]).
+    fn start_with_stdin(tag: &'static str, args: &[String]) -> Proc {
+        Self::spawn(tag, args, Stdio::piped())
+    }
+
+    /// Types `line` on its stdin as an operator would.
+    fn type_line(&mut self, line: &str) {
+        use std::io::Write;
+        println!("[typed] {line}");
+        let s = self.stdin.as_mut().expect("started with start_with_stdin");
+        writeln!(s, "{line}")
+            .and_then(|_| s.flush())
+            .expect("write stdin");
+    }
+
+    fn spawn(tag: &'static str, args: &[String], stdin: Stdio) -> Proc {
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .args(args)
             .env_remove("INCLINE_UP_RESTART")
+            .stdin(stdin)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
@@ -54,6 +75,7 @@ impl Proc {
             }
         });
         Proc {
+            stdin: child.stdin.take(),
             child,
             lines,
             reader: Some(reader),
@@ -495,13 +517,14 @@ fn ctrl_c_mid_landing_flies_the_abort_to_the_tethered_hover_then_writes_the_repo
     assert_eq!(fly.wait(60), 130, "an interrupted run exits 130");
     common::signal(emu.child.id(), "-TERM");
     assert_eq!(emu.wait(20), 130);
-    assert!(fly.saw("interrupted: flying the mission's abort"));
+    assert!(fly.saw("ctrl-c: flying the mission's abort"));
     assert!(fly.saw("safe state reached"));
     let r: Value = read_json(&fly_report);
     assert_eq!(r["ended"], "interrupted");
     assert_eq!(r["success"], false);
     assert_eq!(r["abort_reason"], "operator abort");
     let i = &r["interrupt"];
+    assert_eq!(i["by"], "ctrl-c", "{i}");
     assert_eq!(i["phase"], "land", "{i}");
     assert_eq!(i["safe_state_reached"], true, "{i}");
     assert_eq!(i["final_phase"], "abort", "{i}");
@@ -524,4 +547,82 @@ fn ctrl_c_mid_landing_flies_the_abort_to_the_tethered_hover_then_writes_the_repo
     let e: Value = read_json(&emu_report);
     assert_eq!(e["outcome"]["landed"], false, "{e}");
     assert!(common::number(&e["outcome"], "min_tension_n") > 0.0, "{e}");
+}
+
+/// `incline fly` without `--mission`: the interactive session, driven by lines piped
+/// into its stdin. It prints the status (phase, link, mocap age, tension) once a
+/// second; an unknown line is ignored; `takeoff` while the vehicle hangs on the
+/// tether is refused by the pre-arm checks (named) and the session goes on; `land`
+/// passes them and lands within issue 2's bounds (the emulator's referee); `quit`
+/// on the ground with the motors off stops at once: exit 0, the report's operator
+/// log has every line.
+#[test]
+fn the_interactive_session_refuses_a_takeoff_lands_on_land_and_stops_on_quit() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("session", 300);
+    let (emu_report, fly_report) = (report_path("emu-session"), report_path("fly-session"));
+    let (emu_args, mut fly_args) = pair("landing", &emu_report, &fly_report);
+    // No mission: drop "--mission landing".
+    fly_args.drain(1..3);
+    fly_args.extend(["--prearm-timeout".to_string(), "8".into()]);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start_with_stdin("fly", &fly_args);
+    fly.wait_for("interactive session", 90);
+    fly.wait_for("status: phase idle (nothing armed); link up, disarmed", 60);
+    fly.type_line("hover please");
+    fly.wait_for("unknown command \"hover please\" ignored", 10);
+    fly.type_line("takeoff");
+    fly.wait_for(
+        "refusing to arm after 8.0 s: tether consistent: the vehicle is",
+        60,
+    );
+    fly.wait_for("takeoff refused; the session goes on", 10);
+    fly.type_line("land");
+    fly.wait_for("pre-arm checks passed", 60);
+    fly.wait_for("phase motors_off", 150);
+    fly.wait_for("the landing mission is done (phase motors_off)", 30);
+    fly.type_line("quit");
+    assert_eq!(fly.wait(60), 0, "a session that landed and quit exits 0");
+    assert_eq!(emu.wait(30), 0, "the emulator saw its landing end");
+    assert!(fly.saw("quit on the ground with the motors off; stopping"));
+    // The status line while flying: armed in OFFBOARD, the mocap age and tension.
+    let flying = fly
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|l| l.contains("status: phase land; link up, armed, OFFBOARD"))
+        .cloned()
+        .collect::<Vec<_>>();
+    assert!(!flying.is_empty(), "no status line during the landing");
+    assert!(
+        flying[0].contains(" ms; tension ") && flying[0].ends_with(" N"),
+        "{}",
+        flying[0]
+    );
+
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    assert_eq!(r["ended"], "finished");
+    assert_eq!(r["scenario"], "landing");
+    assert_eq!(r["abort_reason"], Value::Null);
+    assert!(r["failures"].as_array().unwrap().is_empty(), "{r}");
+    let phases = phase_names(&r);
+    assert!(phases.iter().any(|p| p == "motors_off"), "{phases:?}");
+    assert_eq!(
+        common::operator_log(&r),
+        vec![
+            ("hover please".to_string(), "ignored".to_string()),
+            ("takeoff".to_string(), "session".to_string()),
+            ("land".to_string(), "session".to_string()),
+            ("quit".to_string(), "session".to_string()),
+        ]
+    );
+    let i = &r["interrupt"];
+    assert_eq!(i["by"], "quit", "{i}");
+    assert_eq!(i["phase"], "motors_off", "{i}");
+    assert_eq!(i["safe_state_reached"], true, "{i}");
+    let e: Value = read_json(&emu_report);
+    assert_eq!(e["outcome"]["landed"], true, "{e}");
+    assert_touchdown_within_issue_2_bounds(&e["outcome"]["touchdown"]);
 }

@@ -28,8 +28,9 @@ use incline_runtime::ipc::{Context, Subscriber};
 use incline_runtime::msg::{
     topics, ControllerStatus, LinkStatus, MocapPose, OperatorKind, StateEstimate,
 };
-use incline_runtime::rt::{self, monotonic_ns};
+use incline_runtime::rt::{self, monotonic_ns, RtApplied};
 
+use super::operator::SessionCommand;
 use super::report::{print_report, RunFacts};
 use super::supervisor::{End, Supervisor};
 use super::*;
@@ -67,7 +68,8 @@ pub const START_LEAD: Duration = Duration::from_millis(50);
 /// What `incline fly` was asked to do.
 #[derive(Clone, Debug)]
 pub struct FlyOptions {
-    pub mission: Scenario,
+    /// The scripted mission; `None`: the interactive session.
+    pub mission: Option<Scenario>,
     pub report: Option<PathBuf>,
     pub duration_s: Option<f64>,
     pub hlog_dir: Option<PathBuf>,
@@ -227,7 +229,6 @@ pub fn main(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<ExitCode> {
 pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let wall = Instant::now();
     let termination = rt::termination_flag();
-    let scenario = opts.mission;
     let trigger = opts.controller_trigger.unwrap_or_default();
     let private = PrivateRun::create(FLY_TAG)?;
     let prefix = private.prefix.clone();
@@ -241,13 +242,25 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     run_cfg.validate()?;
     write_run_config(&config_path, &run_cfg, opts.hlog_dir.as_deref())?;
     let bins = bin_dir()?;
-    // The operator's `abort`, `kill`, `reset` on stdin (see `launch::operator`).
-    let operator = operator::Operator::new(&prefix, operator::spawn_stdin_reader())?;
+    // The operator's `abort`, `kill`, `reset` on stdin (see `launch::operator`), and
+    // in the session its `land`, `takeoff`, `quit`.
+    let mut operator = operator::Operator::new(
+        &prefix,
+        if opts.mission.is_some() {
+            operator::spawn_stdin_reader()
+        } else {
+            operator::spawn_session_stdin_reader()
+        },
+    )?;
+    operator.session_words = opts.mission.is_none();
     let mut sup = Supervisor::new(LABEL, &prefix, restartable, Some(operator));
+    // The estimator's and the mocap client's scenario: the session's vehicle starts
+    // on the tether like a landing.
+    let first_scenario = opts.mission.unwrap_or(Scenario::Landing);
     let node_args = NodeArgs {
         config: &config_path,
         prefix: &prefix,
-        scenario,
+        scenario: first_scenario,
         motor_path: MotorPath::Mavlink,
         trigger,
         hlog_dir: opts.hlog_dir.as_deref(),
@@ -261,206 +274,65 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     sup.spawn_bridge_node(&bins, &config_path, &run_dir, topics::IMU.name())?;
     sup.print_pids(&prefix);
     println!(
-        "{LABEL}: mission {}; mocap {} (rigid body {}), autopilot {}",
-        scenario.name(),
+        "{LABEL}: {}; mocap {} (rigid body {}), autopilot {}",
+        opts.mission
+            .map_or("interactive session".to_string(), |m| format!(
+                "mission {}",
+                m.name()
+            )),
         cfg.mocap.source,
         cfg.mocap.rigid_body_id,
         cfg.bridge.autopilot_url
     );
 
     let mut end = wait_ready(&mut sup);
-    let mut taps = Taps::open(&prefix)?;
+    let taps = Taps::open(&prefix)?;
     // Timer baseline while the estimator converges.
     let (base, base_end) = measure_baseline(&mut sup, cfg, end.is_none());
     end = end.or(base_end);
 
-    // Pre-arm checks: nothing can arm before the controller exists.
-    let checks = prearm::Prearm::new(cfg, scenario)?;
-    if end.is_none() {
-        println!("{LABEL}: pre-arm checks ...");
-        let timeout = Duration::from_secs_f64(opts.prearm_timeout_s.max(0.0));
-        let check_by = Instant::now() + timeout;
-        let mut verdict = checks.check(&taps.inputs(monotonic_ns()));
-        let mut waiting_on: Option<PrearmCheck> = None;
-        end = supervise_until(&mut sup, |_| {
-            verdict = checks.check(&taps.inputs(monotonic_ns()));
-            // Say what it waits for whenever that changes.
-            let first = verdict.0.iter().find(|(_, r)| r.is_err());
-            if let Some((c, Err(why))) = first {
-                if waiting_on != Some(*c) {
-                    waiting_on = Some(*c);
-                    println!("{LABEL}: waiting for pre-arm check {}: {why}", c.name());
-                }
-            }
-            verdict.passed() || Instant::now() > check_by
-        });
-        if end.is_none() {
-            match verdict.failed() {
-                None => println!("{LABEL}: pre-arm checks passed: {}", verdict.summary()),
-                Some(f) => {
-                    println!(
-                        "{LABEL}: refusing to arm after {:.1} s: {f}",
-                        timeout.as_secs_f64()
-                    );
-                    sup.failures.push(Failure {
-                        process: "fly".into(),
-                        at_s: 0.0,
-                        what: format!("pre-arm check failed: {f}"),
-                        detected_after_ms: timeout.as_secs_f64() * 1e3,
-                        recovered_after_ms: None,
-                    });
-                    end = Some(End::Failed);
-                }
-            }
-        }
-    }
-
-    // The controller: its hold commands let the bridge arm.
-    if end.is_none() {
-        let summary_path = run_dir.join(format!("{}.json", CONTROLLER.0));
-        let args = node_args.args(CONTROLLER.0, &summary_path);
-        let pid = sup.spawn_node(CONTROLLER.0, &bins.join(CONTROLLER.1), &args, summary_path)?;
-        println!("{LABEL}: controller pid {pid}");
-        end = wait_ready(&mut sup);
-    }
-    let bridge_rt = sup.bridge_rt();
-
-    // Armed in OFFBOARD (the bridge's sequence on the controller's hold commands).
-    let armed_from = Instant::now();
-    if end.is_none() {
-        let arm_by = armed_from + ARM_TIMEOUT;
-        let mut armed = false;
-        end = supervise_until(&mut sup, |_| {
-            armed = taps
-                .link
-                .latest()
-                .ok()
-                .flatten()
-                .is_some_and(|l| l.msg.armed != 0 && l.msg.offboard != 0);
-            armed || Instant::now() > arm_by
-        });
-        if end.is_none() && armed {
-            let t = armed_from.elapsed().as_secs_f64();
-            println!(
-                "{LABEL}: autopilot armed in OFFBOARD {t:.2} s after the controller was ready"
-            );
-            sup.armed_after_s = Some(t);
-        } else if end.is_none() {
-            sup.failures.push(Failure {
-                process: BRIDGE.0.into(),
-                at_s: 0.0,
-                what: format!(
-                    "the autopilot was not armed in OFFBOARD within {} s",
-                    ARM_TIMEOUT.as_secs()
-                ),
-                detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
-                recovered_after_ms: None,
-            });
-            end = Some(End::Failed);
-        }
-    }
-
-    // Run.
-    let recorder = if end.is_none() && opts.record.is_some() {
-        Some(spawn_recorder(&prefix, opts.record.as_deref(), None, cfg)?)
-    } else {
-        None
+    let mut fr = FlyRun {
+        cfg,
+        opts,
+        sup,
+        taps,
+        bins,
+        run_dir,
+        config_path: config_path.clone(),
+        trigger,
+        termination,
+        scenario: opts.mission,
+        watch: None,
+        interrupt: None,
+        recorder: None,
+        bridge_rt: None,
+        goal_at_stop: None,
+        next_status: Instant::now(),
     };
-    let mut watch = MissionWatch::new(cfg, scenario);
-    let mut interrupt: Option<Interrupt> = None;
     if end.is_none() {
-        // The mission clock starts START_LEAD from now (the warm-up is behind us:
-        // the estimator converged on the held vehicle).
-        let mission_start = monotonic_ns() + START_LEAD.as_nanos() as u64;
-        let start_ns = mission_start.saturating_sub(mission_start_ns(cfg, 0));
-        start_mission(&mut sup, cfg, recorder.as_ref(), start_ns);
-        let mission_start = sup.mission_start_ns.unwrap_or(mission_start);
-        println!("{LABEL}: {} started", scenario.name());
-        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, scenario);
-        let bound_s = interrupt_bound_s(cfg);
-        end = supervise_mission(&mut sup, |s| {
-            let t = s.mission_time_s();
-            if let Ok(Some(f)) = taps.status.take_new() {
-                if let Some(p) = Phase::from_index(f.msg.phase) {
-                    let ts =
-                        (f.msg.header.sample_time_ns as i64 - mission_start as i64) as f64 * 1e-9;
-                    if watch.on_phase(ts, p).is_some() {
-                        println!("{LABEL}: t = {ts:.3} s  phase {}", p.name());
-                    }
-                }
-            }
-            if rt::termination_requested() {
-                if let Some(i) = interrupt.as_mut() {
-                    // The second signal: stop now.
-                    println!("{LABEL}: second interrupt; stopping now");
-                    i.cut_short = true;
-                    return Some(End::Interrupted);
-                }
-                // The first: fly the mission's own abort, then stop.
-                termination.store(false, std::sync::atomic::Ordering::SeqCst);
-                let phase = watch.current();
-                interrupt = Some(Interrupt {
-                    at_s: t,
-                    phase: phase.map(Phase::name),
-                    final_phase: None,
-                    safe_state_reached: false,
-                    reached_at_s: None,
-                    bound_s,
-                    cut_short: false,
-                });
-                if phase == Some(Phase::MotorsOff) {
-                    // Landed with the motors off: that is the safe state.
-                    println!("{LABEL}: interrupted on the ground with the motors off; stopping");
-                    return Some(End::Interrupted);
-                }
-                if let Some(op) = s.operator.as_mut() {
-                    op.publish(OperatorKind::Abort, t, "ctrl-c");
-                }
-                println!(
-                    "{LABEL}: interrupted: flying the mission's abort (back to the tethered hover; after the touchdown the landing ends with the motors off), stopping within {bound_s:.1} s; interrupt again to stop at once"
-                );
-            }
-            if let Some(i) = interrupt.as_mut() {
-                if watch.done(t) {
-                    i.safe_state_reached = true;
-                    i.reached_at_s = Some(t);
-                    println!(
-                        "{LABEL}: safe state reached at t = {t:.2} s ({}, {:.2} s after the interrupt); stopping",
-                        watch.current().map_or("?", Phase::name),
-                        t - i.at_s
-                    );
-                    return Some(End::Interrupted);
-                }
-                if t > i.at_s + bound_s {
-                    println!(
-                        "{LABEL}: the abort did not reach its defined state within {bound_s:.1} s; stopping"
-                    );
-                    s.failures.push(Failure {
-                        process: "fly".into(),
-                        at_s: t,
-                        what: format!(
-                            "interrupted: the abort did not reach its defined state within {bound_s:.1} s"
-                        ),
-                        detected_after_ms: bound_s * 1e3,
-                        recovered_after_ms: None,
-                    });
-                    return Some(End::Interrupted);
-                }
-                return None;
-            }
-            if watch.done(t) {
-                Some(End::Finished)
-            } else if opts.duration_s.is_some_and(|d| t >= d) {
-                Some(End::Duration)
-            } else if t > backstop_s {
-                Some(End::Timeout)
-            } else {
-                None
-            }
-        });
+        end = match opts.mission {
+            Some(m) => match fr.prearm(m, true) {
+                Prearmed::Passed => fr.fly(m, false),
+                Prearmed::Refused => Some(End::Failed),
+                Prearmed::Ended(e) => Some(e),
+            },
+            None => fr.session(),
+        };
     }
     let end = end.unwrap_or(End::Failed);
+    let FlyRun {
+        mut sup,
+        taps,
+        scenario,
+        watch,
+        mut interrupt,
+        recorder,
+        bridge_rt,
+        goal_at_stop,
+        ..
+    } = fr;
     let mission_time_s = sup.mission_time_s();
+    let watch = watch.unwrap_or_else(|| MissionWatch::new(cfg, first_scenario));
     if let Some(i) = interrupt.as_mut() {
         i.final_phase = watch.current().map(Phase::name);
     }
@@ -471,14 +343,14 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         motor_path: MotorPath::Mavlink,
         controller_trigger: trigger,
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
-        armed_after_s: sup.armed_after_s,
+        armed_after_s: sup.armed_after_s.take(),
         control_period_s: cfg.sim.control_period_s,
         restarts: BTreeMap::new(),
         bridge_rt,
         bridge_events: Vec::new(),
     };
     let up_opts = UpOptions {
-        scenario,
+        scenario: scenario.unwrap_or(first_scenario),
         report: opts.report.clone(),
         duration_s: opts.duration_s,
         hlog_dir: opts.hlog_dir.clone(),
@@ -501,20 +373,444 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         || None,
     )?;
     // No referee here: success is the mission's own (goal phase reached, no abort,
-    // no unrecovered failure); the truth figures stay empty.
+    // no unrecovered failure); the truth figures stay empty. A session's `quit`
+    // after the goal flies the abort to stop safely: the goal counts as of then.
+    let unrecovered = report
+        .failures
+        .iter()
+        .any(|f| f.recovered_after_ms.is_none());
+    let goal = match goal_at_stop {
+        Some(g) => g,
+        None => report.abort_reason.is_none() && watch.reached_goal(),
+    };
     report.success = end == End::Finished
         && !matches!(report.ended, "taken_over" | "killed")
-        && report
-            .failures
-            .iter()
-            .all(|f| f.recovered_after_ms.is_some())
-        && report.abort_reason.is_none()
-        && watch.reached_goal();
+        && !unrecovered
+        && (scenario.is_none() || goal);
+    if scenario.is_none() {
+        report.scenario = "none";
+    }
     report.landed = watch.landed();
     report.phases = watch.phase_spans();
     report.sim_time_s = mission_time_s.max(0.0);
     report.interrupt = interrupt;
     Ok(report)
+}
+
+/// How the pre-arm checks came out.
+enum Prearmed {
+    Passed,
+    /// A check still failed at the timeout (printed, and in `--mission` a failure).
+    Refused,
+    /// The run ended meanwhile (a death, Ctrl-C).
+    Ended(End),
+}
+
+/// `incline fly` once its first processes are ready: the pre-arm checks, the
+/// mission, the session.
+struct FlyRun<'a> {
+    cfg: &'a Config,
+    opts: &'a FlyOptions,
+    sup: Supervisor,
+    taps: Taps,
+    bins: PathBuf,
+    run_dir: PathBuf,
+    config_path: PathBuf,
+    trigger: ControllerTrigger,
+    termination: &'static std::sync::atomic::AtomicBool,
+    /// The mission flown (the session's once `land`/`takeoff` passed its checks).
+    scenario: Option<Scenario>,
+    watch: Option<MissionWatch>,
+    interrupt: Option<Interrupt>,
+    recorder: Option<crate::recording::tap::RecorderHandle>,
+    bridge_rt: Option<RtApplied>,
+    /// The mission's goal was reached when the session's `quit` began the stop.
+    goal_at_stop: Option<bool>,
+    next_status: Instant,
+}
+
+impl FlyRun<'_> {
+    /// The pre-arm checks of `scenario`, waiting up to `--prearm-timeout` and saying
+    /// which check it waits for; a refusal names the check (`fatal`: and is the run's
+    /// failure).
+    fn prearm(&mut self, scenario: Scenario, fatal: bool) -> Prearmed {
+        let checks = match prearm::Prearm::new(self.cfg, scenario) {
+            Ok(c) => c,
+            Err(e) => {
+                println!("{LABEL}: refusing to arm: {e}");
+                return Prearmed::Refused;
+            }
+        };
+        println!("{LABEL}: pre-arm checks ({}) ...", scenario.name());
+        let timeout = Duration::from_secs_f64(self.opts.prearm_timeout_s.max(0.0));
+        let check_by = Instant::now() + timeout;
+        let taps = &mut self.taps;
+        let mut verdict = checks.check(&taps.inputs(monotonic_ns()));
+        let mut waiting_on: Option<PrearmCheck> = None;
+        let end = supervise_until(&mut self.sup, |_| {
+            verdict = checks.check(&taps.inputs(monotonic_ns()));
+            // Say what it waits for whenever that changes.
+            let first = verdict.0.iter().find(|(_, r)| r.is_err());
+            if let Some((c, Err(why))) = first {
+                if waiting_on != Some(*c) {
+                    waiting_on = Some(*c);
+                    println!("{LABEL}: waiting for pre-arm check {}: {why}", c.name());
+                }
+            }
+            verdict.passed() || Instant::now() > check_by
+        });
+        if let Some(e) = end {
+            return Prearmed::Ended(e);
+        }
+        match verdict.failed() {
+            None => {
+                println!("{LABEL}: pre-arm checks passed: {}", verdict.summary());
+                Prearmed::Passed
+            }
+            Some(f) => {
+                println!(
+                    "{LABEL}: refusing to arm after {:.1} s: {f}",
+                    timeout.as_secs_f64()
+                );
+                if fatal {
+                    self.sup.failures.push(Failure {
+                        process: "fly".into(),
+                        at_s: 0.0,
+                        what: format!("pre-arm check failed: {f}"),
+                        detected_after_ms: timeout.as_secs_f64() * 1e3,
+                        recovered_after_ms: None,
+                    });
+                }
+                Prearmed::Refused
+            }
+        }
+    }
+
+    /// One line of the session's status: phase, link, mocap age, tension.
+    fn status_line(&mut self) -> String {
+        let now = monotonic_ns();
+        let i = self.taps.inputs(now);
+        let phase = self
+            .watch
+            .as_ref()
+            .and_then(MissionWatch::current)
+            .map_or("idle (nothing armed)", Phase::name);
+        let link = match i.link {
+            None => "no status".to_string(),
+            Some(l) if l.last_heartbeat_ns == 0 => "no heartbeat".into(),
+            Some(l) => format!(
+                "{}{}{}, heartbeat {:.1} s ago",
+                if l.link_lost != 0 { "LOST" } else { "up" },
+                if l.armed != 0 {
+                    ", armed"
+                } else {
+                    ", disarmed"
+                },
+                if l.offboard != 0 { ", OFFBOARD" } else { "" },
+                now.saturating_sub(l.last_heartbeat_ns) as f64 * 1e-9
+            ),
+        };
+        let mocap = match i.mocap {
+            None => "none".to_string(),
+            Some(m) => format!(
+                "{:.0} ms",
+                now.saturating_sub(m.header.sample_time_ns) as f64 * 1e-6
+            ),
+        };
+        let tension = i
+            .estimate
+            .map_or("?".to_string(), |e| format!("{:.2} N", e.tension_n));
+        format!("{LABEL}: status: phase {phase}; link {link}; mocap age {mocap}; tension {tension}")
+    }
+
+    /// The status line once a second.
+    fn status_tick(&mut self) {
+        if Instant::now() >= self.next_status {
+            self.next_status = Instant::now() + Duration::from_secs(1);
+            println!("{}", self.status_line());
+        }
+    }
+
+    /// The session's commands typed since the last call.
+    fn session_commands(&mut self) -> Vec<SessionCommand> {
+        self.sup
+            .operator
+            .as_mut()
+            .map(|o| o.take_session())
+            .unwrap_or_default()
+    }
+
+    /// The interactive session (no `--mission`): the status once a second; `land` or
+    /// `takeoff` runs that mission once its pre-arm checks pass (a refusal names the
+    /// check and the session goes on); `quit`, or Ctrl-C, ends it (see [`FlyRun::fly`]
+    /// once a mission runs).
+    fn session(&mut self) -> Option<End> {
+        println!(
+            "{LABEL}: interactive session: type land, takeoff, abort, quit (also reset, kill); nothing arms before a mission's pre-arm checks pass"
+        );
+        loop {
+            if !self.sup.poll(POLL) {
+                return Some(End::Failed);
+            }
+            if rt::termination_requested() {
+                // Nothing is armed: stop at once.
+                return Some(End::Interrupted);
+            }
+            self.status_tick();
+            for c in self.session_commands() {
+                let scenario = match c {
+                    SessionCommand::Quit => {
+                        println!("{LABEL}: quit: nothing armed; stopping");
+                        return Some(End::Finished);
+                    }
+                    SessionCommand::Land => Scenario::Landing,
+                    SessionCommand::Takeoff => Scenario::Takeoff,
+                };
+                match self.prearm(scenario, false) {
+                    Prearmed::Passed => return self.fly(scenario, true),
+                    Prearmed::Refused => {
+                        println!("{LABEL}: {} refused; the session goes on", c.word())
+                    }
+                    Prearmed::Ended(e) => return Some(e),
+                }
+            }
+        }
+    }
+
+    /// The mission `scenario`: the controller (whose hold commands the bridge arms
+    /// on), armed in OFFBOARD, `start`, supervised until the watch's end (`--mission`)
+    /// or the session's `quit`. Ctrl-C (and `quit` in flight) publishes the
+    /// mission's abort and waits, bounded, for its defined state.
+    fn fly(&mut self, scenario: Scenario, session: bool) -> Option<End> {
+        let cfg = self.cfg;
+        self.scenario = Some(scenario);
+        let summary_path = self.run_dir.join(format!("{}.json", CONTROLLER.0));
+        let args = NodeArgs {
+            config: &self.config_path,
+            prefix: &self.sup.prefix.clone(),
+            scenario,
+            motor_path: MotorPath::Mavlink,
+            trigger: self.trigger,
+            hlog_dir: self.opts.hlog_dir.as_deref(),
+        }
+        .args(CONTROLLER.0, &summary_path);
+        let pid = match self.sup.spawn_node(
+            CONTROLLER.0,
+            &self.bins.join(CONTROLLER.1),
+            &args,
+            summary_path,
+        ) {
+            Ok(pid) => pid,
+            Err(e) => {
+                println!("{LABEL}: starting the controller: {e:#}");
+                return Some(End::Failed);
+            }
+        };
+        println!("{LABEL}: controller pid {pid}");
+        if let Some(e) = wait_ready(&mut self.sup) {
+            return Some(e);
+        }
+        self.bridge_rt = self.sup.bridge_rt();
+
+        // Armed in OFFBOARD (the bridge's sequence on the controller's hold commands).
+        let armed_from = Instant::now();
+        let arm_by = armed_from + ARM_TIMEOUT;
+        let mut armed = false;
+        let link = &mut self.taps.link;
+        if let Some(e) = supervise_until(&mut self.sup, |_| {
+            armed = link
+                .latest()
+                .ok()
+                .flatten()
+                .is_some_and(|l| l.msg.armed != 0 && l.msg.offboard != 0);
+            armed || Instant::now() > arm_by
+        }) {
+            return Some(e);
+        }
+        if !armed {
+            self.sup.failures.push(Failure {
+                process: BRIDGE.0.into(),
+                at_s: 0.0,
+                what: format!(
+                    "the autopilot was not armed in OFFBOARD within {} s",
+                    ARM_TIMEOUT.as_secs()
+                ),
+                detected_after_ms: ARM_TIMEOUT.as_secs_f64() * 1e3,
+                recovered_after_ms: None,
+            });
+            return Some(End::Failed);
+        }
+        let t = armed_from.elapsed().as_secs_f64();
+        println!("{LABEL}: autopilot armed in OFFBOARD {t:.2} s after the controller was ready");
+        self.sup.armed_after_s = Some(t);
+
+        // Run.
+        if self.opts.record.is_some() {
+            match spawn_recorder(
+                &self.sup.prefix.clone(),
+                self.opts.record.as_deref(),
+                None,
+                cfg,
+            ) {
+                Ok(r) => self.recorder = Some(r),
+                Err(e) => {
+                    println!("{LABEL}: starting the recorder: {e:#}");
+                    return Some(End::Failed);
+                }
+            }
+        }
+        self.watch = Some(MissionWatch::new(cfg, scenario));
+        // The mission clock starts START_LEAD from now (the warm-up is behind us:
+        // the estimator converged on the held vehicle).
+        let mission_start = monotonic_ns() + START_LEAD.as_nanos() as u64;
+        let start_ns = mission_start.saturating_sub(mission_start_ns(cfg, 0));
+        start_mission(&mut self.sup, cfg, self.recorder.as_ref(), start_ns);
+        let mission_start = self.sup.mission_start_ns.unwrap_or(mission_start);
+        println!("{LABEL}: {} started", scenario.name());
+        let backstop_s = 30.0 + crate::world::max_mission_time_s(cfg, scenario);
+        let bound_s = interrupt_bound_s(cfg);
+        let mut goal_said = false;
+        loop {
+            if !self.sup.poll(POLL) || !self.sup.restart_pending() {
+                return Some(End::Failed);
+            }
+            let t = self.sup.mission_time_s();
+            let watch = self.watch.as_mut().expect("set above");
+            if let Ok(Some(f)) = self.taps.status.take_new() {
+                if let Some(p) = Phase::from_index(f.msg.phase) {
+                    let ts =
+                        (f.msg.header.sample_time_ns as i64 - mission_start as i64) as f64 * 1e-9;
+                    if watch.on_phase(ts, p).is_some() {
+                        println!("{LABEL}: t = {ts:.3} s  phase {}", p.name());
+                    }
+                }
+            }
+            let done = watch.done(t);
+            let phase = watch.current();
+            // A stop asked for: Ctrl-C (a second one stops now), or the session's quit.
+            let mut stop_by: Option<&'static str> = None;
+            if rt::termination_requested() {
+                if let Some(i) = self.interrupt.as_mut() {
+                    println!("{LABEL}: second interrupt; stopping now");
+                    i.cut_short = true;
+                    return Some(End::Interrupted);
+                }
+                self.termination
+                    .store(false, std::sync::atomic::Ordering::SeqCst);
+                stop_by = Some("ctrl-c");
+            }
+            if session {
+                self.status_tick();
+                for c in self.session_commands() {
+                    match c {
+                        SessionCommand::Quit if self.interrupt.is_none() => stop_by = Some("quit"),
+                        SessionCommand::Quit => {}
+                        other => println!(
+                            "{LABEL}: {} ignored: the {} mission runs (one per session; quit ends it)",
+                            other.word(),
+                            scenario.name()
+                        ),
+                    }
+                }
+                if done && !goal_said {
+                    goal_said = true;
+                    println!(
+                        "{LABEL}: the {} mission is done (phase {}); quit ends the session",
+                        scenario.name(),
+                        phase.map_or("?", Phase::name)
+                    );
+                }
+            }
+            if let Some(by) = stop_by {
+                let ended = if by == "quit" {
+                    End::Finished
+                } else {
+                    End::Interrupted
+                };
+                if by == "quit" {
+                    let w = self.watch.as_ref().expect("set above");
+                    self.goal_at_stop = Some(w.reached_goal());
+                }
+                self.interrupt = Some(Interrupt {
+                    by,
+                    at_s: t,
+                    phase: phase.map(Phase::name),
+                    final_phase: None,
+                    safe_state_reached: false,
+                    reached_at_s: None,
+                    bound_s,
+                    cut_short: false,
+                });
+                if phase == Some(Phase::MotorsOff) {
+                    // On the ground with the motors off: that is the safe state.
+                    println!("{LABEL}: {by} on the ground with the motors off; stopping");
+                    if let Some(i) = self.interrupt.as_mut() {
+                        i.safe_state_reached = true;
+                        i.reached_at_s = Some(t);
+                    }
+                    return Some(ended);
+                }
+                if let Some(op) = self.sup.operator.as_mut() {
+                    op.publish(OperatorKind::Abort, t, by);
+                }
+                println!(
+                    "{LABEL}: {by}: flying the mission's abort (back to the tethered hover; after the touchdown the landing ends with the motors off), stopping within {bound_s:.1} s; interrupt again to stop at once"
+                );
+            }
+            if let Some(i) = self.interrupt.as_mut() {
+                let ended = if i.by == "quit" {
+                    End::Finished
+                } else {
+                    End::Interrupted
+                };
+                let w = self.watch.as_ref().expect("set above");
+                // The defined state: the abort held past its spline, or the landing's
+                // motors off plus its observation.
+                let safe = w.done(t)
+                    && matches!(
+                        w.current(),
+                        Some(Phase::Abort | Phase::FreeHover | Phase::MotorsOff)
+                    );
+                if safe {
+                    i.safe_state_reached = true;
+                    i.reached_at_s = Some(t);
+                    println!(
+                        "{LABEL}: safe state reached at t = {t:.2} s ({}, {:.2} s after the {}); stopping",
+                        w.current().map_or("?", Phase::name),
+                        t - i.at_s,
+                        i.by
+                    );
+                    return Some(ended);
+                }
+                if t > i.at_s + bound_s {
+                    println!(
+                        "{LABEL}: the abort did not reach its defined state within {bound_s:.1} s; stopping"
+                    );
+                    let by = i.by;
+                    self.sup.failures.push(Failure {
+                        process: "fly".into(),
+                        at_s: t,
+                        what: format!(
+                            "{by}: the abort did not reach its defined state within {bound_s:.1} s"
+                        ),
+                        detected_after_ms: bound_s * 1e3,
+                        recovered_after_ms: None,
+                    });
+                    return Some(ended);
+                }
+                continue;
+            }
+            if done && !session {
+                return Some(End::Finished);
+            }
+            if self.opts.duration_s.is_some_and(|d| t >= d) {
+                return Some(End::Duration);
+            }
+            if t > backstop_s && !session {
+                return Some(End::Timeout);
+            }
+        }
+    }
 }
 
 #[cfg(test)]

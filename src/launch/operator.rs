@@ -23,10 +23,37 @@ use incline_runtime::ipc::{Context, IpcError, Publisher};
 use incline_runtime::msg::{topics, OperatorCommand, OperatorKind};
 use serde::Serialize;
 
+/// `incline fly`'s interactive session's own words (the launcher acts on them;
+/// nothing is published).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SessionCommand {
+    /// Fly the landing (from the tethered hover).
+    Land,
+    /// Fly the takeoff (from the slope).
+    Takeoff,
+    /// End the session: at once on the ground with the motors off, else after the
+    /// mission's abort is flown (as Ctrl-C).
+    Quit,
+}
+
+impl SessionCommand {
+    pub const ALL: [SessionCommand; 3] = [Self::Land, Self::Takeoff, Self::Quit];
+
+    pub fn word(self) -> &'static str {
+        match self {
+            Self::Land => "land",
+            Self::Takeoff => "takeoff",
+            Self::Quit => "quit",
+        }
+    }
+}
+
 /// One line of operator input, parsed.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum OperatorInput {
     Command(OperatorKind),
+    /// A session word ([`parse_session_line`] only).
+    Session(SessionCommand),
     /// A line that is no command (trimmed): reported, ignored.
     Unknown(String),
     /// The end of the input (sent once, last).
@@ -48,6 +75,31 @@ pub fn parse_line(line: &str) -> Option<OperatorInput> {
                 || OperatorInput::Unknown(word.to_string()),
                 OperatorInput::Command,
             ),
+    )
+}
+
+/// [`parse_line`] plus the session's `land`, `takeoff` (also `take off`) and `quit`
+/// (any case).
+pub fn parse_session_line(line: &str) -> Option<OperatorInput> {
+    let lower = line.trim().to_ascii_lowercase();
+    let word = if lower == "take off" {
+        "takeoff"
+    } else {
+        lower.as_str()
+    };
+    SessionCommand::ALL
+        .into_iter()
+        .find(|c| c.word() == word)
+        .map(OperatorInput::Session)
+        .or_else(|| parse_line(line))
+}
+
+/// [`spawn_reader`] on the process's stdin with [`parse_session_line`].
+pub fn spawn_session_stdin_reader() -> mpsc::Receiver<OperatorInput> {
+    spawn_reader(
+        std::io::BufReader::new(std::io::stdin()),
+        parse_session_line,
+        OperatorInput::Eof,
     )
 }
 
@@ -102,7 +154,8 @@ pub struct OperatorEntry {
     pub at_s: f64,
     /// The word typed (or the unknown line).
     pub input: String,
-    /// `published` (sent to the processes) or `ignored` (unknown, or publishing failed).
+    /// `published` (sent to the processes), `ignored` (unknown, or publishing
+    /// failed) or `session` (a word of `incline fly`'s session, acted on by it).
     pub outcome: &'static str,
 }
 
@@ -113,6 +166,10 @@ pub struct Operator {
     publisher: Publisher<OperatorCommand>,
     _ctx: Context,
     eof: bool,
+    /// Session words taken and not yet handed out ([`Operator::take_session`]).
+    session: Vec<SessionCommand>,
+    /// Whether session words are expected (else they would not parse anyway).
+    pub session_words: bool,
     pub log: Vec<OperatorEntry>,
     /// What its lines start with (the launcher's name).
     pub label: &'static str,
@@ -134,6 +191,8 @@ impl Operator {
             publisher: ctx.publisher_for(topics::OPERATOR)?,
             _ctx: ctx,
             eof: false,
+            session: Vec::new(),
+            session_words: false,
             log: Vec::new(),
             label: "incline up",
         })
@@ -150,11 +209,23 @@ impl Operator {
                         published.push(kind);
                     }
                 }
+                OperatorInput::Session(c) => {
+                    self.log.push(OperatorEntry {
+                        at_s,
+                        input: c.word().into(),
+                        outcome: "session",
+                    });
+                    self.session.push(c);
+                }
                 OperatorInput::Unknown(line) => {
-                    println!(
-                        "{}: operator: unknown command {line:?} ignored (commands: {})",
-                        self.label,
+                    let words = if self.session_words {
+                        format!("land, takeoff, quit, {}", known_words())
+                    } else {
                         known_words()
+                    };
+                    println!(
+                        "{}: operator: unknown command {line:?} ignored (commands: {words})",
+                        self.label,
                     );
                     self.log.push(OperatorEntry {
                         at_s,
@@ -190,6 +261,11 @@ impl Operator {
         ok
     }
 
+    /// The session words taken since the last call, in order.
+    pub fn take_session(&mut self) -> Vec<SessionCommand> {
+        std::mem::take(&mut self.session)
+    }
+
     /// True once the input ended.
     pub fn input_ended(&self) -> bool {
         self.eof
@@ -220,6 +296,22 @@ mod tests {
             Some(OperatorInput::Unknown("arm now".into()))
         );
         assert_eq!(known_words(), "reset, abort, kill");
+        assert_eq!(
+            parse_session_line(" Take Off "),
+            Some(OperatorInput::Session(SessionCommand::Takeoff))
+        );
+        assert_eq!(
+            parse_session_line("quit"),
+            Some(OperatorInput::Session(SessionCommand::Quit))
+        );
+        assert_eq!(
+            parse_session_line("abort"),
+            Some(OperatorInput::Command(OperatorKind::Abort))
+        );
+        assert_eq!(
+            parse_line("land"),
+            Some(OperatorInput::Unknown("land".into()))
+        );
     }
 
     #[test]

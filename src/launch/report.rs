@@ -147,8 +147,8 @@ pub struct UpReport {
     pub bridge_events: Vec<super::supervisor::BridgeEvent>,
     /// The operator's inputs on stdin, in order (see `launch::operator`).
     pub operator: Vec<super::operator::OperatorEntry>,
-    /// `incline fly`: what Ctrl-C (SIGINT/SIGTERM) during the mission did (`null`
-    /// without one).
+    /// `incline fly`: what Ctrl-C (SIGINT/SIGTERM) or the session's `quit` during the
+    /// mission did (`null` without one).
     pub interrupt: Option<Interrupt>,
 }
 
@@ -156,6 +156,8 @@ pub struct UpReport {
 /// defined state before the processes stop (docs/design.md §6).
 #[derive(Clone, Debug, Serialize)]
 pub struct Interrupt {
+    /// `ctrl-c` (SIGINT/SIGTERM) or the session's `quit`.
+    pub by: &'static str,
     /// Mission time of the signal, s.
     pub at_s: f64,
     /// The controller's phase then.
@@ -462,7 +464,8 @@ pub fn print_report(r: &UpReport, label: &str) {
     }
     if let Some(i) = &r.interrupt {
         println!(
-            "  interrupted at {:.2} s in {}: {}",
+            "  {} at {:.2} s in {}: {}",
+            i.by,
             i.at_s,
             i.phase.unwrap_or("?"),
             match (i.safe_state_reached, i.reached_at_s) {
