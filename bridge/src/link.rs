@@ -122,6 +122,11 @@ pub struct BridgeParams {
     pub heartbeat_missed_limit: u32,
     /// HIGHRES_IMU rate asked with SET_MESSAGE_INTERVAL, Hz (0: don't ask; ≤ 1000).
     pub imu_rate_hz: f64,
+    /// While engaged (armed in OFFBOARD), ask for a HEARTBEAT this often with
+    /// MAV_CMD_REQUEST_MESSAGE, Hz (0: never, the default; ≤ 500). PX4 1.13 streams HEARTBEAT at a
+    /// constant 1 Hz and refuses SET_MESSAGE_INTERVAL for it, but answers a request
+    /// at once: a takeover is seen within one poll instead of up to a second.
+    pub heartbeat_poll_hz: f64,
     /// The autopilot's COM_OF_LOSS_T, s: commands stale for 80 % of it end the
     /// engagement (`Failed`), since PX4 may already be in its failsafe.
     pub autopilot_com_of_loss_t_s: f64,
@@ -173,6 +178,7 @@ impl Default for BridgeParams {
             autopilot_heartbeat_period_s: 1.0,
             heartbeat_missed_limit: 3,
             imu_rate_hz: 500.0,
+            heartbeat_poll_hz: 0.0,
             disarm_timeout_s: 5.0,
             autopilot_com_of_loss_t_s: 1.0,
             timesync_period_s: 1.0,
@@ -233,6 +239,7 @@ impl BridgeParams {
             ));
         }
         check_range(k("imu_rate_hz"), self.imu_rate_hz, 0.0, 1000.0)?;
+        check_range(k("heartbeat_poll_hz"), self.heartbeat_poll_hz, 0.0, 500.0)?;
         check_range(k("disarm_timeout_s"), self.disarm_timeout_s, 0.1, 60.0)?;
         check_range(
             k("autopilot_com_of_loss_t_s"),
@@ -411,10 +418,23 @@ pub struct BridgeStats {
     pub stale_events: u64,
     /// Times the autopilot heartbeat timed out.
     pub link_lost_events: u64,
+    /// Frames with the autopilot's system and component id from the peer: the only
+    /// ones that change state.
+    pub autopilot_frames: u64,
     /// Frames from a system other than the autopilot's (ignored).
     pub wrong_system_frames: u64,
     /// Frames with the autopilot's system id but another component id (ignored).
     pub wrong_component_frames: u64,
+    /// Datagrams from another UDP source than the locked peer
+    /// ([`Bridge::on_foreign_datagram`]): never decoded into state, only counted by
+    /// what they held: a frame claiming the autopilot's system and component id
+    /// (spoofed), only frames of other ids, or no valid frame at all (malformed).
+    pub foreign_source_datagrams: u64,
+    pub foreign_source_spoofed: u64,
+    pub foreign_source_other_ids: u64,
+    pub foreign_source_malformed: u64,
+    /// HEARTBEATs with the autopilot's ids among the foreign-source datagrams.
+    pub foreign_source_autopilot_heartbeats: u64,
     /// COMMAND_ACKs addressed to another system or component (ignored).
     pub acks_not_for_us: u64,
     pub status_texts_received: u64,
@@ -436,6 +456,8 @@ pub struct BridgeStats {
     pub hands_off_engagements: u64,
     /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent by a resuming bridge.
     pub heartbeat_requests_sent: u64,
+    /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent while engaged (`heartbeat_poll_hz`).
+    pub heartbeat_polls_sent: u64,
     /// DO_SET_MODE(OFFBOARD) and COMPONENT_ARM_DISARM(arm) commands sent.
     pub offboard_requests_sent: u64,
     pub arm_requests_sent: u64,
@@ -477,6 +499,7 @@ pub struct Bridge {
     resume_pending: bool,
     heartbeat_request_last_tx_ns: Option<u64>,
     heartbeat_request_attempts: u32,
+    heartbeat_poll_last_tx_ns: Option<u64>,
     disarm_started_ns: Option<u64>,
     kill_last_tx_ns: Option<u64>,
     kill_attempts: u32,
@@ -485,6 +508,8 @@ pub struct Bridge {
     interval_attempts: u32,
     texts: VecDeque<StatusText>,
     stream: Option<StreamDecoder>,
+    /// Classifies foreign-source datagrams; its state is never the link's.
+    foreign_dec: Decoder,
 
     last_timesync_tx_ns: Option<u64>,
     outstanding_ts1: Option<i64>,
@@ -526,6 +551,7 @@ impl Bridge {
             resume_pending: false,
             heartbeat_request_last_tx_ns: None,
             heartbeat_request_attempts: 0,
+            heartbeat_poll_last_tx_ns: None,
             disarm_started_ns: None,
             kill_last_tx_ns: None,
             kill_attempts: 0,
@@ -534,6 +560,7 @@ impl Bridge {
             interval_attempts: 0,
             texts: VecDeque::with_capacity(STATUS_TEXT_QUEUE),
             stream: None,
+            foreign_dec: Decoder::new(),
             last_timesync_tx_ns: None,
             outstanding_ts1: None,
             timesync_rtt_ns: None,
@@ -727,7 +754,33 @@ impl Bridge {
         self.dec = dec;
     }
 
-    /// Handles one decoded frame received at `t_ns`.
+    /// A datagram from another UDP source than the locked peer (the transport's
+    /// [`Received::Foreign`](crate::transport::Received::Foreign)): counted by what it
+    /// holds, nothing else. Whatever ids its frames claim, it changes no state: only
+    /// the peer speaks for the autopilot.
+    pub fn on_foreign_datagram(&mut self, bytes: &[u8]) {
+        self.stats.foreign_source_datagrams += 1;
+        let (sys, comp) = (self.p.autopilot_system_id, self.p.autopilot_component_id);
+        let (mut valid, mut spoofed, mut heartbeats) = (0u64, false, 0u64);
+        for frame in self.foreign_dec.frames(bytes) {
+            valid += 1;
+            if frame.system_id == sys && frame.component_id == comp {
+                spoofed = true;
+                heartbeats += u64::from(matches!(frame.msg, MavMessage::HEARTBEAT(_)));
+            }
+        }
+        self.stats.foreign_source_autopilot_heartbeats += heartbeats;
+        if spoofed {
+            self.stats.foreign_source_spoofed += 1;
+        } else if valid > 0 {
+            self.stats.foreign_source_other_ids += 1;
+        } else {
+            self.stats.foreign_source_malformed += 1;
+        }
+    }
+
+    /// Handles one decoded frame received at `t_ns`. Its system AND component id
+    /// are checked before anything else: another id changes nothing.
     pub fn on_frame(&mut self, t_ns: u64, frame: &Frame) -> Option<Inbound> {
         if frame.system_id != self.p.autopilot_system_id {
             self.stats.wrong_system_frames += 1;
@@ -737,6 +790,7 @@ impl Bridge {
             self.stats.wrong_component_frames += 1;
             return None;
         }
+        self.stats.autopilot_frames += 1;
         match &frame.msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.ap.last_heartbeat_ns = Some(t_ns);
@@ -1095,6 +1149,7 @@ impl Bridge {
             }
         }
         self.step_heartbeat_request(t_ns);
+        self.step_heartbeat_poll(t_ns);
         self.step_sequence(t_ns, fresh);
         self.step_kill(t_ns);
         self.step_interval(t_ns);
@@ -1389,6 +1444,33 @@ impl Bridge {
         self.heartbeat_request_last_tx_ns = Some(t_ns);
     }
 
+    /// While engaged, a HEARTBEAT asked every 1 / `heartbeat_poll_hz` s
+    /// (MAV_CMD_REQUEST_MESSAGE; PX4 1.13 refuses SET_MESSAGE_INTERVAL for HEARTBEAT,
+    /// `MavlinkReceiver::set_message_interval`, but sends a requested message at once).
+    fn step_heartbeat_poll(&mut self, t_ns: u64) {
+        let engaged = matches!(
+            self.seq,
+            Sequence::Active { .. } | Sequence::Disarming { .. }
+        );
+        if !engaged || self.p.heartbeat_poll_hz <= 0.0 {
+            self.heartbeat_poll_last_tx_ns = None;
+            return;
+        }
+        let period = s_to_ns(1.0 / self.p.heartbeat_poll_hz);
+        if !crate::due(&mut self.heartbeat_poll_last_tx_ns, t_ns, period) {
+            return;
+        }
+        let msg = codec::request_message_command(
+            self.p.autopilot_system_id,
+            self.p.autopilot_component_id,
+            codec::HEARTBEAT_ID,
+            0,
+        );
+        if self.push(t_ns, &msg) {
+            self.stats.heartbeat_polls_sent += 1;
+        }
+    }
+
     fn set_attempt(&mut self, n: u32, t_ns: u64) {
         match &mut self.seq {
             Sequence::RequestingOffboard {
@@ -1529,5 +1611,42 @@ mod tests {
         b.on_frame(0, &hb);
         assert_eq!(b.stats().wrong_system_frames, 1);
         assert!(b.autopilot().last_heartbeat_ns.is_none());
+    }
+
+    #[test]
+    fn foreign_source_datagrams_change_nothing_and_are_counted_by_what_they_hold() {
+        let mut b = Bridge::new(BridgeParams::default());
+        let hb = |armed| {
+            codec::heartbeat_px4(
+                Px4Mode::Posctl,
+                armed,
+                mavlink::dialects::common::MavState::MAV_STATE_ACTIVE,
+            )
+        };
+        let mut spoof = Encoder::new(1, 1);
+        let mut other = Encoder::new(2, 1);
+        let (mut a, mut o) = (Outbox::default(), Outbox::default());
+        a.push(&mut spoof, &hb(false), 0);
+        o.push(&mut other, &hb(true), 0);
+        let spoofed = a.as_bytes().to_vec();
+        let others = o.as_bytes().to_vec();
+        let mut bad = spoofed.clone();
+        *bad.last_mut().unwrap() ^= 0xff;
+        let before = (b.autopilot(), b.sequence(), *b.decode_stats());
+        for d in [&spoofed, &others, &bad, &b"\x00garbage".to_vec()] {
+            b.on_foreign_datagram(d);
+        }
+        assert_eq!((b.autopilot(), b.sequence(), *b.decode_stats()), before);
+        let s = b.stats();
+        assert_eq!(s.foreign_source_datagrams, 4);
+        assert_eq!(s.foreign_source_spoofed, 1);
+        assert_eq!(s.foreign_source_autopilot_heartbeats, 1);
+        assert_eq!(s.foreign_source_other_ids, 1);
+        assert_eq!(s.foreign_source_malformed, 2);
+        assert_eq!(s.autopilot_frames, 0);
+        // The same spoofed heartbeat from the peer is the autopilot's.
+        b.on_datagram(5, &spoofed, |_| {});
+        assert_eq!(b.stats().autopilot_frames, 1);
+        assert_eq!(b.autopilot().last_heartbeat_ns, Some(5));
     }
 }

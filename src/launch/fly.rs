@@ -79,6 +79,8 @@ pub struct FlyOptions {
     pub prearm_timeout_s: f64,
     /// What runs the controller's steps (`None`: [`ControllerTrigger::default`]).
     pub controller_trigger: Option<ControllerTrigger>,
+    /// `--live`: serve the flight to Foxglove over WebSocket on this address.
+    pub live: Option<String>,
 }
 
 /// The mission's progress from the controller's phases (mission time = launcher's
@@ -233,6 +235,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     let private = PrivateRun::create(FLY_TAG)?;
     let prefix = private.prefix.clone();
     let run_dir = private.dir.path().to_path_buf();
+    let (live_server, live_sink) = start_live(opts.live.as_deref(), cfg, "incline fly")?;
     let config_path = run_dir.join("config.toml");
     let restartable = opts.restart.clone().map_or_else(restart_policy, |r| r.0);
     // Never bridge.auto_reengage on a vehicle (it would take the motors back).
@@ -308,6 +311,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         bridge_rt: None,
         goal_at_stop: None,
         next_status: Instant::now(),
+        live_sink,
     };
     if end.is_none() {
         end = match opts.mission {
@@ -329,8 +333,10 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         recorder,
         bridge_rt,
         goal_at_stop,
+        live_sink,
         ..
     } = fr;
+    drop(live_sink);
     let mission_time_s = sup.mission_time_s();
     let watch = watch.unwrap_or_else(|| MissionWatch::new(cfg, first_scenario));
     if let Some(i) = interrupt.as_mut() {
@@ -357,7 +363,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         record: opts.record.clone(),
         motor_path: Some(MotorPath::Mavlink),
         restart: None,
-        live: None,
+        live: opts.live.clone(),
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
         controller_trigger: Some(trigger),
     };
@@ -370,7 +376,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         base,
         cfg,
         wall,
-        || None,
+        move || live_server.map(|(server, addr)| crate::live::stop(server, &addr)),
     )?;
     // No referee here: success is the mission's own (goal phase reached, no abort,
     // no unrecovered failure); the truth figures stay empty. A session's `quit`
@@ -427,6 +433,8 @@ struct FlyRun<'a> {
     /// The mission's goal was reached when the session's `quit` began the stop.
     goal_at_stop: Option<bool>,
     next_status: Instant,
+    /// `--live`: the sink the recorder's tap feeds, handed to it at the mission start.
+    live_sink: Option<crate::live::LiveSink>,
 }
 
 impl FlyRun<'_> {
@@ -645,12 +653,13 @@ impl FlyRun<'_> {
         self.sup.armed_after_s = Some(t);
 
         // Run.
-        if self.opts.record.is_some() {
+        if self.opts.record.is_some() || self.live_sink.is_some() {
             match spawn_recorder(
                 &self.sup.prefix.clone(),
                 self.opts.record.as_deref(),
-                None,
+                self.live_sink.take(),
                 cfg,
+                true,
             ) {
                 Ok(r) => self.recorder = Some(r),
                 Err(e) => {
