@@ -152,8 +152,9 @@ pub struct Config {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EmulateSection {
-    /// Where the PX4 1.13 stand-in listens (mavlink address syntax: `udpin:HOST:PORT`
-    /// or `serial:/dev/ptmx:BAUD`-style pty, see `incline emulate --help`).
+    /// Where the PX4 1.13 stand-in listens (mavlink address syntax: `udpin:HOST:PORT`,
+    /// or `serial:/dev/ttyX:BAUD`: a serial port, or the slave of a pseudo-terminal
+    /// pair such as `serial:/dev/pts/N:921600`, the other end being fly's port).
     pub autopilot_url: String,
     /// The mocap server: `natnet://HOST:PORT` (PORT: the NatNet command port).
     pub mocap_url: String,

@@ -5,8 +5,9 @@
 //! (92 160 bytes/s each way), with a 4 KiB buffer per direction like a UART's driver:
 //! when it is full the relay stops reading, the writer's port fills and its writes
 //! are refused in part (the bridge's transport queues the rest, never half a frame).
-//! The relay also copies every byte the bridge wrote onto a third pty, from which
-//! pymavlink (an independent MAVLink implementation) decodes the stream.
+//! The relay also copies every byte each side wrote onto a pty of its own, from which
+//! pymavlink (an independent MAVLink implementation) decodes the stream: every frame
+//! the bridge (and the stand-in) reports having sent, none cut, none with a bad CRC.
 //!
 //! Link budget (incline_bridge::budget): companion → autopilot 500 Hz
 //! SET_ACTUATOR_CONTROL_TARGET (57 bytes) + 120 Hz ATT_POS_MOCAP + HEARTBEAT +
@@ -151,7 +152,32 @@ struct RelayStats {
     from_autopilot_max_queue: usize,
     to_autopilot_stalls: u64,
     tapped_bytes: u64,
+    emu_tapped_bytes: u64,
     elapsed_s: f64,
+}
+
+/// A copy of one direction's bytes onto a pty master, for pymavlink.
+struct Tap {
+    master: std::fs::File,
+    bytes: Vec<u8>,
+    sent: usize,
+}
+
+impl Tap {
+    fn new(master: std::fs::File) -> Self {
+        Self {
+            master,
+            bytes: Vec::new(),
+            sent: 0,
+        }
+    }
+    fn write(&mut self) {
+        if self.sent < self.bytes.len() {
+            if let Ok(k) = self.master.write(&self.bytes[self.sent..]) {
+                self.sent += k;
+            }
+        }
+    }
 }
 
 /// Relays emulator (`a`) ↔ fly (`b`) at the line rate until `stop`, copying what
@@ -160,15 +186,23 @@ struct RelayStats {
 fn relay(
     mut a: std::fs::File,
     mut b: std::fs::File,
-    mut tap: std::fs::File,
+    taps: [std::fs::File; 2],
+    slaves: [std::fs::File; 2],
+    gone: [Arc<AtomicBool>; 2],
     stop: Arc<AtomicBool>,
 ) -> RelayStats {
     let (mut to_ap, mut from_ap) = (Direction::new(), Direction::new());
-    let mut tapped: Vec<u8> = Vec::new();
-    let mut tap_sent = 0usize;
+    let mut taps = taps.map(Tap::new);
+    let mut slaves = slaves;
     let start = Instant::now();
     let mut last = start;
-    while !stop.load(Ordering::Relaxed) {
+    let mut last_byte = start;
+    // After `stop`: until both lines are quiet (every byte written was carried).
+    while !stop.load(Ordering::Relaxed)
+        || !to_ap.queue.is_empty()
+        || !from_ap.queue.is_empty()
+        || last_byte.elapsed() < Duration::from_millis(300)
+    {
         let mut fds = [
             libc::pollfd {
                 fd: a.as_raw_fd(),
@@ -183,37 +217,47 @@ fn relay(
         ];
         // SAFETY: two valid pollfds for the duration of the call.
         unsafe { libc::poll(fds.as_mut_ptr(), 2, 1) };
-        to_ap.fill(&mut b, Some(&mut tapped));
-        from_ap.fill(&mut a, None);
+        let n = to_ap.fill(&mut b, Some(&mut taps[0].bytes))
+            + from_ap.fill(&mut a, Some(&mut taps[1].bytes));
+        if n > 0 {
+            last_byte = Instant::now();
+        }
+        // A side that exited still has its port read (as a powered autopilot or
+        // companion does): the other side's frames never back up behind it.
+        for (slave, gone) in slaves.iter_mut().zip(&gone) {
+            if gone.load(Ordering::Relaxed) {
+                let mut sink = [0u8; 4096];
+                while matches!(slave.read(&mut sink), Ok(n) if n > 0) {}
+            }
+        }
         let now = Instant::now();
         let dt = now.duration_since(last).as_secs_f64();
         last = now;
         to_ap.drain(&mut a, dt);
         from_ap.drain(&mut b, dt);
-        if tap_sent < tapped.len() {
-            if let Ok(k) = tap.write(&tapped[tap_sent..]) {
-                tap_sent += k;
-            }
+        for t in &mut taps {
+            t.write();
         }
     }
-    // The rest of the tap (everything the bridge wrote), then close it.
+    // The rest of the taps (everything each side wrote), then close them.
     let by = Instant::now() + Duration::from_secs(10);
-    while tap_sent < tapped.len() && Instant::now() < by {
-        match tap.write(&tapped[tap_sent..]) {
-            Ok(k) => tap_sent += k,
-            Err(_) => std::thread::sleep(Duration::from_millis(2)),
+    while taps.iter().any(|t| t.sent < t.bytes.len()) && Instant::now() < by {
+        for t in &mut taps {
+            t.write();
         }
+        std::thread::sleep(Duration::from_millis(2));
     }
-    // Let the reader take the last bytes before the master goes away.
+    // Let the readers take the last bytes before the masters go away.
     std::thread::sleep(Duration::from_millis(500));
-    drop(tap);
+    let [bridge_tap, emu_tap] = taps;
     RelayStats {
         to_autopilot_bytes: to_ap.moved,
         from_autopilot_bytes: from_ap.moved,
         to_autopilot_max_queue: to_ap.max_queue,
         from_autopilot_max_queue: from_ap.max_queue,
         to_autopilot_stalls: to_ap.stalls,
-        tapped_bytes: tapped.len() as u64,
+        tapped_bytes: bridge_tap.bytes.len() as u64,
+        emu_tapped_bytes: emu_tap.bytes.len() as u64,
         elapsed_s: start.elapsed().as_secs_f64(),
     }
 }
@@ -267,6 +311,14 @@ impl Proc {
         }
     }
 
+    /// The exit code once it exited.
+    fn exited(&mut self) -> Option<i32> {
+        self.child
+            .try_wait()
+            .unwrap()
+            .map(|st| st.code().unwrap_or(-1))
+    }
+
     fn saw(&self, needle: &str) -> bool {
         self.lines
             .lock()
@@ -296,6 +348,44 @@ fn free_udp_port() -> u16 {
         .port()
 }
 
+/// pymavlink reading a tap (tests/serial_tap.py) until the relay closes it.
+struct TapReader {
+    child: Child,
+    out: BufReader<std::process::ChildStdout>,
+}
+
+impl TapReader {
+    fn start(path: &str) -> TapReader {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/serial_tap.py");
+        let mut child = Command::new("python3")
+            .arg(&script)
+            .args([path, "240"])
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("python3");
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        assert_eq!(line.trim(), "ready");
+        TapReader { child, out }
+    }
+
+    /// Its JSON report line.
+    fn report(&mut self) -> String {
+        let mut line = String::new();
+        self.out.read_line(&mut line).unwrap();
+        let _ = self.child.wait();
+        line
+    }
+}
+
+impl Drop for TapReader {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 #[test]
 fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavlink_reads_every_bridge_frame(
 ) {
@@ -308,26 +398,35 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
         "pymavlink missing: `python3 scripts/python_deps.py` installs it; this test must not be skipped"
     );
     let _watchdog = watchdog("emulate+fly landing over a pty", 300);
-    let (emu_master, _emu_slave, emu_path) = pty();
-    let (fly_master, _fly_slave, fly_path) = pty();
+    let (emu_master, emu_slave, emu_path) = pty();
+    let (fly_master, fly_slave, fly_path) = pty();
     let (tap_master, _tap_slave, tap_path) = pty();
+    let (emu_tap_master, _emu_tap_slave, emu_tap_path) = pty();
 
-    // pymavlink on the tap first, so it sees the bridge's first byte.
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/serial_tap.py");
-    let mut tap_reader = Command::new("python3")
-        .arg(&script)
-        .args([&tap_path, "240"])
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("python3");
-    let mut tap_out = BufReader::new(tap_reader.stdout.take().unwrap());
-    let mut line = String::new();
-    tap_out.read_line(&mut line).unwrap();
-    assert_eq!(line.trim(), "ready");
+    // pymavlink on the taps first, so that they see the first bytes.
+    let mut bridge_tap = TapReader::start(&tap_path);
+    let mut emu_tap = TapReader::start(&emu_tap_path);
 
     let stop = Arc::new(AtomicBool::new(false));
-    let relay_stop = stop.clone();
-    let relay = std::thread::spawn(move || relay(emu_master, fly_master, tap_master, relay_stop));
+    let (emu_gone, fly_gone) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicBool::new(false)),
+    );
+    let (relay_stop, gone) = (stop.clone(), [emu_gone.clone(), fly_gone.clone()]);
+    let slaves = [
+        emu_slave.try_clone().unwrap(),
+        fly_slave.try_clone().unwrap(),
+    ];
+    let relay = std::thread::spawn(move || {
+        relay(
+            emu_master,
+            fly_master,
+            [tap_master, emu_tap_master],
+            slaves,
+            gone,
+            relay_stop,
+        )
+    });
 
     let (emu_report, fly_report) = (
         report_path("emu-landing-serial"),
@@ -361,13 +460,24 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
     ];
     let mut emu = Proc::start("emulate", &emu_args);
     let mut fly = Proc::start("fly", &fly_args);
-    let fly_code = fly.wait(200);
-    let emu_code = emu.wait(30);
+    let (mut emu_code, mut fly_code) = (None, None);
+    let by = Instant::now() + Duration::from_secs(200);
+    while (emu_code.is_none() || fly_code.is_none()) && Instant::now() < by {
+        if emu_code.is_none() {
+            emu_code = emu.exited();
+            emu_gone.store(emu_code.is_some(), Ordering::Relaxed);
+        }
+        if fly_code.is_none() {
+            fly_code = fly.exited();
+            fly_gone.store(fly_code.is_some(), Ordering::Relaxed);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (emu_code, fly_code) = (emu.wait(1), fly.wait(1));
     stop.store(true, Ordering::Relaxed);
     let rs = relay.join().unwrap();
-    let mut tap_line = String::new();
-    tap_out.read_line(&mut tap_line).unwrap();
-    let _ = tap_reader.wait();
+    let tap_line = bridge_tap.report();
+    let emu_tap_line = emu_tap.report();
     eprintln!(
         "relay: {} bytes to the autopilot, {} from it in {:.1} s; largest buffer {} / {} bytes, {} stalls",
         rs.to_autopilot_bytes,
@@ -382,7 +492,11 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
         rs.to_autopilot_bytes as f64 / rs.elapsed_s,
         rs.from_autopilot_bytes as f64 / rs.elapsed_s
     );
-    eprintln!("pymavlink on the tap: {}", tap_line.trim());
+    eprintln!("pymavlink on the bridge's stream: {}", tap_line.trim());
+    eprintln!(
+        "pymavlink on the autopilot's stream: {}",
+        emu_tap_line.trim()
+    );
     assert_eq!(fly_code, 0, "incline fly failed");
     assert_eq!(emu_code, 0, "incline emulate did not reach its end");
     assert!(fly.saw("pre-arm checks passed"));
@@ -399,6 +513,20 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
     assert_eq!(c["standin_imu_interval_us"], 2000, "{e}");
     // The stand-in read the bridge's stream whole: nothing malformed.
     assert_eq!(u(c, "standin_malformed"), 0, "{c}");
+    // pymavlink decodes every frame the stand-in sent, none cut or bad.
+    assert_eq!(u(c, "standin_sends_dropped"), 0, "{c}");
+    assert_eq!(u(c, "standin_bytes_unsent_at_exit"), 0, "{c}");
+    let t: Value = serde_json::from_str(emu_tap_line.trim()).expect("the tap's JSON report");
+    assert_eq!(u(&t, "bytes"), rs.emu_tapped_bytes, "{t}");
+    assert_eq!(u(&t, "frames"), u(c, "standin_frames_sent"), "{t} vs {c}");
+    for k in ["bad", "crc_errors", "seq_gaps", "bytes_left_unparsed"] {
+        assert_eq!(u(&t, k), 0, "{k}: {t}");
+    }
+    assert_eq!(
+        t["names"]["HIGHRES_IMU"].as_u64(),
+        Some(u(c, "standin_imu_sent")),
+        "{t}"
+    );
 
     let r: Value = read_json(&fly_report);
     assert_eq!(r["success"], true, "{r}");
@@ -417,10 +545,9 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
     let t: Value = serde_json::from_str(tap_line.trim()).expect("the tap's JSON report");
     assert_eq!(u(&t, "bytes"), rs.tapped_bytes, "{t}");
     assert_eq!(u(&t, "frames"), u(b, "io_frames_sent"), "{t} vs {b}");
-    assert_eq!(u(&t, "bad"), 0, "{t}");
-    assert_eq!(u(&t, "crc_errors"), 0, "{t}");
-    assert_eq!(u(&t, "seq_gaps"), 0, "{t}");
-    assert_eq!(u(&t, "bytes_left_unparsed"), 0, "{t}");
+    for k in ["bad", "crc_errors", "seq_gaps", "bytes_left_unparsed"] {
+        assert_eq!(u(&t, k), 0, "{k}: {t}");
+    }
     assert_eq!(
         t["names"]["SET_ACTUATOR_CONTROL_TARGET"].as_u64(),
         Some(u(b, "setpoints_sent")),

@@ -289,6 +289,8 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
     if let Some(w) = frames_log.as_mut() {
         let _ = w.flush();
     }
+    // A serial port gets the frames still queued for it, whole.
+    let unsent = standin.drain(Duration::from_millis(200)) as u64;
     let s = natnet.stats;
     counters.frames_sent = s.frames_sent;
     counters.requests = s.requests;
@@ -312,6 +314,7 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
         ("standin_datagrams_received", c.datagrams_received),
         ("standin_frames_sent", c.frames_sent),
         ("standin_sends_dropped", c.sends_dropped),
+        ("standin_bytes_unsent_at_exit", unsent),
         ("standin_send_errors", c.send_errors),
         (
             "standin_malformed",

@@ -139,6 +139,17 @@ impl StandInSocket {
                 Err(_) => self.counters.send_errors += 1,
             }
         }
+        // A serial port: what it did not take of earlier frames.
+        if self.transport.wants_write() && self.transport.flush().is_err() {
+            self.counters.send_errors += 1;
+        }
+    }
+
+    /// Serial links: writes what is queued, waiting at most `timeout` (at exit, so the
+    /// last frame leaves whole); the bytes still queued after.
+    pub fn drain(&mut self, timeout: Duration) -> usize {
+        let _ = self.transport.drain(timeout);
+        self.transport.queued_bytes()
     }
 
     /// Sends an IMU sample of the plant as HIGHRES_IMU now (time_usec = its sample
