@@ -103,8 +103,8 @@ impl Autopilot {
     }
 
     /// Sleeps until a datagram waits or `timeout` (µs resolution): `Some(true)` when
-    /// one waits, `None` when this stand-in has no descriptor to sleep on (DDS,
-    /// serial): the caller then polls at its ticks.
+    /// one waits (a UDP datagram or serial bytes), `None` when this stand-in has no
+    /// descriptor to sleep on (DDS): the caller then polls at its ticks.
     pub fn wait_datagram(&mut self, timeout: Duration) -> Option<bool> {
         match self {
             Autopilot::Mavlink(s) => s.wait_readable_precise(timeout),

@@ -189,7 +189,8 @@ impl StandInSocket {
         self.setpoint_age.summary()
     }
 
-    /// [`Self::wait_readable`] with µs resolution (ppoll); `None` on a serial link.
+    /// [`Self::wait_readable`] with µs resolution (ppoll); `None` when the link has no
+    /// descriptor to sleep on (UDP and serial links both have one).
     pub fn wait_readable_precise(&mut self, timeout: Duration) -> Option<bool> {
         let w = self.wake.as_mut()?;
         Some(ipc::wait_any_precise(&mut [w], timeout).is_ok_and(|bits| bits != 0))
