@@ -139,6 +139,17 @@ impl StandInSocket {
                 Err(_) => self.counters.send_errors += 1,
             }
         }
+        // A serial port: what it did not take of earlier frames.
+        if self.transport.wants_write() && self.transport.flush().is_err() {
+            self.counters.send_errors += 1;
+        }
+    }
+
+    /// Serial links: writes what is queued, waiting at most `timeout` (at exit, so the
+    /// last frame leaves whole); the bytes still queued after.
+    pub fn drain(&mut self, timeout: Duration) -> usize {
+        let _ = self.transport.drain(timeout);
+        self.transport.queued_bytes()
     }
 
     /// Sends an IMU sample of the plant as HIGHRES_IMU now (time_usec = its sample
@@ -178,7 +189,8 @@ impl StandInSocket {
         self.setpoint_age.summary()
     }
 
-    /// [`Self::wait_readable`] with µs resolution (ppoll); `None` on a serial link.
+    /// [`Self::wait_readable`] with µs resolution (ppoll); `None` when the link has no
+    /// descriptor to sleep on (UDP and serial links both have one).
     pub fn wait_readable_precise(&mut self, timeout: Duration) -> Option<bool> {
         let w = self.wake.as_mut()?;
         Some(ipc::wait_any_precise(&mut [w], timeout).is_ok_and(|bits| bits != 0))
