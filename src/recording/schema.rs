@@ -564,7 +564,11 @@ mod tests {
         assert_eq!(value["tension_n"], 4.5);
         assert_eq!(value["taut"], true);
         assert_eq!(value["covariance_diag"].as_array().unwrap().len(), 15);
-        assert_eq!(schema["required"].as_array().unwrap().len(), keys.len());
+        // Every field is required but the optional mocap age (here present: 0 s).
+        let required = schema["required"].as_array().unwrap();
+        assert_eq!(value["mocap_age_s"], 0.0);
+        assert!(!required.iter().any(|r| r == "mocap_age_s"));
+        assert_eq!(required.len(), keys.len() - 1);
     }
 
     #[test]
