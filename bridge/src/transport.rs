@@ -752,7 +752,19 @@ mod tests {
         let n = slave.read(&mut buf).unwrap();
         got.extend_from_slice(&buf[..n]);
         let queued = tx.queued_bytes();
-        assert!(tx.send(&frame(sent)).unwrap());
+        // The room the read made reaches the master side through the tty's flip
+        // buffer, asynchronously: until then a send is refused whole (and counted).
+        let mut accepted = false;
+        for _ in 0..5000 {
+            if tx.send(&frame(sent)).unwrap() {
+                accepted = true;
+                break;
+            }
+            let n = slave.read(&mut buf).unwrap();
+            got.extend_from_slice(&buf[..n]);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert!(accepted, "the port never took the queue");
         sent += 1;
         assert!(
             tx.queued_bytes() < queued,
