@@ -1205,18 +1205,20 @@ mod tests {
         let mut ctl = landing_controller().resuming();
         let limit = ctl.params.mocap_loss_abort_s;
         let (phi_hover, phi_land) = (ctl.hover_output()[0], ctl.landing_output()[0]);
-        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), 3.0);
+        // Restarted after the hover (and its survey) would have ended.
+        let t = ctl.params.hover_s() + 2.0;
+        let s = state_at(&ctl, 0.5 * (phi_hover + phi_land), t);
         ctl.set_mocap_age(Some(0.008));
         ctl.step(&s);
         assert_eq!(ctl.phase(), Phase::Land);
         // A gap up to the limit is ridden through.
         ctl.set_mocap_age(Some(limit));
-        ctl.step(&VehicleState { t_s: 3.002, ..s });
+        ctl.step(&VehicleState { t_s: t + 0.002, ..s });
         assert_eq!(ctl.phase(), Phase::Land);
         assert!(ctl.abort_reason().is_none());
         // Beyond it: the mission's abort, back to the tethered hover.
         ctl.set_mocap_age(Some(limit + 0.002));
-        ctl.step(&VehicleState { t_s: 3.004, ..s });
+        ctl.step(&VehicleState { t_s: t + 0.004, ..s });
         assert_eq!(ctl.phase(), Phase::Abort);
         assert_eq!(ctl.abort_reason(), Some("mocap lost"));
         assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
