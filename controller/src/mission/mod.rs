@@ -1213,12 +1213,18 @@ mod tests {
         assert_eq!(ctl.phase(), Phase::Land);
         // A gap up to the limit is ridden through.
         ctl.set_mocap_age(Some(limit));
-        ctl.step(&VehicleState { t_s: t + 0.002, ..s });
+        ctl.step(&VehicleState {
+            t_s: t + 0.002,
+            ..s
+        });
         assert_eq!(ctl.phase(), Phase::Land);
         assert!(ctl.abort_reason().is_none());
         // Beyond it: the mission's abort, back to the tethered hover.
         ctl.set_mocap_age(Some(limit + 0.002));
-        ctl.step(&VehicleState { t_s: t + 0.004, ..s });
+        ctl.step(&VehicleState {
+            t_s: t + 0.004,
+            ..s
+        });
         assert_eq!(ctl.phase(), Phase::Abort);
         assert_eq!(ctl.abort_reason(), Some("mocap lost"));
         assert!((ctl.spline.end[0] - phi_hover).abs() < 1e-12);
