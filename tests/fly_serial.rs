@@ -455,11 +455,6 @@ fn emulate_and_fly_land_within_issue_2_bounds_over_a_921600_baud_pty_and_pymavli
         format!("bridge.autopilot_url=serial:{fly_path}:921600"),
         "--set".into(),
         format!("bridge.imu_rate_hz={IMU_RATE_HZ}"),
-        // The link is under test, not issue 16's geometry survey (with it, this
-        // emulate + fly landing aborted at the end of the hover on main 6fe84fe,
-        // over the same link that landed it before: reported to the integrator).
-        "--set".into(),
-        "controller.survey_amplitude_deg=0".into(),
         "--set".into(),
         format!("mocap.source=natnet://127.0.0.1:{mocap}"),
     ];

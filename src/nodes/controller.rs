@@ -13,7 +13,13 @@
 //!   reject a non-finite output → publish the command stamped with the estimate's
 //!   sample time, then the status;
 //! - stale estimate (older than [`ESTIMATE_TIMEOUT`]): the last command is held for
-//!   [`HOLD_ON_STALE`], then the rotors are commanded stopped; both counted;
+//!   [`HOLD_ON_STALE`], then, on the shm path, the rotors are commanded stopped; on
+//!   the MAVLink path the controller goes silent instead (no command at all), so the
+//!   bridge's watchdog applies its configured failsafe and the autopilot's offboard
+//!   loss (PX4 `COM_OF_LOSS_T`) follows if the outage lasts: a stop command there is
+//!   `armed = 0`, a non-forced disarm PX4 refuses in the air while the bridge sends
+//!   zero throttle (an emulate + fly landing starved of IMU for 224 ms fell from
+//!   the tether that way: touchdown 428 mm, 129°); all counted;
 //! - `estimates_missed` (summary counter): estimates of the mission (sample time from
 //!   the first step's IMU instant on) the law never stepped on: sequence gaps plus,
 //!   with the timer, estimates superseded between two ticks;
@@ -62,6 +68,8 @@ pub struct ControlStep {
 pub struct ControllerCounters {
     pub stale_ticks: u64,
     pub stopped_on_stale_ticks: u64,
+    /// MAVLink path: stale ticks past the hold that published nothing.
+    pub silent_on_stale_ticks: u64,
     pub reused_estimates: u64,
     pub rejected_nonfinite: u64,
     pub hold_ticks: u64,
@@ -96,6 +104,8 @@ pub struct ControllerLogic {
     /// Published before the mission starts on the MAVLink path.
     hold_cmd: MotorCommand,
     stale_since_ns: Option<u64>,
+    /// MAVLink path: past [`HOLD_ON_STALE`] publish nothing (see the module docs).
+    silent_on_stale: bool,
     counters: ControllerCounters,
     /// Estimates sampled before this are the warm-up's: not counted, not stepped by the
     /// estimate trigger.
@@ -132,10 +142,19 @@ impl ControllerLogic {
             last_cmd: MotorCommand::default(),
             hold_cmd,
             stale_since_ns: None,
+            silent_on_stale: false,
             counters: ControllerCounters::default(),
             gate_ns: 0,
             last_seq: 0,
         }
+    }
+
+    /// MAVLink path (`true`): an estimate outage past [`HOLD_ON_STALE`] stops the
+    /// commands instead of commanding the rotors stopped; the bridge's watchdog and
+    /// the autopilot's offboard-loss failsafe take it from there, and the commands
+    /// resume with the estimates (the bridge forwards them while it is engaged).
+    pub fn set_silent_on_stale(&mut self, silent: bool) {
+        self.silent_on_stale = silent;
     }
 
     /// Estimates sampled from `gate_ns` on belong to the mission (the IMU instant of
@@ -231,7 +250,12 @@ impl ControllerLogic {
             None => {
                 self.counters.stale_ticks += 1;
                 let since = *self.stale_since_ns.get_or_insert(woke_ns);
-                if woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64 {
+                let expired = woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64;
+                if expired && self.silent_on_stale {
+                    self.counters.silent_on_stale_ticks += 1;
+                    return ControlStep::default();
+                }
+                if expired {
                     self.counters.stopped_on_stale_ticks += 1;
                     MotorCommand {
                         rotor_speed_radps: [0.0; 4],
@@ -553,6 +577,7 @@ impl ControllerNode {
         for (k, v) in [
             ("stale_ticks", c.stale_ticks),
             ("stopped_on_stale_ticks", c.stopped_on_stale_ticks),
+            ("silent_on_stale_ticks", c.silent_on_stale_ticks),
             ("reused_estimates", c.reused_estimates),
             ("rejected_nonfinite", c.rejected_nonfinite),
             (
@@ -591,6 +616,8 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let cfg: Config = life.cfg.clone();
     let control = &life.commands;
     let mut node = ControllerNode::with_resume(&rt.ctx, &cfg, args.scenario, 0, args.resume)?;
+    node.logic
+        .set_silent_on_stale(args.motor_path == MotorPath::Mavlink);
     announce("ready");
     let period = Duration::from_secs_f64(cfg.sim.control_period_s);
     let period_ns = period.as_nanos() as u64;
@@ -751,6 +778,39 @@ mod tests {
         assert_eq!(stopped.header, last.header);
         let c = l.counters();
         assert_eq!((c.stale_ticks, c.stopped_on_stale_ticks), (3, 1));
+    }
+
+    #[test]
+    fn on_the_mavlink_path_a_stale_estimate_holds_the_last_command_then_goes_silent() {
+        let (mut l, est) = logic();
+        l.set_silent_on_stale(true);
+        let last = l
+            .on_tick(1_001 * MS, Some(&at(est, 1_001 * MS)), true)
+            .command
+            .unwrap();
+        assert_eq!(l.on_tick(1_010 * MS, None, false).command, Some(last));
+        assert_eq!(l.on_tick(1_110 * MS, None, false).command, Some(last));
+        // Past the hold: no command (never armed = 0 with zero rotor speeds in the
+        // air, which the bridge would turn into a refused disarm at zero throttle).
+        let step = l.on_tick(1_111 * MS, None, false);
+        assert!(step.command.is_none() && step.status.is_none());
+        assert!(l.on_tick(1_300 * MS, None, false).command.is_none());
+        let c = l.counters();
+        assert_eq!(
+            (
+                c.stale_ticks,
+                c.stopped_on_stale_ticks,
+                c.silent_on_stale_ticks
+            ),
+            (4, 0, 2)
+        );
+        // The estimates return: the law's commands resume at once.
+        let back = l
+            .on_tick(1_302 * MS, Some(&at(est, 1_302 * MS)), true)
+            .command
+            .unwrap();
+        assert_eq!(back.armed, 1);
+        assert_eq!(back.header.sample_time_ns, 1_302 * MS);
     }
 
     #[test]
