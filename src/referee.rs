@@ -38,6 +38,11 @@ pub struct Referee {
     motors_off: Option<(f64, Vector3<f64>)>,
     after: AfterMotorsOffRecord,
     liftoff: Option<f64>,
+    /// Takeoff: the CoM and z_R when the spin-up began (on the surface), and the
+    /// largest displacement and rotation from them until liftoff.
+    spin_up_start: Option<(Vector3<f64>, Vector3<f64>)>,
+    slide_before_liftoff_m: f64,
+    tilt_before_liftoff_deg: f64,
     min_tension_n: f64,
     max_rotor_speed_radps: f64,
     end_at: Option<f64>,
@@ -81,6 +86,9 @@ impl Referee {
                 ..Default::default()
             },
             liftoff: None,
+            spin_up_start: None,
+            slide_before_liftoff_m: 0.0,
+            tilt_before_liftoff_deg: 0.0,
             min_tension_n: f64::INFINITY,
             max_rotor_speed_radps: 0.0,
             end_at: None,
@@ -131,6 +139,10 @@ impl Referee {
                         self.end_at = Some(t_s + self.observe_after_s);
                     }
                 }
+                Phase::SpinUp if self.spin_up_start.is_none() => {
+                    let s = &plant.state;
+                    self.spin_up_start = Some((s.pos_world_m, s.world_from_body * Vector3::z()));
+                }
                 Phase::TetheredHover => self.end_at = Some(t_s + self.hover_after_s),
                 Phase::Abort | Phase::FreeHover => self.end_at = Some(t_s + self.abort_after_s),
                 _ => {}
@@ -164,6 +176,15 @@ impl Referee {
                 angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
                 max_touchdown_thrust_n: self.analysis.max_touchdown_thrust_n,
             });
+        }
+        if let (None, Some((p0, z0))) = (self.liftoff, self.spin_up_start) {
+            // From the spin-up to the liftoff the vehicle stands on the slope: it
+            // must neither slide nor tip (rock onto two feet) while the thrust rises.
+            self.slide_before_liftoff_m =
+                self.slide_before_liftoff_m.max((s.pos_world_m - p0).norm());
+            self.tilt_before_liftoff_deg = self
+                .tilt_before_liftoff_deg
+                .max(z_r.dot(&z0).clamp(-1.0, 1.0).acos().to_degrees());
         }
         if self.scenario != Scenario::Landing
             && self.liftoff.is_none()
@@ -250,6 +271,8 @@ impl Referee {
                 final_angular_rate_dps: s.rate_body_radps.norm().to_degrees(),
                 final_theta_a_error_deg: (theta - self.hover_theta_a_rad).to_degrees().abs(),
                 hovering: self.phases.last().map(|p| p.0) == Some(Phase::TetheredHover),
+                slide_before_liftoff_m: self.slide_before_liftoff_m,
+                tilt_before_liftoff_deg: self.tilt_before_liftoff_deg,
             });
         }
         out

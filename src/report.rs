@@ -58,6 +58,14 @@ pub struct Takeoff {
     /// Error of ϑ_A from the planned hover at the end, degrees.
     pub final_theta_a_error_deg: f64,
     pub hovering: bool,
+    /// Largest displacement of the CoM from the spin-up's start until liftoff, m
+    /// (a vehicle sliding on the slope while the thrust rises).
+    #[serde(default)]
+    pub slide_before_liftoff_m: f64,
+    /// Largest rotation of z_R from the spin-up's start until liftoff, degrees (a
+    /// vehicle tipping onto its downhill feet).
+    #[serde(default)]
+    pub tilt_before_liftoff_deg: f64,
 }
 
 /// Prints a run's phases, touchdown, motor cut and takeoff (`incline sim` and

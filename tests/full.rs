@@ -4,7 +4,7 @@
 use incline::closed_loop::run;
 use incline::config::Config;
 use incline::report::Report;
-use incline::tools::montecarlo::{campaign, McOptions, SuccessBounds, Verdict};
+use incline::tools::montecarlo::{campaign, verdict, McOptions, SuccessBounds, Verdict};
 use incline_controller::Scenario;
 
 fn full(sets: &[String]) -> Report {
@@ -133,6 +133,35 @@ fn monte_carlo_is_seeded_and_the_error_free_level_always_succeeds() {
         .iter()
         .filter(|r| r.level == 0.0)
         .all(|r| r.verdict == Verdict::Ok));
+}
+
+#[test]
+fn a_takeoff_that_drags_or_tips_on_the_slope_is_judged_unsafe() {
+    let b = SuccessBounds::nominal_times(2.0);
+    let takeoff = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        run(
+            &Config::load(None, &sets).expect("config"),
+            Scenario::Takeoff,
+            |_| {},
+        )
+        .unwrap()
+    };
+    let good = takeoff(&[]);
+    assert_eq!(verdict(&good, &b), Verdict::Ok, "{:?}", good.takeoff);
+    // Believed 50 % heavier: the spin-up's thrust drags the vehicle up the slope
+    // before its feet leave. The run still ends hovering (its `success`), but the
+    // takeoff is not safe.
+    let dragged = takeoff(&["model_error.mass_scale=1.5"]);
+    let k = dragged.takeoff.as_ref().unwrap();
+    assert!(k.hovering && k.slide_before_liftoff_m > 0.05, "{k:?}");
+    assert_eq!(verdict(&dragged, &b.safe_only()), Verdict::Slid, "{k:?}");
+    // A slope believed 8° off: the spin-up holds the wrong attitude and tips the
+    // vehicle over its feet before it can lift off.
+    let tipped = takeoff(&["model_error.tilt_offset_deg=8"]);
+    let k = tipped.takeoff.as_ref().unwrap();
+    assert!(k.tilt_before_liftoff_deg > 5.0, "{k:?}");
+    assert_eq!(verdict(&tipped, &b.safe_only()), Verdict::Tipped, "{k:?}");
 }
 
 #[test]

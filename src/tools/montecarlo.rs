@@ -3,9 +3,13 @@
 //! Each run draws the controller's (and estimator's) belief errors — mass, inertia,
 //! slope tilt, anchor position — and an unmodelled cable offset on the plant, all
 //! scaled by an error level, and flies the scenario on the simulated clock with its
-//! own sensor seed. A run succeeds when Cond.1–5 hold within twice the nominal
-//! landing bounds. Runs are spread over threads; results are in run order, so a
-//! seed gives the same table whatever the thread count.
+//! own sensor seed. A landing succeeds when Cond.1–5 hold within twice the nominal
+//! landing bounds. A takeoff ([`takeoff_verdict`]) is safe when the vehicle lifted off
+//! without sliding or tipping on the slope, kept the tension and reached the tethered
+//! hover without an abort, and succeeds when that hover is within twice the takeoff
+//! test's bounds; the full maneuver is its landing, then its takeoff. Runs are spread
+//! over threads; results are in run order, so a seed gives the same table whatever
+//! the thread count.
 
 use crate::closed_loop::run;
 use crate::config::{Config, ModelError};
@@ -89,10 +93,22 @@ pub struct SuccessBounds {
     pub rate_dps: f64,
     pub min_tension_n: f64,
     pub slide_m: f64,
+    /// Takeoff, from the spin-up to liftoff: largest CoM displacement, m, and
+    /// rotation of z_R, degrees, on the slope.
+    pub takeoff_slide_m: f64,
+    pub takeoff_tilt_deg: f64,
+    /// Takeoff: the tethered hover at the end (distance from the planned hover, m;
+    /// speed, m/s; ϑ_A error, degrees).
+    pub hover_position_m: f64,
+    pub hover_speed_mps: f64,
+    pub hover_theta_a_deg: f64,
 }
 
 impl SuccessBounds {
-    /// The core issue's bounds scaled by `factor`.
+    /// The core issue's bounds scaled by `factor`; for the takeoff, the takeoff
+    /// test's hover bounds (tests/landing.rs: 1 cm, 1 cm/s, 1° of ϑ_A) and, on the
+    /// slope before liftoff, the slide bound after the cut (1 mm) and 1° of
+    /// rotation (the Cond.2 bound: the feet stay where they stood).
     pub fn nominal_times(factor: f64) -> Self {
         Self {
             position_m: 0.01 * factor,
@@ -101,6 +117,11 @@ impl SuccessBounds {
             rate_dps: 5.0 * factor,
             min_tension_n: 0.5 / factor,
             slide_m: 1e-3 * factor,
+            takeoff_slide_m: 1e-3 * factor,
+            takeoff_tilt_deg: 1.0 * factor,
+            hover_position_m: 0.01 * factor,
+            hover_speed_mps: 0.01 * factor,
+            hover_theta_a_deg: 1.0 * factor,
         }
     }
 }
@@ -122,6 +143,16 @@ pub enum Verdict {
     Tension,
     /// Cond.5: moved or lifted after the motors were cut.
     Stay,
+    /// Takeoff: never lifted off (or aborted before), without sliding or tipping.
+    NoLiftoff,
+    /// Takeoff: slid on the slope before liftoff.
+    Slid,
+    /// Takeoff: tipped on the slope before liftoff.
+    Tipped,
+    /// Takeoff: lifted off but aborted or never reached the tethered hover.
+    NoHover,
+    /// Takeoff: the tethered hover outside its bounds.
+    Hover,
 }
 
 /// One run.
@@ -146,6 +177,10 @@ pub struct McRun {
     pub speed_mps: Option<f64>,
     pub angular_rate_dps: Option<f64>,
     pub slide_m: Option<f64>,
+    /// Takeoff figures (takeoff and full scenarios).
+    pub slide_before_liftoff_m: Option<f64>,
+    pub tilt_before_liftoff_deg: Option<f64>,
+    pub hover_error_m: Option<f64>,
     pub min_tension_n: f64,
     pub abort_reason: Option<String>,
 }
@@ -188,6 +223,9 @@ pub struct McLevel {
     pub attitude_error_deg: Spread,
     pub speed_mps: Spread,
     pub slide_m: Spread,
+    pub slide_before_liftoff_m: Spread,
+    pub tilt_before_liftoff_deg: Spread,
+    pub hover_error_m: Spread,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -223,12 +261,62 @@ pub fn draw(rng: &mut ChaCha8Rng, bounds: &ErrorBounds, level: f64) -> ModelErro
     }
 }
 
-/// The verdict on one report.
+/// The verdict on one report, by its scenario: the landing's ([`landing_verdict`]),
+/// the takeoff's ([`takeoff_verdict`]), or for the full maneuver the landing's and,
+/// when that holds, the takeoff's.
 pub fn verdict(r: &Report, b: &SuccessBounds) -> Verdict {
+    match r.scenario {
+        "takeoff" => takeoff_verdict(r, b),
+        "full" => {
+            // An abort after the motors were cut belongs to the takeoff.
+            let took_off = r.phases.iter().any(|p| p.name == "spin_up");
+            match landing_verdict(r, b, !took_off) {
+                Verdict::Ok => takeoff_verdict(r, b),
+                v => v,
+            }
+        }
+        _ => landing_verdict(r, b, true),
+    }
+}
+
+/// The takeoff from the slope: lifted off, neither slid nor tipped before, reached
+/// the tethered hover without an abort, kept the tension, and that hover within
+/// the bounds.
+pub fn takeoff_verdict(r: &Report, b: &SuccessBounds) -> Verdict {
+    let Some(k) = r.takeoff.as_ref() else {
+        return Verdict::NoLiftoff;
+    };
+    // Measured from the spin-up to liftoff, or to the end when it never lifted off.
+    if k.slide_before_liftoff_m > b.takeoff_slide_m {
+        return Verdict::Slid;
+    }
+    if k.tilt_before_liftoff_deg > b.takeoff_tilt_deg {
+        return Verdict::Tipped;
+    }
+    if k.liftoff_time_s.is_none() {
+        return Verdict::NoLiftoff;
+    }
+    if r.abort_reason.is_some() || !k.hovering {
+        return Verdict::NoHover;
+    }
+    if r.min_tension_n < b.min_tension_n {
+        return Verdict::Tension;
+    }
+    if k.final_position_error_m > b.hover_position_m
+        || k.final_speed_mps > b.hover_speed_mps
+        || k.final_theta_a_error_deg > b.hover_theta_a_deg
+    {
+        return Verdict::Hover;
+    }
+    Verdict::Ok
+}
+
+/// The landing: Cond.1–5 (`abort`: an abort fails it).
+pub fn landing_verdict(r: &Report, b: &SuccessBounds, abort: bool) -> Verdict {
     let Some(t) = r.touchdown.as_ref() else {
         return Verdict::NoTouchdown;
     };
-    if r.abort_reason.is_some() {
+    if abort && r.abort_reason.is_some() {
         return Verdict::NoTouchdown;
     }
     if t.position_error_m > b.position_m {
@@ -251,21 +339,28 @@ pub fn verdict(r: &Report, b: &SuccessBounds) -> Verdict {
 
 impl SuccessBounds {
     /// These bounds with Cond.1 widened by the anchor and cable errors of `me` and
-    /// Cond.2 by its tilt error.
+    /// Cond.2 by its tilt error; the takeoff's hover position (planned on the
+    /// believed anchor) by the anchor and cable errors.
     pub fn widened_by(&self, me: &ModelError) -> SuccessBounds {
         let norm = |v: &[f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let geometry_m = norm(&me.anchor_offset_m) + norm(&me.cable_offset_body_m);
         SuccessBounds {
-            position_m: self.position_m + norm(&me.anchor_offset_m) + norm(&me.cable_offset_body_m),
+            position_m: self.position_m + geometry_m,
             attitude_deg: self.attitude_deg + me.tilt_offset_deg.abs(),
+            hover_position_m: self.hover_position_m + geometry_m,
             ..*self
         }
     }
 
-    /// These bounds without Cond.1 and Cond.2 (a safe landing anywhere).
+    /// These bounds without Cond.1 and Cond.2 (a safe landing anywhere) and without
+    /// the takeoff's hover bounds (a safe takeoff into any tethered hover).
     pub fn safe_only(&self) -> SuccessBounds {
         SuccessBounds {
             position_m: f64::INFINITY,
             attitude_deg: f64::INFINITY,
+            hover_position_m: f64::INFINITY,
+            hover_speed_mps: f64::INFINITY,
+            hover_theta_a_deg: f64::INFINITY,
             ..*self
         }
     }
@@ -281,6 +376,11 @@ pub struct McOptions {
     pub scenario: Scenario,
     pub bounds: ErrorBounds,
     pub success: SuccessBounds,
+}
+
+/// The takeoff record of a run that lifted off.
+fn lifted(r: &Report) -> Option<&crate::report::Takeoff> {
+    r.takeoff.as_ref().filter(|k| k.liftoff_time_s.is_some())
 }
 
 /// Runs the campaign; `progress` is called once per finished run.
@@ -318,6 +418,11 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                         speed_mps: r.touchdown.as_ref().map(|t| t.speed_mps),
                         angular_rate_dps: r.touchdown.as_ref().map(|t| t.angular_rate_dps),
                         slide_m: r.after_motors_off.as_ref().map(|a| a.slide_m),
+                        slide_before_liftoff_m: lifted(&r).map(|k| k.slide_before_liftoff_m),
+                        tilt_before_liftoff_deg: lifted(&r).map(|k| k.tilt_before_liftoff_deg),
+                        hover_error_m: lifted(&r)
+                            .filter(|k| k.hovering)
+                            .map(|k| k.final_position_error_m),
                         min_tension_n: r.min_tension_n,
                         abort_reason: r.abort_reason.clone(),
                     },
@@ -334,6 +439,9 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                         speed_mps: None,
                         angular_rate_dps: None,
                         slide_m: None,
+                        slide_before_liftoff_m: None,
+                        tilt_before_liftoff_deg: None,
+                        hover_error_m: None,
                         min_tension_n: 0.0,
                         abort_reason: Some(e.to_string()),
                     },
@@ -369,6 +477,11 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                 Verdict::Speed,
                 Verdict::Tension,
                 Verdict::Stay,
+                Verdict::NoLiftoff,
+                Verdict::Slid,
+                Verdict::Tipped,
+                Verdict::NoHover,
+                Verdict::Hover,
             ];
             let verdicts = kinds
                 .iter()
@@ -389,6 +502,15 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                 ),
                 speed_mps: spread(rs.iter().filter_map(|r| r.speed_mps).collect()),
                 slide_m: spread(rs.iter().filter_map(|r| r.slide_m).collect()),
+                slide_before_liftoff_m: spread(
+                    rs.iter().filter_map(|r| r.slide_before_liftoff_m).collect(),
+                ),
+                tilt_before_liftoff_deg: spread(
+                    rs.iter()
+                        .filter_map(|r| r.tilt_before_liftoff_deg)
+                        .collect(),
+                ),
+                hover_error_m: spread(rs.iter().filter_map(|r| r.hover_error_m).collect()),
             }
         })
         .collect();
@@ -450,16 +572,57 @@ pub fn table(r: &McReport) -> String {
             if fails.is_empty() { "-".to_string() } else { fails.join(" ") }
         );
     }
-    s += "  success: Cond.1-5 within the bounds; ±model err: Cond.1 bound + the run's |anchor| + |cable| \
-          error, Cond.2 bound + its |tilt| error; safe: Cond.3-5 and no abort, wherever it touched down; \
-          failures: the first condition each run broke\n";
+    if r.scenario != "landing" {
+        s += "level  takeoff: slide before liftoff p95/max mm   tilt before liftoff p95/max °   hover error p50/p95 mm\n";
+        for l in &r.levels {
+            s += &format!(
+                "{:5.2}           {:7.3} / {:7.3}                      {:5.2} / {:5.2}                  {:6.2} / {:6.2}\n",
+                l.level,
+                l.slide_before_liftoff_m.p95 * 1e3,
+                l.slide_before_liftoff_m.max * 1e3,
+                l.tilt_before_liftoff_deg.p95,
+                l.tilt_before_liftoff_deg.max,
+                l.hover_error_m.p50 * 1e3,
+                l.hover_error_m.p95 * 1e3,
+            );
+        }
+    }
+    match r.scenario {
+        "takeoff" => {
+            s += "  takeoff: safe = lifted off without sliding or tipping on the slope (bounds below), \
+                  tension kept, tethered hover reached, no abort; success = safe and that hover within \
+                  the bounds; ±model err: the hover position bound + the run's |anchor| + |cable| error\n"
+        }
+        "full" => {
+            s += "  full: the landing's verdict (Cond.1-5; safe: Cond.3-5, no abort before the cut), \
+                  then the takeoff's (safe: lifted off without sliding or tipping, tension kept, \
+                  hover reached, no abort; success: that hover within the bounds)\n"
+        }
+        _ => {
+            s += "  success: Cond.1-5 within the bounds; ±model err: Cond.1 bound + the run's |anchor| + |cable| \
+                  error, Cond.2 bound + its |tilt| error; safe: Cond.3-5 and no abort, wherever it touched down; \
+                  failures: the first condition each run broke\n"
+        }
+    }
+    let b = &r.success_bounds;
+    if r.scenario != "landing" {
+        s += &format!(
+            "  takeoff bounds: slide {:.1} mm and tilt {:.1}° before liftoff, tension ≥ {:.2} N, hover within {:.0} mm, {:.0} mm/s, {:.1}° of ϑ_A\n",
+            b.takeoff_slide_m * 1e3,
+            b.takeoff_tilt_deg,
+            b.min_tension_n,
+            b.hover_position_m * 1e3,
+            b.hover_speed_mps * 1e3,
+            b.hover_theta_a_deg
+        );
+    }
     s
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::{AfterMotorsOff, Touchdown};
+    use crate::report::{AfterMotorsOff, PhaseRecord, Takeoff, Touchdown};
 
     fn landed(position_error_m: f64, attitude_error_deg: f64) -> Report {
         Report {
@@ -503,5 +666,100 @@ mod tests {
         let mut slid = landed(0.001, 0.1);
         slid.after_motors_off.as_mut().unwrap().slide_m = 0.01;
         assert_eq!(verdict(&slid, &b.safe_only()), Verdict::Stay);
+    }
+
+    fn took_off() -> Report {
+        Report {
+            scenario: "takeoff",
+            min_tension_n: 3.0,
+            takeoff: Some(Takeoff {
+                liftoff_time_s: Some(2.1),
+                final_position_error_m: 0.003,
+                final_speed_mps: 0.002,
+                final_angular_rate_dps: 0.5,
+                final_theta_a_error_deg: 0.2,
+                hovering: true,
+                slide_before_liftoff_m: 1e-4,
+                tilt_before_liftoff_deg: 0.1,
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_takeoff_is_unsafe_when_it_slides_tips_loses_the_tension_or_never_hovers() {
+        let b = SuccessBounds::nominal_times(2.0);
+        let safe = b.safe_only();
+        let good = took_off();
+        assert_eq!(verdict(&good, &b), Verdict::Ok);
+        // The landing criteria are not the takeoff's: no touchdown is fine here.
+        assert!(good.touchdown.is_none());
+        let with = |f: &dyn Fn(&mut Report)| {
+            let mut r = took_off();
+            f(&mut r);
+            r
+        };
+        fn tk(r: &mut Report) -> &mut Takeoff {
+            r.takeoff.as_mut().unwrap()
+        }
+        let cases: [(Report, Verdict); 6] = [
+            (with(&|r| tk(r).liftoff_time_s = None), Verdict::NoLiftoff),
+            (
+                with(&|r| tk(r).slide_before_liftoff_m = 0.005),
+                Verdict::Slid,
+            ),
+            (
+                with(&|r| tk(r).tilt_before_liftoff_deg = 6.0),
+                Verdict::Tipped,
+            ),
+            (with(&|r| tk(r).hovering = false), Verdict::NoHover),
+            (
+                with(&|r| r.abort_reason = Some("tether went slack".into())),
+                Verdict::NoHover,
+            ),
+            (with(&|r| r.min_tension_n = 0.1), Verdict::Tension),
+        ];
+        for (r, v) in &cases {
+            assert_eq!(verdict(r, &b), *v, "{:?}", r.takeoff);
+            // Unsafe: however far the hover bounds are widened.
+            assert_eq!(verdict(r, &safe), *v, "{:?}", r.takeoff);
+        }
+        // A hover 3 cm off: a failure, safe, and within a 2 cm anchor error.
+        let off = with(&|r| tk(r).final_position_error_m = 0.03);
+        assert_eq!(verdict(&off, &b), Verdict::Hover);
+        assert_eq!(verdict(&off, &safe), Verdict::Ok);
+        let me = ModelError {
+            anchor_offset_m: [0.02, 0.0, 0.0],
+            ..Default::default()
+        };
+        assert_eq!(verdict(&off, &b.widened_by(&me)), Verdict::Ok);
+    }
+
+    #[test]
+    fn the_full_maneuver_is_judged_on_its_landing_then_its_takeoff() {
+        let b = SuccessBounds::nominal_times(2.0);
+        let phase = |name: &str| PhaseRecord {
+            name: name.into(),
+            ..Default::default()
+        };
+        let mut r = landed(0.002, 0.2);
+        r.scenario = "full";
+        r.takeoff = took_off().takeoff;
+        r.phases = vec![phase("land"), phase("motors_off"), phase("spin_up")];
+        assert_eq!(verdict(&r, &b), Verdict::Ok);
+        r.takeoff.as_mut().unwrap().tilt_before_liftoff_deg = 6.0;
+        assert_eq!(verdict(&r, &b), Verdict::Tipped);
+        // An abort after the cut is the takeoff's, not a missing touchdown.
+        r.takeoff.as_mut().unwrap().tilt_before_liftoff_deg = 0.1;
+        r.abort_reason = Some("takeoff spline infeasible".into());
+        assert_eq!(verdict(&r, &b), Verdict::NoHover);
+        // Before the cut it is the landing's.
+        r.phases.pop();
+        assert_eq!(verdict(&r, &b), Verdict::NoTouchdown);
+        // A landing that broke a condition is reported as such.
+        let mut far = landed(0.05, 0.2);
+        far.scenario = "full";
+        far.takeoff = took_off().takeoff;
+        assert_eq!(verdict(&far, &b), Verdict::Position);
     }
 }
