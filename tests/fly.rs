@@ -198,6 +198,157 @@ fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
     let _ = std::fs::remove_file(&fly_report);
 }
 
+/// The emulator's phases (inferred from the rotors and the plant's contact), from
+/// the first with the rotors turning (a takeoff's released plant may show its
+/// initial `motors_off` for the steps before the idle reaches it).
+fn emu_phases(e: &Value) -> Vec<String> {
+    let mut p = phase_names(&e["outcome"]);
+    if e["scenario"] == "takeoff" && p.first().is_some_and(|p| p == "motors_off") {
+        p.remove(0);
+    }
+    p
+}
+
+/// `incline emulate` and `incline fly --mission takeoff` over UDP: the bridge arms
+/// the autopilot on the controller's idle hold on the ground, the spin-up lifts the
+/// vehicle off and the takeoff flies it to the tethered hover. The emulator judges
+/// the true plant at the companion's last setpoint (its offboard-loss failsafe
+/// ends the flight judged).
+#[test]
+fn emulate_and_fly_take_off_to_the_tethered_hover_over_udp() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("emulate+fly takeoff", 180);
+    let (emu_report, fly_report) = (report_path("emu-takeoff"), report_path("fly-takeoff"));
+    let (emu_args, fly_args) = pair("takeoff", &emu_report, &fly_report);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    assert_eq!(fly.wait(120), 0, "incline fly --mission takeoff failed");
+    assert_eq!(emu.wait(30), 0, "incline emulate did not reach its end");
+    assert!(fly.saw("autopilot armed in OFFBOARD"));
+    assert!(emu.saw("the companion stopped commanding"));
+
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    assert_eq!(
+        phase_names(&r),
+        ["motors_off", "spin_up", "takeoff", "tethered_hover"]
+    );
+    let e: Value = read_json(&emu_report);
+    assert_eq!(e["ended"], "done", "{e}");
+    assert_eq!(emu_phases(&e), ["spin_up", "takeoff"], "{e}");
+    let tk = &e["outcome"]["takeoff"];
+    println!("takeoff over UDP, the true plant at the last setpoint: {tk}");
+    let liftoff = common::number(tk, "liftoff_time_s");
+    assert!(liftoff > 0.0, "{tk}");
+    assert!(common::number(tk, "final_position_error_m") < 0.02, "{tk}");
+    assert!(common::number(tk, "final_speed_mps") < 0.05, "{tk}");
+    assert!(common::number(&e["outcome"], "min_tension_n") > 0.0, "{e}");
+}
+
+/// `incline emulate` and `incline fly --mission full` over UDP: the whole maneuver
+/// (approach, hook, stretch, hover, landing, motors off, spin-up, takeoff, tethered
+/// hover). The touchdown within issue 2's bounds and the takeoff back to the hover,
+/// judged by the emulator on the true plant.
+#[test]
+fn emulate_and_fly_fly_the_full_maneuver_over_udp() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("emulate+fly full", 240);
+    let (emu_report, fly_report) = (report_path("emu-full"), report_path("fly-full"));
+    let (emu_args, fly_args) = pair("full", &emu_report, &fly_report);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    assert_eq!(fly.wait(200), 0, "incline fly --mission full failed");
+    assert_eq!(emu.wait(30), 0, "incline emulate did not reach its end");
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["success"], true, "{r}");
+    let phases = phase_names(&r);
+    for want in ["land", "motors_off", "spin_up", "takeoff", "tethered_hover"] {
+        assert!(phases.iter().any(|p| p == want), "{phases:?}");
+    }
+    let e: Value = read_json(&emu_report);
+    let o = &e["outcome"];
+    println!(
+        "full over UDP: touchdown {} takeoff {}",
+        o["touchdown"], o["takeoff"]
+    );
+    assert_eq!(
+        emu_phases(&e),
+        ["land", "motors_off", "spin_up", "takeoff"],
+        "{e}"
+    );
+    assert_eq!(o["landed"], true, "{o}");
+    assert_touchdown_within_issue_2_bounds(&o["touchdown"]);
+    let tk = &o["takeoff"];
+    let liftoff = common::number(tk, "liftoff_time_s");
+    assert!(liftoff > common::number(&o["touchdown"], "time_s"), "{tk}");
+    assert!(common::number(tk, "final_position_error_m") < 0.02, "{tk}");
+    assert!(common::number(tk, "final_speed_mps") < 0.05, "{tk}");
+}
+
+/// Ctrl-C during the spin-up of a takeoff (on the ground, before liftoff): the
+/// controller ramps the thrust back down and cuts the motors; fly waits until
+/// they stay cut, stops and writes the report (exit 130). The emulator's true
+/// plant never left the slope and its rotors stopped.
+#[test]
+fn ctrl_c_in_the_spin_up_cuts_the_motors_on_the_ground_and_never_takes_off() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("ctrl-c spin-up", 180);
+    let (emu_report, fly_report) = (report_path("emu-spin"), report_path("fly-spin"));
+    let (emu_args, fly_args) = pair("takeoff", &emu_report, &fly_report);
+    let mut emu = Proc::start("emulate", &emu_args);
+    let mut fly = Proc::start("fly", &fly_args);
+    fly.wait_for("phase spin_up", 120);
+    std::thread::sleep(Duration::from_millis(400));
+    common::signal(fly.child.id(), "-INT");
+    assert_eq!(fly.wait(30), 130, "an interrupted run exits 130");
+    // The emulator: nothing commands it any more; stop it.
+    std::thread::sleep(Duration::from_millis(500));
+    common::signal(emu.child.id(), "-TERM");
+    assert_eq!(emu.wait(20), 130);
+    assert!(fly.saw("ctrl-c: on the ground before liftoff"));
+    assert!(fly.saw("safe state reached"));
+    let cfg = incline::config::Config::default();
+    let r: Value = read_json(&fly_report);
+    assert_eq!(r["ended"], "interrupted");
+    assert_eq!(r["success"], false);
+    assert_eq!(r["abort_reason"], "operator abort");
+    let i = &r["interrupt"];
+    assert_eq!(i["phase"], "spin_up", "{i}");
+    assert_eq!(i["final_phase"], "motors_off", "{i}");
+    assert_eq!(i["safe_state_reached"], true, "{i}");
+    let waited = common::number(i, "reached_at_s") - common::number(i, "at_s");
+    println!("ctrl-c in the spin-up: safe state {waited:.2} s after the interrupt");
+    // The ramp down (at most the spin-up's length) and 1 s held cut.
+    assert!(
+        waited >= 1.0 && waited <= cfg.controller.spin_up_s + 1.5,
+        "{i}"
+    );
+    assert_eq!(
+        phase_names(&r),
+        ["motors_off", "spin_up", "motors_off"],
+        "no takeoff"
+    );
+    assert_eq!(counter(&r, "controller", "operator_aborts"), 1);
+    // The true plant, on the emulator's simulated clock: rotors turned, then stopped,
+    // the vehicle never left the slope.
+    let e: Value = read_json(&emu_report);
+    let o = &e["outcome"];
+    println!("ctrl-c in the spin-up, the emulator: {}", o["phases"]);
+    assert_eq!(emu_phases(&e), ["spin_up", "motors_off"], "{e}");
+    assert!(o["takeoff"]["liftoff_time_s"].is_null(), "{o}");
+    let spun = o["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "spin_up")
+        .unwrap();
+    let spun_s = common::number(spun, "end_s") - common::number(spun, "start_s");
+    // Armed at idle, up the ramp until the interrupt, back down it: within the wait,
+    // twice the spin-up and the interrupt's delivery.
+    let most = cfg.controller.motors_off_before_takeoff_s + 2.0 * cfg.controller.spin_up_s + 1.0;
+    assert!(spun_s > 0.0 && spun_s < most, "{spun}");
+}
+
 fn num(v: &Value) -> f64 {
     match v {
         Value::String(s) => s.parse().unwrap_or_else(|_| panic!("not a number: {v}")),

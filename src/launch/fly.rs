@@ -92,8 +92,13 @@ pub struct MissionWatch {
     observe_after_s: f64,
     hover_after_s: f64,
     abort_after_s: f64,
+    /// The `MotorsOff` before a takeoff's spin-up lasts this long, s.
+    wait_before_spin_up_s: f64,
     phases: Vec<(Phase, f64, f64)>,
     end_at: Option<f64>,
+    /// Since when the controller commands the motors cut (`MotorsOff`, zero
+    /// thrust), mission time; `None` while it commands thrust.
+    cut_since_s: Option<f64>,
 }
 
 impl MissionWatch {
@@ -103,9 +108,54 @@ impl MissionWatch {
             observe_after_s: cfg.sim.observe_after_motors_off_s,
             hover_after_s: cfg.sim.hover_after_takeoff_s,
             abort_after_s: cfg.controller.abort_duration_s + 1.0,
+            wait_before_spin_up_s: match scenario {
+                Scenario::Full => cfg.controller.full_motors_off_s,
+                _ => cfg.controller.motors_off_before_takeoff_s,
+            },
             phases: Vec::new(),
             end_at: None,
+            cut_since_s: None,
         }
+    }
+
+    /// The controller's status at mission time `t_s`: its phase ([`MissionWatch::on_phase`])
+    /// and commanded thrust. A ground abort (`MotorsOff` right after `SpinUp`, in a
+    /// takeoff or the full maneuver) ends the mission 1 s after the motors are cut.
+    pub fn on_status(&mut self, t_s: f64, phase: Phase, thrust_n: f64) -> Option<Phase> {
+        let changed = self.on_phase(t_s, phase);
+        if phase == Phase::MotorsOff && thrust_n == 0.0 {
+            let cut = *self.cut_since_s.get_or_insert(t_s);
+            let n = self.phases.len();
+            let after_spin_up = n >= 2 && self.phases[n - 2].0 == Phase::SpinUp;
+            if self.scenario != Scenario::Landing && after_spin_up && self.end_at.is_none() {
+                self.end_at = Some(cut + 1.0);
+            }
+        } else {
+            self.cut_since_s = None;
+        }
+        changed
+    }
+
+    /// The defined state of an abort on the ground before a takeoff (docs/design.md
+    /// §5): the motors cut, and held cut 1 s past both the abort (`since_s`) and the
+    /// moment the controller would have begun the spin-up had it ignored the abort.
+    pub fn ground_safe(&self, t_s: f64, since_s: f64) -> bool {
+        let (Some(cut), Some(&(Phase::MotorsOff, start, _))) =
+            (self.cut_since_s, self.phases.last())
+        else {
+            return false;
+        };
+        if self.scenario == Scenario::Landing {
+            return false;
+        }
+        let n = self.phases.len();
+        let after_spin_up = n >= 2 && self.phases[n - 2].0 == Phase::SpinUp;
+        let due = if after_spin_up {
+            cut
+        } else {
+            start + self.wait_before_spin_up_s
+        };
+        t_s >= due.max(cut).max(since_s) + 1.0
     }
 
     /// The controller's phase at mission time `t_s`; the new phase when it changed.
@@ -620,7 +670,8 @@ impl FlyRun<'_> {
         }
         self.bridge_rt = self.sup.bridge_rt();
 
-        // Armed in OFFBOARD (the bridge's sequence on the controller's hold commands).
+        // Armed in OFFBOARD (the bridge's sequence on the controller's hold commands;
+        // a takeoff's hold is armed at idle on the ground, as PX4 arms).
         let armed_from = Instant::now();
         let arm_by = armed_from + ARM_TIMEOUT;
         let mut armed = false;
@@ -689,7 +740,7 @@ impl FlyRun<'_> {
                 if let Some(p) = Phase::from_index(f.msg.phase) {
                     let ts =
                         (f.msg.header.sample_time_ns as i64 - mission_start as i64) as f64 * 1e-9;
-                    if watch.on_phase(ts, p).is_some() {
+                    if watch.on_status(ts, p, f.msg.thrust_n).is_some() {
                         println!("{LABEL}: t = {ts:.3} s  phase {}", p.name());
                     }
                 }
@@ -750,8 +801,9 @@ impl FlyRun<'_> {
                     bound_s,
                     cut_short: false,
                 });
-                if phase == Some(Phase::MotorsOff) {
-                    // On the ground with the motors off: that is the safe state.
+                if phase == Some(Phase::MotorsOff) && scenario == Scenario::Landing {
+                    // Landed with the motors off: that is the safe state. (Before a
+                    // takeoff the controller is told: it must not spin up.)
                     println!("{LABEL}: {by} on the ground with the motors off; stopping");
                     if let Some(i) = self.interrupt.as_mut() {
                         i.safe_state_reached = true;
@@ -762,9 +814,15 @@ impl FlyRun<'_> {
                 if let Some(op) = self.sup.operator.as_mut() {
                     op.publish(OperatorKind::Abort, t, by);
                 }
-                println!(
-                    "{LABEL}: {by}: flying the mission's abort (back to the tethered hover; after the touchdown the landing ends with the motors off), stopping within {bound_s:.1} s; interrupt again to stop at once"
-                );
+                if matches!(phase, Some(Phase::SpinUp | Phase::MotorsOff)) {
+                    println!(
+                        "{LABEL}: {by}: on the ground before liftoff: no takeoff; the spin-up ramps down and the motors are cut, stopping within {bound_s:.1} s; interrupt again to stop at once"
+                    );
+                } else {
+                    println!(
+                        "{LABEL}: {by}: flying the mission's abort (back to the tethered hover; after the touchdown the landing ends with the motors off), stopping within {bound_s:.1} s; interrupt again to stop at once"
+                    );
+                }
             }
             if let Some(i) = self.interrupt.as_mut() {
                 let ended = if i.by == "quit" {
@@ -775,11 +833,13 @@ impl FlyRun<'_> {
                 let w = self.watch.as_ref().expect("set above");
                 // The defined state: the abort held past its spline, or the landing's
                 // motors off plus its observation.
-                let safe = w.done(t)
+                // Or, on the ground before liftoff, the motors cut and kept cut.
+                let safe = (w.done(t)
                     && matches!(
                         w.current(),
                         Some(Phase::Abort | Phase::FreeHover | Phase::MotorsOff)
-                    );
+                    ))
+                    || w.ground_safe(t, i.at_s);
                 if safe {
                     i.safe_state_reached = true;
                     i.reached_at_s = Some(t);
@@ -851,5 +911,37 @@ mod tests {
         assert!(!t.reached_goal());
         t.on_phase(3.0, Phase::TetheredHover);
         assert!(t.reached_goal() && !t.landed());
+    }
+
+    #[test]
+    fn a_ground_abort_is_safe_once_the_motors_stay_cut_past_the_spin_up_it_stopped() {
+        let cfg = Config::default();
+        let wait = cfg.controller.motors_off_before_takeoff_s;
+        // In the spin-up: the ramp down (thrust), the cut, 1 s held.
+        let mut w = MissionWatch::new(&cfg, Scenario::Takeoff);
+        w.on_status(0.0, Phase::MotorsOff, 0.3);
+        w.on_status(wait, Phase::SpinUp, 0.3);
+        w.on_status(1.0, Phase::SpinUp, 5.0);
+        w.on_status(1.002, Phase::MotorsOff, 4.9);
+        assert!(
+            !w.ground_safe(1.5, 1.0) && !w.done(1.5),
+            "still ramping down"
+        );
+        w.on_status(1.5, Phase::MotorsOff, 0.0);
+        assert!(!w.ground_safe(2.49, 1.0) && w.ground_safe(2.5, 1.0));
+        assert!(!w.done(2.49) && w.done(2.5) && !w.reached_goal());
+        // Before the spin-up: safe only past the moment it would have begun.
+        let mut b = MissionWatch::new(&cfg, Scenario::Takeoff);
+        b.on_status(0.0, Phase::MotorsOff, 0.3);
+        b.on_status(0.1, Phase::MotorsOff, 0.0);
+        assert!(!b.ground_safe(1.0, 0.05));
+        assert!(b.ground_safe(wait + 1.0, 0.05));
+        // A controller that ignored it spins up: not safe.
+        b.on_status(wait + 1.0, Phase::SpinUp, 0.5);
+        assert!(!b.ground_safe(wait + 3.0, 0.05));
+        // A landing's motors off is its own end, not this rule.
+        let mut l = MissionWatch::new(&cfg, Scenario::Landing);
+        l.on_status(0.0, Phase::MotorsOff, 0.0);
+        assert!(!l.ground_safe(10.0, 0.0));
     }
 }

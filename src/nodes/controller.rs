@@ -121,7 +121,9 @@ impl ControllerLogic {
             } else {
                 [0.0; 4]
             },
-            armed: u8::from(flying),
+            // A takeoff waits on the ground armed at idle (the controller's first
+            // phase, see `Controller::step`): the bridge arms before the mission.
+            armed: u8::from(flying || scenario == Scenario::Takeoff),
             phase: scenario.initial_phase() as u8,
             hold: 1,
             ..Default::default()

@@ -201,6 +201,10 @@ pub struct Controller {
     abort_reason: Option<&'static str>,
     /// The operator asked for the abort ([`Controller::request_abort`]).
     abort_requested: bool,
+    /// An abort on the ground before liftoff ([`Controller::ground_abort`]): the
+    /// spin-up's thrust ramped back to idle from (mission time, thrust, ramp
+    /// duration), then the motors cut.
+    spin_down: Option<(f64, f64, f64)>,
     /// Age of the newest mocap correction behind the next step's state, s
     /// ([`Controller::set_mocap_age`]; `None`: not known, no mocap-loss rule).
     mocap_age_s: Option<f64>,
@@ -300,6 +304,7 @@ impl Controller {
             rejected_nonfinite: 0,
             abort_reason: None,
             abort_requested: false,
+            spin_down: None,
             mocap_age_s: None,
             last_plan: None,
             last_infeasible: None,
@@ -467,8 +472,10 @@ impl Controller {
 
     /// The operator's abort: at the next step the mission aborts as it does on its
     /// own (back to the tethered hover, or a free-flight hold with a slack tether),
-    /// reason "operator abort". Ignored from the touchdown on (`Settle`, `MotorsOff`,
-    /// `SpinUp`) and while already aborted.
+    /// reason "operator abort". Ignored from the touchdown to the landing's motors
+    /// off (`Settle`, a landing's `MotorsOff`) and while already aborted. On the
+    /// ground before a takeoff (`SpinUp`, or the `MotorsOff` before it) it is the
+    /// ground abort ([`Controller::ground_abort`]): the takeoff does not happen.
     pub fn request_abort(&mut self) {
         self.abort_requested = true;
     }
@@ -540,6 +547,30 @@ impl Controller {
         self.spline = spline;
         self.spline_start_s = s.t_s;
         Ok(())
+    }
+
+    /// On the ground before liftoff (docs/design.md §4): a spin-up's thrust ramps
+    /// back to idle at the rate it came up (its elapsed part of `spin_up_s`), with
+    /// the touchdown attitude, then the motors are cut (`MotorsOff`, not armed) and
+    /// stay off: the vehicle never leaves the surface and no takeoff follows.
+    fn ground_abort(&mut self, s: &VehicleState, reason: &'static str) {
+        self.abort_reason = Some(reason);
+        let thrust = self
+            .last_output
+            .filter(|o| o.armed && self.phase == Phase::SpinUp)
+            .map_or(0.0, |o| o.thrust_n);
+        let ramp_s = (s.t_s - self.phase_start_s).clamp(0.0, self.params.spin_up_s);
+        self.spin_down =
+            (thrust > self.idle_thrust_n && ramp_s > 0.0).then_some((s.t_s, thrust, ramp_s));
+        self.enter(Phase::MotorsOff, s.t_s);
+    }
+
+    /// On the ground waiting for, or in, the spin-up of a takeoff.
+    fn before_liftoff(&self) -> bool {
+        self.phase == Phase::SpinUp
+            || (self.phase == Phase::MotorsOff
+                && self.scenario != Scenario::Landing
+                && self.abort_reason.is_none())
     }
 
     fn abort(&mut self, s: &VehicleState, reason: &'static str) {
@@ -858,9 +889,11 @@ impl Controller {
                 }
             }
             Phase::MotorsOff
-                if (self.scenario == Scenario::Takeoff
-                    && in_phase >= p.motors_off_before_takeoff_s)
-                    || (self.scenario == Scenario::Full && in_phase >= p.full_motors_off_s) =>
+                if self.abort_reason.is_none()
+                    && ((self.scenario == Scenario::Takeoff
+                        && in_phase >= p.motors_off_before_takeoff_s)
+                        || (self.scenario == Scenario::Full
+                            && in_phase >= p.full_motors_off_s)) =>
             {
                 self.enter(Phase::SpinUp, t);
             }
@@ -918,14 +951,18 @@ impl Controller {
             self.phase,
             Phase::Settle | Phase::MotorsOff | Phase::SpinUp | Phase::Abort | Phase::FreeHover
         );
-        if std::mem::take(&mut self.abort_requested) && abortable {
+        let requested = std::mem::take(&mut self.abort_requested);
+        let mocap_lost = self
+            .mocap_age_s
+            .is_some_and(|a| a > self.params.mocap_loss_abort_s);
+        if requested && abortable {
             self.abort(s, "operator abort");
-        } else if abortable
-            && self
-                .mocap_age_s
-                .is_some_and(|a| a > self.params.mocap_loss_abort_s)
-        {
+        } else if requested && self.before_liftoff() {
+            self.ground_abort(s, "operator abort");
+        } else if abortable && mocap_lost {
             self.abort(s, "mocap lost");
+        } else if self.phase == Phase::SpinUp && mocap_lost {
+            self.ground_abort(s, "mocap lost");
         }
         if self.phase == Phase::Hover && self.survey_leg.is_some() {
             // Taut flight of the survey: the positions for the anchor's sphere fit.
@@ -998,7 +1035,22 @@ impl Controller {
             }
         }
         let out = match self.phase {
-            Phase::MotorsOff => self.stopped(Vector3::zeros()),
+            Phase::MotorsOff => match self.spin_down {
+                Some((t0, thrust0, ramp_s)) if s.t_s - t0 < ramp_s => {
+                    let frac = ((s.t_s - t0) / ramp_s).clamp(0.0, 1.0);
+                    let thrust = thrust0 + frac * (self.idle_thrust_n - thrust0);
+                    let att = self.land_attitude;
+                    self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
+                }
+                // A takeoff's wait before its spin-up: armed at idle on the ground (as
+                // PX4 arms), so the autopilot is armed in OFFBOARD before the ramp.
+                None if self.scenario == Scenario::Takeoff && self.abort_reason.is_none() => {
+                    let att = self.land_attitude;
+                    let idle = self.idle_thrust_n;
+                    self.actuate(s, idle, &att, &Vector3::zeros(), 0.0, reference)
+                }
+                _ => self.stopped(Vector3::zeros()),
+            },
             Phase::Approach | Phase::Hook | Phase::Stretch | Phase::FreeHover => {
                 let r = self.path.sample(s.t_s - self.path_start_s);
                 let g = &self.params.position;
@@ -1178,6 +1230,76 @@ mod tests {
             .rotor_speed_radps
             .iter()
             .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn an_abort_on_the_ground_ramps_the_spin_up_down_cuts_the_motors_and_never_takes_off() {
+        let takeoff = || {
+            Controller::new(
+                &VehicleParams::default(),
+                &SlopeParams::default(),
+                &TetherParams::default(),
+                &LandingParams::default(),
+                &ControllerParams::default(),
+                Scenario::Takeoff,
+            )
+            .unwrap()
+        };
+        let dt = 0.002;
+        // Halfway up the spin-up.
+        let mut ctl = takeoff();
+        let p = ctl.params.clone();
+        let phi = ctl.landing_output()[0];
+        let at = |ctl: &Controller, t: f64| state_at(ctl, phi, t);
+        let (mut t, mut out) = (0.0, ctl.step(&at(&ctl, 0.0)));
+        let abort_s = p.motors_off_before_takeoff_s + 0.5 * p.spin_up_s;
+        while t < abort_s {
+            t += dt;
+            out = ctl.step(&at(&ctl, t));
+        }
+        assert_eq!(ctl.phase(), Phase::SpinUp);
+        assert!(out.armed && out.thrust_n > ctl.idle_thrust_n);
+        let (abort_at, up_n) = (t, out.thrust_n);
+        ctl.request_abort();
+        let mut steps = Vec::new();
+        while t < abort_at + 2.0 * p.spin_up_s + 1.0 {
+            t += dt;
+            let o = ctl.step(&at(&ctl, t));
+            assert_eq!(ctl.phase(), Phase::MotorsOff, "at {t}");
+            steps.push((t, o.thrust_n, o.armed, o.rotor_speed_radps));
+        }
+        assert_eq!(ctl.abort_reason(), Some("operator abort"));
+        // Down at the rate it came up, never above the thrust of the abort.
+        assert!(steps[0].1 <= up_n && steps[0].2, "{:?}", steps[0]);
+        for w in steps.windows(2) {
+            assert!(w[1].1 <= w[0].1 + 1e-9, "{:?} then {:?}", w[0], w[1]);
+        }
+        let cut = steps.iter().find(|x| !x.2).expect("the motors are cut").0;
+        let ramp = cut - abort_at;
+        // (Quantised by the steps: the spin-up's entry, the abort's step, the cut's.)
+        assert!(
+            (ramp - 0.5 * p.spin_up_s).abs() <= 4.0 * dt,
+            "cut {ramp} s after the abort"
+        );
+        // Cut and off for good: no takeoff follows.
+        for (t, thrust, armed, w) in steps.iter().filter(|x| x.0 >= cut) {
+            assert!(
+                !armed && *thrust == 0.0 && w.iter().all(|w| *w == 0.0),
+                "at {t}"
+            );
+        }
+        // An abort before the spin-up: the motors never turn.
+        let mut ctl = takeoff();
+        ctl.step(&at(&ctl, 0.0));
+        ctl.request_abort();
+        let mut t = 0.0;
+        while t < p.motors_off_before_takeoff_s + 2.0 * p.spin_up_s {
+            t += dt;
+            let o = ctl.step(&at(&ctl, t));
+            assert!(!o.armed && o.thrust_n == 0.0, "at {t}");
+            assert_eq!(ctl.phase(), Phase::MotorsOff);
+        }
+        assert_eq!(ctl.abort_reason(), Some("operator abort"));
     }
 
     #[test]

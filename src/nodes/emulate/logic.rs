@@ -5,7 +5,11 @@
 //! position hold, the sensors reading the vehicle at rest) until the autopilot is
 //! armed in OFFBOARD ([`EmulatorLogic::release`]); from then on the plant flies on
 //! the autopilot's rotor speeds. The referee follows a phase inferred from what the
-//! wire shows (rotors spinning or stopped), see [`inferred_phase`].
+//! wire shows (rotors spinning or stopped) and the plant's own contact with the
+//! slope, see [`inferred_phase`] (docs/design.md §5: a real vehicle sends no phase).
+//! The flight judged ends when the companion stops commanding it
+//! ([`EmulatorLogic::companion_stopped`]): the figures are the plant's at the last
+//! setpoint, not after the autopilot's failsafe took over.
 
 use incline_controller::{Phase, Scenario};
 use incline_runtime::msg::{Header, ImuSample, MocapPose};
@@ -32,18 +36,31 @@ pub enum EmulatorOutput {
     Done(f64),
 }
 
-/// The phase the referee follows, from the wire alone (the emulator cannot see the
-/// controller's phase): while the rotors turn, the scenario's flying phase (landing:
-/// `land`, so the first contact is the touchdown; takeoff and full: `takeoff`);
-/// once they stopped after having turned, `motors_off`.
-pub fn inferred_phase(scenario: Scenario, spinning: bool, has_spun: bool) -> Phase {
-    match (spinning, has_spun) {
-        (true, _) => match scenario {
-            Scenario::Landing => Phase::Land,
-            _ => Phase::Takeoff,
-        },
-        (false, true) if scenario == Scenario::Landing => Phase::MotorsOff,
-        (false, _) => scenario.initial_phase(),
+/// The phase the referee follows, from the wire and the plant alone (the emulator
+/// cannot see the controller's phase). `spins`: the rotors' spinning episodes begun
+/// so far; `lifted`: in this episode the vehicle has left the slope after touching
+/// it. While the rotors turn: a landing's episode (a landing's, the full maneuver's
+/// first) is `land`, so its first contact is the touchdown; a takeoff's (a
+/// takeoff's, the full maneuver's second) is `spin_up` on the slope and `takeoff`
+/// from the liftoff on. Once they stopped after having turned: `motors_off`. The
+/// controller's `tethered_hover` and `abort` are not visible on the wire.
+pub fn inferred_phase(scenario: Scenario, spinning: bool, spins: u32, lifted: bool) -> Phase {
+    if !spinning {
+        return if spins == 0 {
+            scenario.initial_phase()
+        } else {
+            Phase::MotorsOff
+        };
+    }
+    let takeoff = match scenario {
+        Scenario::Landing => false,
+        Scenario::Takeoff => true,
+        Scenario::Full => spins >= 2,
+    };
+    match (takeoff, lifted) {
+        (false, _) => Phase::Land,
+        (true, false) => Phase::SpinUp,
+        (true, true) => Phase::Takeoff,
     }
 }
 
@@ -61,7 +78,16 @@ pub struct EmulatorLogic {
     held: SensorTruth,
     rotor_speed_radps: [f64; 4],
     armed: bool,
-    has_spun: bool,
+    /// Spinning episodes of the rotors begun, and this step's spinning.
+    spins: u32,
+    spinning: bool,
+    /// In this episode: the vehicle touched the slope; then it left it.
+    touched: bool,
+    lifted: bool,
+    /// The plant at the companion's last setpoint ([`EmulatorLogic::on_setpoint`]).
+    commanded: Option<incline_sim::PlantState>,
+    /// Mission time of the last setpoint once the companion stopped, s.
+    stopped_at_s: Option<f64>,
     dropouts_s: Vec<[f64; 2]>,
     done: bool,
 }
@@ -87,7 +113,12 @@ impl EmulatorLogic {
             },
             rotor_speed_radps: s0.rotor_speed_radps,
             armed: scenario.starts_flying(),
-            has_spun: false,
+            spins: 0,
+            spinning: false,
+            touched: false,
+            lifted: false,
+            commanded: None,
+            stopped_at_s: None,
             referee: Referee::new(cfg, &world),
             plant: world.plant,
             sensors: Sensors::new(&cfg.sim.sensors, cfg.sim.seed),
@@ -167,8 +198,18 @@ impl EmulatorLogic {
         let sensed = if flying {
             self.plant.step(&self.rotor_speed_radps, self.armed);
             let spinning = self.armed && self.rotor_speed_radps.iter().any(|w| *w > 1.0);
-            self.has_spun |= spinning;
-            let phase = inferred_phase(self.scenario, spinning, self.has_spun);
+            if spinning && !self.spinning {
+                self.spins += 1;
+                self.touched = false;
+                self.lifted = false;
+            }
+            self.spinning = spinning;
+            if spinning {
+                let contacts = self.plant.forces().contacts;
+                self.touched |= contacts > 0;
+                self.lifted |= self.touched && contacts == 0;
+            }
+            let phase = inferred_phase(self.scenario, spinning, self.spins, self.lifted);
             let t_s = self.mission_s(self.k);
             if let Some(p) = self.referee.on_step(t_s, phase, &self.plant) {
                 out(EmulatorOutput::Phase(p, t_s));
@@ -235,6 +276,28 @@ impl EmulatorLogic {
         self.done
     }
 
+    /// A setpoint of the companion arrived (it commands the plant as it is now).
+    pub fn on_setpoint(&mut self) {
+        if self.released() && !self.done {
+            self.commanded = Some(self.plant.state);
+        }
+    }
+
+    /// The companion stopped commanding (the autopilot's offboard-loss failsafe
+    /// engaged): the flight judged ends at its last setpoint; nothing after it
+    /// (what the failsafe flies) counts. The mission time of that setpoint.
+    pub fn companion_stopped(&mut self, last_setpoint_mission_s: f64) {
+        if self.released() && !self.done {
+            self.done = true;
+            self.stopped_at_s = Some(last_setpoint_mission_s);
+        }
+    }
+
+    /// Mission time of the companion's last setpoint, once it stopped, s.
+    pub fn stopped_at_s(&self) -> Option<f64> {
+        self.stopped_at_s
+    }
+
     pub fn physics_steps(&self) -> u64 {
         self.k
     }
@@ -246,8 +309,17 @@ impl EmulatorLogic {
         (s.pos_world_m.into(), [q.w, q.i, q.j, q.k])
     }
 
+    /// The referee's outcome; once the companion stopped, with the final figures of
+    /// the plant at its last setpoint.
     pub fn outcome(&self) -> Outcome {
-        self.referee.outcome(&self.plant)
+        match (self.stopped_at_s, self.commanded) {
+            (Some(_), Some(state)) => {
+                let mut at_last = self.plant.clone();
+                at_last.state = state;
+                self.referee.outcome(&at_last)
+            }
+            _ => self.referee.outcome(&self.plant),
+        }
     }
 }
 
@@ -317,11 +389,19 @@ mod tests {
     }
 
     #[test]
-    fn the_inferred_phase_follows_the_rotors() {
+    fn the_inferred_phase_follows_the_rotors_and_the_contact() {
         use Scenario::*;
-        assert_eq!(inferred_phase(Landing, false, false), Phase::Hover);
-        assert_eq!(inferred_phase(Landing, true, true), Phase::Land);
-        assert_eq!(inferred_phase(Landing, false, true), Phase::MotorsOff);
-        assert_eq!(inferred_phase(Takeoff, true, true), Phase::Takeoff);
+        assert_eq!(inferred_phase(Landing, false, 0, false), Phase::Hover);
+        assert_eq!(inferred_phase(Landing, true, 1, false), Phase::Land);
+        assert_eq!(inferred_phase(Landing, false, 1, false), Phase::MotorsOff);
+        assert_eq!(inferred_phase(Takeoff, false, 0, false), Phase::MotorsOff);
+        assert_eq!(inferred_phase(Takeoff, true, 1, false), Phase::SpinUp);
+        assert_eq!(inferred_phase(Takeoff, true, 1, true), Phase::Takeoff);
+        assert_eq!(inferred_phase(Takeoff, false, 1, true), Phase::MotorsOff);
+        // The full maneuver: lands on its first episode, takes off on its second.
+        assert_eq!(inferred_phase(Full, true, 1, true), Phase::Land);
+        assert_eq!(inferred_phase(Full, false, 1, true), Phase::MotorsOff);
+        assert_eq!(inferred_phase(Full, true, 2, false), Phase::SpinUp);
+        assert_eq!(inferred_phase(Full, true, 2, true), Phase::Takeoff);
     }
 }

@@ -11,10 +11,12 @@
 //!   with camera mid-exposure = capture instant and transmit = send instant;
 //! - the plant ([`EmulatorLogic`], built by `World::new`) is held still until the
 //!   stand-in is armed in OFFBOARD, then flies; the referee judges it from the true
-//!   state (the report, `--report`).
+//!   state (the report, `--report`) on a phase inferred from the rotors and the
+//!   plant's contact ([`inferred_phase`]); the flight judged ends at the
+//!   companion's last setpoint when the stand-in's offboard-loss failsafe engages.
 //!
 //! Runs until SIGINT/SIGTERM, `--duration` s after the release, or (with
-//! `--exit-when-done`) the referee's end condition.
+//! `--exit-when-done`) the referee's end condition or the companion's stop.
 
 pub mod logic;
 
@@ -79,6 +81,9 @@ pub struct EmulateReport {
     pub released_after_s: Option<f64>,
     /// How it ended: done, duration, interrupted.
     pub ended: &'static str,
+    /// Mission time of the companion's last setpoint, when it stopped commanding
+    /// (the offboard-loss failsafe engaged): the end of the flight judged, s.
+    pub companion_stopped_at_s: Option<f64>,
     pub outcome: Outcome,
     pub autopilot_url: String,
     pub mocap_url: String,
@@ -210,6 +215,7 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
     let mut counters = NatNetCounters::default();
     let mut released_after_s = None;
     let mut done_at: Option<f64> = None;
+    let mut last_setpoint_ns: Option<u64> = None;
     let ended = loop {
         if rt::termination_requested() {
             break "interrupted";
@@ -276,6 +282,20 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
             );
         }
         logic.on_autopilot(standin.rotor_command());
+        if st.last_setpoint_ns != last_setpoint_ns {
+            last_setpoint_ns = st.last_setpoint_ns;
+            logic.on_setpoint();
+        }
+        if logic.released() && !logic.done() && st.failsafe.is_some() {
+            let since = monotonic_ns().saturating_sub(last_setpoint_ns.unwrap_or(0));
+            let at = (logic.mission_time_s() - since as f64 * 1e-9).max(0.0);
+            logic.companion_stopped(at);
+            println!(
+                "incline emulate: t = {:.3} s  the companion stopped commanding (offboard-loss failsafe); judged at its last setpoint, t = {at:.3} s",
+                logic.mission_time_s()
+            );
+            done_at = Some(at);
+        }
         if opts.exit_when_done && done_at.is_some() {
             break "done";
         }
@@ -332,6 +352,7 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
         scenario: opts.scenario.name(),
         released_after_s,
         ended,
+        companion_stopped_at_s: logic.stopped_at_s(),
         outcome: logic.outcome(),
         autopilot_url: cfg.emulate.autopilot_url.clone(),
         mocap_url: cfg.emulate.mocap_url.clone(),
