@@ -665,8 +665,11 @@ impl StandIn {
             }
             return;
         }
+        // PX4's vehicle_imu integrates on the samples' own timestamps, not on when
+        // they were handed over (a late caller delivering two at once loses none).
         let integ = (1e9 / self.p.px4.IMU_INTEG_RATE) as u64;
-        if crate::due(&mut self.imu_last_integrated_ns, t_ns, integ) {
+        let sampled_ns = imu.header.sample_time_ns;
+        if crate::due(&mut self.imu_last_integrated_ns, sampled_ns, integ) {
             if self.imu_new {
                 self.stats.imu_skipped += 1;
             }

@@ -28,6 +28,8 @@ pub enum SimOutput {
     Phase(Phase, f64),
     /// The scenario reached its end condition at this mission time, s.
     Done(f64),
+    /// The plant's true state at a ground-truth instant ([`SimLogic::publish_truth_every`]).
+    Truth(GroundTruth),
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -72,6 +74,8 @@ pub struct SimLogic {
     errors: ErrorSums,
     failsafe: FailsafeCounters,
     done: bool,
+    /// Physics steps between ground-truth outputs (0: none).
+    truth_every: u64,
 }
 
 impl SimLogic {
@@ -113,12 +117,24 @@ impl SimLogic {
             errors: ErrorSums::default(),
             failsafe: FailsafeCounters::default(),
             done: false,
+            truth_every: 0,
         })
     }
 
     /// The run's start (CLOCK_MONOTONIC ns): simulated time 0.
     pub fn set_origin_ns(&mut self, origin_ns: u64) {
         self.origin_ns = origin_ns;
+    }
+
+    /// Releases the ground truth every `period_ns` of simulated time (a multiple of
+    /// the physics step) as [`SimOutput::Truth`], from inside [`advance_to`]: a tick
+    /// that wakes late and steps the plant over several periods still releases every
+    /// one of them, so the truth stream has no gaps where the process was late.
+    ///
+    /// [`advance_to`]: Self::advance_to
+    pub fn publish_truth_every(&mut self, period_ns: u64) {
+        let dt_ns = (self.dt_s * 1e9).round() as u64;
+        self.truth_every = period_ns.checked_div(dt_ns).unwrap_or(0);
     }
 
     /// Takes the physics steps up to `deadline_ns` under the current command; `out`
@@ -191,6 +207,9 @@ impl SimLogic {
                 self.truth_next = (self.truth_next + 1) % TRUTH_RING;
             }
             out(SimOutput::Imu(imu));
+        }
+        if self.truth_every > 0 && self.k % self.truth_every == 0 {
+            out(SimOutput::Truth(self.ground_truth()));
         }
     }
 
@@ -432,6 +451,23 @@ mod tests {
             s.ground_truth().header.sample_time_ns,
             ORIGIN_NS + 1_000_000_000
         );
+    }
+
+    #[test]
+    fn a_late_advance_over_many_ticks_releases_every_ground_truth_instant() {
+        let (mut s, _) = sim();
+        s.publish_truth_every(1_000_000);
+        let mut stamps = Vec::new();
+        // One on-time tick, then a wake-up 7 ms late (what a stalled process sees).
+        for to in [ORIGIN_NS + 1_000_000, ORIGIN_NS + 8_000_000] {
+            s.advance_to(to, &mut |o| {
+                if let SimOutput::Truth(t) = o {
+                    stamps.push(t.header.sample_time_ns);
+                }
+            });
+        }
+        let want: Vec<u64> = (1..=8).map(|i| ORIGIN_NS + i * 1_000_000).collect();
+        assert_eq!(stamps, want);
     }
 
     #[test]

@@ -74,8 +74,6 @@ impl SimNode {
             return true;
         }
         self.advance(tick.deadline_ns, tick.woke_ns);
-        let truth = self.logic.ground_truth();
-        self.publish_errors += u64::from(self.truth_pub.publish(truth).is_err());
         self.take_command(tick.deadline_ns, tick.woke_ns, true);
         if let (Some(at), Some(ap)) = (self.pilot_takeover_at_ns, self.autopilot.as_mut()) {
             if tick.deadline_ns >= at {
@@ -102,14 +100,16 @@ impl SimNode {
     /// Steps the physics to `to_ns` under the commands in force, publishing every
     /// sensor sample on shared memory first, then (IMU) to the stand-in's socket.
     fn advance(&mut self, to_ns: u64, woke_ns: u64) {
-        let (mocap_pub, imu_pub, errors) = (
+        let (mocap_pub, imu_pub, truth_pub, errors) = (
             &mut self.mocap_pub,
             &mut self.imu_pub,
+            &mut self.truth_pub,
             &mut self.publish_errors,
         );
         let (autopilot, events) = (&mut self.autopilot, &self.events);
         self.logic.advance_to(to_ns, &mut |o| match o {
             SimOutput::Mocap(m) => *errors += u64::from(mocap_pub.publish(m).is_err()),
+            SimOutput::Truth(t) => *errors += u64::from(truth_pub.publish(t).is_err()),
             SimOutput::Imu(imu) => {
                 // The estimator's sample first: the stand-in's HIGHRES_IMU is a
                 // syscall the shared-memory path need not wait for.
@@ -289,7 +289,7 @@ fn spawn_printer(rx: OffloadReceiver<SimOutput>) -> std::io::Result<std::thread:
 pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let mut life = Lifecycle::begin(&args)?;
     let cfg = &life.cfg;
-    let logic = SimLogic::new(cfg, args.scenario).map_err(anyhow::Error::from)?;
+    let mut logic = SimLogic::new(cfg, args.scenario).map_err(anyhow::Error::from)?;
     let dt_ns = (cfg.sim.physics.dt_s * 1e9).round() as u64;
     let tick_ns = args.tick_us * 1000;
     if tick_ns == 0 || tick_ns % dt_ns != 0 {
@@ -299,6 +299,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         )
         .into());
     }
+    logic.publish_truth_every(tick_ns);
     let (events, events_rx) = offload::<SimOutput>(64);
     let printer = spawn_printer(events_rx).map_err(anyhow::Error::from)?;
     let rt = life.go_realtime(&args, "sim", 70, Some(0))?;
