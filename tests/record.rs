@@ -5,7 +5,7 @@
 //! real picture.
 
 mod common;
-use common::watchdog;
+use common::{cpu_alone, cpu_shared, watchdog};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -19,6 +19,7 @@ use incline_runtime::msg::{GroundTruth, Header, MocapPose, MotorCommand};
 use incline_runtime::rt::monotonic_ns;
 
 fn incline(args: &[&str]) -> (i32, String, String) {
+    let _cpu = cpu_shared();
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
         .args(args)
         .output()
@@ -320,6 +321,7 @@ fn shm_recorder_accounts_for_every_sample_and_derives_the_plot_channels() {
 #[test]
 fn up_recording_holds_every_topic_at_its_rate_and_every_published_sample() {
     let _watchdog = watchdog("incline up --record", 150);
+    let cpu = cpu_alone();
     let mcap_path = dir().join("up.mcap");
     let report_path = dir().join("up.json");
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
@@ -329,6 +331,7 @@ fn up_recording_holds_every_topic_at_its_rate_and_every_published_sample() {
         .env("INCLINE_UP_BASELINE_S", "0.5")
         .output()
         .expect("run incline up");
+    drop(cpu);
     let stdout = String::from_utf8_lossy(&out.stdout);
     println!("{stdout}");
     assert_eq!(

@@ -261,3 +261,18 @@ pub fn assert_touchdown_within_issue_2_bounds(td: &serde_json::Value) {
     assert!(number(td, "attitude_error_deg") < 1.0, "{td}");
     assert!(number(td, "speed_mps") < 0.05, "{td}");
 }
+
+/// A binary's tests run on parallel threads. One whose assertions read real-time
+/// stream rates (an `incline up` recording) holds [`cpu_alone`]; the CPU-bound ones
+/// beside it (in-process `incline sim` runs) hold [`cpu_shared`], so they never
+/// overlap: a saturated 2-vCPU VM is descheduled by its host for milliseconds, and
+/// the stalls it gives the real-time processes are the machine's, not the code's.
+pub fn cpu_alone() -> std::sync::RwLockWriteGuard<'static, ()> {
+    CPU.write().unwrap_or_else(|e| e.into_inner())
+}
+
+pub fn cpu_shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    CPU.read().unwrap_or_else(|e| e.into_inner())
+}
+
+static CPU: std::sync::RwLock<()> = std::sync::RwLock::new(());
