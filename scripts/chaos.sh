@@ -10,14 +10,23 @@
 #                                command — a longer estimator stall stops the rotors by
 #                                design, src/nodes/controller.rs HOLD_ON_STALE — the
 #                                controller for 0.3 s, inside PX4's COM_OF_LOSS_T)
-#   flood                       (200 garbage datagrams at the bridge's UDP port
-#                                from another socket)
+#   flood                       (200 garbage datagrams at the bridge's UDP port from
+#                                another socket: the bridge listens (`udpin:`, the
+#                                stand-in sends to it) and is locked to the stand-in's
+#                                source, so it drops and counts every other source's)
 #   mocap                       (a 0.2 s motion-capture dropout, sim.sensors.mocap_dropouts_s)
 # At the end: a table of faults injected / detected / recovered and what was lost,
 # the landing, the RSS of the processes that live through the run (first vs last
 # sample), and the files left behind (the run directory, /dev/shm). Exit 1 if a fault
 # went undetected, a killed process was not restarted, the landing was lost, or files
-# were left behind; timing is printed, never asserted. A restarted controller goes on
+# were left behind; timing is printed, never asserted. Detection is read from the
+# report's counters summed over every incarnation of a process
+# (`counters_all_incarnations`: a killed incarnation's last counters come from its
+# crash-surviving page), each from a counter only its fault moves:
+#   SIGSTOP estimator  -> estimator imu_gaps (it took IMU samples > 50 ms apart)
+#   SIGSTOP controller -> controller loop_stalls (a loop pass > 50 ms after the last)
+#   mocap dropout      -> estimator mocap_dropouts (a mocap gap > 50 ms while IMU flowed)
+#   flood              -> bridge foreign_source_datagrams (vs the datagrams sent) A restarted controller goes on
 # with the hover (it resumes on the mission's clock), so the landing comes when the
 # schedule set it: after DURATION_S s.
 # Usage: scripts/chaos.sh DURATION_S SEED   (BIN=path/to/incline to skip the build)
@@ -49,6 +58,9 @@ dropouts = [[t, 0.2] for t, k in events if k == "mocap"]  # [start_s, duration_s
 log = open(f"{out}/up.log", "w", buffering=1)  # line-buffered: a killed soak keeps its log
 cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller,bridge",
        "--set", f"controller.hover_before_s={duration}",
+       # The bridge listens and locks to the stand-in's source (`--instance` moves the port).
+       "--set", "bridge.autopilot_url=\"udpin:127.0.0.1:14580\"",
+       "--set", "sim.autopilot_url=\"udpout:127.0.0.1:14580\"",
        "--set", f"sim.sensors.mocap_dropouts_s={json.dumps(dropouts)}",
        "--report", f"{out}/report.json"]
 print(f"chaos: {duration:.0f} s, seed {seed}, {len(events)} faults; files in {out}")
@@ -109,6 +121,7 @@ def bridge_socket():
     return None, None
 
 bridge_peers = set()
+flood_sent = 0
 
 rss_first, rss_last, injected = {}, {}, []
 next_rss = 0.0
@@ -145,8 +158,12 @@ for at, kind in events:
         if peer and not peer.startswith("*"):
             bridge_peers.add(peer)
         if port:
+            # In bursts of 20, 2 ms apart: the bridge's socket buffer is not the test.
             for i in range(200):
                 garbage.sendto(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 280))), ("127.0.0.1", port))
+                flood_sent += 1
+                if i % 20 == 19:
+                    time.sleep(0.002)
             note = f"200 datagrams to 127.0.0.1:{port}"
         else:
             note = "bridge port not found"
@@ -166,11 +183,16 @@ fails = r.get("failures", [])
 landed_ok = r["ended"] == "finished" and r.get("landed") is True and r.get("abort_reason") is None
 restarts = r.get("restarts", {})
 counters = r.get("counters", {})
+# Summed over every incarnation (a killed one's from its crash-surviving page).
+total = r.get("counters_all_incarnations", counters)
+dead = r.get("counters_dead_incarnations", {})
 def c(proc, key):
-    return counters.get(proc, {}).get(key, 0)
+    return total.get(proc, {}).get(key, 0)
+def incarnations(proc):
+    return len(dead.get(proc, [])) + (1 if proc in counters else 0)
 rows = []
-def row(kind, n, detected, recovered, lost, checkable=None):
-    rows.append((kind, n, detected, recovered, lost, n if checkable is None else checkable))
+def row(kind, n, detected, recovered, lost):
+    rows.append((kind, n, detected, recovered, lost))
 for target in ("estimator", "controller", "bridge"):
     n = sum(1 for _, k, _ in injected if k == f"kill9 {target}")
     if n:
@@ -179,51 +201,40 @@ for target in ("estimator", "controller", "bridge"):
         worst = max([f.get("recovered_after_ms") or 0 for f in fails if f["process"] == target] or [0])
         row(f"kill -9 {target}", n, min(det, n), min(rec, restarts.get(target, 0), n),
             f"restarted {restarts.get(target, 0)}x, worst back after {worst:.0f} ms")
-stalls = [at for at, k, _ in injected if k == "stop estimator"]
-if stalls:
-    # The controller's stale-tick counter is the detection; a controller killed after
-    # a stall took its counters with it, so those stalls are "unknown", not missed.
-    last_ctl_kill = max([at for at, k, _ in injected if k == "kill9 controller"] or [-1.0])
-    seen = [at for at in stalls if at > last_ctl_kill]
-    stale = c("controller", "stale_ticks")
-    det = len(seen) if stale > 0 else 0
-    unknown = len(stalls) - len(seen)
-    row(f"SIGSTOP estimator {STALL_S['estimator']} s", len(stalls), det,
-        len(stalls) if landed_ok else 0,
-        f"controller stale ticks {stale} (last incarnation)"
-        + (f"; {unknown} before a controller kill: not checkable" if unknown else ""),
-        checkable=len(seen))
+n = sum(1 for _, k, _ in injected if k == "stop estimator")
+if n:
+    # Only a stall of the estimator parts its IMU samples by > 50 ms (a restarted one
+    # starts afresh; the sim is never stopped).
+    gaps = c("estimator", "imu_gaps")
+    row(f"SIGSTOP estimator {STALL_S['estimator']} s", n, min(gaps, n), n if landed_ok else 0,
+        f"estimator IMU gaps {gaps} over {incarnations('estimator')} incarnation(s);"
+        f" controller stale episodes {c('controller', 'stale_episodes')} (estimator kills too),"
+        f" rotors stopped on stale {c('controller', 'stopped_on_stale_ticks')} ticks")
 n = sum(1 for _, k, _ in injected if k == "stop controller")
 if n:
-    wd = sum(v for k, v in counters.get("bridge", {}).items() if "watchdog" in k or "stale" in k or "timeout" in k)
-    row(f"SIGSTOP controller {STALL_S['controller']} s", n, n if wd > 0 else 0, n if landed_ok else 0,
-        f"bridge watchdog/stale counters {wd}")
+    stalls = c("controller", "loop_stalls")
+    row(f"SIGSTOP controller {STALL_S['controller']} s", n, min(stalls, n), n if landed_ok else 0,
+        f"controller loop stalls {stalls} over {incarnations('controller')} incarnation(s);"
+        f" bridge stale-command events {c('bridge', 'stale_events')} (kills and load too)")
 n = sum(1 for _, k, _ in injected if k == "flood")
 if n:
-    bad = sum(v for k, v in counters.get("bridge", {}).items() if k.startswith("decode_") and k != "decode_frames_ok")
-    if bad == 0 and bridge_peers:
-        # A connected UDP socket: the kernel discards other sources' datagrams before
-        # the bridge reads; nothing to count, and nothing can change its state.
-        row("garbage flood", n, 0, n if landed_ok else 0,
-            f"never reached the bridge: its socket is connected to {', '.join(sorted(bridge_peers))}",
-            checkable=0)
-    else:
-        row("garbage flood", n, n if bad > 0 else 0, n if landed_ok else 0,
-            f"bridge dropped/malformed {bad}")
-drops = [at for at, k, _ in injected if k == "mocap"]
-if drops:
-    # The estimator counts gaps between mocap frames (mocap_gaps); an estimator
-    # killed after a dropout took its count with it ("not checkable").
-    last_est_kill = max([at for at, k, _ in injected if k == "kill9 estimator"] or [-1.0])
-    seen = [at for at in drops if at > last_est_kill]
-    gaps = c("estimator", "mocap_gaps")
-    row("mocap dropout 0.2 s", len(drops), min(gaps, len(seen)), len(drops) if landed_ok else 0,
-        f"estimator mocap gaps {gaps} (last incarnation), frames received {c('estimator', 'mocap_received')}"
-        + (f"; {len(drops) - len(seen)} before an estimator kill: not checkable" if len(seen) < len(drops) else ""),
-        checkable=len(seen))
+    foreign = c("bridge", "foreign_source_datagrams")
+    # Each flood counts as detected once the bridge counted its 200 datagrams.
+    row("garbage flood", n, min(n, foreign // 200), n if landed_ok else 0,
+        f"{flood_sent} datagrams sent, bridge dropped and counted {foreign} from foreign sources"
+        f" (malformed {c('bridge', 'foreign_source_malformed')}, other ids {c('bridge', 'foreign_source_other_ids')},"
+        f" spoofed {c('bridge', 'foreign_source_spoofed')}) over {incarnations('bridge')} incarnation(s);"
+        f" locked peer {r.get('bridge_peer')}, takeovers {c('bridge', 'takeovers')}")
+n = sum(1 for _, k, _ in injected if k == "mocap")
+if n:
+    # A gap in the mocap while the IMU kept flowing (an estimator stall parts both).
+    drops = c("estimator", "mocap_dropouts")
+    row("mocap dropout 0.2 s", n, min(drops, n), n if landed_ok else 0,
+        f"estimator mocap dropouts {drops} (all gaps {c('estimator', 'mocap_gaps')}) over"
+        f" {incarnations('estimator')} incarnation(s), frames received {c('estimator', 'mocap_received')}")
 print()
 print("fault                       injected  detected  recovered  lost / notes")
-for kind, n, d, rc, lost, _ in rows:
+for kind, n, d, rc, lost in rows:
     print(f"  {kind:<26} {n:>7} {d:>9} {rc:>10}  {lost}")
 print(f"run ended: {r['ended']} after {r['sim_time_s']:.1f} s mission time, launcher exit {code}")
 td = r.get("touchdown") or {}
@@ -249,7 +260,7 @@ run_dir_left = [p for p in (os.path.join(os.environ.get("XDG_RUNTIME_DIR", ""), 
                             f"/tmp/incline-{os.geteuid()}/runs/{prefix}") if os.path.exists(p)]
 shm_left = [f for f in os.listdir("/dev/shm") if f.startswith(prefix + "_")]
 print(f"files left: run dir {run_dir_left or 'none'}, /dev/shm {shm_left or 'none'}, report {r.get('leftover_files') or 'none'}")
-bad = [k for k, n, d, rc, _, ck in rows if d < ck] + [k for k, n, d, rc, _, _ in rows if k.startswith("kill") and rc < n]
+bad = [k for k, n, d, rc, _ in rows if d < n] + [k for k, n, d, rc, _ in rows if k.startswith("kill") and rc < n]
 if not landed_ok:
     bad.append("landing lost")
 if sim.get("standin_failsafes", 0):

@@ -38,6 +38,36 @@ fn assert_landed_within_twice_the_bounds(r: &Value) {
     assert!(num(td, "angular_rate_dps") < 20.0, "{td}");
 }
 
+/// The killed incarnation's counters outlived it (issue 18): the report holds one dead
+/// incarnation of `victim` whose `key` counted at least `at_least` before the kill
+/// (from its crash-surviving page), and the run's total is that plus the last
+/// incarnation's (none when it was not restarted). Returns the dead one's count.
+fn assert_dead_incarnation_counted(r: &Value, victim: &str, key: &str, at_least: u64) -> u64 {
+    let dead = r["counters_dead_incarnations"][victim]
+        .as_array()
+        .unwrap_or_else(|| {
+            panic!(
+                "no dead incarnation of {victim}: {}",
+                r["counters_dead_incarnations"]
+            )
+        });
+    assert_eq!(dead.len(), 1, "{dead:?}");
+    let before = dead[0][key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{victim}.{key} in {}", dead[0]));
+    assert!(
+        before >= at_least,
+        "{victim}.{key}: {before} before the kill"
+    );
+    let last = r["counters"][victim][key].as_u64().unwrap_or(0);
+    assert_eq!(
+        r["counters_all_incarnations"][victim][key].as_u64(),
+        Some(before + last),
+        "the total is the dead incarnation's {before} plus the last one's {last}"
+    );
+    before
+}
+
 /// kill -9 of `victim` half a second into the landing phase; returns the report.
 fn kill_during_landing(victim: &str, expect_exit: i32) -> (Value, Launcher) {
     let report = report_path(&format!("faults-{victim}"));
@@ -99,6 +129,9 @@ fn killed_controller_is_restarted_replans_and_the_landing_completes() {
     // The restarted controller ran the rest of the mission (its own counters).
     assert!(counter(&r, "controller", "commands_published") > 1000);
     assert_eq!(counter(&r, "controller", "hold_commands_published"), 0);
+    // The killed one stepped through the hover (≥ 5 s at 500 Hz) before it died.
+    let dead = assert_dead_incarnation_counted(&r, "controller", "estimates_stepped", 2000);
+    println!("the killed controller had stepped on {dead} estimates");
 }
 
 #[test]
@@ -108,6 +141,9 @@ fn killed_estimator_is_restarted_and_the_landing_completes() {
     let (r, _up) = kill_during_landing("estimator", 0);
     let (det, rec) = assert_one_failure(&r, "estimator", true);
     println!("estimator: detected within {det:.1} ms, restarted after {rec:?} ms");
+    // The killed one took the warm-up's and the hover's IMU (≥ 6 s at 500 Hz).
+    let dead = assert_dead_incarnation_counted(&r, "estimator", "imu_received", 2500);
+    println!("the killed estimator had taken {dead} IMU samples");
     assert_eq!(r["success"], true);
     assert_landed_within_twice_the_bounds(&r);
     // The controller noticed the missing estimates: stale ticks (it held the last
@@ -142,6 +178,10 @@ fn killed_bridge_ends_the_run_and_is_named() {
     let (r, up) = kill_during_landing("bridge", 1);
     assert_one_failure(&r, "bridge", false);
     assert_eq!(r["ended"], "failed");
+    // It wrote no timing file; its page kept what it forwarded (the hover at 500 Hz).
+    assert!(r["counters"].get("bridge").is_none(), "{}", r["counters"]);
+    let dead = assert_dead_incarnation_counted(&r, "bridge", "setpoints_sent", 2000);
+    println!("the killed bridge had sent {dead} setpoints");
     assert!(up
         .seen
         .iter()

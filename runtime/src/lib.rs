@@ -15,6 +15,8 @@ pub use params::ParamError;
 #[cfg(feature = "ipc")]
 pub mod clock;
 #[cfg(feature = "ipc")]
+pub mod counters;
+#[cfg(feature = "ipc")]
 pub mod ipc;
 #[cfg(feature = "ipc")]
 pub mod offload;

@@ -100,6 +100,10 @@ fn run(args: &Args, cfg: &Config) -> anyhow::Result<()> {
         ready_file: args.ready_file.clone(),
         log_events: true,
         resume: args.resume,
+        counters_file: args
+            .timing_out
+            .as_deref()
+            .map(incline_runtime::counters::page_path_for),
     };
     if cfg.bridge.autopilot == AutopilotProtocol::Px4Dds {
         if args.resume {

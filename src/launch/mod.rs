@@ -674,6 +674,7 @@ fn finish_run(
     let mut report = build_report(
         opts, facts, summaries, bridge, base, analysis, failures, leftovers, wall,
     );
+    report.add_dead_incarnations(std::mem::take(&mut sup.dead_counters));
     report.recording = recording;
     report.live = live;
     report.operator = operator_log;

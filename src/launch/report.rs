@@ -127,7 +127,15 @@ pub struct UpReport {
     pub timing: BTreeMap<String, LoopTiming>,
     pub baseline: Baseline,
     pub latency_us: Latencies,
+    /// The last incarnation's counters per process (its exit summary).
     pub counters: BTreeMap<String, BTreeMap<String, u64>>,
+    /// Per process, the counters of every incarnation that died without its exit
+    /// summary (kill -9, crash), in order of death: the last values it copied to its
+    /// crash-surviving page (every 100 ms, `incline_runtime::counters`).
+    pub counters_dead_incarnations: BTreeMap<String, Vec<BTreeMap<String, u64>>>,
+    /// `counters` plus every dead incarnation's: the run's totals per process. Every
+    /// counter is summed (a flag or a maximum too: read those per incarnation).
+    pub counters_all_incarnations: BTreeMap<String, BTreeMap<String, u64>>,
     pub failures: Vec<Failure>,
     pub restarts: BTreeMap<String, u64>,
     /// iceoryx2 files of the run still present after the cleanup (should be empty).
@@ -222,6 +230,24 @@ impl BridgeTiming {
             }
         }
         Some(t)
+    }
+}
+
+impl UpReport {
+    /// Adds the dead incarnations' counters (see [`Self::counters_dead_incarnations`])
+    /// and the totals over all incarnations.
+    pub fn add_dead_incarnations(&mut self, dead: BTreeMap<String, Vec<BTreeMap<String, u64>>>) {
+        let mut all = self.counters.clone();
+        for (process, incarnations) in &dead {
+            let total = all.entry(process.clone()).or_default();
+            for c in incarnations {
+                for (k, v) in c {
+                    *total.entry(k.clone()).or_insert(0) += v;
+                }
+            }
+        }
+        self.counters_all_incarnations = all;
+        self.counters_dead_incarnations = dead;
     }
 }
 
@@ -408,6 +434,8 @@ pub(super) fn build_report(
             .map(|(n, s)| (n.to_string(), s.counters.clone()))
             .chain(bridge.map(|b| (BRIDGE.0.to_string(), b.counters)))
             .collect(),
+        counters_dead_incarnations: BTreeMap::new(),
+        counters_all_incarnations: BTreeMap::new(),
         failures,
         restarts: PROCESSES
             .iter()

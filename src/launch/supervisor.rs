@@ -79,6 +79,17 @@ pub(super) struct Supervisor {
     pub(super) operator: Option<super::operator::Operator>,
     /// The bridge's `failed <why>` lines: (mission time s, why).
     pub(super) bridge_events: Vec<BridgeEvent>,
+    /// Per process, the counters of each incarnation that died without its exit
+    /// summary, read from its crash-surviving page at the death (issue 18).
+    pub(super) dead_counters: BTreeMap<String, Vec<BTreeMap<String, u64>>>,
+}
+
+/// The last counters a process copied to its page (beside its summary file); empty
+/// when it never wrote one.
+pub(super) fn last_counters(summary_path: &Path) -> BTreeMap<String, u64> {
+    incline_runtime::counters::read_page(&incline_runtime::counters::page_path_for(summary_path))
+        .map(|p| p.counters.into_iter().collect())
+        .unwrap_or_default()
 }
 
 /// A line the bridge printed about its OFFBOARD/arm sequence (`failed <why>`,
@@ -143,6 +154,7 @@ impl Supervisor {
             start_ns: None,
             operator,
             bridge_events: Vec::new(),
+            dead_counters: BTreeMap::new(),
         }
     }
 
@@ -277,6 +289,12 @@ impl Supervisor {
                         let after = now.duration_since(p.seen_alive).as_secs_f64() * 1e3;
                         let name = p.name;
                         eprintln!("{}: process {what}", self.label);
+                        // Before a restart replaces its page.
+                        let last = last_counters(&p.summary_path);
+                        self.dead_counters
+                            .entry(name.to_string())
+                            .or_default()
+                            .push(last);
                         let at_s = self.mission_time_s();
                         self.failures.push(Failure {
                             process: name.into(),
@@ -426,6 +444,11 @@ impl Supervisor {
             if p.status.is_none() {
                 let _ = p.child.kill();
                 p.status = p.child.wait().ok();
+                // No exit summary: its page holds its counters.
+                self.dead_counters
+                    .entry(p.name.to_string())
+                    .or_default()
+                    .push(last_counters(&p.summary_path));
                 self.failures.push(Failure {
                     process: p.name.into(),
                     at_s: 0.0,

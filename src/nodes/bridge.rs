@@ -56,6 +56,9 @@ pub struct BridgeOptions {
     /// Restarted mid-flight: [`Bridge::resuming`] (hands-off; setpoints only if the
     /// autopilot's first heartbeat says armed in OFFBOARD).
     pub resume: bool,
+    /// The counters copied here every 100 ms (a page that survives a kill -9, read
+    /// by the launcher: `nodes::lifecycle::CounterPublisher`).
+    pub counters_file: Option<PathBuf>,
 }
 
 impl Default for BridgeOptions {
@@ -66,6 +69,7 @@ impl Default for BridgeOptions {
             ready_file: None,
             log_events: true,
             resume: false,
+            counters_file: None,
         }
     }
 }
@@ -162,6 +166,17 @@ fn status_key(b: &Bridge) -> (bool, bool, bool, u32, u64) {
     )
 }
 
+/// What the bridge's counter page holds: the names of its timing file's counters
+/// (`launch::report::BridgeTiming`: top level, `io_*`, `decode_*`).
+#[derive(Serialize)]
+struct CounterView<'a> {
+    #[serde(flatten)]
+    stats: &'a BridgeStats,
+    commands_missed: u64,
+    io: &'a BridgeIoCounters,
+    decode: DecodeReport,
+}
+
 /// Runs the bridge process until `stop()` is true (checked once per wake-up, at least
 /// every few ms): see the module doc. Check `params` with [`BridgeParams::validate`]
 /// first. Errors are set-up failures and shared-memory failures; socket errors are
@@ -221,6 +236,7 @@ pub fn run_bridge(
     let mut last_status_ns = 0u64;
     let mut last_status_key = None;
     let status_period_ns = u64::try_from(opts.status_period.as_nanos()).unwrap_or(u64::MAX);
+    let mut counter_page = super::lifecycle::CounterPublisher::new(opts.counters_file.clone());
 
     if let Some(path) = &opts.ready_file {
         let local = link.local_addr().map(|a| a.to_string()).unwrap_or_default();
@@ -408,6 +424,18 @@ pub fn run_bridge(
         }
         if command.is_some() {
             event_loop.record_compute_ns(now_ns.saturating_sub(woke_ns));
+        }
+        if counter_page.due(now_ns) {
+            let view = CounterView {
+                stats: &bridge.stats(),
+                commands_missed: commands.missed(),
+                io: &io,
+                decode: DecodeReport {
+                    stats: *bridge.decode_stats(),
+                    malformed: bridge.decode_stats().malformed(),
+                },
+            };
+            counter_page.publish_serialized(now_ns, &view);
         }
     }
 

@@ -61,6 +61,8 @@ pub struct ControlStep {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ControllerCounters {
     pub stale_ticks: u64,
+    /// Times the estimates went stale (a run of stale ticks counts once).
+    pub stale_episodes: u64,
     pub stopped_on_stale_ticks: u64,
     pub reused_estimates: u64,
     pub rejected_nonfinite: u64,
@@ -230,6 +232,7 @@ impl ControllerLogic {
             }
             None => {
                 self.counters.stale_ticks += 1;
+                self.counters.stale_episodes += u64::from(self.stale_since_ns.is_none());
                 let since = *self.stale_since_ns.get_or_insert(woke_ns);
                 if woke_ns.saturating_sub(since) > HOLD_ON_STALE.as_nanos() as u64 {
                     self.counters.stopped_on_stale_ticks += 1;
@@ -314,7 +317,15 @@ pub struct ControllerNode {
     created_ns: u64,
     operator_aborts: u64,
     trigger: ControllerTrigger,
+    /// End of the previous loop pass, ns, and the passes that came more than
+    /// [`LOOP_STALL`] after it (the process was not running: e.g. a SIGSTOP).
+    last_pass_ns: u64,
+    loop_stalls: u64,
 }
+
+/// A loop pass this long after the previous one means the process was stalled (a
+/// pass ends at least every control period and a half).
+pub const LOOP_STALL: Duration = Duration::from_millis(50);
 
 impl ControllerNode {
     /// The controller of `cfg` for `scenario` (from [`World`], as `incline sim`), with
@@ -350,6 +361,8 @@ impl ControllerNode {
             op_sub: ctx.subscriber_for(topics::OPERATOR, Duration::MAX)?,
             created_ns: monotonic_ns(),
             operator_aborts: 0,
+            last_pass_ns: 0,
+            loop_stalls: 0,
             trigger: ControllerTrigger::Timer,
         })
     }
@@ -451,6 +464,14 @@ impl ControllerNode {
         now + period_ns
     }
 
+    /// The end of a loop pass at `now_ns`: counts a stall when it came more than
+    /// [`LOOP_STALL`] after the previous one. Never allocates.
+    pub fn note_pass(&mut self, now_ns: u64) {
+        let gap = now_ns.saturating_sub(self.last_pass_ns);
+        self.loop_stalls += u64::from(self.last_pass_ns != 0 && gap > LOOP_STALL.as_nanos() as u64);
+        self.last_pass_ns = now_ns;
+    }
+
     /// One control period. Never allocates (except inside iceoryx2's publish, see
     /// `incline_runtime::ipc`), never blocks.
     pub fn tick(&mut self, tick: &Tick) {
@@ -549,9 +570,19 @@ impl ControllerNode {
         };
         s.hops
             .insert(topics::ESTIMATE.name().into(), self.est_hop.summary());
+        for (k, v) in self.counter_list() {
+            s.counters.insert(k.into(), v);
+        }
+        s
+    }
+
+    /// The summary's counters, without allocating (also published every 100 ms to the
+    /// crash-surviving page, `Lifecycle::counters`).
+    pub fn counter_list(&self) -> [(&'static str, u64); 21] {
         let c = self.logic.counters();
-        for (k, v) in [
+        [
             ("stale_ticks", c.stale_ticks),
+            ("stale_episodes", c.stale_episodes),
             ("stopped_on_stale_ticks", c.stopped_on_stale_ticks),
             ("reused_estimates", c.reused_estimates),
             ("rejected_nonfinite", c.rejected_nonfinite),
@@ -576,10 +607,8 @@ impl ControllerNode {
             ("status_published", self.status_pub.seq()),
             ("hold_commands_published", c.hold_ticks),
             ("operator_aborts", self.operator_aborts),
-        ] {
-            s.counters.insert(k.into(), v);
-        }
-        s
+            ("loop_stalls", self.loop_stalls),
+        ]
     }
 }
 
@@ -591,6 +620,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let cfg: Config = life.cfg.clone();
     let control = &life.commands;
     let mut node = ControllerNode::with_resume(&rt.ctx, &cfg, args.scenario, 0, args.resume)?;
+    life.counters.publish(monotonic_ns(), &node.counter_list());
     announce("ready");
     let period = Duration::from_secs_f64(cfg.sim.control_period_s);
     let period_ns = period.as_nanos() as u64;
@@ -619,6 +649,10 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
                 while !life.commands.stop_requested() {
                     let tick = pacer.wait_next();
                     node.tick(&tick);
+                    node.note_pass(tick.woke_ns);
+                    if life.counters.due(tick.woke_ns) {
+                        life.counters.publish(tick.woke_ns, &node.counter_list());
+                    }
                     if let Some(x) = life.hlog() {
                         if tick.index % flush_every == 0 {
                             node.stats.flush_interval(
@@ -636,8 +670,12 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
                 let mut last_flush = monotonic_ns();
                 while !life.commands.stop_requested() {
                     deadline = node.on_estimates_until(deadline, period_ns);
+                    let now = monotonic_ns();
+                    node.note_pass(now);
+                    if life.counters.due(now) {
+                        life.counters.publish(now, &node.counter_list());
+                    }
                     if let Some(x) = life.hlog() {
-                        let now = monotonic_ns();
                         if now - last_flush >= 1_000_000_000 {
                             node.stats.flush_interval(
                                 x,

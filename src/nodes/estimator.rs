@@ -38,6 +38,14 @@ pub struct EstimatorLogic {
     last_mocap_ns: Option<u64>,
     /// Gaps longer than [`MOCAP_GAP_NS`] between mocap frames (dropouts seen).
     mocap_gaps: u64,
+    /// ... of which IMU samples kept arriving (a dropout of the mocap itself, not a
+    /// stall of this process or of the sim, which stops both streams).
+    mocap_dropouts: u64,
+    /// Gaps longer than [`MOCAP_GAP_NS`] between IMU samples taken (this process, or
+    /// the sim, stalled: e.g. a SIGSTOP).
+    imu_gaps: u64,
+    /// Sample time of the newest IMU sample taken, ns.
+    last_imu_ns: Option<u64>,
 }
 
 impl EstimatorLogic {
@@ -48,6 +56,9 @@ impl EstimatorLogic {
             uninitialized: 0,
             last_mocap_ns: None,
             mocap_gaps: 0,
+            mocap_dropouts: 0,
+            imu_gaps: 0,
+            last_imu_ns: None,
         }
     }
 
@@ -64,7 +75,14 @@ impl EstimatorLogic {
     pub fn on_mocap(&mut self, m: &MocapPose) {
         let t = m.header.sample_time_ns;
         if let Some(prev) = self.last_mocap_ns.replace(t) {
-            self.mocap_gaps += u64::from(t.saturating_sub(prev) > MOCAP_GAP_NS);
+            if t.saturating_sub(prev) > MOCAP_GAP_NS {
+                self.mocap_gaps += 1;
+                // IMU samples taken well inside the gap: the mocap stopped, not us.
+                let imu_flowed = self
+                    .last_imu_ns
+                    .is_some_and(|i| i.saturating_sub(prev) > MOCAP_GAP_NS / 2);
+                self.mocap_dropouts += u64::from(imu_flowed);
+            }
         }
         self.estimator.on_mocap(m);
     }
@@ -77,6 +95,10 @@ impl EstimatorLogic {
     /// Propagates; the estimate to publish, `None` before the first mocap frame
     /// (e.g. just restarted mid-flight) or when it is not finite (counted).
     pub fn on_imu(&mut self, imu: &ImuSample) -> Option<StateEstimate> {
+        let t = imu.header.sample_time_ns;
+        if let Some(prev) = self.last_imu_ns.replace(t) {
+            self.imu_gaps += u64::from(t.saturating_sub(prev) > MOCAP_GAP_NS);
+        }
         self.estimator.on_imu(imu);
         let mut e = self.estimator.estimate();
         e.header.sample_time_ns = imu.header.sample_time_ns;
@@ -158,8 +180,17 @@ impl EstimatorNode {
             .insert(topics::IMU.name().into(), self.imu_hop.summary());
         s.hops
             .insert(topics::MOCAP.name().into(), self.mocap_hop.summary());
+        for (k, v) in self.counter_list() {
+            s.counters.insert(k.into(), v);
+        }
+        s
+    }
+
+    /// The summary's counters, without allocating (also published every 100 ms to the
+    /// crash-surviving page, `Lifecycle::counters`).
+    pub fn counter_list(&self) -> [(&'static str, u64); 19] {
         let c = self.logic.estimator().counters();
-        for (k, v) in [
+        [
             ("imu_received", self.imu_sub.received()),
             ("imu_missed", self.imu_sub.missed()),
             ("mocap_received", self.mocap_sub.received()),
@@ -169,6 +200,8 @@ impl EstimatorNode {
             ("nonfinite_estimates", self.logic.nonfinite),
             ("uninitialized_imu_samples", self.logic.uninitialized),
             ("mocap_gaps", self.logic.mocap_gaps),
+            ("mocap_dropouts", self.logic.mocap_dropouts),
+            ("imu_gaps", self.logic.imu_gaps),
             ("wake_timeouts", self.events.timeouts()),
             ("imu_samples_accepted", c.imu_samples),
             ("mocap_applied", c.mocap_applied),
@@ -177,10 +210,7 @@ impl EstimatorNode {
             ("gated_outliers", c.gated_outliers),
             ("mocap_too_old", c.too_old),
             ("resets", c.resets),
-        ] {
-            s.counters.insert(k.into(), v);
-        }
-        s
+        ]
     }
 }
 
@@ -209,8 +239,13 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     };
     announce("ready");
     let mut last_flush = monotonic_ns();
+    life.counters.publish(last_flush, &node.counter_list());
     while !life.commands.stop_requested() {
         node.wake();
+        let now = monotonic_ns();
+        if life.counters.due(now) {
+            life.counters.publish(now, &node.counter_list());
+        }
         if let Some(x) = life.hlog() {
             let now = monotonic_ns();
             if now - last_flush >= 1_000_000_000 {

@@ -6,6 +6,8 @@
 //! - [`announce`]: one protocol line on stdout (`ready`, `phase`, `done`, `armed`);
 //! - [`start_hlog`]/[`finish_hlog`]: the loop's interval log;
 //! - [`exit_code`]: config errors exit 2, others 1;
+//! - [`CounterPublisher`]: the loop's counters copied every 100 ms into a page that
+//!   survives a kill -9 (`incline_runtime::counters`), beside `--summary`;
 //! - the run's clock: [`warmup_steps`], [`step_ns`], [`mission_start_ns`].
 
 use std::io::{BufRead, Write};
@@ -14,6 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use incline_runtime::counters::{self, CounterPage};
 use incline_runtime::ipc::Context;
 use incline_runtime::rt::{self, RtConfig, RtReport};
 
@@ -315,6 +318,78 @@ pub fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
     }
 }
 
+/// The loop's counters in a crash-surviving page (`incline_runtime::counters`): the
+/// launcher reads a killed incarnation's last values from it and sums the
+/// incarnations (docs/design.md §5, issue 18). The page is made at the first publish
+/// (allocates once, before the loop); then [`Self::due`] and [`Self::publish`] never
+/// allocate.
+#[derive(Debug)]
+pub struct CounterPublisher {
+    path: Option<PathBuf>,
+    page: Option<CounterPage>,
+    last_ns: u64,
+}
+
+impl CounterPublisher {
+    /// A publisher to `path` (`None`: no page, every call a no-op).
+    pub fn new(path: Option<PathBuf>) -> CounterPublisher {
+        CounterPublisher {
+            path,
+            page: None,
+            last_ns: 0,
+        }
+    }
+
+    /// The page of the process whose summary goes to `summary`.
+    pub fn beside_summary(summary: Option<&std::path::Path>) -> CounterPublisher {
+        CounterPublisher::new(summary.map(counters::page_path_for))
+    }
+
+    /// A publish is due (every `counters::PUBLISH_PERIOD`).
+    pub fn due(&self, now_ns: u64) -> bool {
+        self.path.is_some()
+            && now_ns.saturating_sub(self.last_ns) >= counters::PUBLISH_PERIOD.as_nanos() as u64
+    }
+
+    /// Copies `list` (the same names, in the same order, at every call) to the page.
+    pub fn publish(&mut self, now_ns: u64, list: &[(&'static str, u64)]) {
+        if self.page.is_none() {
+            let names: Vec<&str> = list.iter().map(|(k, _)| *k).collect();
+            self.open(|p| CounterPage::create(p, &names));
+        }
+        if let Some(page) = &self.page {
+            page.store_all(list.iter().map(|(_, v)| *v));
+        }
+        self.last_ns = now_ns;
+    }
+
+    /// Copies every `u64` field of `counters` (see `CounterPage::store_serialized`).
+    pub fn publish_serialized<T: serde::Serialize + ?Sized>(&mut self, now_ns: u64, counters: &T) {
+        if self.page.is_none() {
+            let names = counters::names_of(counters);
+            self.open(|p| CounterPage::create(p, &names));
+        }
+        if let Some(page) = &self.page {
+            page.store_serialized(counters);
+        }
+        self.last_ns = now_ns;
+    }
+
+    fn open(&mut self, create: impl FnOnce(&std::path::Path) -> std::io::Result<CounterPage>) {
+        let Some(path) = self.path.clone() else {
+            return;
+        };
+        match create(&path) {
+            Ok(p) => self.page = Some(p),
+            Err(e) => {
+                // Without it only a kill loses this incarnation's counters: go on.
+                eprintln!("incline: counter page {}: {e}; not kept", path.display());
+                self.path = None;
+            }
+        }
+    }
+}
+
 /// A node process around its loop:
 /// - [`Lifecycle::begin`] (normal scheduler): parent watch, config, launcher
 ///   commands, interval-log writer;
@@ -325,6 +400,8 @@ pub fn finish_hlog(exchange: Option<IntervalExchange>, writer: HlogWriter) {
 pub struct Lifecycle {
     pub cfg: Config,
     pub commands: LauncherCommands,
+    /// The loop's counters for the launcher, surviving a kill (see [`CounterPublisher`]).
+    pub counters: CounterPublisher,
     hlog: Option<IntervalExchange>,
     hlog_writer: HlogWriter,
     summary_path: Option<PathBuf>,
@@ -348,6 +425,7 @@ impl Lifecycle {
         Ok(Lifecycle {
             cfg,
             commands,
+            counters: CounterPublisher::beside_summary(args.summary.as_deref()),
             hlog,
             hlog_writer,
             summary_path: args.summary.clone(),
