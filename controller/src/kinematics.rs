@@ -36,6 +36,27 @@ impl LinkTrig {
         Self { sp, cp, sd, cd }
     }
 
+    /// The trigonometry of the angles [`link_angles`] gives for the direction `d`
+    /// (F_A), read off its components instead of through atan2 and sin/cos:
+    /// `d = [cos δ cos φ, −sin δ, cos δ sin φ]`.
+    ///
+    /// [`link_angles`]: incline_runtime::model::link_angles
+    pub fn from_dir_anchor(d: &Vector3<f64>) -> Self {
+        let h = d.x.hypot(d.z);
+        let n = h.hypot(d.y);
+        let (cp, sp) = if h > 0.0 {
+            (d.x / h, d.z / h)
+        } else {
+            (1.0, 0.0)
+        };
+        let (cd, sd) = if n > 0.0 {
+            (h / n, -d.y / n)
+        } else {
+            (1.0, 0.0)
+        };
+        Self { sp, cp, sd, cd }
+    }
+
     /// The link direction in F_A (as `link_dir_anchor`).
     pub fn dir_anchor(&self) -> Vector3<f64> {
         Vector3::new(self.cd * self.cp, -self.sd, self.cd * self.sp)
@@ -73,6 +94,8 @@ pub struct LinkState {
     /// |p_R − p_A|, m, and its rate, m/s.
     pub radius_m: f64,
     pub radius_rate_mps: f64,
+    /// sin and cos of q.
+    pub trig: LinkTrig,
 }
 
 /// Link state of a vehicle at `pos`, `vel` (world) tethered at `anchor`.
@@ -90,8 +113,9 @@ pub fn link_state(
     let (phi, delta) = link_angles(&d_a);
     let q = Vector2::new(phi, delta);
     let v_a = world_from_anchor.transpose() * vel_world_mps;
+    let trig = LinkTrig::from_dir_anchor(&d_a);
     // The columns of J_q are orthogonal with norms l cos δ and l.
-    let j = jacobian(&q, length_m);
+    let j = trig.jacobian(length_m);
     let c0 = j.column(0);
     let c1 = j.column(1);
     let n0 = c0.norm_squared().max(1e-12);
@@ -102,6 +126,7 @@ pub fn link_state(
         dir_world: dir,
         radius_m: radius,
         radius_rate_mps: dir.dot(vel_world_mps),
+        trig,
     }
 }
 
@@ -179,6 +204,37 @@ mod tests {
                 assert!((fd - j.column(k)).norm() < 1e-8, "column {k} at {q:?}");
             }
         }
+    }
+
+    #[test]
+    fn trig_read_off_the_direction_is_the_trig_of_its_angles() {
+        for &(phi, delta) in &[
+            (0.3, 0.1),
+            (-2.9, -0.4),
+            (1.2, 1.5),
+            (0.0, 0.0),
+            (3.1, -1.2),
+        ] {
+            let d = link_dir_anchor(phi, delta);
+            let (p, q) = incline_runtime::model::link_angles(&d);
+            let want = LinkTrig::new(&Vector2::new(p, q));
+            // Scaled: the direction need not be exactly unit.
+            let got = LinkTrig::from_dir_anchor(&(d * 0.97));
+            for (a, b) in [
+                (got.sp, want.sp),
+                (got.cp, want.cp),
+                (got.sd, want.sd),
+                (got.cd, want.cd),
+            ] {
+                assert!(
+                    (a - b).abs() < 1e-14,
+                    "{got:?} vs {want:?} at ({phi}, {delta})"
+                );
+            }
+        }
+        // Straight up or down the anchor's y axis: φ = atan2(0, 0) = 0.
+        let up = LinkTrig::from_dir_anchor(&Vector3::new(0.0, -1.0, 0.0));
+        assert_eq!((up.sp, up.cp, up.sd, up.cd), (0.0, 1.0, 1.0, 0.0));
     }
 
     #[test]

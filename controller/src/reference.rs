@@ -197,7 +197,11 @@ pub fn check_feasibility(
     model: &TetherModel,
     limits: &FeasibilityLimits,
 ) -> Result<FeasibilityReport, Infeasible> {
-    const SAMPLES: usize = 400;
+    // One sample per 20 ms of the spline (400 over the 8 s landing), at least 50: a
+    // 1 s survey leg is checked at the landing's resolution instead of 8× finer,
+    // which made each leg's planning step cost ~340 k instructions.
+    const SAMPLES_PER_S: f64 = 50.0;
+    let samples = ((spline.duration_s * SAMPLES_PER_S).ceil() as usize).clamp(50, 20_000);
     let end_tension =
         |t: f64| nominal_setpoint(model, &spline.flat_sample(t)).map(|s| s.nominal_tension_n);
     let t0 = end_tension(0.0).ok_or(Infeasible::Singular { t_s: 0.0 })?;
@@ -221,8 +225,8 @@ pub fn check_feasibility(
         min_thrust_n: f64::INFINITY,
         required_tension_n: required,
     };
-    for i in 0..=SAMPLES {
-        let t = spline.duration_s * i as f64 / SAMPLES as f64;
+    for i in 0..=samples {
+        let t = spline.duration_s * i as f64 / samples as f64;
         let sp = nominal_setpoint(model, &spline.flat_sample(t))
             .ok_or(Infeasible::Singular { t_s: t })?;
         if sp.nominal_tension_n < required {

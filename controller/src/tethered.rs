@@ -104,8 +104,7 @@ pub fn outer_loop(
     reference: &FlatReference,
 ) -> Option<AttitudeSetpoint> {
     let ref_trig = LinkTrig::new(&reference.q);
-    let link_trig = LinkTrig::new(&link.q);
-    outer_loop_trig(model, gains, link, &link_trig, reference, &ref_trig)
+    outer_loop_trig(model, gains, link, &link.trig, reference, &ref_trig)
 }
 
 /// [`outer_loop`] with the trigonometry of the link's and the reference's q given.
@@ -167,6 +166,7 @@ pub fn nominal_setpoint(
         dir_world: dir,
         radius_m: l,
         radius_rate_mps: 0.0,
+        trig,
     };
     outer_loop_trig(
         model,
@@ -242,6 +242,7 @@ mod tests {
             dir_world: dir,
             radius_m: 1.0,
             radius_rate_mps: 0.0,
+            trig: LinkTrig::new(&behind),
         };
         let sp = outer_loop(&model, &OuterGains::default(), &link, &reference).unwrap();
         let nominal = nominal_setpoint(&model, &reference).unwrap();
