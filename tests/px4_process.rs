@@ -414,3 +414,83 @@ fn udpin_bridge_locked_to_px4_ignores_a_spoofed_and_garbage_flood_from_another_s
     assert!(peer.starts_with("127.0.0.1:"), "{peer}");
     assert_ne!(peer, flood_source);
 }
+
+#[test]
+fn px4_disarm_denied_until_landed_reaches_the_report_and_the_recording_as_statustext() {
+    // PX4 1.13 refuses the bridge's first (non-forced) disarms at the cut with
+    // "Disarming denied! Not landed" until its land detector's maybe-landed holds:
+    // each STATUSTEXT is published by the bridge on shared memory, recorded on
+    // /autopilot/statustext and listed in the report.
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _dog = watchdog("statustext", 150);
+    let mcap_path = report_path("statustext").with_extension("mcap");
+    let (code, r, up) = run_typing(
+        "statustext",
+        &["--record", mcap_path.to_str().unwrap()],
+        &[],
+    );
+    assert_eq!(code, 0, "exit code");
+    assert_eq!(r["success"], true);
+    let st = &r["autopilot_statustext"];
+    let texts: Vec<(String, String)> = st["texts"]
+        .as_array()
+        .expect("autopilot_statustext.texts")
+        .iter()
+        .map(|t| {
+            (
+                t["severity"].as_str().unwrap().to_string(),
+                t["text"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    println!("autopilot STATUSTEXT: {st}");
+    let denied = (
+        "critical".to_string(),
+        "Disarming denied! Not landed".to_string(),
+    );
+    assert!(texts.contains(&denied), "{texts:?}");
+    // The land detector's own view: thrust above its threshold after arming.
+    assert!(
+        texts.contains(&("info".to_string(), "Takeoff detected".to_string())),
+        "{texts:?}"
+    );
+    // The texts the stand-in sent (some may go before the bridge is heard, or after
+    // it stopped) were received, counted per severity and published; none was cut
+    // from the list (a landing sends a handful).
+    let received = st["received"].as_u64().unwrap();
+    assert!(received <= counter(&r, "sim", "standin_statustexts_sent"));
+    assert_eq!(received, texts.len() as u64);
+    assert_eq!(st["not_listed"], 0);
+    assert_eq!(st["published"].as_u64().unwrap(), received);
+    let by_severity: u64 = st["by_severity"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(by_severity, received);
+    assert!(up.seen.iter().any(|l| l.contains("autopilot STATUSTEXT:")));
+    // The recording holds each one, in order, with the report's texts.
+    let bytes = std::fs::read(&mcap_path).unwrap();
+    let recorded: Vec<(String, String)> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == "/autopilot/statustext")
+        .map(|m| {
+            assert_eq!(
+                m.channel.schema.as_ref().unwrap().name,
+                "incline::AutopilotText/v1"
+            );
+            let v: Value = serde_json::from_slice(&m.data).unwrap();
+            (
+                v["severity_name"].as_str().unwrap().to_string(),
+                v["text"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    assert_eq!(recorded, texts);
+    let topic = &r["recording"]["topics"]["/autopilot/statustext"];
+    assert_eq!(topic["written"].as_u64().unwrap(), received);
+    assert_eq!(topic["missed"], 0);
+    let _ = std::fs::remove_file(&mcap_path);
+}

@@ -85,6 +85,21 @@ impl LinkBudget {
                 frame_bytes: len(&codec::timesync(0, i64::MAX / 3, 1, 1)),
             },
         ];
+        // The takeover poll (while engaged): MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) up,
+        // the HEARTBEAT and the COMMAND_ACK down.
+        let poll_hz = params.heartbeat_poll_hz.max(0.0);
+        if poll_hz > 0.0 {
+            to_autopilot.push(Stream {
+                name: "COMMAND_LONG REQUEST_MESSAGE(HEARTBEAT)",
+                rate_hz: poll_hz,
+                frame_bytes: len(&codec::request_message_command(
+                    1,
+                    1,
+                    codec::HEARTBEAT_ID,
+                    0,
+                )),
+            });
+        }
         if params.forward_mocap {
             to_autopilot.push(Stream {
                 name: "ATT_POS_MOCAP",
@@ -130,6 +145,23 @@ impl LinkBudget {
                 frame_bytes: len(&codec::timesync(i64::MAX / 3, i64::MAX / 3, 1, 191)),
             },
         ];
+        let mut from_autopilot = from_autopilot;
+        if poll_hz > 0.0 {
+            from_autopilot.push(Stream {
+                name: "HEARTBEAT + COMMAND_ACK (polled)",
+                rate_hz: poll_hz,
+                frame_bytes: len(&codec::heartbeat_px4(
+                    Px4Mode::Offboard,
+                    true,
+                    MavState::MAV_STATE_ACTIVE,
+                )) + len(&codec::command_ack(
+                    mavlink::dialects::common::MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                    mavlink::dialects::common::MavResult::MAV_RESULT_ACCEPTED,
+                    191,
+                    0,
+                )),
+            });
+        }
         Self {
             baud,
             to_autopilot,
@@ -241,6 +273,34 @@ mod tests {
         let pr = LinkBudget::new(&fast, 921_600, 120.0).problems();
         assert!(pr[0].contains("controller_period_s"), "{pr:?}");
         assert_eq!(LinkBudget::new(&p, 57_600, 120.0).problems().len(), 2);
+    }
+
+    #[test]
+    fn the_default_heartbeat_poll_fits_921600_baud_beside_500_hz_imu() {
+        let p = BridgeParams::default();
+        assert_eq!(p.heartbeat_poll_hz, crate::link::DEFAULT_HEARTBEAT_POLL_HZ);
+        let off = BridgeParams {
+            heartbeat_poll_hz: 0.0,
+            ..p.clone()
+        };
+        let (on, off) = (
+            LinkBudget::new(&p, 921_600, 120.0),
+            LinkBudget::new(&off, 921_600, 120.0),
+        );
+        let up = on.to_autopilot_bytes_per_s() - off.to_autopilot_bytes_per_s();
+        let down = on.from_autopilot_bytes_per_s() - off.from_autopilot_bytes_per_s();
+        eprintln!(
+            "heartbeat poll {} Hz: +{up:.0} B/s up, +{down:.0} B/s down; {}; max HIGHRES_IMU {:.0} Hz",
+            p.heartbeat_poll_hz,
+            on.summary(),
+            on.max_imu_rate_hz()
+        );
+        // COMMAND_LONG (~45 B) up, HEARTBEAT + COMMAND_ACK (~40 B) down, 50 times a s.
+        assert!((1500.0..3000.0).contains(&up), "{up}");
+        assert!((1500.0..3000.0).contains(&down), "{down}");
+        assert!(on.problems().is_empty(), "{:?}", on.problems());
+        assert!(on.max_imu_rate_hz() >= 500.0, "{}", on.max_imu_rate_hz());
+        assert!(on.from_autopilot_bytes_per_s() < on.px4_default_rate_bytes_per_s());
     }
 
     #[test]

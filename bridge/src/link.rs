@@ -49,6 +49,11 @@ use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey, S
 use crate::map::ThrottleMap;
 use crate::{check_range, s_to_ns, ParamError};
 
+/// `heartbeat_poll_hz`'s default: a takeover is seen within 20 ms (10 controller
+/// periods) for about 2.3 kB/s each way on the link (`budget`: it fits 921600 baud
+/// beside 500 Hz setpoints and 500 Hz HIGHRES_IMU; docs/design.md §5).
+pub const DEFAULT_HEARTBEAT_POLL_HZ: f64 = 50.0;
+
 /// What the bridge does while motor commands are stale.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -123,9 +128,10 @@ pub struct BridgeParams {
     /// HIGHRES_IMU rate asked with SET_MESSAGE_INTERVAL, Hz (0: don't ask; ≤ 1000).
     pub imu_rate_hz: f64,
     /// While engaged (armed in OFFBOARD), ask for a HEARTBEAT this often with
-    /// MAV_CMD_REQUEST_MESSAGE, Hz (0: never, the default; ≤ 500). PX4 1.13 streams HEARTBEAT at a
-    /// constant 1 Hz and refuses SET_MESSAGE_INTERVAL for it, but answers a request
-    /// at once: a takeover is seen within one poll instead of up to a second.
+    /// MAV_CMD_REQUEST_MESSAGE, Hz (0: never; ≤ 500; default [`DEFAULT_HEARTBEAT_POLL_HZ`]).
+    /// PX4 1.13 streams HEARTBEAT at a constant 1 Hz and refuses SET_MESSAGE_INTERVAL
+    /// for it, but answers a request at once: a takeover is seen within one poll
+    /// instead of up to a second.
     pub heartbeat_poll_hz: f64,
     /// The autopilot's COM_OF_LOSS_T, s: commands stale for 80 % of it end the
     /// engagement (`Failed`), since PX4 may already be in its failsafe.
@@ -178,7 +184,7 @@ impl Default for BridgeParams {
             autopilot_heartbeat_period_s: 1.0,
             heartbeat_missed_limit: 3,
             imu_rate_hz: 500.0,
-            heartbeat_poll_hz: 0.0,
+            heartbeat_poll_hz: DEFAULT_HEARTBEAT_POLL_HZ,
             disarm_timeout_s: 5.0,
             autopilot_com_of_loss_t_s: 1.0,
             timesync_period_s: 1.0,

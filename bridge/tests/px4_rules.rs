@@ -840,6 +840,8 @@ fn restarted_bridge_resumes_without_a_command_when_px4_is_still_armed_in_offboar
     let last_old = *setpoint_times(&h).last().unwrap();
     let died = h.t;
     h.to_standin.clear();
+    // The old bridge's heartbeat polls (`heartbeat_poll_hz`) are requests too.
+    let requests_before = h.standin.stats().heartbeat_requests;
     h.bridge = Bridge::new(BridgeParams::default()).resuming();
     assert!(h.bridge.hands_off());
     h.run(died + 50 * MS, HOVER, true, false);
@@ -849,8 +851,8 @@ fn restarted_bridge_resumes_without_a_command_when_px4_is_still_armed_in_offboar
     // streamed again: no mode request, no arming.
     assert!(h.bridge.stats().heartbeat_requests_sent >= 1);
     assert_eq!(
-        h.standin.stats().heartbeat_requests,
-        h.bridge.stats().heartbeat_requests_sent
+        h.standin.stats().heartbeat_requests - requests_before,
+        h.bridge.stats().heartbeat_requests_sent + h.bridge.stats().heartbeat_polls_sent
     );
     assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
     assert_eq!(h.bridge.stats().hands_off_engagements, 1);

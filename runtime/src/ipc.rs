@@ -39,8 +39,8 @@ use iceoryx2::prelude::{
 
 use crate::clock::monotonic_ns;
 use crate::msg::{
-    ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
-    OperatorCommand, StateEstimate, Topic, WireType,
+    AutopilotText, ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose,
+    MotorCommand, OperatorCommand, StateEstimate, Topic, WireType,
 };
 use crate::private_dir;
 
@@ -144,7 +144,8 @@ message!(
     GroundTruth,
     LinkStatus,
     ControllerStatus,
-    OperatorCommand
+    OperatorCommand,
+    AutopilotText
 );
 
 /// Settings of one topic. The process that creates a service fixes them for everybody

@@ -163,6 +163,79 @@ pub struct LinkStatus {
     pub frames_received: u64,
 }
 
+/// One STATUSTEXT from the autopilot, as the bridge received it (bridge → recorder;
+/// the bridge's report lists them too). `header.sample_time_ns` and
+/// `publish_time_ns` are the receive time (the autopilot's text has no time of its
+/// own that incline could trust). Every text is published: readers drain the topic.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AutopilotText {
+    pub header: Header,
+    /// MAV_SEVERITY: 0 emergency, 1 alert, 2 critical, 3 error, 4 warning, 5 notice,
+    /// 6 info, 7 debug.
+    pub severity: u8,
+    /// Bytes of `text` in use (≤ [`AutopilotText::MAX_LEN`]).
+    pub len: u8,
+    /// UTF-8 (as sent; the reader replaces invalid sequences), not NUL-terminated.
+    pub text: [u8; AutopilotText::MAX_LEN],
+    pub _pad: [u8; 4],
+}
+
+impl AutopilotText {
+    /// STATUSTEXT's text field: 50 bytes (longer texts are chunked by the sender).
+    pub const MAX_LEN: usize = 50;
+
+    /// `text` cut to [`Self::MAX_LEN`] bytes (at a character boundary).
+    pub fn new(header: Header, severity: u8, text: &str) -> Self {
+        let mut end = text.len().min(Self::MAX_LEN);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut out = Self {
+            header,
+            severity,
+            len: end as u8,
+            ..Self::default()
+        };
+        out.text[..end].copy_from_slice(&text.as_bytes()[..end]);
+        out
+    }
+
+    /// The text (invalid UTF-8 replaced).
+    pub fn text(&self) -> String {
+        let n = usize::from(self.len).min(Self::MAX_LEN);
+        String::from_utf8_lossy(&self.text[..n]).into_owned()
+    }
+
+    /// MAV_SEVERITY's name in lower case (`"critical"`, ...; `"unknown"` beyond 7).
+    pub fn severity_name(severity: u8) -> &'static str {
+        match severity {
+            0 => "emergency",
+            1 => "alert",
+            2 => "critical",
+            3 => "error",
+            4 => "warning",
+            5 => "notice",
+            6 => "info",
+            7 => "debug",
+            _ => "unknown",
+        }
+    }
+}
+
+// Manual: `Default` is not derived for arrays longer than 32.
+impl Default for AutopilotText {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            severity: 0,
+            len: 0,
+            text: [0; Self::MAX_LEN],
+            _pad: [0; 4],
+        }
+    }
+}
+
 /// What an operator asked for (`incline up`'s stdin, see `src/launch/operator.rs`).
 /// Stored as a `u8` in [`OperatorCommand::kind`]: an unknown value is ignored by
 /// every reader, so shared memory never holds an invalid enum.
@@ -319,9 +392,11 @@ pub mod topics {
     pub const LINK_STATUS: Topic<LinkStatus> = Topic::new("link_status");
     /// Launcher (operator's stdin) → bridge, controller: `reset`, `abort`, `kill`.
     pub const OPERATOR: Topic<OperatorCommand> = Topic::new("operator");
+    /// Bridge → recorder: every STATUSTEXT the autopilot sent; rare (a few per run).
+    pub const AUTOPILOT_STATUSTEXT: Topic<AutopilotText> = Topic::new("autopilot_statustext");
 
     /// Every name above, for tools that list or tap all topics.
-    pub const NAMES: [&str; 9] = [
+    pub const NAMES: [&str; 10] = [
         MOCAP.name(),
         IMU.name(),
         IMU_AUTOPILOT.name(),
@@ -331,6 +406,7 @@ pub mod topics {
         GROUND_TRUTH.name(),
         LINK_STATUS.name(),
         OPERATOR.name(),
+        AUTOPILOT_STATUSTEXT.name(),
     ];
 }
 
@@ -349,6 +425,7 @@ wire!(GroundTruth, "incline::GroundTruth/v1");
 wire!(LinkStatus, "incline::LinkStatus/v1");
 wire!(ControllerStatus, "incline::ControllerStatus/v1");
 wire!(OperatorCommand, "incline::OperatorCommand/v1");
+wire!(AutopilotText, "incline::AutopilotText/v1");
 
 /// iceoryx2 compares the name returned here (with size and alignment), so it is the
 /// pinned [`WireType::TYPE_NAME`], never Rust's own type name.
@@ -374,7 +451,8 @@ zero_copy_send!(
     GroundTruth,
     LinkStatus,
     ControllerStatus,
-    OperatorCommand
+    OperatorCommand,
+    AutopilotText
 );
 
 #[cfg(test)]
@@ -395,6 +473,7 @@ mod tests {
         assert_eq!(size_of::<LinkStatus>(), 24 + 8 + 8 + 3 * 8);
         assert_eq!(size_of::<ControllerStatus>(), 24 + 10 * 8 + 8);
         assert_eq!(size_of::<OperatorCommand>(), 24 + 8);
+        assert_eq!(size_of::<AutopilotText>(), 24 + 56);
         assert_eq!(align_of::<StateEstimate>(), 8);
     }
 
@@ -418,6 +497,19 @@ mod tests {
         }
         assert_eq!(OperatorKind::from_u8(0), None);
         assert_eq!(OperatorKind::from_u8(200), None);
+    }
+
+    #[test]
+    fn autopilot_text_is_cut_at_a_character_boundary_and_round_trips() {
+        let t = AutopilotText::new(Header::default(), 2, "Disarming denied! Not landed");
+        assert_eq!(t.text(), "Disarming denied! Not landed");
+        assert_eq!(AutopilotText::severity_name(t.severity), "critical");
+        // 49 ASCII bytes then a 2-byte character: cut before it, never inside.
+        let long = format!("{}é and more", "a".repeat(49));
+        let t = AutopilotText::new(Header::default(), 6, &long);
+        assert_eq!(t.len, 49);
+        assert_eq!(t.text(), "a".repeat(49));
+        assert_eq!(AutopilotText::severity_name(9), "unknown");
     }
 
     #[test]

@@ -145,6 +145,11 @@ pub struct UpReport {
     /// The UDP source the bridge locked to (`bridge.autopilot_url = udpin:…`: the
     /// first with the autopilot's ids; every other source is counted as foreign).
     pub bridge_peer: Option<String>,
+    /// Every STATUSTEXT the autopilot sent, as the bridge received it (MAVLink path):
+    /// `received`, `by_severity` (`critical`, `info`, ...), the first 64 `texts`
+    /// (`at_s` since the bridge started, `severity`, `text`), `not_listed`. The MCAP
+    /// channel `/autopilot/statustext` holds every one.
+    pub autopilot_statustext: Option<serde_json::Value>,
     /// The bridge's sequence events as the launcher read them (`failed
     /// AutopilotLeftOffboard`, `failed Killed { .. }`, `engaged hands-off`, ...).
     pub bridge_events: Vec<super::supervisor::BridgeEvent>,
@@ -192,6 +197,7 @@ pub(super) struct BridgeTiming {
     final_sequence: Option<String>,
     hands_off: bool,
     autopilot_peer: Option<String>,
+    statustext: Option<serde_json::Value>,
     /// Its top-level counters (every unsigned integer field).
     #[serde(skip)]
     counters: BTreeMap<String, u64>,
@@ -345,6 +351,7 @@ pub(super) fn build_report(
     let bridge_sequence = bridge.as_ref().and_then(|b| b.final_sequence.clone());
     let bridge_hands_off = bridge.as_ref().is_some_and(|b| b.hands_off);
     let bridge_peer = bridge.as_ref().and_then(|b| b.autopilot_peer.clone());
+    let autopilot_statustext = bridge.as_ref().and_then(|b| b.statustext.clone());
     let landed = outcome.landed;
     // A failure the restart policy recovered from does not fail the run.
     // The motors taken from the bridge (a pilot, PX4's failsafe) or killed by the
@@ -421,6 +428,7 @@ pub(super) fn build_report(
         bridge_events,
         bridge_hands_off,
         bridge_peer,
+        autopilot_statustext,
         operator: Vec::new(),
         interrupt: None,
     }
@@ -572,6 +580,22 @@ pub fn print_report(r: &UpReport, label: &str) {
             "  TIMESYNC round trip (bridge)       p50 {:.1}  p99 {:.1}  max {:.1}  ({} samples)",
             l.timesync_rtt.p50, l.timesync_rtt.p99, l.timesync_rtt.max, l.timesync_rtt.count
         );
+    }
+    if let Some(st) = &r.autopilot_statustext {
+        let n = st.get("received").and_then(|x| x.as_u64()).unwrap_or(0);
+        if n > 0 {
+            let by = st
+                .get("by_severity")
+                .and_then(|x| x.as_object())
+                .map(|o| {
+                    o.iter()
+                        .map(|(k, v)| format!("{k} {v}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                })
+                .unwrap_or_default();
+            println!("  autopilot STATUSTEXT: {n} ({by})");
+        }
     }
     if let Some(rec) = &r.recording {
         println!("  recording {}", rec.summary_line());

@@ -21,7 +21,8 @@ use incline_bridge::link::{Bridge, BridgeParams, BridgeStats, Inbound, Sequence}
 use incline_bridge::transport::{self, Received};
 use incline_runtime::ipc::{self, Context};
 use incline_runtime::msg::{
-    ImuSample, LinkStatus, MocapPose, MotorCommand, OperatorCommand, OperatorKind,
+    AutopilotText, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, OperatorCommand,
+    OperatorKind,
 };
 use incline_runtime::rt::monotonic_ns;
 use incline_runtime::stats::{
@@ -41,6 +42,9 @@ const IDLE_WAIT: Duration = Duration::from_millis(5);
 const MOCAP_STALE: Duration = Duration::from_millis(50);
 /// Watchdog events kept for the timing report.
 const MAX_WATCHDOG_EVENTS: usize = 256;
+/// STATUSTEXTs listed in the report (the first ones; every one is counted and
+/// published on `topics::AUTOPILOT_STATUSTEXT`).
+pub const MAX_REPORTED_TEXTS: usize = 64;
 
 /// How the bridge process runs besides its [`BridgeParams`].
 #[derive(Clone, Debug)]
@@ -87,6 +91,46 @@ pub struct DecodeReport {
     #[serde(flatten)]
     pub stats: DecodeStats,
     pub malformed: u64,
+}
+
+/// One STATUSTEXT in the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReportedText {
+    /// Receive time since the bridge started, s.
+    pub at_s: f64,
+    pub severity: &'static str,
+    pub text: String,
+}
+
+/// What the autopilot said (STATUSTEXT): the `autopilot_statustext` entry of the
+/// report.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct StatusTextReport {
+    /// Every STATUSTEXT from the autopilot's ids (the state machine's count).
+    pub received: u64,
+    /// Per MAV_SEVERITY name (`critical`, `info`, ...).
+    pub by_severity: std::collections::BTreeMap<&'static str, u64>,
+    /// The first [`MAX_REPORTED_TEXTS`], in order.
+    pub texts: Vec<ReportedText>,
+    /// Received but not in `texts` (beyond the bound, or dropped from the state
+    /// machine's queue before the process took them).
+    pub not_listed: u64,
+    /// Published on `topics::AUTOPILOT_STATUSTEXT`.
+    pub published: u64,
+}
+
+impl StatusTextReport {
+    fn add(&mut self, at_s: f64, severity: u8, text: String) {
+        let name = AutopilotText::severity_name(severity);
+        *self.by_severity.entry(name).or_default() += 1;
+        if self.texts.len() < MAX_REPORTED_TEXTS {
+            self.texts.push(ReportedText {
+                at_s,
+                severity: name,
+                text,
+            });
+        }
+    }
 }
 
 /// Counters of the process around the state machine.
@@ -148,6 +192,8 @@ pub struct BridgeReport {
     /// Hands-off at exit (see `incline_bridge::link`).
     pub hands_off: bool,
     pub link_lost: bool,
+    /// Every STATUSTEXT the autopilot sent (counts per severity, the first texts).
+    pub statustext: StatusTextReport,
 }
 
 /// What LinkStatus reports that, when it changes, is published at once.
@@ -190,6 +236,8 @@ pub fn run_bridge(
     let mut mocap = ctx.subscriber_for::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
     let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
     let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
+    let mut text_out = ctx.publisher_for::<AutopilotText>(topics::AUTOPILOT_STATUSTEXT)?;
+    let mut texts = StatusTextReport::default();
     // Never stale: every command counts, whatever its age (older than the bridge's
     // start: not replayed).
     let mut operator = ctx.subscriber_for::<OperatorCommand>(topics::OPERATOR, Duration::MAX)?;
@@ -263,17 +311,22 @@ pub fn run_bridge(
         }
 
         // 3. Step and send (the actuator setpoint is the first frame of the batch).
+        // The latencies end at the setpoint frame's own send (the first of the
+        // batch), not after the heartbeat, TIMESYNC and mocap frames behind it.
         let setpoints_before = bridge.stats().setpoints_sent;
         let tick_ns = monotonic_ns();
-        for frame in bridge.tick(tick_ns).frames() {
+        let mut setpoint_sent_ns = None;
+        for (i, frame) in bridge.tick(tick_ns).frames().enumerate() {
             match link.send(frame) {
                 Ok(true) => io.frames_sent += 1,
                 Ok(false) => io.sends_dropped += 1,
                 Err(_) => io.send_errors += 1,
             }
+            if i == 0 {
+                setpoint_sent_ns = Some(monotonic_ns());
+            }
         }
-        let sent_ns = monotonic_ns();
-        if let Some(cmd) = &command {
+        if let (Some(cmd), Some(sent_ns)) = (&command, setpoint_sent_ns) {
             if bridge.stats().setpoints_sent > setpoints_before {
                 hop.record(&cmd.header, sent_ns);
                 if cmd.hold == 0 {
@@ -326,9 +379,20 @@ pub fn run_bridge(
             if opts.log_events {
                 eprintln!(
                     "incline-bridge: autopilot says [{}] {}",
-                    text.severity, text.text
+                    AutopilotText::severity_name(text.severity),
+                    text.text
                 );
             }
+            let header = Header {
+                sample_time_ns: text.rx_ns,
+                ..Header::default()
+            };
+            match text_out.publish(AutopilotText::new(header, text.severity, &text.text)) {
+                Ok(_) => texts.published += 1,
+                Err(_) => io.publish_errors += 1,
+            }
+            let at_s = text.rx_ns.saturating_sub(start_ns) as f64 * 1e-9;
+            texts.add(at_s, text.severity, text.text);
         }
         let now_ns = monotonic_ns();
 
@@ -443,6 +507,13 @@ pub fn run_bridge(
         autopilot_peer: link.locked_peer().map(|a| a.to_string()),
         hands_off: bridge.hands_off(),
         link_lost: bridge.link_lost(),
+        statustext: StatusTextReport {
+            received: stats.status_texts_received,
+            not_listed: stats
+                .status_texts_received
+                .saturating_sub(texts.texts.len() as u64),
+            ..texts
+        },
     })
 }
 

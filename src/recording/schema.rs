@@ -6,8 +6,8 @@
 use incline_controller::kinematics::link_state;
 use incline_runtime::model::theta_a;
 use incline_runtime::msg::{
-    ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose, MotorCommand,
-    StateEstimate, WireType,
+    AutopilotText, ControllerStatus, GroundTruth, Header, ImuSample, LinkStatus, MocapPose,
+    MotorCommand, StateEstimate, WireType,
 };
 use nalgebra::{Matrix3, Vector3};
 use std::io::Write;
@@ -116,6 +116,30 @@ impl<'a> Fields<'a> {
                 .filter(|c| *c != b'"' && *c != b'\\' && *c >= 0x20)
             {
                 self.out.push(c);
+            }
+            self.out.push(b'"');
+        }
+    }
+
+    /// Any text (the autopilot's STATUSTEXT): JSON-escaped.
+    pub fn string(&mut self, name: &'static str, v: &str) {
+        self.key(name);
+        if self.schema {
+            self.out.extend_from_slice(br#"{"type":"string"}"#);
+        } else {
+            self.out.push(b'"');
+            for c in v.chars() {
+                match c {
+                    '"' => self.out.extend_from_slice(b"\\\""),
+                    '\\' => self.out.extend_from_slice(b"\\\\"),
+                    c if (c as u32) < 0x20 => {
+                        let _ = write!(self.out, "\\u{:04x}", c as u32);
+                    }
+                    c => {
+                        let mut b = [0u8; 4];
+                        self.out.extend_from_slice(c.encode_utf8(&mut b).as_bytes());
+                    }
+                }
             }
             self.out.push(b'"');
         }
@@ -334,6 +358,20 @@ impl Recordable for LinkStatus {
         f.int("timesync_rtt_ns", self.timesync_rtt_ns);
         f.int("frames_dropped", self.frames_dropped);
         f.int("frames_received", self.frames_received);
+    }
+}
+
+impl Recordable for AutopilotText {
+    const TOPIC: &'static str = "/autopilot/statustext";
+    const SCHEMA_NAME: &'static str = <Self as WireType>::TYPE_NAME;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn fields(&self, f: &mut Fields) {
+        f.header(&self.header);
+        f.int("severity", self.severity as u64);
+        f.text("severity_name", AutopilotText::severity_name(self.severity));
+        f.string("text", &self.text());
     }
 }
 

@@ -24,7 +24,8 @@ use incline_controller::allocation::Allocator;
 use incline_controller::Phase;
 use incline_runtime::ipc::{Context, IpcError, Message, Subscriber};
 use incline_runtime::msg::{
-    ControllerStatus, GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand, StateEstimate,
+    AutopilotText, ControllerStatus, GroundTruth, ImuSample, LinkStatus, MocapPose, MotorCommand,
+    StateEstimate,
 };
 use incline_runtime::offload::{offload, OffloadReceiver, OffloadSender, Recv};
 use incline_runtime::rt::RtConfig;
@@ -160,13 +161,14 @@ enum Sample {
     Truth(GroundTruth),
     Link(LinkStatus),
     Status(ControllerStatus),
+    AutopilotText(AutopilotText),
 }
 
 /// The channel of the autopilot's IMU (as the bridge relays it).
 pub const AUTOPILOT_IMU_CHANNEL: &str = "/autopilot/imu";
 
 /// MCAP channel of each tapped topic, in the tap's order.
-const CHANNELS: [&str; 8] = [
+const CHANNELS: [&str; 9] = [
     "/mocap",
     "/imu",
     AUTOPILOT_IMU_CHANNEL,
@@ -175,7 +177,11 @@ const CHANNELS: [&str; 8] = [
     "/truth",
     "/link_status",
     "/controller_status",
+    AUTOPILOT_STATUSTEXT_CHANNEL,
 ];
+
+/// The channel of the autopilot's STATUSTEXTs (every one the bridge received).
+pub const AUTOPILOT_STATUSTEXT_CHANNEL: &str = "/autopilot/statustext";
 
 /// One topic of the tap: its subscriber and sequence bookkeeping.
 struct Tap<T: Message> {
@@ -226,7 +232,7 @@ impl<T: Message + Copy> Tap<T> {
 }
 
 struct TapReport {
-    topics: [TopicStats; 8],
+    topics: [TopicStats; 9],
     wakes: u64,
     cpu_s: f64,
 }
@@ -404,6 +410,11 @@ fn tap_loop(
             Tap::<GroundTruth>::new(&ctx, topics::GROUND_TRUTH.name(), Sample::Truth)?,
             Tap::<LinkStatus>::new(&ctx, topics::LINK_STATUS.name(), Sample::Link)?,
             Tap::<ControllerStatus>::new(&ctx, topics::CONTROLLER_STATUS.name(), Sample::Status)?,
+            Tap::<AutopilotText>::new(
+                &ctx,
+                topics::AUTOPILOT_STATUSTEXT.name(),
+                Sample::AutopilotText,
+            )?,
         );
         Ok((ctx, taps))
     };
@@ -439,6 +450,7 @@ fn tap_loop(
         t.5.take(&queue)?;
         t.6.take(&queue)?;
         t.7.take(&queue)?;
+        t.8.take(&queue)?;
         if stopping {
             break;
         }
@@ -452,6 +464,7 @@ fn tap_loop(
         t.5.finish(),
         t.6.finish(),
         t.7.finish(),
+        t.8.finish(),
     ];
     drop(ctx);
     Ok(TapReport {
@@ -512,6 +525,7 @@ impl Derive {
             Sample::Imu(m) => rec.record(m.header.sample_time_ns, m)?,
             Sample::AutopilotImu(m) => rec.put(CHANNELS[2], m.header.sample_time_ns, m)?,
             Sample::Link(m) => rec.record(m.header.sample_time_ns, m)?,
+            Sample::AutopilotText(m) => rec.put(CHANNELS[8], m.header.sample_time_ns, m)?,
             Sample::Status(m) => {
                 let t = m.header.sample_time_ns;
                 rec.record(t, m)?;

@@ -149,6 +149,7 @@ impl Autopilot {
                     ("standin_arm_requests", st.arm_requests),
                     ("standin_offboard_requests", st.offboard_requests),
                     ("standin_heartbeat_requests", st.heartbeat_requests),
+                    ("standin_statustexts_sent", st.statustexts_sent),
                     ("standin_pilot_mode_switches", st.pilot_mode_switches),
                     (
                         "standin_setpoints_after_pilot_reported",
