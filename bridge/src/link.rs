@@ -11,8 +11,18 @@
 //! - `Idle` → (fresh commands asking for armed motors) `Streaming` setpoints for
 //!   `offboard_stream_s` → `RequestingOffboard` (DO_SET_MODE, retried) → `Arming`
 //!   (COMPONENT_ARM_DISARM, retried) → `Active`;
-//! - `armed = 0` while armed: `Disarming` (non-forced, retried until landed, for at
-//!   most `disarm_timeout_s`) → `Idle`;
+//! - `armed = 0` while armed: `Disarming` → `Idle`. Throttle-0 setpoints keep
+//!   flowing (PX4 stays in OFFBOARD; its land detector sees motor 4 at zero) and the
+//!   non-forced disarm is retried every `command_retry_s`, since PX4 1.13 refuses it
+//!   ("Disarming denied! Not landed") until its land detector agrees. When it still
+//!   refuses after `disarm_timeout_s` and the controller's own contact test holds
+//!   (the commands are the `motors_off` phase, [`MOTORS_OFF_PHASE`], entered only
+//!   after a confirmed contact and rest on the surface), the bridge forces it
+//!   (param2 = 21196, `forced_disarms_on_contact`); without that test it never
+//!   forces and never stops the zero setpoints (stopping them would start PX4's
+//!   offboard-loss failsafe, which flips a vehicle on the pass-through mixer): it
+//!   keeps asking (`disarms_overdue_without_contact`). Only an unanswered forced
+//!   disarm gives `Failed(DisarmNotAccepted)` (docs/design.md §5);
 //! - the motors are never taken back: once the autopilot was seen armed in OFFBOARD,
 //!   leaving OFFBOARD or disarming on its own gives `Failed` at once, and in `Failed`
 //!   no setpoint is sent, OFFBOARD is never requested and nothing is armed until the
@@ -48,6 +58,12 @@ use std::collections::VecDeque;
 use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey, StreamDecoder};
 use crate::map::ThrottleMap;
 use crate::{check_range, s_to_ns, ParamError};
+
+/// `MotorCommand::phase` of the controller's `motors_off` (controller/src/mission,
+/// `Phase::MotorsOff`): in a landing it is entered only once the controller's contact
+/// test held (contact confirmed, then at rest on the surface for `settle_s`). The
+/// bridge forces a disarm that PX4's land detector keeps refusing only then.
+pub const MOTORS_OFF_PHASE: u8 = 4;
 
 /// `heartbeat_poll_hz`'s default: a takeover is seen within 20 ms (10 controller
 /// periods) for about 2.3 kB/s each way on the link (`budget`: it fits 921600 baud
@@ -464,6 +480,12 @@ pub struct BridgeStats {
     pub heartbeat_requests_sent: u64,
     /// MAV_CMD_REQUEST_MESSAGE(HEARTBEAT) sent while engaged (`heartbeat_poll_hz`).
     pub heartbeat_polls_sent: u64,
+    /// Disarms PX4 still refused after `disarm_timeout_s` while the controller's
+    /// contact test held: forced (param2 = 21196).
+    pub forced_disarms_on_contact: u64,
+    /// Disarms PX4 still refused after `disarm_timeout_s` without the controller's
+    /// contact test: not forced, zero setpoints and non-forced retries go on.
+    pub disarms_overdue_without_contact: u64,
     /// DO_SET_MODE(OFFBOARD) and COMPONENT_ARM_DISARM(arm) commands sent.
     pub offboard_requests_sent: u64,
     pub arm_requests_sent: u64,
@@ -507,6 +529,10 @@ pub struct Bridge {
     heartbeat_request_attempts: u32,
     heartbeat_poll_last_tx_ns: Option<u64>,
     disarm_started_ns: Option<u64>,
+    /// The current `Disarming` sends the forced disarm (param2 = 21196).
+    disarm_forced: bool,
+    /// The current `Disarming` passed `disarm_timeout_s` (counted once).
+    disarm_overdue: bool,
     kill_last_tx_ns: Option<u64>,
     kill_attempts: u32,
     interval_acked: bool,
@@ -559,6 +585,8 @@ impl Bridge {
             heartbeat_request_attempts: 0,
             heartbeat_poll_last_tx_ns: None,
             disarm_started_ns: None,
+            disarm_forced: false,
+            disarm_overdue: false,
             kill_last_tx_ns: None,
             kill_attempts: 0,
             interval_acked: false,
@@ -1072,6 +1100,22 @@ impl Bridge {
         }
     }
 
+    /// A new `Disarming` (non-forced first).
+    fn begin_disarm(&mut self, t_ns: u64) {
+        self.disarm_started_ns = Some(t_ns);
+        self.disarm_forced = false;
+        self.disarm_overdue = false;
+    }
+
+    /// The controller's own contact test: fresh commands of its `motors_off` phase
+    /// with the motors stopped ([`MOTORS_OFF_PHASE`]).
+    fn contact_holds(&self, fresh: bool) -> bool {
+        fresh
+            && self
+                .latest_cmd
+                .is_some_and(|c| c.armed == 0 && c.phase == MOTORS_OFF_PHASE)
+    }
+
     fn commands_fresh(&self, t_ns: u64) -> bool {
         self.latest_cmd.is_some()
             && t_ns.saturating_sub(self.cmd_rx_ns) <= s_to_ns(self.p.command_timeout_s)
@@ -1266,6 +1310,9 @@ impl Bridge {
                 self.stats.arm_requests_sent += 1;
                 codec::arm_command(sys, comp, true, confirmation)
             }
+            Sequence::Disarming { .. } if self.disarm_forced => {
+                codec::forced_disarm_command(sys, comp, confirmation)
+            }
             Sequence::Disarming { .. } => codec::arm_command(sys, comp, false, confirmation),
             _ => return,
         };
@@ -1320,7 +1367,7 @@ impl Bridge {
             } => {
                 if !fresh || !wants_armed {
                     // The controller stopped or no longer wants the motors: abort.
-                    self.disarm_started_ns = Some(t_ns);
+                    self.begin_disarm(t_ns);
                     self.seq = if self.ap.armed {
                         Sequence::Disarming {
                             attempts: 0,
@@ -1346,7 +1393,7 @@ impl Bridge {
             }
             Sequence::Active { .. } => {
                 if fresh && !wants_armed {
-                    self.disarm_started_ns = Some(t_ns);
+                    self.begin_disarm(t_ns);
                     self.seq = Sequence::Disarming {
                         attempts: 0,
                         last_tx_ns: 0,
@@ -1365,12 +1412,29 @@ impl Bridge {
                 if fresh && wants_armed && !self.ap.armed {
                     self.seq = Sequence::Idle;
                 } else if attempts == 0 || t_ns.saturating_sub(last_tx_ns) >= retry {
-                    // PX4 refuses a non-forced disarm until it detects landing: keep
-                    // asking for disarm_timeout_s, at least command_attempts times.
+                    // PX4 refuses a non-forced disarm until its land detector agrees:
+                    // the zero setpoints go on and the disarm is asked again; past
+                    // disarm_timeout_s (and command_attempts asks) it is forced only
+                    // on the controller's contact test (module doc).
                     if attempts >= max_attempts && timed_out {
-                        self.seq =
-                            Sequence::Failed(SequenceFailure::DisarmNotAccepted { last_result });
-                        return;
+                        if self.disarm_forced {
+                            // Even the forced disarm went unanswered: the link.
+                            self.seq = Sequence::Failed(SequenceFailure::DisarmNotAccepted {
+                                last_result,
+                            });
+                            return;
+                        }
+                        if self.contact_holds(fresh) {
+                            self.disarm_forced = true;
+                            self.stats.forced_disarms_on_contact += 1;
+                            self.set_attempt(1, t_ns);
+                            self.send_command(t_ns, 0);
+                            return;
+                        }
+                        if !self.disarm_overdue {
+                            self.disarm_overdue = true;
+                            self.stats.disarms_overdue_without_contact += 1;
+                        }
                     }
                     self.set_attempt(attempts + 1, t_ns);
                     self.send_command(t_ns, attempts);

@@ -6,7 +6,9 @@ mod harness;
 
 use harness::{Harness, HOVER, MS, STEP_NS};
 use incline_bridge::codec::{self, Decoder, Encoder, Px4Mode, MAX_FRAME_LEN};
-use incline_bridge::link::{Bridge, BridgeParams, KillMethod, Sequence, SequenceFailure};
+use incline_bridge::link::{
+    Bridge, BridgeParams, KillMethod, Sequence, SequenceFailure, MOTORS_OFF_PHASE,
+};
 use incline_bridge::standin::{AutoDisarm, OffboardLossAction, Px4Params, StandIn, StandInParams};
 use incline_runtime::msg::{Header, ImuSample};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, MavState};
@@ -588,6 +590,99 @@ fn landing_disarm_waits_for_px4_land_detector() {
     // And a takeoff after it arms again (not a takeover).
     h.run(t0 + 6000 * MS, HOVER, true, true);
     assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+}
+
+/// Armed in OFFBOARD with a land detector that needs `trig_s` of low thrust
+/// (maybe-landed after two thirds of it): longer than the bridge's
+/// `disarm_timeout_s` (5 s) when `trig_s` is 9 s, so PX4 keeps refusing the disarm
+/// past it (the land detector disagrees with the controller's cut).
+fn active_with_slow_land_detector(trig_s: f64) -> Harness {
+    let mut sp = StandInParams::default();
+    sp.px4.LNDMC_TRIG_TIME = trig_s;
+    let mut h = Harness::new(BridgeParams::default(), sp);
+    h.run(1500 * MS, HOVER, true, true);
+    assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+    h
+}
+
+/// (time, forced) of every disarm the stand-in received after `t0`.
+fn disarms_after(h: &Harness, t0: u64) -> Vec<(u64, bool)> {
+    h.msgs_to_standin
+        .iter()
+        .filter(|(t, _)| *t > t0)
+        .filter_map(|(t, m)| match m {
+            MavMessage::COMMAND_LONG(c)
+                if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM && c.param1 == 0.0 =>
+            {
+                Some((*t, c.param2 == codec::FORCE_DISARM_MAGIC))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn disarming_denied_not_landed_past_the_timeout_is_forced_on_the_controllers_contact_test() {
+    let mut h = active_with_slow_land_detector(9.0);
+    // Touchdown: the controller confirmed contact and rest and cut the motors.
+    h.phase = MOTORS_OFF_PHASE;
+    let t0 = h.t;
+    h.run(t0 + 8000 * MS, HOVER, false, true);
+    assert!(!h.standin.state().armed, "PX4 still armed");
+    assert_eq!(h.bridge.sequence(), Sequence::Idle);
+    assert_eq!(h.bridge.stats().forced_disarms_on_contact, 1);
+    assert_eq!(h.bridge.stats().disarms_overdue_without_contact, 0);
+    // Non-forced first, refused while PX4 is not landed; forced once past the
+    // timeout (the land detector's maybe-landed would need 6 s).
+    let d = disarms_after(&h, t0);
+    let first_forced = d.iter().position(|(_, f)| *f).expect("a forced disarm");
+    assert!(first_forced >= 2, "{d:?}");
+    assert!(d[..first_forced].iter().all(|(_, f)| !f));
+    let forced_at = d[first_forced].0 - t0;
+    assert!(
+        (5000 * MS..6000 * MS).contains(&forced_at),
+        "forced {} ms after the cut",
+        forced_at / MS
+    );
+    assert_eq!(d.len(), first_forced + 1, "{d:?}");
+    // Zero setpoints until the disarm: PX4 never lost offboard, never ran its
+    // failsafe through the pass-through mixer.
+    let sp = setpoint_times(&h);
+    assert!(sp.iter().any(|t| *t > t0 + forced_at - 10 * MS));
+    assert_eq!(h.standin.stats().failsafes, 0);
+    let texts: Vec<String> = std::iter::from_fn(|| h.bridge.pop_status_text())
+        .map(|s| s.text)
+        .collect();
+    assert!(
+        texts.iter().any(|t| t == "Disarming denied! Not landed"),
+        "{texts:?}"
+    );
+}
+
+#[test]
+fn disarming_denied_not_landed_without_the_contact_test_is_never_forced_and_zero_setpoints_go_on() {
+    // The controller stopped the motors outside its motors_off phase (e.g. its own
+    // estimate went stale in flight): no contact test, so no forced disarm.
+    let mut h = active_with_slow_land_detector(9.0);
+    let t0 = h.t;
+    h.run(t0 + 5500 * MS, HOVER, false, true);
+    // Past disarm_timeout_s: still armed, still Disarming, still streaming zeros
+    // (the old rule failed here and stopped them: PX4's offboard loss 1 s later).
+    assert!(h.standin.state().armed);
+    assert!(matches!(h.bridge.sequence(), Sequence::Disarming { .. }));
+    assert_eq!(h.bridge.stats().disarms_overdue_without_contact, 1);
+    h.run(t0 + 8000 * MS, HOVER, false, true);
+    // PX4's land detector agreed at last (maybe-landed after 6 s of zero thrust):
+    // the non-forced disarm was accepted.
+    assert!(!h.standin.state().armed, "PX4 still armed");
+    assert_eq!(h.bridge.sequence(), Sequence::Idle);
+    let d = disarms_after(&h, t0);
+    assert!(d.len() >= 10, "{d:?}");
+    assert!(d.iter().all(|(_, f)| !f), "{d:?}");
+    assert_eq!(h.bridge.stats().forced_disarms_on_contact, 0);
+    assert_eq!(h.standin.stats().failsafes, 0);
+    let sp = setpoint_times(&h);
+    assert!(sp.iter().any(|t| *t > t0 + 6000 * MS));
 }
 
 #[test]

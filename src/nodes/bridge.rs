@@ -572,3 +572,20 @@ fn sequence_name(seq: &Sequence) -> String {
         Sequence::Failed(why) => format!("failed: {why:?}"),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    /// The bridge forces a refused disarm only on the controller's contact test,
+    /// read as the `motors_off` phase index of its commands.
+    #[test]
+    fn the_bridges_contact_phase_is_the_controllers_motors_off() {
+        assert_eq!(
+            incline_bridge::link::MOTORS_OFF_PHASE,
+            incline_controller::Phase::MotorsOff as u8
+        );
+        assert_eq!(
+            incline_controller::Phase::from_index(incline_bridge::link::MOTORS_OFF_PHASE),
+            Some(incline_controller::Phase::MotorsOff)
+        );
+    }
+}

@@ -610,6 +610,20 @@ mod tests {
     }
 
     #[test]
+    fn autopilot_text_is_escaped_json_with_its_severity_name() {
+        let t = AutopilotText::new(Header::default(), 2, "say \"hi\" \\ \u{1}ok é");
+        let mut buf = Vec::new();
+        to_json(&t, &mut buf);
+        let v = json(&buf);
+        assert_eq!(v["text"], "say \"hi\" \\ \u{1}ok é");
+        assert_eq!(v["severity"], 2);
+        assert_eq!(v["severity_name"], "critical");
+        let schema = json(&AutopilotText::json_schema());
+        assert_eq!(schema["title"], "incline::AutopilotText/v1");
+        assert_eq!(schema["properties"]["text"]["type"], "string");
+    }
+
+    #[test]
     fn numbers_round_trip_and_absent_or_non_finite_options_are_left_out() {
         let t = TetherSample {
             true_n: 1.234_567_890_123e-9,

@@ -42,6 +42,8 @@ pub struct Harness {
     spy_b: Decoder,
     /// Drops the stand-in's datagrams for which this returns true.
     pub drop_to_bridge: Option<DropFilter>,
+    /// `MotorCommand::phase` of the controller's commands (0 unless a test sets it).
+    pub phase: u8,
 }
 
 impl Harness {
@@ -63,6 +65,7 @@ impl Harness {
             msgs_to_standin: Vec::new(),
             spy_b: Decoder::new(),
             drop_to_bridge: None,
+            phase: 0,
         }
     }
 
@@ -76,6 +79,7 @@ impl Harness {
             },
             rotor_speed_radps: speeds,
             armed: u8::from(armed),
+            phase: self.phase,
             ..MotorCommand::default()
         };
         self.bridge.on_motor_command(self.t, &cmd);
