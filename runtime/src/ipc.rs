@@ -1127,11 +1127,34 @@ const PASSIVE_POLL: Duration = Duration::from_millis(1);
 /// Most topics [`wait_any`] takes at once.
 pub const MAX_WAIT_TOPICS: usize = 8;
 
-/// [`wait_any`] with the timeout at nanosecond resolution (ppoll(2)): for a loop
-/// that sleeps on its events until shortly before a deadline. Never allocates.
+/// [`wait_any`] with the timeout at nanosecond resolution: for a loop that sleeps on
+/// its events until shortly before a deadline. Never allocates. Drains only the
+/// topics whose socket signalled (none after a timeout).
 pub fn wait_any_precise(
     topics: &mut [&mut dyn Wakeable],
     timeout: Duration,
+) -> Result<u32, IpcError> {
+    wait_on_events(topics, timeout, true)
+}
+
+/// Sleeps (poll(2) on the event sockets, no busy polling, no allocation) until at
+/// least one of `topics` signals or `timeout` passes. Every topic is drained
+/// afterwards; bit `i` of the result is set when topic `i` received samples.
+pub fn wait_any(topics: &mut [&mut dyn Wakeable], timeout: Duration) -> Result<u32, IpcError> {
+    // Round up so a sub-millisecond timeout still sleeps instead of spinning.
+    let ms = Duration::from_millis(
+        u64::try_from(timeout.as_micros().div_ceil(1000)).unwrap_or(u64::MAX),
+    );
+    wait_on_events(topics, ms, false)
+}
+
+/// ppoll(2) on the topics' event sockets for `timeout`, then drains every topic, or
+/// with `only_signalled` those whose socket signalled (passive subscribers have no
+/// socket: only a full drain looks at them).
+fn wait_on_events(
+    topics: &mut [&mut dyn Wakeable],
+    timeout: Duration,
+    only_signalled: bool,
 ) -> Result<u32, IpcError> {
     if topics.len() > MAX_WAIT_TOPICS {
         return Err(IpcError::TooManyTopics {
@@ -1171,53 +1194,12 @@ pub fn wait_any_precise(
             return Err(IpcError::Poll(errno));
         }
     }
-    if rc == 0 {
+    if rc == 0 && only_signalled {
         return Ok(0);
     }
     let mut woken = 0u32;
     for (i, (t, fd)) in topics.iter_mut().zip(&fds).enumerate() {
-        if fd.revents != 0 && t.on_wake()? > 0 {
-            woken |= 1 << i;
-        }
-    }
-    Ok(woken)
-}
-
-/// Sleeps (poll(2) on the event sockets, no busy polling, no allocation) until at
-/// least one of `topics` signals or `timeout` passes. Every topic is drained
-/// afterwards; bit `i` of the result is set when topic `i` received samples.
-pub fn wait_any(topics: &mut [&mut dyn Wakeable], timeout: Duration) -> Result<u32, IpcError> {
-    if topics.len() > MAX_WAIT_TOPICS {
-        return Err(IpcError::TooManyTopics {
-            max: MAX_WAIT_TOPICS,
-            got: topics.len(),
-        });
-    }
-    let mut fds = [libc::pollfd {
-        fd: -1,
-        events: 0,
-        revents: 0,
-    }; MAX_WAIT_TOPICS];
-    for (slot, t) in fds.iter_mut().zip(topics.iter()) {
-        *slot = libc::pollfd {
-            fd: t.event_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-    }
-    // Round up so a sub-millisecond timeout still sleeps instead of spinning.
-    let timeout_ms = i32::try_from(timeout.as_micros().div_ceil(1000)).unwrap_or(i32::MAX);
-    // SAFETY: fds points to `topics.len()` initialised pollfd entries on our stack.
-    let rc = unsafe { libc::poll(fds.as_mut_ptr(), topics.len() as libc::nfds_t, timeout_ms) };
-    if rc < 0 {
-        let errno = std::io::Error::last_os_error().raw_os_error().unwrap_or(0);
-        if errno != libc::EINTR {
-            return Err(IpcError::Poll(errno));
-        }
-    }
-    let mut woken = 0u32;
-    for (i, t) in topics.iter_mut().enumerate() {
-        if t.on_wake()? > 0 {
+        if (!only_signalled || fd.revents != 0) && t.on_wake()? > 0 {
             woken |= 1 << i;
         }
     }
