@@ -23,22 +23,8 @@ pub mod map;
 pub mod standin;
 pub mod transport;
 
-/// A parameter out of range; `key` is its dotted config path.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{key}: {reason}")]
-pub struct ParamError {
-    pub key: String,
-    pub reason: String,
-}
-
-impl ParamError {
-    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self {
-            key: key.into(),
-            reason: reason.into(),
-        }
-    }
-}
+/// The workspace's one parameter error (`key` is its dotted config path).
+pub use incline_runtime::params::ParamError;
 
 /// Converts a duration in seconds to ns (negative and non-finite give 0).
 pub(crate) fn s_to_ns(s: f64) -> u64 {
