@@ -146,14 +146,16 @@ fn killed_estimator_is_restarted_and_the_landing_completes() {
     println!("the killed estimator had taken {dead} IMU samples");
     assert_eq!(r["success"], true);
     assert_landed_within_twice_the_bounds(&r);
-    // The controller noticed the missing estimates: stale ticks (it held the last
-    // command) when the outage outlasted the 20 ms stale timeout, or, when the restart
-    // beat that timeout, ticks that found no new estimate and re-used the last one.
-    let stale = counter(&r, "controller", "stale_ticks");
-    let reused = counter(&r, "controller", "reused_estimates");
-    assert!(
-        stale >= 1 || reused >= 5,
-        "stale ticks {stale}, reused estimates {reused}"
+    // What the controller saw of the outage, printed, not asserted: a nominal run on
+    // this machine already counts a few reused estimates and stale ticks (measured: 2
+    // and 3 under load), and a restart in 15 ms gave 3 reused, 0 stale, so these
+    // counts do not tell a restart from jitter. The restart itself is asserted above
+    // (one failure, detected, recovered, the dead incarnation's counters).
+    println!(
+        "controller during the outage: stale ticks {}, reused estimates {}, deadlines expired {}",
+        counter(&r, "controller", "stale_ticks"),
+        counter(&r, "controller", "reused_estimates"),
+        counter(&r, "controller", "deadlines_expired")
     );
 }
 
