@@ -132,7 +132,8 @@ enum Command {
         #[arg(long, value_parser = incline::tools::montecarlo::ERROR_KINDS)]
         only: Option<String>,
     },
-    /// The real-time stack: sim, estimator and controller processes over shared memory.
+    /// The real-time stack: sim, estimator and controller processes over shared memory
+    /// (`--plant wire`: `emulate` + `fly` over the wire protocols).
     Up {
         #[command(flatten)]
         cfg: ConfigArgs,
@@ -140,6 +141,12 @@ enum Command {
         scenario: Scenario,
         #[command(flatten)]
         run: RunArgs,
+        /// The plant: shm (incline-sim hands the estimator IMU and mocap over shared
+        /// memory, the latency floor) or wire (an `incline emulate` child, the stack
+        /// as `incline fly` runs it: HIGHRES_IMU from the autopilot stand-in, NatNet
+        /// poses, no shared memory with the plant).
+        #[arg(long, value_enum, default_value = "shm")]
+        plant: incline::launch::Plant,
         /// Motor commands to the plant over MAVLink (bridge + autopilot stand-in) or
         /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].
         #[arg(long, value_enum)]
@@ -171,6 +178,12 @@ enum Command {
         /// Log every NatNet frame sent (JSON lines).
         #[arg(long, value_name = "FILE.jsonl")]
         frames_log: Option<PathBuf>,
+        /// Create this file once both servers are bound (for a launcher).
+        #[arg(long, hide = true)]
+        ready_file: Option<PathBuf>,
+        /// The launcher's pid: stop when it dies.
+        #[arg(long, hide = true)]
+        parent_pid: Option<u32>,
     },
     /// The stack beside a vehicle: mocap client, estimator, controller and bridge
     /// processes, no sim (the autopilot's IMU, the mocap's poses).
@@ -269,9 +282,16 @@ fn main() -> ExitCode {
             instance,
             live,
             autopilot,
+            plant,
         } => load(&cfg).map(|mut c| {
             if let Some(name) = &instance {
-                match incline::launch::move_to_free_ports(&mut c) {
+                let moved = match plant {
+                    incline::launch::Plant::Shm => incline::launch::move_to_free_ports(&mut c),
+                    incline::launch::Plant::Wire => {
+                        incline::launch::wire::move_to_free_ports(&mut c)
+                    }
+                };
+                match moved {
                     Ok(changes) => {
                         println!("incline up: instance {name}: {}", changes.join(", "))
                     }
@@ -292,6 +312,7 @@ fn main() -> ExitCode {
                 live: live.live,
                 autopilot,
                 controller_trigger: Some(run.controller_trigger),
+                plant,
             };
             incline::launch::main(&c, &opts)
         }),
@@ -301,6 +322,8 @@ fn main() -> ExitCode {
             out,
             exit_when_done,
             frames_log,
+            ready_file,
+            parent_pid,
         } => load(&cfg).map(|c| {
             let opts = incline::nodes::emulate::EmulateOptions {
                 scenario,
@@ -308,6 +331,8 @@ fn main() -> ExitCode {
                 duration_s: out.duration,
                 exit_when_done,
                 frames_log,
+                ready_file,
+                parent_pid,
             };
             incline::nodes::emulate::main(&c, &opts)
         }),

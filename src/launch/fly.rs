@@ -279,10 +279,26 @@ pub fn main(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<ExitCode> {
 
 /// Runs the processes and builds the report (see the module doc).
 pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
+    let (mut report, _) = run_with(cfg, opts, FLY_TAG, None)?;
+    report.plant = "external";
+    Ok(report)
+}
+
+/// [`run`] in a run directory tagged `tag`; with `plant` (`up --plant wire`) its
+/// emulator is started first, in the run, and must be ready (both servers bound)
+/// before the stack's processes start; it is supervised like them (its death ends
+/// the run), stopped with them, and its report is read before the run directory
+/// goes.
+pub(super) fn run_with(
+    cfg: &Config,
+    opts: &FlyOptions,
+    tag: &str,
+    plant: Option<&super::wire::WirePlant>,
+) -> anyhow::Result<(UpReport, Option<super::wire::EmulatorReport>)> {
     let wall = Instant::now();
     let termination = rt::termination_flag();
     let trigger = opts.controller_trigger.unwrap_or_default();
-    let private = PrivateRun::create(FLY_TAG)?;
+    let private = PrivateRun::create(tag)?;
     let prefix = private.prefix.clone();
     let run_dir = private.dir.path().to_path_buf();
     let (live_server, live_sink) = start_live(opts.live.as_deref(), cfg, "incline fly")?;
@@ -318,13 +334,21 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         trigger,
         hlog_dir: opts.hlog_dir.as_deref(),
     };
-    for (name, bin) in FIRST {
-        let summary_path = run_dir.join(format!("{name}.json"));
-        let args = node_args.args(name, &summary_path);
-        sup.spawn_node(name, &bins.join(bin), &args, summary_path)?;
+    let mut end = None;
+    let emulator_report = plant.map(|_| super::wire::WirePlant::report_path(&run_dir));
+    if let Some(p) = plant {
+        p.spawn(&mut sup, &run_dir, &config_path)?;
+        end = wait_ready(&mut sup);
     }
-    // The autopilot's IMU is the estimator's.
-    sup.spawn_bridge_node(&bins, &config_path, &run_dir, topics::IMU.name())?;
+    if end.is_none() {
+        for (name, bin) in FIRST {
+            let summary_path = run_dir.join(format!("{name}.json"));
+            let args = node_args.args(name, &summary_path);
+            sup.spawn_node(name, &bins.join(bin), &args, summary_path)?;
+        }
+        // The autopilot's IMU is the estimator's.
+        sup.spawn_bridge_node(&bins, &config_path, &run_dir, topics::IMU.name())?;
+    }
     sup.print_pids(&prefix);
     println!(
         "{LABEL}: {}; mocap {} (rigid body {}), autopilot {}",
@@ -338,7 +362,9 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         cfg.bridge.autopilot_url
     );
 
-    let mut end = wait_ready(&mut sup);
+    if end.is_none() {
+        end = wait_ready(&mut sup);
+    }
     let taps = Taps::open(&prefix)?;
     // Timer baseline while the estimator converges.
     let (base, base_end) = measure_baseline(&mut sup, cfg, end.is_none());
@@ -416,7 +442,15 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         live: opts.live.clone(),
         autopilot: Some(AutopilotProtocol::Px4Mavlink),
         controller_trigger: Some(trigger),
+        plant: if plant.is_some() {
+            super::Plant::Wire
+        } else {
+            super::Plant::Shm
+        },
     };
+    // The emulator stopped with the others; its report before the directory goes.
+    let mut emulator = None;
+    let emulator_slot = &mut emulator;
     let mut report = finish_run(
         sup,
         private,
@@ -426,7 +460,12 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
         base,
         cfg,
         wall,
-        move || live_server.map(|(server, addr)| crate::live::stop(server, &addr)),
+        move || {
+            *emulator_slot = emulator_report
+                .as_deref()
+                .and_then(super::wire::EmulatorReport::read);
+            live_server.map(|(server, addr)| crate::live::stop(server, &addr))
+        },
     )?;
     // No referee here: success is the mission's own (goal phase reached, no abort,
     // no unrecovered failure); the truth figures stay empty. A session's `quit`
@@ -450,7 +489,7 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     report.phases = watch.phase_spans();
     report.sim_time_s = mission_time_s.max(0.0);
     report.interrupt = interrupt;
-    Ok(report)
+    Ok((report, emulator))
 }
 
 /// How the pre-arm checks came out.

@@ -16,6 +16,8 @@
 //! - `--record` and `--live` read the run through one passive shared-memory tap
 //!   ([`crate::recording::tap`]); the live server starts first (a bad address fails
 //!   before any process is spawned);
+//! - `--plant wire` ([`wire`]): no sim; an `incline emulate` child and fly's launch
+//!   path ([`fly::run_with`]) over the wire protocols, one merged report;
 //! - `--autopilot px4-dds`: the bridge speaks uXRCE-DDS to the sim's DDS stand-in,
 //!   on a private domain derived from the run (loopback only), so runs don't mix;
 //! - environment knobs: `INCLINE_UP_MOTOR_PATH`, `INCLINE_UP_RESTART`,
@@ -25,6 +27,7 @@ pub mod fly;
 pub mod operator;
 pub mod report;
 pub mod supervisor;
+pub mod wire;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -47,6 +50,7 @@ use incline_controller::Scenario;
 use report::{build_report, print_report, BridgeTiming, RunFacts};
 pub use report::{Baseline, EstimatorFigures, Failure, Interrupt, Latencies, LoopTiming, UpReport};
 use supervisor::{End, Supervisor};
+pub use wire::Plant;
 
 /// Every run's directory (and so its service prefix) starts with this.
 pub const RUN_TAG: &str = "up";
@@ -105,6 +109,8 @@ pub struct UpOptions {
     /// What runs the controller's steps (`None`: [`ControllerTrigger::default`], each
     /// estimate).
     pub controller_trigger: Option<ControllerTrigger>,
+    /// `shm` (incline-sim over shared memory) or `wire` ([`wire`]: `emulate` + `fly`).
+    pub plant: Plant,
 }
 
 /// `--autopilot`: `px4-mavlink` or `px4-dds`.
@@ -228,6 +234,9 @@ fn bin_dir() -> anyhow::Result<PathBuf> {
 
 /// Runs `incline up`, prints the outcome and the timing table, writes the report.
 pub fn main(cfg: &Config, opts: &UpOptions) -> anyhow::Result<ExitCode> {
+    if opts.plant == Plant::Wire {
+        return wire::main(cfg, opts);
+    }
     if let Err(e) = check_addresses(cfg) {
         eprintln!("incline up: {e}");
         return Ok(ExitCode::from(2));
@@ -662,7 +671,7 @@ fn finish_run(
     let bridge = sup
         .procs
         .iter()
-        .find(|p| p.ready_file.is_some())
+        .find(|p| p.name == BRIDGE.0)
         .and_then(|p| BridgeTiming::read(&p.summary_path));
     if let Err(e) = private.remove() {
         eprintln!("{}: {e}", sup.label);
@@ -782,7 +791,12 @@ fn listen_address(url: &str) -> Option<(&str, &str)> {
 
 /// Every listening address of the config is free (binds it for a moment).
 pub fn check_addresses(cfg: &Config) -> Result<(), AddressInUse> {
-    for (key, url) in addresses(cfg) {
+    check_listen_addresses(addresses(cfg))
+}
+
+/// Every `udpin:`/`tcpin:` address of `list` (key, URL) is free.
+fn check_listen_addresses(list: Vec<(&'static str, String)>) -> Result<(), AddressInUse> {
+    for (key, url) in list {
         let Some((scheme, addr)) = listen_address(&url) else {
             continue;
         };
@@ -834,10 +848,7 @@ pub fn move_to_free_ports(c: &mut Config) -> anyhow::Result<Vec<String>> {
         .rsplit_once(':')
         .map_or("127.0.0.1", |(h, _)| h)
         .to_owned();
-    let port = std::net::UdpSocket::bind((host.as_str(), 0))
-        .and_then(|s| s.local_addr())
-        .with_context(|| format!("{listen_key}: no free UDP port on {host}"))?
-        .port();
+    let port = free_udp_port(&host, listen_key)?;
     let new_listen = format!("udpin:{host}:{port}");
     changes.push(format!("{listen_key}: {listen_url} -> {new_listen}"));
     if send_url.strip_prefix("udpout:") == Some(listen.as_str()) {
@@ -847,6 +858,14 @@ pub fn move_to_free_ports(c: &mut Config) -> anyhow::Result<Vec<String>> {
     }
     *listen_url = new_listen;
     Ok(changes)
+}
+
+/// A UDP port free on `host` now (the error names the config key `key`).
+fn free_udp_port(host: &str, key: &str) -> anyhow::Result<u16> {
+    Ok(std::net::UdpSocket::bind((host, 0))
+        .and_then(|s| s.local_addr())
+        .with_context(|| format!("{key}: no free UDP port on {host}"))?
+        .port())
 }
 
 /// The real-time setting of another process's most urgent thread, from

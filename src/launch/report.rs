@@ -97,6 +97,10 @@ pub struct EstimatorFigures {
 #[derive(Clone, Debug, Serialize)]
 pub struct UpReport {
     pub scenario: &'static str,
+    /// `shm` (incline-sim over shared memory), `wire` (`up --plant wire`: an
+    /// emulator child over the wire protocols) or `external` (`incline fly`: the
+    /// vehicle, or an emulator started on its own).
+    pub plant: &'static str,
     /// `mavlink` (controller → bridge → autopilot stand-in) or `shm`.
     pub motor_path: &'static str,
     /// `estimate` (each estimate wakes the controller) or `timer` (500 Hz).
@@ -166,6 +170,9 @@ pub struct UpReport {
     /// `incline fly`: what Ctrl-C (SIGINT/SIGTERM) or the session's `quit` during the
     /// mission did (`null` without one).
     pub interrupt: Option<Interrupt>,
+    /// `up --plant wire`: the two verdicts behind `success` and what the emulator
+    /// said besides its truth figures (`null` on the other plants).
+    pub wire: Option<super::wire::WireFacts>,
 }
 
 /// Ctrl-C during `incline fly`'s mission: the mission's abort is flown to its
@@ -396,14 +403,10 @@ pub(super) fn build_report(
         && !(taken_over || killed || not_resumable)
         && failures.iter().all(|f| f.recovered_after_ms.is_some())
         && abort_reason.is_none()
-        && (opts.scenario == Scenario::Takeoff || landed)
-        && (opts.scenario == Scenario::Landing
-            || outcome
-                .takeoff
-                .as_ref()
-                .is_some_and(|t| t.hovering && t.liftoff_time_s.is_some()));
+        && plant_reached_goal(opts.scenario, &outcome, true);
     UpReport {
         scenario: opts.scenario.name(),
+        plant: "shm",
         motor_path: motor_path.name(),
         controller_trigger: controller_trigger.name(),
         autopilot: autopilot.map(AutopilotProtocol::name),
@@ -459,17 +462,32 @@ pub(super) fn build_report(
         autopilot_statustext,
         operator: Vec::new(),
         interrupt: None,
+        wire: None,
     }
+}
+
+/// The plant's part of a run's success, from the truth: landed (but a takeoff), and
+/// lifted off (but a landing) into the tethered hover when `hover_phase` (the sim's
+/// referee follows the controller's phase; the emulator's cannot see it on the wire,
+/// where fly's watch of the controller's phases has it instead).
+pub(super) fn plant_reached_goal(scenario: Scenario, outcome: &Outcome, hover_phase: bool) -> bool {
+    (scenario == Scenario::Takeoff || outcome.landed)
+        && (scenario == Scenario::Landing
+            || outcome
+                .takeoff
+                .as_ref()
+                .is_some_and(|t| (t.hovering || !hover_phase) && t.liftoff_time_s.is_some()))
 }
 
 /// The outcome and the timing table; the first line starts with `label`
 /// (`incline up`, `incline fly`).
 pub fn print_report(r: &UpReport, label: &str) {
     println!(
-        "{label}: {} {} ({}, motor path {}{}, controller on {}), {:.2} s mission time, {:.1} s wall",
+        "{label}: {} {} ({}, plant {}, motor path {}{}, controller on {}), {:.2} s mission time, {:.1} s wall",
         r.scenario,
         if r.success { "SUCCEEDED" } else { "FAILED" },
         r.ended,
+        r.plant,
         r.motor_path,
         r.autopilot.map(|a| format!(" {a}")).unwrap_or_default(),
         r.controller_trigger,

@@ -22,7 +22,8 @@ pub(super) struct Proc {
     pub(super) child: Child,
     pub(super) stdin: Option<ChildStdin>,
     pub(super) summary_path: PathBuf,
-    /// The bridge: ready once this file exists; stopped with SIGTERM.
+    /// The bridge (and `up --plant wire`'s emulator): ready once this file exists;
+    /// stopped with SIGTERM.
     pub(super) ready_file: Option<PathBuf>,
     pub(super) ready: bool,
     pub(super) status: Option<ExitStatus>,
@@ -211,16 +212,39 @@ impl Supervisor {
                 BRIDGE_CPU.to_string(),
             ]);
         }
-        let p = spawn_bridge(
-            self.procs.len(),
+        self.spawn_ready_file_node(
+            BRIDGE.0,
             &bins.join(BRIDGE.1),
             &args,
             run_dir.join("bridge.ready"),
             run_dir.join("bridge-timing.json"),
+        )?;
+        Ok(())
+    }
+
+    /// Spawns a process without the launcher protocol (the bridge, `up --plant
+    /// wire`'s emulator): ready once `ready_file` exists, stopped with SIGTERM; its
+    /// output file is `out_path`. Its pid.
+    pub(super) fn spawn_ready_file_node(
+        &mut self,
+        name: &'static str,
+        bin: &Path,
+        args: &[String],
+        ready_file: PathBuf,
+        out_path: PathBuf,
+    ) -> anyhow::Result<u32> {
+        let p = spawn_ready_file(
+            self.procs.len(),
+            name,
+            bin,
+            args,
+            ready_file,
+            out_path,
             self.tx.clone(),
         )?;
+        let pid = p.child.id();
         self.procs.push(p);
-        Ok(())
+        Ok(pid)
     }
 
     /// `LABEL: run PREFIX: name pid N, ...` (tests read the pids from it).
@@ -240,7 +264,7 @@ impl Supervisor {
     pub(super) fn bridge_rt(&self) -> Option<RtApplied> {
         self.procs
             .iter()
-            .find(|p| p.ready_file.is_some() && p.status.is_none())
+            .find(|p| p.name == BRIDGE.0 && p.status.is_none())
             .map(|p| applied_of_process(p.child.id()))
     }
 
@@ -338,7 +362,7 @@ impl Supervisor {
                 // The bridge: ready once its (new) ready file exists.
                 Some(ready) => {
                     let _ = std::fs::remove_file(&ready);
-                    spawn_bridge(i, &bin, &args, ready, summary_path, self.tx.clone())
+                    spawn_ready_file(i, name, &bin, &args, ready, summary_path, self.tx.clone())
                 }
                 None => spawn(i, name, &bin, &args, summary_path, self.tx.clone()),
             };
@@ -490,9 +514,11 @@ pub(super) fn terminate(child: &Child) {
     }
 }
 
-/// Spawns the bridge (no stdin/stdout protocol: ready file, SIGTERM, exit status).
-pub(super) fn spawn_bridge(
+/// Spawns the bridge or the emulator (no stdin/stdout protocol: ready file, SIGTERM,
+/// exit status).
+pub(super) fn spawn_ready_file(
     idx: usize,
+    name: &'static str,
     bin: &Path,
     args: &[String],
     ready_file: PathBuf,
@@ -507,11 +533,11 @@ pub(super) fn spawn_bridge(
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
-        .with_context(|| format!("starting bridge ({})", bin.display()))?;
-    let stdout = child.stdout.take().context("bridge stdout")?;
-    forward_lines(idx, BRIDGE.0, stdout, tx)?;
+        .with_context(|| format!("starting {name} ({})", bin.display()))?;
+    let stdout = child.stdout.take().context("child stdout")?;
+    forward_lines(idx, name, stdout, tx)?;
     Ok(Proc {
-        name: BRIDGE.0,
+        name,
         bin: bin.to_path_buf(),
         args: args.to_vec(),
         child,

@@ -58,6 +58,11 @@ pub struct EmulateOptions {
     pub exit_when_done: bool,
     /// Every NatNet frame sent, one JSON object a line (for the independent decoders).
     pub frames_log: Option<PathBuf>,
+    /// Created once both servers are bound (a launcher's ready signal: `incline up
+    /// --plant wire`).
+    pub ready_file: Option<PathBuf>,
+    /// The launcher that started it: SIGTERM when it dies (an orphan never serves on).
+    pub parent_pid: Option<u32>,
 }
 
 /// NatNet server counters.
@@ -169,6 +174,9 @@ fn to_rigid_body(cfg: &Config, map: &incline_mocap::FrameMap, m: &MocapPose) -> 
 /// Runs `incline emulate` (see the module doc); exit 2 when an address is taken.
 pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
     rt::termination_flag();
+    if opts.parent_pid.is_some() {
+        crate::nodes::lifecycle::die_with_parent(opts.parent_pid);
+    }
     let wall = Instant::now();
     let mut logic = EmulatorLogic::new(cfg, opts.scenario)?;
     let mut standin = match StandInSocket::open(standin_params(cfg)) {
@@ -204,6 +212,9 @@ pub fn main(cfg: &Config, opts: &EmulateOptions) -> anyhow::Result<ExitCode> {
         cfg.mocap.rigid_body_id,
     );
     let _ = std::io::stdout().flush();
+    if let Some(p) = &opts.ready_file {
+        std::fs::write(p, b"ready\n").with_context(|| format!("creating {}", p.display()))?;
+    }
 
     let start_ns = monotonic_ns();
     logic.set_origin_ns(start_ns);

@@ -442,6 +442,7 @@ pub fn main(cfg: &Config, opts: &BenchOptions) -> anyhow::Result<ExitCode> {
         live: None,
         autopilot: None,
         controller_trigger: Some(trigger),
+        plant: crate::launch::Plant::Shm,
     };
     println!(
         "incline bench: {:.0} s of tethered hover through the real-time stack{}, controller on {}",
