@@ -4,10 +4,10 @@
 //! operator reset, the timestamp clock, and the IMU path.
 
 use incline_bridge::dds::link::{DdsBridge, DdsBridgeParams, DdsIn, DdsOut};
-use incline_bridge::dds::msgs::{VehicleCommand, VehicleStatus};
+use incline_bridge::dds::msgs::{OffboardControlMode, VehicleCommand, VehicleStatus};
 use incline_bridge::dds::standin::{DdsStandIn, DdsStandInParams, StandInIn, StandInOut};
 use incline_bridge::dds::thrust::ThrustModel;
-use incline_bridge::link::{Sequence, SequenceFailure};
+use incline_bridge::link::{KillMethod, Sequence, SequenceFailure};
 use incline_bridge::map::{ThrottleCurve, ThrottleMap};
 use incline_runtime::msg::{Header, ImuSample, MotorCommand};
 
@@ -29,6 +29,8 @@ fn thrust() -> ThrustModel {
 #[derive(Clone, Copy)]
 struct LinkFilter {
     drop_offboard_mode: bool,
+    /// vehicle_status from the stand-in does not reach the bridge.
+    drop_status: bool,
 }
 
 struct Rig {
@@ -50,10 +52,18 @@ impl Rig {
     /// `bridge_offset_ns`: what the process tells the bridge (`None`: estimate);
     /// `wire_offset_ns`: the DDS clock minus PX4's (0 = `UXRCE_DDS_SYNCT = 0`).
     fn with_clocks(bridge_offset_ns: Option<i64>, wire_offset_ns: i64) -> Self {
-        let mut b = DdsBridge::new(DdsBridgeParams {
-            thrust: thrust(),
-            ..DdsBridgeParams::default()
-        });
+        Self::with_params(
+            DdsBridgeParams {
+                thrust: thrust(),
+                ..DdsBridgeParams::default()
+            },
+            bridge_offset_ns,
+            wire_offset_ns,
+        )
+    }
+
+    fn with_params(p: DdsBridgeParams, bridge_offset_ns: Option<i64>, wire_offset_ns: i64) -> Self {
+        let mut b = DdsBridge::new(p);
         if let Some(o) = bridge_offset_ns {
             b.set_clock_offset_ns(o);
         }
@@ -69,6 +79,7 @@ impl Rig {
             buf: Vec::new(),
             filter: LinkFilter {
                 drop_offboard_mode: false,
+                drop_status: false,
             },
             sent: Vec::new(),
             first_offboard_ns: None,
@@ -107,6 +118,7 @@ impl Rig {
         let souts: Vec<StandInOut> = self.s.tick(t).to_vec();
         for o in souts {
             let which = match o {
+                StandInOut::VehicleStatus(_) if self.filter.drop_status => continue,
                 StandInOut::VehicleStatus(_) => DdsIn::VehicleStatus,
                 StandInOut::SensorCombined(_) => DdsIn::SensorCombined,
                 StandInOut::VehicleCommandAck(_) => DdsIn::VehicleCommandAck,
@@ -241,15 +253,249 @@ fn offboard_loss_fails_safe_after_com_of_loss_t_and_the_bridge_never_reengages()
     r.run(3.0, Some(W));
     assert_eq!(r.count_since(t_fail, |_| true), 0);
     assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_AUTO_LAND);
-    // The operator's reset re-runs the sequence.
-    r.b.reset_sequence();
+    // The operator's reset does not hand the motors back: hands-off, PX4 is not
+    // armed in OFFBOARD, so nothing is published (no OffboardControlMode that would
+    // return PX4 to OFFBOARD, no mode request, no arm) for 3 s of fresh commands.
+    assert!(r.b.operator_reset());
+    assert!(r.b.hands_off());
+    let t_reset = r.t;
     r.run(3.0, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+    assert_eq!(r.b.sequence(), Sequence::Idle);
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_AUTO_LAND);
+    assert_eq!(r.b.stats().takeovers, 1);
+    assert_eq!(r.b.stats().operator_resets, 1);
+    assert_eq!(r.b.stats().hands_off_engagements, 0);
+    // A second reset has nothing to reset.
+    assert!(!r.b.operator_reset());
+    assert_eq!(r.b.stats().operator_resets_ignored, 1);
+}
+
+#[test]
+fn operator_kill_sends_the_forced_disarm_until_px4_disarms_and_a_reset_stays_hands_off() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    assert!(matches!(r.b.sequence(), Sequence::Active { .. }));
+    let t_kill = r.t;
+    r.b.kill(t_kill, KillMethod::ForcedDisarm);
+    // A reset before PX4 carried the kill out is ignored: the kill goes on.
+    assert!(!r.b.operator_reset());
+    assert_eq!(r.b.stats().operator_resets_ignored, 1);
+    r.run(1.0, Some(W));
+    assert!(!r.s.armed(), "PX4 still armed after the kill");
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            method: KillMethod::ForcedDisarm,
+            acknowledged: true
+        })
+    );
+    // Only the kill crossed the link after it: VehicleCommand 400, param1 0,
+    // param2 21196 (forced), sent once (acknowledged at once), no ActuatorMotors and
+    // no OffboardControlMode.
+    let after: Vec<DdsOut> = r
+        .sent
+        .iter()
+        .filter(|(t, _)| *t >= t_kill)
+        .map(|(_, o)| *o)
+        .collect();
+    assert_eq!(after.len(), 1, "{after:?}");
+    let DdsOut::VehicleCommand(c) = after[0] else {
+        panic!("{after:?}")
+    };
+    assert_eq!((c.command, c.param1, c.param2), (400, 0.0, 21196.0));
+    assert_eq!(r.b.stats().kills, 1);
+    assert_eq!(r.b.stats().kill_commands_sent, 1);
+    // The reset after a kill is hands-off: PX4 is disarmed, so nothing is
+    // published and nothing armed for 2 s of fresh commands asking for the motors.
+    assert!(r.b.operator_reset());
+    assert!(r.b.hands_off());
+    let t_reset = r.t;
+    r.run(2.0, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+    assert!(!r.s.armed());
+}
+
+#[test]
+fn operator_kill_by_flight_termination_stops_the_motors_for_good() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    assert!(matches!(r.b.sequence(), Sequence::Active { .. }));
+    assert!(r.s.rotor_command().is_some());
+    let t_kill = r.t;
+    r.b.kill(t_kill, KillMethod::FlightTermination);
+    r.run(1.0, Some(W));
+    // VehicleCommand 185, param1 = 1, once (acknowledged at once), nothing else.
+    let after: Vec<DdsOut> = r
+        .sent
+        .iter()
+        .filter(|(t, _)| *t >= t_kill)
+        .map(|(_, o)| *o)
+        .collect();
+    assert_eq!(after.len(), 1, "{after:?}");
+    let DdsOut::VehicleCommand(c) = after[0] else {
+        panic!("{after:?}")
+    };
+    assert_eq!((c.command, c.param1), (185, 1.0));
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            method: KillMethod::FlightTermination,
+            acknowledged: true
+        })
+    );
+    assert!(r.s.terminated());
+    assert_eq!(r.s.rotor_command(), None);
+    assert_eq!(r.b.stats().kill_commands_sent, 1);
+    // Still armed (termination does not disarm), but without OffboardControlMode
+    // PX4's offboard-loss failsafe left OFFBOARD: the hands-off reset publishes
+    // nothing, and the motors stay stopped.
+    assert!(r.s.armed());
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_AUTO_LAND);
+    assert!(r.b.operator_reset());
+    let t_reset = r.t;
+    r.run(2.0, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+    assert_eq!(r.b.stats().hands_off_engagements, 0);
+    assert_eq!(r.s.rotor_command(), None);
+}
+
+#[test]
+fn a_reset_right_after_the_kill_ack_does_not_engage_on_the_last_armed_status() {
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    r.run(3.0, Some(W));
+    assert!(matches!(r.b.sequence(), Sequence::Active { .. }));
+    // PX4's ack arrives, its vehicle_status saying disarmed not yet: the bridge's
+    // last status still says armed in OFFBOARD.
+    r.filter.drop_status = true;
+    let t_kill = r.t;
+    r.b.kill(t_kill, KillMethod::ForcedDisarm);
+    r.run(0.1, Some(W));
+    assert!(!r.s.armed());
+    assert!(r.b.view().armed() && r.b.view().offboard());
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            method: KillMethod::ForcedDisarm,
+            acknowledged: true
+        })
+    );
+    // The reset now: hands-off engagement waits for a vehicle_status received after
+    // it, which says disarmed: nothing is published, nothing engaged, no takeover.
+    assert!(r.b.operator_reset());
+    let t_reset = r.t;
+    r.run(0.2, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+    r.filter.drop_status = false;
+    r.run(2.0, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+    assert_eq!(r.b.stats().hands_off_engagements, 0);
+    assert_eq!(r.b.stats().takeovers, 0);
+    assert_eq!(r.b.sequence(), Sequence::Idle);
+}
+
+/// A ground station's command to the stand-in (not the bridge's).
+fn gcs(command: u32, param1: f32, param2: f32) -> VehicleCommand {
+    VehicleCommand {
+        command,
+        param1,
+        param2,
+        target_system: 1,
+        target_component: 1,
+        source_system: 255,
+        source_component: 190,
+        from_external: true,
+        ..VehicleCommand::default()
+    }
+}
+
+#[test]
+fn without_auto_arm_a_kill_stops_both_streams_and_a_reset_stays_hands_off_until_someone_else_engages(
+) {
+    // auto_arm = false: someone else switches PX4 to OFFBOARD and arms; the bridge
+    // streams OffboardControlMode from Idle and ActuatorMotors while OFFBOARD.
+    let mut r = Rig::with_params(
+        DdsBridgeParams {
+            thrust: thrust(),
+            auto_arm: false,
+            ..DdsBridgeParams::default()
+        },
+        Some(AGENT_OFFSET_NS),
+        AGENT_OFFSET_NS,
+    );
+    r.run(1.0, Some(W));
+    let mode = gcs(
+        VehicleCommand::DO_SET_MODE,
+        1.0,
+        VehicleCommand::MAIN_MODE_OFFBOARD,
+    );
+    r.s.on_vehicle_command(r.t, &mode);
+    r.s.on_vehicle_command(r.t, &gcs(VehicleCommand::COMPONENT_ARM_DISARM, 1.0, 0.0));
+    r.run(1.0, Some(W));
+    assert!(r.s.armed());
+    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_OFFBOARD);
+    let t_engaged = r.t - 500_000_000;
+    assert!(r.count_since(t_engaged, is_motors) > 200);
+    assert_eq!(r.b.sequence(), Sequence::Idle);
+
+    // The kill: only the forced disarm after it, no ActuatorMotors, no
+    // OffboardControlMode (the old rule went on streaming both without auto_arm).
+    let t_kill = r.t;
+    r.b.kill(t_kill, KillMethod::ForcedDisarm);
+    r.run(1.0, Some(W));
+    assert!(!r.s.armed(), "PX4 still armed after the kill");
+    let after: Vec<DdsOut> = r
+        .sent
+        .iter()
+        .filter(|(t, _)| *t >= t_kill)
+        .map(|(_, o)| *o)
+        .collect();
+    assert_eq!(after.len(), 1, "{after:?}");
+    let DdsOut::VehicleCommand(c) = after[0] else {
+        panic!("{after:?}")
+    };
+    assert_eq!((c.command, c.param1, c.param2), (400, 0.0, 21196.0));
+    assert_eq!(
+        r.b.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            method: KillMethod::ForcedDisarm,
+            acknowledged: true
+        })
+    );
+
+    // The reset is hands-off: no OffboardControlMode from Idle (which would let a
+    // stray OFFBOARD switch hand the motors back), nothing at all for 2 s.
+    assert!(r.b.operator_reset());
+    assert!(r.b.hands_off());
+    let t_reset = r.t;
+    r.run(2.0, Some(W));
+    assert_eq!(r.count_since(t_reset, |_| true), 0);
+
+    // Someone else streams OffboardControlMode, switches to OFFBOARD and arms: the
+    // bridge engages (without a request of its own) and sends ActuatorMotors again.
+    let t_other = r.t;
+    let wire = |t: u64| t / 1000 + (AGENT_OFFSET_NS / 1000) as u64;
+    for i in 0..500 {
+        let ocm = OffboardControlMode::direct_actuator(wire(r.t));
+        r.s.on_offboard_control_mode(r.t, &ocm);
+        if i == 10 {
+            r.s.on_vehicle_command(r.t, &mode);
+            r.s.on_vehicle_command(r.t, &gcs(VehicleCommand::COMPONENT_ARM_DISARM, 1.0, 0.0));
+        }
+        r.step(Some(W));
+    }
+    assert!(r.s.armed());
     assert!(
         matches!(r.b.sequence(), Sequence::Active { .. }),
         "{:?}",
         r.b.sequence()
     );
-    assert_eq!(r.s.nav_state(), VehicleStatus::NAVIGATION_STATE_OFFBOARD);
+    assert_eq!(r.b.stats().hands_off_engagements, 1);
+    assert!(r.count_since(t_other, is_motors) > 400);
+    assert_eq!(
+        r.count_since(t_other, |o| matches!(o, DdsOut::VehicleCommand(_))),
+        0
+    );
 }
 
 #[test]

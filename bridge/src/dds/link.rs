@@ -14,7 +14,19 @@
 //! nav_state = OFFBOARD (14) and the sequence is `Arming` or `Active`. Once `Active`,
 //! the autopilot leaving OFFBOARD or disarming on its own gives `Failed`: nothing
 //! more is published (no ActuatorMotors, no OffboardControlMode) and nothing is
-//! re-requested until [`DdsBridge::reset_sequence`] (an operator's act).
+//! re-requested until [`DdsBridge::operator_reset`] (an operator's act). As on the
+//! MAVLink bridge, a reset after the motors were taken (a takeover, a kill) leaves
+//! the bridge *hands-off*: it never requests a mode and never arms; it publishes
+//! again (OffboardControlMode and ActuatorMotors) only while a vehicle_status
+//! received after the reset says armed in OFFBOARD and fresh commands ask for armed
+//! motors, i.e. only when someone else put PX4 there (PX4 keeps main_state OFFBOARD
+//! through its failsafe and would hand the motors back with the next
+//! OffboardControlMode). This holds with `auto_arm = false` too: hands-off, nothing
+//! is streamed from `Idle`.
+//! [`DdsBridge::kill`]: VehicleCommand forced disarm (400, param2 = 21196) or flight
+//! termination (185, param1 = 1), resent every `command_retry_s` until acknowledged
+//! or vehicle_status shows disarmed; nothing else is published from then on (with
+//! or without `auto_arm`). A reset before that is ignored: the kill goes on.
 //!
 //! Watchdog: a command older than `command_timeout_s` is stale; with the default
 //! `stop_sending` both ActuatorMotors and OffboardControlMode stop, so PX4's own
@@ -37,7 +49,7 @@ use super::msgs::{
 };
 use super::thrust::ThrustModel;
 use super::topics::{validate_namespace, Px4Release, Topics};
-use crate::link::{CommandFailsafe, Sequence, SequenceFailure};
+use crate::link::{CommandFailsafe, KillMethod, Sequence, SequenceFailure};
 use crate::{check_range, s_to_ns, ParamError};
 
 /// DDS bridge parameters (config table `bridge.dds`).
@@ -231,6 +243,18 @@ pub struct DdsBridgeStats {
     pub imu_received: u64,
     /// Received bodies that did not decode (dropped).
     pub malformed: u64,
+    /// Times PX4 took the motors (left OFFBOARD or disarmed by itself while Active).
+    pub takeovers: u64,
+    /// Operator resets applied (left `Failed`), and those ignored (not in `Failed`,
+    /// or a kill not yet acknowledged).
+    pub operator_resets: u64,
+    pub operator_resets_ignored: u64,
+    /// [`DdsBridge::kill`] calls, and the kill VehicleCommands sent.
+    pub kills: u64,
+    pub kill_commands_sent: u64,
+    /// Hands-off: times vehicle_status said armed in OFFBOARD and the bridge
+    /// published again (without requesting a mode or arming).
+    pub hands_off_engagements: u64,
 }
 
 /// The DDS bridge's state machine.
@@ -252,6 +276,13 @@ pub struct DdsBridge {
     clock_offset_ns: Option<i64>,
     clock_offset_set: bool,
     imu_seq: u64,
+    /// After a reset that followed a takeover or a kill: never request, never arm.
+    hands_off: bool,
+    /// A vehicle_status arrived since the last operator reset (hands-off engages
+    /// only on one: an older one may predate the kill's disarm).
+    status_since_reset: bool,
+    kill_attempts: u32,
+    kill_last_tx_ns: Option<u64>,
 }
 
 impl DdsBridge {
@@ -273,6 +304,10 @@ impl DdsBridge {
             clock_offset_ns: None,
             clock_offset_set: false,
             imu_seq: 0,
+            hands_off: false,
+            status_since_reset: false,
+            kill_attempts: 0,
+            kill_last_tx_ns: None,
         }
     }
 
@@ -306,11 +341,56 @@ impl DdsBridge {
         self.clock_offset_set = true;
     }
 
-    /// Leaves `Failed` (back to `Idle`): the operator's explicit reset.
+    /// True after a reset that followed a takeover or a kill (module doc).
+    pub fn hands_off(&self) -> bool {
+        self.hands_off
+    }
+
+    /// The operator's reset: leaves `Failed` (back to `Idle`), the only way out.
+    /// After a failure in which the motors were taken
+    /// ([`SequenceFailure::motors_were_taken`]) the bridge is hands-off from then on.
+    /// Returns false (and changes nothing) when the bridge was not in `Failed`, or
+    /// while a kill is not yet acknowledged (its VehicleCommand goes on: a reset
+    /// never undoes a kill PX4 has not carried out).
+    pub fn operator_reset(&mut self) -> bool {
+        let why = match self.seq {
+            Sequence::Failed(SequenceFailure::Killed {
+                acknowledged: false,
+                ..
+            }) => None,
+            Sequence::Failed(why) => Some(why),
+            _ => None,
+        };
+        let Some(why) = why else {
+            self.stats.operator_resets_ignored += 1;
+            return false;
+        };
+        self.stats.operator_resets += 1;
+        self.hands_off |= why.motors_were_taken();
+        self.status_since_reset = false;
+        self.seq = Sequence::Idle;
+        self.kill_attempts = 0;
+        self.kill_last_tx_ns = None;
+        true
+    }
+
+    /// Same as [`operator_reset`](Self::operator_reset).
     pub fn reset_sequence(&mut self) {
-        if matches!(self.seq, Sequence::Failed(_)) {
-            self.seq = Sequence::Idle;
-        }
+        let _ = self.operator_reset();
+    }
+
+    /// The operator's kill: nothing more is published but `method`'s
+    /// VehicleCommand, resent every `command_retry_s` until acknowledged or
+    /// vehicle_status shows disarmed.
+    pub fn kill(&mut self, _t_ns: u64, method: KillMethod) {
+        self.seq = Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        });
+        self.stats.kills += 1;
+        self.kill_attempts = 0;
+        self.kill_last_tx_ns = None;
+        self.cmd_pending = false;
     }
 
     /// Our time `t_ns` on the DDS clock, µs (0 while unknown).
@@ -403,6 +483,7 @@ impl DdsBridge {
     pub fn on_vehicle_status(&mut self, t_ns: u64, s: &VehicleStatus) {
         self.observe_clock(t_ns, s.timestamp);
         self.view.last_status_ns = Some(t_ns);
+        self.status_since_reset = true;
         self.view.status = Some(*s);
         self.link_lost = false;
         let (armed, offboard) = (s.armed(), s.offboard());
@@ -414,7 +495,17 @@ impl DdsBridge {
             Sequence::Active { since_ns }
                 if (!armed || !offboard) && t_ns.saturating_sub(since_ns) > STATE_GRACE_NS =>
             {
+                self.stats.takeovers += 1;
                 self.seq = Sequence::Failed(SequenceFailure::AutopilotLeftOffboard);
+            }
+            Sequence::Failed(SequenceFailure::Killed {
+                method,
+                acknowledged: false,
+            }) if !armed => {
+                self.seq = Sequence::Failed(SequenceFailure::Killed {
+                    method,
+                    acknowledged: true,
+                });
             }
             Sequence::Disarming { .. } if !armed => self.seq = Sequence::Idle,
             _ => {}
@@ -459,6 +550,19 @@ impl DdsBridge {
         let accepted = ack.result == VehicleCommandAck::RESULT_ACCEPTED;
         let pending = ack.result == VehicleCommandAck::RESULT_IN_PROGRESS;
         let code = Some(ack.result);
+        if let Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        }) = self.seq
+        {
+            if accepted && ack.command == kill_command_id(method) {
+                self.seq = Sequence::Failed(SequenceFailure::Killed {
+                    method,
+                    acknowledged: true,
+                });
+            }
+            return;
+        }
         match (&mut self.seq, ack.command) {
             (
                 Sequence::RequestingOffboard {
@@ -524,17 +628,24 @@ impl DdsBridge {
     }
 
     /// True while the sequence streams OffboardControlMode.
+    /// Never in `Failed`; in `Idle` only without `auto_arm` (someone else arms) and
+    /// not hands-off.
     fn streams_offboard_mode(&self) -> bool {
-        !matches!(self.seq, Sequence::Idle | Sequence::Failed(_))
-            || (!self.p.auto_arm && self.latest_cmd.is_some())
+        match self.seq {
+            Sequence::Failed(_) => false,
+            Sequence::Idle => !self.p.auto_arm && !self.hands_off && self.latest_cmd.is_some(),
+            _ => true,
+        }
     }
 
-    /// True while ActuatorMotors may be published.
+    /// True while ActuatorMotors may be published: never in `Failed`; with
+    /// `auto_arm` (or hands-off) only in `Arming` or `Active`; always while PX4
+    /// reports OFFBOARD and the link is up.
     fn motors_allowed(&self) -> bool {
-        let seq_ok = if self.p.auto_arm {
-            matches!(self.seq, Sequence::Arming { .. } | Sequence::Active { .. })
-        } else {
-            true
+        let seq_ok = match self.seq {
+            Sequence::Failed(_) => false,
+            Sequence::Arming { .. } | Sequence::Active { .. } => true,
+            _ => !self.p.auto_arm && !self.hands_off,
         };
         seq_ok && self.view.offboard() && !self.link_lost
     }
@@ -609,6 +720,7 @@ impl DdsBridge {
         }
 
         self.step_sequence(t_ns, fresh);
+        self.step_kill(t_ns);
 
         // OffboardControlMode keeps OFFBOARD alive: only while commands are fresh
         // (or the idle failsafe is chosen) and the sequence has not failed.
@@ -648,6 +760,41 @@ impl DdsBridge {
             from_external: true,
             ..VehicleCommand::default()
         }
+    }
+
+    fn step_kill(&mut self, t_ns: u64) {
+        let Sequence::Failed(SequenceFailure::Killed {
+            method,
+            acknowledged: false,
+        }) = self.seq
+        else {
+            return;
+        };
+        let retry = s_to_ns(self.p.command_retry_s);
+        if self
+            .kill_last_tx_ns
+            .is_some_and(|l| t_ns.saturating_sub(l) < retry)
+        {
+            return;
+        }
+        self.kill_last_tx_ns = Some(t_ns);
+        let conf = self.kill_attempts.min(255) as u8;
+        self.kill_attempts += 1;
+        let msg = match method {
+            KillMethod::ForcedDisarm => self.command(
+                t_ns,
+                VehicleCommand::COMPONENT_ARM_DISARM,
+                0.0,
+                crate::codec::FORCE_DISARM_MAGIC,
+                conf,
+            ),
+            KillMethod::FlightTermination => {
+                self.command(t_ns, VehicleCommand::DO_FLIGHTTERMINATION, 1.0, 0.0, conf)
+            }
+        };
+        self.out.push(DdsOut::VehicleCommand(msg));
+        self.stats.vehicle_commands_sent += 1;
+        self.stats.kill_commands_sent += 1;
     }
 
     fn send_command(&mut self, t_ns: u64, attempts: u32) {
@@ -695,10 +842,41 @@ impl DdsBridge {
     }
 
     fn step_sequence(&mut self, t_ns: u64, fresh: bool) {
+        let wants_armed = self.wants_armed();
+        // Hands-off goes first: with or without `auto_arm`.
+        if self.hands_off {
+            // Never a mode request nor an arm: from Idle straight to Active only when
+            // PX4 already is armed in OFFBOARD (someone else put it there).
+            match self.seq {
+                Sequence::Idle => {
+                    if fresh
+                        && wants_armed
+                        && !self.link_lost
+                        && self.status_since_reset
+                        && self.view.armed()
+                        && self.view.offboard()
+                        && self.clock_offset_ns.is_some()
+                    {
+                        // No grace: vehicle_status already says engaged.
+                        self.seq = Sequence::Active {
+                            since_ns: t_ns.saturating_sub(STATE_GRACE_NS + 1),
+                        };
+                        self.stats.hands_off_engagements += 1;
+                    }
+                    return;
+                }
+                Sequence::Streaming { .. }
+                | Sequence::RequestingOffboard { .. }
+                | Sequence::Arming { .. } => {
+                    self.seq = Sequence::Idle;
+                    return;
+                }
+                _ => {}
+            }
+        }
         if !self.p.auto_arm {
             return;
         }
-        let wants_armed = self.wants_armed();
         let retry = s_to_ns(self.p.command_retry_s);
         let max_attempts = self.p.command_attempts;
         match self.seq {
@@ -786,6 +964,14 @@ impl DdsBridge {
             }
             Sequence::Failed(_) => {}
         }
+    }
+}
+
+/// The VehicleCommand id of a kill `method`.
+fn kill_command_id(method: KillMethod) -> u32 {
+    match method {
+        KillMethod::ForcedDisarm => VehicleCommand::COMPONENT_ARM_DISARM,
+        KillMethod::FlightTermination => VehicleCommand::DO_FLIGHTTERMINATION,
     }
 }
 

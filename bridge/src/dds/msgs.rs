@@ -168,6 +168,8 @@ impl VehicleCommand {
     pub const DO_SET_MODE: u32 = 176;
     /// VEHICLE_CMD_COMPONENT_ARM_DISARM.
     pub const COMPONENT_ARM_DISARM: u32 = 400;
+    /// VEHICLE_CMD_DO_FLIGHTTERMINATION (param1 = 1: terminate, for good).
+    pub const DO_FLIGHTTERMINATION: u32 = 185;
     /// PX4_CUSTOM_MAIN_MODE_OFFBOARD (param2 of DO_SET_MODE, param1 = 1 custom).
     pub const MAIN_MODE_OFFBOARD: f32 = 6.0;
 }

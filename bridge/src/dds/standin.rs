@@ -22,6 +22,9 @@
 //! - Offboard loss while armed in OFFBOARD: failsafe after COM_OF_LOSS_T, as the
 //!   MAVLink stand-in's `offboard_loss_action` (AUTO.LAND with descend or idle
 //!   throttle, or disarm); vehicle_status.failsafe is set.
+//! - DO_FLIGHTTERMINATION (185) with param1 > 0.5: accepted; the motors stop until
+//!   the stand-in is rebuilt (ActuatorMotors ignored, ARM denied), arming_state and
+//!   nav_state stay as they were, as the MAVLink stand-in's termination.
 
 use incline_runtime::msg::ImuSample;
 use serde::{Deserialize, Serialize};
@@ -209,6 +212,7 @@ pub struct DdsStandIn {
     last_status_tx_ns: Option<u64>,
     last_timesync_tx_ns: Option<u64>,
     status_dirty: bool,
+    terminated: bool,
 }
 
 impl DdsStandIn {
@@ -230,6 +234,7 @@ impl DdsStandIn {
             last_status_tx_ns: None,
             last_timesync_tx_ns: None,
             status_dirty: true,
+            terminated: false,
         }
     }
 
@@ -241,6 +246,10 @@ impl DdsStandIn {
     }
     pub fn armed(&self) -> bool {
         self.armed
+    }
+    /// Flight termination received (motors stopped for good).
+    pub fn terminated(&self) -> bool {
+        self.terminated
     }
     pub fn nav_state(&self) -> u8 {
         self.nav_state
@@ -282,7 +291,7 @@ impl DdsStandIn {
 
     /// Rotor speeds for the plant, rad/s; `None` while disarmed.
     pub fn rotor_command(&self) -> Option<[f64; 4]> {
-        if !self.armed {
+        if !self.armed || self.terminated {
             return None;
         }
         let idle = self.p.thrust.esc.speed(0.0);
@@ -335,6 +344,7 @@ impl DdsStandIn {
         }
         let direct = self.last_ocm.is_some_and(|o| o.direct_actuator);
         if self.armed
+            && !self.terminated
             && self.nav_state == VehicleStatus::NAVIGATION_STATE_OFFBOARD
             && self.failsafe.is_none()
             && direct
@@ -412,6 +422,9 @@ impl DdsStandIn {
             }
             VehicleCommand::COMPONENT_ARM_DISARM => {
                 if c.param1 == 1.0 {
+                    if self.terminated {
+                        return VehicleCommandAck::RESULT_DENIED;
+                    }
                     if self.nav_state == VehicleStatus::NAVIGATION_STATE_OFFBOARD
                         && !self.offboard_signal(t_ns)
                     {
@@ -429,6 +442,13 @@ impl DdsStandIn {
                 } else {
                     VehicleCommandAck::RESULT_DENIED
                 }
+            }
+            VehicleCommand::DO_FLIGHTTERMINATION => {
+                if c.param1 > 0.5 && !self.terminated {
+                    self.terminated = true;
+                    self.speeds_radps = None;
+                }
+                VehicleCommandAck::RESULT_ACCEPTED
             }
             _ => VehicleCommandAck::RESULT_UNSUPPORTED,
         }
