@@ -4,7 +4,10 @@
 //! - the landing touches down within issue 2's bounds;
 //! - offboard loss: the controller frozen (SIGSTOP) longer than COM_OF_LOSS_T, the
 //!   stand-in's failsafe engages once, and the bridge never re-engages when the
-//!   commands come back (ActuatorMotors withheld, sequence `Failed`).
+//!   commands come back (ActuatorMotors withheld, sequence `Failed`), and the run
+//!   ends `taken_over`;
+//! - the operator's `kill` on stdin: the forced disarm until PX4 disarmed, the run
+//!   ends `killed`, and the `reset` after it is hands-off (never arms again).
 //!
 //! The runs take one at a time (the loops are pinned to the two CPUs); no duration
 //! or percentile is asserted (only gross rate failures).
@@ -143,6 +146,14 @@ fn offboard_loss_over_dds_fails_safe_and_the_bridge_does_not_re_engage() {
     // The bridge saw PX4 leave OFFBOARD: engagement over, commands after it withheld,
     // OFFBOARD and arming never requested again.
     assert_eq!(u(bridge, "sequence_failed"), 1, "{bridge}");
+    assert_eq!(u(bridge, "takeovers"), 1, "{bridge}");
+    assert_eq!(r["ended"], "taken_over");
+    assert_eq!(r["success"], false);
+    assert_eq!(
+        r["bridge_events"][0]["event"], "failed AutopilotLeftOffboard",
+        "{}",
+        r["bridge_events"]
+    );
     assert!(u(bridge, "stale_events") >= 1, "{bridge}");
     assert!(u(bridge, "motors_withheld") > 100, "{bridge}");
     assert!(u(sim, "standin_motors_received") <= u(bridge, "motors_sent"));
@@ -152,6 +163,76 @@ fn offboard_loss_over_dds_fails_safe_and_the_bridge_does_not_re_engage() {
         "every VehicleCommand belongs to the first engagement: {bridge} {sim}"
     );
     assert!(u(bridge, "vehicle_commands_sent") <= 4, "{bridge}");
+}
+
+#[test]
+fn operator_kill_over_dds_forces_the_disarm_and_a_reset_does_not_take_the_motors_back() {
+    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("dds operator kill", 150);
+    let report = report_path("up-test-dds-kill");
+    let mut up = Launcher::start_with_stdin(&[
+        "--scenario",
+        "landing",
+        "--autopilot",
+        "px4-dds",
+        "--restart",
+        "none",
+        "--duration",
+        "10",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(up.wait_for("phase land"), "the landing never began");
+    up.type_line("kill");
+    // The reset once PX4 carried the kill out (one before is ignored: the kill
+    // goes on, bridge/tests/dds_sequence.rs).
+    assert!(
+        up.wait_for("bridge failed Killed { method: ForcedDisarm, acknowledged: true }"),
+        "the bridge never reported the kill acknowledged"
+    );
+    up.type_line("reset");
+    let code = up.finish();
+    let (prefix, pids) = up.run_info();
+    assert_clean(&prefix, &pids);
+    let r = read_json(&report);
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(r["autopilot"], "px4-dds");
+    assert_eq!(code, 1, "exit code");
+    assert_eq!(r["ended"], "killed");
+    assert_eq!(r["success"], false);
+    // The launcher read both kill events off the bridge: the kill, then PX4's
+    // acknowledgement (or vehicle_status disarmed).
+    let events: Vec<&str> = r["bridge_events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|e| e["event"].as_str())
+        .collect();
+    assert_eq!(
+        events,
+        [
+            "failed Killed { method: ForcedDisarm, acknowledged: false }",
+            "failed Killed { method: ForcedDisarm, acknowledged: true }"
+        ]
+    );
+    let bridge = &r["counters"]["bridge"];
+    let sim = &r["counters"]["sim"];
+    // The kill: VehicleCommand forced disarm until PX4 disarmed; the stand-in is
+    // disarmed at the end.
+    assert_eq!(u(bridge, "kills"), 1, "{bridge}");
+    assert_eq!(u(bridge, "io_operator_commands"), 2, "{bridge}");
+    assert_eq!(u(sim, "standin_terminated"), 0, "{sim}");
+    assert!(u(bridge, "kill_commands_sent") >= 1, "{bridge}");
+    assert_eq!(u(sim, "standin_armed_at_end"), 0, "{sim}");
+    // The reset after it is hands-off: the controller still asks for armed motors,
+    // but the bridge never armed again (the stand-in is disarmed at the end, which
+    // the old reset, re-running the OFFBOARD/arm sequence, would not leave) and never
+    // engaged again.
+    assert_eq!(u(bridge, "operator_resets"), 1, "{bridge}");
+    assert_eq!(u(bridge, "hands_off_engagements"), 0, "{bridge}");
+    assert_eq!(r["bridge_hands_off"], true);
+    assert!(u(sim, "standin_commands_received") <= u(bridge, "vehicle_commands_sent"));
+    assert_eq!(r["bridge_sequence"], "idle");
 }
 
 #[test]

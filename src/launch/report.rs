@@ -144,7 +144,7 @@ pub struct UpReport {
     pub recording: Option<crate::recording::tap::RecordStats>,
     /// `--live`: messages handed to the WebSocket clients and dropped, per channel.
     pub live: Option<crate::live::LiveReport>,
-    /// The bridge's OFFBOARD/arm sequence at its exit (MAVLink path), e.g.
+    /// The bridge's OFFBOARD/arm sequence at its exit (MAVLink or DDS path), e.g.
     /// `failed: AutopilotLeftOffboard`, and whether it was hands-off then (it never
     /// arms nor requests a mode: after an operator reset that followed a takeover or
     /// a kill, or restarted mid-flight).

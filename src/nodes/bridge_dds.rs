@@ -11,10 +11,15 @@
 //! - times are CLOCK_MONOTONIC ns; the DDS clock is CLOCK_REALTIME
 //!   (`UXRCE_DDS_SYNCT = 1` with the Agent on this host), the offset taken once.
 //!
+//! - the operator's commands (`topics::OPERATOR`), as the MAVLink bridge takes them:
+//!   `reset` → `DdsBridge::operator_reset` (hands-off after a takeover or a kill),
+//!   `kill` → `DdsBridge::kill` with `bridge.kill_method`; `abort` is the controller's.
+//!
 //! Safety is the state machine's: ActuatorMotors only while PX4 reports OFFBOARD;
 //! PX4 leaving OFFBOARD or disarming on its own ends the engagement for good
-//! (`Failed`: nothing more is published); stale commands stop everything so PX4's
-//! own offboard-loss failsafe engages.
+//! (`Failed`: nothing more is published, announced to the launcher); stale commands
+//! stop everything so PX4's own offboard-loss failsafe engages; after a reset the
+//! bridge never requests a mode nor arms again if the motors had been taken.
 
 use std::time::Duration;
 
@@ -22,7 +27,9 @@ use incline_bridge::dds::link::{DdsBridge, DdsBridgeStats};
 use incline_bridge::dds::participant::{BridgeIo, DdsError};
 use incline_bridge::link::{BridgeParams, Sequence};
 use incline_runtime::ipc::{self, Context};
-use incline_runtime::msg::{Header, ImuSample, LinkStatus, MotorCommand};
+use incline_runtime::msg::{
+    Header, ImuSample, LinkStatus, MotorCommand, OperatorCommand, OperatorKind,
+};
 use incline_runtime::rt::monotonic_ns;
 use incline_runtime::stats::{HopLatency, HopSummary, LoopStats, LoopSummary};
 use serde::Serialize;
@@ -56,6 +63,10 @@ pub struct DdsIoCounters {
     pub publish_errors: u64,
     /// DDS writes that failed.
     pub write_errors: u64,
+    /// Operator commands taken from `topics::OPERATOR` (published after the bridge
+    /// started), and those for another process (`abort`) or unknown.
+    pub operator_commands: u64,
+    pub operator_commands_not_ours: u64,
 }
 
 /// What the DDS bridge process writes to `--timing-out` at exit (the keys the
@@ -80,9 +91,12 @@ pub struct DdsBridgeReport {
     pub io: DdsIoCounters,
     pub watchdog_events: Vec<WatchdogEvent>,
     pub final_sequence: String,
-    /// 1 when the engagement ended in `Failed` (PX4 left OFFBOARD or disarmed on its
-    /// own; nothing was published after), else 0.
+    /// 1 when the bridge ended in `Failed` (PX4 left OFFBOARD or disarmed on its
+    /// own, or the operator's kill; nothing but a kill's VehicleCommand was
+    /// published after), else 0.
     pub sequence_failed: u64,
+    /// Hands-off at exit (after a reset that followed a takeover or a kill).
+    pub hands_off: bool,
     pub link_lost: bool,
 }
 
@@ -142,6 +156,10 @@ pub fn run_dds_bridge(
         ctx.subscriber_for::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
     let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
     let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
+    // Never stale: every command counts, whatever its age (older than the bridge's
+    // start: not replayed).
+    let mut operator = ctx.subscriber_for::<OperatorCommand>(topics::OPERATOR, Duration::MAX)?;
+    let mut operator_cmds: Vec<OperatorCommand> = Vec::with_capacity(8);
 
     let mut bridge = DdsBridge::new(p.clone());
     bridge.set_clock_offset_ns(i64::try_from(unix_minus_monotonic_ns()).unwrap_or(i64::MAX));
@@ -187,6 +205,46 @@ pub fn run_dds_bridge(
             bridge.on_motor_command(woke_ns, cmd);
             event_loop.record_event(cmd.header.publish_time_ns, woke_ns);
             last_command_ns = Some(woke_ns);
+        }
+        operator.drain_each(|c| {
+            if c.header.publish_time_ns >= start_ns && operator_cmds.len() < 8 {
+                operator_cmds.push(*c);
+            }
+        })?;
+        for cmd in operator_cmds.drain(..) {
+            counters.operator_commands += 1;
+            let before = sequence_name(&bridge.sequence());
+            match cmd.kind() {
+                Some(OperatorKind::ResetBridge) => {
+                    let applied = bridge.operator_reset();
+                    if opts.log_events {
+                        let why_ignored = if matches!(bridge.sequence(), Sequence::Failed(_)) {
+                            ": the kill is not acknowledged yet, it goes on"
+                        } else {
+                            ": nothing to reset"
+                        };
+                        let detail = match (applied, bridge.hands_off()) {
+                            (false, _) => why_ignored,
+                            (true, true) => "; hands-off: publishing only while PX4 is armed in OFFBOARD, never arming or requesting a mode",
+                            (true, false) => "",
+                        };
+                        eprintln!(
+                            "incline-bridge: operator reset {} ({before}){detail}",
+                            if applied { "accepted" } else { "ignored" },
+                        );
+                    }
+                }
+                Some(OperatorKind::Kill) => {
+                    bridge.kill(woke_ns, params.kill_method);
+                    if opts.log_events {
+                        eprintln!(
+                            "incline-bridge: operator kill: {:?}, ActuatorMotors stopped ({before})",
+                            params.kill_method
+                        );
+                    }
+                }
+                Some(OperatorKind::Abort) | None => counters.operator_commands_not_ours += 1,
+            }
         }
         let motors_before = bridge.stats().motors_sent;
         let tick_ns = monotonic_ns();
@@ -254,9 +312,25 @@ pub fn run_dds_bridge(
         }
         was_link_lost = link_lost;
         let seq = bridge.sequence();
-        if std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence) {
+        let changed = match (seq, last_sequence) {
+            // Every failure, and a kill's acknowledgement, is an event of its own.
+            (Sequence::Failed(a), Sequence::Failed(b)) => a != b,
+            _ => std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence),
+        };
+        if changed {
             if opts.log_events {
                 eprintln!("incline-bridge: sequence {}", sequence_name(&seq));
+            }
+            // For the launcher (its supervisor reads the bridge's stdout), as the
+            // MAVLink bridge announces them.
+            match seq {
+                Sequence::Failed(why) => {
+                    crate::nodes::announce(&format!("sequence failed {why:?}"))
+                }
+                Sequence::Active { .. } if bridge.hands_off() => {
+                    crate::nodes::announce("sequence engaged hands-off")
+                }
+                _ => {}
             }
             last_sequence = seq;
         }
@@ -281,6 +355,7 @@ pub fn run_dds_bridge(
         watchdog_events,
         final_sequence: sequence_name(&bridge.sequence()),
         sequence_failed: u64::from(matches!(bridge.sequence(), Sequence::Failed(_))),
+        hands_off: bridge.hands_off(),
         link_lost: bridge.link_lost(),
     })
 }

@@ -103,7 +103,7 @@ impl DdsStandInSocket {
     }
 
     /// Counters for the sim's summary.
-    pub fn counters(&self) -> [(&'static str, u64); 12] {
+    pub fn counters(&self) -> [(&'static str, u64); 14] {
         let st = self.standin.stats();
         [
             ("standin_dds_samples_received", self.samples_received),
@@ -121,6 +121,8 @@ impl DdsStandInSocket {
             ("standin_failsafes", st.failsafes),
             ("standin_malformed", st.malformed),
             ("standin_write_errors", self.io.write_errors),
+            ("standin_armed_at_end", u64::from(self.standin.armed())),
+            ("standin_terminated", u64::from(self.standin.terminated())),
         ]
     }
 }
