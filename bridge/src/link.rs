@@ -29,11 +29,12 @@
 //!   operator calls [`Bridge::operator_reset`] (`auto_reengage` is off by default and
 //!   only for the sim's restart test);
 //! - [`Bridge::kill`]: flight termination or forced disarm, resent until acknowledged;
-//!   setpoints stop at once;
+//!   setpoints stop at once; a reset before the acknowledgement is ignored;
 //! - hands-off (after an operator reset that followed a takeover or a kill, and in a
 //!   bridge restarted mid-flight, [`Bridge::resuming`]): the bridge never requests a
-//!   mode and never arms; it streams setpoints only while the autopilot's heartbeat
-//!   says armed in OFFBOARD and fresh commands ask for armed motors (the motors are
+//!   mode and never arms; it streams setpoints only while the autopilot's heartbeat,
+//!   one received after the reset, says armed in OFFBOARD and fresh commands ask for
+//!   armed motors (the motors are
 //!   the companion's again only when someone else put the autopilot there). A
 //!   resuming bridge asks for a heartbeat at once (MAV_CMD_REQUEST_MESSAGE) and, when
 //!   the first one says not armed in OFFBOARD, stops for good
@@ -468,7 +469,8 @@ pub struct BridgeStats {
     pub kill_commands_sent: u64,
     /// Times the autopilot took the motors (left OFFBOARD or disarmed by itself).
     pub takeovers: u64,
-    /// Operator resets applied (left `Failed`), and those ignored (not in `Failed`).
+    /// Operator resets applied (left `Failed`), and those ignored (not in `Failed`,
+    /// or a kill not yet acknowledged).
     pub operator_resets: u64,
     pub operator_resets_ignored: u64,
     /// [`Bridge::kill`] calls.
@@ -525,6 +527,9 @@ pub struct Bridge {
     hands_off: bool,
     /// A resuming bridge before its first heartbeat: the decision is still open.
     resume_pending: bool,
+    /// A heartbeat arrived since the last operator reset (or since the start):
+    /// hands-off engages only on one (an older one may predate a kill's disarm).
+    heartbeat_since_reset: bool,
     heartbeat_request_last_tx_ns: Option<u64>,
     heartbeat_request_attempts: u32,
     heartbeat_poll_last_tx_ns: Option<u64>,
@@ -581,6 +586,7 @@ impl Bridge {
             engaged: false,
             hands_off: false,
             resume_pending: false,
+            heartbeat_since_reset: false,
             heartbeat_request_last_tx_ns: None,
             heartbeat_request_attempts: 0,
             heartbeat_poll_last_tx_ns: None,
@@ -696,15 +702,26 @@ impl Bridge {
     /// autopilot was engaged). The only way out of `Failed`. After a failure in which
     /// the motors were taken ([`SequenceFailure::motors_were_taken`]) the bridge is
     /// hands-off from then on: it takes the motors back only when the autopilot is
-    /// armed in OFFBOARD again, and never arms or requests a mode itself. Returns
-    /// false (and changes nothing) when the bridge was not in `Failed`.
+    /// armed in OFFBOARD again (by a heartbeat received after the reset), and never
+    /// arms or requests a mode itself. Returns false (and changes nothing) when the
+    /// bridge was not in `Failed`, or while a kill is not yet acknowledged (it goes
+    /// on: a reset never undoes a kill the autopilot has not carried out).
     pub fn operator_reset(&mut self) -> bool {
-        let Sequence::Failed(why) = self.seq else {
+        let why = match self.seq {
+            Sequence::Failed(SequenceFailure::Killed {
+                acknowledged: false,
+                ..
+            }) => None,
+            Sequence::Failed(why) => Some(why),
+            _ => None,
+        };
+        let Some(why) = why else {
             self.stats.operator_resets_ignored += 1;
             return false;
         };
         self.stats.operator_resets += 1;
         self.hands_off |= why.motors_were_taken();
+        self.heartbeat_since_reset = false;
         self.resume_pending = false;
         self.seq = Sequence::Idle;
         self.engaged = false;
@@ -828,6 +845,7 @@ impl Bridge {
         match &frame.msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.ap.last_heartbeat_ns = Some(t_ns);
+                self.heartbeat_since_reset = true;
                 self.ap.custom_mode = hb.custom_mode;
                 self.ap.armed = hb
                     .base_mode
@@ -1462,6 +1480,7 @@ impl Bridge {
                     && self.wants_armed()
                     && !self.resume_pending
                     && !self.link_lost
+                    && self.heartbeat_since_reset
                     && ap.last_heartbeat_ns.is_some()
                     && ap.armed
                     && ap.offboard

@@ -726,6 +726,67 @@ fn kill_by_forced_disarm_disarms_in_flight() {
 }
 
 #[test]
+fn a_reset_before_the_kill_is_acknowledged_is_ignored_and_the_kill_goes_on() {
+    let mut h = active();
+    let t0 = h.t;
+    h.bridge.kill(t0, KillMethod::ForcedDisarm);
+    h.step();
+    // The first forced disarm is lost on the link; the operator resets at once.
+    h.to_standin.clear();
+    assert!(h.standin.state().armed);
+    assert!(!h.bridge.operator_reset());
+    assert_eq!(h.bridge.stats().operator_resets_ignored, 1);
+    assert!(!h.bridge.hands_off());
+    // The kill goes on (resent), PX4 disarms; no setpoint after the kill.
+    h.run(t0 + 2000 * MS, HOVER, true, true);
+    assert!(!h.standin.state().armed);
+    assert_eq!(
+        h.bridge.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            method: KillMethod::ForcedDisarm,
+            acknowledged: true
+        })
+    );
+    assert!(h.bridge.stats().kill_commands_sent >= 2);
+    assert!(setpoint_times(&h)
+        .iter()
+        .all(|t| *t <= t0 + harness::LATENCY_NS));
+    assert_eq!(h.bridge.stats().hands_off_engagements, 0);
+}
+
+#[test]
+fn a_reset_right_after_the_kill_ack_does_not_engage_on_the_last_armed_heartbeat() {
+    let mut h = active();
+    let t0 = h.t;
+    h.bridge.kill(t0, KillMethod::ForcedDisarm);
+    while !matches!(
+        h.bridge.sequence(),
+        Sequence::Failed(SequenceFailure::Killed {
+            acknowledged: true,
+            ..
+        })
+    ) {
+        assert!(h.t < t0 + 500 * MS, "kill never acknowledged");
+        h.step();
+    }
+    // Acknowledged; the last heartbeat the bridge has still says armed in OFFBOARD.
+    assert!(!h.standin.state().armed);
+    assert!(h.bridge.autopilot().armed && h.bridge.autopilot().offboard);
+    let reset_t = h.t;
+    assert!(h.bridge.operator_reset());
+    assert!(h.bridge.hands_off());
+    h.run(reset_t + 3000 * MS, HOVER, true, true);
+    // Hands-off waits for a heartbeat received after the reset: it says disarmed,
+    // so nothing is sent, nothing engaged, no takeover.
+    assert!(setpoint_times(&h)
+        .iter()
+        .all(|t| *t <= t0 + harness::LATENCY_NS));
+    assert_eq!(h.bridge.stats().hands_off_engagements, 0);
+    assert_eq!(h.bridge.sequence(), Sequence::Idle);
+    assert!(!h.standin.state().armed);
+}
+
+#[test]
 fn set_message_interval_for_highres_imu_is_sent_and_resent_until_acknowledged() {
     // The lenient stand-in does not know the command: the bridge keeps asking.
     let mut h = Harness::new(BridgeParams::default(), StandInParams::lenient());

@@ -569,6 +569,10 @@ fn apply_operator(
                             ""
                         }
                     );
+                } else if matches!(bridge.sequence(), Sequence::Failed(_)) {
+                    eprintln!(
+                        "incline-bridge: operator reset ignored ({before}: the kill is not acknowledged yet, it goes on)"
+                    );
                 } else {
                     eprintln!(
                         "incline-bridge: operator reset ignored ({before}: nothing to reset)"
