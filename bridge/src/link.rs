@@ -1471,7 +1471,8 @@ impl Bridge {
     /// The hands-off rule for `Idle` and `Failed` (true: handled; other stages, which
     /// hands-off enters only through `Active`, go the normal way): streaming again
     /// needs fresh commands asking for armed motors and a heartbeat, newer than the
-    /// link-loss timeout, saying armed in OFFBOARD. Nothing is ever requested.
+    /// link-loss timeout and received after the last reset, saying armed in OFFBOARD.
+    /// Nothing is ever requested.
     fn step_hands_off(&mut self, t_ns: u64, fresh: bool) -> bool {
         match self.seq {
             Sequence::Idle => {
