@@ -66,12 +66,35 @@ c, k = s["controller_step_ns"], s["clock_read_ns"]
 print(f"controller step p50 {c['p50']} ns = {c['p50'] / 2e6 * 100:.3f}% of the 2 ms period; "
       f"{c['p50'] / max(k['p50'], 1):.0f}x the clock read ({k['p50']} ns); aim < 2000 ns")
 PY
-echo "-- real-time stack (incline up --scenario landing): loop timing against the timer baseline"
-if "$bin" up --scenario landing --report "$out/up.json"; then
+echo "-- real-time stack (incline up --plant shm --scenario landing): loop timing against the timer baseline"
+if "$bin" up --plant shm --scenario landing --report "$out/up.json"; then
   echo "incline up: landing succeeded"
 else
-  echo "incline up: landing FAILED (exit $?); tests/up.rs asserts it, the benchmark only reports" 
+  echo "incline up: landing FAILED (exit $?); tests/up.rs asserts it, the benchmark only reports"
 fi
+echo "-- the same landing over the wire (incline up --plant wire, up's default: emulate + fly)"
+if "$bin" up --plant wire --scenario landing --report "$out/up-wire.json" >"$out/up-wire.log" 2>&1; then
+  echo "incline up --plant wire: landing succeeded"
+else
+  echo "incline up --plant wire: landing FAILED (exit $?); tests/up_wire.rs asserts it, the benchmark only reports"
+fi
+python3 - "$out/up.json" "$out/up-wire.json" <<'PY'
+import json, sys
+def lat(path):
+    try:
+        return json.load(open(path))["latency_us"]["imu_to_motor_frame"]
+    except (OSError, KeyError, ValueError):
+        return None
+shm, wire = lat(sys.argv[1]), lat(sys.argv[2])
+print("IMU sample -> motor frame leaving the bridge (us)   p50      p99    p99.9")
+for name, l in (("shm plant (latency floor)", shm), ("wire plant (emulate + fly)", wire)):
+    if l:
+        print(f"  {name:<30} {l['p50']:8.1f} {l['p99']:8.1f} {l['p999']:8.1f}")
+    else:
+        print(f"  {name:<30} (no figures)")
+if shm and wire:
+    print(f"  wire / shm: x{wire['p50'] / shm['p50']:.2f} p50, x{wire['p99'] / shm['p99']:.2f} p99")
+PY
 echo "-- timing benchmark (incline bench --duration 20): loops against the timer baseline of the same run"
 # The only asserted part: the bench exits non-zero on gross failure alone (a loop
 # below 95% of its rate or without samples, a process died), never on percentiles.

@@ -56,7 +56,7 @@ while True:
     events.append((round(t, 2), rng.choice(kinds)))
 dropouts = [[t, 0.2] for t, k in events if k == "mocap"]  # [start_s, duration_s]
 log = open(f"{out}/up.log", "w", buffering=1)  # line-buffered: a killed soak keeps its log
-cmd = [bin_, "up", "--instance", f"chaos{seed}", "--restart", "estimator,controller,bridge",
+cmd = [bin_, "up", "--plant", "shm", "--instance", f"chaos{seed}", "--restart", "estimator,controller,bridge",
        "--set", f"controller.hover_before_s={duration}",
        # The bridge listens and locks to the stand-in's source (`--instance` moves the port).
        "--set", "bridge.autopilot_url=\"udpin:127.0.0.1:14580\"",

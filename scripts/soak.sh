@@ -14,7 +14,7 @@ if [ -z "${BIN:-}" ]; then
 fi
 out=$(mktemp -d)
 log=$out/up.log
-"$BIN" up --set controller.hover_before_s=600 --duration "$duration" \
+"$BIN" up --plant shm --set controller.hover_before_s=600 --duration "$duration" \
   --report "$out/report.json" >"$log" 2>&1 &
 up=$!
 for _ in $(seq 1 300); do grep -q "incline up: run " "$log" && break; sleep 0.1; done

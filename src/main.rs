@@ -132,8 +132,9 @@ enum Command {
         #[arg(long, value_parser = incline::tools::montecarlo::ERROR_KINDS)]
         only: Option<String>,
     },
-    /// The real-time stack: sim, estimator and controller processes over shared memory
-    /// (`--plant wire`: `emulate` + `fly` over the wire protocols).
+    /// The real-time stack on one machine: `emulate` + `fly` over the wire protocols
+    /// (default), or `--plant shm`: the sim hands the estimator IMU and mocap over
+    /// shared memory (the latency floor).
     Up {
         #[command(flatten)]
         cfg: ConfigArgs,
@@ -144,8 +145,8 @@ enum Command {
         /// The plant: shm (incline-sim hands the estimator IMU and mocap over shared
         /// memory, the latency floor) or wire (an `incline emulate` child, the stack
         /// as `incline fly` runs it: HIGHRES_IMU from the autopilot stand-in, NatNet
-        /// poses, no shared memory with the plant).
-        #[arg(long, value_enum, default_value = "shm")]
+        /// poses, no shared memory with the plant; the default).
+        #[arg(long, value_enum, default_value = "wire")]
         plant: incline::launch::Plant,
         /// Motor commands to the plant over MAVLink (bridge + autopilot stand-in) or
         /// straight over shared memory [default: $INCLINE_UP_MOTOR_PATH or mavlink].

@@ -57,8 +57,9 @@ impl Run {
     fn start(args: &[&str]) -> Run {
         // `incline up` on free ports (`--instance`): other runs may hold the defaults.
         let instance = format!("live{}", std::process::id());
+        // `up` on the shared-memory plant (its truth channels); fly's test is the wire.
         let own: &[&str] = if args.first() == Some(&"up") {
-            &["--instance", &instance]
+            &["--instance", &instance, "--plant", "shm"]
         } else {
             &[]
         };

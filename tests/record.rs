@@ -325,7 +325,7 @@ fn up_recording_holds_every_topic_at_its_rate_and_every_published_sample() {
     let mcap_path = dir().join("up.mcap");
     let report_path = dir().join("up.json");
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
-        .args(["up", "--scenario", "landing"])
+        .args(["up", "--plant", "shm", "--scenario", "landing"])
         .args(["--instance", &format!("record{}", std::process::id())])
         .args(["--record", s(&mcap_path), "--report", s(&report_path)])
         .env("INCLINE_UP_BASELINE_S", "0.5")

@@ -100,7 +100,7 @@ fn an_ordinary_user_lands_after_root_and_root_after_the_user() {
     let report = std::env::temp_dir().join(format!("incline-ra-user-{}.json", std::process::id()));
     let _ = std::fs::remove_file(&report);
     let cmd = format!(
-        "cd /tmp && INCLINE_BIN_DIR={b} {b}/incline up --instance user --scenario landing --report {r}",
+        "cd /tmp && INCLINE_BIN_DIR={b} {b}/incline up --plant shm --instance user --scenario landing --report {r}",
         b = bins.display(),
         r = report.display()
     );
@@ -208,6 +208,8 @@ fn a_taken_port_is_named_by_its_key_and_exits_2() {
     let out = Command::new(env!("CARGO_BIN_EXE_incline"))
         .args([
             "up",
+            "--plant",
+            "shm",
             "--set",
             &format!("sim.autopilot_url=\"udpin:127.0.0.1:{port}\""),
             "--set",

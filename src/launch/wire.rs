@@ -16,8 +16,8 @@
 //!   tethered hover is invisible on the wire and is fly's part); both are kept in
 //!   `wire`, with the controller's phases.
 //!
-//! `--plant shm` (the default) is the latency floor: the sim hands the estimator its
-//! IMU and mocap samples over shared memory.
+//! `--plant wire` is `up`'s default; `--plant shm` is the latency floor: the sim hands
+//! the estimator its IMU and mocap samples over shared memory.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -40,9 +40,10 @@ use crate::nodes::MotorPath;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Plant {
     /// incline-sim, IMU and mocap over shared memory.
-    #[default]
     Shm,
-    /// An `incline emulate` child: HIGHRES_IMU from the PX4 stand-in, NatNet poses.
+    /// An `incline emulate` child: HIGHRES_IMU from the PX4 stand-in, NatNet poses
+    /// (`up`'s default).
+    #[default]
     Wire,
 }
 

@@ -68,10 +68,18 @@ impl Launcher {
         } else {
             &["--instance", &instance]
         };
+        // These tests measure the shared-memory plant's stack (its sim, truth and
+        // topics); the wire plant, `up`'s default, has tests/up_wire.rs.
+        let plant: &[&str] = if args.contains(&"--plant") {
+            &[]
+        } else {
+            &["--plant", "shm"]
+        };
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .arg("up")
             .args(args)
             .args(own)
+            .args(plant)
             .env_remove("INCLINE_UP_RESTART")
             .stdin(stdin)
             .stdout(Stdio::piped())
