@@ -281,6 +281,35 @@ fn emulate_and_fly_fly_the_full_maneuver_over_udp() {
     let tk = &o["takeoff"];
     let liftoff = common::number(tk, "liftoff_time_s");
     assert!(liftoff > common::number(&o["touchdown"], "time_s"), "{tk}");
+    // Re-armed before the spin-up (issue 13): fly's success above includes the
+    // autopilot reported armed in OFFBOARD when the spin-up began, and the spin-up ran
+    // its whole length. On the emulator's simulated clock the rotors of the takeoff
+    // turned on the ground for the whole ramp and more before the liftoff (armed at
+    // idle in the wait, then the ramp; the vehicle lifts only on the takeoff spline).
+    // Before, the bridge re-armed only on the ramp's commands: 0.64 s and, in another
+    // run under load, 0.09 s from the rotors back to the liftoff (after: 2.57 s).
+    let cfg = incline::config::Config::default();
+    let span = |phases: &Value, name: &str| {
+        let p = phases
+            .as_array()
+            .unwrap()
+            .iter()
+            .rfind(|p| p["name"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {phases}"))
+            .clone();
+        common::number(&p, "end_s") - common::number(&p, "start_s")
+    };
+    let ramp_s = span(&r["phases"], "spin_up");
+    assert!(
+        ramp_s >= cfg.controller.spin_up_s - 0.05,
+        "spin-up {ramp_s} s"
+    );
+    let turned_s = span(&o["phases"], "spin_up");
+    println!("full over UDP: spin-up {ramp_s:.2} s; rotors on the ground before the liftoff {turned_s:.2} s");
+    assert!(
+        turned_s > cfg.controller.spin_up_s,
+        "rotors turned {turned_s} s before the liftoff"
+    );
     assert!(common::number(tk, "final_position_error_m") < 0.02, "{tk}");
     assert!(common::number(tk, "final_speed_mps") < 0.05, "{tk}");
 }

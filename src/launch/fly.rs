@@ -99,6 +99,11 @@ pub struct MissionWatch {
     /// Since when the controller commands the motors cut (`MotorsOff`, zero
     /// thrust), mission time; `None` while it commands thrust.
     cut_since_s: Option<f64>,
+    /// The autopilot armed in OFFBOARD with its link up, as the bridge last reported.
+    engaged: bool,
+    /// Mission times of the spin-ups begun while the autopilot was not armed in
+    /// OFFBOARD (their ramp ran on stopped rotors).
+    unarmed_spin_ups: Vec<f64>,
 }
 
 impl MissionWatch {
@@ -115,7 +120,27 @@ impl MissionWatch {
             phases: Vec::new(),
             end_at: None,
             cut_since_s: None,
+            engaged: false,
+            unarmed_spin_ups: Vec::new(),
         }
+    }
+
+    /// The bridge's newest link status: the autopilot armed in OFFBOARD, link up.
+    /// Call before the controller statuses it precedes.
+    pub fn on_link(&mut self, engaged: bool) {
+        self.engaged = engaged;
+    }
+
+    /// Why the mission cannot count as flown although its phases may say so: a
+    /// spin-up began before the autopilot reported itself armed in OFFBOARD (the
+    /// controller holds the spin-up until then, docs/design.md §4; this is fly's own
+    /// check of it). `None`: every spin-up began armed.
+    pub fn arming_failure(&self) -> Option<String> {
+        self.unarmed_spin_ups.first().map(|t| {
+            format!(
+                "the spin-up at t = {t:.2} s began before the autopilot reported armed in OFFBOARD"
+            )
+        })
     }
 
     /// The controller's status at mission time `t_s`: its phase ([`MissionWatch::on_phase`])
@@ -170,6 +195,9 @@ impl MissionWatch {
             last.2 = t_s;
         }
         self.phases.push((phase, t_s, t_s));
+        if phase == Phase::SpinUp && !self.engaged {
+            self.unarmed_spin_ups.push(t_s);
+        }
         match phase {
             Phase::MotorsOff if self.scenario == Scenario::Landing => {
                 self.end_at = Some(t_s + self.observe_after_s)
@@ -431,6 +459,16 @@ pub fn run(cfg: &Config, opts: &FlyOptions) -> anyhow::Result<UpReport> {
     // No referee here: success is the mission's own (goal phase reached, no abort,
     // no unrecovered failure); the truth figures stay empty. A session's `quit`
     // after the goal flies the abort to stop safely: the goal counts as of then.
+    if let Some(what) = scenario.and(watch.arming_failure()) {
+        println!("{LABEL}: {what}");
+        report.failures.push(Failure {
+            process: BRIDGE.0.into(),
+            at_s: mission_time_s.max(0.0),
+            what,
+            detected_after_ms: 0.0,
+            recovered_after_ms: None,
+        });
+    }
     let unrecovered = report
         .failures
         .iter()
@@ -736,6 +774,10 @@ impl FlyRun<'_> {
             }
             let t = self.sup.mission_time_s();
             let watch = self.watch.as_mut().expect("set above");
+            if let Ok(Some(l)) = self.taps.link.latest() {
+                let l = l.msg;
+                watch.on_link(l.armed != 0 && l.offboard != 0 && l.link_lost == 0);
+            }
             if let Ok(Some(f)) = self.taps.status.take_new() {
                 if let Some(p) = Phase::from_index(f.msg.phase) {
                     let ts =
@@ -906,6 +948,7 @@ mod tests {
         assert!(a.done(1.0 + cfg.controller.abort_duration_s + 1.0));
         assert!(!a.reached_goal());
         let mut t = MissionWatch::new(&cfg, Scenario::Takeoff);
+        t.on_link(true);
         t.on_phase(0.0, Phase::SpinUp);
         t.on_phase(1.0, Phase::Takeoff);
         assert!(!t.reached_goal());
@@ -937,11 +980,51 @@ mod tests {
         assert!(!b.ground_safe(1.0, 0.05));
         assert!(b.ground_safe(wait + 1.0, 0.05));
         // A controller that ignored it spins up: not safe.
+        b.on_link(true);
         b.on_status(wait + 1.0, Phase::SpinUp, 0.5);
         assert!(!b.ground_safe(wait + 3.0, 0.05));
         // A landing's motors off is its own end, not this rule.
         let mut l = MissionWatch::new(&cfg, Scenario::Landing);
         l.on_status(0.0, Phase::MotorsOff, 0.0);
         assert!(!l.ground_safe(10.0, 0.0));
+    }
+
+    #[test]
+    fn a_mission_counts_only_if_the_autopilot_was_armed_before_each_spin_up() {
+        let cfg = Config::default();
+        let fly = |armed_at_spin_up: bool| {
+            let mut w = MissionWatch::new(&cfg, Scenario::Full);
+            w.on_link(true);
+            w.on_status(0.0, Phase::Hover, 9.0);
+            w.on_status(5.0, Phase::Land, 9.0);
+            w.on_status(9.0, Phase::Settle, 5.0);
+            w.on_status(10.0, Phase::MotorsOff, 0.0);
+            // The landing's cut: the autopilot disarms; the wait re-arms at idle.
+            w.on_link(false);
+            w.on_status(11.5, Phase::MotorsOff, 0.0);
+            w.on_status(12.0, Phase::MotorsOff, 0.3);
+            w.on_link(armed_at_spin_up);
+            w.on_status(13.5, Phase::SpinUp, 0.3);
+            w.on_link(true);
+            w.on_status(15.0, Phase::Takeoff, 9.0);
+            w.on_status(18.0, Phase::TetheredHover, 9.0);
+            w
+        };
+        let ok = fly(true);
+        assert!(ok.reached_goal() && ok.arming_failure().is_none());
+        // Armed only after the spin-up had begun: the phases reach the goal, the
+        // check does not let it count.
+        let late = fly(false);
+        assert!(late.reached_goal());
+        let why = late.arming_failure().expect("a spin-up began unarmed");
+        assert!(
+            why.contains("t = 13.50 s") && why.contains("armed in OFFBOARD"),
+            "{why}"
+        );
+        // Never armed at all: the takeoff's spin-up fails the check too.
+        let mut t = MissionWatch::new(&cfg, Scenario::Takeoff);
+        t.on_status(0.0, Phase::MotorsOff, 0.3);
+        t.on_status(0.5, Phase::SpinUp, 0.3);
+        assert!(t.arming_failure().is_some());
     }
 }

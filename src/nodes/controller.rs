@@ -25,6 +25,9 @@
 //!   with the timer, estimates superseded between two ticks;
 //! - MAVLink path: from `ready` to the mission's first tick it publishes the
 //!   scenario's initial command ([`ControllerNode::hold_tick`]) so the bridge can arm;
+//!   in the mission the bridge's `link_status` (armed in OFFBOARD, link up) is handed
+//!   to the law before each step, so a spin-up begins only on an armed autopilot
+//!   (`Controller::set_autopilot_armed`, docs/design.md §4);
 //! - nothing in the loop allocates, logs or blocks.
 
 use std::time::Duration;
@@ -32,7 +35,8 @@ use std::time::Duration;
 use incline_controller::{Controller, Phase, Scenario};
 use incline_runtime::ipc::{Context, Publisher, Subscriber};
 use incline_runtime::msg::{
-    ControllerStatus, Header, MotorCommand, OperatorCommand, OperatorKind, StateEstimate,
+    ControllerStatus, Header, LinkStatus, MotorCommand, OperatorCommand, OperatorKind,
+    StateEstimate,
 };
 use incline_runtime::rt::{monotonic_ns, PeriodicLoop, Tick};
 use incline_runtime::stats::{HopLatency, LoopStats};
@@ -305,6 +309,12 @@ impl ControllerLogic {
         &self.ctl
     }
 
+    /// The autopilot armed in OFFBOARD as the bridge reports it (`None`: not known,
+    /// e.g. the shared-memory plant; see `Controller::set_autopilot_armed`).
+    pub fn set_autopilot_armed(&mut self, armed: Option<bool>) {
+        self.ctl.set_autopilot_armed(armed);
+    }
+
     /// The operator's abort (see `Controller::request_abort`).
     pub fn request_abort(&mut self) {
         self.ctl.request_abort();
@@ -347,6 +357,8 @@ pub struct ControllerNode {
     /// [`LOOP_STALL`] after it (the process was not running: e.g. a SIGSTOP).
     last_pass_ns: u64,
     loop_stalls: u64,
+    /// MAVLink path: the bridge's link status (see [`Self::watch_autopilot`]).
+    link_sub: Option<Subscriber<LinkStatus>>,
 }
 
 /// A loop pass this long after the previous one means the process was stalled (a
@@ -390,7 +402,16 @@ impl ControllerNode {
             last_pass_ns: 0,
             loop_stalls: 0,
             trigger: ControllerTrigger::Timer,
+            link_sub: None,
         })
+    }
+
+    /// MAVLink path: before each step the law learns whether the autopilot is armed
+    /// in OFFBOARD with its link up (the bridge's newest `link_status`; none yet:
+    /// not armed).
+    pub fn watch_autopilot(&mut self, ctx: &Context) -> Result<(), NodeError> {
+        self.link_sub = Some(ctx.subscriber_for(topics::LINK_STATUS, Duration::MAX)?);
+        Ok(())
     }
 
     /// An estimate older than this (by its publish time) is stale (default
@@ -423,6 +444,11 @@ impl ControllerNode {
     /// The operator's `abort` (`topics::OPERATOR`, published after this node was
     /// made): the mission's abort at the next step. Never blocks or allocates.
     fn poll_operator(&mut self) {
+        if let Some(sub) = self.link_sub.as_mut() {
+            let armed = matches!(sub.latest(), Ok(Some(f))
+                if f.msg.armed != 0 && f.msg.offboard != 0 && f.msg.link_lost == 0);
+            self.logic.set_autopilot_armed(Some(armed));
+        }
         let mut abort = false;
         let created = self.created_ns;
         let _ = self.op_sub.drain_each(|c| {
@@ -649,6 +675,9 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
     let mut node = ControllerNode::with_resume(&rt.ctx, &cfg, args.scenario, 0, args.resume)?;
     node.logic
         .set_silent_on_stale(args.motor_path == MotorPath::Mavlink);
+    if args.motor_path == MotorPath::Mavlink {
+        node.watch_autopilot(&rt.ctx)?;
+    }
     life.counters.publish(monotonic_ns(), &node.counter_list());
     announce("ready");
     let period = Duration::from_secs_f64(cfg.sim.control_period_s);

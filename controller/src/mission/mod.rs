@@ -125,6 +125,9 @@ fn landing_target(
 
 /// Time constant of the low-passed hover thrust, s.
 const THRUST_LP_S: f64 = 0.2;
+/// A spin-up due while the autopilot reports itself not armed in OFFBOARD waits for
+/// it this long, then ends in the ground abort (docs/design.md §4), s.
+pub const ARM_WAIT_S: f64 = 10.0;
 
 type LinkMemo = (
     Vector3<f64>,
@@ -208,6 +211,14 @@ pub struct Controller {
     /// Age of the newest mocap correction behind the next step's state, s
     /// ([`Controller::set_mocap_age`]; `None`: not known, no mocap-loss rule).
     mocap_age_s: Option<f64>,
+    /// The autopilot reports itself armed in OFFBOARD ([`Controller::set_autopilot_armed`];
+    /// `None`: not known, e.g. the sim's shared-memory plant: no arm gate).
+    autopilot_armed: Option<bool>,
+    /// The full maneuver's wait: the autopilot was seen disarmed after the landing's
+    /// cut, so the rest of the wait is armed at idle.
+    cut_confirmed: bool,
+    /// Since when a due spin-up waits for the autopilot to report armed, mission time.
+    arm_wait_since_s: Option<f64>,
     last_plan: Option<FeasibilityReport>,
     last_infeasible: Option<Infeasible>,
 }
@@ -306,6 +317,9 @@ impl Controller {
             abort_requested: false,
             spin_down: None,
             mocap_age_s: None,
+            autopilot_armed: None,
+            cut_confirmed: false,
+            arm_wait_since_s: None,
             last_plan: None,
             last_infeasible: None,
         })
@@ -486,6 +500,19 @@ impl Controller {
     /// (reason "mocap lost"), in the same phases as [`Controller::request_abort`].
     pub fn set_mocap_age(&mut self, age_s: Option<f64>) {
         self.mocap_age_s = age_s;
+    }
+
+    /// Whether the autopilot reports itself armed in OFFBOARD before the next
+    /// [`Controller::step`] (`None`: not known, no gate). Known, a spin-up begins only
+    /// once it is armed (the whole ramp runs on turning rotors); not armed
+    /// [`ARM_WAIT_S`] after the spin-up was due, the ground abort (reason "autopilot not
+    /// armed"). In the full maneuver's wait the motors stay cut until the autopilot
+    /// reports the landing's cut (disarmed), then the wait is armed at idle so the
+    /// bridge re-arms before the spin-up: the mission's own planned step after its own
+    /// cut (the bridge never re-arms after the autopilot or a pilot disarmed,
+    /// docs/design.md §5).
+    pub fn set_autopilot_armed(&mut self, armed: Option<bool>) {
+        self.autopilot_armed = armed;
     }
 
     /// For a controller restarted during a landing (its process died and came back):
@@ -895,7 +922,15 @@ impl Controller {
                         || (self.scenario == Scenario::Full
                             && in_phase >= p.full_motors_off_s)) =>
             {
-                self.enter(Phase::SpinUp, t);
+                if self.autopilot_armed == Some(false) {
+                    // Not armed yet: the spin-up waits (the ramp would run on stopped rotors).
+                    let since = *self.arm_wait_since_s.get_or_insert(t);
+                    if t - since >= ARM_WAIT_S {
+                        self.ground_abort(s, "autopilot not armed");
+                    }
+                } else {
+                    self.enter(Phase::SpinUp, t);
+                }
             }
             Phase::SpinUp if in_phase >= p.spin_up_s => {
                 self.spline = Spline::hold(self.y_land);
@@ -1034,6 +1069,12 @@ impl Controller {
                 self.q_integral[k] = self.q_integral[k].clamp(-lim / g.ki[k], lim / g.ki[k]);
             }
         }
+        if self.phase == Phase::MotorsOff
+            && self.scenario == Scenario::Full
+            && self.autopilot_armed == Some(false)
+        {
+            self.cut_confirmed = true;
+        }
         let out = match self.phase {
             Phase::MotorsOff => match self.spin_down {
                 Some((t0, thrust0, ramp_s)) if s.t_s - t0 < ramp_s => {
@@ -1043,8 +1084,12 @@ impl Controller {
                     self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
                 }
                 // A takeoff's wait before its spin-up: armed at idle on the ground (as
-                // PX4 arms), so the autopilot is armed in OFFBOARD before the ramp.
-                None if self.scenario == Scenario::Takeoff && self.abort_reason.is_none() => {
+                // PX4 arms), so the autopilot is armed in OFFBOARD before the ramp; the
+                // full maneuver's, once the autopilot reported the landing's cut.
+                None if self.abort_reason.is_none()
+                    && (self.scenario == Scenario::Takeoff
+                        || (self.scenario == Scenario::Full && self.cut_confirmed)) =>
+                {
                     let att = self.land_attitude;
                     let idle = self.idle_thrust_n;
                     self.actuate(s, idle, &att, &Vector3::zeros(), 0.0, reference)
@@ -1230,6 +1275,97 @@ mod tests {
             .rotor_speed_radps
             .iter()
             .all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    #[test]
+    fn a_spin_up_begins_only_once_the_autopilot_is_armed_and_the_full_wait_rearms_after_the_cut() {
+        let make = |scenario| {
+            Controller::new(
+                &VehicleParams::default(),
+                &SlopeParams::default(),
+                &TetherParams::default(),
+                &LandingParams::default(),
+                &ControllerParams::default(),
+                scenario,
+            )
+            .unwrap()
+        };
+        let dt = 0.002;
+        // A takeoff: the wait is armed at idle; the spin-up is due but the autopilot
+        // is not armed yet, so it waits; armed, the whole ramp follows.
+        let mut ctl = make(Scenario::Takeoff);
+        let p = ctl.params.clone();
+        let phi = ctl.landing_output()[0];
+        let at = |ctl: &Controller, t: f64| state_at(ctl, phi, t);
+        ctl.set_autopilot_armed(Some(false));
+        let mut t = 0.0;
+        while t < p.motors_off_before_takeoff_s + 2.0 {
+            let o = ctl.step(&at(&ctl, t));
+            assert_eq!(ctl.phase(), Phase::MotorsOff, "at {t}");
+            assert!(
+                o.armed && (o.thrust_n - ctl.idle_thrust_n).abs() < 1e-9,
+                "{o:?}"
+            );
+            t += dt;
+        }
+        ctl.set_autopilot_armed(Some(true));
+        ctl.step(&at(&ctl, t));
+        assert_eq!(ctl.phase(), Phase::SpinUp);
+        let began = t;
+        while ctl.phase() == Phase::SpinUp {
+            t += dt;
+            ctl.step(&at(&ctl, t));
+        }
+        assert!(
+            t - began >= p.spin_up_s - 1e-9,
+            "the ramp ran {} s",
+            t - began
+        );
+        assert_eq!(ctl.phase(), Phase::Takeoff);
+        // Never armed: the ground abort ARM_WAIT_S after the spin-up was due; cut for good.
+        let mut ctl = make(Scenario::Takeoff);
+        ctl.set_autopilot_armed(Some(false));
+        let mut t = 0.0;
+        while t < p.motors_off_before_takeoff_s + ARM_WAIT_S + 2.0 {
+            let o = ctl.step(&at(&ctl, t));
+            assert_ne!(ctl.phase(), Phase::SpinUp, "at {t}");
+            if t > p.motors_off_before_takeoff_s + ARM_WAIT_S + 3.0 * dt {
+                assert!(!o.armed && o.thrust_n == 0.0, "at {t}: {o:?}");
+            }
+            t += dt;
+        }
+        assert_eq!(ctl.abort_reason(), Some("autopilot not armed"));
+        ctl.set_autopilot_armed(Some(true));
+        for _ in 0..500 {
+            t += dt;
+            assert!(!ctl.step(&at(&ctl, t)).armed);
+        }
+        // The full maneuver after its landing's cut: cut while the autopilot still
+        // reports armed, armed at idle once it reported the cut, and the spin-up
+        // waits for it to be armed again.
+        let mut ctl = make(Scenario::Full);
+        ctl.step(&at(&ctl, 0.0));
+        ctl.enter(Phase::MotorsOff, 0.0);
+        ctl.set_autopilot_armed(Some(true));
+        let mut t = dt;
+        while t < 1.0 {
+            assert!(!ctl.step(&at(&ctl, t)).armed, "at {t}");
+            t += dt;
+        }
+        ctl.set_autopilot_armed(Some(false));
+        while t < p.full_motors_off_s + 1.0 {
+            let o = ctl.step(&at(&ctl, t));
+            assert_eq!(ctl.phase(), Phase::MotorsOff, "at {t}");
+            assert!(
+                o.armed && (o.thrust_n - ctl.idle_thrust_n).abs() < 1e-9,
+                "{o:?}"
+            );
+            t += dt;
+        }
+        ctl.set_autopilot_armed(Some(true));
+        ctl.step(&at(&ctl, t));
+        assert_eq!(ctl.phase(), Phase::SpinUp);
+        assert_eq!(ctl.abort_reason(), None);
     }
 
     #[test]
