@@ -10,7 +10,10 @@
 //! OFFBOARD/arm sequence (PX4 1.13 accepts actuator setpoints only in OFFBOARD):
 //! - `Idle` → (fresh commands asking for armed motors) `Streaming` setpoints for
 //!   `offboard_stream_s` → `RequestingOffboard` (DO_SET_MODE, retried) → `Arming`
-//!   (COMPONENT_ARM_DISARM, retried) → `Active`;
+//!   (COMPONENT_ARM_DISARM, retried) → `Active`; a stale gap in `Streaming` shorter
+//!   than 80 % of `autopilot_com_of_loss_t_s` keeps the stream's start (only fresh
+//!   commands advance it), a longer one or commands not asking for armed motors give
+//!   `Idle`;
 //! - `armed = 0` while armed: `Disarming` → `Idle`. Throttle-0 setpoints keep
 //!   flowing (PX4 stays in OFFBOARD; its land detector sees motor 4 at zero) and the
 //!   non-forced disarm is retried every `command_retry_s`, since PX4 1.13 refuses it
@@ -1121,6 +1124,13 @@ impl Bridge {
             && t_ns.saturating_sub(self.cmd_rx_ns) <= s_to_ns(self.p.command_timeout_s)
     }
 
+    /// Commands stale this long (80 % of the autopilot's COM_OF_LOSS_T) end an
+    /// engagement, and the stream before OFFBOARD: PX4 may already count its offboard
+    /// signal lost.
+    fn offboard_loss_limit_ns(&self) -> u64 {
+        s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s)
+    }
+
     fn wants_armed(&self) -> bool {
         self.latest_cmd.is_some_and(|c| c.armed != 0)
     }
@@ -1190,7 +1200,7 @@ impl Bridge {
         // With `send_idle` setpoints keep flowing and PX4 stays in OFFBOARD.
         let stopping = self.p.command_failsafe == CommandFailsafe::StopSending;
         if let (true, true, Some(since)) = (stopping, self.engaged, self.stale_since_ns) {
-            let limit = s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s);
+            let limit = self.offboard_loss_limit_ns();
             let stale_for = t_ns.saturating_sub(self.cmd_rx_ns);
             if since <= t_ns && stale_for >= limit && !matches!(self.seq, Sequence::Failed(_)) {
                 self.engaged = false;
@@ -1338,9 +1348,15 @@ impl Bridge {
                 }
             }
             Sequence::Streaming { since_ns } => {
-                if !fresh || !wants_armed {
+                // A gap in the commands (a loaded machine: a few ms) does not restart
+                // the stream: the autopilot misses setpoints only past COM_OF_LOSS_T.
+                // Nothing advances while they are stale; a gap as long as the one that
+                // ends an engagement ([`Self::offboard_loss_limit_ns`]) is the end.
+                let gap_ns = t_ns.saturating_sub(self.cmd_rx_ns);
+                if !wants_armed || (!fresh && gap_ns >= self.offboard_loss_limit_ns()) {
                     self.seq = Sequence::Idle;
-                } else if t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
+                } else if fresh
+                    && t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
                     && self.ap.last_heartbeat_ns.is_some()
                     && !self.link_lost
                 {

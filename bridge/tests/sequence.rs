@@ -144,6 +144,66 @@ fn short_controller_stall_is_bridged_without_failsafe() {
 }
 
 #[test]
+fn a_command_gap_while_streaming_keeps_the_stream_and_only_a_long_one_restarts_it() {
+    let set_modes = |h: &Harness| -> Vec<u64> {
+        h.msgs_to_standin
+            .iter()
+            .filter(|(_, m)| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MODE))
+            .map(|(t, _)| *t)
+            .collect()
+    };
+    // A 10 ms gap every 100 ms (stale after 6 ms each time), as a loaded machine
+    // delays the controller: the stream begun with the first command goes on.
+    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+    while h.t < 1000 * MS {
+        let t0 = h.t;
+        h.run(t0 + 90 * MS, HOVER, true, true);
+        assert_eq!(h.bridge.sequence(), Sequence::Streaming { since_ns: 0 });
+        h.run(t0 + 100 * MS, HOVER, true, false);
+        assert!(h.bridge.commands_stale());
+        assert_eq!(h.bridge.sequence(), Sequence::Streaming { since_ns: 0 });
+    }
+    assert_eq!(h.t, 1000 * MS);
+    assert_eq!(h.bridge.stats().stale_events, 10);
+    // Due at 1000 ms but stale from 994.5 ms (the last command at 988 ms): nothing was
+    // requested; the first fresh command (at 1000 ms) asks for OFFBOARD.
+    assert!(set_modes(&h).is_empty(), "{:?}", set_modes(&h));
+    h.run(1300 * MS, HOVER, true, true);
+    let first = set_modes(&h)[0];
+    // (Sent on the tick after the one that left the stream, received a latency later.)
+    assert!(
+        first <= 1000 * MS + STEP_NS + LATENCY_NS,
+        "DO_SET_MODE at {first}"
+    );
+    assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+    assert!(h.standin.state().armed);
+
+    // A gap as long as 80 % of COM_OF_LOSS_T (1 s) ends the stream: idle, then a new
+    // stream of its own full length.
+    let mut h = Harness::new(BridgeParams::default(), StandInParams::default());
+    h.run(500 * MS, HOVER, true, true);
+    let last_cmd_t = 498 * MS;
+    h.run(last_cmd_t + 798 * MS, HOVER, true, false);
+    assert_eq!(h.bridge.sequence(), Sequence::Streaming { since_ns: 0 });
+    h.run(1400 * MS, HOVER, true, false);
+    assert_eq!(h.bridge.sequence(), Sequence::Idle);
+    h.run(1402 * MS, HOVER, true, true);
+    assert_eq!(
+        h.bridge.sequence(),
+        Sequence::Streaming {
+            since_ns: 1400 * MS
+        }
+    );
+    h.run(2600 * MS, HOVER, true, true);
+    let first = set_modes(&h)[0];
+    assert!(
+        (2400 * MS..=2400 * MS + STEP_NS + LATENCY_NS).contains(&first),
+        "DO_SET_MODE at {first}"
+    );
+    assert!(matches!(h.bridge.sequence(), Sequence::Active { .. }));
+}
+
+#[test]
 fn disarm_action_stops_the_rotors() {
     let sp = StandInParams {
         offboard_loss_action: OffboardLossAction::Disarm,
