@@ -103,6 +103,8 @@ fn a_wire_landing_touches_down_within_issue_2_bounds_beside_the_shm_floor() {
 
     let shm_report = report_path("up-shm-landing");
     let mut up = Launcher::start(&[
+        "--plant",
+        "shm",
         "--scenario",
         "landing",
         "--report",
@@ -171,19 +173,27 @@ fn ctrl_c_flies_the_abort_then_ends_the_emulator_and_the_stack() {
 
 #[test]
 fn options_without_meaning_on_the_wire_exit_2_naming_the_option() {
-    for (args, needle) in [
-        (&["--motor-path", "shm"][..], "--motor-path shm"),
-        (&["--autopilot", "px4-dds"][..], "--autopilot px4-dds"),
-    ] {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_incline"))
-            .args(["up", "--plant", "wire"])
-            .args(args)
-            .output()
-            .unwrap();
-        assert_eq!(out.status.code(), Some(2), "{args:?}");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(needle), "{args:?}: {err}");
-        assert!(out.stdout.is_empty(), "nothing started: {args:?}");
+    // With `--plant wire` and without `--plant` (wire is up's default): refused the
+    // same way, pointing at `--plant shm`.
+    for plant in [&["--plant", "wire"][..], &[][..]] {
+        for (args, needle) in [
+            (&["--motor-path", "shm"][..], "--motor-path shm"),
+            (&["--autopilot", "px4-dds"][..], "--autopilot px4-dds"),
+        ] {
+            let out = std::process::Command::new(env!("CARGO_BIN_EXE_incline"))
+                .arg("up")
+                .args(plant)
+                .args(args)
+                .output()
+                .unwrap();
+            assert_eq!(out.status.code(), Some(2), "{plant:?} {args:?}");
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(
+                err.contains(needle) && err.contains("--plant shm"),
+                "{plant:?} {args:?}: {err}"
+            );
+            assert!(out.stdout.is_empty(), "nothing started: {plant:?} {args:?}");
+        }
     }
 }
 
