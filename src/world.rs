@@ -147,12 +147,28 @@ fn initial_state(
             PlantState::at_rest(pos, q, speeds)
         }
         Scenario::Takeoff => {
-            let q = UnitQuaternion::from_matrix(&ctl.landed_attitude());
-            PlantState::at_rest(
-                truth.touchdown_pos_world_m + 1e-5 * truth.frames.z_s(),
-                q,
-                [0.0; 4],
-            )
+            // As a landing leaves it: at rest on the true slope (z_R = −z_S, the
+            // planned yaw), the cable taut at the (possibly offset) attachment point,
+            // moved along the slope from the true touchdown position to get there.
+            let z_s = truth.frames.z_s();
+            let r = incline_controller::tethered::attitude_from_z_and_yaw(
+                &-z_s,
+                ctl.landing_output()[3],
+            );
+            let attach = r * Vector3::from(cfg.model_error.cable_offset_body_m);
+            let p = truth.touchdown_pos_world_m;
+            let d = p + attach - truth.anchor_world_m;
+            let along = d - d.dot(&z_s) * z_s;
+            let mut pos = p;
+            if along.norm() > 1e-9 {
+                let t = along.normalize();
+                let b = d.dot(&t);
+                let disc = b * b - d.norm_squared() + cfg.tether.length_m.powi(2);
+                if disc >= 0.0 {
+                    pos += (-b + disc.sqrt()) * t;
+                }
+            }
+            PlantState::at_rest(pos + 1e-5 * z_s, UnitQuaternion::from_matrix(&r), [0.0; 4])
         }
         Scenario::Full => {
             // Free flight, level, 1 m downhill of the anchor and 1.3 m above it.
@@ -187,6 +203,7 @@ pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
         Scenario::Takeoff => {
             cfg.controller.motors_off_before_takeoff_s
                 + cfg.controller.spin_up_s
+                + incline_controller::mission::SPIN_UP_EXTENSION_S
                 + cfg.landing.takeoff_duration_s
                 + cfg.sim.hover_after_takeoff_s
                 + cfg.controller.abort_duration_s
@@ -198,6 +215,7 @@ pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
                 + landing_budget
                 + cfg.controller.full_motors_off_s
                 + cfg.controller.spin_up_s
+                + incline_controller::mission::SPIN_UP_EXTENSION_S
                 + cfg.landing.takeoff_duration_s
                 + cfg.sim.hover_after_takeoff_s
         }

@@ -149,16 +149,24 @@ fn a_takeoff_that_drags_or_tips_on_the_slope_is_judged_unsafe() {
     };
     let good = takeoff(&[]);
     assert_eq!(verdict(&good, &b), Verdict::Ok, "{:?}", good.takeoff);
-    // Believed 50 % heavier: the spin-up's thrust drags the vehicle up the slope
-    // before its feet leave. The run still ends hovering (its `success`), but the
-    // takeoff is not safe.
-    let dragged = takeoff(&["model_error.mass_scale=1.5"]);
+    // The paper's spin-up (no liftoff detection), believed 50 % heavier: the
+    // spin-up's thrust drags the vehicle up the slope before its feet leave. The
+    // run still ends hovering (its `success`), but the takeoff is not safe.
+    let dragged = takeoff(&[
+        "model_error.mass_scale=1.5",
+        "controller.liftoff_detect=false",
+    ]);
     let k = dragged.takeoff.as_ref().unwrap();
     assert!(k.hovering && k.slide_before_liftoff_m > 0.05, "{k:?}");
     assert_eq!(verdict(&dragged, &b.safe_only()), Verdict::Slid, "{k:?}");
-    // A slope believed 8° off: the spin-up holds the wrong attitude and tips the
-    // vehicle over its feet (measured: 30°, sliding 29 cm) before it can lift off.
-    let tipped = takeoff(&["model_error.tilt_offset_deg=8"]);
+    // A slope believed 15° less steep than it is: the paper's spin-up
+    // holds the believed touchdown attitude and tips the vehicle over its feet
+    // (measured: 12°, sliding 52 mm) before it can lift off. (Since the takeoff
+    // starts at rest on the true slope; it started at the believed attitude before.)
+    let tipped = takeoff(&[
+        "model_error.tilt_offset_deg=-15",
+        "controller.liftoff_detect=false",
+    ]);
     let k = tipped.takeoff.as_ref().unwrap();
     assert!(k.tilt_before_liftoff_deg > 5.0, "{k:?}");
     let v = verdict(&tipped, &b.safe_only());
@@ -207,5 +215,44 @@ fn full_maneuver_hooks_and_lands_with_a_wrong_mass_and_anchor_belief() {
         );
         let t = r.touchdown.as_ref().unwrap();
         assert!(t.position_error_m < 0.02 + anchor_z.abs(), "{t:?}");
+    }
+}
+
+#[test]
+fn a_takeoff_lifts_off_without_sliding_whatever_the_mass_slope_and_cable_belief() {
+    // Each error alone, at the montecarlo's level-1 extremes and beyond: the paper's
+    // spin-up (time-based, at the believed touchdown attitude and thrust) slides
+    // more than 2 mm on each of them; the spin-up that holds the resting attitude
+    // and lifts off when it sees the liftoff slides less than 2 mm on all.
+    let b = SuccessBounds::nominal_times(2.0).safe_only();
+    let takeoff = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        run(
+            &Config::load(None, &sets).expect("config"),
+            Scenario::Takeoff,
+            |_| {},
+        )
+        .unwrap()
+    };
+    for error in [
+        "model_error.mass_scale=0.8",
+        "model_error.mass_scale=1.2",
+        "model_error.tilt_offset_deg=-5",
+        "model_error.cable_offset_body_m=[0.0, 0.0, 0.01]",
+    ] {
+        let paper = takeoff(&[error, "controller.liftoff_detect=false"]);
+        let k = paper.takeoff.as_ref().unwrap();
+        assert!(
+            k.slide_before_liftoff_m > 2e-3,
+            "{error}: paper's spin-up {k:?}"
+        );
+        let r = takeoff(&[error]);
+        let k = r.takeoff.as_ref().unwrap();
+        assert!(
+            k.slide_before_liftoff_m < 2e-3 && k.tilt_before_liftoff_deg < 2.0,
+            "{error}: {k:?}"
+        );
+        assert_eq!(verdict(&r, &b), Verdict::Ok, "{error}: {k:?}");
+        assert_eq!(r.controller_rejected_nonfinite, 0, "{error}");
     }
 }

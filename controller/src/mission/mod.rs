@@ -30,7 +30,9 @@ use crate::reference::{
     check_feasibility, FeasibilityLimits, FeasibilityReport, FlatOutput, Infeasible, RateCache,
     Spline,
 };
-use crate::tethered::{attitude_from_z_and_yaw, outer_loop, FlatReference, TetherModel};
+use crate::tethered::{
+    attitude_from_z_and_yaw, nominal_setpoint, outer_loop, FlatReference, TetherModel,
+};
 use incline_runtime::model::{theta_a, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
 use nalgebra::{Matrix3, Vector2, Vector3, Vector4};
 
@@ -126,6 +128,44 @@ fn landing_target(
 /// Time constant of the low-passed hover thrust, s.
 const THRUST_LP_S: f64 = 0.2;
 
+/// Time constant of the low-passed resting pose on the ground before a takeoff, s.
+const REST_LP_S: f64 = 0.1;
+/// The spin-up ramps the thrust from idle to this fraction of the liftoff thrust
+/// the model predicts at the measured resting pose in `spin_up_s` (below the
+/// liftoff of a vehicle believed up to 60 % too heavy) ...
+const SPIN_UP_FRACTION: f64 = 0.6;
+/// ... then on at this fraction of it per second (fast: the less time the vehicle
+/// stands on a vanishing normal force, the less any tangential imbalance slides it)
+/// until it is seen to lift off the surface along its measured normal ...
+const LIFTOFF_RAMP_PER_S: f64 = 2.5;
+/// ... by this much, m (the estimate's noise at rest is about ±0.4 mm) ...
+pub const LIFTOFF_DETECT_M: f64 = 1.0e-3;
+/// ... or the thrust reaches this fraction of the predicted one: the takeoff
+/// spline starts as before.
+const LIFTOFF_MAX_FRACTION: f64 = 1.8;
+/// The longest a spin-up may take beyond `spin_up_s`, s.
+pub const SPIN_UP_EXTENSION_S: f64 = (LIFTOFF_MAX_FRACTION - SPIN_UP_FRACTION) / LIFTOFF_RAMP_PER_S;
+
+/// What the controller measured at rest on the slope before a spin-up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RestPose {
+    /// Low-passed position, m, and body z axis (−z_S of the real slope).
+    pos_world_m: Vector3<f64>,
+    z_body: Vector3<f64>,
+}
+
+/// The spin-up planned from the resting pose (see [`Controller::plan_spin_up`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SpinUpPlan {
+    pos_world_m: Vector3<f64>,
+    /// The resting attitude, held until liftoff (thrust along the real normal).
+    attitude: Matrix3<f64>,
+    /// Outward normal of the surface the vehicle rests on (−z_R at rest).
+    normal: Vector3<f64>,
+    /// The thrust at which the model (believed mass) lifts off at this pose, N.
+    liftoff_model_n: f64,
+}
+
 type LinkMemo = (
     Vector3<f64>,
     Vector3<f64>,
@@ -210,6 +250,11 @@ pub struct Controller {
     mocap_age_s: Option<f64>,
     last_plan: Option<FeasibilityReport>,
     last_infeasible: Option<Infeasible>,
+    /// On the ground before a takeoff: the low-passed resting pose.
+    rest: Option<RestPose>,
+    spin_up_plan: Option<SpinUpPlan>,
+    /// The takeoff's mass estimate from the liftoff thrust, kg (believed, estimated).
+    liftoff_mass: Option<(f64, f64)>,
 }
 
 impl Controller {
@@ -308,6 +353,9 @@ impl Controller {
             mocap_age_s: None,
             last_plan: None,
             last_infeasible: None,
+            rest: None,
+            spin_up_plan: None,
+            liftoff_mass: None,
         })
     }
 
@@ -895,9 +943,43 @@ impl Controller {
                         || (self.scenario == Scenario::Full
                             && in_phase >= p.full_motors_off_s)) =>
             {
+                if self.params.liftoff_detect {
+                    self.plan_spin_up(s);
+                }
                 self.enter(Phase::SpinUp, t);
             }
-            Phase::SpinUp if in_phase >= p.spin_up_s => {
+            Phase::SpinUp => {
+                let plan = self.spin_up_plan;
+                let lifted = plan.is_some_and(|u| {
+                    (s.pos_world_m - u.pos_world_m).dot(&u.normal) > LIFTOFF_DETECT_M
+                });
+                let limit_s = if plan.is_some() {
+                    p.spin_up_s + SPIN_UP_EXTENSION_S
+                } else {
+                    p.spin_up_s
+                };
+                if !lifted && in_phase < limit_s {
+                    return;
+                }
+                if let (true, Some(u), Some(out)) = (lifted, plan, self.last_output) {
+                    // Lifted off: under a thrust ramp ρ the lift since the liftoff τ
+                    // ago is ρτ³/6m at ρτ²/2m, so τ = 3·lift/speed; the thrust then
+                    // is the liftoff thrust, and the mass it carries at this pose
+                    // follows from the model's force balance (∝ mass).
+                    let d = s.pos_world_m - u.pos_world_m;
+                    let v_n = s.vel_world_mps.dot(&u.normal);
+                    let tau = if v_n > 1e-4 {
+                        (3.0 * d.dot(&u.normal) / v_n).clamp(0.0, 0.3)
+                    } else {
+                        0.0
+                    };
+                    let liftoff_n = (out.thrust_n - self.spin_up_rate_nps(in_phase) * tau).max(0.0);
+                    let believed = self.model.mass_kg;
+                    let estimate = (believed * liftoff_n / u.liftoff_model_n)
+                        .clamp(0.5 * believed, 2.0 * believed);
+                    self.model.mass_kg = estimate;
+                    self.liftoff_mass = Some((believed, estimate));
+                }
                 self.spline = Spline::hold(self.y_land);
                 self.spline_start_s = t;
                 let (y, d) = (self.y_hover, self.spline_duration(Phase::Takeoff));
@@ -910,6 +992,82 @@ impl Controller {
                 self.enter(Phase::TetheredHover, t)
             }
             _ => {}
+        }
+    }
+
+    /// Before a spin-up, from the pose measured at rest on the slope: the attitude
+    /// to hold (the real surface's normal, not the believed slope's) and the thrust
+    /// at which the model predicts the liftoff at this pose. (Moving the believed
+    /// anchor along the link so that the resting position is a tether length from
+    /// it was measured too: it does not change the slide before liftoff, and it
+    /// moves the hover after it further from the planned one — takeoff success at
+    /// level 1 77.6 % instead of 88.2 %; not done.)
+    fn plan_spin_up(&mut self, s: &VehicleState) {
+        let rest = self.rest.unwrap_or(RestPose {
+            pos_world_m: s.pos_world_m,
+            z_body: s.world_from_body.column(2).into(),
+        });
+        let z = rest.z_body.normalize();
+        let x_b: Vector3<f64> = s.world_from_body.column(0).into();
+        let attitude = attitude_from_z_and_yaw(&z, x_b.y.atan2(x_b.x));
+        let at_rest = VehicleState {
+            t_s: s.t_s,
+            pos_world_m: rest.pos_world_m,
+            vel_world_mps: Vector3::zeros(),
+            world_from_body: attitude,
+            rate_body_radps: Vector3::zeros(),
+        };
+        let y = self.measured_output(&at_rest);
+        let reference = FlatReference {
+            q: Vector2::new(y[0], y[1]),
+            theta_a_rad: y[2],
+            yaw_rad: y[3],
+            ..Default::default()
+        };
+        let liftoff_model_n = nominal_setpoint(&self.model, &reference)
+            .map(|sp| sp.thrust_n)
+            .filter(|f| f.is_finite() && *f > self.idle_thrust_n)
+            .unwrap_or(self.land_thrust_n);
+        self.spin_up_plan = Some(SpinUpPlan {
+            pos_world_m: rest.pos_world_m,
+            attitude,
+            normal: -z,
+            liftoff_model_n,
+        });
+        self.liftoff_mass = None;
+    }
+
+    /// The takeoff's mass from the liftoff thrust: (believed, estimated), kg.
+    pub fn liftoff_mass_kg(&self) -> Option<(f64, f64)> {
+        self.liftoff_mass
+    }
+
+    /// The spin-up's thrust `in_phase_s` after it began, N.
+    fn spin_up_thrust_n(&self, in_phase_s: f64) -> f64 {
+        let up = self.params.spin_up_s;
+        let Some(u) = self.spin_up_plan else {
+            let frac = (in_phase_s / up).clamp(0.0, 1.0);
+            return self.idle_thrust_n + frac * (self.land_thrust_n - self.idle_thrust_n);
+        };
+        let f = u.liftoff_model_n;
+        if in_phase_s < up {
+            let frac = (in_phase_s / up).max(0.0);
+            self.idle_thrust_n + frac * (SPIN_UP_FRACTION * f - self.idle_thrust_n)
+        } else {
+            let frac = SPIN_UP_FRACTION + LIFTOFF_RAMP_PER_S * (in_phase_s - up);
+            frac.min(LIFTOFF_MAX_FRACTION) * f
+        }
+    }
+
+    /// The spin-up's thrust rate `in_phase_s` after it began, N/s.
+    fn spin_up_rate_nps(&self, in_phase_s: f64) -> f64 {
+        let up = self.params.spin_up_s;
+        match self.spin_up_plan {
+            None => (self.land_thrust_n - self.idle_thrust_n) / up,
+            Some(u) if in_phase_s < up => {
+                (SPIN_UP_FRACTION * u.liftoff_model_n - self.idle_thrust_n) / up
+            }
+            Some(u) => LIFTOFF_RAMP_PER_S * u.liftoff_model_n,
         }
     }
 
@@ -969,6 +1127,20 @@ impl Controller {
             if s.vel_world_mps.norm() < FIT_MAX_SPEED_MPS {
                 self.fit.push(s.pos_world_m);
             }
+        }
+        if self.phase == Phase::MotorsOff && self.before_liftoff() {
+            // At rest on the slope before a takeoff: its pose, low-passed.
+            let z: Vector3<f64> = s.world_from_body.column(2).into();
+            let dt = self
+                .last_t_s
+                .map_or(0.0, |t0| (s.t_s - t0).clamp(0.0, 0.01));
+            let a = (dt / REST_LP_S).min(1.0);
+            let rest = self.rest.get_or_insert(RestPose {
+                pos_world_m: s.pos_world_m,
+                z_body: z,
+            });
+            rest.pos_world_m += a * (s.pos_world_m - rest.pos_world_m);
+            rest.z_body += a * (z - rest.z_body);
         }
         let phase_before = self.phase;
         self.update_phase(s);
@@ -1039,13 +1211,19 @@ impl Controller {
                 Some((t0, thrust0, ramp_s)) if s.t_s - t0 < ramp_s => {
                     let frac = ((s.t_s - t0) / ramp_s).clamp(0.0, 1.0);
                     let thrust = thrust0 + frac * (self.idle_thrust_n - thrust0);
-                    let att = self.land_attitude;
+                    let att = self.spin_up_plan.map_or(self.land_attitude, |u| u.attitude);
                     self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
                 }
                 // A takeoff's wait before its spin-up: armed at idle on the ground (as
                 // PX4 arms), so the autopilot is armed in OFFBOARD before the ramp.
                 None if self.scenario == Scenario::Takeoff && self.abort_reason.is_none() => {
-                    let att = self.land_attitude;
+                    // Holding the attitude it rests at (only damping): no torque
+                    // against the surface toward the believed slope's attitude.
+                    let att = if self.params.liftoff_detect {
+                        s.world_from_body
+                    } else {
+                        self.land_attitude
+                    };
                     let idle = self.idle_thrust_n;
                     self.actuate(s, idle, &att, &Vector3::zeros(), 0.0, reference)
                 }
@@ -1083,9 +1261,8 @@ impl Controller {
                 )
             }
             Phase::SpinUp => {
-                let frac = ((s.t_s - self.phase_start_s) / self.params.spin_up_s).clamp(0.0, 1.0);
-                let thrust = self.idle_thrust_n + frac * (self.land_thrust_n - self.idle_thrust_n);
-                let att = self.land_attitude;
+                let thrust = self.spin_up_thrust_n(s.t_s - self.phase_start_s);
+                let att = self.spin_up_plan.map_or(self.land_attitude, |u| u.attitude);
                 self.actuate(s, thrust, &att, &Vector3::zeros(), 0.0, reference)
             }
             _ => {

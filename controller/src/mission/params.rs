@@ -82,6 +82,13 @@ pub struct ControllerParams {
     pub motors_off_before_takeoff_s: f64,
     /// Thrust ramp from idle to the inclined-hover thrust before takeoff, s.
     pub spin_up_s: f64,
+    /// The spin-up measures the vehicle at rest on the slope and lifts off when it
+    /// sees the liftoff (docs/design.md §4): the resting attitude held, the thrust
+    /// ramped past the predicted liftoff thrust until the vehicle rises 1 mm along
+    /// its measured normal, the mass estimated from that thrust. `false`: the
+    /// paper's spin-up (to the touchdown thrust in `spin_up_s` at the believed
+    /// touchdown attitude, then the takeoff spline).
+    pub liftoff_detect: bool,
     /// f_L,min: smallest nominal tension a spline may need, N.
     pub min_tension_n: f64,
     /// While settling, thrust is capped at this fraction of the Cond.5 touchdown
@@ -218,6 +225,7 @@ impl Default for ControllerParams {
             settle_timeout_s: 3.0,
             motors_off_before_takeoff_s: 0.5,
             spin_up_s: 1.5,
+            liftoff_detect: true,
             min_tension_n: 0.5,
             settle_thrust_fraction: 0.995,
             contact_confirm_s: 0.1,
