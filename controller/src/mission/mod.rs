@@ -140,6 +140,10 @@ const SPIN_UP_FRACTION: f64 = 0.6;
 const LIFTOFF_RAMP_PER_S: f64 = 2.5;
 /// ... by this much, m (the estimate's noise at rest is about ±0.4 mm) ...
 pub const LIFTOFF_DETECT_M: f64 = 1.0e-3;
+/// ... rising at least this fast, m/s (a liftoff under the ramp rises at 3·rise/τ,
+/// 20–50 mm/s at 1 mm; the estimate's slow wander on the ground, up to about 1 mm
+/// at 5 mm/s, is not a liftoff) ...
+pub const LIFTOFF_MIN_SPEED_MPS: f64 = 0.015;
 /// ... or the thrust reaches this fraction of the predicted one: the takeoff
 /// spline starts as before.
 const LIFTOFF_MAX_FRACTION: f64 = 1.8;
@@ -952,6 +956,7 @@ impl Controller {
                 let plan = self.spin_up_plan;
                 let lifted = plan.is_some_and(|u| {
                     (s.pos_world_m - u.pos_world_m).dot(&u.normal) > LIFTOFF_DETECT_M
+                        && s.vel_world_mps.dot(&u.normal) > LIFTOFF_MIN_SPEED_MPS
                 });
                 let limit_s = if plan.is_some() {
                     p.spin_up_s + SPIN_UP_EXTENSION_S
