@@ -967,18 +967,20 @@ impl Controller {
                     return;
                 }
                 if let (true, Some(u), Some(out)) = (lifted, plan, self.last_output) {
-                    // Lifted off: under a thrust ramp ρ the lift since the liftoff τ
-                    // ago is ρτ³/6m at ρτ²/2m, so τ = 3·lift/speed; the thrust then
-                    // is the liftoff thrust, and the mass it carries at this pose
-                    // follows from the model's force balance (∝ mass).
-                    let d = s.pos_world_m - u.pos_world_m;
-                    let v_n = s.vel_world_mps.dot(&u.normal);
-                    let tau = if v_n > 1e-4 {
-                        (3.0 * d.dot(&u.normal) / v_n).clamp(0.0, 0.3)
+                    // Lifted off: under a thrust ramp ρ the rise since the liftoff τ
+                    // ago is ρτ³/6m, so τ = (6m·rise/ρ)^⅓ (the believed mass: τ goes
+                    // with its cube root; the rise rate, 3·rise/τ, is too noisy on
+                    // the estimate to divide by); the thrust then is the liftoff
+                    // thrust, and the mass it carries at this pose follows from the
+                    // model's force balance (∝ mass).
+                    let rise = (s.pos_world_m - u.pos_world_m).dot(&u.normal);
+                    let rate = self.spin_up_rate_nps(in_phase);
+                    let tau = if rate > 0.0 {
+                        (6.0 * self.model.mass_kg * rise / rate).cbrt().min(0.3)
                     } else {
                         0.0
                     };
-                    let liftoff_n = (out.thrust_n - self.spin_up_rate_nps(in_phase) * tau).max(0.0);
+                    let liftoff_n = (out.thrust_n - rate * tau).max(0.0);
                     let believed = self.model.mass_kg;
                     let estimate = (believed * liftoff_n / u.liftoff_model_n)
                         .clamp(0.5 * believed, 2.0 * believed);
