@@ -433,6 +433,92 @@ fn the_controller_loop_body_does_not_allocate() {
     assert!(leftover_files(&prefix).unwrap().is_empty());
 }
 
+/// The estimator's wake-up (an IMU sample, and a mocap frame every fourth) allocates
+/// nothing but iceoryx2's one `Rc` per published estimate, and frees all of it.
+#[test]
+fn the_estimator_loop_body_does_not_allocate() {
+    use incline::nodes::estimator::EstimatorNode;
+    use incline_runtime::msg::{topics, ImuSample, MocapPose};
+    let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("no_alloc estimator", 60);
+    let prefix = unique_prefix("up-test-noalloc-est");
+    let cfg = Config::default();
+    let ctx = Context::new(&prefix).unwrap();
+    let mut imu_pub = ctx.publisher_for::<ImuSample>(topics::IMU).unwrap();
+    let mut mocap_pub = ctx.publisher_for::<MocapPose>(topics::MOCAP).unwrap();
+    let world = incline::world::World::new(&cfg, Scenario::Landing).unwrap();
+    let s = *world.initial_state();
+    let mut node = EstimatorNode::new(&ctx, world.estimator(&cfg)).unwrap();
+    // At rest at the planned tethered hover: the specific force is gravity's opposite.
+    let f_body = s.world_from_body.inverse()
+        * nalgebra::Vector3::new(0.0, 0.0, incline_runtime::model::GRAVITY_MPS2);
+    let q = s.world_from_body.quaternion();
+    let published = |node: &EstimatorNode| {
+        node.counter_list()
+            .iter()
+            .find(|(k, _)| *k == "estimates_published")
+            .map(|(_, v)| *v)
+            .unwrap()
+    };
+    let start = monotonic_ns();
+    let (mut allocs, mut frees, mut estimates, mut wakes) = (0u64, 0u64, 0u64, 0u64);
+    for i in 0..2000u64 {
+        let sample = start + i * 2_000_000;
+        if i % 4 == 0 {
+            mocap_pub
+                .publish(MocapPose {
+                    header: Header {
+                        sample_time_ns: sample.saturating_sub(5_000_000),
+                        ..Default::default()
+                    },
+                    pos_world_m: s.pos_world_m.into(),
+                    quat_world_from_body: [q.w, q.i, q.j, q.k],
+                })
+                .unwrap();
+        }
+        imu_pub
+            .publish(ImuSample {
+                header: Header {
+                    sample_time_ns: sample,
+                    ..Default::default()
+                },
+                gyro_body_radps: [0.0; 3],
+                accel_body_mps2: f_body.into(),
+            })
+            .unwrap();
+        let measure = i >= 100;
+        let before = published(&node);
+        let (a0, d0) = (
+            ALLOCATIONS.load(Ordering::Relaxed),
+            DEALLOCATIONS.load(Ordering::Relaxed),
+        );
+        COUNTING.with(|c| c.set(measure));
+        node.wake();
+        COUNTING.with(|c| c.set(false));
+        if measure {
+            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
+            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            estimates += published(&node) - before;
+            wakes += 1;
+        }
+    }
+    println!("estimator: {wakes} wake-ups, {estimates} estimates, {allocs} allocations");
+    assert_eq!(estimates, wakes, "one estimate per IMU sample");
+    assert!(
+        allocs <= estimates,
+        "{allocs} allocations for {estimates} estimates: more than iceoryx2's one per publish"
+    );
+    assert_eq!(
+        frees, allocs,
+        "everything allocated in the wake-up is freed in it"
+    );
+    drop(node);
+    drop(imu_pub);
+    drop(mocap_pub);
+    drop(ctx);
+    assert!(leftover_files(&prefix).unwrap().is_empty());
+}
+
 /// One estimate at the planned tethered hover, at rest, sampled at `sample_ns`.
 fn hover_estimate(cfg: &Config, sample_ns: u64) -> StateEstimate {
     let s = *incline::world::World::new(cfg, Scenario::Landing)

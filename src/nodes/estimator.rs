@@ -10,7 +10,7 @@
 use std::time::Duration;
 
 use incline_estimator::Estimator;
-use incline_runtime::ipc::{Publisher, Subscriber, Wakeable};
+use incline_runtime::ipc::{Context, Publisher, Subscriber, Wakeable};
 use incline_runtime::msg::{ImuSample, MocapPose, MotorCommand, StateEstimate};
 use incline_runtime::rt::{monotonic_ns, EventLoop};
 use incline_runtime::stats::{HopLatency, LoopStats};
@@ -138,6 +138,22 @@ pub struct EstimatorNode {
 }
 
 impl EstimatorNode {
+    /// The node around `estimator` with its ports on `ctx` (call on the loop's thread).
+    pub fn new(ctx: &Context, estimator: Estimator) -> Result<EstimatorNode, NodeError> {
+        Ok(EstimatorNode {
+            logic: EstimatorLogic::new(estimator),
+            imu_sub: ctx.subscriber_for(topics::IMU, Duration::from_millis(100))?,
+            mocap_sub: ctx.subscriber_for(topics::MOCAP, Duration::from_millis(200))?,
+            cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
+            est_pub: ctx.publisher_for(topics::ESTIMATE)?,
+            stats: LoopStats::new(Duration::from_millis(2)),
+            imu_hop: HopLatency::new(),
+            mocap_hop: HopLatency::new(),
+            events: EventLoop::new(WAKE_TIMEOUT),
+            publish_errors: 0,
+        })
+    }
+
     /// Sleeps until inputs arrive (or the timeout), handles them, publishes.
     pub fn wake(&mut self) {
         let mut topics: [&mut dyn Wakeable; 3] =
@@ -224,19 +240,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         .map_err(anyhow::Error::from)?
         .estimator(cfg);
     let rt = life.go_realtime(&args, "estimator", 75, Some(0))?;
-    let ctx = &rt.ctx;
-    let mut node = EstimatorNode {
-        logic: EstimatorLogic::new(estimator),
-        imu_sub: ctx.subscriber_for(topics::IMU, Duration::from_millis(100))?,
-        mocap_sub: ctx.subscriber_for(topics::MOCAP, Duration::from_millis(200))?,
-        cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, Duration::from_millis(100))?,
-        est_pub: ctx.publisher_for(topics::ESTIMATE)?,
-        stats: LoopStats::new(Duration::from_millis(2)),
-        imu_hop: HopLatency::new(),
-        mocap_hop: HopLatency::new(),
-        events: EventLoop::new(WAKE_TIMEOUT),
-        publish_errors: 0,
-    };
+    let mut node = EstimatorNode::new(&rt.ctx, estimator)?;
     announce("ready");
     let mut last_flush = monotonic_ns();
     life.counters.publish(last_flush, &node.counter_list());

@@ -63,6 +63,39 @@ pub struct SimNode {
 }
 
 impl SimNode {
+    /// The node around `logic` with its ports on `ctx` (call on the loop's thread),
+    /// ticking every `tick_ns`; phase and end events go to `events`.
+    pub fn new(
+        ctx: &incline_runtime::ipc::Context,
+        logic: SimLogic,
+        autopilot: Option<Autopilot>,
+        tick_ns: u64,
+        events: OffloadSender<SimOutput>,
+    ) -> Result<SimNode, NodeError> {
+        Ok(SimNode {
+            logic,
+            mocap_pub: ctx.publisher_for(topics::MOCAP)?,
+            imu_pub: ctx.publisher_for(topics::IMU)?,
+            truth_pub: ctx.publisher_for(topics::GROUND_TRUTH)?,
+            cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
+            est_sub: ctx.subscriber_for(topics::ESTIMATE, Duration::from_millis(100))?,
+            autopilot,
+            stats: LoopStats::new(Duration::from_nanos(tick_ns)),
+            cmd_hop: HopLatency::new(),
+            end_to_end: Latency::default(),
+            imu_to_standin: Latency::default(),
+            last_setpoint_sample_ns: 0,
+            publish_errors: 0,
+            events,
+            pilot_takeover_at_ns: None,
+        })
+    }
+
+    /// Sets the run's start (CLOCK_MONOTONIC ns): the plant's time origin.
+    pub fn set_origin_ns(&mut self, start_ns: u64) {
+        self.logic.set_origin_ns(start_ns);
+    }
+
     /// Steps the physics to `tick`'s deadline, publishes, takes the next command.
     /// Returns true once the scenario has reached its end (the plant then stops).
     pub fn tick(&mut self, tick: &Tick) -> bool {
@@ -308,24 +341,7 @@ pub fn main(args: NodeArgs) -> Result<(), NodeError> {
         MotorPath::Mavlink => Some(Autopilot::from_config(cfg)?),
         MotorPath::Shm => None,
     };
-    let ctx = &rt.ctx;
-    let mut node = SimNode {
-        logic,
-        mocap_pub: ctx.publisher_for(topics::MOCAP)?,
-        imu_pub: ctx.publisher_for(topics::IMU)?,
-        truth_pub: ctx.publisher_for(topics::GROUND_TRUTH)?,
-        cmd_sub: ctx.subscriber_for(topics::MOTOR_COMMAND, COMMAND_TIMEOUT)?,
-        est_sub: ctx.subscriber_for(topics::ESTIMATE, Duration::from_millis(100))?,
-        autopilot,
-        stats: LoopStats::new(Duration::from_nanos(tick_ns)),
-        cmd_hop: HopLatency::new(),
-        end_to_end: Latency::default(),
-        imu_to_standin: Latency::default(),
-        last_setpoint_sample_ns: 0,
-        publish_errors: 0,
-        events,
-        pilot_takeover_at_ns: None,
-    };
+    let mut node = SimNode::new(&rt.ctx, logic, autopilot, tick_ns, events)?;
     announce("ready");
     let ready_at = std::time::Instant::now();
     let mut armed_announced = false;
