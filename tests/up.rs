@@ -519,6 +519,79 @@ fn the_estimator_loop_body_does_not_allocate() {
     assert!(leftover_files(&prefix).unwrap().is_empty());
 }
 
+/// The sim's tick on the shared-memory plant (physics, IMU at 500 Hz, mocap at 120 Hz,
+/// ground truth at 1 kHz) allocates nothing but iceoryx2's one `Rc` per published
+/// sample, and frees all of it.
+#[test]
+fn the_sim_loop_body_does_not_allocate() {
+    use incline::nodes::sim::{SimLogic, SimNode, SimOutput};
+    use incline_runtime::msg::{topics, GroundTruth, ImuSample, MocapPose};
+    let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("no_alloc sim", 60);
+    let prefix = unique_prefix("up-test-noalloc-sim");
+    let cfg = Config::default();
+    let ctx = Context::new(&prefix).unwrap();
+    let tick_ns = 1_000_000u64;
+    let mut logic = SimLogic::new(&cfg, Scenario::Landing).unwrap();
+    logic.publish_truth_every(tick_ns);
+    let (events, _events_rx) = incline_runtime::offload::offload::<SimOutput>(64);
+    let mut node = SimNode::new(&ctx, logic, None, tick_ns, events).unwrap();
+    let mut imu = ctx
+        .subscriber_for::<ImuSample>(topics::IMU, Duration::MAX)
+        .unwrap();
+    let mut mocap = ctx
+        .subscriber_for::<MocapPose>(topics::MOCAP, Duration::MAX)
+        .unwrap();
+    let mut truth = ctx
+        .subscriber_for::<GroundTruth>(topics::GROUND_TRUTH, Duration::MAX)
+        .unwrap();
+    let start = monotonic_ns();
+    node.set_origin_ns(start);
+    let (mut allocs, mut frees, mut samples) = (0u64, 0u64, 0u64);
+    for i in 1..=2000u64 {
+        let deadline = start + i * tick_ns;
+        let tick = Tick {
+            deadline_ns: deadline,
+            woke_ns: deadline,
+            lateness_ns: 0,
+            missed: 0,
+            index: i,
+        };
+        let measure = i > 100;
+        let (a0, d0) = (
+            ALLOCATIONS.load(Ordering::Relaxed),
+            DEALLOCATIONS.load(Ordering::Relaxed),
+        );
+        COUNTING.with(|c| c.set(measure));
+        node.tick(&tick);
+        COUNTING.with(|c| c.set(false));
+        let mut n = 0u64;
+        imu.drain_each(|_| n += 1).unwrap();
+        mocap.drain_each(|_| n += 1).unwrap();
+        truth.drain_each(|_| n += 1).unwrap();
+        if measure {
+            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
+            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            samples += n;
+        }
+    }
+    println!("sim: 1900 ticks, {samples} samples published, {allocs} allocations");
+    // 1.9 s of 500 Hz IMU, 120 Hz mocap and 1 kHz truth.
+    assert!(samples >= 3000, "{samples} samples");
+    assert!(
+        allocs <= samples,
+        "{allocs} allocations for {samples} samples: more than iceoryx2's one per publish"
+    );
+    assert_eq!(
+        frees, allocs,
+        "everything allocated in the tick is freed in it"
+    );
+    drop(node);
+    drop((imu, mocap, truth));
+    drop(ctx);
+    assert!(leftover_files(&prefix).unwrap().is_empty());
+}
+
 /// One estimate at the planned tethered hover, at rest, sampled at `sample_ns`.
 fn hover_estimate(cfg: &Config, sample_ns: u64) -> StateEstimate {
     let s = *incline::world::World::new(cfg, Scenario::Landing)
