@@ -403,6 +403,23 @@ pub enum Sequence {
     Failed(SequenceFailure),
 }
 
+impl Sequence {
+    /// The failure an operator's reset may clear: any `Failed` but a kill the
+    /// autopilot has not acknowledged yet (a reset never undoes a kill that has not
+    /// been carried out). `None` for every other stage. Both bridges (MAVLink and
+    /// DDS) reset through this.
+    pub fn resettable_failure(self) -> Option<SequenceFailure> {
+        match self {
+            Sequence::Failed(SequenceFailure::Killed {
+                acknowledged: false,
+                ..
+            }) => None,
+            Sequence::Failed(why) => Some(why),
+            _ => None,
+        }
+    }
+}
+
 /// The autopilot as its heartbeat last described it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct AutopilotView {
@@ -710,15 +727,7 @@ impl Bridge {
     /// bridge was not in `Failed`, or while a kill is not yet acknowledged (it goes
     /// on: a reset never undoes a kill the autopilot has not carried out).
     pub fn operator_reset(&mut self) -> bool {
-        let why = match self.seq {
-            Sequence::Failed(SequenceFailure::Killed {
-                acknowledged: false,
-                ..
-            }) => None,
-            Sequence::Failed(why) => Some(why),
-            _ => None,
-        };
-        let Some(why) = why else {
+        let Some(why) = self.seq.resettable_failure() else {
             self.stats.operator_resets_ignored += 1;
             return false;
         };

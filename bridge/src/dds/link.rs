@@ -353,15 +353,7 @@ impl DdsBridge {
     /// while a kill is not yet acknowledged (its VehicleCommand goes on: a reset
     /// never undoes a kill PX4 has not carried out).
     pub fn operator_reset(&mut self) -> bool {
-        let why = match self.seq {
-            Sequence::Failed(SequenceFailure::Killed {
-                acknowledged: false,
-                ..
-            }) => None,
-            Sequence::Failed(why) => Some(why),
-            _ => None,
-        };
-        let Some(why) = why else {
+        let Some(why) = self.seq.resettable_failure() else {
             self.stats.operator_resets_ignored += 1;
             return false;
         };
