@@ -289,6 +289,22 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// Runs `f` with the counting allocator on if `measure`: the allocations and frees
+/// made inside it (both 0 when not measuring).
+fn counted(measure: bool, f: impl FnOnce()) -> (u64, u64) {
+    let (a0, d0) = (
+        ALLOCATIONS.load(Ordering::Relaxed),
+        DEALLOCATIONS.load(Ordering::Relaxed),
+    );
+    COUNTING.with(|c| c.set(measure));
+    f();
+    COUNTING.with(|c| c.set(false));
+    (
+        ALLOCATIONS.load(Ordering::Relaxed) - a0,
+        DEALLOCATIONS.load(Ordering::Relaxed) - d0,
+    )
+}
+
 /// The controller's tick through a whole hover → land transition (the landing spline
 /// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
 /// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it.
@@ -397,16 +413,12 @@ fn the_controller_loop_body_does_not_allocate() {
         let counters = node.summary(&Default::default()).counters;
         let (before, status_before) =
             (counters["commands_published"], counters["status_published"]);
-        let (a0, d0) = (
-            ALLOCATIONS.load(Ordering::Relaxed),
-            DEALLOCATIONS.load(Ordering::Relaxed),
-        );
-        COUNTING.with(|c| c.set(measure));
-        node.tick(&tick);
-        COUNTING.with(|c| c.set(false));
+        let (a, d) = counted(measure, || {
+            node.tick(&tick);
+        });
         if measure {
-            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
-            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            allocs += a;
+            frees += d;
             let counters = node.summary(&Default::default()).counters;
             publishes += counters["commands_published"] - before;
             statuses += counters["status_published"] - status_before;
@@ -488,16 +500,12 @@ fn the_estimator_loop_body_does_not_allocate() {
             .unwrap();
         let measure = i >= 100;
         let before = published(&node);
-        let (a0, d0) = (
-            ALLOCATIONS.load(Ordering::Relaxed),
-            DEALLOCATIONS.load(Ordering::Relaxed),
-        );
-        COUNTING.with(|c| c.set(measure));
-        node.wake();
-        COUNTING.with(|c| c.set(false));
+        let (a, d) = counted(measure, || {
+            node.wake();
+        });
         if measure {
-            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
-            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            allocs += a;
+            frees += d;
             estimates += published(&node) - before;
             wakes += 1;
         }
@@ -558,20 +566,16 @@ fn the_sim_loop_body_does_not_allocate() {
             index: i,
         };
         let measure = i > 100;
-        let (a0, d0) = (
-            ALLOCATIONS.load(Ordering::Relaxed),
-            DEALLOCATIONS.load(Ordering::Relaxed),
-        );
-        COUNTING.with(|c| c.set(measure));
-        node.tick(&tick);
-        COUNTING.with(|c| c.set(false));
+        let (a, d) = counted(measure, || {
+            node.tick(&tick);
+        });
         let mut n = 0u64;
         imu.drain_each(|_| n += 1).unwrap();
         mocap.drain_each(|_| n += 1).unwrap();
         truth.drain_each(|_| n += 1).unwrap();
         if measure {
-            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
-            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            allocs += a;
+            frees += d;
             samples += n;
         }
     }
@@ -642,18 +646,14 @@ fn the_estimate_trigger_steps_on_every_estimate_and_the_timer_on_the_newest() {
             est_pub.publish(e).unwrap();
         }
         let before = on_estimate.summary(&Default::default()).counters;
-        let (a0, d0) = (
-            ALLOCATIONS.load(Ordering::Relaxed),
-            DEALLOCATIONS.load(Ordering::Relaxed),
-        );
         let measure = i >= 20;
-        COUNTING.with(|c| c.set(measure));
         // Both estimates are already waiting: this returns without sleeping.
-        on_estimate.on_estimates_until(monotonic_ns() + 1_000_000_000, period_ns);
-        COUNTING.with(|c| c.set(false));
+        let (a, d) = counted(measure, || {
+            on_estimate.on_estimates_until(monotonic_ns() + 1_000_000_000, period_ns);
+        });
         if measure {
-            allocs += ALLOCATIONS.load(Ordering::Relaxed) - a0;
-            frees += DEALLOCATIONS.load(Ordering::Relaxed) - d0;
+            allocs += a;
+            frees += d;
             let after = on_estimate.summary(&Default::default()).counters;
             measured_publishes += after["commands_published"] - before["commands_published"]
                 + after["status_published"]
