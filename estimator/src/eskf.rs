@@ -5,16 +5,21 @@
 //! - Error state `δx = [δp, δv, δθ, δb_g, δb_a]`, attitude error on the right (body
 //!   frame): `R_true = R̂ Exp(δθ)`.
 //! - IMU model: `ω_m = ω + b_g + n_g`, `a_m = Rᵀ(p̈ + g z_W) + b_a + n_a`.
-//! - [`Transition`]: the error transition Φ of several IMU steps, kept as its nine
-//!   non-trivial 3×3 blocks; `Φ P Φᵀ` is then block-sparse (≈ 2 k multiply-adds
-//!   instead of 2 × 15³).
-//! - [`correct_pose`]: the update in square-root form, `W = L⁻¹ H P` with `S = L Lᵀ`,
-//!   `δx = Wᵀ L⁻¹ r`, `P ← P − Wᵀ W` (symmetric by construction).
+//! - [`Transition`]: the error transition Φ of several IMU steps, kept as its eight
+//!   non-trivial 3×3 blocks (as rows over the θ, b_g, b_a columns) and T; `Φ P Φᵀ`
+//!   is then block-sparse: the 9 changed rows of `Φ P` and the upper triangle of the
+//!   9×9 block (≈ 1.5 k multiply-adds instead of 2 × 15³).
+//! - [`correct_pose`]: the update in square-root form, `W = L⁻¹ H P` with `S = L Lᵀ`
+//!   (S read off P, 6×6 Cholesky by hand), `δx = Wᵀ L⁻¹ r`, `P ← P − Wᵀ W` on the
+//!   block upper triangle, mirrored (exactly symmetric).
+//! - Small rotations (`Exp` of an IMU step, `Log` of the innovation) by their series,
+//!   with the trigonometric functions beyond.
 
 use incline_runtime::model::GRAVITY_MPS2;
-use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, SMatrix, SVector, UnitQuaternion, Vector3};
 
 pub(crate) type Mat15 = SMatrix<f64, 15, 15>;
+#[cfg(test)]
 type Mat6 = SMatrix<f64, 6, 6>;
 type Vec6 = SVector<f64, 6>;
 
@@ -74,44 +79,55 @@ pub(crate) struct FilterState {
     pub cov: Mat15,
 }
 
-/// A 15×15 matrix as 15 contiguous rows.
-type Rows15 = [[f64; 15]; 15];
-
-/// `y += a x` over 15 entries.
+/// Column `c` of a 15×15 column-major matrix (its row `c` when symmetric).
 #[inline(always)]
-fn axpy15(y: &mut [f64; 15], a: f64, x: &[f64; 15]) {
-    for (yi, xi) in y.iter_mut().zip(x) {
-        *yi += a * xi;
+fn col(m: &[f64; 225], c: usize) -> &[f64; 15] {
+    m[15 * c..15 * c + 15].try_into().expect("15 entries")
+}
+
+/// `Log(q)` as a rotation vector (either sign of `q`): for small angles
+/// `2 atan(|v|/|w|) v/|v|` by its series (truncation below 1e-17 relative while the
+/// angle is under 0.02 rad), else nalgebra's.
+#[inline(always)]
+fn log_quat(q: &UnitQuaternion<f64>) -> Vector3<f64> {
+    let (w, v) = (q.w, q.imag());
+    let (w, v) = if w < 0.0 { (-w, -v) } else { (w, v) };
+    let x2 = v.norm_squared() / (w * w);
+    if x2 < 1e-4 {
+        // 2 atan(x)/x · 1/|w| with x = |v|/|w|: 1 − x²/3 + x⁴/5 − x⁶/7.
+        let f = 2.0 / w * (1.0 - x2 * (1.0 / 3.0 - x2 * (1.0 / 5.0 - x2 * (1.0 / 7.0))));
+        v * f
+    } else {
+        q.scaled_axis()
     }
 }
 
-/// The rows of a symmetric matrix (its columns, which are contiguous).
-fn rows_of_symmetric(m: &Mat15) -> Rows15 {
-    let mut rows = [[0.0; 15]; 15];
-    for (c, row) in rows.iter_mut().enumerate() {
-        row.copy_from_slice(m.column(c).as_slice());
+/// The rotation of `Exp(v)` with `|v|` small, as a quaternion: the half angle's sine
+/// and cosine by their Taylor series (truncation below 1e-15 while `|v| < 0.1`), else
+/// the trigonometric functions.
+#[inline(always)]
+fn exp_quat(v: &Vector3<f64>) -> UnitQuaternion<f64> {
+    // h = |v| / 2, h² without the square root.
+    let h2 = 0.25 * v.norm_squared();
+    if h2 < 2.5e-3 {
+        // cos h and sin(h)/h to the h⁶ terms; the first omitted term is h⁸/8!.
+        let w = 1.0 - h2 * (0.5 - h2 * (1.0 / 24.0 - h2 * (1.0 / 720.0)));
+        let s = 0.5 * (1.0 - h2 * (1.0 / 6.0 - h2 * (1.0 / 120.0 - h2 * (1.0 / 5040.0))));
+        UnitQuaternion::new_unchecked(Quaternion::new(w, s * v.x, s * v.y, s * v.z))
+    } else {
+        UnitQuaternion::from_scaled_axis(*v)
     }
-    rows
-}
-
-fn transpose(m: &Rows15) -> Rows15 {
-    let mut t = [[0.0; 15]; 15];
-    for (r, row) in m.iter().enumerate() {
-        for (c, v) in row.iter().enumerate() {
-            t[c][r] = *v;
-        }
-    }
-    t
 }
 
 /// What one integration step needs for the error transition.
+#[derive(Clone, Copy, Debug)]
 struct StepTerms {
     /// Attitude at mid-interval.
     r_mid: Matrix3<f64>,
     /// Bias-corrected specific force, body.
     f_body: Vector3<f64>,
-    /// Rotation of the step, `Exp(ω dt)`.
-    dq: UnitQuaternion<f64>,
+    /// Half the rotation of the step, `Exp(ω dt/2)`.
+    half: UnitQuaternion<f64>,
 }
 
 /// Integrates the nominal state over `dt_s` with `u` held (mid-interval attitude for
@@ -119,18 +135,25 @@ struct StepTerms {
 fn integrate(x: &Nominal, u: &ImuInput, dt_s: f64) -> (Nominal, StepTerms) {
     let omega = u.gyro_body_radps - x.gyro_bias_radps;
     let f_body = u.accel_body_mps2 - x.accel_bias_mps2;
-    let half = UnitQuaternion::from_scaled_axis(omega * (0.5 * dt_s));
-    let dq = half * half;
-    let r_mid = (x.world_from_body * half).to_rotation_matrix().into_inner();
+    let half = exp_quat(&(omega * (0.5 * dt_s)));
+    let q_mid = x.world_from_body * half;
+    let r_mid = q_mid.to_rotation_matrix().into_inner();
     let acc_world = r_mid * f_body - Vector3::z() * GRAVITY_MPS2;
     let next = Nominal {
         pos_world_m: x.pos_world_m + x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s),
         vel_world_mps: x.vel_world_mps + acc_world * dt_s,
-        world_from_body: x.world_from_body * dq,
+        world_from_body: q_mid * half,
         gyro_bias_radps: x.gyro_bias_radps,
         accel_bias_mps2: x.accel_bias_mps2,
     };
-    (next, StepTerms { r_mid, f_body, dq })
+    (
+        next,
+        StepTerms {
+            r_mid,
+            f_body,
+            half,
+        },
+    )
 }
 
 /// The nominal state integrated over `dt_s` (the output predictor's step).
@@ -141,37 +164,74 @@ pub(crate) fn integrate_nominal(x: &Nominal, u: &ImuInput, dt_s: f64) -> Nominal
     integrate(x, u, dt_s).0
 }
 
+/// A 3×3 block, row-major.
+type M3 = [[f64; 3]; 3];
+
+/// A 3×3 matrix's entries, row-major.
+#[inline(always)]
+fn rows3(m: &Matrix3<f64>) -> M3 {
+    let mut out = [[0.0; 3]; 3];
+    for (r, o) in out.iter_mut().enumerate() {
+        for (c, oc) in o.iter_mut().enumerate() {
+            *oc = m[(r, c)];
+        }
+    }
+    out
+}
+
+/// `y += a x` over N entries.
+#[inline(always)]
+fn axpy<const N: usize>(y: &mut [f64; N], a: f64, x: &[f64; N]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += a * xi;
+    }
+}
+
+/// `a · b` over 3 entries.
+#[inline(always)]
+fn dot3(a: &[f64], b: &[f64]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// `Σ aᵢ bᵢ` over the 6 or 9 entries of `a`, three at a time.
+#[inline(always)]
+fn dot<const N: usize>(a: &[f64; N], b: &[f64]) -> f64 {
+    let mut s = dot3(&a[..3], &b[..3]) + dot3(&a[3..6], &b[3..6]);
+    if N == 9 {
+        s += dot3(&a[6..9], &b[6..9]);
+    }
+    s
+}
+
 /// Error transition Φ over a chunk of IMU steps (first order per step, exact
 /// rotation block). Its block rows are
 /// `p: [I, T I, Φ_pθ, Φ_pg, Φ_pa]`, `v: [0, I, Φ_vθ, Φ_vg, Φ_va]`,
-/// `θ: [0, 0, Φ_θθ, Φ_θg, 0]`, and identity for both biases.
+/// `θ: [0, 0, Φ_θθ, Φ_θg, 0]`, and identity for both biases. The non-trivial blocks
+/// are kept as contiguous rows over the columns θ, b_g, b_a (the error state's
+/// indices 6..15), so that a step updates them row by row.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Transition {
     /// T: integrated time of the chunk, s.
     pub dt_s: f64,
-    p_th: Matrix3<f64>,
-    p_bg: Matrix3<f64>,
-    p_ba: Matrix3<f64>,
-    v_th: Matrix3<f64>,
-    v_bg: Matrix3<f64>,
-    v_ba: Matrix3<f64>,
-    th_th: Matrix3<f64>,
-    th_bg: Matrix3<f64>,
+    /// Rows of `[Φ_pθ, Φ_pg, Φ_pa]`.
+    p: [[f64; 9]; 3],
+    /// Rows of `[Φ_vθ, Φ_vg, Φ_va]`.
+    v: [[f64; 9]; 3],
+    /// Rows of `[Φ_θθ, Φ_θg]`.
+    th: [[f64; 6]; 3],
 }
 
 impl Transition {
     pub fn identity() -> Self {
-        let z = Matrix3::zeros();
+        let mut th = [[0.0; 6]; 3];
+        for (i, row) in th.iter_mut().enumerate() {
+            row[i] = 1.0;
+        }
         Self {
             dt_s: 0.0,
-            p_th: z,
-            p_bg: z,
-            p_ba: z,
-            v_th: z,
-            v_bg: z,
-            v_ba: z,
-            th_th: Matrix3::identity(),
-            th_bg: z,
+            p: [[0.0; 9]; 3],
+            v: [[0.0; 9]; 3],
+            th,
         }
     }
 
@@ -179,74 +239,139 @@ impl Transition {
     /// `Φ_va = −R_mid dt`, `Φ_θθ = Exp(ω dt)ᵀ`, `Φ_θg = −I dt`.
     fn step(&mut self, t: &StepTerms, dt_s: f64) {
         // The p row takes the old v row.
-        self.p_th += self.v_th * dt_s;
-        self.p_bg += self.v_bg * dt_s;
-        self.p_ba += self.v_ba * dt_s;
+        for (p, v) in self.p.iter_mut().zip(&self.v) {
+            axpy(p, dt_s, v);
+        }
         self.dt_s += dt_s;
-        // The v row takes the old θ and b_a rows.
-        let v_theta = -(t.r_mid * t.f_body.cross_matrix()) * dt_s;
-        self.v_th += v_theta * self.th_th;
-        self.v_bg += v_theta * self.th_bg;
-        self.v_ba -= t.r_mid * dt_s;
-        // The θ row takes the old θ and b_g rows.
-        let rd_t = t.dq.to_rotation_matrix().into_inner().transpose();
-        self.th_th = rd_t * self.th_th;
-        self.th_bg = rd_t * self.th_bg;
-        for k in 0..3 {
-            self.th_bg[(k, k)] -= dt_s;
+        // The v row takes the old θ and b_a rows: −R [f]× dt (row by row) times the
+        // θ row, and −R dt.
+        let r = rows3(&t.r_mid);
+        let f = &t.f_body;
+        for (v, ri) in self.v.iter_mut().zip(&r) {
+            let vt = [
+                -dt_s * (ri[1] * f.z - ri[2] * f.y),
+                -dt_s * (ri[2] * f.x - ri[0] * f.z),
+                -dt_s * (ri[0] * f.y - ri[1] * f.x),
+            ];
+            let mut acc = [0.0; 6];
+            for (a, th) in vt.iter().zip(&self.th) {
+                axpy(&mut acc, *a, th);
+            }
+            for (vj, aj) in v.iter_mut().zip(&acc) {
+                *vj += aj;
+            }
+            for k in 0..3 {
+                v[6 + k] -= dt_s * ri[k];
+            }
+        }
+        // The θ row takes the old θ and b_g rows: Exp(ω dt)ᵀ times the θ row.
+        let dq = t.half * t.half;
+        let rd_t = rows3(&dq.to_rotation_matrix().into_inner().transpose());
+        let old = self.th;
+        for (i, (th, d)) in self.th.iter_mut().zip(&rd_t).enumerate() {
+            let mut acc = [0.0; 6];
+            for (a, o) in d.iter().zip(&old) {
+                axpy(&mut acc, *a, o);
+            }
+            acc[3 + i] -= dt_s;
+            *th = acc;
         }
     }
 
-    /// Rows of Φ X from the rows of X, touching only the non-trivial blocks (each
-    /// output row is a combination of ≤ 10 input rows of 15).
-    fn left_mul_rows(&self, x: &Rows15) -> Rows15 {
-        let mut out = *x;
+    /// Φ as a dense matrix (the reference for the block-sparse product).
+    #[cfg(test)]
+    fn dense(&self) -> Mat15 {
+        let mut phi = Mat15::identity();
         for i in 0..3 {
-            let (mut p, mut v, mut th) = (x[IP + i], x[IV + i], [0.0; 15]);
-            axpy15(&mut p, self.dt_s, &x[IV + i]);
-            for k in 0..3 {
-                let (r_th, r_bg, r_ba) = (&x[ITH + k], &x[IBG + k], &x[IBA + k]);
-                axpy15(&mut p, self.p_th[(i, k)], r_th);
-                axpy15(&mut p, self.p_bg[(i, k)], r_bg);
-                axpy15(&mut p, self.p_ba[(i, k)], r_ba);
-                axpy15(&mut v, self.v_th[(i, k)], r_th);
-                axpy15(&mut v, self.v_bg[(i, k)], r_bg);
-                axpy15(&mut v, self.v_ba[(i, k)], r_ba);
-                axpy15(&mut th, self.th_th[(i, k)], r_th);
-                axpy15(&mut th, self.th_bg[(i, k)], r_bg);
+            phi[(IP + i, IV + i)] = self.dt_s;
+            for j in 0..9 {
+                phi[(IP + i, ITH + j)] = self.p[i][j];
+                phi[(IV + i, ITH + j)] = self.v[i][j];
             }
-            out[IP + i] = p;
-            out[IV + i] = v;
-            out[ITH + i] = th;
+            for j in 0..6 {
+                phi[(ITH + i, ITH + j)] = self.th[i][j];
+            }
         }
-        out
+        phi
     }
 
     /// `P ← Φ P Φᵀ + Q(T)`, with the white noises integrated over the chunk
     /// (velocity noise also into the position block: `q T³/3`, `q T²/2`).
+    ///
+    /// Φ differs from I only in its p, v and θ rows, so `A = Φ P` differs from P only
+    /// in those 9 rows (each a combination of ≤ 10 rows of P), and `A Φᵀ` from A only
+    /// in those 9 columns: the bias blocks stay, the cross blocks are A's, and of the
+    /// 9×9 block only the upper triangle is computed (`A_r · Φ_c`), then mirrored.
     pub fn propagate_cov(&self, cov: &mut Mat15, q: &ProcessNoise) {
-        // P is symmetric: its columns (contiguous) are its rows.
-        let phi_p = self.left_mul_rows(&rows_of_symmetric(cov));
-        // Φ (Φ P)ᵀ = Φ P Φᵀ; symmetrized on the way back.
-        let out = self.left_mul_rows(&transpose(&phi_p));
-        let mut next = Mat15::zeros();
-        for r in 0..15 {
-            for c in 0..15 {
-                next[(r, c)] = 0.5 * (out[r][c] + out[c][r]);
+        let p: &mut [f64; 225] = cov
+            .as_mut_slice()
+            .try_into()
+            .expect("a 15×15 matrix has 225 entries");
+        // A = Φ P, rows 0..9 (P symmetric: its contiguous columns are its rows).
+        let mut a = [[0.0; 15]; 9];
+        for i in 0..3 {
+            let (mut pr, mut vr, mut tr) = (*col(p, IP + i), *col(p, IV + i), [0.0; 15]);
+            axpy(&mut pr, self.dt_s, col(p, IV + i));
+            for k in 0..3 {
+                let (r_th, r_bg, r_ba) = (col(p, ITH + k), col(p, IBG + k), col(p, IBA + k));
+                let (pi, vi, ti) = (&self.p[i], &self.v[i], &self.th[i]);
+                axpy(&mut pr, pi[k], r_th);
+                axpy(&mut pr, pi[3 + k], r_bg);
+                axpy(&mut pr, pi[6 + k], r_ba);
+                axpy(&mut vr, vi[k], r_th);
+                axpy(&mut vr, vi[3 + k], r_bg);
+                axpy(&mut vr, vi[6 + k], r_ba);
+                axpy(&mut tr, ti[k], r_th);
+                axpy(&mut tr, ti[3 + k], r_bg);
+            }
+            a[IP + i] = pr;
+            a[IV + i] = vr;
+            a[ITH + i] = tr;
+        }
+        // Cross blocks (rows 0..9, bias columns): A's; mirrored.
+        for (r, ar) in a.iter().enumerate() {
+            for c in IBG..15 {
+                p[15 * c + r] = ar[c];
+                p[15 * r + c] = ar[c];
+            }
+        }
+        // The 9×9 block: (A Φᵀ)[r][c] = A_r · Φ_c (Φ_c sparse), upper triangle,
+        // mirrored.
+        let mut put = |r: usize, c: usize, v: f64| {
+            p[15 * c + r] = v;
+            p[15 * r + c] = v;
+        };
+        for i in 0..3 {
+            let c = IP + i;
+            for (r, ar) in a.iter().enumerate().take(c + 1) {
+                let v = ar[IP + i] + self.dt_s * ar[IV + i] + dot(&self.p[i], &ar[ITH..]);
+                put(r, c, v);
+            }
+        }
+        for i in 0..3 {
+            let c = IV + i;
+            for (r, ar) in a.iter().enumerate().take(c + 1) {
+                put(r, c, ar[IV + i] + dot(&self.v[i], &ar[ITH..]));
+            }
+        }
+        for i in 0..3 {
+            let c = ITH + i;
+            for (r, ar) in a.iter().enumerate().take(c + 1) {
+                put(r, c, dot(&self.th[i], &ar[ITH..]));
             }
         }
         let t = self.dt_s;
+        let at = |p: &mut [f64; 225], r: usize, c: usize, v: f64| p[15 * c + r] += v;
         for k in 0..3 {
-            next[(IP + k, IP + k)] += q.accel_psd * t * t * t / 3.0;
+            at(p, IP + k, IP + k, q.accel_psd * t * t * t / 3.0);
             let pv = q.accel_psd * t * t * 0.5;
-            next[(IP + k, IV + k)] += pv;
-            next[(IV + k, IP + k)] += pv;
-            next[(IV + k, IV + k)] += q.accel_psd * t;
-            next[(ITH + k, ITH + k)] += q.gyro_psd * t;
-            next[(IBG + k, IBG + k)] += q.gyro_walk_psd * t;
-            next[(IBA + k, IBA + k)] += q.accel_walk_psd * t;
+            at(p, IP + k, IV + k, pv);
+            at(p, IV + k, IP + k, pv);
+            at(p, IV + k, IV + k, q.accel_psd * t);
+            at(p, ITH + k, ITH + k, q.gyro_psd * t);
+            at(p, IBG + k, IBG + k, q.gyro_walk_psd * t);
+            at(p, IBA + k, IBA + k, q.accel_walk_psd * t);
         }
-        *cov = next;
     }
 }
 
@@ -268,6 +393,19 @@ pub(crate) fn propagate(s: &FilterState, u: &ImuInput, dt_s: f64, q: &ProcessNoi
 /// The selected rows of a 6-dof pose measurement: δp and δθ.
 const MEAS_IDX: [usize; 6] = [IP, IP + 1, IP + 2, ITH, ITH + 1, ITH + 2];
 
+/// `col[..N] −= Σᵢ wᵢ[c] wᵢ[..N]` (a rank-6 downdate of the first N rows of a column).
+#[inline(always)]
+fn sub_outer<const N: usize>(col: &mut [f64], w: &[[f64; 15]; 6], c: usize) {
+    let col: &mut [f64; N] = (&mut col[..N]).try_into().expect("N ≤ 15 entries");
+    for row in w {
+        let a = row[c];
+        let x: &[f64; N] = row[..N].try_into().expect("N ≤ 15 entries");
+        for (y, v) in col.iter_mut().zip(x) {
+            *y -= a * v;
+        }
+    }
+}
+
 /// Result of a mocap correction attempt.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) enum Correction {
@@ -286,7 +424,7 @@ pub(crate) fn correct_pose(
     gate_chi2: f64,
 ) -> Correction {
     let dp = pos_world_m - s.x.pos_world_m;
-    let dth = (s.x.world_from_body.inverse() * world_from_body).scaled_axis();
+    let dth = log_quat(&(s.x.world_from_body.inverse() * world_from_body));
     let r = Vec6::new(dp.x, dp.y, dp.z, dth.x, dth.y, dth.z);
 
     // H P: the δp and δθ rows of P (= its columns); S = H P Hᵀ + R.
@@ -294,20 +432,25 @@ pub(crate) fn correct_pose(
     for (row, &c) in hp.iter_mut().zip(&MEAS_IDX) {
         row.copy_from_slice(s.cov.column(c).as_slice());
     }
-    let mut innov_cov = Mat6::zeros();
-    for (i, row) in hp.iter().enumerate() {
-        for (j, &c) in MEAS_IDX.iter().enumerate() {
-            innov_cov[(i, j)] = row[c];
+    // S = L Lᵀ (lower triangle of S read from H P; not positive definite: singular).
+    let mut l = [[0.0; 6]; 6];
+    for j in 0..6 {
+        let var = if j < 3 { meas_var.0 } else { meas_var.1 };
+        let lj = l[j];
+        let d = hp[j][MEAS_IDX[j]] + var - lj[..j].iter().map(|v| v * v).sum::<f64>();
+        // Not positive (or NaN): singular.
+        if d.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+            return Correction::Singular;
+        }
+        let ljj = d.sqrt();
+        l[j][j] = ljj;
+        let inv = 1.0 / ljj;
+        for i in j + 1..6 {
+            let li = &l[i];
+            let dot: f64 = li[..j].iter().zip(&lj[..j]).map(|(a, b)| a * b).sum();
+            l[i][j] = (hp[i][MEAS_IDX[j]] - dot) * inv;
         }
     }
-    for k in 0..3 {
-        innov_cov[(k, k)] += meas_var.0;
-        innov_cov[(3 + k, 3 + k)] += meas_var.1;
-    }
-    let Some(chol) = innov_cov.cholesky() else {
-        return Correction::Singular;
-    };
-    let l = chol.l();
     // Forward substitution: W = L⁻¹ H P (rows), y = L⁻¹ r.
     let mut w = hp;
     let mut y = [0.0; 6];
@@ -315,10 +458,10 @@ pub(crate) fn correct_pose(
         let mut yi = r[i];
         for k in 0..i {
             let (done, rest) = w.split_at_mut(i);
-            axpy15(&mut rest[0], -l[(i, k)], &done[k]);
-            yi -= l[(i, k)] * y[k];
+            axpy(&mut rest[0], -l[i][k], &done[k]);
+            yi -= l[i][k] * y[k];
         }
-        let inv = 1.0 / l[(i, i)];
+        let inv = 1.0 / l[i][i];
         w[i].iter_mut().for_each(|v| *v *= inv);
         y[i] = yi * inv;
     }
@@ -329,23 +472,37 @@ pub(crate) fn correct_pose(
     // δx = Wᵀ y; P ← P − Wᵀ W (column by column; exactly symmetric).
     let mut dx_arr = [0.0; 15];
     for (row, yi) in w.iter().zip(&y) {
-        axpy15(&mut dx_arr, *yi, row);
+        axpy(&mut dx_arr, *yi, row);
     }
     let dx = SVector::<f64, 15>::from(dx_arr);
+    let p: &mut [f64; 225] = s
+        .cov
+        .as_mut_slice()
+        .try_into()
+        .expect("a 15×15 matrix has 225 entries");
+    // Block upper triangle: column c of block b = c/3 down to the end of that block
+    // (rows 0..3(b+1), fixed lengths); the rest mirrored. Entries (r, c) and (c, r)
+    // computed both subtract the same products in the same order: exactly symmetric.
     for c in 0..15 {
-        let mut col = [0.0; 15];
-        for row in &w {
-            axpy15(&mut col, row[c], row);
+        let col = &mut p[15 * c..15 * c + 15];
+        match c / 3 {
+            0 => sub_outer::<3>(col, &w, c),
+            1 => sub_outer::<6>(col, &w, c),
+            2 => sub_outer::<9>(col, &w, c),
+            3 => sub_outer::<12>(col, &w, c),
+            _ => sub_outer::<15>(col, &w, c),
         }
-        for (p, d) in s.cov.column_mut(c).iter_mut().zip(&col) {
-            *p -= d;
+    }
+    for c in 0..12 {
+        for r in 3 * (c / 3 + 1)..15 {
+            p[15 * c + r] = p[15 * r + c];
         }
     }
 
     let x = &mut s.x;
     x.pos_world_m += dx.fixed_rows::<3>(IP);
     x.vel_world_mps += dx.fixed_rows::<3>(IV);
-    x.world_from_body *= UnitQuaternion::from_scaled_axis(dx.fixed_rows::<3>(ITH).into_owned());
+    x.world_from_body *= exp_quat(&dx.fixed_rows::<3>(ITH).into_owned());
     x.gyro_bias_radps += dx.fixed_rows::<3>(IBG);
     x.accel_bias_mps2 += dx.fixed_rows::<3>(IBA);
     Correction::Applied { chi2 }
@@ -360,25 +517,43 @@ pub(crate) struct ImuStep {
     pub imu: ImuInput,
 }
 
+/// A ring entry's integration by the output predictor right after a correction: the
+/// nominal state after its step (from the previous entry's, the first from the
+/// delayed state) and its step terms.
+#[derive(Clone, Copy, Debug)]
+struct Chained {
+    after: Nominal,
+    terms: StepTerms,
+}
+
 /// Fixed-capacity ring of IMU steps, oldest first (inline, no allocation).
+///
+/// The first `chained` entries carry the integration [`Delayed::predict_to_newest`]
+/// did from the delayed state; the horizon's next advance reuses it for whole steps
+/// (the same arithmetic on the same inputs) instead of repeating it.
 #[derive(Clone, Debug)]
 pub(crate) struct ImuRing {
     steps: [ImuStep; HISTORY_CAPACITY],
+    chain: [Option<Chained>; HISTORY_CAPACITY],
     head: usize,
     len: usize,
+    chained: usize,
 }
 
 impl ImuRing {
     pub fn new() -> Self {
         Self {
             steps: [ImuStep::default(); HISTORY_CAPACITY],
+            chain: [None; HISTORY_CAPACITY],
             head: 0,
             len: 0,
+            chained: 0,
         }
     }
     pub fn clear(&mut self) {
         self.head = 0;
         self.len = 0;
+        self.chained = 0;
     }
     pub fn len(&self) -> usize {
         self.len
@@ -386,22 +561,38 @@ impl ImuRing {
     pub fn is_full(&self) -> bool {
         self.len == HISTORY_CAPACITY
     }
+    fn slot(&self, i: usize) -> usize {
+        (self.head + i) % HISTORY_CAPACITY
+    }
     /// The i-th step, 0 = oldest.
     pub fn get(&self, i: usize) -> &ImuStep {
-        &self.steps[(self.head + i) % HISTORY_CAPACITY]
+        &self.steps[self.slot(i)]
     }
-    /// Appends a step; the oldest is overwritten when full (callers advance first).
+    /// The i-th step's integration from the delayed state, if kept.
+    fn chained(&self, i: usize) -> Option<&Chained> {
+        if i < self.chained {
+            self.chain[self.slot(i)].as_ref()
+        } else {
+            None
+        }
+    }
+    /// Appends a step; the oldest is overwritten when full (callers advance first;
+    /// the kept integrations then no longer start at the delayed state).
     pub fn push(&mut self, step: ImuStep) {
         if self.is_full() {
             self.pop_front();
+            self.chained = 0;
         }
-        self.steps[(self.head + self.len) % HISTORY_CAPACITY] = step;
+        let slot = self.slot(self.len);
+        self.steps[slot] = step;
+        self.chain[slot] = None;
         self.len += 1;
     }
     pub fn pop_front(&mut self) {
         if self.len > 0 {
             self.head = (self.head + 1) % HISTORY_CAPACITY;
             self.len -= 1;
+            self.chained = self.chained.saturating_sub(1);
         }
     }
 }
@@ -416,7 +607,8 @@ pub(crate) struct Delayed {
 impl Delayed {
     /// Integrates the nominal state through the buffered steps from `time_ns` to
     /// `target_ns` (no later than the newest step), propagates the covariance once
-    /// over the chunk, and drops the steps wholly behind the new horizon.
+    /// over the chunk, and drops the steps wholly behind the new horizon. Whole steps
+    /// reuse the ring's kept integrations; a horizon left inside a step drops them.
     pub fn advance(&mut self, ring: &mut ImuRing, target_ns: u64, q: &ProcessNoise) {
         if target_ns <= self.time_ns {
             return;
@@ -429,7 +621,10 @@ impl Delayed {
             let hi = st.time_ns.min(target_ns);
             if hi > lo {
                 let dt_s = (hi - lo) as f64 * 1e-9;
-                let (next, terms) = integrate(&x, &st.imu, dt_s);
+                let (next, terms) = match ring.chained(i) {
+                    Some(c) if hi == st.time_ns => (c.after, c.terms),
+                    _ => integrate(&x, &st.imu, dt_s),
+                };
                 tr.step(&terms, dt_s);
                 x = next;
             }
@@ -445,17 +640,28 @@ impl Delayed {
         while ring.len() > 0 && ring.get(0).time_ns <= self.time_ns {
             ring.pop_front();
         }
+        if ring.len() > 0 && ring.get(0).start_ns < self.time_ns {
+            // The first step straddles the new horizon: its rest starts elsewhere.
+            ring.chained = 0;
+        }
     }
 
     /// The output predictor's state at the newest buffered step: the delayed nominal
-    /// state integrated forward through the buffer (nominal only, no covariance).
-    pub fn predict_to_newest(&self, ring: &ImuRing) -> Nominal {
+    /// state integrated forward through the buffer (nominal only, no covariance); the
+    /// ring keeps the integrations.
+    pub fn predict_to_newest(&self, ring: &mut ImuRing) -> Nominal {
         let mut x = self.state.x;
+        ring.chained = ring.len();
         for i in 0..ring.len() {
-            let st = ring.get(i);
+            let st = *ring.get(i);
             let lo = st.start_ns.max(self.time_ns);
+            let slot = ring.slot(i);
             if st.time_ns > lo {
-                x = integrate_nominal(&x, &st.imu, (st.time_ns - lo) as f64 * 1e-9);
+                let (after, terms) = integrate(&x, &st.imu, (st.time_ns - lo) as f64 * 1e-9);
+                x = after;
+                ring.chain[slot] = Some(Chained { after, terms });
+            } else {
+                ring.chain[slot] = None;
             }
         }
         x
@@ -682,9 +888,20 @@ mod tests {
         let mut ahead = stepwise.x;
         ahead = integrate_nominal(&ahead, &imu_k(4), 0.7e-3);
         ahead = integrate_nominal(&ahead, &imu_k(5), 2e-3);
-        let out = d.predict_to_newest(&ring);
+        let out = d.predict_to_newest(&mut ring);
         assert!((out.pos_world_m - ahead.pos_world_m).norm() < 1e-15);
         assert!((out.world_from_body.inverse() * ahead.world_from_body).angle() < 1e-15);
+        // Advancing over the kept integrations equals integrating afresh, bit for bit.
+        assert_eq!(ring.chained, 2);
+        assert!(ring.chained(0).is_some() && ring.chained(1).is_some());
+        let (mut fresh, mut fresh_ring) = (d, ring.clone());
+        fresh_ring.chained = 0;
+        d.advance(&mut ring, 10_000_000, &noise());
+        fresh.advance(&mut fresh_ring, 10_000_000, &noise());
+        assert_eq!(d.state.x, fresh.state.x);
+        assert_eq!(d.state.x, out);
+        assert_eq!(d.state.cov, fresh.state.cov);
+        assert_eq!(ring.len(), 0);
     }
 
     #[test]
@@ -727,5 +944,67 @@ mod tests {
             (s.x.accel_bias_mps2 - before.x.accel_bias_mps2 - dx.fixed_rows::<3>(IBA)).norm()
                 < 1e-12
         );
+    }
+
+    #[test]
+    fn block_sparse_covariance_propagation_matches_the_dense_product() {
+        let q = noise();
+        let base = moving_state();
+        let mut tr = Transition::identity();
+        let mut x = base.x;
+        for k in 1..=5u64 {
+            let (next, terms) = integrate(&x, &imu_k(k), 2e-3);
+            tr.step(&terms, 2e-3);
+            x = next;
+        }
+        let phi = tr.dense();
+        let mut reference = phi * base.cov * phi.transpose();
+        let t = tr.dt_s;
+        for k in 0..3 {
+            reference[(IP + k, IP + k)] += q.accel_psd * t * t * t / 3.0;
+            reference[(IP + k, IV + k)] += q.accel_psd * t * t * 0.5;
+            reference[(IV + k, IP + k)] += q.accel_psd * t * t * 0.5;
+            reference[(IV + k, IV + k)] += q.accel_psd * t;
+            reference[(ITH + k, ITH + k)] += q.gyro_psd * t;
+            reference[(IBG + k, IBG + k)] += q.gyro_walk_psd * t;
+            reference[(IBA + k, IBA + k)] += q.accel_walk_psd * t;
+        }
+        let mut cov = base.cov;
+        tr.propagate_cov(&mut cov, &q);
+        let rel = (cov - reference).norm() / reference.norm();
+        assert!(rel < 1e-14, "relative difference {rel}");
+        assert_eq!(cov, cov.transpose(), "exactly symmetric");
+    }
+
+    #[test]
+    fn series_rotation_matches_the_trigonometric_one() {
+        for (k, angle) in [0.0, 1e-8, 1e-4, 2e-3, 0.05, 0.0999, 0.1001, 0.5, 3.0]
+            .into_iter()
+            .enumerate()
+        {
+            let axis = Vector3::new(0.3, -0.5 + 0.1 * k as f64, 0.8).normalize();
+            let v = axis * angle;
+            let a = exp_quat(&v);
+            let b = UnitQuaternion::from_scaled_axis(v);
+            let d = (a.into_inner() - b.into_inner()).norm();
+            // Round-off at IMU-step angles; the series' truncation (h⁸/8!) near the
+            // switch to the trigonometric functions at 0.1 rad.
+            let bound = if angle <= 2e-3 { 2e-16 } else { 1e-15 };
+            assert!(d < bound, "angle {angle}: quaternion difference {d}");
+        }
+    }
+
+    #[test]
+    fn series_log_recovers_the_rotation_vector_for_either_sign() {
+        for angle in [0.0, 1e-9, 1e-5, 1e-3, 0.0199, 0.0201, 0.3, 2.5] {
+            let axis = Vector3::new(-0.2, 0.9, 0.4).normalize();
+            let q = UnitQuaternion::from_scaled_axis(axis * angle);
+            let flipped = UnitQuaternion::new_unchecked(-q.into_inner());
+            for qq in [q, flipped] {
+                let d = (log_quat(&qq) - axis * angle).norm();
+                // Series below 0.02 rad, nalgebra above; both to round-off.
+                assert!(d < 1e-15 * (1.0 + angle), "angle {angle}: difference {d}");
+            }
+        }
     }
 }

@@ -376,10 +376,8 @@ impl Estimator {
         }
         self.delayed
             .advance(&mut self.ring, pose.time_ns, &self.noise);
-        let mut state = self.delayed.state;
-        if self.correct(&mut state, pose) {
-            self.delayed.state = state;
-            self.output = self.delayed.predict_to_newest(&self.ring);
+        if self.correct(pose) {
+            self.output = self.delayed.predict_to_newest(&mut self.ring);
             self.refresh_link();
         }
     }
@@ -388,18 +386,17 @@ impl Estimator {
     fn apply_at_newest(&mut self, pose: &Pose) {
         self.delayed
             .advance(&mut self.ring, self.output_time_ns, &self.noise);
-        let mut state = self.delayed.state;
-        if self.correct(&mut state, pose) {
-            self.delayed.state = state;
-            self.output = state.x;
+        if self.correct(pose) {
+            self.output = self.delayed.state.x;
             self.refresh_link();
         }
     }
 
-    /// Gated correction with bookkeeping; true when `state` was corrected.
-    fn correct(&mut self, state: &mut FilterState, pose: &Pose) -> bool {
+    /// Gated correction of the delayed state (in place: `correct_pose` leaves it
+    /// unchanged unless applied) with bookkeeping; true when it was corrected.
+    fn correct(&mut self, pose: &Pose) -> bool {
         match correct_pose(
-            state,
+            &mut self.delayed.state,
             &pose.pos_world_m,
             &pose.world_from_body,
             self.meas_var,

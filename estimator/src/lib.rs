@@ -27,8 +27,8 @@
 //!   `f̂_L = −d·(m R (a_m − b_a) + f_R z_R)` from the translational dynamics of
 //!   docs/design.md §2, low-pass filtered; [`Estimator::tension_valid`] is false while
 //!   slack or when a force it does not explain acts (ground contact).
-//! - Cost (`examples/estimator_cost.rs`, callgrind): per IMU sample ≈ 1.5 k
-//!   instructions (`on_imu`) + 0.2 k (`estimate`), per mocap frame ≈ 21.5 k.
+//! - Cost (`examples/estimator_cost.rs`, callgrind): per IMU sample ≈ 1.2 k
+//!   instructions (`on_imu`) + 0.2 k (`estimate`), per mocap frame ≈ 14.9 k.
 
 mod eskf;
 mod estimator;

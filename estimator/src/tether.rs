@@ -5,7 +5,7 @@
 //! - [`tension_from_forces`]: the tension from the force balance of docs/design.md §2.
 
 use crate::params::TetherModel;
-use incline_runtime::model::link_angles;
+use incline_runtime::model::fast_atan2;
 use nalgebra::{Matrix3, Vector3};
 
 /// Link angles and rates at one instant.
@@ -40,10 +40,12 @@ pub fn link_state(
     let dir_world = rel / r;
     let r_a: &Matrix3<f64> = &tether.world_from_anchor;
     let d_a = r_a.transpose() * dir_world;
-    let (phi, delta) = link_angles(&d_a);
     let v_a = r_a.transpose() * vel_world_mps;
-    // d_A = [cos δ cos φ, −sin δ, cos δ sin φ]: the sines and cosines without trig.
-    let cd = d_a.x.hypot(d_a.z);
+    // d_A = [cos δ cos φ, −sin δ, cos δ sin φ]: the sines and cosines without trig,
+    // and the angles of `link_angles` with `hypot` as a plain square root (d_A is a
+    // unit vector: nothing to overflow).
+    let cd = (d_a.x * d_a.x + d_a.z * d_a.z).sqrt();
+    let (phi, delta) = (fast_atan2(d_a.z, d_a.x), fast_atan2(-d_a.y, cd));
     let sd = -d_a.y;
     let (sp, cp) = if cd > 1e-9 {
         (d_a.z / cd, d_a.x / cd)
@@ -120,6 +122,21 @@ mod tests {
             length_m: 1.0,
             mass_kg: 1.0,
             thrust_coeff: 1.6465e-5,
+        }
+    }
+
+    #[test]
+    fn angles_are_those_of_the_runtime_model() {
+        let t = tether();
+        for k in 0..50 {
+            let a = k as f64;
+            let pos = t.anchor_world_m
+                + Vector3::new((0.7 * a).sin(), (1.3 * a).cos(), 0.2 + 0.1 * a.sin()) * 0.9;
+            let l = link_state(&t, &pos, &Vector3::zeros()).expect("off the anchor");
+            let d_a = t.world_from_anchor.transpose() * l.dir_world;
+            let (phi, delta) = incline_runtime::model::link_angles(&d_a);
+            assert!((l.angles_rad[0] - phi).abs() < 1e-15, "phi at {k}");
+            assert!((l.angles_rad[1] - delta).abs() < 1e-15, "delta at {k}");
         }
     }
 
