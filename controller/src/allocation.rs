@@ -73,9 +73,11 @@ impl Allocator {
         let n = 4.0;
         let thrust = thrust_n.clamp(n * self.min_thrust_n, n * self.max_thrust_n);
         let inv = &self.thrusts_from_wrench;
-        let collective = inv * Vector4::new(thrust, 0.0, 0.0, 0.0);
-        let roll_pitch = inv * Vector4::new(0.0, torque_body_nm.x, torque_body_nm.y, 0.0);
-        let yaw = inv * Vector4::new(0.0, 0.0, 0.0, torque_body_nm.z);
+        // The wrench's zero entries drop out: columns of the inverse, scaled.
+        let collective: Vector4<f64> = inv.column(0) * thrust;
+        let roll_pitch: Vector4<f64> =
+            inv.column(1) * torque_body_nm.x + inv.column(2) * torque_body_nm.y;
+        let yaw: Vector4<f64> = inv.column(3) * torque_body_nm.z;
         let rp_kept = self.largest_fraction(&collective, &roll_pitch);
         let with_rp = collective + rp_kept * roll_pitch;
         let yaw_kept = self.largest_fraction(&with_rp, &yaw);

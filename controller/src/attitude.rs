@@ -33,7 +33,16 @@ pub fn vee(m: &Matrix3<f64>) -> Vector3<f64> {
 
 /// The attitude error e_R.
 pub fn attitude_error(world_from_body: &Matrix3<f64>, desired: &Matrix3<f64>) -> Vector3<f64> {
-    0.5 * vee(&(desired.transpose() * world_from_body - world_from_body.transpose() * desired))
+    skew_half_vee(&desired.tr_mul(world_from_body))
+}
+
+/// ½ vee(E − Eᵀ): with E = R*ᵀ R, Rᵀ R* is Eᵀ, so one product gives the error.
+fn skew_half_vee(e: &Matrix3<f64>) -> Vector3<f64> {
+    0.5 * Vector3::new(
+        e[(2, 1)] - e[(1, 2)],
+        e[(0, 2)] - e[(2, 0)],
+        e[(1, 0)] - e[(0, 1)],
+    )
 }
 
 /// Body torque τ that tracks `desired` (world_from_body) with feed-forward rate `rate_desired`.
@@ -45,8 +54,10 @@ pub fn attitude_control(
     inertia: &Matrix3<f64>,
     gains: &AttitudeGains,
 ) -> Vector3<f64> {
-    let e_r = attitude_error(world_from_body, desired);
-    let rate_ff = world_from_body.transpose() * desired * rate_desired_radps;
+    // E = R*ᵀ R; Rᵀ R* = Eᵀ carries the feed-forward rate into the body frame.
+    let e = desired.tr_mul(world_from_body);
+    let e_r = skew_half_vee(&e);
+    let rate_ff = e.tr_mul(rate_desired_radps);
     let e_w = rate_body_radps - rate_ff;
     let kr = Vector3::from(gains.kr);
     let kw = Vector3::from(gains.kw);

@@ -4,7 +4,7 @@
 //! `p̈_R = R_A (J_q q̈ + J̇_q q̇)`; nominal tension from the flat output (eq. 18).
 
 use incline_runtime::model::{link_angles, link_dir_anchor, GRAVITY_MPS2};
-use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
+use nalgebra::{Matrix3, Matrix3x2, Vector2, Vector3};
 
 /// `J_q = l [∂d_A/∂φ, ∂d_A/∂δ]` (anchor frame).
 pub fn jacobian(q: &Vector2<f64>, length_m: f64) -> Matrix3x2<f64> {
@@ -20,6 +20,50 @@ pub fn jacobian_dot_times_rate(
     LinkTrig::new(q).jacobian_dot_times_rate(q_dot, length_m)
 }
 
+/// `x.sin_cos()` for the controller's angles (|x| <= 64 rad; libm beyond): x less the
+/// nearest multiple k π/2 (π/2 in two parts, the first exact in 33 bits, so the
+/// reduction error is below 1e-25 rad), then the Taylor series of sin through r¹⁷ and
+/// of cos through r¹⁸ on |r| <= π/4 (first dropped terms < 1e-19), rotated by the
+/// quadrant k mod 4. Within an ulp or two of libm's, at about half its cost.
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    if x.is_nan() || x.abs() > 64.0 {
+        return x.sin_cos();
+    }
+    const PIO2_HI: f64 = 1.5707963267341256;
+    const PIO2_LO: f64 = 6.077100506506192e-11;
+    // Adding and removing 1.5 · 2^52 rounds to the nearest integer.
+    const SHIFT: f64 = 6755399441055744.0;
+    let k = (x * std::f64::consts::FRAC_2_PI + SHIFT) - SHIFT;
+    let r = (x - k * PIO2_HI) - k * PIO2_LO;
+    let r2 = r * r;
+    let sin = r + r
+        * r2
+        * (-1.0 / 6.0
+            + r2 * (1.0 / 120.0
+                + r2 * (-1.0 / 5040.0
+                    + r2 * (1.0 / 362_880.0
+                        + r2 * (-1.0 / 39_916_800.0
+                            + r2 * (1.0 / 6_227_020_800.0
+                                + r2 * (-1.0 / 1_307_674_368_000.0
+                                    + r2 * (1.0 / 355_687_428_096_000.0))))))));
+    let cos = 1.0 - 0.5 * r2
+        + r2 * r2
+            * (1.0 / 24.0
+                + r2 * (-1.0 / 720.0
+                    + r2 * (1.0 / 40_320.0
+                        + r2 * (-1.0 / 3_628_800.0
+                            + r2 * (1.0 / 479_001_600.0
+                                + r2 * (-1.0 / 87_178_291_200.0
+                                    + r2 * (1.0 / 20_922_789_888_000.0
+                                        + r2 * (-1.0 / 6_402_373_705_728_000.0))))))));
+    match (k as i64) & 3 {
+        0 => (sin, cos),
+        1 => (cos, -sin),
+        2 => (-sin, -cos),
+        _ => (-cos, sin),
+    }
+}
+
 /// sin and cos of φ and δ, computed once for every term that needs them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LinkTrig {
@@ -31,8 +75,8 @@ pub struct LinkTrig {
 
 impl LinkTrig {
     pub fn new(q: &Vector2<f64>) -> Self {
-        let (sp, cp) = q.x.sin_cos();
-        let (sd, cd) = q.y.sin_cos();
+        let (sp, cp) = sin_cos(q.x);
+        let (sd, cd) = sin_cos(q.y);
         Self { sp, cp, sd, cd }
     }
 
@@ -42,8 +86,10 @@ impl LinkTrig {
     ///
     /// [`link_angles`]: incline_runtime::model::link_angles
     pub fn from_dir_anchor(d: &Vector3<f64>) -> Self {
-        let h = d.x.hypot(d.z);
-        let n = h.hypot(d.y);
+        // Components of a direction: no overflow, plain roots (hypot scales).
+        let h2 = d.x * d.x + d.z * d.z;
+        let h = h2.sqrt();
+        let n = (h2 + d.y * d.y).sqrt();
         let (cp, sp) = if h > 0.0 {
             (d.x / h, d.z / h)
         } else {
@@ -109,10 +155,10 @@ pub fn link_state(
     let r = pos_world_m - anchor_world_m;
     let radius = r.norm().max(1e-9);
     let dir = r / radius;
-    let d_a = world_from_anchor.transpose() * dir;
+    let d_a = world_from_anchor.tr_mul(&dir);
     let (phi, delta) = link_angles(&d_a);
     let q = Vector2::new(phi, delta);
-    let v_a = world_from_anchor.transpose() * vel_world_mps;
+    let v_a = world_from_anchor.tr_mul(vel_world_mps);
     let trig = LinkTrig::from_dir_anchor(&d_a);
     // The columns of J_q are orthogonal with norms l cos δ and l.
     let j = trig.jacobian(length_m);
@@ -169,14 +215,15 @@ pub fn nominal_tension_trig(
     let d_a = trig.dir_anchor();
     let acc_a = trig.jacobian(length_m) * q_ddot + trig.jacobian_dot_times_rate(q_dot, length_m);
     let a = -mass_kg * Vector2::new(acc_a.x, acc_a.z + GRAVITY_MPS2);
-    let (s, c) = theta_a_rad.sin_cos();
-    let t = Matrix2::new(d_a.x, -s, d_a.z, -c);
-    let det = t.determinant();
+    let (s, c) = sin_cos(theta_a_rad);
+    // T = [[d_x, −s], [d_z, −c]]; Cramer's rule on the 2×2 system.
+    let det = d_a.x * -c - -s * d_a.z;
     if det.abs() < 1e-9 {
         return None;
     }
-    let sol = t.try_inverse()? * a;
-    Some((sol.x, sol.y))
+    let f_l = (-c * a.x + s * a.y) / det;
+    let lambda = (d_a.x * a.y - d_a.z * a.x) / det;
+    Some((f_l, lambda))
 }
 
 #[cfg(test)]
@@ -186,6 +233,33 @@ mod tests {
 
     fn pos_a(q: &Vector2<f64>) -> Vector3<f64> {
         link_dir_anchor(q.x, q.y)
+    }
+
+    #[test]
+    fn sin_cos_is_libms_to_the_last_bits() {
+        let mut worst: f64 = 0.0;
+        let n = 200_000;
+        for i in 0..=n {
+            let x = -70.0 + 140.0 * i as f64 / n as f64;
+            let (s, c) = sin_cos(x);
+            let (ws, wc) = x.sin_cos();
+            worst = worst.max((s - ws).abs()).max((c - wc).abs());
+        }
+        assert!(worst <= 2.5e-16, "largest difference {worst:e}");
+        // Tiny angles keep their relative precision; quadrant edges and specials.
+        for x in [1e-300, -3e-12, 1e-5] {
+            assert!((sin_cos(x).0 / x.sin() - 1.0).abs() < 1e-15);
+        }
+        for x in [
+            std::f64::consts::FRAC_PI_2,
+            std::f64::consts::PI,
+            -std::f64::consts::FRAC_PI_4,
+        ] {
+            let ((s, c), (ws, wc)) = (sin_cos(x), x.sin_cos());
+            assert!((s - ws).abs() < 2.5e-16 && (c - wc).abs() < 2.5e-16, "{x}");
+        }
+        assert!(sin_cos(f64::NAN).0.is_nan() && sin_cos(f64::INFINITY).1.is_nan());
+        assert_eq!(sin_cos(1e6), 1e6f64.sin_cos());
     }
 
     #[test]

@@ -44,6 +44,15 @@ pub fn rotation_vector(r: &Matrix3<f64>) -> Vector3<f64> {
         );
     let sin = v.norm();
     let cos = 0.5 * (r[(0, 0)] + r[(1, 1)] + r[(2, 2)] - 1.0);
+    if cos > 0.0 && sin < 1e-2 * cos {
+        // Small angles (the feed-forward rate's 2 ms difference): with u = sin/cos,
+        // angle/sin = atan(u)/(u cos) = (1 − u²/3 + u⁴/5 − u⁶/7 + u⁸/9)/cos, the first
+        // dropped term u¹⁰/11 < 1e-21: no atan2.
+        let u2 = (sin / cos) * (sin / cos);
+        let series =
+            1.0 - u2 * (1.0 / 3.0 - u2 * (1.0 / 5.0 - u2 * (1.0 / 7.0 - u2 * (1.0 / 9.0))));
+        return v * (series / cos);
+    }
     let angle = sin.atan2(cos);
     if sin < 1e-12 {
         // θ / sin θ → 1.
@@ -128,7 +137,7 @@ impl Spline {
                 nominal_setpoint(model, &self.flat_sample(t_s + h)).map(|b| b.world_from_body);
             cache.entry = after.map(|b| (*self, *model, t_s + h, b));
             if let (Some(a), Some(b)) = (before, after) {
-                let rel = a.transpose() * b;
+                let rel = a.tr_mul(&b);
                 r.rate_body_radps = rotation_vector(&rel) / (2.0 * h);
             }
         }
@@ -321,6 +330,30 @@ mod tests {
             ),
             "{fast:?}"
         );
+    }
+
+    #[test]
+    fn rotation_vector_small_angle_series_matches_the_atan2_form() {
+        use nalgebra::Rotation3;
+        // Both sides of the series' bound (sin < 1e-2 cos), on an oblique axis: the
+        // series and atan2(|v|, cos)/|v| agree to the last bits.
+        let axis = Vector3::new(0.3, -0.5, 0.8).normalize();
+        for angle in [1e-7, 1e-4, 2e-3, 9.99e-3, 1.001e-2, 0.05] {
+            let r = Rotation3::from_scaled_axis(axis * angle).into_inner();
+            let v: Vector3<f64> = 0.5
+                * Vector3::new(
+                    r[(2, 1)] - r[(1, 2)],
+                    r[(0, 2)] - r[(2, 0)],
+                    r[(1, 0)] - r[(0, 1)],
+                );
+            let cos = 0.5 * (r.trace() - 1.0);
+            let want = v * (v.norm().atan2(cos) / v.norm());
+            let got = rotation_vector(&r);
+            assert!(
+                (got - want).norm() <= 4.0 * f64::EPSILON * want.norm(),
+                "angle {angle}: {got} vs {want}"
+            );
+        }
     }
 
     #[test]

@@ -82,9 +82,30 @@ pub struct AttitudeSetpoint {
     pub nominal_tension_n: f64,
 }
 
+/// `yaw.sin_cos()`, remembered for the last yaw of this thread: a 500 Hz step asks
+/// for the same yaw twice (the reference's nominal attitude and the setpoint), and a
+/// landing holds one yaw throughout.
+fn yaw_sin_cos(yaw_rad: f64) -> (f64, f64) {
+    use std::cell::Cell;
+    thread_local! {
+        static LAST: Cell<(u64, f64, f64)> = const { Cell::new((0, 0.0, 1.0)) };
+    }
+    LAST.with(|last| {
+        let (bits, s, c) = last.get();
+        if bits == yaw_rad.to_bits() {
+            (s, c)
+        } else {
+            let (s, c) = crate::kinematics::sin_cos(yaw_rad);
+            last.set((yaw_rad.to_bits(), s, c));
+            (s, c)
+        }
+    })
+}
+
 /// R* from a desired body z axis (z_R, opposite to thrust) and a yaw.
 pub fn attitude_from_z_and_yaw(z_r: &Vector3<f64>, yaw_rad: f64) -> Matrix3<f64> {
-    let x_c = Vector3::new(yaw_rad.cos(), yaw_rad.sin(), 0.0);
+    let (sy, cy) = yaw_sin_cos(yaw_rad);
+    let x_c = Vector3::new(cy, sy, 0.0);
     let mut y = z_r.cross(&x_c);
     if y.norm() < 1e-9 {
         // z_R horizontal along the yaw heading: pick any y normal to z_R.
@@ -212,6 +233,18 @@ mod tests {
         let r = sp.world_from_body;
         assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
         assert!((r.determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_remembered_yaw_trig_is_always_the_asked_yaw_s() {
+        let z = Vector3::new(0.2, -0.1, -1.0).normalize();
+        for yaw in [0.0, 0.7, 0.7, -0.0, 2.5, 0.7, -3.0, -3.0, 0.0] {
+            let r = attitude_from_z_and_yaw(&z, yaw);
+            let x_c = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+            let y = z.cross(&x_c).normalize();
+            let want = Matrix3::from_columns(&[y.cross(&z), y, z]);
+            assert!((r - want).norm() < 1e-15, "yaw {yaw}");
+        }
     }
 
     #[test]

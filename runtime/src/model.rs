@@ -194,10 +194,89 @@ pub fn link_dir_anchor(phi: f64, delta: f64) -> Vector3<f64> {
     Vector3::new(cd * cp, -sd, cd * sp)
 }
 
+/// `y.atan2(x)` without libm on finite arguments that are not both zero (libm
+/// otherwise): the ratio t = min/max of |x|, |y| in [0, 1] is reduced to
+/// u = (t − c)/(1 + t c) with c = k/8 about the nearest eighth (|u| < 0.069), so
+/// atan t = atan c + atan u with atan c from a two-part table and atan u from its
+/// Taylor series through u¹³ (first dropped term u¹⁵/15 < 4e-18 |u|); then the octant.
+/// Within a few ulps of libm's at about a third of its cost (tested).
+pub fn fast_atan2(y: f64, x: f64) -> f64 {
+    // atan(k/8), k = 0..=8, rounded to nearest (libm's values).
+    const ATAN_EIGHTHS: [f64; 9] = [
+        0.0,
+        0.12435499454676144,
+        0.24497866312686414,
+        0.35877067027057225,
+        0.4636476090008061,
+        0.5585993153435624,
+        0.6435011087932844,
+        0.7188299996216245,
+        std::f64::consts::FRAC_PI_4,
+    ];
+    // atan(k/8) − ATAN_EIGHTHS[k], to double precision (from a 60-digit series).
+    const ATAN_EIGHTHS_LO: [f64; 9] = [
+        0.0,
+        -3.1253241424539383e-18,
+        1.0698755618734451e-17,
+        -2.4623815582638635e-17,
+        2.2698777452961687e-17,
+        -5.4556305485916264e-18,
+        1.5834785051444286e-17,
+        -2.1478388444456983e-17,
+        3.061616997868383e-17,
+    ];
+    const PIO2_LO: f64 = 6.123233995736766e-17;
+    const PI_LO: f64 = 1.2246467991473532e-16;
+    let (ax, ay) = (x.abs(), y.abs());
+    if !(ax.is_finite() && ay.is_finite()) || (ax == 0.0 && ay == 0.0) {
+        return y.atan2(x);
+    }
+    let swap = ay > ax;
+    let t = if swap { ax / ay } else { ay / ax };
+    // The nearest eighth, the boundaries moved up by 0.05/8 so that atan t lies in
+    // atan c's binade or above it (no cancellation between table and series):
+    // round(8t − 0.05) by adding and removing 1.5 · 2^52; k is in the sum's low bits
+    // (no saturating float-to-integer conversion).
+    const SHIFT: f64 = 6755399441055744.0;
+    let shifted = (8.0 * t - 0.05) + SHIFT;
+    let k = ((shifted.to_bits() & 0xf) as usize).min(8);
+    let c = (shifted - SHIFT) * 0.125;
+    let u = (t - c) / (1.0 + t * c);
+    let u2 = u * u;
+    let series = u + u
+        * u2
+        * (-1.0 / 3.0
+            + u2 * (1.0 / 5.0
+                + u2 * (-1.0 / 7.0 + u2 * (1.0 / 9.0 + u2 * (-1.0 / 11.0 + u2 * (1.0 / 13.0))))));
+    // atan t = hi + lo: the table's rounding error never cancels against the series.
+    let (hi, lo) = (ATAN_EIGHTHS[k], ATAN_EIGHTHS_LO[k] + series);
+    // The octant: t's angle r, π/2 − r, π/2 + r or π − r, the small parts added last.
+    let angle = match (swap, x < 0.0) {
+        (false, false) => hi + lo,
+        (true, false) => (std::f64::consts::FRAC_PI_2 - hi) + (PIO2_LO - lo),
+        (true, true) => (std::f64::consts::FRAC_PI_2 + hi) + (PIO2_LO + lo),
+        (false, true) => (std::f64::consts::PI - hi) + (PI_LO - lo),
+    };
+    angle.copysign(y)
+}
+
 /// (φ, δ) of a unit link direction expressed in F_A.
 pub fn link_angles(d_anchor: &Vector3<f64>) -> (f64, f64) {
-    let phi = d_anchor.z.atan2(d_anchor.x);
-    let delta = (-d_anchor.y).atan2(d_anchor.x.hypot(d_anchor.z));
+    let phi = fast_atan2(d_anchor.z, d_anchor.x);
+    // A direction's components are at most ~1: the plain root cannot overflow, and
+    // costs one instruction where hypot's scaling costs ~30.
+    let h = (d_anchor.x * d_anchor.x + d_anchor.z * d_anchor.z).sqrt();
+    let y = -d_anchor.y;
+    let delta = if y.abs() < 1e-2 * h {
+        // δ near zero (the link near the anchor's xz plane, as on every landing):
+        // atan(u) = u (1 − u²/3 + u⁴/5 − u⁶/7 + u⁸/9), first dropped term u¹¹/11
+        // (relative < 1e-21), instead of atan2.
+        let u = y / h;
+        let u2 = u * u;
+        u * (1.0 - u2 * (1.0 / 3.0 - u2 * (1.0 / 5.0 - u2 * (1.0 / 7.0 - u2 * (1.0 / 9.0)))))
+    } else {
+        fast_atan2(y, h)
+    };
     (phi, delta)
 }
 
@@ -205,7 +284,7 @@ pub fn link_angles(d_anchor: &Vector3<f64>) -> (f64, f64) {
 pub fn theta_a(world_from_anchor: &Matrix3<f64>, z_r_world: &Vector3<f64>) -> f64 {
     let x = world_from_anchor.column(0).dot(z_r_world);
     let z = world_from_anchor.column(2).dot(z_r_world);
-    (-x).atan2(-z)
+    fast_atan2(-x, -z)
 }
 
 pub use crate::params::{check_positive, check_range, ParamError};
@@ -265,5 +344,84 @@ impl TetherParams {
             -self.length_m,
             self.length_m,
         )
+    }
+}
+
+#[cfg(test)]
+mod link_angle_tests {
+    use super::*;
+
+    #[test]
+    fn fast_atan2_is_libms_within_a_few_ulps() {
+        let ulp = |v: f64| {
+            let a = v.abs().max(f64::MIN_POSITIVE);
+            f64::from_bits(a.to_bits() + 1) - a
+        };
+        let mut worst = 0.0f64;
+        // Every octant and the reduction's boundaries: angles on a fine circle, at
+        // radii from tiny to huge, and exact eighth ratios.
+        let n = 400_000;
+        for i in 0..n {
+            let a =
+                -std::f64::consts::PI + 2.0 * std::f64::consts::PI * (i as f64 + 0.37) / n as f64;
+            for r in [1e-300, 0.7, 3.0, 1e200] {
+                let (y, x) = (r * a.sin(), r * a.cos());
+                let (got, want) = (fast_atan2(y, x), y.atan2(x));
+                worst = worst.max((got - want).abs() / ulp(want));
+            }
+        }
+        for k in 0..=64 {
+            for (y, x) in [
+                (k as f64, 64.0),
+                (64.0, k as f64),
+                (-(k as f64), -64.0),
+                (k as f64 + 1e-9, 64.0),
+            ] {
+                let (got, want) = (fast_atan2(y, x), y.atan2(x));
+                worst = worst.max((got - want).abs() / ulp(want));
+            }
+        }
+        assert!(worst <= 2.0, "largest difference {worst} ulp");
+        // Tiny ratios keep their relative precision; signed zeros, infinities, NaN.
+        for (y, x) in [
+            (1e-300, 1.0),
+            (-3e-12, 2.0),
+            (1.0, 1e-300),
+            (5e-324, -1.0),
+            (1.0, -0.0),
+        ] {
+            let (got, want) = (fast_atan2(y, x), y.atan2(x));
+            assert!((got - want).abs() <= ulp(want), "{y}, {x}: {got} vs {want}");
+        }
+        for (y, x) in [
+            (0.0, 0.0),
+            (-0.0, -0.0),
+            (0.0, -0.0),
+            (-0.0, 1.0),
+            (0.0, -1.0),
+            (f64::INFINITY, 1.0),
+            (1.0, f64::NEG_INFINITY),
+            (f64::INFINITY, f64::INFINITY),
+        ] {
+            assert_eq!(fast_atan2(y, x).to_bits(), y.atan2(x).to_bits(), "{y}, {x}");
+        }
+        assert!(fast_atan2(f64::NAN, 1.0).is_nan() && fast_atan2(1.0, f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn link_angles_invert_the_direction_on_both_sides_of_the_small_delta_series() {
+        for phi in [-2.9, -0.37, 0.0, 0.6, 1.4] {
+            for delta in [0.0, 1e-8, -3e-4, 2e-3, -9.99e-3, 1.001e-2, 0.2, -1.2] {
+                let d = link_dir_anchor(phi, delta);
+                let (p, q) = link_angles(&d);
+                let want = (-d.y).atan2((d.x * d.x + d.z * d.z).sqrt());
+                assert!((p - phi).abs() < 1e-15, "φ {phi}: {p}");
+                assert!(
+                    (q - want).abs() <= 2.0 * f64::EPSILON * want.abs(),
+                    "δ {delta}: {q} vs atan2 {want}"
+                );
+                assert!((q - delta).abs() < 1e-15, "δ {delta}: {q}");
+            }
+        }
     }
 }
