@@ -17,7 +17,7 @@ mod params;
 mod phase;
 
 pub use io::{ControlOutput, VehicleState};
-pub use params::{ControllerParams, LandingParams, TetherFeedback, SURVEY_LEGS};
+pub use params::{ControllerParams, LandingParams, TakeoffSurvey, TetherFeedback, SURVEY_LEGS};
 pub use phase::{Phase, Scenario, UnknownScenario};
 
 use crate::allocation::Allocator;
@@ -150,6 +150,9 @@ pub const LIFTOFF_MIN_SPEED_MPS: f64 = 0.015;
 /// ... or the thrust reaches this fraction of the predicted one: the takeoff
 /// spline starts as before.
 const LIFTOFF_MAX_FRACTION: f64 = 1.8;
+/// The takeoff's liftoff mass estimate replaces the prior in the hover's ϑ_A only when
+/// it differs from it by more than this fraction (its own error is a few per cent).
+pub const LIFTOFF_MASS_TRUST: f64 = 0.08;
 /// The longest a spin-up may take beyond `spin_up_s`, s.
 pub const SPIN_UP_EXTENSION_S: f64 = (LIFTOFF_MAX_FRACTION - SPIN_UP_FRACTION) / LIFTOFF_RAMP_PER_S;
 
@@ -192,6 +195,9 @@ pub struct Controller {
     /// and what it found.
     survey_leg: Option<usize>,
     survey_done: bool,
+    /// The survey after the takeoff has begun (its legs, then the spline to the
+    /// hover about the fitted anchor, are flown in the takeoff phase).
+    takeoff_surveyed: bool,
     fit: AnchorFit,
     geometry_estimate: Option<GeometryEstimate>,
     inertia: Matrix3<f64>,
@@ -223,6 +229,8 @@ pub struct Controller {
     path: PositionSpline,
     path_start_s: f64,
     taut_since_s: Option<f64>,
+    /// Since when the approach has held the pre-hook point (see [`Self::hook_ready`]).
+    hook_ready_since_s: Option<f64>,
     /// The stretch flies its last, radial leg.
     stretch_final_leg: bool,
     slack_since_s: Option<f64>,
@@ -270,6 +278,8 @@ pub struct Controller {
     spin_up_plan: Option<SpinUpPlan>,
     /// The takeoff's mass estimate from the liftoff thrust, kg (believed, estimated).
     liftoff_mass: Option<(f64, f64)>,
+    /// The configured tension of the tethered hover (`landing.hover_tension_n`), N.
+    hover_tension_n: f64,
 }
 
 impl Controller {
@@ -319,6 +329,7 @@ impl Controller {
             ),
             survey_leg: None,
             survey_done: params.survey_s() <= 0.0 || scenario == Scenario::Takeoff,
+            takeoff_surveyed: false,
             fit: AnchorFit::default(),
             geometry_estimate: None,
             inertia: vehicle.inertia(),
@@ -349,6 +360,7 @@ impl Controller {
             },
             path_start_s: 0.0,
             taut_since_s: None,
+            hook_ready_since_s: None,
             stretch_final_leg: false,
             slack_since_s: None,
             q_integral: Vector2::zeros(),
@@ -374,6 +386,7 @@ impl Controller {
             rest: None,
             spin_up_plan: None,
             liftoff_mass: None,
+            hover_tension_n: landing.hover_tension_n,
         })
     }
 
@@ -442,8 +455,9 @@ impl Controller {
     }
 
     /// Flies the next leg of the geometry survey, or, after the last, fits the
-    /// anchor and the tilt, adopts them and plans the landing.
-    fn next_survey_leg(&mut self, s: &VehicleState) {
+    /// anchor and the tilt and adopts them. Returns whether a leg is being flown
+    /// (false: the survey is over, or a leg was infeasible and nothing was fitted).
+    fn survey_next_leg(&mut self, s: &VehicleState) -> bool {
         let k = self.survey_leg.map_or(0, |k| k + 1);
         if k < SURVEY_LEGS.len() {
             let a = self.params.survey_amplitude_deg.to_radians();
@@ -453,15 +467,36 @@ impl Controller {
             y[1] += ddelta * a;
             if self.plan(s, y, self.params.survey_leg_s).is_ok() {
                 self.survey_leg = Some(k);
-                return;
+                return true;
             }
-            // An infeasible leg: land on the belief.
+            // An infeasible leg: go on with the belief.
         } else {
             self.adopt_survey();
         }
         self.survey_leg = None;
         self.survey_done = true;
-        self.plan_landing(s);
+        false
+    }
+
+    /// The landing's survey: its next leg, or after it the landing.
+    fn next_survey_leg(&mut self, s: &VehicleState) {
+        if !self.survey_next_leg(s) {
+            self.plan_landing(s);
+        }
+    }
+
+    /// The survey of the hover after a takeoff (docs/design.md §4): its next leg,
+    /// or after it the spline to the hover about the fitted anchor (`survey_leg_s`;
+    /// the takeoff phase ends with it, so the tethered hover is the surveyed one).
+    fn next_takeoff_survey_leg(&mut self, s: &VehicleState) {
+        if self.survey_next_leg(s) {
+            return;
+        }
+        let (y, d) = (self.y_hover, self.params.survey_leg_s);
+        match self.plan(s, y, d) {
+            Ok(()) => {}
+            Err(_) => self.abort(s, "spline to the surveyed hover infeasible"),
+        }
     }
 
     /// The survey's fit: the anchor, then the tilt it implies (within three times
@@ -721,6 +756,26 @@ impl Controller {
         )
     }
 
+    /// The hook pass begins once the free-flight loop has held the pre-hook point
+    /// within `hook_ready_error_m` for `hook_ready_hold_s`: its integral has then
+    /// taken up the mass and thrust errors, which otherwise keep the vehicle
+    /// centimetres high and sweep the hanging hook over the bar (a believed mass
+    /// 17 % high flew the pass 8-12 cm high). After `hook_ready_timeout_s` the pass
+    /// begins anyway (a miss ends in the free hover).
+    fn hook_ready(&mut self, s: &VehicleState, in_path: f64) -> bool {
+        let p = &self.params;
+        let held = (s.pos_world_m - self.path.end).norm() <= p.hook_ready_error_m;
+        if !held {
+            self.hook_ready_since_s = None;
+        } else if self.hook_ready_since_s.is_none() {
+            self.hook_ready_since_s = Some(s.t_s);
+        }
+        let ready = self
+            .hook_ready_since_s
+            .is_some_and(|since| s.t_s - since >= p.hook_ready_hold_s);
+        ready || in_path >= self.path.duration_s + p.hook_ready_timeout_s
+    }
+
     /// The end of the stretch's first leg: inside the sphere, in the hover's direction.
     fn stretch_inside(&self) -> Vector3<f64> {
         let d = link_dir_world(
@@ -840,15 +895,18 @@ impl Controller {
         } else {
             self.slack_since_s = None;
         }
-        let p = &self.params;
         let in_path = t - self.path_start_s;
+        let hook_ready = self.phase == Phase::Approach
+            && in_path >= self.path.duration_s + 0.5
+            && self.hook_ready(s, in_path);
+        let p = &self.params;
         let transition = if self.spline.start == self.spline.end {
             0.0
         } else {
             self.spline.duration_s
         };
         match self.phase {
-            Phase::Approach if in_path >= self.path.duration_s + 0.5 => {
+            Phase::Approach if hook_ready => {
                 let (_, pass) = self.hook_waypoints();
                 let speed = p.hook_speed_mps;
                 self.fly_to(s, pass, speed);
@@ -1021,6 +1079,20 @@ impl Controller {
                         .clamp(0.5 * believed, 2.0 * believed);
                     self.model.mass_kg = estimate;
                     self.liftoff_mass = Some((believed, estimate));
+                    // The hover's ϑ_A for the configured tension follows the mass
+                    // (eq. 13's force balance): with the prior's, the ϑ_A feedback
+                    // held the believed mass's attitude (1.9° off at +20 %). Only an
+                    // estimate clearly off the prior moves it: the liftoff estimate
+                    // is good to a few per cent (nominal: 0.6° of ϑ_A).
+                    if (estimate / believed - 1.0).abs() > LIFTOFF_MASS_TRUST {
+                        self.y_hover = tethered_hover(
+                            &self.model,
+                            self.y_hover[0],
+                            self.hover_tension_n,
+                            self.y_hover[3],
+                        )
+                        .0;
+                    }
                 }
                 self.spline = Spline::hold(self.y_land);
                 self.spline_start_s = t;
@@ -1030,9 +1102,15 @@ impl Controller {
                     Err(_) => self.abort(s, "takeoff spline infeasible"),
                 }
             }
-            Phase::Takeoff if t - self.spline_start_s >= self.spline.duration_s => {
-                self.enter(Phase::TetheredHover, t)
+            Phase::Takeoff if t - self.spline_start_s < self.spline.duration_s => {}
+            // The end of a leg of the survey after the takeoff.
+            Phase::Takeoff if self.survey_leg.is_some() => self.next_takeoff_survey_leg(s),
+            Phase::Takeoff if !self.takeoff_surveyed && p.takeoff_survey_s(self.scenario) > 0.0 => {
+                self.takeoff_surveyed = true;
+                self.fit.clear();
+                self.next_takeoff_survey_leg(s);
             }
+            Phase::Takeoff => self.enter(Phase::TetheredHover, t),
             _ => {}
         }
     }
@@ -1164,7 +1242,7 @@ impl Controller {
         } else if self.phase == Phase::SpinUp && mocap_lost {
             self.ground_abort(s, "mocap lost");
         }
-        if self.phase == Phase::Hover && self.survey_leg.is_some() {
+        if matches!(self.phase, Phase::Hover | Phase::Takeoff) && self.survey_leg.is_some() {
             // Taut flight of the survey: the positions for the anchor's sphere fit.
             if s.vel_world_mps.norm() < FIT_MAX_SPEED_MPS {
                 self.fit.push(s.pos_world_m);

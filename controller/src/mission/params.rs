@@ -131,6 +131,12 @@ pub struct ControllerParams {
     /// is swept below the bar even when the anchor is that much higher than
     /// believed, and the hooked cable stays slack until the stretch, m.
     pub hook_drop_m: f64,
+    /// The hook pass waits until the approach holds the pre-hook point within this, m,
+    pub hook_ready_error_m: f64,
+    /// ... for this long, s
+    pub hook_ready_hold_s: f64,
+    /// ... or this long after the approach path ended (then the pass begins anyway), s.
+    pub hook_ready_timeout_s: f64,
     /// The stretch reference lies this far outside the sphere of radius l, m.
     pub stretch_margin_m: f64,
     /// Mean speed of the stretch's first leg, to `stretch_inside_m` inside the
@@ -178,6 +184,22 @@ pub struct ControllerParams {
     pub survey_amplitude_deg: f64,
     /// Duration of each of the survey's five legs, s.
     pub survey_leg_s: f64,
+    /// Whether the tethered hover after a takeoff flies the survey too (then the
+    /// re-planned spline to the hover about the fitted anchor, `survey_leg_s` long).
+    pub takeoff_survey: TakeoffSurvey,
+}
+
+/// When the hover after a takeoff flies the geometry survey (`controller.takeoff_survey`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TakeoffSurvey {
+    /// Never: the hover stays about the anchor believed at the takeoff.
+    Off,
+    /// Only when no survey has been flown earlier in the mission (the takeoff
+    /// scenario; not the full maneuver, whose landing surveyed).
+    Unsurveyed,
+    /// After every takeoff, also the full maneuver's.
+    Always,
 }
 
 /// The survey's legs as (Δφ, Δδ) in units of its amplitude; the last returns to the hover.
@@ -198,6 +220,22 @@ impl ControllerParams {
     /// survey if that is longer (the survey flies the end of the hover), s.
     pub fn hover_s(&self) -> f64 {
         self.hover_before_s.max(self.survey_s())
+    }
+
+    /// How much longer than its spline a takeoff of `scenario` flies: the survey
+    /// and the re-planned spline to the hover about the fitted anchor, s (0 when
+    /// no survey follows it).
+    pub fn takeoff_survey_s(&self, scenario: super::Scenario) -> f64 {
+        let on = match self.takeoff_survey {
+            TakeoffSurvey::Off => false,
+            TakeoffSurvey::Unsurveyed => scenario == super::Scenario::Takeoff,
+            TakeoffSurvey::Always => true,
+        };
+        if on && self.survey_s() > 0.0 {
+            self.survey_s() + self.survey_leg_s
+        } else {
+            0.0
+        }
     }
 
     /// How far the reference may creep beyond the believed surface: `creep_max_m`,
@@ -243,6 +281,9 @@ impl Default for ControllerParams {
             hook_speed_mps: 0.2,
             hook_lead_m: 0.3,
             hook_drop_m: 0.03,
+            hook_ready_error_m: 0.01,
+            hook_ready_hold_s: 0.3,
+            hook_ready_timeout_s: 10.0,
             stretch_margin_m: 0.15,
             stretch_speed_mps: 0.3,
             stretch_inside_m: 0.02,
@@ -260,6 +301,7 @@ impl Default for ControllerParams {
             anchor_uncertainty_m: 0.02,
             survey_amplitude_deg: 3.0,
             survey_leg_s: 1.0,
+            takeoff_survey: TakeoffSurvey::Unsurveyed,
         }
     }
 }
@@ -373,6 +415,14 @@ impl ControllerParams {
         check_range("stretch_margin_m", self.stretch_margin_m, 0.02, 1.0)?;
         check_range("stretch_speed_mps", self.stretch_speed_mps, 0.01, 2.0)?;
         check_range("hook_drop_m", self.hook_drop_m, 0.0, 0.2)?;
+        check_range("hook_ready_error_m", self.hook_ready_error_m, 1e-4, 0.5)?;
+        check_range("hook_ready_hold_s", self.hook_ready_hold_s, 0.0, 10.0)?;
+        check_range(
+            "hook_ready_timeout_s",
+            self.hook_ready_timeout_s,
+            0.0,
+            120.0,
+        )?;
         check_range("stretch_inside_m", self.stretch_inside_m, 0.0, 0.5)?;
         check_range(
             "stretch_final_speed_mps",
@@ -425,5 +475,30 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(bad.validate().unwrap_err().key, "tilt_uncertainty_deg");
+    }
+
+    #[test]
+    fn the_takeoff_survey_lengthens_only_the_takeoffs_it_flies_after() {
+        use super::super::Scenario;
+        let p = ControllerParams::default();
+        // Five 1 s legs and the 1 s spline to the surveyed hover, in the takeoff only.
+        assert_eq!(p.takeoff_survey_s(Scenario::Takeoff), 6.0);
+        assert_eq!(p.takeoff_survey_s(Scenario::Full), 0.0);
+        let always = ControllerParams {
+            takeoff_survey: TakeoffSurvey::Always,
+            ..Default::default()
+        };
+        assert_eq!(always.takeoff_survey_s(Scenario::Full), 6.0);
+        let no_survey = ControllerParams {
+            takeoff_survey: TakeoffSurvey::Always,
+            survey_amplitude_deg: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(no_survey.takeoff_survey_s(Scenario::Takeoff), 0.0);
+        let off = ControllerParams {
+            takeoff_survey: TakeoffSurvey::Off,
+            ..Default::default()
+        };
+        assert_eq!(off.takeoff_survey_s(Scenario::Takeoff), 0.0);
     }
 }
