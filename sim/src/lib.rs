@@ -5,6 +5,7 @@
 //! bias and latency. Both are pure: time advances only through their `step`/`update`
 //! calls, so a run is deterministic for a seed.
 
+pub mod battery;
 pub mod plant;
 pub mod sensors;
 

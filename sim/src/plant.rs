@@ -7,7 +7,7 @@
 //! Springs are damped, so the total energy never grows (tested).
 
 use incline_runtime::model::{SlopeFrames, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Stiffness and damping of the compliant parts and the physics step.
@@ -46,6 +46,40 @@ pub fn ground_effect_gain(rotor_radius_m: f64, height_m: f64) -> f64 {
     let z = height_m.max(0.5 * rotor_radius_m);
     let k = rotor_radius_m / (4.0 * z);
     1.0 / (1.0 - k * k)
+}
+
+/// The unit quaternion of the rotation vector `v` (axis · angle, rad), as
+/// `UnitQuaternion::from_scaled_axis`: `[cos(θ/2), sin(θ/2) v/θ]`. Below
+/// |v| = 1e-2 (one physics step of any rate under 40 rad/s) both halves come from
+/// their Taylor series in x = θ/2 through x⁶, whose first dropped terms
+/// (x⁸/8! and x⁸/9!, < 1e-23) lie far below the last bit; no square root, no sincos.
+pub fn exp_rotation(v: &Vector3<f64>) -> UnitQuaternion<f64> {
+    let theta2 = v.norm_squared();
+    if theta2 < 1e-4 {
+        let x2 = 0.25 * theta2;
+        // cos x = 1 − x²/2 + x⁴/24 − x⁶/720.
+        let c = 1.0 - 0.5 * x2 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0));
+        // sin x / x = 1 − x²/6 + x⁴/120 − x⁶/5040; the vector part is (sin x / x) · v/2.
+        let s = 0.5 * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0)));
+        UnitQuaternion::new_unchecked(Quaternion::new(c, s * v.x, s * v.y, s * v.z))
+    } else {
+        UnitQuaternion::from_scaled_axis(*v)
+    }
+}
+
+/// The product `a · b` of two unit quaternions written out (16 products), as
+/// nalgebra's `a * b`.
+#[inline]
+fn hamilton(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
+    let (a, b) = (a.quaternion(), b.quaternion());
+    let (aw, ax, ay, az) = (a.w, a.i, a.j, a.k);
+    let (bw, bx, by, bz) = (b.w, b.i, b.j, b.k);
+    UnitQuaternion::new_unchecked(Quaternion::new(
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ))
 }
 
 impl Default for PhysicsParams {
@@ -141,7 +175,13 @@ pub struct Plant {
     inertia_diag: Vector3<f64>,
     inertia_inv_diag: Vector3<f64>,
     rotors_body_m: [Vector3<f64>; 4],
+    /// Torque about the body origin per newton of each rotor's thrust:
+    /// `[−y_i, x_i, spin_i · drag_ratio]`.
+    rotor_torque_per_n: [Vector3<f64>; 4],
     feet_body_m: [Vector3<f64>; 4],
+    /// Farthest foot from the body origin, m, with a margin far above rounding: a
+    /// body origin higher than this above the plane has every foot clear of it.
+    feet_reach_m: f64,
     max_speed_radps: f64,
     /// Rotor lag factor per physics step, 1 − exp(−dt/τ).
     rotor_alpha: f64,
@@ -156,6 +196,9 @@ impl Plant {
     pub fn new(params: PlantParams, state: PlantState) -> Self {
         let frames = SlopeFrames::from_params(&params.slope);
         let inertia = params.vehicle.inertia();
+        let rotors_body_m = params.vehicle.rotor_positions_body_m();
+        let feet_body_m = params.vehicle.lander_positions_body_m();
+        let drag = params.vehicle.drag_ratio_m;
         Self {
             frames,
             inertia,
@@ -164,8 +207,13 @@ impl Plant {
                 .try_inverse()
                 .unwrap_or_else(Matrix3::identity)
                 .diagonal(),
-            rotors_body_m: params.vehicle.rotor_positions_body_m(),
-            feet_body_m: params.vehicle.lander_positions_body_m(),
+            rotor_torque_per_n: std::array::from_fn(|i| {
+                let r = &rotors_body_m[i];
+                Vector3::new(-r.y, r.x, VehicleParams::ROTOR_SPIN[i] * drag)
+            }),
+            rotors_body_m,
+            feet_reach_m: feet_body_m.iter().map(|f| f.norm()).fold(0.0, f64::max) + 1e-6,
+            feet_body_m,
             max_speed_radps: params.vehicle.max_speed_radps(),
             // First-order rotor lag, exact for a constant command over the step.
             rotor_alpha: if params.vehicle.motor_time_constant_s > 0.0 {
@@ -243,6 +291,18 @@ impl Plant {
 
     /// Net force and torque at the current state (does not change it).
     pub fn evaluate(&self, state: &PlantState) -> (PlantForces, [Option<Vector3<f64>>; 4]) {
+        let mut sticks = [None; 4];
+        let forces = self.evaluate_into(state, &mut sticks);
+        (forces, sticks)
+    }
+
+    /// [`Plant::evaluate`]; the feet's new stiction anchors go to `sticks`, which the
+    /// caller passes all `None` (every foot clear of the plane leaves it so).
+    fn evaluate_into(
+        &self,
+        state: &PlantState,
+        sticks: &mut [Option<Vector3<f64>>; 4],
+    ) -> PlantForces {
         let v = &self.p.vehicle;
         let ph = &self.p.physics;
         let r = state.world_from_body.to_rotation_matrix();
@@ -254,15 +314,14 @@ impl Plant {
         let mut thrust = 0.0;
         let mut torque_body = Vector3::zeros();
         let n = self.frames.z_s();
-        // Height of the body origin above the slope plane and the plane normal in
-        // the body frame, for the ground effect.
-        let (height0, n_body) = if ph.ground_effect {
-            (
-                n.dot(&(state.pos_world_m - self.p.plane_point_world_m)),
-                rm.transpose() * n,
-            )
+        // Height of the body origin above the slope plane (the ground effect and the
+        // contact test use it).
+        let height0 = n.dot(&(state.pos_world_m - self.p.plane_point_world_m));
+        // The plane normal in the body frame, for the ground effect.
+        let n_body = if ph.ground_effect {
+            rm.tr_mul(&n)
         } else {
-            (0.0, Vector3::zeros())
+            Vector3::zeros()
         };
         for i in 0..4 {
             let mut f = v.thrust_coeff * state.rotor_speed_radps[i] * state.rotor_speed_radps[i];
@@ -271,76 +330,102 @@ impl Plant {
                 f *= ground_effect_gain(ph.rotor_radius_m, hub_height);
             }
             thrust += f;
-            let ri = &self.rotors_body_m[i];
-            torque_body += Vector3::new(
-                -ri.y * f,
-                ri.x * f,
-                VehicleParams::ROTOR_SPIN[i] * v.drag_ratio_m * f,
-            );
+            torque_body += self.rotor_torque_per_n[i] * f;
         }
         let mut force = -v.mass_kg * GRAVITY_MPS2 * Vector3::z() - thrust * z_r;
-        let body_from_world = r.inverse();
 
         // Tether: unilateral spring-damper along d from the anchor.
         let mut tension = 0.0;
         if self.p.tethered {
+            // Attached at the body origin (the default): the attachment moves with
+            // the origin and the cable exerts no torque (the general terms add zeros).
             let att_body = Vector3::from(v.tether_attach_body_m);
-            let att = state.pos_world_m + r * att_body;
+            let at_origin = att_body == Vector3::zeros();
+            let att = if at_origin {
+                state.pos_world_m
+            } else {
+                state.pos_world_m + rm * att_body
+            };
             let rel = att - self.p.anchor_world_m;
             let dist = rel.norm();
             if dist > self.p.tether.length_m && dist > 1e-9 {
                 let d = rel / dist;
-                let att_vel = state.vel_world_mps + r * w.cross(&att_body);
+                let att_vel = if at_origin {
+                    state.vel_world_mps
+                } else {
+                    state.vel_world_mps + rm * w.cross(&att_body)
+                };
                 let f = ph.tether_stiffness_npm * (dist - self.p.tether.length_m)
                     + ph.tether_damping_nspm * d.dot(&att_vel);
                 if f > 0.0 {
                     tension = f;
                     force -= f * d;
-                    torque_body += att_body.cross(&(body_from_world * (-f * d)));
+                    if !at_origin {
+                        torque_body += att_body.cross(&rm.tr_mul(&(-f * d)));
+                    }
                 }
             }
         }
 
         // Contact: each foot below the plane pushes back along n_S; friction through
-        // a stiction spring capped by the Coulomb cone.
+        // a stiction spring capped by the Coulomb cone. A body origin farther above
+        // the plane than its farthest foot reaches has every foot clear (pen > 0).
         let mut normal_total = 0.0;
         let mut friction_total = 0.0;
         let mut contacts = 0u8;
-        let mut sticks = state.stick_world_m;
-        let adhesion_per_foot = self.p.slope.adhesion_n / 4.0;
-        for (fb, stick_slot) in self.feet_body_m.iter().zip(sticks.iter_mut()) {
-            let foot = state.pos_world_m + r * fb;
-            let pen = n.dot(&(foot - self.p.plane_point_world_m));
-            if pen >= 0.0 {
-                *stick_slot = None;
-                continue;
+        if height0 <= self.feet_reach_m {
+            let adhesion_per_foot = self.p.slope.adhesion_n / 4.0;
+            // In the world frame: a foot's velocity is v + (R ω) × (R b) and the feet's
+            // torque is Rᵀ Σ (R b) × f, one rotation each for all the feet.
+            let w_world = rm * w;
+            let mut torque_world = Vector3::zeros();
+            for ((fb, stick_slot), old_stick) in self
+                .feet_body_m
+                .iter()
+                .zip(sticks.iter_mut())
+                .zip(&state.stick_world_m)
+            {
+                let arm = rm * fb;
+                let foot = state.pos_world_m + arm;
+                let pen = n.dot(&(foot - self.p.plane_point_world_m));
+                if pen >= 0.0 {
+                    continue;
+                }
+                let foot_vel = state.vel_world_mps + w_world.cross(&arm);
+                let vn = n.dot(&foot_vel);
+                let fn_ = (-ph.contact_stiffness_npm * pen - ph.contact_damping_nspm * vn)
+                    .max(adhesion_per_foot);
+                let on_plane = foot - pen * n;
+                let stick = old_stick.unwrap_or(on_plane);
+                let vt = foot_vel - vn * n;
+                let mut ft =
+                    -ph.friction_stiffness_npm * (on_plane - stick) - ph.friction_damping_nspm * vt;
+                let cap = self.p.slope.friction * fn_.max(0.0);
+                let mut ft_norm = ft.norm();
+                let new_stick = if ft_norm > cap {
+                    // Sliding: the force sits on the cone; drag the stiction point along.
+                    ft = if ft_norm > 0.0 {
+                        ft * (cap / ft_norm)
+                    } else {
+                        ft
+                    };
+                    ft_norm = ft.norm();
+                    // ft = −k (on_plane − stick) − c v_t  ⇒  stick = on_plane + (ft + c v_t)/k.
+                    on_plane + (ft + ph.friction_damping_nspm * vt) / ph.friction_stiffness_npm
+                } else {
+                    stick
+                };
+                *stick_slot = Some(new_stick);
+                let f_foot = fn_ * n + ft;
+                force += f_foot;
+                torque_world += arm.cross(&f_foot);
+                normal_total += fn_;
+                friction_total += ft_norm;
+                contacts += 1;
             }
-            let foot_vel = state.vel_world_mps + r * w.cross(fb);
-            let vn = n.dot(&foot_vel);
-            let fn_ = (-ph.contact_stiffness_npm * pen - ph.contact_damping_nspm * vn)
-                .max(adhesion_per_foot);
-            let on_plane = foot - pen * n;
-            let stick = stick_slot.unwrap_or(on_plane);
-            let vt = foot_vel - vn * n;
-            let mut ft =
-                -ph.friction_stiffness_npm * (on_plane - stick) - ph.friction_damping_nspm * vt;
-            let cap = self.p.slope.friction * fn_.max(0.0);
-            let mag = ft.norm();
-            let new_stick = if mag > cap {
-                // Sliding: the force sits on the cone; drag the stiction point along.
-                ft = if mag > 0.0 { ft * (cap / mag) } else { ft };
-                // ft = −k (on_plane − stick) − c v_t  ⇒  stick = on_plane + (ft + c v_t)/k.
-                on_plane + (ft + ph.friction_damping_nspm * vt) / ph.friction_stiffness_npm
-            } else {
-                stick
-            };
-            *stick_slot = Some(new_stick);
-            let f_foot = fn_ * n + ft;
-            force += f_foot;
-            torque_body += fb.cross(&(body_from_world * f_foot));
-            normal_total += fn_;
-            friction_total += ft.norm();
-            contacts += 1;
+            if contacts > 0 {
+                torque_body += rm.tr_mul(&torque_world);
+            }
         }
 
         let accel = force / v.mass_kg;
@@ -348,18 +433,15 @@ impl Plant {
         let ang_accel = self
             .inertia_inv_diag
             .component_mul(&(self.inertia_diag.component_mul(w).cross(w) + torque_body));
-        (
-            PlantForces {
-                accel_world_mps2: accel,
-                ang_accel_body_radps2: ang_accel,
-                tension_n: tension,
-                thrust_n: thrust,
-                normal_force_n: normal_total,
-                friction_force_n: friction_total,
-                contacts,
-            },
-            sticks,
-        )
+        PlantForces {
+            accel_world_mps2: accel,
+            ang_accel_body_radps2: ang_accel,
+            tension_n: tension,
+            thrust_n: thrust,
+            normal_force_n: normal_total,
+            friction_force_n: friction_total,
+            contacts,
+        }
     }
 
     /// Advances one physics step with the rotor speed command (rad/s) applied by the
@@ -397,12 +479,13 @@ impl Plant {
     fn step_body(&mut self) {
         self.try_hook();
         let dt = self.p.physics.dt_s;
-        let (forces, sticks) = self.evaluate(&self.state);
+        let mut sticks = [None; 4];
+        let forces = self.evaluate_into(&self.state, &mut sticks);
         let s = &mut self.state;
         s.vel_world_mps += forces.accel_world_mps2 * dt;
         s.pos_world_m += s.vel_world_mps * dt;
         s.rate_body_radps += forces.ang_accel_body_radps2 * dt;
-        s.world_from_body *= UnitQuaternion::from_scaled_axis(s.rate_body_radps * dt);
+        s.world_from_body = hamilton(&s.world_from_body, &exp_rotation(&(s.rate_body_radps * dt)));
         s.world_from_body.renormalize_fast();
         s.stick_world_m = sticks;
         self.last = forces;
@@ -476,5 +559,89 @@ impl PhysicsParams {
             1e5,
         )?;
         check_range("rotor_radius_m", self.rotor_radius_m, 0.01, 1.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use incline_runtime::model::{SlopeParams, TetherParams};
+
+    #[test]
+    fn exp_rotation_is_the_exponential_map_to_the_last_bits() {
+        // Around the series' threshold |v| = 1e-2 and far from it, on several axes.
+        let axes = [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.3, -0.9, 0.2),
+            Vector3::new(-0.5, 0.5, 0.7),
+        ];
+        for axis in axes {
+            let axis = axis.normalize();
+            for angle in [
+                0.0, 1e-9, 1e-6, 2.5e-4, 1e-3, 5e-3, 9.999e-3, 1.0001e-2, 0.1, 2.0,
+            ] {
+                let v = axis * angle;
+                let got = exp_rotation(&v);
+                let want = UnitQuaternion::from_scaled_axis(v);
+                let diff = (got.coords - want.coords).abs().max();
+                assert!(diff <= 4.0 * f64::EPSILON, "|v| = {angle}: {diff:e}");
+                assert!((got.norm() - 1.0).abs() <= 4.0 * f64::EPSILON);
+            }
+        }
+    }
+
+    #[test]
+    fn the_written_out_product_is_the_quaternion_product() {
+        let a = UnitQuaternion::from_euler_angles(0.3, -1.2, 2.9);
+        let b = UnitQuaternion::from_scaled_axis(Vector3::new(1e-3, -4e-4, 2e-4));
+        let diff = (hamilton(&a, &b).coords - (a * b).coords).abs().max();
+        assert!(diff <= 4.0 * f64::EPSILON, "{diff:e}");
+    }
+
+    fn plant_at(pos: Vector3<f64>, att: UnitQuaternion<f64>, tilt_deg: f64) -> Plant {
+        let vehicle = VehicleParams::default();
+        let params = PlantParams {
+            vehicle,
+            slope: SlopeParams {
+                tilt_deg,
+                azimuth_deg: 30.0,
+                ..Default::default()
+            },
+            tether: TetherParams::default(),
+            physics: PhysicsParams::default(),
+            anchor_world_m: Vector3::new(-5.0, 0.0, 5.0),
+            plane_point_world_m: Vector3::zeros(),
+            tethered: false,
+        };
+        Plant::new(params, PlantState::at_rest(pos, att, [0.0; 4]))
+    }
+
+    #[test]
+    fn every_foot_below_the_plane_is_in_contact_near_the_skip_height() {
+        // The contact loop is skipped when the body origin is higher above the plane
+        // than the farthest foot reaches: sweep heights across that bound at several
+        // attitudes and count the feet below the plane directly.
+        let mut seen_contacts = 0;
+        for tilt in [0.0, 20.0, 45.0] {
+            for (roll, pitch) in [(0.0, 0.0), (3.1, 0.2), (2.5, -0.6), (0.7, 1.3), (-1.2, 2.9)] {
+                let att = UnitQuaternion::from_euler_angles(roll, pitch, 0.4);
+                let probe = plant_at(Vector3::zeros(), att, tilt);
+                let n = probe.frames().z_s();
+                let reach = probe.feet_reach_m;
+                for k in -40..=40 {
+                    let h = reach + k as f64 * 0.005;
+                    let plant = plant_at(n * h, att, tilt);
+                    let below = plant
+                        .feet_world_m()
+                        .iter()
+                        .filter(|f| n.dot(f) < 0.0)
+                        .count();
+                    let (f, _) = plant.evaluate(&plant.state);
+                    assert_eq!(f.contacts as usize, below, "tilt {tilt} h {h}");
+                    seen_contacts += below;
+                }
+            }
+        }
+        assert!(seen_contacts > 0, "the sweep reaches the plane");
     }
 }

@@ -267,12 +267,16 @@ pub struct Sensors {
     mocap_period_ns: f64,
     mocap_latency_ns: u64,
     next_mocap_index: u64,
+    /// Nominal instant of capture `next_mocap_index`, `round(index · period)`, ns.
+    next_mocap_due_ns: u64,
     mocap_queue: MocapQueue,
     mocap_seq: u64,
     outliers_injected: u64,
     imu_period_ns: f64,
     imu_samples_per_output: u32,
     next_imu_index: u64,
+    /// Nominal instant of internal sample `next_imu_index`, ns.
+    next_imu_due_ns: u64,
     last_imu_sample_ns: Option<u64>,
     gyro_sigma_radps: f64,
     accel_sigma_mps2: f64,
@@ -282,6 +286,20 @@ pub struct Sensors {
     accel_sum: Vector3<f64>,
     imu_count: u32,
     imu_seq: u64,
+}
+
+/// The first instant index after `index` whose nominal time `round(k · period)`
+/// (ns) lies after `t_ns`, and that time: the due-time arithmetic runs only when an
+/// instant has come, not at every physics step.
+fn next_due_after(index: u64, period_ns: f64, t_ns: u64) -> (u64, u64) {
+    let mut k = index + 1;
+    loop {
+        let due = (k as f64 * period_ns).round() as u64;
+        if due > t_ns {
+            return (k, due);
+        }
+        k += 1;
+    }
 }
 
 fn normal3(rng: &mut ChaCha8Rng) -> Vector3<f64> {
@@ -323,12 +341,14 @@ impl Sensors {
             mocap_period_ns: 1e9 / params.mocap_rate_hz,
             mocap_latency_ns: (params.mocap_latency_s * 1e9).round() as u64,
             next_mocap_index: 0,
+            next_mocap_due_ns: 0,
             mocap_queue: MocapQueue::new(),
             mocap_seq: 0,
             outliers_injected: 0,
             imu_period_ns: 1e9 / params.imu_sample_rate_hz,
             imu_samples_per_output: ratio,
             next_imu_index: 0,
+            next_imu_due_ns: 0,
             last_imu_sample_ns: None,
             gyro_sigma_radps: params.gyro_noise_density_radps_rthz
                 * params.imu_sample_rate_hz.sqrt(),
@@ -376,13 +396,11 @@ impl Sensors {
     /// Captures happen at the first step at or after each nominal instant
     /// (k / rate); a capture's `sample_time_ns` is that step's `t_ns`.
     pub fn update(&mut self, t_ns: u64, truth: &SensorTruth) -> SensorOutput {
-        let capture_due = (self.next_mocap_index as f64 * self.mocap_period_ns).round() as u64;
-        if t_ns >= capture_due {
+        if t_ns >= self.next_mocap_due_ns {
             self.capture_mocap(t_ns, truth);
             // Skip instants already passed (the plant stepped slower than the camera).
-            while (self.next_mocap_index as f64 * self.mocap_period_ns).round() as u64 <= t_ns {
-                self.next_mocap_index += 1;
-            }
+            (self.next_mocap_index, self.next_mocap_due_ns) =
+                next_due_after(self.next_mocap_index, self.mocap_period_ns, t_ns);
         }
         let mut out = SensorOutput {
             mocap: None,
@@ -394,12 +412,10 @@ impl Sensors {
             frame.header.seq = self.mocap_seq;
             out.mocap = Some(frame);
         }
-        let sample_due = (self.next_imu_index as f64 * self.imu_period_ns).round() as u64;
-        if t_ns >= sample_due {
+        if t_ns >= self.next_imu_due_ns {
             out.imu = self.sample_imu(t_ns, truth);
-            while (self.next_imu_index as f64 * self.imu_period_ns).round() as u64 <= t_ns {
-                self.next_imu_index += 1;
-            }
+            (self.next_imu_index, self.next_imu_due_ns) =
+                next_due_after(self.next_imu_index, self.imu_period_ns, t_ns);
         }
         out
     }
