@@ -53,6 +53,11 @@ pub struct SimSection {
     pub pilot_takeover_at_s: Option<f64>,
     pub physics: PhysicsParams,
     pub sensors: SensorParams,
+    /// The flight battery of the autopilot stand-ins (MAVLink, DDS, emulator): the
+    /// speed at a throttle scales with its loaded voltage (`enabled = false`: an
+    /// ideal supply). `rotor_torque_coeff` is taken from `vehicle`; `map_voltage_v`
+    /// should equal `bridge.battery_compensation.map_voltage_v`.
+    pub battery: incline_sim::battery::BatteryParams,
 }
 
 impl Default for SimSection {
@@ -70,7 +75,15 @@ impl Default for SimSection {
             pilot_takeover_at_s: None,
             physics: PhysicsParams::default(),
             sensors: SensorParams::default(),
+            battery: Default::default(),
         }
+    }
+}
+
+impl SimSection {
+    /// `battery` with the vehicle's rotor torque coefficient.
+    pub fn battery_for(&self, vehicle: &VehicleParams) -> incline_sim::battery::BatteryParams {
+        self.battery.clone().for_vehicle(vehicle)
     }
 }
 
@@ -396,6 +409,7 @@ impl Config {
             .sensors
             .validate()
             .map_err(|e| e.within("sim.sensors"))?;
+        self.sim.battery.validate("sim.battery")?;
         self.estimator
             .validate()
             .map_err(|e| e.within("estimator"))?;

@@ -60,7 +60,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 use crate::codec::{self, Decoder, Encoder, Frame, Outbox, Px4Mode, SigningKey, StreamDecoder};
-use crate::map::ThrottleMap;
+use crate::map::{CompensationStats, Compensator, ThrottleMap, VoltageCompensation};
 use crate::{check_range, s_to_ns, ParamError};
 
 /// `MotorCommand::phase` of the controller's `motors_off` (controller/src/mission,
@@ -181,6 +181,9 @@ pub struct BridgeParams {
     pub forward_mocap: bool,
     /// Rotor speed → throttle.
     pub map: ThrottleMap,
+    /// Throttle scaled for the battery voltage the autopilot reports (SYS_STATUS,
+    /// BATTERY_STATUS); see [`crate::map`].
+    pub battery_compensation: VoltageCompensation,
     /// The uXRCE-DDS bridge (`autopilot = "px4-dds"`).
     pub dds: crate::dds::link::DdsBridgeParams,
 }
@@ -216,6 +219,7 @@ impl Default for BridgeParams {
             kill_method: KillMethod::ForcedDisarm,
             forward_mocap: true,
             map: ThrottleMap::default(),
+            battery_compensation: VoltageCompensation::default(),
             dds: crate::dds::link::DdsBridgeParams::default(),
         }
     }
@@ -283,6 +287,8 @@ impl BridgeParams {
             ));
         }
         self.map.validate("bridge.map")?;
+        self.battery_compensation
+            .validate("bridge.battery_compensation")?;
         self.dds.validate("bridge.dds")
     }
 
@@ -581,6 +587,7 @@ pub struct Bridge {
     imu_seq: u64,
     attitude_seq: u64,
     status_seq: u64,
+    comp: Compensator,
 }
 
 impl Bridge {
@@ -632,6 +639,7 @@ impl Bridge {
             imu_seq: 0,
             attitude_seq: 0,
             status_seq: 0,
+            comp: Compensator::new(params.battery_compensation.clone()),
             p: params,
         }
     }
@@ -672,6 +680,14 @@ impl Bridge {
     }
     pub fn stats(&self) -> BridgeStats {
         self.stats
+    }
+    /// The battery-voltage compensation's counters.
+    pub fn compensation_stats(&self) -> CompensationStats {
+        self.comp.stats()
+    }
+    /// The last battery voltage accepted: (receive time ns, V).
+    pub fn battery_voltage(&self) -> Option<(u64, f64)> {
+        self.comp.last_voltage()
     }
     pub fn decode_stats(&self) -> &codec::DecodeStats {
         match &self.stream {
@@ -925,6 +941,16 @@ impl Bridge {
                     quat_world_from_body: codec::frames::quat_world_from_ned(q_ned),
                     rate_body_radps: [att.rollspeed, att.pitchspeed, att.yawspeed].map(f64::from),
                 }))
+            }
+            MavMessage::SYS_STATUS(st) => {
+                self.comp
+                    .on_voltage(t_ns, crate::map::sys_status_volts(st.voltage_battery));
+                None
+            }
+            MavMessage::BATTERY_STATUS(bs) => {
+                self.comp
+                    .on_voltage(t_ns, crate::map::battery_status_volts(&bs.voltages));
+                None
             }
             MavMessage::TIMESYNC(ts) => {
                 if ts.tc1 == 0 {
@@ -1192,7 +1218,8 @@ impl Bridge {
         if let (true, true, true, Some(cmd)) = (allowed, fresh, self.cmd_pending, self.latest_cmd) {
             self.cmd_pending = false;
             let throttles = if cmd.armed != 0 {
-                self.p.map.throttles(&cmd.rotor_speed_radps)
+                self.comp
+                    .throttles(&self.p.map, &cmd.rotor_speed_radps, t_ns)
             } else {
                 [0.0; 4]
             };

@@ -20,6 +20,12 @@
 //!   with STATUSTEXT; auto-disarm after `COM_DISARM_LAND` landed and
 //!   `COM_DISARM_PRFLT` without takeoff; the land detector reads motor 4 as thrust;
 //! - unknown custom mode: ACCEPTED, nothing changes;
+//! - the battery ([`incline_sim::battery`], `battery`, on by default): the rotor speed
+//!   at a throttle is the map's speed × V_loaded / V_map (a voltage-fed ESC), and the
+//!   voltage is reported as PX4's onboard-mode streams do: SYS_STATUS at 5 Hz
+//!   (`voltage_battery`, `current_battery`, `battery_remaining`) and BATTERY_STATUS at
+//!   0.5 Hz (cell 0 = the pack voltage, the others UINT16_MAX, as the MAVLink spec
+//!   asks when cells are not measured);
 //! - HIGHRES_IMU at 50 Hz unless MAV_CMD_SET_MESSAGE_INTERVAL asks, integrated at
 //!   `IMU_INTEG_RATE`, within the `MAV_1_RATE` byte budget (0: `SER_TEL2_BAUD`/20),
 //!   sent from the 1.5 ms mavlink loop;
@@ -30,9 +36,11 @@
 //! kept for the tests that time the old failsafe.
 
 use incline_runtime::msg::ImuSample;
+use incline_sim::battery::{Battery, BatteryParams, BatteryReading};
 use mavlink::dialects::common::{
-    MavCmd, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
-    MavVtolState, EXTENDED_SYS_STATE_DATA,
+    MavBatteryChargeState, MavBatteryFunction, MavBatteryType, MavCmd, MavLandedState, MavMessage,
+    MavModeFlag, MavResult, MavSeverity, MavState, MavVtolState, BATTERY_STATUS_DATA,
+    EXTENDED_SYS_STATE_DATA, SYS_STATUS_DATA,
 };
 use serde::{Deserialize, Serialize};
 
@@ -244,6 +252,9 @@ pub struct StandInParams {
     pub initial_mode: Px4Mode,
     /// Throttle → rotor speed (the inverse of the bridge's map; keep them equal).
     pub map: ThrottleMap,
+    /// The flight battery: the speed at a throttle scales with its loaded voltage
+    /// (`enabled = false`: an ideal supply at `map_voltage_v`).
+    pub battery: BatteryParams,
 }
 
 impl Default for StandInParams {
@@ -265,6 +276,7 @@ impl Default for StandInParams {
             companion_heartbeat_timeout_s: 1.5,
             initial_mode: Px4Mode::Posctl,
             map: ThrottleMap::default(),
+            battery: BatteryParams::default(),
         }
     }
 }
@@ -274,6 +286,11 @@ impl StandInParams {
     pub fn lenient() -> Self {
         Self {
             profile: Profile::Lenient,
+            // The earlier stand-in had an ideal supply (and reports no voltage).
+            battery: BatteryParams {
+                enabled: false,
+                ..BatteryParams::default()
+            },
             ..Self::default()
         }
     }
@@ -320,6 +337,7 @@ impl StandInParams {
             60.0,
         )?;
         self.px4.validate(&k("px4"))?;
+        self.battery.validate(&k("battery"))?;
         self.map.validate(&k("map"))
     }
 }
@@ -413,7 +431,20 @@ pub struct StandInStats {
     /// (a companion's outage, e.g. a restarted bridge; PX4's failsafe engages at
     /// COM_OF_LOSS_T).
     pub max_setpoint_gap_us: u64,
+    /// SYS_STATUS and BATTERY_STATUS sent (the battery's voltage).
+    pub sys_status_sent: u64,
+    pub battery_status_sent: u64,
+    /// Lowest and highest loaded battery voltage while the motors ran, mV (0: never
+    /// ran), and the charge drawn, mAh (rounded).
+    pub battery_min_mv: u64,
+    pub battery_max_mv: u64,
+    pub battery_consumed_mah: u64,
 }
+
+/// PX4's SYS_STATUS interval on an onboard link (5 Hz), ns.
+pub const SYS_STATUS_INTERVAL_NS: u64 = 200_000_000;
+/// PX4's BATTERY_STATUS interval on an onboard link (0.5 Hz), ns.
+pub const BATTERY_STATUS_INTERVAL_NS: u64 = 2_000_000_000;
 
 /// The mavlink main loop period of PX4 (1.5 ms), ns.
 pub const MAVLINK_LOOP_NS: u64 = 1_500_000;
@@ -469,6 +500,9 @@ pub struct StandIn {
     /// HEARTBEAT said so.
     pilot_since_ns: Option<u64>,
     pilot_reported: bool,
+    battery: Battery,
+    sys_status_last_tx_ns: Option<u64>,
+    battery_status_last_tx_ns: Option<u64>,
 }
 
 impl StandIn {
@@ -516,6 +550,9 @@ impl StandIn {
             pending_texts: Vec::new(),
             pilot_since_ns: None,
             pilot_reported: false,
+            battery: Battery::new(params.battery.clone()),
+            sys_status_last_tx_ns: None,
+            battery_status_last_tx_ns: None,
             p: params,
         }
     }
@@ -614,9 +651,27 @@ impl StandIn {
         }
     }
 
-    /// Rotor speeds the plant should apply, rad/s; `None` while stopped.
-    pub fn rotor_command(&self) -> Option<[f64; 4]> {
+    /// The map's speeds for the motor outputs (at the map's voltage), rad/s.
+    fn map_speeds(&self) -> Option<[f64; 4]> {
         self.motor_outputs().map(|o| o.map(|t| self.p.map.speed(t)))
+    }
+
+    /// The battery under the present motor outputs.
+    pub fn battery(&self) -> BatteryReading {
+        self.battery.loaded(self.map_speeds().as_ref())
+    }
+
+    /// Charge drawn from the battery since the start, mAh.
+    pub fn battery_consumed_mah(&self) -> f64 {
+        self.battery.consumed_mah()
+    }
+
+    /// Rotor speeds the plant should apply, rad/s; `None` while stopped: the map's
+    /// speeds scaled by the battery's loaded voltage / the map's voltage.
+    pub fn rotor_command(&self) -> Option<[f64; 4]> {
+        let w = self.map_speeds()?;
+        let scale = self.battery.loaded(Some(&w)).speed_scale;
+        Some(w.map(|x| x * scale))
     }
 
     fn ts10us(&self, t_ns: u64) -> u64 {
@@ -1121,6 +1176,11 @@ impl StandIn {
             // At most 100 ms of unused budget carries over.
             self.budget_bytes = (self.budget_bytes + dt * rate).min(0.1 * rate);
         }
+        // The battery drew the current of the outputs in force since the last tick.
+        let speeds = self.map_speeds();
+        self.battery.advance_to(t_ns, speeds.as_ref());
+        (self.stats.battery_min_mv, self.stats.battery_max_mv) = self.battery.running_voltage_mv();
+        self.stats.battery_consumed_mah = self.battery.consumed_mah().round() as u64;
         self.offboard_failsafe(t_ns);
         if self.px4() {
             self.update_land_detector(t_ns);
@@ -1170,9 +1230,40 @@ impl StandIn {
             }
             if self.px4() {
                 self.stream_imu(t_ns);
+                self.stream_battery(t_ns);
             }
         }
         self.out.hand_out()
+    }
+
+    /// SYS_STATUS (5 Hz) and BATTERY_STATUS (0.5 Hz) with the loaded voltage.
+    fn stream_battery(&mut self, t_ns: u64) {
+        // The streams start one interval after boot (a first send at once would take
+        // the byte budget the IMU stream needs while the budget is still empty).
+        if self.sys_status_last_tx_ns.is_none() {
+            self.sys_status_last_tx_ns = Some(t_ns);
+            self.battery_status_last_tx_ns = Some(t_ns);
+            return;
+        }
+        let b = self.battery();
+        if crate::due(
+            &mut self.sys_status_last_tx_ns,
+            t_ns,
+            SYS_STATUS_INTERVAL_NS,
+        ) && self.push(t_ns, &sys_status(&b))
+        {
+            self.stats.sys_status_sent += 1;
+        }
+        if crate::due(
+            &mut self.battery_status_last_tx_ns,
+            t_ns,
+            BATTERY_STATUS_INTERVAL_NS,
+        ) {
+            let msg = battery_status(&b, self.battery.consumed_mah());
+            if self.push(t_ns, &msg) {
+                self.stats.battery_status_sent += 1;
+            }
+        }
     }
 
     fn stream_imu(&mut self, t_ns: u64) {
@@ -1201,6 +1292,48 @@ impl StandIn {
             self.imu_new = false;
         }
     }
+}
+
+fn battery_fields(b: &BatteryReading) -> (u16, i16, i8) {
+    let mv = (b.voltage_v * 1000.0).round().clamp(0.0, 65534.0) as u16;
+    let ca = (b.current_a * 100.0).round().clamp(0.0, 32767.0) as i16;
+    let pct = (b.soc * 100.0).round().clamp(0.0, 100.0) as i8;
+    (mv, ca, pct)
+}
+
+/// SYS_STATUS as PX4 fills its battery fields: `voltage_battery` mV, `current_battery`
+/// cA, `battery_remaining` %; the sensor bitmasks are left empty.
+pub fn sys_status(b: &BatteryReading) -> MavMessage {
+    let (mv, ca, pct) = battery_fields(b);
+    MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+        voltage_battery: mv,
+        current_battery: ca,
+        battery_remaining: pct,
+        ..SYS_STATUS_DATA::DEFAULT
+    })
+}
+
+/// BATTERY_STATUS of a pack whose cells are not measured: cell 0 = the pack voltage,
+/// the other cells UINT16_MAX, temperature INT16_MAX (unknown), energy −1 (unknown).
+pub fn battery_status(b: &BatteryReading, consumed_mah: f64) -> MavMessage {
+    let (mv, ca, pct) = battery_fields(b);
+    let mut voltages = [u16::MAX; 10];
+    voltages[0] = mv;
+    MavMessage::BATTERY_STATUS(BATTERY_STATUS_DATA {
+        current_consumed: consumed_mah.round() as i32,
+        energy_consumed: -1,
+        temperature: i16::MAX,
+        voltages,
+        current_battery: ca,
+        id: 0,
+        battery_function: MavBatteryFunction::MAV_BATTERY_FUNCTION_ALL,
+        mavtype: MavBatteryType::MAV_BATTERY_TYPE_LIPO,
+        battery_remaining: pct,
+        time_remaining: 0,
+        charge_state: MavBatteryChargeState::MAV_BATTERY_CHARGE_STATE_OK,
+        voltages_ext: [0; 4],
+        ..BATTERY_STATUS_DATA::DEFAULT
+    })
 }
 
 #[cfg(test)]

@@ -29,9 +29,15 @@ fn bridge_and_stand_in_reach_active_over_rustdds_on_loopback() {
         command_timeout_s: 0.05,
         ..DdsBridgeParams::default()
     };
+    // An ideal supply: 570 rad/s is beyond what full throttle gives on the sagging
+    // default pack (tests/dds_sequence.rs checks the compensation).
     let sp = DdsStandInParams {
         domain_id: domain,
         dds_clock_offset_ns: OFFSET_NS,
+        battery: incline_sim::battery::BatteryParams {
+            enabled: false,
+            ..Default::default()
+        },
         ..DdsStandInParams::default()
     };
     let mut bio = BridgeIo::new(&bp).unwrap();

@@ -10,6 +10,7 @@ use incline_bridge::dds::thrust::ThrustModel;
 use incline_bridge::link::{KillMethod, Sequence, SequenceFailure};
 use incline_bridge::map::{ThrottleCurve, ThrottleMap};
 use incline_runtime::msg::{Header, ImuSample, MotorCommand};
+use incline_sim::battery::BatteryParams;
 
 const DT_NS: u64 = 2_000_000;
 /// The Agent host's clock (Unix µs-ish) minus the sim clock.
@@ -67,9 +68,15 @@ impl Rig {
         if let Some(o) = bridge_offset_ns {
             b.set_clock_offset_ns(o);
         }
+        // An ideal supply: these tests check the thrust model's round trip (the
+        // battery's sag and its compensation: `battery_sag_is_compensated...`).
         let s = DdsStandIn::new(DdsStandInParams {
             thrust: thrust(),
             dds_clock_offset_ns: wire_offset_ns,
+            battery: BatteryParams {
+                enabled: false,
+                ..BatteryParams::default()
+            },
             ..DdsStandInParams::default()
         });
         Self {
@@ -123,6 +130,7 @@ impl Rig {
                 StandInOut::SensorCombined(_) => DdsIn::SensorCombined,
                 StandInOut::VehicleCommandAck(_) => DdsIn::VehicleCommandAck,
                 StandInOut::TimesyncStatus(_) => DdsIn::TimesyncStatus,
+                StandInOut::BatteryStatus(..) => DdsIn::BatteryStatus,
             };
             self.buf.clear();
             o.encode_body(&mut self.buf);
@@ -604,4 +612,52 @@ fn without_agent_timesync_the_clock_is_estimated_from_px4_timestamps() {
         .s
         .rotor_command()
         .is_some_and(|g| (g[0] - W[0]).abs() < 0.05));
+}
+
+#[test]
+fn battery_sag_is_compensated_from_battery_status_and_not_without_it() {
+    let hover = [386.0, 386.0, 390.0, 390.0];
+    let mut errs = Vec::new();
+    for compensate in [true, false] {
+        let mut p = DdsBridgeParams {
+            thrust: thrust(),
+            ..DdsBridgeParams::default()
+        };
+        p.battery_compensation.enabled = compensate;
+        let mut r = Rig::with_params(p, Some(AGENT_OFFSET_NS), AGENT_OFFSET_NS);
+        r.s = DdsStandIn::new(DdsStandInParams {
+            thrust: thrust(),
+            dds_clock_offset_ns: AGENT_OFFSET_NS,
+            ..DdsStandInParams::default()
+        });
+        assert!(r.s.params().battery.enabled, "on by default");
+        r.run(4.0, Some(hover));
+        assert!(matches!(r.b.sequence(), Sequence::Active { .. }));
+        let got = r.s.rotor_command().unwrap();
+        let err = got
+            .iter()
+            .zip(hover)
+            .map(|(g, w)| ((g - w) / w).abs())
+            .fold(0.0, f64::max);
+        let c = r.b.compensation_stats();
+        // battery_status at 10 Hz for 4 s, every one taken.
+        assert!(r.s.stats().battery_status_sent >= 40);
+        assert_eq!(c.voltage_reports, r.s.stats().battery_status_sent);
+        assert_eq!(c.voltage_rejected, 0);
+        let (_, heard) = r.b.battery_voltage().unwrap();
+        assert!((heard - r.s.battery().voltage_v).abs() < 0.05);
+        if compensate {
+            assert!(c.compensated_setpoints > 500, "{c:?}");
+        } else {
+            assert_eq!(c.compensated_setpoints, 0);
+        }
+        errs.push(err);
+    }
+    eprintln!(
+        "DDS hover speed error: {:.3} % compensated, {:.3} % not",
+        errs[0] * 100.0,
+        errs[1] * 100.0
+    );
+    assert!(errs[0] < 0.01, "{errs:?}");
+    assert!(errs[1] > 0.02, "{errs:?}");
 }

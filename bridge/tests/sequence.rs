@@ -14,14 +14,23 @@ use incline_bridge::standin::{OffboardLossAction, Px4Params, StandIn, StandInPar
 use incline_runtime::msg::{Header, ImuSample, MotorCommand};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult};
 
+fn ideal_supply() -> incline_sim::battery::BatteryParams {
+    incline_sim::battery::BatteryParams {
+        enabled: false,
+        ..Default::default()
+    }
+}
+
 #[test]
 fn bridge_arms_the_stand_in_in_offboard_and_speeds_reach_the_rotors() {
     // IMU_INTEG_RATE raised to 1 kHz, as the README asks for a 500 Hz HIGHRES_IMU.
+    // An ideal supply: this checks the map's round trip (tests/battery.rs the sag).
     let sp = StandInParams {
         px4: Px4Params {
             IMU_INTEG_RATE: 1000.0,
             ..Px4Params::default()
         },
+        battery: ideal_supply(),
         ..StandInParams::default()
     };
     let mut h = Harness::new(BridgeParams::default(), sp);
@@ -236,7 +245,12 @@ fn send_idle_failsafe_streams_idle_setpoints() {
         command_failsafe: CommandFailsafe::SendIdle,
         ..BridgeParams::default()
     };
-    let mut h = Harness::new(bp, StandInParams::default());
+    // An ideal supply: idle is the map's idle speed (with a battery it sags too).
+    let sp = StandInParams {
+        battery: ideal_supply(),
+        ..StandInParams::default()
+    };
+    let mut h = Harness::new(bp, sp);
     h.run(1500 * MS, HOVER, true, true);
     h.run(2500 * MS, HOVER, true, false);
     // Idle setpoints keep the stand-in in offboard, at idle speed.

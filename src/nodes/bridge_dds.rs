@@ -87,6 +87,11 @@ pub struct DdsBridgeReport {
     pub clock_offset_ns: Option<i64>,
     #[serde(flatten)]
     pub stats: DdsBridgeStats,
+    /// The battery compensation's counters (flattened, as the MAVLink bridge's) and
+    /// the last voltage PX4's battery_status reported, V.
+    #[serde(flatten)]
+    pub battery: incline_bridge::map::CompensationStats,
+    pub battery_voltage_v: Option<f64>,
     pub commands_missed: u64,
     pub io: DdsIoCounters,
     pub watchdog_events: Vec<WatchdogEvent>,
@@ -350,6 +355,8 @@ pub fn run_dds_bridge(
         event_loop: event_loop.summary(),
         clock_offset_ns: bridge.clock_offset_ns(),
         stats: bridge.stats(),
+        battery: bridge.compensation_stats(),
+        battery_voltage_v: bridge.battery_voltage().map(|(_, v)| v),
         commands_missed: commands.missed(),
         io: counters,
         watchdog_events,

@@ -92,6 +92,9 @@ pub struct DdsBridgeParams {
     pub command_attempts: u32,
     /// Rotor speed → ActuatorMotors.control.
     pub thrust: ThrustModel,
+    /// The wanted speed scaled for the battery voltage of `battery_status`
+    /// ([`crate::map`]).
+    pub battery_compensation: crate::map::VoltageCompensation,
 }
 
 impl Default for DdsBridgeParams {
@@ -115,6 +118,7 @@ impl Default for DdsBridgeParams {
             command_retry_s: 0.2,
             command_attempts: 5,
             thrust: ThrustModel::default(),
+            battery_compensation: crate::map::VoltageCompensation::default(),
         }
     }
 }
@@ -164,6 +168,8 @@ impl DdsBridgeParams {
                 "must be within 1..=100",
             ));
         }
+        self.battery_compensation
+            .validate(&k("battery_compensation"))?;
         self.thrust.validate(&k("thrust"))
     }
 
@@ -201,6 +207,7 @@ pub enum DdsIn {
     FailsafeFlags,
     VehicleLandDetected,
     TimesyncStatus,
+    BatteryStatus,
 }
 
 /// The autopilot as its DDS topics last described it.
@@ -283,13 +290,13 @@ pub struct DdsBridge {
     status_since_reset: bool,
     kill_attempts: u32,
     kill_last_tx_ns: Option<u64>,
+    comp: crate::map::Compensator,
 }
 
 impl DdsBridge {
     /// A bridge; check `params` with [`DdsBridgeParams::validate`] first.
     pub fn new(params: DdsBridgeParams) -> Self {
         Self {
-            p: params,
             out: Vec::with_capacity(8),
             stats: DdsBridgeStats::default(),
             latest_cmd: None,
@@ -308,6 +315,8 @@ impl DdsBridge {
             status_since_reset: false,
             kill_attempts: 0,
             kill_last_tx_ns: None,
+            comp: crate::map::Compensator::new(params.battery_compensation.clone()),
+            p: params,
         }
     }
 
@@ -322,6 +331,14 @@ impl DdsBridge {
     }
     pub fn stats(&self) -> DdsBridgeStats {
         self.stats
+    }
+    /// The battery-voltage compensation's counters.
+    pub fn compensation_stats(&self) -> crate::map::CompensationStats {
+        self.comp.stats()
+    }
+    /// The last battery voltage accepted: (receive time ns, V).
+    pub fn battery_voltage(&self) -> Option<(u64, f64)> {
+        self.comp.last_voltage()
     }
     pub fn commands_stale(&self) -> bool {
         self.stale
@@ -464,6 +481,19 @@ impl DdsBridge {
             DdsIn::TimesyncStatus => match TimesyncStatus::decode_body(body) {
                 Ok(m) => {
                     self.view.timesync = Some(m);
+                    None
+                }
+                Err(_) => bad(self),
+            },
+            DdsIn::BatteryStatus => match super::msgs::BatteryStatusHead::decode_body(body) {
+                Ok(m) => {
+                    // A disconnected battery's voltage is no supply voltage.
+                    let v = if m.connected {
+                        f64::from(m.voltage_v)
+                    } else {
+                        f64::NAN
+                    };
+                    self.comp.on_voltage(t_ns, v);
                     None
                 }
                 Err(_) => bad(self),
@@ -686,8 +716,11 @@ impl DdsBridge {
         if let (true, true, Some(cmd)) = (fresh, self.cmd_pending, self.latest_cmd) {
             self.cmd_pending = false;
             if self.motors_allowed() && clock_known {
-                let speeds = (cmd.armed != 0).then_some(&cmd.rotor_speed_radps);
-                let m = self.motors_msg(t_ns, cmd.header.sample_time_ns, speeds);
+                let scaled = (cmd.armed != 0).then(|| {
+                    let s = self.comp.scale(t_ns);
+                    cmd.rotor_speed_radps.map(|w| w * s)
+                });
+                let m = self.motors_msg(t_ns, cmd.header.sample_time_ns, scaled.as_ref());
                 self.out.push(DdsOut::ActuatorMotors(m));
                 self.stats.motors_sent += 1;
             } else {

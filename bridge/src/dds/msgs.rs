@@ -590,6 +590,122 @@ impl Px4Msg for VehicleLandDetected {
     }
 }
 
+/// `BatteryStatus` (`rt/fmu/out/battery_status`, unversioned in 1.15 and 1.16): the
+/// fields the stand-in fills; every other field is written as PX4 writes an unknown
+/// one (0, or NaN where the `.msg` says so). The layout differs between releases
+/// (1.16 dropped `voltage_filtered_v`, `current_filtered_a`, `custom_faults`, `mode`,
+/// … and appended the OCV estimator's fields), so [`encode_body`](Self::encode_body)
+/// takes the release; the common head (`timestamp`, `connected`, `voltage_v`) is
+/// what [`BatteryStatusHead`] decodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BatteryStatus {
+    pub timestamp: u64,
+    pub connected: bool,
+    /// Pack voltage, V.
+    pub voltage_v: f32,
+    /// Current, A (−1 unknown).
+    pub current_a: f32,
+    pub discharged_mah: f32,
+    /// State of charge, 1 → 0 (−1 unknown).
+    pub remaining: f32,
+    pub cell_count: u8,
+    /// Capacity, mAh.
+    pub capacity: u16,
+    /// 1-indexed.
+    pub id: u8,
+}
+
+impl BatteryStatus {
+    pub const TYPE_NAME: &'static str = "px4_msgs::msg::dds_::BatteryStatus_";
+    /// Body length of each release's layout, bytes.
+    pub const BODY_LEN_1_15: usize = 176;
+    pub const BODY_LEN_1_16: usize = 180;
+
+    /// Appends the body in `release`'s layout.
+    pub fn encode_body(&self, release: super::topics::Px4Release, buf: &mut Vec<u8>) {
+        use super::topics::Px4Release;
+        let v115 = release == Px4Release::V1_15;
+        let w = &mut Writer::new(buf);
+        w.u64(self.timestamp);
+        w.bool(self.connected);
+        w.f32(self.voltage_v);
+        if v115 {
+            w.f32(self.voltage_v); // voltage_filtered_v
+        }
+        w.f32(self.current_a);
+        if v115 {
+            w.f32(self.current_a); // current_filtered_a
+        }
+        w.f32(self.current_a); // current_average_a
+        w.f32(self.discharged_mah);
+        w.f32(self.remaining);
+        w.f32(1.0); // scale
+        w.f32(f32::NAN); // time_remaining_s
+        w.f32(f32::NAN); // temperature
+        w.u8(self.cell_count);
+        w.u8(0); // source: power module
+        w.u8(0); // priority
+        w.u16(self.capacity);
+        for _ in 0..6 {
+            // cycle_count, average_time_to_empty, serial_number, manufacture_date,
+            // state_of_health, max_error
+            w.u16(0);
+        }
+        w.u8(self.id);
+        w.u16(0); // interface_error
+        for _ in 0..14 {
+            w.f32(0.0); // voltage_cell_v: not measured
+        }
+        w.f32(0.0); // max_cell_voltage_delta
+        w.bool(false); // is_powering_off
+        w.bool(false); // is_required
+        w.u16(0); // faults
+        if v115 {
+            w.u32(0); // custom_faults
+            w.u8(0); // warning
+            w.u8(0); // mode
+            for _ in 0..5 {
+                // average_power, available_energy, full_charge_capacity_wh,
+                // remaining_capacity_wh, design_capacity
+                w.f32(0.0);
+            }
+            w.u16(0); // average_time_to_full
+            w.u16(0); // over_discharge_count
+            w.f32(0.0); // nominal_voltage
+        } else {
+            w.u8(0); // warning
+            w.f32(0.0); // full_charge_capacity_wh
+            w.f32(0.0); // remaining_capacity_wh
+            w.u16(0); // over_discharge_count
+            for _ in 0..8 {
+                // nominal_voltage, internal_resistance_estimate, ocv_estimate,
+                // ocv_estimate_filtered, volt_based_soc_estimate, voltage_prediction,
+                // prediction_error, estimation_covariance_norm
+                w.f32(0.0);
+            }
+        }
+    }
+}
+
+/// The head every release's `BatteryStatus` starts with.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BatteryStatusHead {
+    pub timestamp: u64,
+    pub connected: bool,
+    pub voltage_v: f32,
+}
+
+impl BatteryStatusHead {
+    pub fn decode_body(body: &[u8]) -> Result<Self, CdrError> {
+        let mut r = Reader::new(body);
+        Ok(Self {
+            timestamp: r.u64("timestamp")?,
+            connected: r.bool("connected")?,
+            voltage_v: r.f32("voltage_v")?,
+        })
+    }
+}
+
 /// `FailsafeFlags` (`rt/fmu/out/failsafe_flags`): its layout changes between PX4
 /// releases, so only the leading `timestamp` is decoded (the bridge counts samples;
 /// `vehicle_status.failsafe` carries the decision).
@@ -615,6 +731,41 @@ mod tests {
         let mut v = Vec::new();
         m.encode_body(&mut v);
         v
+    }
+
+    #[test]
+    fn battery_status_layouts_per_release_share_the_decoded_head() {
+        use crate::dds::topics::Px4Release;
+        let b = BatteryStatus {
+            timestamp: 123_456,
+            connected: true,
+            voltage_v: 15.62,
+            current_a: 5.61,
+            discharged_mah: 12.0,
+            remaining: 0.7,
+            cell_count: 4,
+            capacity: 1500,
+            id: 1,
+        };
+        for (rel, len) in [
+            (Px4Release::V1_15, BatteryStatus::BODY_LEN_1_15),
+            (Px4Release::V1_16, BatteryStatus::BODY_LEN_1_16),
+        ] {
+            let mut v = Vec::new();
+            b.encode_body(rel, &mut v);
+            assert_eq!(v.len(), len, "{rel:?}");
+            let h = BatteryStatusHead::decode_body(&v).unwrap();
+            assert_eq!(
+                (h.timestamp, h.connected, h.voltage_v),
+                (123_456, true, 15.62)
+            );
+            // voltage_v at byte 12 (u64, bool, 3 bytes of padding).
+            assert_eq!(v[12..16], 15.62f32.to_le_bytes());
+            // capacity: 1.15 after 10 f32 + 3 u8 (byte 56), 1.16 after 8 f32 + 3 u8 (48).
+            let at = if rel == Px4Release::V1_15 { 56 } else { 48 };
+            assert_eq!(v[at..at + 2], 1500u16.to_le_bytes());
+        }
+        assert!(BatteryStatusHead::decode_body(&[0; 10]).is_err());
     }
 
     #[test]

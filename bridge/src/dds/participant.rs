@@ -22,8 +22,8 @@ use rustdds::{
 use super::cdr::CdrError;
 use super::link::{DdsBridge, DdsBridgeParams, DdsIn, DdsOut};
 use super::msgs::{
-    ActuatorMotors, FailsafeFlagsHead, OffboardControlMode, Px4Msg, SensorCombined, TimesyncStatus,
-    VehicleCommand, VehicleCommandAck, VehicleLandDetected, VehicleStatus,
+    ActuatorMotors, BatteryStatus, FailsafeFlagsHead, OffboardControlMode, Px4Msg, SensorCombined,
+    TimesyncStatus, VehicleCommand, VehicleCommandAck, VehicleLandDetected, VehicleStatus,
 };
 use super::standin::{DdsStandIn, DdsStandInParams, StandInIn, StandInOut};
 use super::topics::Topics;
@@ -265,6 +265,10 @@ impl BridgeIo {
                 DdsIn::TimesyncStatus,
                 part.reader(&t.timesync_status, TimesyncStatus::TYPE_NAME, 4)?,
             ),
+            (
+                DdsIn::BatteryStatus,
+                part.reader(&t.battery_status, BatteryStatus::TYPE_NAME, 4)?,
+            ),
         ];
         Ok(Self {
             actuator_motors: part.writer(&t.actuator_motors, ActuatorMotors::TYPE_NAME)?,
@@ -321,6 +325,7 @@ pub struct StandInIo {
     sensor_combined: RawWriter,
     vehicle_command_ack: RawWriter,
     timesync_status: RawWriter,
+    battery_status: RawWriter,
     readers: Vec<(StandInIn, RawReader)>,
     pub write_errors: u64,
 }
@@ -349,6 +354,7 @@ impl StandInIo {
             vehicle_command_ack: part
                 .writer(&t.vehicle_command_ack, VehicleCommandAck::TYPE_NAME)?,
             timesync_status: part.writer(&t.timesync_status, TimesyncStatus::TYPE_NAME)?,
+            battery_status: part.writer(&t.battery_status, BatteryStatus::TYPE_NAME)?,
             readers,
             topics: t,
             _p: part,
@@ -364,6 +370,7 @@ impl StandInIo {
                 StandInOut::SensorCombined(_) => &mut self.sensor_combined,
                 StandInOut::VehicleCommandAck(_) => &mut self.vehicle_command_ack,
                 StandInOut::TimesyncStatus(_) => &mut self.timesync_status,
+                StandInOut::BatteryStatus(..) => &mut self.battery_status,
             };
             if w.write_with(|b| o.encode_body(b)).is_err() {
                 self.write_errors += 1;

@@ -22,16 +22,20 @@
 //! - Offboard loss while armed in OFFBOARD: failsafe after COM_OF_LOSS_T, as the
 //!   MAVLink stand-in's `offboard_loss_action` (AUTO.LAND with descend or idle
 //!   throttle, or disarm); vehicle_status.failsafe is set.
+//! - The battery (`battery`, on by default; [`incline_sim::battery`]): the rotor
+//!   speed is the thrust model's speed × V_loaded / V_map (a voltage-fed ESC), and
+//!   `battery_status` is published every `battery_period_s` in the release's layout.
 //! - DO_FLIGHTTERMINATION (185) with param1 > 0.5: accepted; the motors stop until
 //!   the stand-in is rebuilt (ActuatorMotors ignored, ARM denied), arming_state and
 //!   nav_state stay as they were, as the MAVLink stand-in's termination.
 
 use incline_runtime::msg::ImuSample;
+use incline_sim::battery::{Battery, BatteryParams, BatteryReading};
 use serde::{Deserialize, Serialize};
 
 use super::msgs::{
-    ActuatorMotors, OffboardControlMode, Px4Msg, SensorCombined, TimesyncStatus, VehicleCommand,
-    VehicleCommandAck, VehicleStatus,
+    ActuatorMotors, BatteryStatus, OffboardControlMode, Px4Msg, SensorCombined, TimesyncStatus,
+    VehicleCommand, VehicleCommandAck, VehicleStatus,
 };
 use super::thrust::ThrustModel;
 use super::topics::{validate_namespace, Px4Release, Topics};
@@ -79,6 +83,13 @@ pub struct DdsStandInParams {
     pub initial_nav_state: u8,
     /// ActuatorMotors.control → rotor speed (keep equal to the bridge's).
     pub thrust: ThrustModel,
+    /// The flight battery (`enabled = false`: an ideal supply, no sag). Not a key of
+    /// this table: the sim sets it from `sim.battery`.
+    #[serde(skip)]
+    pub battery: BatteryParams,
+    /// battery_status period, s (0.01..=5; assumption: PX4's analog battery
+    /// publishes at 10 Hz or more and uXRCE-DDS forwards it).
+    pub battery_period_s: f64,
 }
 
 impl Default for DdsStandInParams {
@@ -98,6 +109,8 @@ impl Default for DdsStandInParams {
             dds_clock_offset_ns: 0,
             initial_nav_state: VehicleStatus::NAVIGATION_STATE_POSCTL,
             thrust: ThrustModel::default(),
+            battery: BatteryParams::default(),
+            battery_period_s: 0.1,
         }
     }
 }
@@ -127,6 +140,8 @@ impl DdsStandInParams {
         if self.initial_nav_state >= 31 {
             return Err(ParamError::new(k("initial_nav_state"), "must be < 31"));
         }
+        check_range(k("battery_period_s"), self.battery_period_s, 0.01, 5.0)?;
+        self.battery.validate(&k("battery"))?;
         self.thrust.validate(&k("thrust"))
     }
 
@@ -150,6 +165,8 @@ pub enum StandInOut {
     SensorCombined(SensorCombined),
     VehicleCommandAck(VehicleCommandAck),
     TimesyncStatus(TimesyncStatus),
+    /// In the layout of this release.
+    BatteryStatus(BatteryStatus, Px4Release),
 }
 
 impl StandInOut {
@@ -159,6 +176,7 @@ impl StandInOut {
             StandInOut::SensorCombined(m) => m.encode_body(buf),
             StandInOut::VehicleCommandAck(m) => m.encode_body(buf),
             StandInOut::TimesyncStatus(m) => m.encode_body(buf),
+            StandInOut::BatteryStatus(m, release) => m.encode_body(*release, buf),
         }
     }
 }
@@ -191,6 +209,10 @@ pub struct DdsStandInStats {
     pub imu_sent: u64,
     pub failsafes: u64,
     pub malformed: u64,
+    pub battery_status_sent: u64,
+    /// Lowest and highest loaded battery voltage while the motors ran, mV (0: never).
+    pub battery_min_mv: u64,
+    pub battery_max_mv: u64,
 }
 
 /// The DDS stand-in's state machine.
@@ -213,13 +235,14 @@ pub struct DdsStandIn {
     last_timesync_tx_ns: Option<u64>,
     status_dirty: bool,
     terminated: bool,
+    battery: Battery,
+    last_battery_tx_ns: Option<u64>,
 }
 
 impl DdsStandIn {
     pub fn new(params: DdsStandInParams) -> Self {
         Self {
             nav_state: params.initial_nav_state,
-            p: params,
             out: Vec::with_capacity(16),
             pending: Vec::with_capacity(16),
             stats: DdsStandInStats::default(),
@@ -235,6 +258,9 @@ impl DdsStandIn {
             last_timesync_tx_ns: None,
             status_dirty: true,
             terminated: false,
+            battery: Battery::new(params.battery.clone()),
+            last_battery_tx_ns: None,
+            p: params,
         }
     }
 
@@ -289,8 +315,21 @@ impl DdsStandIn {
         })
     }
 
-    /// Rotor speeds for the plant, rad/s; `None` while disarmed.
+    /// The battery under the present motor outputs.
+    pub fn battery(&self) -> BatteryReading {
+        self.battery.loaded(self.map_speeds().as_ref())
+    }
+
+    /// Rotor speeds for the plant, rad/s; `None` while disarmed: the thrust model's
+    /// speeds scaled by the battery's loaded voltage / the map's voltage.
     pub fn rotor_command(&self) -> Option<[f64; 4]> {
+        let w = self.map_speeds()?;
+        let scale = self.battery.loaded(Some(&w)).speed_scale;
+        Some(w.map(|x| x * scale))
+    }
+
+    /// The thrust model's speeds (at the map's voltage), rad/s.
+    fn map_speeds(&self) -> Option<[f64; 4]> {
         if !self.armed || self.terminated {
             return None;
         }
@@ -516,6 +555,32 @@ impl DdsStandIn {
     pub fn tick(&mut self, t_ns: u64) -> &[StandInOut] {
         self.out.clear();
         self.out.append(&mut self.pending);
+        let speeds = self.map_speeds();
+        self.battery.advance_to(t_ns, speeds.as_ref());
+        (self.stats.battery_min_mv, self.stats.battery_max_mv) = self.battery.running_voltage_mv();
+        if crate::due(
+            &mut self.last_battery_tx_ns,
+            t_ns,
+            s_to_ns(self.p.battery_period_s),
+        ) {
+            let b = self.battery();
+            let bp = self.battery.params();
+            self.out.push(StandInOut::BatteryStatus(
+                BatteryStatus {
+                    timestamp: self.wire_us(Self::px4_us(t_ns)),
+                    connected: true,
+                    voltage_v: b.voltage_v as f32,
+                    current_a: b.current_a as f32,
+                    discharged_mah: self.battery.consumed_mah() as f32,
+                    remaining: b.soc as f32,
+                    cell_count: bp.cells.min(255) as u8,
+                    capacity: bp.capacity_mah.round().clamp(0.0, 65535.0) as u16,
+                    id: 1,
+                },
+                self.p.px4_release,
+            ));
+            self.stats.battery_status_sent += 1;
+        }
         if self.armed
             && self.nav_state == VehicleStatus::NAVIGATION_STATE_OFFBOARD
             && self.failsafe.is_none()

@@ -31,6 +31,8 @@ pub struct Topics {
     pub failsafe_flags: String,
     pub vehicle_land_detected: String,
     pub timesync_status: String,
+    /// `battery_status` (MESSAGE_VERSION 0 in 1.16: no suffix).
+    pub battery_status: String,
 }
 
 impl Topics {
@@ -64,6 +66,7 @@ impl Topics {
             failsafe_flags: out("failsafe_flags"),
             vehicle_land_detected: out("vehicle_land_detected"),
             timesync_status: out("timesync_status"),
+            battery_status: out("battery_status"),
         }
     }
 }

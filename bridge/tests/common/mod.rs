@@ -38,6 +38,17 @@ fn f(x: f32) -> Value {
     json!(f64::from(x))
 }
 
+/// The stand-in's battery at hover (fixed figures).
+fn battery() -> incline_sim::battery::BatteryReading {
+    incline_sim::battery::BatteryReading {
+        voltage_v: 15.6226,
+        current_a: 5.6101,
+        open_circuit_v: 15.959,
+        soc: 0.6997,
+        speed_scale: 15.6226 / 16.2,
+    }
+}
+
 /// (name, message, pymavlink type name, fields, sent by the bridge?)
 fn messages() -> Vec<(&'static str, MavMessage, &'static str, Value, bool)> {
     let controls = [0.1f32, 0.25, 0.5, 1.0];
@@ -125,6 +136,22 @@ fn messages() -> Vec<(&'static str, MavMessage, &'static str, Value, bool)> {
             "HIGHRES_IMU",
             json!({"time_usec": 2_000_000, "xacc": 0.125, "yacc": -0.5, "zacc": f(-9.81),
                    "xgyro": f(0.01), "ygyro": f(-0.02), "zgyro": f(0.03), "fields_updated": 63, "id": 0}),
+            false,
+        ),
+        (
+            "sys_status_battery",
+            incline_bridge::standin::sys_status(&battery()),
+            "SYS_STATUS",
+            json!({"voltage_battery": 15_623, "current_battery": 561, "battery_remaining": 70}),
+            false,
+        ),
+        (
+            "battery_status",
+            incline_bridge::standin::battery_status(&battery(), 12.4),
+            "BATTERY_STATUS",
+            json!({"voltages": [15_623, 65_535, 65_535, 65_535, 65_535, 65_535, 65_535, 65_535, 65_535, 65_535],
+                   "current_battery": 561, "current_consumed": 12, "energy_consumed": -1,
+                   "temperature": 32_767, "battery_remaining": 70, "type": 1, "battery_function": 1}),
             false,
         ),
     ]

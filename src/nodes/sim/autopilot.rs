@@ -170,6 +170,11 @@ impl Autopilot {
                     ),
                     ("standin_terminated", u64::from(l.state().terminated)),
                     ("standin_max_setpoint_gap_us", st.max_setpoint_gap_us),
+                    ("standin_sys_status_sent", st.sys_status_sent),
+                    ("standin_battery_status_sent", st.battery_status_sent),
+                    ("standin_battery_min_mv", st.battery_min_mv),
+                    ("standin_battery_max_mv", st.battery_max_mv),
+                    ("standin_battery_consumed_mah", st.battery_consumed_mah),
                     (
                         "standin_pilot_switch_to_reported_us",
                         st.pilot_switch_to_reported_us,

@@ -43,7 +43,10 @@ impl DdsStandInSocket {
     /// The stand-in of a run's configuration (`sim.autopilot_dds`; the config checks
     /// it is on `bridge.dds`'s domain with the same release and thrust model).
     pub fn from_config(cfg: &crate::config::Config) -> Result<Self, DdsError> {
-        Self::open(cfg.sim.autopilot_dds.clone())
+        Self::open(DdsStandInParams {
+            battery: cfg.sim.battery_for(&cfg.vehicle),
+            ..cfg.sim.autopilot_dds.clone()
+        })
     }
 
     /// Takes every sample received (at `now_ns`), advances the stand-in to `now_ns`
@@ -103,7 +106,7 @@ impl DdsStandInSocket {
     }
 
     /// Counters for the sim's summary.
-    pub fn counters(&self) -> [(&'static str, u64); 14] {
+    pub fn counters(&self) -> [(&'static str, u64); 17] {
         let st = self.standin.stats();
         [
             ("standin_dds_samples_received", self.samples_received),
@@ -123,6 +126,9 @@ impl DdsStandInSocket {
             ("standin_write_errors", self.io.write_errors),
             ("standin_armed_at_end", u64::from(self.standin.armed())),
             ("standin_terminated", u64::from(self.standin.terminated())),
+            ("standin_battery_status_sent", st.battery_status_sent),
+            ("standin_battery_min_mv", st.battery_min_mv),
+            ("standin_battery_max_mv", st.battery_max_mv),
         ]
     }
 }

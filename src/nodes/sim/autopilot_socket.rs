@@ -65,6 +65,7 @@ impl StandInSocket {
         let params = StandInParams {
             autopilot_url: cfg.sim.autopilot_url.clone(),
             map: cfg.bridge.map.clone(),
+            battery: cfg.sim.battery_for(&cfg.vehicle),
             companion_system_id: cfg.bridge.system_id,
             system_id: cfg.bridge.autopilot_system_id,
             component_id: cfg.bridge.autopilot_component_id,
