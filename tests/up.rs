@@ -305,9 +305,6 @@ fn counted(measure: bool, f: impl FnOnce()) -> (u64, u64) {
     )
 }
 
-/// The controller's tick through a whole hover → land transition (the landing spline
-/// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
-/// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it.
 /// Model errors that move the touchdown by about 3 cm in `incline sim`, with the
 /// geometry survey off (it would fit the anchor error away: this test compares up
 /// with sim under errors that matter, not the survey).
@@ -367,6 +364,10 @@ fn up_and_sim_with_the_same_model_errors_touch_down_at_the_same_place() {
     );
 }
 
+/// The controller's tick through a whole hover → land transition (the landing spline
+/// is planned inside the loop) allocates nothing but iceoryx2's one `Rc` per publish
+/// (see `incline-runtime/tests/no_alloc.rs`), and frees all of it. The tick reads
+/// the bridge's link status, as on the MAVLink path.
 #[test]
 fn the_controller_loop_body_does_not_allocate() {
     let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
@@ -379,6 +380,13 @@ fn the_controller_loop_body_does_not_allocate() {
         .unwrap();
     let start = monotonic_ns();
     let mut node = ControllerNode::new(&ctx, &cfg, Scenario::Landing, start).unwrap();
+    // The MAVLink path's read of the bridge's link status is inside the tick.
+    node.watch_autopilot(&ctx).unwrap();
+    let mut link_pub = ctx
+        .publisher_for::<incline_runtime::msg::LinkStatus>(
+            incline_runtime::msg::topics::LINK_STATUS,
+        )
+        .unwrap();
     // The estimate: the vehicle at the planned tethered hover, at rest.
     let s = *incline::world::World::new(&cfg, Scenario::Landing)
         .unwrap()
@@ -401,6 +409,13 @@ fn the_controller_loop_body_does_not_allocate() {
             ..Default::default()
         };
         est_pub.publish(est).unwrap();
+        link_pub
+            .publish(incline_runtime::msg::LinkStatus {
+                armed: 1,
+                offboard: 1,
+                ..Default::default()
+            })
+            .unwrap();
         let now = monotonic_ns();
         let tick = Tick {
             deadline_ns: now,
@@ -441,6 +456,7 @@ fn the_controller_loop_body_does_not_allocate() {
     );
     drop(node);
     drop(est_pub);
+    drop(link_pub);
     drop(ctx);
     assert!(leftover_files(&prefix).unwrap().is_empty());
 }
@@ -715,5 +731,134 @@ fn the_estimate_trigger_steps_on_every_estimate_and_the_timer_on_the_newest() {
     drop(on_timer);
     drop(est_pub);
     drop(ctx);
+    assert!(leftover_files(&prefix).unwrap().is_empty());
+}
+
+/// The bridge's wake-up against a PX4 1.13 stand-in on a real UDP socket (setpoints,
+/// HEARTBEAT, TIMESYNC and mocap out; HEARTBEAT, HIGHRES_IMU and TIMESYNC in; the
+/// LinkStatus and the counter page published) allocates nothing but iceoryx2's one
+/// `Rc` per publish once the vehicle is armed in OFFBOARD, and frees all of it.
+#[test]
+fn the_bridge_loop_body_does_not_allocate() {
+    use incline::nodes::bridge::{BridgeNode, BridgeOptions};
+    use incline_bridge::link::{BridgeParams, Sequence};
+    use incline_bridge::standin::{StandIn, StandInParams};
+    use incline_runtime::msg::{topics, ImuSample, MocapPose, MotorCommand};
+    let _one = COUNTING_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let _watchdog = watchdog("no_alloc bridge", 60);
+    let prefix = unique_prefix("up-test-noalloc-bridge");
+    let autopilot = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    autopilot.set_nonblocking(true).unwrap();
+    let params = BridgeParams {
+        autopilot_url: format!("udpout:{}", autopilot.local_addr().unwrap()),
+        ..BridgeParams::default()
+    };
+    let counters = report_path("up-test-noalloc-bridge-counters");
+    let opts = BridgeOptions {
+        log_events: false,
+        counters_file: Some(counters.clone()),
+        ..BridgeOptions::default()
+    };
+    let mut node = BridgeNode::new(&prefix, &params, &opts).unwrap();
+    let bridge_addr = std::net::SocketAddr::from((
+        [127, 0, 0, 1],
+        node.local_addr().expect("udp socket").port(),
+    ));
+    let ctx = Context::new(&prefix).unwrap();
+    let mut commands = ctx
+        .publisher_for::<MotorCommand>(topics::MOTOR_COMMAND)
+        .unwrap();
+    let mut mocap = ctx.publisher_for::<MocapPose>(topics::MOCAP).unwrap();
+    let mut standin = StandIn::new(StandInParams::default());
+    let hover = 0.6 * incline_runtime::model::VehicleParams::default().max_speed_radps();
+    let mut buf = vec![0u8; 4096];
+    let (mut allocs, mut frees, mut publishes, mut wakes, mut active_at) =
+        (0u64, 0u64, 0u64, 0u64, None);
+    for i in 0..3000u64 {
+        let now = monotonic_ns();
+        let header = Header {
+            sample_time_ns: now,
+            publish_time_ns: now,
+            seq: i,
+        };
+        commands
+            .publish(MotorCommand {
+                header,
+                rotor_speed_radps: [hover; 4],
+                armed: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        if i % 4 == 0 {
+            mocap
+                .publish(MocapPose {
+                    header,
+                    quat_world_from_body: [1.0, 0.0, 0.0, 0.0],
+                    ..Default::default()
+                })
+                .unwrap();
+        }
+        let imu = ImuSample {
+            header,
+            accel_body_mps2: [0.0, 0.0, -incline_runtime::model::GRAVITY_MPS2],
+            ..Default::default()
+        };
+        standin.on_imu(now, &imu);
+        for frame in standin.tick(now).frames() {
+            autopilot.send_to(frame, bridge_addr).unwrap();
+        }
+        let measure = active_at.is_some_and(|a| i >= a + 50);
+        let before = node.io().imu_published + node.io().status_published;
+        let (a, d) = counted(measure, || {
+            node.wait().unwrap();
+            node.step().unwrap();
+        });
+        if measure {
+            allocs += a;
+            frees += d;
+            publishes += node.io().imu_published + node.io().status_published - before;
+            wakes += 1;
+            if wakes == 1500 {
+                break;
+            }
+        }
+        while let Ok(n) = autopilot.recv(&mut buf) {
+            standin.on_datagram(monotonic_ns(), &buf[..n]);
+        }
+        if active_at.is_none() && matches!(node.sequence(), Sequence::Active { .. }) {
+            active_at = Some(i);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let stats = node.stats();
+    println!(
+        "bridge: {wakes} wake-ups armed in OFFBOARD, {publishes} publishes, {allocs} allocations; {} setpoints, {} TIMESYNC replies",
+        stats.setpoints_sent, stats.timesync_responses
+    );
+    assert_eq!(
+        wakes,
+        1500,
+        "the bridge never reached armed in OFFBOARD: {:?}",
+        node.sequence()
+    );
+    assert!(matches!(node.sequence(), Sequence::Active { .. }));
+    assert!(
+        node.io().imu_published > 500 && publishes > 500,
+        "{:?}",
+        node.io()
+    );
+    assert!(
+        allocs <= publishes,
+        "{allocs} allocations in {wakes} wake-ups with {publishes} publishes: more than iceoryx2's one per publish"
+    );
+    assert_eq!(
+        frees, allocs,
+        "everything allocated in the wake-up is freed in it"
+    );
+    let report = node.finish();
+    assert_eq!(report.decode.malformed, 0);
+    drop((commands, mocap));
+    drop(ctx);
+    let _ = std::fs::remove_file(&counters);
     assert!(leftover_files(&prefix).unwrap().is_empty());
 }

@@ -4,29 +4,13 @@
 mod common;
 
 use std::net::Ipv4Addr;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::thread;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use common::*;
 use incline_mocap::config::{MocapConfig, ServerConfig};
-use incline_mocap::net::{NatNetServer, PoseEvent, PoseReceiver, QtmServer};
+use incline_mocap::net::{PoseEvent, PoseReceiver, QtmServer};
 use incline_mocap::{Gate, Rejection, UpAxis};
-
-fn natnet_server(cfg: ServerConfig) -> (u16, Arc<AtomicBool>, thread::JoinHandle<NatNetServer>) {
-    let mut server = NatNetServer::bind(&cfg, Ipv4Addr::LOCALHOST, defs()).unwrap();
-    let port = server.command_addr().unwrap().port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let s2 = stop.clone();
-    let h = thread::spawn(move || {
-        server
-            .run(120.0, Duration::from_millis(5), &s2, bodies)
-            .unwrap();
-        server
-    });
-    (port, stop, h)
-}
 
 fn collect(rx: &mut PoseReceiver, n: usize) -> Vec<(i64, PoseEvent)> {
     let mut out = Vec::new();

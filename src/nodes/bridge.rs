@@ -18,8 +18,9 @@ use std::time::Duration;
 
 use incline_bridge::codec::{DecodeStats, SigningKey};
 use incline_bridge::link::{Bridge, BridgeParams, BridgeStats, Inbound, Sequence};
+use incline_bridge::map::CompensationStats;
 use incline_bridge::transport::{self, Received};
-use incline_runtime::ipc::{self, Context};
+use incline_runtime::ipc::{self, Context, Publisher, Subscriber};
 use incline_runtime::msg::{
     AutopilotText, Header, ImuSample, LinkStatus, MocapPose, MotorCommand, OperatorCommand,
     OperatorKind,
@@ -185,6 +186,11 @@ pub struct BridgeReport {
     /// The state machine's counters (flattened: `setpoints_sent`, ...).
     #[serde(flatten)]
     pub stats: BridgeStats,
+    /// The battery compensation's counters (flattened: `voltage_reports`,
+    /// `compensated_setpoints`, ...) and the last voltage the autopilot reported, V.
+    #[serde(flatten)]
+    pub battery: CompensationStats,
+    pub battery_voltage_v: Option<f64>,
     /// Commands the subscriber never saw (overwritten before the bridge woke).
     pub commands_missed: u64,
     pub io: BridgeIoCounters,
@@ -218,6 +224,8 @@ fn status_key(b: &Bridge) -> (bool, bool, bool, u32, u64) {
 struct CounterView<'a> {
     #[serde(flatten)]
     stats: &'a BridgeStats,
+    #[serde(flatten)]
+    battery: &'a CompensationStats,
     commands_missed: u64,
     io: &'a BridgeIoCounters,
     decode: DecodeReport,
@@ -233,100 +241,204 @@ pub fn run_bridge(
     opts: &BridgeOptions,
     stop: &dyn Fn() -> bool,
 ) -> Result<BridgeReport, SocketError> {
-    let start_ns = monotonic_ns();
-    let key: Option<SigningKey> = params
-        .signing_key_file
-        .as_deref()
-        .map(transport::load_signing_key)
-        .transpose()?;
-    let signing = key.is_some();
-    // `udpin`: the peer is locked to the first source that speaks with the
-    // autopilot's ids; every other source is foreign (counted, no state change).
-    let (link, mut wake) = open_socket(&params.autopilot_url)?;
-    let mut link = link.lock_on_first_peer();
-    let ctx = Context::with_name(prefix, "bridge")?;
-    let command_timeout = Duration::from_secs_f64(params.command_timeout_s);
-    let mut commands =
-        ctx.subscriber_for::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
-    let mut mocap = ctx.subscriber_for::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
-    let mut imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
-    let mut status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
-    let mut text_out = ctx.publisher_for::<AutopilotText>(topics::AUTOPILOT_STATUSTEXT)?;
-    let mut texts = StatusTextReport::default();
-    // Never stale: every command counts, whatever its age (older than the bridge's
-    // start: not replayed).
-    let mut operator = ctx.subscriber_for::<OperatorCommand>(topics::OPERATOR, Duration::MAX)?;
-    let mut operator_cmds: Vec<OperatorCommand> = Vec::with_capacity(8);
-
-    let mut bridge = Bridge::new(params.clone());
-    if opts.resume {
-        bridge = bridge.resuming();
-        if opts.log_events {
-            eprintln!("incline-bridge: resuming: hands-off until the autopilot's heartbeat says armed in OFFBOARD");
-        }
-    }
-    if let Some(k) = key {
-        bridge = bridge.with_signing(k, unix_minus_monotonic_ns());
-    }
-
-    let mut buf = vec![0u8; RECV_BUF];
-    let mut hop = HopLatency::new();
-    let mut imu_to_frame = Latency::default();
-    let mut rtt = Latency::default();
-    let mut event_loop = LoopStats::new(Duration::from_secs_f64(params.controller_period_s));
-    let mut io = BridgeIoCounters::default();
-    let mut watchdog_events = Vec::with_capacity(MAX_WATCHDOG_EVENTS);
-    let mut last_command_ns: Option<u64> = None;
-    let mut was_stale = false;
-    let mut was_link_lost = bridge.link_lost();
-    let mut last_sequence = bridge.sequence();
-    let mut last_timesync_responses = 0;
-    let mut last_status_ns = 0u64;
-    let mut last_status_key = None;
-    let status_period_ns = u64::try_from(opts.status_period.as_nanos()).unwrap_or(u64::MAX);
-    let mut counter_page = super::lifecycle::CounterPublisher::new(opts.counters_file.clone());
-
-    if let Some(path) = &opts.ready_file {
-        let local = link.local_addr().map(|a| a.to_string()).unwrap_or_default();
-        let ready = serde_json::json!({ "pid": std::process::id(), "local_addr": local });
-        write_atomically(path, &ready.to_string())?;
-    }
-
+    let mut node = BridgeNode::new(prefix, params, opts)?;
     while !stop() {
-        // 1. Sleep until a command, a mocap pose or a datagram arrives, or the timeout.
-        let fresh = last_command_ns.is_some() && !bridge.commands_stale();
-        // Bytes queued for a serial port: back soon to write them.
-        let timeout = if fresh || link.wants_write() {
+        node.wait()?;
+        node.step()?;
+    }
+    Ok(node.finish())
+}
+
+/// The bridge process's state between wake-ups: its socket, its shared-memory ports,
+/// the state machine and the report's figures. [`run_bridge`] is
+/// `new`, then `wait` + `step` until stopped, then `finish`; tests drive the same
+/// body one wake-up at a time.
+pub struct BridgeNode {
+    params: BridgeParams,
+    opts: BridgeOptions,
+    start_ns: u64,
+    signing: bool,
+    link: incline_bridge::transport::Transport,
+    wake: Option<super::mavlink_io::SocketWake>,
+    commands: Subscriber<MotorCommand>,
+    mocap: Subscriber<MocapPose>,
+    imu_out: Publisher<ImuSample>,
+    status_out: Publisher<LinkStatus>,
+    text_out: Publisher<AutopilotText>,
+    operator: Subscriber<OperatorCommand>,
+    operator_cmds: Vec<OperatorCommand>,
+    texts: StatusTextReport,
+    bridge: Bridge,
+    buf: Vec<u8>,
+    hop: HopLatency,
+    imu_to_frame: Latency,
+    rtt: Latency,
+    event_loop: LoopStats,
+    io: BridgeIoCounters,
+    watchdog_events: Vec<WatchdogEvent>,
+    last_command_ns: Option<u64>,
+    was_stale: bool,
+    was_link_lost: bool,
+    last_sequence: Sequence,
+    last_timesync_responses: u64,
+    last_status_ns: u64,
+    last_status_key: Option<(bool, bool, bool, u32, u64)>,
+    status_period_ns: u64,
+    counter_page: super::lifecycle::CounterPublisher,
+    // Last: the ports above are dropped before their node.
+    _ctx: Context,
+}
+
+impl BridgeNode {
+    /// Opens the autopilot link and the shared-memory ports, builds the state machine
+    /// and writes the ready file.
+    pub fn new(
+        prefix: &str,
+        params: &BridgeParams,
+        opts: &BridgeOptions,
+    ) -> Result<Self, SocketError> {
+        let start_ns = monotonic_ns();
+        let key: Option<SigningKey> = params
+            .signing_key_file
+            .as_deref()
+            .map(transport::load_signing_key)
+            .transpose()?;
+        let signing = key.is_some();
+        // `udpin`: the peer is locked to the first source that speaks with the
+        // autopilot's ids; every other source is foreign (counted, no state change).
+        let (link, wake) = open_socket(&params.autopilot_url)?;
+        let link = link.lock_on_first_peer();
+        let ctx = Context::with_name(prefix, "bridge")?;
+        let command_timeout = Duration::from_secs_f64(params.command_timeout_s);
+        let commands =
+            ctx.subscriber_for::<MotorCommand>(topics::MOTOR_COMMAND, command_timeout)?;
+        let mocap = ctx.subscriber_for::<MocapPose>(topics::MOCAP, MOCAP_STALE)?;
+        let imu_out = ctx.publisher::<ImuSample>(&opts.imu_topic)?;
+        let status_out = ctx.publisher_for::<LinkStatus>(topics::LINK_STATUS)?;
+        let text_out = ctx.publisher_for::<AutopilotText>(topics::AUTOPILOT_STATUSTEXT)?;
+        // Never stale: every command counts, whatever its age (older than the bridge's
+        // start: not replayed).
+        let operator = ctx.subscriber_for::<OperatorCommand>(topics::OPERATOR, Duration::MAX)?;
+
+        let mut bridge = Bridge::new(params.clone());
+        if opts.resume {
+            bridge = bridge.resuming();
+            if opts.log_events {
+                eprintln!("incline-bridge: resuming: hands-off until the autopilot's heartbeat says armed in OFFBOARD");
+            }
+        }
+        if let Some(k) = key {
+            bridge = bridge.with_signing(k, unix_minus_monotonic_ns());
+        }
+        if let Some(path) = &opts.ready_file {
+            let local = link.local_addr().map(|a| a.to_string()).unwrap_or_default();
+            let ready = serde_json::json!({ "pid": std::process::id(), "local_addr": local });
+            write_atomically(path, &ready.to_string())?;
+        }
+        Ok(Self {
+            start_ns,
+            signing,
+            link,
+            wake,
+            commands,
+            mocap,
+            imu_out,
+            status_out,
+            text_out,
+            operator,
+            operator_cmds: Vec::with_capacity(8),
+            texts: StatusTextReport::default(),
+            was_link_lost: bridge.link_lost(),
+            last_sequence: bridge.sequence(),
+            bridge,
+            buf: vec![0u8; RECV_BUF],
+            hop: HopLatency::new(),
+            imu_to_frame: Latency::default(),
+            rtt: Latency::default(),
+            event_loop: LoopStats::new(Duration::from_secs_f64(params.controller_period_s)),
+            io: BridgeIoCounters::default(),
+            watchdog_events: Vec::with_capacity(MAX_WATCHDOG_EVENTS),
+            last_command_ns: None,
+            was_stale: false,
+            last_timesync_responses: 0,
+            last_status_ns: 0,
+            last_status_key: None,
+            status_period_ns: u64::try_from(opts.status_period.as_nanos()).unwrap_or(u64::MAX),
+            counter_page: super::lifecycle::CounterPublisher::new(opts.counters_file.clone()),
+            params: params.clone(),
+            opts: opts.clone(),
+            _ctx: ctx,
+        })
+    }
+
+    /// The state machine's counters.
+    pub fn stats(&self) -> BridgeStats {
+        self.bridge.stats()
+    }
+
+    /// The process's own counters.
+    pub fn io(&self) -> &BridgeIoCounters {
+        &self.io
+    }
+
+    /// The state machine's sequence now.
+    pub fn sequence(&self) -> Sequence {
+        self.bridge.sequence()
+    }
+
+    /// The local address of the autopilot socket (UDP).
+    pub fn local_addr(&self) -> Option<std::net::SocketAddr> {
+        self.link.local_addr()
+    }
+
+    /// Sleeps until a command, a mocap pose or a datagram arrives, or the timeout
+    /// (short while commands are fresh or serial bytes are queued).
+    pub fn wait(&mut self) -> Result<(), SocketError> {
+        let fresh = self.last_command_ns.is_some() && !self.bridge.commands_stale();
+        let timeout = if fresh || self.link.wants_write() {
             ACTIVE_WAIT
         } else {
             IDLE_WAIT
         };
-        match &mut wake {
-            Some(w) => ipc::wait_any(&mut [&mut commands, &mut mocap, w], timeout)?,
-            None => ipc::wait_any(&mut [&mut commands, &mut mocap], ACTIVE_WAIT)?,
+        match &mut self.wake {
+            Some(w) => ipc::wait_any(&mut [&mut self.commands, &mut self.mocap, w], timeout)?,
+            None => ipc::wait_any(&mut [&mut self.commands, &mut self.mocap], ACTIVE_WAIT)?,
         };
-        let woke_ns = monotonic_ns();
+        Ok(())
+    }
 
-        // 2. Latest inputs.
-        let command = commands.take_new()?.map(|f| f.msg);
+    /// One wake-up's work: the newest inputs, the state machine's step and its frames
+    /// sent, what the autopilot sent taken, and the status, watchdog and sequence
+    /// bookkeeping.
+    pub fn step(&mut self) -> Result<(), SocketError> {
+        let woke_ns = monotonic_ns();
+        let opts = &self.opts;
+        let bridge = &mut self.bridge;
+        let io = &mut self.io;
+        let link = &mut self.link;
+
+        // 1. Latest inputs.
+        let command = self.commands.take_new()?.map(|f| f.msg);
         if let Some(cmd) = &command {
             bridge.on_motor_command(woke_ns, cmd);
-            event_loop.record_event(cmd.header.publish_time_ns, woke_ns);
-            last_command_ns = Some(woke_ns);
+            self.event_loop
+                .record_event(cmd.header.publish_time_ns, woke_ns);
+            self.last_command_ns = Some(woke_ns);
         }
-        if let Some(f) = mocap.take_new()? {
+        if let Some(f) = self.mocap.take_new()? {
             bridge.on_mocap(woke_ns, &f.msg);
         }
-        operator.drain_each(|c| {
+        let (start_ns, operator_cmds) = (self.start_ns, &mut self.operator_cmds);
+        self.operator.drain_each(|c| {
             if c.header.publish_time_ns >= start_ns && operator_cmds.len() < 8 {
                 operator_cmds.push(*c);
             }
         })?;
         for cmd in operator_cmds.drain(..) {
-            apply_operator(&mut bridge, woke_ns, &cmd, &mut io, opts.log_events);
+            apply_operator(bridge, woke_ns, &cmd, io, opts.log_events);
         }
 
-        // 3. Step and send (the actuator setpoint is the first frame of the batch).
+        // 2. Step and send (the actuator setpoint is the first frame of the batch).
         // The latencies end at the setpoint frame's own send (the first of the
         // batch), not after the heartbeat, TIMESYNC and mocap frames behind it.
         let setpoints_before = bridge.stats().setpoints_sent;
@@ -344,16 +456,19 @@ pub fn run_bridge(
         }
         if let (Some(cmd), Some(sent_ns)) = (&command, setpoint_sent_ns) {
             if bridge.stats().setpoints_sent > setpoints_before {
-                hop.record(&cmd.header, sent_ns);
+                self.hop.record(&cmd.header, sent_ns);
                 if cmd.hold == 0 {
-                    imu_to_frame.record_span(cmd.header.sample_time_ns, sent_ns);
+                    self.imu_to_frame
+                        .record_span(cmd.header.sample_time_ns, sent_ns);
                 }
             }
         }
 
-        // 4. What the autopilot sent (serial: a byte stream, frames cut anywhere).
+        // 3. What the autopilot sent (serial: a byte stream, frames cut anywhere).
+        let buf = &mut self.buf;
+        let imu_out = &mut self.imu_out;
         loop {
-            match link.recv_any(&mut buf, None) {
+            match link.recv_any(buf, None) {
                 Ok(Some(Received::Foreign { len, .. })) => {
                     bridge.on_foreign_datagram(&buf[..len]);
                 }
@@ -361,12 +476,17 @@ pub fn run_bridge(
                     io.datagrams_received += 1;
                     let accepted_before = bridge.stats().autopilot_frames;
                     let rx_ns = monotonic_ns();
+                    let (imu_published, publish_errors, attitude_received) = (
+                        &mut io.imu_published,
+                        &mut io.publish_errors,
+                        &mut io.attitude_received,
+                    );
                     let handle = |inbound| match inbound {
                         Inbound::Imu(imu) => match imu_out.publish(imu) {
-                            Ok(_) => io.imu_published += 1,
-                            Err(_) => io.publish_errors += 1,
+                            Ok(_) => *imu_published += 1,
+                            Err(_) => *publish_errors += 1,
                         },
-                        Inbound::Attitude(_) => io.attitude_received += 1,
+                        Inbound::Attitude(_) => *attitude_received += 1,
                     };
                     if link.is_stream() {
                         bridge.on_stream_bytes(rx_ns, &buf[..n], handle);
@@ -403,57 +523,61 @@ pub fn run_bridge(
                 sample_time_ns: text.rx_ns,
                 ..Header::default()
             };
-            match text_out.publish(AutopilotText::new(header, text.severity, &text.text)) {
-                Ok(_) => texts.published += 1,
+            match self
+                .text_out
+                .publish(AutopilotText::new(header, text.severity, &text.text))
+            {
+                Ok(_) => self.texts.published += 1,
                 Err(_) => io.publish_errors += 1,
             }
             let at_s = text.rx_ns.saturating_sub(start_ns) as f64 * 1e-9;
-            texts.add(at_s, text.severity, text.text);
+            self.texts.add(at_s, text.severity, text.text);
         }
         let now_ns = monotonic_ns();
 
-        // 5. Link status, watchdog and sequence bookkeeping.
-        let key = status_key(&bridge);
-        if last_status_key != Some(key) || now_ns.saturating_sub(last_status_ns) >= status_period_ns
+        // 4. Link status, watchdog and sequence bookkeeping.
+        let key = status_key(bridge);
+        if self.last_status_key != Some(key)
+            || now_ns.saturating_sub(self.last_status_ns) >= self.status_period_ns
         {
-            match status_out.publish(bridge.status(now_ns)) {
+            match self.status_out.publish(bridge.status(now_ns)) {
                 Ok(_) => io.status_published += 1,
                 Err(_) => io.publish_errors += 1,
             }
-            last_status_key = Some(key);
-            last_status_ns = now_ns;
+            self.last_status_key = Some(key);
+            self.last_status_ns = now_ns;
         }
         let stats = bridge.stats();
-        if stats.timesync_responses > last_timesync_responses {
-            last_timesync_responses = stats.timesync_responses;
+        if stats.timesync_responses > self.last_timesync_responses {
+            self.last_timesync_responses = stats.timesync_responses;
             if let Some(r) = bridge.timesync_rtt_ns() {
-                rtt.record_ns(r);
+                self.rtt.record_ns(r);
             }
         }
         let stale = bridge.commands_stale();
-        if stale && !was_stale {
+        if stale && !self.was_stale {
             let stale_at_ns = bridge.stale_since_ns().unwrap_or(now_ns);
-            let last = last_command_ns.unwrap_or(stale_at_ns);
+            let last = self.last_command_ns.unwrap_or(stale_at_ns);
             let ev = WatchdogEvent {
                 stale_at_ns,
                 last_command_ns: last,
                 after_last_command_ms: stale_at_ns.saturating_sub(last) as f64 * 1e-6,
             };
-            if watchdog_events.len() < MAX_WATCHDOG_EVENTS {
-                watchdog_events.push(ev);
+            if self.watchdog_events.len() < MAX_WATCHDOG_EVENTS {
+                self.watchdog_events.push(ev);
             }
             if opts.log_events {
                 eprintln!(
                     "incline-bridge: motor commands stale {:.1} ms after the last one: not forwarding ({:?})",
-                    ev.after_last_command_ms, params.command_failsafe
+                    ev.after_last_command_ms, self.params.command_failsafe
                 );
             }
-        } else if !stale && was_stale && opts.log_events {
+        } else if !stale && self.was_stale && opts.log_events {
             eprintln!("incline-bridge: motor commands fresh again");
         }
-        was_stale = stale;
+        self.was_stale = stale;
         let link_lost = bridge.link_lost();
-        if link_lost != was_link_lost && opts.log_events {
+        if link_lost != self.was_link_lost && opts.log_events {
             eprintln!(
                 "incline-bridge: autopilot link {}",
                 if link_lost {
@@ -463,12 +587,12 @@ pub fn run_bridge(
                 }
             );
         }
-        was_link_lost = link_lost;
+        self.was_link_lost = link_lost;
         let seq = bridge.sequence();
-        let changed = match (seq, last_sequence) {
+        let changed = match (seq, self.last_sequence) {
             // Every failure, and a kill's acknowledgement, is an event of its own.
             (Sequence::Failed(a), Sequence::Failed(b)) => a != b,
-            _ => std::mem::discriminant(&seq) != std::mem::discriminant(&last_sequence),
+            _ => std::mem::discriminant(&seq) != std::mem::discriminant(&self.last_sequence),
         };
         if changed {
             if opts.log_events {
@@ -484,65 +608,77 @@ pub fn run_bridge(
                 }
                 _ => {}
             }
-            last_sequence = seq;
+            self.last_sequence = seq;
         }
         if command.is_some() {
-            event_loop.record_compute_ns(now_ns.saturating_sub(woke_ns));
+            self.event_loop
+                .record_compute_ns(now_ns.saturating_sub(woke_ns));
         }
-        if counter_page.due(now_ns) {
+        if self.counter_page.due(now_ns) {
             let view = CounterView {
                 stats: &bridge.stats(),
-                commands_missed: commands.missed(),
-                io: &io,
+                battery: &bridge.compensation_stats(),
+                commands_missed: self.commands.missed(),
+                io,
                 decode: DecodeReport {
                     stats: *bridge.decode_stats(),
                     malformed: bridge.decode_stats().malformed(),
                 },
             };
-            counter_page.publish_serialized(now_ns, &view);
+            self.counter_page.publish_serialized(now_ns, &view);
         }
+        Ok(())
     }
 
-    // A serial port gets what is queued (whole frames) before the port closes.
-    if link.is_stream() {
-        let _ = link.drain(Duration::from_millis(200));
-        let w = link.write_stats();
-        io.serial_partial_writes = w.partial_writes;
-        io.serial_frames_dropped_queue_full = w.frames_dropped_queue_full;
-        io.serial_max_queued_bytes = w.max_queued_bytes;
-        io.serial_bytes_unsent_at_exit = link.queued_bytes() as u64;
+    /// Drains a serial port's queue and builds the report.
+    pub fn finish(mut self) -> BridgeReport {
+        let link = &mut self.link;
+        let io = &mut self.io;
+        // A serial port gets what is queued (whole frames) before the port closes.
+        if link.is_stream() {
+            let _ = link.drain(Duration::from_millis(200));
+            let w = link.write_stats();
+            io.serial_partial_writes = w.partial_writes;
+            io.serial_frames_dropped_queue_full = w.frames_dropped_queue_full;
+            io.serial_max_queued_bytes = w.max_queued_bytes;
+            io.serial_bytes_unsent_at_exit = link.queued_bytes() as u64;
+        }
+        let bridge = &self.bridge;
+        let stats = bridge.stats();
+        let texts = std::mem::take(&mut self.texts);
+        BridgeReport {
+            process: "bridge",
+            autopilot_url: self.params.autopilot_url.clone(),
+            signing: self.signing,
+            wall_time_s: monotonic_ns().saturating_sub(self.start_ns) as f64 * 1e-9,
+            motor_command_to_udp_send_us: self.hop.summary(),
+            imu_to_motor_frame_us: self.imu_to_frame.summary(),
+            timesync_rtt_us: self.rtt.summary(),
+            timesync_offset_ns: bridge.timesync_offset_ns(),
+            event_loop: self.event_loop.summary(),
+            stats,
+            battery: bridge.compensation_stats(),
+            battery_voltage_v: bridge.battery_voltage().map(|(_, v)| v),
+            commands_missed: self.commands.missed(),
+            io: self.io,
+            decode: DecodeReport {
+                stats: *bridge.decode_stats(),
+                malformed: bridge.decode_stats().malformed(),
+            },
+            watchdog_events: std::mem::take(&mut self.watchdog_events),
+            final_sequence: sequence_name(&bridge.sequence()),
+            autopilot_peer: self.link.locked_peer().map(|a| a.to_string()),
+            hands_off: bridge.hands_off(),
+            link_lost: bridge.link_lost(),
+            statustext: StatusTextReport {
+                received: stats.status_texts_received,
+                not_listed: stats
+                    .status_texts_received
+                    .saturating_sub(texts.texts.len() as u64),
+                ..texts
+            },
+        }
     }
-    let stats = bridge.stats();
-    Ok(BridgeReport {
-        process: "bridge",
-        autopilot_url: params.autopilot_url.clone(),
-        signing,
-        wall_time_s: monotonic_ns().saturating_sub(start_ns) as f64 * 1e-9,
-        motor_command_to_udp_send_us: hop.summary(),
-        imu_to_motor_frame_us: imu_to_frame.summary(),
-        timesync_rtt_us: rtt.summary(),
-        timesync_offset_ns: bridge.timesync_offset_ns(),
-        event_loop: event_loop.summary(),
-        stats,
-        commands_missed: commands.missed(),
-        io,
-        decode: DecodeReport {
-            stats: *bridge.decode_stats(),
-            malformed: bridge.decode_stats().malformed(),
-        },
-        watchdog_events,
-        final_sequence: sequence_name(&bridge.sequence()),
-        autopilot_peer: link.locked_peer().map(|a| a.to_string()),
-        hands_off: bridge.hands_off(),
-        link_lost: bridge.link_lost(),
-        statustext: StatusTextReport {
-            received: stats.status_texts_received,
-            not_listed: stats
-                .status_texts_received
-                .saturating_sub(texts.texts.len() as u64),
-            ..texts
-        },
-    })
 }
 
 /// One operator command: `reset` and `kill` are the bridge's, the rest another's.

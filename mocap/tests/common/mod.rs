@@ -256,3 +256,26 @@ pub fn serve_qtm() -> (SocketAddr, Arc<AtomicBool>, thread::JoinHandle<QtmServer
     });
     (addr, stop, h)
 }
+
+/// Our NatNet server on loopback serving [`bodies`] at 120 Hz (5 ms reported latency)
+/// in a thread until the flag is set; its command port.
+pub fn natnet_server(
+    cfg: incline_mocap::config::ServerConfig,
+) -> (
+    u16,
+    Arc<AtomicBool>,
+    thread::JoinHandle<incline_mocap::net::NatNetServer>,
+) {
+    let mut server =
+        incline_mocap::net::NatNetServer::bind(&cfg, Ipv4Addr::LOCALHOST, defs()).unwrap();
+    let port = server.command_addr().unwrap().port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let s2 = stop.clone();
+    let h = thread::spawn(move || {
+        server
+            .run(120.0, Duration::from_millis(5), &s2, bodies)
+            .unwrap();
+        server
+    });
+    (port, stop, h)
+}
