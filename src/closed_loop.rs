@@ -34,7 +34,8 @@ pub struct StepRecord<'a> {
     pub imu: Option<&'a ImuSample>,
 }
 
-/// FNV-1a over f64 bit patterns.
+/// FNV-1a over the f64 bit patterns, one 64-bit word per step of the hash (a run's
+/// digest is compared with another run's, never with a constant).
 #[derive(Debug, Clone, Copy)]
 struct Digest(u64);
 
@@ -43,10 +44,25 @@ impl Digest {
         Digest(0xcbf2_9ce4_8422_2325)
     }
     fn add(&mut self, v: f64) {
-        for b in v.to_bits().to_le_bytes() {
-            self.0 ^= b as u64;
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        }
+        self.0 ^= v.to_bits();
+        self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+}
+
+/// `(t_s · 1e9).round() as u64` for the simulated clock's instants (t_s >= 0, below
+/// 2^52 ns): truncation plus the exact fractional part decides the half-away-from-zero
+/// rounding, without the software `round` the baseline x86-64 target calls.
+#[inline]
+fn round_ns(t_s: f64) -> u64 {
+    let x = t_s * 1e9;
+    if !(0.0..4.5e15).contains(&x) {
+        return x.round() as u64;
+    }
+    let whole = x as u64;
+    if x - whole as f64 >= 0.5 {
+        whole + 1
+    } else {
+        whole
     }
 }
 
@@ -98,7 +114,7 @@ pub fn run(
         };
         while step < warmup_steps {
             step += 1;
-            let m = sensors.update((step as f64 * dt * 1e9).round() as u64, &held);
+            let m = sensors.update(round_ns(step as f64 * dt), &held);
             if let Some(imu) = m.imu {
                 estimator.on_imu(&imu);
             }
@@ -145,17 +161,20 @@ pub fn run(
             step += 1;
             let ts = step as f64 * dt;
             referee.on_step(ts, out.phase, &plant);
-            let f = *plant.forces();
-            let s = plant.state;
+            let s = &plant.state;
             let truth_in = SensorTruth {
                 pos_world_m: s.pos_world_m,
                 world_from_body: s.world_from_body,
                 rate_body_radps: s.rate_body_radps,
-                accel_world_mps2: f.accel_world_mps2,
+                accel_world_mps2: plant.forces().accel_world_mps2,
             };
-            let m = sensors.update((ts * 1e9).round() as u64, &truth_in);
-            period_mocap = m.mocap.or(period_mocap);
-            period_imu = m.imu.or(period_imu);
+            let m = sensors.update(round_ns(ts), &truth_in);
+            if m.mocap.is_some() {
+                period_mocap = m.mocap;
+            }
+            if m.imu.is_some() {
+                period_imu = m.imu;
+            }
             if use_estimator {
                 if let Some(imu) = m.imu {
                     estimator.on_imu(&imu);
@@ -167,21 +186,17 @@ pub fn run(
         }
         t += period;
         let s = &plant.state;
-        for v in s
-            .pos_world_m
-            .iter()
-            .chain(s.vel_world_mps.iter())
-            .chain(s.rate_body_radps.iter())
-        {
-            digest.add(*v);
+        let q = &s.world_from_body.coords;
+        for v in [&s.pos_world_m, &s.vel_world_mps, &s.rate_body_radps] {
+            digest.add(v.x);
+            digest.add(v.y);
+            digest.add(v.z);
         }
-        for v in s
-            .world_from_body
-            .coords
-            .iter()
-            .chain(s.rotor_speed_radps.iter())
-        {
-            digest.add(*v);
+        for v in [q.x, q.y, q.z, q.w] {
+            digest.add(v);
+        }
+        for v in s.rotor_speed_radps {
+            digest.add(v);
         }
     }
     // Outcome.
@@ -229,4 +244,31 @@ pub fn run(
     report.wall_time_s = wall.elapsed().as_secs_f64();
     report.realtime_factor = t / report.wall_time_s.max(1e-9);
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::round_ns;
+
+    #[test]
+    fn round_ns_is_rounding_half_away_from_zero() {
+        let dt = 2.5e-4;
+        for step in (0..200_000u64).chain([1 << 40, 3_000_000_000]) {
+            let t = step as f64 * dt;
+            assert_eq!(round_ns(t), (t * 1e9).round() as u64, "step {step}");
+        }
+        for x in [
+            0.0,
+            0.4999999999999999,
+            0.5,
+            1.5,
+            2.5,
+            1e9 + 0.5,
+            4.5e6 - 0.5,
+        ] {
+            assert_eq!(round_ns(x * 1e-9), (x * 1e-9 * 1e9).round() as u64, "{x}");
+        }
+        assert_eq!(round_ns(-1.0), 0);
+        assert_eq!(round_ns(1e7), (1e7f64 * 1e9).round() as u64);
+    }
 }

@@ -6,6 +6,7 @@
 
 use incline_controller::analysis::LandingAnalysis;
 use incline_controller::mission::tethered_hover;
+use incline_controller::tethered::TetherModel;
 use incline_controller::{Phase, Scenario, VehicleState};
 use incline_runtime::msg::StateEstimate;
 use incline_sim::Plant;
@@ -25,6 +26,8 @@ pub struct Referee {
     point: Vector3<f64>,
     z_s: Vector3<f64>,
     h_r: f64,
+    /// The true vehicle's feet, body frame, m.
+    feet_body_m: [Vector3<f64>; 4],
     analysis: LandingAnalysis,
     observe_after_s: f64,
     hover_after_s: f64,
@@ -52,17 +55,28 @@ pub struct Referee {
 
 impl Referee {
     /// Judges against `world`'s true analysis (the slope normal, touchdown point and
-    /// thrust bound); the believed controller's planned hover is the takeoff's target.
+    /// thrust bound). The takeoff's target is the configured tethered hover
+    /// (`landing.hover_elevation_deg`, the planned yaw) about the true anchor with the
+    /// true mass: where the vehicle was asked to hover. (It was the believed model's
+    /// hover, which hid an anchor error in the takeoff and counted a full maneuver
+    /// whose geometry survey had found the true anchor as 2 cm off.) The Monte
+    /// Carlo's "within own geometry error" column widens the bound by the run's
+    /// anchor and cable errors.
     pub fn new(cfg: &Config, world: &World) -> Referee {
         let analysis = world.true_analysis.clone();
         let ctl = &world.controller;
         let scenario = world.scenario;
-        let hover_ref = ctl.hover_output();
-        let (_, hover_pos, _, _) = tethered_hover(
-            ctl.model(),
-            hover_ref[0],
+        let truth = TetherModel {
+            mass_kg: cfg.vehicle.mass_kg,
+            length_m: cfg.tether.length_m,
+            anchor_world_m: analysis.anchor_world_m,
+            world_from_anchor: analysis.frames.world_from_anchor,
+        };
+        let (hover_ref, hover_pos, _, _) = tethered_hover(
+            &truth,
+            cfg.landing.hover_elevation_deg.to_radians(),
             cfg.landing.hover_tension_n,
-            hover_ref[3],
+            ctl.hover_output()[3],
         );
         let max_time_s = world.max_mission_time_s;
         Referee {
@@ -70,13 +84,14 @@ impl Referee {
             point: Vector3::from(cfg.landing.point_m),
             z_s: analysis.frames.z_s(),
             h_r: cfg.vehicle.lander_height_m,
+            feet_body_m: world.plant.params().vehicle.lander_positions_body_m(),
             observe_after_s: cfg.sim.observe_after_motors_off_s,
             hover_after_s: cfg.sim.hover_after_takeoff_s,
             abort_after_s: cfg.controller.abort_duration_s + 1.0,
             max_time_s,
             hover_pos,
             hover_theta_a_rad: hover_ref[2],
-            world_from_anchor: ctl.model().world_from_anchor,
+            world_from_anchor: truth.world_from_anchor,
             analysis,
             phases: Vec::with_capacity(MAX_PHASES),
             touchdown: None,
@@ -151,21 +166,22 @@ impl Referee {
             last.2 = t_s;
         }
 
-        let f = *plant.forces();
-        let s = plant.state;
+        let f = plant.forces();
+        let s = &plant.state;
         self.last_contacts = f.contacts;
-        let z_r = s.world_from_body * Vector3::z();
-        self.max_rotor_speed_radps = self
-            .max_rotor_speed_radps
-            .max(s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max));
+        let fastest = s.rotor_speed_radps.iter().cloned().fold(0.0, f64::max);
+        self.max_rotor_speed_radps = self.max_rotor_speed_radps.max(fastest);
         if self.flying_tethered() {
             self.min_tension_n = self.min_tension_n.min(f.tension_n);
         }
+        // z_R only on the steps that read it (the touchdown, the takeoff's spin-up).
+        let z_r = || s.world_from_body * Vector3::z();
         if self.scenario != Scenario::Takeoff
             && self.touchdown.is_none()
             && f.contacts > 0
             && matches!(phase, Phase::Land | Phase::Settle)
         {
+            let z_r = z_r();
             let p_rl = s.pos_world_m + self.h_r * z_r;
             self.touchdown = Some(TouchdownRecord {
                 time_s: t_s,
@@ -184,7 +200,7 @@ impl Referee {
                 self.slide_before_liftoff_m.max((s.pos_world_m - p0).norm());
             self.tilt_before_liftoff_deg = self
                 .tilt_before_liftoff_deg
-                .max(z_r.dot(&z0).clamp(-1.0, 1.0).acos().to_degrees());
+                .max(z_r().dot(&z0).clamp(-1.0, 1.0).acos().to_degrees());
         }
         if self.scenario != Scenario::Landing
             && self.liftoff.is_none()
@@ -196,12 +212,16 @@ impl Referee {
         if let Some((t_off, p_off)) = self.motors_off {
             if t_s > t_off && t_s <= t_off + self.observe_after_s {
                 self.after.slide_m = self.after.slide_m.max((s.pos_world_m - p_off).norm());
-                // Lifted: no foot within 0.2 mm of the surface.
-                let gap = plant
-                    .feet_world_m()
+                // Lifted: no foot within 0.2 mm of the surface. The lowest foot's
+                // height: the body origin's plus the lowest of the feet's offsets
+                // along the plane normal in the body frame (one rotation).
+                let n_body = s.world_from_body.inverse_transform_vector(&self.z_s);
+                let lowest = self
+                    .feet_body_m
                     .iter()
-                    .map(|foot| self.z_s.dot(&(foot - self.point)))
+                    .map(|fb| n_body.dot(fb))
                     .fold(f64::INFINITY, f64::min);
+                let gap = self.z_s.dot(&(s.pos_world_m - self.point)) + lowest;
                 self.after.max_gap_m = self.after.max_gap_m.max(gap);
                 self.after.lifted |= gap > 2e-4;
                 self.after.min_contacts = self.after.min_contacts.min(f.contacts);

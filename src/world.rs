@@ -205,6 +205,7 @@ pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
                 + cfg.controller.spin_up_s
                 + incline_controller::mission::SPIN_UP_EXTENSION_S
                 + cfg.landing.takeoff_duration_s
+                + cfg.controller.takeoff_survey_s(scenario)
                 + cfg.sim.hover_after_takeoff_s
                 + cfg.controller.abort_duration_s
                 + 2.0
@@ -217,6 +218,7 @@ pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
                 + cfg.controller.spin_up_s
                 + incline_controller::mission::SPIN_UP_EXTENSION_S
                 + cfg.landing.takeoff_duration_s
+                + cfg.controller.takeoff_survey_s(scenario)
                 + cfg.sim.hover_after_takeoff_s
         }
     }

@@ -97,7 +97,8 @@ pub struct SuccessBounds {
     /// rotation of z_R, degrees, on the slope.
     pub takeoff_slide_m: f64,
     pub takeoff_tilt_deg: f64,
-    /// Takeoff: the tethered hover at the end (distance from the planned hover, m;
+    /// Takeoff: the tethered hover at the end (distance from the configured hover
+    /// about the true anchor, m;
     /// speed, m/s; ϑ_A error, degrees).
     pub hover_position_m: f64,
     pub hover_speed_mps: f64,
