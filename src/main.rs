@@ -231,8 +231,29 @@ fn load(args: &ConfigArgs) -> Result<Config, ConfigError> {
     Config::load(args.config.as_deref(), &args.sets)
 }
 
+/// The offline commands (`analyze`, `sim` without `--live`, `plot`, `montecarlo`) end quietly when
+/// their output pipe closes (`| head`), as Unix tools do, instead of panicking in
+/// `println!`. The launchers keep ignoring SIGPIPE as Rust sets it: a closed
+/// stdout must never kill `up` or `fly` before they have stopped their processes.
+fn end_quietly_on_closed_pipe() {
+    // SAFETY: restores the default disposition of one signal before any thread
+    // exists; no handler runs Rust code.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    let offline = match &cli.command {
+        Command::Analyze { .. } | Command::Plot { .. } | Command::Montecarlo { .. } => true,
+        // The live view serves sockets: left as Rust sets it.
+        Command::Sim { live, .. } => live.live.is_none(),
+        _ => false,
+    };
+    if offline {
+        end_quietly_on_closed_pipe();
+    }
     let result = match cli.command {
         Command::Analyze { cfg, json } => load(&cfg).map(|c| cmd_analyze(&c, json)),
         Command::Sim {
