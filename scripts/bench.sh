@@ -49,6 +49,9 @@ else
   echo "valgrind not installed: no instruction counts"
 fi
 
+echo "-- allocations in the DDS bridge's loop (rustdds; the other loops are asserted allocation-free but iceoryx2's one Rc per publish)"
+cargo run --release --quiet -p incline-bridge --features dds --example dds_alloc || echo "dds_alloc failed"
+
 echo "-- closed loop speed (incline sim --scenario landing, 5 runs)"
 for i in 1 2 3 4 5; do
   "$bin" sim --report "$out/r$i.json" >/dev/null
