@@ -11,7 +11,7 @@ mod common;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
+use common::{assert_clean, fault_during_landing, read_json, watchdog, Fault, Launcher};
 use serde_json::Value;
 
 /// One run at a time.
@@ -70,19 +70,8 @@ fn assert_dead_incarnation_counted(r: &Value, victim: &str, key: &str, at_least:
 
 /// kill -9 of `victim` half a second into the landing phase; returns the report.
 fn kill_during_landing(victim: &str, expect_exit: i32) -> (Value, Launcher) {
-    let report = report_path(&format!("faults-{victim}"));
-    let mut up = Launcher::start(&[
-        "--scenario",
-        "landing",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    assert!(up.wait_for("phase land"), "the landing never began");
-    let (prefix, pids) = up.run_info();
-    std::thread::sleep(Duration::from_millis(500));
-    let (_, pid) = pids.iter().find(|(n, _)| n == victim).unwrap();
-    signal(*pid, "-KILL");
-    let code = up.finish();
+    let (up, code, prefix, pids, report) =
+        fault_during_landing(&format!("faults-{victim}"), victim, Fault::Kill);
     let mut all = pids.clone();
     all.extend(up.restarted_pids());
     assert_clean(&prefix, &all);
@@ -194,21 +183,11 @@ fn killed_bridge_ends_the_run_and_is_named() {
 fn controller_stopped_for_100_ms_is_detected_and_the_landing_completes() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     let _watchdog = watchdog("sigstop controller", 150);
-    let report = report_path("faults-sigstop");
-    let mut up = Launcher::start(&[
-        "--scenario",
-        "landing",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    assert!(up.wait_for("phase land"), "the landing never began");
-    let (prefix, pids) = up.run_info();
-    std::thread::sleep(Duration::from_millis(500));
-    let (_, pid) = pids.iter().find(|(n, _)| n == "controller").unwrap();
-    signal(*pid, "-STOP");
-    std::thread::sleep(Duration::from_millis(100));
-    signal(*pid, "-CONT");
-    let code = up.finish();
+    let (_up, code, prefix, pids, report) = fault_during_landing(
+        "faults-sigstop",
+        "controller",
+        Fault::Stop(Duration::from_millis(100)),
+    );
     assert_clean(&prefix, &pids);
     let r = read_json(&report);
     assert_eq!(code, 0, "exit code");

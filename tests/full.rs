@@ -7,13 +7,23 @@ use incline::report::Report;
 use incline::tools::montecarlo::{campaign, verdict, McOptions, SuccessBounds, Verdict};
 use incline_controller::Scenario;
 
-fn full(sets: &[String]) -> Report {
+/// `scenario` on the defaults with `sets` (`key=value` overrides).
+fn run_with(scenario: Scenario, sets: &[impl AsRef<str>]) -> Report {
+    let sets: Vec<String> = sets.iter().map(|s| s.as_ref().to_string()).collect();
     run(
-        &Config::load(None, sets).expect("config"),
-        Scenario::Full,
+        &Config::load(None, &sets).expect("config"),
+        scenario,
         |_| {},
     )
     .unwrap()
+}
+
+fn full(sets: &[String]) -> Report {
+    run_with(Scenario::Full, sets)
+}
+
+fn takeoff(sets: &[impl AsRef<str>]) -> Report {
+    run_with(Scenario::Takeoff, sets)
 }
 
 #[test]
@@ -84,6 +94,27 @@ fn a_missed_hook_aborts_to_a_free_flight_hover() {
     assert!(r.touchdown.is_none());
 }
 
+/// A believed mass 17 % high keeps the free-flight loop 8-12 cm high until its
+/// integral has taken the error up; with the anchor believed 1.3 cm high too, a hook
+/// pass begun on the clock swept the hook over the bar (Monte Carlo level 1, seed 6:
+/// "hook missed"). The pass now waits until the pre-hook point is held.
+#[test]
+fn the_hook_pass_waits_for_the_free_flight_loop_to_take_up_a_mass_error() {
+    let r = full(&[
+        "model_error.mass_scale=1.1693799073717963".into(),
+        "model_error.inertia_scale=0.9447592525474305".into(),
+        "model_error.tilt_offset_deg=-2.774830354929861".into(),
+        "model_error.anchor_offset_m=[0.017016697654510846,0.011197309294024472,0.012974617893168477]".into(),
+        "model_error.cable_offset_body_m=[0.002118925660274466,0.006299004756453881,-0.007472127750808453]".into(),
+        "sim.seed=6".into(),
+    ]);
+    assert_eq!(r.abort_reason, None, "{:?}", r.phases);
+    assert!(r.landed, "{:?}", r.touchdown);
+    let tk = r.takeoff.as_ref().expect("takeoff");
+    assert!(tk.liftoff_time_s.is_some() && tk.hovering, "{tk:?}");
+    assert!(r.min_tension_n > 0.0);
+}
+
 #[test]
 fn integral_action_lands_a_vehicle_whose_mass_is_believed_20_percent_off() {
     for scale in [0.8, 1.2] {
@@ -138,16 +169,7 @@ fn monte_carlo_is_seeded_and_the_error_free_level_always_succeeds() {
 #[test]
 fn a_takeoff_that_drags_or_tips_on_the_slope_is_judged_unsafe() {
     let b = SuccessBounds::nominal_times(2.0);
-    let takeoff = |sets: &[&str]| {
-        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        run(
-            &Config::load(None, &sets).expect("config"),
-            Scenario::Takeoff,
-            |_| {},
-        )
-        .unwrap()
-    };
-    let good = takeoff(&[]);
+    let good = takeoff(&[] as &[&str]);
     assert_eq!(verdict(&good, &b), Verdict::Ok, "{:?}", good.takeoff);
     // The paper's spin-up (no liftoff detection), believed 50 % heavier: the
     // spin-up's thrust drags the vehicle up the slope before its feet leave. The
@@ -220,20 +242,13 @@ fn full_maneuver_hooks_and_lands_with_a_wrong_mass_and_anchor_belief() {
 
 #[test]
 fn a_takeoff_lifts_off_without_sliding_whatever_the_mass_slope_and_cable_belief() {
-    // Each error alone, at the montecarlo's level-1 extremes and beyond: the paper's
-    // spin-up (time-based, at the believed touchdown attitude and thrust) slides
-    // more than 2 mm on each of them; the spin-up that holds the resting attitude
-    // and lifts off when it sees the liftoff slides less than 2 mm on all.
+    // Each error alone, at the montecarlo's level-1 extremes and beyond: the spin-up
+    // that holds the resting attitude and lifts off when it sees the liftoff slides
+    // less than 2 mm on all. The paper's spin-up (time-based, at the believed
+    // touchdown attitude and thrust) slides at least 0.5 mm more on each: 2.7-16.9 mm
+    // on seed 1 (the cable offset's 2.0-2.7 mm over seeds 1-8 is the closest case),
+    // so the errors matter.
     let b = SuccessBounds::nominal_times(2.0).safe_only();
-    let takeoff = |sets: &[&str]| {
-        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        run(
-            &Config::load(None, &sets).expect("config"),
-            Scenario::Takeoff,
-            |_| {},
-        )
-        .unwrap()
-    };
     for error in [
         "model_error.mass_scale=0.8",
         "model_error.mass_scale=1.2",
@@ -241,18 +256,69 @@ fn a_takeoff_lifts_off_without_sliding_whatever_the_mass_slope_and_cable_belief(
         "model_error.cable_offset_body_m=[0.0, 0.0, 0.01]",
     ] {
         let paper = takeoff(&[error, "controller.liftoff_detect=false"]);
-        let k = paper.takeoff.as_ref().unwrap();
-        assert!(
-            k.slide_before_liftoff_m > 2e-3,
-            "{error}: paper's spin-up {k:?}"
-        );
+        let kp = paper.takeoff.as_ref().unwrap();
         let r = takeoff(&[error]);
         let k = r.takeoff.as_ref().unwrap();
         assert!(
             k.slide_before_liftoff_m < 2e-3 && k.tilt_before_liftoff_deg < 2.0,
             "{error}: {k:?}"
         );
+        assert!(
+            kp.slide_before_liftoff_m > k.slide_before_liftoff_m + 0.5e-3,
+            "{error}: paper's spin-up {kp:?} vs {k:?}"
+        );
         assert_eq!(verdict(&r, &b), Verdict::Ok, "{error}: {k:?}");
         assert_eq!(r.controller_rejected_nonfinite, 0, "{error}");
+    }
+}
+
+/// The takeoff is judged against the configured hover about the true anchor. A
+/// takeoff whose anchor belief is 2 cm off surveys the geometry once it hovers and
+/// re-plans to the hover about the fitted anchor: it ends within 5 mm of the asked
+/// hover (without the survey, about 2 cm from it). A full maneuver whose geometry
+/// survey before the landing found the true anchor hovers on it too.
+#[test]
+fn the_takeoff_hover_is_judged_where_it_was_asked_for() {
+    let off = "model_error.anchor_offset_m=[0.0,0.02,0.0]".to_string();
+    let surveyed = takeoff(std::slice::from_ref(&off));
+    let tk = surveyed.takeoff.as_ref().unwrap();
+    assert!(tk.hovering, "{tk:?}");
+    assert!(
+        tk.final_position_error_m < 0.005,
+        "surveyed takeoff hover {} m from the asked one",
+        tk.final_position_error_m
+    );
+    assert!(tk.final_speed_mps < 0.005, "not settled: {tk:?}");
+    let g = surveyed.geometry.as_ref().expect("the takeoff's survey");
+    assert!(
+        g.anchor_error_m < 0.005 && g.prior_anchor_error_m > 0.019,
+        "{g:?}"
+    );
+    let unsurveyed = takeoff(&[off.clone(), "controller.takeoff_survey=\"off\"".into()]);
+    assert!(unsurveyed.geometry.is_none());
+    let e = unsurveyed.takeoff.as_ref().unwrap().final_position_error_m;
+    assert!(
+        (0.015..0.025).contains(&e),
+        "unsurveyed takeoff hover {e} m from the asked one"
+    );
+    let full = full(&[off]);
+    let e = full.takeoff.as_ref().unwrap().final_position_error_m;
+    assert!(e < 0.005, "full maneuver hover {e} m from the asked one");
+}
+
+/// The liftoff's mass estimate moves the hover's ϑ_A to the one the configured tension
+/// needs with the estimated mass, so the ϑ_A feedback holds the true vehicle's
+/// attitude and not the believed mass's (1.9° and 2.7° off at ×1.2 and ×0.8 before).
+#[test]
+fn after_a_takeoff_the_hover_attitude_follows_the_liftoff_mass_estimate() {
+    for scale in [0.8, 1.2] {
+        let r = takeoff(&[format!("model_error.mass_scale={scale}")]);
+        let tk = r.takeoff.as_ref().unwrap();
+        assert!(tk.hovering, "mass x{scale}: {tk:?}");
+        assert!(
+            tk.final_theta_a_error_deg < 1.0,
+            "mass x{scale}: ϑ_A {}° off",
+            tk.final_theta_a_error_deg
+        );
     }
 }

@@ -14,7 +14,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{assert_clean, read_json, report_path, signal, watchdog, Launcher};
+use common::{assert_clean, fault_during_landing, read_json, watchdog, Fault};
 use serde_json::Value;
 
 fn num(v: &Value, k: &str) -> f64 {
@@ -30,21 +30,11 @@ fn counter(r: &Value, process: &str, k: &str) -> u64 {
 #[test]
 fn an_estimator_frozen_for_300_ms_mid_landing_is_ridden_through_on_the_mavlink_path() {
     let _watchdog = watchdog("sigstop estimator", 150);
-    let report = report_path("stale-estimate-sigstop");
-    let mut up = Launcher::start(&[
-        "--scenario",
-        "landing",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    assert!(up.wait_for("phase land"), "the landing never began");
-    let (prefix, pids) = up.run_info();
-    std::thread::sleep(Duration::from_millis(500));
-    let (_, pid) = pids.iter().find(|(n, _)| n == "estimator").unwrap();
-    signal(*pid, "-STOP");
-    std::thread::sleep(Duration::from_millis(300));
-    signal(*pid, "-CONT");
-    let code = up.finish();
+    let (_up, code, prefix, pids, report) = fault_during_landing(
+        "stale-estimate-sigstop",
+        "estimator",
+        Fault::Stop(Duration::from_millis(300)),
+    );
     assert_clean(&prefix, &pids);
     let r = read_json(&report);
     println!(

@@ -98,6 +98,16 @@ fn a_wire_landing_touches_down_within_issue_2_bounds_beside_the_shm_floor() {
     assert_eq!(w["counters"]["emulator"]["standin_imu_interval_us"], 2000);
     assert!(w["wire"]["natnet"]["frames_sent"].as_u64() > Some(500));
     assert!(w["counters"].get("sim").is_none());
+    // The stand-in's pack sags under the rotors and reports it (SYS_STATUS 5 Hz); the
+    // bridge scales every armed setpoint for the last voltage, none without one.
+    let bridge = &w["counters"]["bridge"];
+    assert!(bridge["voltage_reports"].as_u64() > Some(50), "{bridge}");
+    assert_eq!(bridge["voltage_rejected"], 0, "{bridge}");
+    assert!(
+        bridge["compensated_setpoints"].as_u64() > Some(5000),
+        "{bridge}"
+    );
+    assert_eq!(bridge["uncompensated_stale_voltage"], 0, "{bridge}");
     let (wp50, wp99, wn) = p50_p99(&w);
     assert!(wn > 1000, "imu_to_motor_frame: {wn} samples");
 

@@ -181,6 +181,49 @@ pub fn signal(pid: u32, sig: &str) {
     assert!(ok, "kill {sig} {pid}");
 }
 
+/// What [`fault_during_landing`] does to its victim.
+pub enum Fault {
+    /// `kill -KILL`.
+    Kill,
+    /// `kill -STOP`, then `kill -CONT` after this long.
+    Stop(std::time::Duration),
+}
+
+/// An `incline up` landing (`--plant shm`, the launcher's default here) with `fault`
+/// done to the process `victim` 0.5 s into its land phase; runs it to its end.
+/// Returns the finished launcher, its exit code, the run's prefix and its first
+/// incarnations' pids, and the report path.
+pub fn fault_during_landing(
+    tag: &str,
+    victim: &str,
+    fault: Fault,
+) -> (Launcher, i32, String, Vec<(String, u32)>, PathBuf) {
+    let report = report_path(tag);
+    let mut up = Launcher::start(&[
+        "--scenario",
+        "landing",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(up.wait_for("phase land"), "the landing never began");
+    let (prefix, pids) = up.run_info();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let (_, pid) = pids
+        .iter()
+        .find(|(n, _)| n == victim)
+        .unwrap_or_else(|| panic!("no process {victim} in {pids:?}"));
+    match fault {
+        Fault::Kill => signal(*pid, "-KILL"),
+        Fault::Stop(d) => {
+            signal(*pid, "-STOP");
+            std::thread::sleep(d);
+            signal(*pid, "-CONT");
+        }
+    }
+    let code = up.finish();
+    (up, code, prefix, pids, report)
+}
+
 /// True while `pid` exists and is not a zombie.
 pub fn alive(pid: u32) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
