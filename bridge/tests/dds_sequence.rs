@@ -661,3 +661,57 @@ fn battery_sag_is_compensated_from_battery_status_and_not_without_it() {
     assert!(errs[0] < 0.01, "{errs:?}");
     assert!(errs[1] > 0.02, "{errs:?}");
 }
+
+/// The first DO_SET_MODE(OFFBOARD) the bridge sent at or after `t0`, if any.
+fn first_offboard_request_since(r: &Rig, t0: u64) -> Option<u64> {
+    r.sent.iter().find_map(|(t, o)| match o {
+        DdsOut::VehicleCommand(c) if *t >= t0 && c.command == 176 => Some(*t),
+        _ => None,
+    })
+}
+
+#[test]
+fn a_command_gap_while_streaming_keeps_the_stream_and_only_a_long_one_restarts_it() {
+    // A loaded machine: the controller misses 5 periods (10 ms) every 100 ms while the
+    // bridge streams OffboardControlMode before asking for OFFBOARD. Each gap is stale
+    // (command_timeout_s = 6 ms) but far shorter than COM_OF_LOSS_T: the stream keeps
+    // its start and OFFBOARD is requested once the stream is offboard_stream_s old.
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    let t0 = r.t;
+    let mut saw_gap_in_streaming = false;
+    while r.t < t0 + 1_200_000_000 {
+        for _ in 0..45 {
+            r.step(Some(W));
+        }
+        for _ in 0..5 {
+            r.step(None);
+            if r.b.commands_stale() && matches!(r.b.sequence(), Sequence::Streaming { .. }) {
+                saw_gap_in_streaming = true;
+            }
+        }
+    }
+    assert!(saw_gap_in_streaming, "the gaps must fall in the stream");
+    let asked = first_offboard_request_since(&r, t0).expect("OFFBOARD requested");
+    assert!(
+        (t0 + 1_000_000_000..t0 + 1_050_000_000).contains(&asked),
+        "OFFBOARD asked {} ms after the stream began",
+        (asked - t0) / 1_000_000
+    );
+
+    // A gap as long as 90 % of COM_OF_LOSS_T before OFFBOARD: the stream starts over.
+    let mut r = Rig::new(AGENT_OFFSET_NS);
+    let t0 = r.t;
+    r.run(0.4, Some(W));
+    assert!(matches!(r.b.sequence(), Sequence::Streaming { .. }));
+    r.run(0.9, None);
+    assert_eq!(r.b.sequence(), Sequence::Idle);
+    assert_eq!(first_offboard_request_since(&r, t0), None);
+    let resumed = r.t;
+    r.run(1.2, Some(W));
+    let asked = first_offboard_request_since(&r, t0).expect("OFFBOARD requested");
+    assert!(
+        asked >= resumed + 1_000_000_000,
+        "a new stream of offboard_stream_s before OFFBOARD: asked {} ms after resuming",
+        (asked - resumed) / 1_000_000
+    );
+}

@@ -10,6 +10,10 @@
 //! for armed motors) `Streaming` OffboardControlMode{direct_actuator} for
 //! `offboard_stream_s` → `RequestingOffboard` (VehicleCommand 176, param1 = 1,
 //! param2 = 6, retried) → `Arming` (VehicleCommand 400, param1 = 1) → `Active`.
+//! A stale gap in `Streaming` shorter than 80 % of `autopilot_com_of_loss_t_s` keeps
+//! the stream's start (only fresh commands advance it: a loaded machine's few-ms
+//! controller gaps must not restart the stream); a longer one, or commands not asking
+//! for armed motors, give `Idle`.
 //! ActuatorMotors are published only while the last vehicle_status shows
 //! nav_state = OFFBOARD (14) and the sequence is `Arming` or `Active`. Once `Active`,
 //! the autopilot leaving OFFBOARD or disarming on its own gives `Failed`: nothing
@@ -86,6 +90,9 @@ pub struct DdsBridgeParams {
     pub auto_arm: bool,
     /// OffboardControlMode streamed before requesting OFFBOARD, s (0..=10).
     pub offboard_stream_s: f64,
+    /// The autopilot's COM_OF_LOSS_T, s: a stale gap of 80 % of it while streaming
+    /// before OFFBOARD restarts the stream (PX4 may count its offboard signal lost).
+    pub autopilot_com_of_loss_t_s: f64,
     /// Wait for an ack or state change before resending a command, s (0.01..=10).
     pub command_retry_s: f64,
     /// Sends of one command before the sequence fails (1..=100).
@@ -115,6 +122,7 @@ impl Default for DdsBridgeParams {
             status_timeout_s: 1.5,
             auto_arm: true,
             offboard_stream_s: 1.0,
+            autopilot_com_of_loss_t_s: 1.0,
             command_retry_s: 0.2,
             command_attempts: 5,
             thrust: ThrustModel::default(),
@@ -161,6 +169,12 @@ impl DdsBridgeParams {
         )?;
         check_range(k("status_timeout_s"), self.status_timeout_s, 0.1, 60.0)?;
         check_range(k("offboard_stream_s"), self.offboard_stream_s, 0.0, 10.0)?;
+        check_range(
+            k("autopilot_com_of_loss_t_s"),
+            self.autopilot_com_of_loss_t_s,
+            0.01,
+            60.0,
+        )?;
         check_range(k("command_retry_s"), self.command_retry_s, 0.01, 10.0)?;
         if !(1..=100).contains(&self.command_attempts) {
             return Err(ParamError::new(
@@ -911,9 +925,15 @@ impl DdsBridge {
                 }
             }
             Sequence::Streaming { since_ns } => {
-                if !fresh || !wants_armed {
+                // As on the MAVLink bridge: a gap in the commands does not restart the
+                // stream, nothing advances while they are stale, and a gap PX4 may take
+                // for an offboard loss ends it.
+                let gap_ns = t_ns.saturating_sub(self.cmd_rx_ns);
+                let loss_ns = s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s);
+                if !wants_armed || (!fresh && gap_ns >= loss_ns) {
                     self.seq = Sequence::Idle;
-                } else if t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
+                } else if fresh
+                    && t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
                     && self.view.status.is_some()
                     && !self.link_lost
                 {
