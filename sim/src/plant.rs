@@ -170,6 +170,8 @@ pub struct RotorSegment {
 pub struct Plant {
     p: PlantParams,
     frames: SlopeFrames,
+    /// The slope plane's normal z_S, world frame (kept: read at every evaluation).
+    plane_normal_world: Vector3<f64>,
     inertia: Matrix3<f64>,
     /// Diagonals of the (diagonal) inertia and of its inverse.
     inertia_diag: Vector3<f64>,
@@ -179,6 +181,10 @@ pub struct Plant {
     /// `[−y_i, x_i, spin_i · drag_ratio]`.
     rotor_torque_per_n: [Vector3<f64>; 4],
     feet_body_m: [Vector3<f64>; 4],
+    /// The tether attachment, body frame, m, and whether it is the body origin (the
+    /// default: then the cable exerts no torque and the general terms are skipped).
+    tether_attach_body_m: Vector3<f64>,
+    tether_at_origin: bool,
     /// Farthest foot from the body origin, m, with a margin far above rounding: a
     /// body origin higher than this above the plane has every foot clear of it.
     feet_reach_m: f64,
@@ -200,6 +206,7 @@ impl Plant {
         let feet_body_m = params.vehicle.lander_positions_body_m();
         let drag = params.vehicle.drag_ratio_m;
         Self {
+            plane_normal_world: frames.z_s(),
             frames,
             inertia,
             inertia_diag: inertia.diagonal(),
@@ -212,6 +219,9 @@ impl Plant {
                 Vector3::new(-r.y, r.x, VehicleParams::ROTOR_SPIN[i] * drag)
             }),
             rotors_body_m,
+            tether_attach_body_m: Vector3::from(params.vehicle.tether_attach_body_m),
+            tether_at_origin: Vector3::from(params.vehicle.tether_attach_body_m)
+                == Vector3::zeros(),
             feet_reach_m: feet_body_m.iter().map(|f| f.norm()).fold(0.0, f64::max) + 1e-6,
             feet_body_m,
             max_speed_radps: params.vehicle.max_speed_radps(),
@@ -313,12 +323,16 @@ impl Plant {
         // Rotors: thrust −f z_R at each rotor, drag torque about z_R.
         let mut thrust = 0.0;
         let mut torque_body = Vector3::zeros();
-        let n = self.frames.z_s();
+        let n = self.plane_normal_world;
         // Height of the body origin above the slope plane (the ground effect and the
         // contact test use it).
         let height0 = n.dot(&(state.pos_world_m - self.p.plane_point_world_m));
-        // The plane normal in the body frame, for the ground effect.
-        let n_body = if ph.ground_effect {
+        // A body origin farther above the plane than its farthest foot reaches has
+        // every foot clear of it (and the contact terms are skipped).
+        let near_plane = height0 <= self.feet_reach_m;
+        // The plane normal in the body frame, for the ground effect and the feet's
+        // heights (a foot's height is height0 + n_body · b: one dot product each).
+        let n_body = if ph.ground_effect || near_plane {
             rm.tr_mul(&n)
         } else {
             Vector3::zeros()
@@ -339,8 +353,8 @@ impl Plant {
         if self.p.tethered {
             // Attached at the body origin (the default): the attachment moves with
             // the origin and the cable exerts no torque (the general terms add zeros).
-            let att_body = Vector3::from(v.tether_attach_body_m);
-            let at_origin = att_body == Vector3::zeros();
+            let att_body = self.tether_attach_body_m;
+            let at_origin = self.tether_at_origin;
             let att = if at_origin {
                 state.pos_world_m
             } else {
@@ -373,24 +387,31 @@ impl Plant {
         let mut normal_total = 0.0;
         let mut friction_total = 0.0;
         let mut contacts = 0u8;
-        if height0 <= self.feet_reach_m {
+        // Each foot's height above the plane, n · (p + R b − plane point) (all clear
+        // when the body origin is out of reach).
+        let pens = if near_plane {
+            self.feet_body_m.map(|fb| height0 + n_body.dot(&fb))
+        } else {
+            [f64::INFINITY; 4]
+        };
+        if pens.iter().any(|&pen| pen < 0.0) {
             let adhesion_per_foot = self.p.slope.adhesion_n / 4.0;
             // In the world frame: a foot's velocity is v + (R ω) × (R b) and the feet's
             // torque is Rᵀ Σ (R b) × f, one rotation each for all the feet.
             let w_world = rm * w;
             let mut torque_world = Vector3::zeros();
-            for ((fb, stick_slot), old_stick) in self
+            for (((fb, stick_slot), old_stick), &pen) in self
                 .feet_body_m
                 .iter()
                 .zip(sticks.iter_mut())
                 .zip(&state.stick_world_m)
+                .zip(&pens)
             {
-                let arm = rm * fb;
-                let foot = state.pos_world_m + arm;
-                let pen = n.dot(&(foot - self.p.plane_point_world_m));
                 if pen >= 0.0 {
                     continue;
                 }
+                let arm = rm * fb;
+                let foot = state.pos_world_m + arm;
                 let foot_vel = state.vel_world_mps + w_world.cross(&arm);
                 let vn = n.dot(&foot_vel);
                 let fn_ = (-ph.contact_stiffness_npm * pen - ph.contact_damping_nspm * vn)
