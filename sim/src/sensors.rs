@@ -248,8 +248,13 @@ impl MocapQueue {
         self.release_ns[i] = release_ns;
         self.len += 1;
     }
+    /// Whether the oldest frame in flight is due for release at `t_ns`.
+    #[inline]
+    fn is_due(&self, t_ns: u64) -> bool {
+        self.len > 0 && self.release_ns[self.head] <= t_ns
+    }
     fn pop_due(&mut self, t_ns: u64) -> Option<MocapPose> {
-        if self.len > 0 && self.release_ns[self.head] <= t_ns {
+        if self.is_due(t_ns) {
             let f = self.frames[self.head];
             self.head = (self.head + 1) % MOCAP_QUEUE_CAPACITY;
             self.len -= 1;
@@ -403,7 +408,21 @@ impl Sensors {
     ///
     /// Captures happen at the first step at or after each nominal instant
     /// (k / rate); a capture's `sample_time_ns` is that step's `t_ns`.
+    #[inline]
     pub fn update(&mut self, t_ns: u64, truth: &SensorTruth) -> SensorOutput {
+        // Most physics steps fall between the sensors' instants: three comparisons
+        // inline, the rest out of line.
+        if t_ns < self.next_mocap_due_ns
+            && t_ns < self.next_imu_due_ns
+            && !self.mocap_queue.is_due(t_ns)
+        {
+            return SensorOutput::default();
+        }
+        self.update_due(t_ns, truth)
+    }
+
+    #[inline(never)]
+    fn update_due(&mut self, t_ns: u64, truth: &SensorTruth) -> SensorOutput {
         if t_ns >= self.next_mocap_due_ns {
             self.capture_mocap(t_ns, truth);
             // Skip instants already passed (the plant stepped slower than the camera).
