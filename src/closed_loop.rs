@@ -66,6 +66,35 @@ fn round_ns(t_s: f64) -> u64 {
     }
 }
 
+/// The instant of physics step `k`, ns: `round_ns(k · dt)`, as the integer product
+/// `k · dt_ns` when dt is a whole number of nanoseconds (the default 250 000; the
+/// product's floating-point error stays far below half a nanosecond for the steps
+/// allowed, tested) — no float-to-integer conversion per step.
+#[derive(Debug, Clone, Copy)]
+struct StepClock {
+    dt_s: f64,
+    dt_ns: Option<u64>,
+}
+
+impl StepClock {
+    /// Steps below this (2.5e4 s at 0.25 ms) take the integer product.
+    const INTEGER_STEPS: u64 = 100_000_000;
+
+    fn new(dt_s: f64) -> Self {
+        let whole = round_ns(dt_s);
+        let dt_ns = ((dt_s * 1e9 - whole as f64).abs() < 1e-6 && whole > 0).then_some(whole);
+        Self { dt_s, dt_ns }
+    }
+
+    #[inline]
+    fn ns(&self, step: u64) -> u64 {
+        match self.dt_ns {
+            Some(dt_ns) if step < Self::INTEGER_STEPS => step * dt_ns,
+            _ => round_ns(step as f64 * self.dt_s),
+        }
+    }
+}
+
 /// Runs one scenario to its end and reports; `observe` sees every control step.
 pub fn run(
     cfg: &Config,
@@ -87,6 +116,7 @@ pub fn run(
     let dt = cfg.sim.physics.dt_s;
     let substeps = (cfg.sim.control_period_s / dt).round() as usize;
     let period = substeps as f64 * dt;
+    let clock = StepClock::new(dt);
 
     let mut report = Report {
         scenario: scenario.name(),
@@ -114,7 +144,7 @@ pub fn run(
         };
         while step < warmup_steps {
             step += 1;
-            let m = sensors.update(round_ns(step as f64 * dt), &held);
+            let m = sensors.update(clock.ns(step), &held);
             if let Some(imu) = m.imu {
                 estimator.on_imu(&imu);
             }
@@ -168,7 +198,7 @@ pub fn run(
                 rate_body_radps: s.rate_body_radps,
                 accel_world_mps2: plant.forces().accel_world_mps2,
             };
-            let m = sensors.update(round_ns(ts), &truth_in);
+            let m = sensors.update(clock.ns(step), &truth_in);
             if m.mocap.is_some() {
                 period_mocap = m.mocap;
             }
@@ -248,7 +278,22 @@ pub fn run(
 
 #[cfg(test)]
 mod tests {
-    use super::round_ns;
+    use super::{round_ns, StepClock};
+
+    #[test]
+    fn the_step_clock_is_round_ns_of_the_step_instant() {
+        // Whole-nanosecond steps take the integer product, the others round_ns; both
+        // give round((k · dt) · 1e9), here up to 4e6 steps and at the integer range's
+        // end.
+        for dt in [2.5e-4, 1e-4, 2e-4, 5e-4, 1e-3, 1e-5, 3.3e-4, 1.0 / 3.0e3] {
+            let clock = StepClock::new(dt);
+            assert_eq!(clock.dt_ns.is_some(), dt != 1.0 / 3.0e3, "dt {dt}");
+            let ends = StepClock::INTEGER_STEPS - 1_000..StepClock::INTEGER_STEPS + 1_000;
+            for k in (0..4_000_000u64).chain(ends) {
+                assert_eq!(clock.ns(k), round_ns(k as f64 * dt), "dt {dt} step {k}");
+            }
+        }
+    }
 
     #[test]
     fn round_ns_is_rounding_half_away_from_zero() {
