@@ -294,10 +294,6 @@ pub struct Sensors {
     gyro_sum: Vector3<f64>,
     accel_sum: Vector3<f64>,
     imu_count: u32,
-    /// Over the output period so far, with `c_j = (n − j + 1)/n` the weight of the
-    /// j-th sample's walk increment in the average of the n samples: `Σ dt_j`,
-    /// `Σ c_j dt_j`, `Σ c_j² dt_j`, s (see [`Sensors::sample_imu`]).
-    walk_moments_s: [f64; 3],
     imu_seq: u64,
 }
 
@@ -376,7 +372,6 @@ impl Sensors {
             gyro_sum: Vector3::zeros(),
             accel_sum: Vector3::zeros(),
             imu_count: 0,
-            walk_moments_s: [0.0; 3],
             imu_seq: 0,
         }
     }
@@ -386,14 +381,12 @@ impl Sensors {
         &self.params
     }
 
-    /// True gyro bias at the newest IMU output, body frame, rad/s (for reports and
-    /// tests; the walk is drawn once per output period).
+    /// True gyro bias now, body frame, rad/s (for reports and tests).
     pub fn gyro_bias_body_radps(&self) -> Vector3<f64> {
         self.gyro_bias_body_radps
     }
 
-    /// True accelerometer bias at the newest IMU output, body frame, m/s² (for
-    /// reports and tests).
+    /// True accelerometer bias now, body frame, m/s² (for reports and tests).
     pub fn accel_bias_body_mps2(&self) -> Vector3<f64> {
         self.accel_bias_body_mps2
     }
@@ -491,31 +484,20 @@ impl Sensors {
         self.mocap_queue.push(t_ns + self.mocap_latency_ns, frame);
     }
 
-    /// One internal sample; every n-th (n = `imu_samples_per_output`) completes an
-    /// output, the average of its period's samples.
-    ///
-    /// The model: each sample k sees the bias `b_k = b_0 + Σ_{j≤k} w_j`, with a walk
-    /// increment `w_j ~ N(0, q dt_j)` per sample (q = density², `dt_j` the time since
-    /// the previous sample), plus white noise. Only the period's end bias
-    /// `ΔB = Σ w_j` and the average's `ΔA = Σ c_j w_j` reach anything, and they are
-    /// jointly Gaussian: `Var ΔB = q Σ dt_j`, `Cov = q Σ c_j dt_j`,
-    /// `Var ΔA = q Σ c_j² dt_j`. So per axis one draw gives ΔB, and ΔA's part
-    /// across it joins the white noise in one more draw (two instead of n + 1).
     fn sample_imu(&mut self, t_ns: u64, truth: &SensorTruth) -> Option<ImuSample> {
+        // Bias random walk over the time since the previous internal sample.
         let dt_s = match self.last_imu_sample_ns {
             Some(prev) => (t_ns - prev) as f64 * 1e-9,
             None => 0.0,
         };
         self.last_imu_sample_ns = Some(t_ns);
-        let n = f64::from(self.imu_samples_per_output);
-        let c = (n - f64::from(self.imu_count)) / n;
-        let m = &mut self.walk_moments_s;
-        m[0] += dt_s;
-        m[1] += c * dt_s;
-        m[2] += c * c * dt_s;
+        let walk_g = normal3(&mut self.imu_rng);
+        let walk_a = normal3(&mut self.imu_rng);
+        self.gyro_bias_body_radps +=
+            walk_g * (self.params.gyro_bias_walk_radps2_rthz * dt_s.sqrt());
+        self.accel_bias_body_mps2 += walk_a * (self.params.accel_bias_walk_mps3_rthz * dt_s.sqrt());
 
-        // The bias of the period's start; the walk and the white noise are added to
-        // the average.
+        // Noise-free here: the white noise is added to the average (one draw).
         let gyro = truth.rate_body_radps + self.gyro_bias_body_radps;
         let specific_force_world = truth.accel_world_mps2 + Vector3::z() * GRAVITY_MPS2;
         let accel = truth
@@ -528,26 +510,9 @@ impl Sensors {
         if self.imu_count < self.imu_samples_per_output {
             return None;
         }
-        let [s0, s1, s2] = self.walk_moments_s;
-        self.walk_moments_s = [0.0; 3];
-        // ΔA = k ΔB + e with k = Cov / Var ΔB and e ⟂ ΔB of variance q (s2 − s1²/s0).
-        let (k, e_s) = if s0 > 0.0 {
-            (s1 / s0, (s2 - s1 * s1 / s0).max(0.0))
-        } else {
-            (0.0, 0.0)
-        };
-        let (qg, qa) = (
-            self.params.gyro_bias_walk_radps2_rthz.powi(2),
-            self.params.accel_bias_walk_mps3_rthz.powi(2),
-        );
-        let walk_g = normal3(&mut self.imu_rng) * (qg * s0).sqrt();
-        let walk_a = normal3(&mut self.imu_rng) * (qa * s0).sqrt();
-        let sigma_g = (self.gyro_output_sigma_radps.powi(2) + qg * e_s).sqrt();
-        let sigma_a = (self.accel_output_sigma_mps2.powi(2) + qa * e_s).sqrt();
-        let g = self.gyro_sum / n + walk_g * k + normal3(&mut self.imu_rng) * sigma_g;
-        let a = self.accel_sum / n + walk_a * k + normal3(&mut self.imu_rng) * sigma_a;
-        self.gyro_bias_body_radps += walk_g;
-        self.accel_bias_body_mps2 += walk_a;
+        let n = self.imu_count as f64;
+        let g = self.gyro_sum / n + normal3(&mut self.imu_rng) * self.gyro_output_sigma_radps;
+        let a = self.accel_sum / n + normal3(&mut self.imu_rng) * self.accel_output_sigma_mps2;
         self.gyro_sum = Vector3::zeros();
         self.accel_sum = Vector3::zeros();
         self.imu_count = 0;
@@ -778,44 +743,6 @@ mod tests {
             "accel {} want {want_a}",
             rms(&accel)
         );
-    }
-
-    #[test]
-    fn the_walk_within_an_output_period_has_the_per_sample_models_moments() {
-        // Per-sample model: sample k reads b_0 + Σ_{j≤k} w_j, w_j ~ N(0, q dt). Over
-        // n = 4 samples 1 ms apart the end bias moves by ΔB, the average by ΔA:
-        // Var ΔB = 4 q dt, Cov = q dt (1 + 3/4 + 1/2 + 1/4), Var ΔA = q dt (1 + 9/16
-        // + 1/4 + 1/16). The walk is made large so that it dominates the white noise.
-        let p = SensorParams {
-            imu_sample_rate_hz: 1000.0,
-            imu_output_rate_hz: 250.0,
-            gyro_noise_density_radps_rthz: 0.0,
-            gyro_bias_walk_radps2_rthz: 0.5,
-            gyro_bias_init_radps: [0.0; 3],
-            ..quiet_params()
-        };
-        let truth = hover_truth();
-        let mut s = Sensors::new(&p, 9);
-        // The first sample has no walk (no previous sample): start after an output.
-        let (mut da, mut db) = (Vec::new(), Vec::new());
-        let mut prev_bias: Option<Vector3<f64>> = None;
-        for k in 0..200_000u64 {
-            if let Some(imu) = s.update(k * 1_000_000, &truth).imu {
-                let bias = s.gyro_bias_body_radps();
-                if let Some(b0) = prev_bias {
-                    let avg = Vector3::from(imu.gyro_body_radps) - truth.rate_body_radps;
-                    da.extend((avg - b0).iter().copied());
-                    db.extend((bias - b0).iter().copied());
-                }
-                prev_bias = Some(bias);
-            }
-        }
-        let q_dt = p.gyro_bias_walk_radps2_rthz.powi(2) * 1e-3;
-        let m = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>() / x.len() as f64;
-        let (var_b, cov, var_a) = (m(&db, &db), m(&da, &db), m(&da, &da));
-        assert!((var_b / (4.0 * q_dt) - 1.0).abs() < 0.03, "Var dB {var_b}");
-        assert!((cov / (2.5 * q_dt) - 1.0).abs() < 0.03, "Cov {cov}");
-        assert!((var_a / (1.875 * q_dt) - 1.0).abs() < 0.03, "Var dA {var_a}");
     }
 
     #[test]
