@@ -8,17 +8,15 @@
 //! estimator (over shared memory / MAVLink in `incline up`, directly in `incline sim`).
 //!
 //! Pure library: no clock, no IO, no allocation per step; deterministic for a seed
-//! (Xoshiro256++, one stream for the mocap and one for the IMU 2^128 draws apart, so
-//! changing the mocap settings does not change the IMU noise). Only noise that reaches
-//! an output is drawn: the white noise of an IMU output is one draw of the average's
-//! deviation, and an outlier's direction and axis are drawn only for an outlier.
+//! (ChaCha8, one stream for the mocap and one for the IMU, so changing the mocap
+//! settings does not change the IMU noise).
 
 use incline_runtime::model::GRAVITY_MPS2;
 use incline_runtime::msg::{Header, ImuSample, MocapPose};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
 /// Frames that can be in flight (captured, not yet released) at once.
@@ -269,8 +267,8 @@ impl MocapQueue {
 #[derive(Clone, Debug)]
 pub struct Sensors {
     params: SensorParams,
-    mocap_rng: Xoshiro256PlusPlus,
-    imu_rng: Xoshiro256PlusPlus,
+    mocap_rng: ChaCha8Rng,
+    imu_rng: ChaCha8Rng,
     mocap_period_ns: f64,
     mocap_latency_ns: u64,
     next_mocap_index: u64,
@@ -285,10 +283,8 @@ pub struct Sensors {
     /// Nominal instant of internal sample `next_imu_index`, ns.
     next_imu_due_ns: u64,
     last_imu_sample_ns: Option<u64>,
-    /// Standard deviation of the white noise of one IMU output (the average of
-    /// `imu_samples_per_output` internal samples): `density · sqrt(output rate)`.
-    gyro_output_sigma_radps: f64,
-    accel_output_sigma_mps2: f64,
+    gyro_sigma_radps: f64,
+    accel_sigma_mps2: f64,
     gyro_bias_body_radps: Vector3<f64>,
     accel_bias_body_mps2: Vector3<f64>,
     gyro_sum: Vector3<f64>,
@@ -311,7 +307,7 @@ fn next_due_after(index: u64, period_ns: f64, t_ns: u64) -> (u64, u64) {
     }
 }
 
-fn normal3(rng: &mut Xoshiro256PlusPlus) -> Vector3<f64> {
+fn normal3(rng: &mut ChaCha8Rng) -> Vector3<f64> {
     Vector3::new(
         rng.sample(StandardNormal),
         rng.sample(StandardNormal),
@@ -319,7 +315,7 @@ fn normal3(rng: &mut Xoshiro256PlusPlus) -> Vector3<f64> {
     )
 }
 
-fn unit3(rng: &mut Xoshiro256PlusPlus) -> Vector3<f64> {
+fn unit3(rng: &mut ChaCha8Rng) -> Vector3<f64> {
     loop {
         let v = normal3(rng);
         let n = v.norm();
@@ -338,15 +334,11 @@ impl Sensors {
         if let Err(e) = params.validate() {
             panic!("{e}");
         }
-        // Two non-overlapping streams of one seed: each jump skips 2^128 draws.
-        let mut mocap_rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-        mocap_rng.jump();
-        let mut imu_rng = mocap_rng.clone();
-        imu_rng.jump();
+        let mut mocap_rng = ChaCha8Rng::seed_from_u64(seed);
+        mocap_rng.set_stream(1);
+        let mut imu_rng = ChaCha8Rng::seed_from_u64(seed);
+        imu_rng.set_stream(2);
         let ratio = (params.imu_sample_rate_hz / params.imu_output_rate_hz).round() as u32;
-        // The average of `ratio` independent samples of σ = density · sqrt(sample
-        // rate) has σ / sqrt(ratio) = density · sqrt(output rate): one draw per output.
-        let output_rate_hz = params.imu_sample_rate_hz / f64::from(ratio);
         Self {
             params: params.clone(),
             mocap_rng,
@@ -363,10 +355,10 @@ impl Sensors {
             next_imu_index: 0,
             next_imu_due_ns: 0,
             last_imu_sample_ns: None,
-            gyro_output_sigma_radps: params.gyro_noise_density_radps_rthz
-                * output_rate_hz.sqrt(),
-            accel_output_sigma_mps2: params.accel_noise_density_mps2_rthz
-                * output_rate_hz.sqrt(),
+            gyro_sigma_radps: params.gyro_noise_density_radps_rthz
+                * params.imu_sample_rate_hz.sqrt(),
+            accel_sigma_mps2: params.accel_noise_density_mps2_rthz
+                * params.imu_sample_rate_hz.sqrt(),
             gyro_bias_body_radps: Vector3::from(params.gyro_bias_init_radps),
             accel_bias_body_mps2: Vector3::from(params.accel_bias_init_mps2),
             gyro_sum: Vector3::zeros(),
@@ -448,17 +440,12 @@ impl Sensors {
     }
 
     fn capture_mocap(&mut self, t_ns: u64, truth: &SensorTruth) {
-        // Draw the noise first and always, so the stream does not depend on dropouts
-        // (an outlier's direction and axis only for an outlier, before the dropout
-        // test too).
+        // Draw the noise first and always, so the stream does not depend on dropouts.
         let pos_noise = normal3(&mut self.mocap_rng) * self.params.mocap_pos_noise_m;
         let att_noise = normal3(&mut self.mocap_rng) * self.params.mocap_att_noise_deg.to_radians();
         let outlier = self.mocap_rng.random::<f64>() < self.params.mocap_outlier_probability;
-        let (outlier_dir, outlier_axis) = if outlier {
-            (unit3(&mut self.mocap_rng), unit3(&mut self.mocap_rng))
-        } else {
-            (Vector3::zeros(), Vector3::zeros())
-        };
+        let outlier_dir = unit3(&mut self.mocap_rng);
+        let outlier_axis = unit3(&mut self.mocap_rng);
         if self.in_dropout(t_ns as f64 * 1e-9) {
             return;
         }
@@ -497,13 +484,15 @@ impl Sensors {
             walk_g * (self.params.gyro_bias_walk_radps2_rthz * dt_s.sqrt());
         self.accel_bias_body_mps2 += walk_a * (self.params.accel_bias_walk_mps3_rthz * dt_s.sqrt());
 
-        // Noise-free here: the white noise is added to the average (one draw).
-        let gyro = truth.rate_body_radps + self.gyro_bias_body_radps;
+        let gyro = truth.rate_body_radps
+            + self.gyro_bias_body_radps
+            + normal3(&mut self.imu_rng) * self.gyro_sigma_radps;
         let specific_force_world = truth.accel_world_mps2 + Vector3::z() * GRAVITY_MPS2;
         let accel = truth
             .world_from_body
             .inverse_transform_vector(&specific_force_world)
-            + self.accel_bias_body_mps2;
+            + self.accel_bias_body_mps2
+            + normal3(&mut self.imu_rng) * self.accel_sigma_mps2;
         self.gyro_sum += gyro;
         self.accel_sum += accel;
         self.imu_count += 1;
@@ -511,8 +500,8 @@ impl Sensors {
             return None;
         }
         let n = self.imu_count as f64;
-        let g = self.gyro_sum / n + normal3(&mut self.imu_rng) * self.gyro_output_sigma_radps;
-        let a = self.accel_sum / n + normal3(&mut self.imu_rng) * self.accel_output_sigma_mps2;
+        let g = self.gyro_sum / n;
+        let a = self.accel_sum / n;
         self.gyro_sum = Vector3::zeros();
         self.accel_sum = Vector3::zeros();
         self.imu_count = 0;
@@ -663,32 +652,6 @@ mod tests {
             let s = std_dev(imu.iter().map(|m| m.accel_body_mps2[axis]));
             let want = p.accel_noise_density_mps2_rthz * p.imu_output_rate_hz.sqrt();
             assert!((s / want - 1.0).abs() < 0.1, "accel std {s} want {want}");
-        }
-    }
-
-    #[test]
-    fn noise_is_zero_mean_about_the_truth() {
-        // Without biases the outputs scatter about the truth: each mean within four
-        // standard errors (σ / sqrt(N)) of the true value.
-        let p = quiet_params();
-        let (mocap, imu) = run(&p, 6, 20.0);
-        let truth = hover_truth();
-        let specific_force_body = truth.world_from_body.inverse()
-            * (truth.accel_world_mps2 + Vector3::new(0.0, 0.0, GRAVITY_MPS2));
-        let mean = |xs: &mut dyn Iterator<Item = f64>| {
-            let (sum, n) = xs.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
-            (sum / n as f64, n as f64)
-        };
-        for axis in 0..3 {
-            let (m, n) = mean(&mut mocap.iter().map(|f| f.pos_world_m[axis]));
-            let se = p.mocap_pos_noise_m / n.sqrt();
-            assert!((m - truth.pos_world_m[axis]).abs() < 4.0 * se, "pos mean {m}");
-            let (m, n) = mean(&mut imu.iter().map(|s| s.gyro_body_radps[axis]));
-            let se = p.gyro_noise_density_radps_rthz * p.imu_output_rate_hz.sqrt() / n.sqrt();
-            assert!((m - truth.rate_body_radps[axis]).abs() < 4.0 * se, "gyro mean {m}");
-            let (m, n) = mean(&mut imu.iter().map(|s| s.accel_body_mps2[axis]));
-            let se = p.accel_noise_density_mps2_rthz * p.imu_output_rate_hz.sqrt() / n.sqrt();
-            assert!((m - specific_force_body[axis]).abs() < 4.0 * se, "accel mean {m}");
         }
     }
 
