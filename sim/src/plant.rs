@@ -307,7 +307,9 @@ impl Plant {
     }
 
     /// [`Plant::evaluate`]; the feet's new stiction anchors go to `sticks`, which the
-    /// caller passes all `None` (every foot clear of the plane leaves it so).
+    /// caller passes all `None` (every foot clear of the plane leaves it so). Inlined
+    /// into the step so that the forces and anchors are built where they are kept.
+    #[inline(always)]
     fn evaluate_into(
         &self,
         state: &PlantState,
