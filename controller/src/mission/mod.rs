@@ -125,6 +125,8 @@ fn landing_target(
     (y_land, land_attitude, land_thrust_n)
 }
 
+/// The creep's lateral re-target is blended in over this long, s.
+const RETARGET_S: f64 = 1.0;
 /// Time constant of the low-passed hover thrust, s.
 const THRUST_LP_S: f64 = 0.2;
 /// A spin-up due while the autopilot reports itself not armed in OFFBOARD waits for
@@ -222,6 +224,8 @@ pub struct Controller {
     /// and since when the vehicle is at rest on the surface.
     contact_at: Option<(f64, f64)>,
     rest_since_s: Option<f64>,
+    /// Lateral re-target of the creep (see [`Controller::lateral_retarget_rad`]): δ shift, rad.
+    delta_shift_rad: f64,
     /// Low-passed commanded thrust of the tethered flight (the measured hover
     /// thrust, not the believed model's), N.
     thrust_lp_n: Option<f64>,
@@ -351,6 +355,7 @@ impl Controller {
             contact_since_s: None,
             contact_at: None,
             rest_since_s: None,
+            delta_shift_rad: 0.0,
             thrust_lp_n: None,
             path: PositionSpline {
                 start: Vector3::zeros(),
@@ -843,6 +848,34 @@ impl Controller {
         }
     }
 
+    /// The δ shift that puts the touchdown where the tether's true direction holds
+    /// the vehicle, rad. The δ integral at the end of the landing spline carries the
+    /// lateral force the believed model misses; at rest on the taut tether that is
+    /// mostly the tension's part f_L·Δ/l from a lateral anchor error Δ, and on a
+    /// surface without friction the vehicle comes to rest below the true anchor.
+    fn lateral_retarget_rad(&self) -> f64 {
+        let p = &self.params;
+        let g = &p.outer;
+        let l = self.model.length_m;
+        let tension_n = self.analysis.tension_n;
+        if p.lateral_retarget_gain == 0.0 || tension_n <= 0.0 || !tension_n.is_finite() {
+            return 0.0;
+        }
+        let correction_radps2 =
+            (g.ki[1] * self.q_integral.y).clamp(-g.integral_limit, g.integral_limit);
+        // The integral's q̈ cancels the missed force: l·q̈ = −f_L Δ / (l m), so the
+        // rest point is Δ/l = −l q̈ m / f_L away in δ. At most the configured anchor
+        // uncertainty: the other lateral errors (an attitude bias) feed the integral too.
+        let shift =
+            -p.lateral_retarget_gain * l * correction_radps2 * self.model.mass_kg / tension_n;
+        let max = p.anchor_uncertainty_m / l;
+        if shift.is_finite() {
+            shift.clamp(-max, max)
+        } else {
+            0.0
+        }
+    }
+
     /// Seconds the reference has been creeping beyond the end of the landing spline.
     fn creep_time_s(&self, t_s: f64) -> f64 {
         (t_s - self.spline_start_s - self.spline.duration_s).max(0.0)
@@ -979,6 +1012,7 @@ impl Controller {
                     self.enter(Phase::Settle, t);
                     self.contact_since_s = None;
                     self.contact_at = None;
+                    self.delta_shift_rad = self.lateral_retarget_rad();
                 }
             }
             Phase::Settle if self.contact_at.is_some() => {
@@ -1281,6 +1315,13 @@ impl Controller {
         if self.phase == Phase::Settle {
             let p = &self.params;
             reference.q.x = self.creep_reference_phi(s.t_s);
+            // The lateral re-target, smoothly over the first part of the creep.
+            let tau = (self.creep_time_s(s.t_s) / RETARGET_S).clamp(0.0, 1.0);
+            let w = tau * tau * (3.0 - 2.0 * tau);
+            reference.q.y += w * self.delta_shift_rad;
+            if tau < 1.0 && tau > 0.0 {
+                reference.q_dot.y += 6.0 * tau * (1.0 - tau) / RETARGET_S * self.delta_shift_rad;
+            }
             if self.creep_time_s(s.t_s) * p.creep_speed_mps < self.creep_limit_m()
                 && self.creep_time_s(s.t_s) > 0.0
             {
@@ -1828,6 +1869,31 @@ mod tests {
         let mid = ctl.settle_cap_n(10.0 + 0.5 * p.settle_ramp_s);
         assert!(end < mid && mid < measured);
         assert_eq!(ctl.settle_cap_n(10.0 + 5.0 * p.settle_ramp_s), end);
+    }
+
+    #[test]
+    fn the_lateral_retarget_follows_the_delta_integral_within_the_anchor_uncertainty() {
+        let mut ctl = landing_controller();
+        let p = ctl.params.clone();
+        // Off: no shift whatever the integral.
+        ctl.q_integral = Vector2::new(0.0, 1e-3);
+        ctl.params.lateral_retarget_gain = 0.0;
+        assert_eq!(ctl.lateral_retarget_rad(), 0.0);
+        ctl.params.lateral_retarget_gain = 1.0;
+        // q̈ = k_I ∫ = 8e-3 rad/s²: Δ/l = −l q̈ m / f_L.
+        let qdd = p.outer.ki[1] * 1e-3;
+        let want = -ctl.model().length_m * qdd * ctl.model().mass_kg / ctl.analysis().tension_n;
+        assert!((ctl.lateral_retarget_rad() - want).abs() < 1e-12);
+        assert!(want < 0.0 && want.abs() < p.anchor_uncertainty_m);
+        // A large integral is clamped to the configured anchor uncertainty.
+        ctl.q_integral = Vector2::new(0.0, -0.3);
+        let max = p.anchor_uncertainty_m / ctl.model().length_m;
+        assert!((ctl.lateral_retarget_rad() - max).abs() < 1e-12);
+        ctl.params.lateral_retarget_gain = 3.0;
+        assert_eq!(
+            ctl.params.validate().unwrap_err().key,
+            "lateral_retarget_gain"
+        );
     }
 
     #[test]

@@ -109,6 +109,9 @@ pub struct ControllerParams {
     pub settle_max_rate_dps: f64,
     /// In contact this long without coming to rest: abort (fly back to the hover), s.
     pub settle_rest_timeout_s: f64,
+    /// The creep re-targets δ by this fraction of the lateral anchor error the
+    /// landing's δ integral implies (docs/design.md §4, μ = 0; 0: off), (0..=1).
+    pub lateral_retarget_gain: f64,
     /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
     pub torque_margin: f64,
     /// Tracking error of φ or δ that aborts the landing, degrees.
@@ -272,6 +275,7 @@ impl Default for ControllerParams {
             settle_max_speed_mps: 0.005,
             settle_max_rate_dps: 2.0,
             settle_rest_timeout_s: 3.0,
+            lateral_retarget_gain: 1.0,
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
@@ -380,6 +384,12 @@ impl ControllerParams {
             self.settle_rest_timeout_s,
             0.1,
             60.0,
+        )?;
+        check_range(
+            "lateral_retarget_gain",
+            self.lateral_retarget_gain,
+            0.0,
+            1.0,
         )?;
         check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
         check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
