@@ -858,7 +858,10 @@ impl Controller {
         let g = &p.outer;
         let l = self.model.length_m;
         let tension_n = self.analysis.tension_n;
-        if p.lateral_retarget_gain == 0.0 || tension_n <= 0.0 || !tension_n.is_finite() {
+        // Without a tension worth the name (a flat or nearly flat slope) nothing holds
+        // the vehicle laterally and the integral is other errors: no shift.
+        let held = tension_n.is_finite() && tension_n >= p.min_tension_n.max(0.1);
+        if p.lateral_retarget_gain == 0.0 || !held {
             return 0.0;
         }
         let correction_radps2 =
@@ -1889,6 +1892,9 @@ mod tests {
         ctl.q_integral = Vector2::new(0.0, -0.3);
         let max = p.anchor_uncertainty_m / ctl.model().length_m;
         assert!((ctl.lateral_retarget_rad() - max).abs() < 1e-12);
+        // No tension to speak of (a flat slope): no shift.
+        ctl.analysis.tension_n = 0.4 * p.min_tension_n;
+        assert_eq!(ctl.lateral_retarget_rad(), 0.0);
         ctl.params.lateral_retarget_gain = 3.0;
         assert_eq!(
             ctl.params.validate().unwrap_err().key,
