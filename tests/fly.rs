@@ -9,7 +9,7 @@ mod common;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use common::{
@@ -17,8 +17,19 @@ use common::{
 };
 use serde_json::Value;
 
-/// One run at a time (the loops are pinned to the two CPUs).
-static RUNS: Mutex<()> = Mutex::new(());
+/// One flight at a time (the loops are pinned to the two CPUs): a test that arms
+/// holds [`flight`]. The runs that never arm (a refused pre-arm, the NatNet wire
+/// check on an emulator held on the ground) hold [`no_flight`]: they may overlap
+/// each other, never a flight.
+static RUNS: RwLock<()> = RwLock::new(());
+
+fn flight() -> std::sync::RwLockWriteGuard<'static, ()> {
+    RUNS.write().unwrap_or_else(|e| e.into_inner())
+}
+
+fn no_flight() -> std::sync::RwLockReadGuard<'static, ()> {
+    RUNS.read().unwrap_or_else(|e| e.into_inner())
+}
 
 fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
@@ -159,7 +170,7 @@ fn pair(scenario: &str, emu_report: &Path, fly_report: &Path) -> (Vec<String>, V
 
 #[test]
 fn emulate_and_fly_as_two_commands_land_within_issue_2_bounds_over_udp() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("emulate+fly landing", 240);
     let (emu_report, fly_report) = (report_path("emu-landing"), report_path("fly-landing"));
     let (emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
@@ -216,7 +227,7 @@ fn emu_phases(e: &Value) -> Vec<String> {
 /// ends the flight judged).
 #[test]
 fn emulate_and_fly_take_off_to_the_tethered_hover_over_udp() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("emulate+fly takeoff", 180);
     let (emu_report, fly_report) = (report_path("emu-takeoff"), report_path("fly-takeoff"));
     let (emu_args, fly_args) = pair("takeoff", &emu_report, &fly_report);
@@ -251,7 +262,7 @@ fn emulate_and_fly_take_off_to_the_tethered_hover_over_udp() {
 /// judged by the emulator on the true plant.
 #[test]
 fn emulate_and_fly_fly_the_full_maneuver_over_udp() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("emulate+fly full", 240);
     let (emu_report, fly_report) = (report_path("emu-full"), report_path("fly-full"));
     let (emu_args, fly_args) = pair("full", &emu_report, &fly_report);
@@ -320,7 +331,7 @@ fn emulate_and_fly_fly_the_full_maneuver_over_udp() {
 /// plant never left the slope and its rotors stopped.
 #[test]
 fn ctrl_c_in_the_spin_up_cuts_the_motors_on_the_ground_and_never_takes_off() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("ctrl-c spin-up", 180);
     let (emu_report, fly_report) = (report_path("emu-spin"), report_path("fly-spin"));
     let (emu_args, fly_args) = pair("takeoff", &emu_report, &fly_report);
@@ -406,7 +417,7 @@ fn python_has(module: &str) {
 #[test]
 fn pypi_natnet_decodes_the_emulators_stream_as_the_emulator_logged_it() {
     python_has("natnet");
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = no_flight();
     let _watchdog = watchdog("emulate natnet check", 120);
     let ap = free_udp_port();
     let mocap = free_udp_port();
@@ -517,9 +528,17 @@ fn pypi_natnet_decodes_the_emulators_stream_as_the_emulator_logged_it() {
 /// (`expect` starts the reason), exit 1, and the emulator must never have been
 /// armed (no setpoint reached its stand-in, the plant was never released).
 fn refuses_to_arm(tag: &'static str, emu_sets: &[String], fly_sets: &[String], expect: &str) {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = no_flight();
     let _watchdog = watchdog(tag, 120);
-    let (emu_report, fly_report) = (report_path("emu-refuse"), report_path("fly-refuse"));
+    // Refusals may run side by side: each its own reports.
+    let name: String = tag
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect();
+    let (emu_report, fly_report) = (
+        report_path(&format!("emu-{name}")),
+        report_path(&format!("fly-{name}")),
+    );
     let (mut emu_args, mut fly_args) = pair("landing", &emu_report, &fly_report);
     for s in emu_sets {
         emu_args.extend(["--set".to_string(), s.clone()]);
@@ -597,7 +616,7 @@ fn fly_refuses_to_arm_without_an_autopilot_heartbeat() {
 /// stays within issue 2's bounds.
 #[test]
 fn a_mocap_loss_of_0_2_s_mid_landing_is_ridden_through() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("mocap loss 0.2 s", 240);
     let (emu_report, fly_report) = (report_path("emu-loss"), report_path("fly-loss"));
     let (mut emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
@@ -628,7 +647,7 @@ fn a_mocap_loss_of_0_2_s_mid_landing_is_ridden_through() {
 /// the abort and its reason and exits 1, and the true plant never touched down.
 #[test]
 fn a_mocap_loss_of_2_s_mid_landing_ends_in_the_abort_state() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("mocap loss 2 s", 240);
     let (emu_report, fly_report) = (report_path("emu-loss2"), report_path("fly-loss2"));
     let (mut emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
@@ -685,10 +704,15 @@ fn a_mocap_loss_of_2_s_mid_landing_ends_in_the_abort_state() {
 /// operator log.
 #[test]
 fn ctrl_c_mid_landing_flies_the_abort_to_the_tethered_hover_then_writes_the_report() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("ctrl-c", 240);
     let (emu_report, fly_report) = (report_path("emu-int"), report_path("fly-int"));
-    let (emu_args, fly_args) = pair("landing", &emu_report, &fly_report);
+    let (mut emu_args, mut fly_args) = pair("landing", &emu_report, &fly_report);
+    // Without the geometry survey the landing begins after the 1 s hover instead of
+    // the survey's 5 s: this test asserts the interrupt's abort, not the survey.
+    for args in [&mut emu_args, &mut fly_args] {
+        args.extend(["--set".into(), "controller.survey_amplitude_deg=0".into()]);
+    }
     let mut emu = Proc::start("emulate", &emu_args);
     let mut fly = Proc::start("fly", &fly_args);
     fly.wait_for("phase land", 150);
@@ -738,13 +762,13 @@ fn ctrl_c_mid_landing_flies_the_abort_to_the_tethered_hover_then_writes_the_repo
 /// log has every line.
 #[test]
 fn the_interactive_session_refuses_a_takeoff_lands_on_land_and_stops_on_quit() {
-    let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = flight();
     let _watchdog = watchdog("session", 300);
     let (emu_report, fly_report) = (report_path("emu-session"), report_path("fly-session"));
     let (emu_args, mut fly_args) = pair("landing", &emu_report, &fly_report);
     // No mission: drop "--mission landing".
     fly_args.drain(1..3);
-    fly_args.extend(["--prearm-timeout".to_string(), "8".into()]);
+    fly_args.extend(["--prearm-timeout".to_string(), "4".into()]);
     let mut emu = Proc::start("emulate", &emu_args);
     let mut fly = Proc::start_with_stdin("fly", &fly_args);
     fly.wait_for("interactive session", 90);
@@ -753,7 +777,7 @@ fn the_interactive_session_refuses_a_takeoff_lands_on_land_and_stops_on_quit() {
     fly.wait_for("unknown command \"hover please\" ignored", 10);
     fly.type_line("takeoff");
     fly.wait_for(
-        "refusing to arm after 8.0 s: tether consistent: the vehicle is",
+        "refusing to arm after 4.0 s: tether consistent: the vehicle is",
         60,
     );
     fly.wait_for("takeoff refused; the session goes on", 10);
