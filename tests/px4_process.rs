@@ -18,6 +18,12 @@ use serde_json::Value;
 /// One run at a time.
 static RUNS: Mutex<()> = Mutex::new(());
 
+/// For the runs cut short in the landing by the operator: without the geometry
+/// survey the landing begins after the 1 s hover instead of the survey's 5 s, so
+/// `--duration 6` leaves the same 5 s after the operator's line as `--duration 10`
+/// did with the survey. These tests assert the operator's commands, not the survey.
+const NO_SURVEY: &str = "controller.survey_amplitude_deg=0";
+
 /// Runs `incline up` on instance `name` with `args`, typing each (after-line, text)
 /// pair once a line containing `after-line` appeared (`None`: at once); returns (exit
 /// code, report, launcher).
@@ -55,7 +61,7 @@ fn operator_kill_mid_landing_forces_the_disarm_and_the_run_ends_killed() {
     let _dog = watchdog("operator kill", 150);
     let (code, r, up) = run_typing(
         "opkill",
-        &["--duration", "10"],
+        &["--duration", "6", "--set", NO_SURVEY],
         &[(Some("phase land"), "arm please"), (None, "kill")],
     );
     // Not a success, not an interruption: exit 1 (docs/design.md §6).
@@ -185,7 +191,7 @@ fn operator_abort_mid_landing_flies_the_mission_abort_and_the_bridge_keeps_strea
     let _dog = watchdog("operator abort", 150);
     let (code, r, _up) = run_typing(
         "opabort",
-        &["--duration", "10"],
+        &["--duration", "6", "--set", NO_SURVEY],
         &[(Some("phase land"), "abort")],
     );
     assert_eq!(code, 1, "exit code");
