@@ -177,8 +177,13 @@ fn operator_kill_over_dds_forces_the_disarm_and_a_reset_does_not_take_the_motors
         "px4-dds",
         "--restart",
         "none",
+        // Without the geometry survey the landing begins after the 1 s hover
+        // instead of the survey's 5 s: 6 s leave the kill and the reset the same
+        // 5 s that 10 s left with the survey (this test asserts them, not the survey).
         "--duration",
-        "10",
+        "6",
+        "--set",
+        "controller.survey_amplitude_deg=0",
         "--report",
         report.to_str().unwrap(),
     ]);
