@@ -11,7 +11,10 @@ mod common;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use common::{assert_clean, fault_during_landing, read_json, watchdog, Fault, Launcher};
+use common::{
+    assert_clean, fault_during_landing, fault_during_landing_with, read_json, watchdog, Fault,
+    Launcher,
+};
 use serde_json::Value;
 
 /// One run at a time.
@@ -70,8 +73,13 @@ fn assert_dead_incarnation_counted(r: &Value, victim: &str, key: &str, at_least:
 
 /// kill -9 of `victim` half a second into the landing phase; returns the report.
 fn kill_during_landing(victim: &str, expect_exit: i32) -> (Value, Launcher) {
+    kill_during_landing_with(victim, expect_exit, &[])
+}
+
+/// As [`kill_during_landing`], with `extra` arguments to `incline up`.
+fn kill_during_landing_with(victim: &str, expect_exit: i32, extra: &[&str]) -> (Value, Launcher) {
     let (up, code, prefix, pids, report) =
-        fault_during_landing(&format!("faults-{victim}"), victim, Fault::Kill);
+        fault_during_landing_with(&format!("faults-{victim}"), victim, Fault::Kill, extra);
     let mut all = pids.clone();
     all.extend(up.restarted_pids());
     assert_clean(&prefix, &all);
@@ -152,7 +160,10 @@ fn killed_estimator_is_restarted_and_the_landing_completes() {
 fn killed_sim_ends_the_run_and_is_named() {
     let _one = RUNS.lock().unwrap_or_else(|e| e.into_inner());
     let _watchdog = watchdog("kill sim", 120);
-    let (r, up) = kill_during_landing("sim", 1);
+    // Without the geometry survey the landing (and the kill) begins after the 1 s
+    // hover instead of the survey's 5 s: nothing here counts the hover.
+    let (r, up) =
+        kill_during_landing_with("sim", 1, &["--set", "controller.survey_amplitude_deg=0"]);
     assert_one_failure(&r, "sim", false);
     assert_eq!(r["ended"], "failed");
     assert_eq!(r["success"], false);

@@ -198,13 +198,25 @@ pub fn fault_during_landing(
     victim: &str,
     fault: Fault,
 ) -> (Launcher, i32, String, Vec<(String, u32)>, PathBuf) {
+    fault_during_landing_with(tag, victim, fault, &[])
+}
+
+/// As [`fault_during_landing`], with `extra` arguments to `incline up`.
+pub fn fault_during_landing_with(
+    tag: &str,
+    victim: &str,
+    fault: Fault,
+    extra: &[&str],
+) -> (Launcher, i32, String, Vec<(String, u32)>, PathBuf) {
     let report = report_path(tag);
-    let mut up = Launcher::start(&[
+    let mut args = vec![
         "--scenario",
         "landing",
         "--report",
         report.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let mut up = Launcher::start(&args);
     assert!(up.wait_for("phase land"), "the landing never began");
     let (prefix, pids) = up.run_info();
     std::thread::sleep(std::time::Duration::from_millis(500));
