@@ -80,6 +80,10 @@ impl Launcher {
             .args(args)
             .args(own)
             .args(plant)
+            // The launcher's timer baseline (2 s by default) in 0.5 s, as
+            // tests/record.rs and tests/live.rs run it: no test asserts more of it
+            // than that it has samples and how it ran.
+            .env("INCLINE_UP_BASELINE_S", "0.5")
             .env_remove("INCLINE_UP_RESTART")
             .stdin(stdin)
             .stdout(Stdio::piped())
