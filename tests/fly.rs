@@ -70,6 +70,10 @@ impl Proc {
     fn spawn(tag: &'static str, args: &[String], stdin: Stdio) -> Proc {
         let mut child = Command::new(env!("CARGO_BIN_EXE_incline"))
             .args(args)
+            // fly's timer baseline (2 s by default) in 0.5 s, as tests/live.rs runs
+            // it: the pre-arm checks still wait for the estimator to converge, and
+            // nothing here asserts the baseline.
+            .env("INCLINE_UP_BASELINE_S", "0.5")
             .env_remove("INCLINE_UP_RESTART")
             .stdin(stdin)
             .stdout(Stdio::piped())
