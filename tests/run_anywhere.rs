@@ -20,6 +20,11 @@ const USER: &str = "incline-test";
 /// One test at a time (the loops are pinned to the two CPUs).
 static RUNS: Mutex<()> = Mutex::new(());
 
+/// The landings here assert where and by whom `incline up` runs (users, two at
+/// once, what is left behind) and that they land, not the geometry survey: without
+/// it each landing begins after the 1 s hover instead of the survey's 5 s.
+const NO_SURVEY: &str = "controller.survey_amplitude_deg=0";
+
 fn is_root() -> bool {
     std::fs::read_to_string("/proc/self/status")
         .ok()
@@ -74,6 +79,8 @@ fn root_landing(tag: &str) {
         tag,
         "--scenario",
         "landing",
+        "--set",
+        NO_SURVEY,
         "--report",
         report.to_str().unwrap(),
     ]);
@@ -100,7 +107,7 @@ fn an_ordinary_user_lands_after_root_and_root_after_the_user() {
     let report = std::env::temp_dir().join(format!("incline-ra-user-{}.json", std::process::id()));
     let _ = std::fs::remove_file(&report);
     let cmd = format!(
-        "cd /tmp && INCLINE_BIN_DIR={b} {b}/incline up --plant shm --instance user --scenario landing --report {r}",
+        "cd /tmp && INCLINE_UP_BASELINE_S=0.5 INCLINE_BIN_DIR={b} {b}/incline up --plant shm --instance user --scenario landing --set {NO_SURVEY} --report {r}",
         b = bins.display(),
         r = report.display()
     );
@@ -166,6 +173,8 @@ fn two_landings_at_the_same_time_both_land() {
         "a",
         "--scenario",
         "landing",
+        "--set",
+        NO_SURVEY,
         "--report",
         ra.to_str().unwrap(),
     ]);
@@ -174,6 +183,8 @@ fn two_landings_at_the_same_time_both_land() {
         "b",
         "--scenario",
         "landing",
+        "--set",
+        NO_SURVEY,
         "--report",
         rb.to_str().unwrap(),
     ]);
