@@ -65,16 +65,32 @@ fn check_private(path: &Path) -> io::Result<()> {
     Ok(())
 }
 
+/// Creates the directory `path` (an existing entry is an error) and makes its mode
+/// exactly 0700, then checks it as [`check_private`] does.
+///
+/// The mode is set again through the opened directory because the umask is the
+/// whole process's: iceoryx2 0.10 narrows it for a moment while it binds an event
+/// socket (`umask(!permission)`, e.g. 0177), so a directory created on another
+/// thread in that moment comes out 0600. Only what this call created is changed.
+fn create_private(path: &Path) -> io::Result<()> {
+    std::fs::DirBuilder::new().mode(0o700).create(path)?;
+    let dir = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_DIRECTORY)
+        .open(path)?;
+    dir.set_permissions(std::os::unix::fs::PermissionsExt::from_mode(0o700))?;
+    check_private(path)
+}
+
 /// Creates `path` with mode 0700 (its parent must exist), or accepts it when it
 /// already exists as a private directory of ours (see the module docs). Never
 /// changes the mode or owner of something that exists.
 pub fn ensure_private_dir(path: &Path) -> io::Result<()> {
-    match std::fs::DirBuilder::new().mode(0o700).create(path) {
-        Ok(()) => {
-            // The umask can only remove bits; make sure nothing else is set.
-            check_private(path)
-        }
+    match create_private(path) {
+        Ok(()) => Ok(()),
         Err(e) if e.kind() == io::ErrorKind::AlreadyExists => check_private(path),
+        // A refusal of what was just created already names the path.
+        Err(e) if e.kind() == io::ErrorKind::PermissionDenied => Err(e),
         Err(e) => Err(io::Error::new(
             e.kind(),
             format!("creating {}: {e}", path.display()),
@@ -140,11 +156,13 @@ impl RunDir {
             .unwrap_or(0);
         let path = base.join(format!("{tag}-{}-{}", std::process::id(), nanos % 100_000));
         // A plain create: an existing entry (whatever it is) is an error, not reused.
-        std::fs::DirBuilder::new()
-            .mode(0o700)
-            .create(&path)
-            .map_err(|e| io::Error::new(e.kind(), format!("creating {}: {e}", path.display())))?;
-        check_private(&path)?;
+        create_private(&path).map_err(|e| {
+            if e.kind() == io::ErrorKind::PermissionDenied {
+                e
+            } else {
+                io::Error::new(e.kind(), format!("creating {}: {e}", path.display()))
+            }
+        })?;
         Ok(RunDir { path, keep: false })
     }
 
