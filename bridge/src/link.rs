@@ -426,6 +426,22 @@ impl Sequence {
     }
 }
 
+/// Commands stale this long (80 % of the autopilot's COM_OF_LOSS_T, s) end an
+/// engagement and the stream before OFFBOARD: the autopilot may already count its
+/// offboard signal lost.
+pub fn offboard_loss_limit_ns(com_of_loss_t_s: f64) -> u64 {
+    s_to_ns(0.8 * com_of_loss_t_s)
+}
+
+/// Whether the stream before OFFBOARD (`Sequence::Streaming`) ends and the sequence
+/// goes back to `Idle`, on both bridges: commands no longer asking for armed motors,
+/// or commands stale for [`offboard_loss_limit_ns`] (`gap_ns` since the last one).
+/// A shorter stale gap (a loaded machine: a few ms) only pauses the stream: nothing
+/// advances until commands are fresh again, and the stream keeps its start.
+pub fn stream_ends(wants_armed: bool, fresh: bool, gap_ns: u64, com_of_loss_t_s: f64) -> bool {
+    !wants_armed || (!fresh && gap_ns >= offboard_loss_limit_ns(com_of_loss_t_s))
+}
+
 /// The autopilot as its heartbeat last described it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct AutopilotView {
@@ -1177,13 +1193,6 @@ impl Bridge {
             && t_ns.saturating_sub(self.cmd_rx_ns) <= s_to_ns(self.p.command_timeout_s)
     }
 
-    /// Commands stale this long (80 % of the autopilot's COM_OF_LOSS_T) end an
-    /// engagement, and the stream before OFFBOARD: PX4 may already count its offboard
-    /// signal lost.
-    fn offboard_loss_limit_ns(&self) -> u64 {
-        s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s)
-    }
-
     fn wants_armed(&self) -> bool {
         self.latest_cmd.is_some_and(|c| c.armed != 0)
     }
@@ -1254,7 +1263,7 @@ impl Bridge {
         // With `send_idle` setpoints keep flowing and PX4 stays in OFFBOARD.
         let stopping = self.p.command_failsafe == CommandFailsafe::StopSending;
         if let (true, true, Some(since)) = (stopping, self.engaged, self.stale_since_ns) {
-            let limit = self.offboard_loss_limit_ns();
+            let limit = offboard_loss_limit_ns(self.p.autopilot_com_of_loss_t_s);
             let stale_for = t_ns.saturating_sub(self.cmd_rx_ns);
             if since <= t_ns && stale_for >= limit && !matches!(self.seq, Sequence::Failed(_)) {
                 self.engaged = false;
@@ -1402,12 +1411,8 @@ impl Bridge {
                 }
             }
             Sequence::Streaming { since_ns } => {
-                // A gap in the commands (a loaded machine: a few ms) does not restart
-                // the stream: the autopilot misses setpoints only past COM_OF_LOSS_T.
-                // Nothing advances while they are stale; a gap as long as the one that
-                // ends an engagement ([`Self::offboard_loss_limit_ns`]) is the end.
                 let gap_ns = t_ns.saturating_sub(self.cmd_rx_ns);
-                if !wants_armed || (!fresh && gap_ns >= self.offboard_loss_limit_ns()) {
+                if stream_ends(wants_armed, fresh, gap_ns, self.p.autopilot_com_of_loss_t_s) {
                     self.seq = Sequence::Idle;
                 } else if fresh
                     && t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)

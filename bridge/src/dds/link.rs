@@ -53,7 +53,7 @@ use super::msgs::{
 };
 use super::thrust::ThrustModel;
 use super::topics::{validate_namespace, Px4Release, Topics};
-use crate::link::{CommandFailsafe, KillMethod, Sequence, SequenceFailure};
+use crate::link::{stream_ends, CommandFailsafe, KillMethod, Sequence, SequenceFailure};
 use crate::{check_range, s_to_ns, ParamError};
 
 /// DDS bridge parameters (config table `bridge.dds`).
@@ -925,12 +925,8 @@ impl DdsBridge {
                 }
             }
             Sequence::Streaming { since_ns } => {
-                // As on the MAVLink bridge: a gap in the commands does not restart the
-                // stream, nothing advances while they are stale, and a gap PX4 may take
-                // for an offboard loss ends it.
                 let gap_ns = t_ns.saturating_sub(self.cmd_rx_ns);
-                let loss_ns = s_to_ns(0.8 * self.p.autopilot_com_of_loss_t_s);
-                if !wants_armed || (!fresh && gap_ns >= loss_ns) {
+                if stream_ends(wants_armed, fresh, gap_ns, self.p.autopilot_com_of_loss_t_s) {
                     self.seq = Sequence::Idle;
                 } else if fresh
                     && t_ns.saturating_sub(since_ns) >= s_to_ns(self.p.offboard_stream_s)
