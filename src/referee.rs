@@ -66,12 +66,7 @@ impl Referee {
         let analysis = world.true_analysis.clone();
         let ctl = &world.controller;
         let scenario = world.scenario;
-        let truth = TetherModel {
-            mass_kg: cfg.vehicle.mass_kg,
-            length_m: cfg.tether.length_m,
-            anchor_world_m: analysis.anchor_world_m,
-            world_from_anchor: analysis.frames.world_from_anchor,
-        };
+        let truth = TetherModel::from_analysis(cfg.vehicle.mass_kg, cfg.tether.length_m, &analysis);
         let (hover_ref, hover_pos, _, _) = tethered_hover(
             &truth,
             cfg.landing.hover_elevation_deg.to_radians(),

@@ -55,6 +55,23 @@ pub struct TetherModel {
     pub world_from_anchor: Matrix3<f64>,
 }
 
+impl TetherModel {
+    /// A vehicle of `mass_kg` on a tether of `length_m` from the anchor and anchor
+    /// frame of a landing analysis (eq. 13).
+    pub fn from_analysis(
+        mass_kg: f64,
+        length_m: f64,
+        analysis: &crate::analysis::LandingAnalysis,
+    ) -> Self {
+        Self {
+            mass_kg,
+            length_m,
+            anchor_world_m: analysis.anchor_world_m,
+            world_from_anchor: analysis.frames.world_from_anchor,
+        }
+    }
+}
+
 /// One sample of the desired flat output y_d = [φ, δ, ϑ_A, ψ_R] and its derivatives.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct FlatReference {

@@ -298,12 +298,7 @@ impl Controller {
         scenario: Scenario,
     ) -> Result<Self, ControllerError> {
         let analysis = analyze(vehicle, slope, tether, Vector3::from(landing.point_m))?;
-        let model = TetherModel {
-            mass_kg: vehicle.mass_kg,
-            length_m: tether.length_m,
-            anchor_world_m: analysis.anchor_world_m,
-            world_from_anchor: analysis.frames.world_from_anchor,
-        };
+        let model = TetherModel::from_analysis(vehicle.mass_kg, tether.length_m, &analysis);
         let yaw = slope.azimuth_deg.to_radians() + landing.yaw_offset_deg.to_radians();
         let (y_hover, _, _, _) = tethered_hover(
             &model,
@@ -440,11 +435,7 @@ impl Controller {
             ..slope.clone()
         };
         let analysis = analyze(vehicle, &slope, tether, Vector3::from(landing.point_m))?;
-        let model = TetherModel {
-            anchor_world_m: analysis.anchor_world_m,
-            world_from_anchor: analysis.frames.world_from_anchor,
-            ..self.model
-        };
+        let model = TetherModel::from_analysis(self.model.mass_kg, self.model.length_m, &analysis);
         let yaw = self.y_land[3];
         let (y_land, land_attitude, land_thrust_n) =
             landing_target(vehicle, tether, landing, &analysis, &model, yaw);
