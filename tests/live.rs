@@ -336,6 +336,27 @@ fn up_live_serves_every_channel_at_its_rate_and_the_controller_keeps_its_timing(
     }
     for r in [&plain, &live] {
         assert_eq!(r["success"], true);
+        // The autopilot's IMU: whatever rate the stand-in's stream kept (a
+        // wall-clock outcome, tests/mcap_check.py), the recorder accounts for every
+        // sample the bridge received and published, and lost at most 1 %.
+        let t = &r["recording"]["topics"]["/autopilot/imu"];
+        let received = &r["counters"]["bridge"]["imu_received"];
+        assert_eq!(&t["last_seq"], received, "/autopilot/imu: {t}");
+        assert_eq!(&r["counters"]["bridge"]["io_imu_published"], received);
+        let (written, missed) = (t["written"].as_u64(), t["missed"].as_u64());
+        assert_eq!(
+            t["before_start"]
+                .as_u64()
+                .zip(written)
+                .zip(missed)
+                .map(|((b, w), m)| b + w + m),
+            received.as_u64(),
+            "/autopilot/imu: {t}"
+        );
+        assert!(
+            missed.unwrap() * 100 <= written.unwrap(),
+            "/autopilot/imu: {t}"
+        );
         // Gross failure only: the 500 Hz loop kept running.
         assert!(f(&r["timing"]["controller"], &["rate_hz"]) > 400.0);
     }

@@ -54,7 +54,13 @@ EXPECTED_UP = {
     "/motor_command": 500.0,
     "/control": 500.0,
     "/imu": 500.0,
-    "/autopilot/imu": 500.0,
+    # The stand-in's HIGHRES_IMU stream, as PX4's: each mavlink loop (every 1.5 ms,
+    # run by the sim's wall-clock ticks) sends the newest IMU sample when the 2 ms
+    # stream is due, and a late loop skips samples (counted by the stand-in): a
+    # wall-clock outcome (458-470 Hz with the sim preempted on one shared CPU, as
+    # in CI), so a gross bound here; tests/live.rs checks that the file holds every
+    # sample the bridge published.
+    "/autopilot/imu": ("min", 400.0),
     "/mocap": 120.0,
     "/link_status": ("min", 9.5),
     "/controller_status": 500.0,
