@@ -271,3 +271,19 @@ fn the_theta_feedback_removes_the_attitude_error_of_a_wrong_mass_belief() {
         assert!(att(&closed) < 0.6, "{mass_scale}: closed {}°", att(&closed));
     }
 }
+
+#[test]
+fn a_vehicle_much_heavier_than_believed_lands_because_the_integral_can_carry_its_weight() {
+    // Believed 0.6× the true mass (Monte Carlo level 2's tail): the outer loop's
+    // integral must carry 0.67 g of weight along the tether's tangent. At the old
+    // 3 rad/s² clamp it saturated and the landing spline aborted on its tracking error.
+    let heavy = "model_error.mass_scale=0.6";
+    let r = land(&[heavy]);
+    assert_landed_within_bounds(&r, "believed mass ×0.6", 0.5);
+    let clamped = land(&[heavy, "controller.outer.integral_limit=3.0"]);
+    assert!(!clamped.landed, "{clamped:#?}");
+    assert_eq!(
+        clamped.abort_reason.as_deref(),
+        Some("tracking error too large")
+    );
+}

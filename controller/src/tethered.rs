@@ -29,7 +29,12 @@ pub struct OuterGains {
     /// k_I on [φ, δ], 1/s³ (>= 0): removes the steady error a wrong mass or an
     /// unmodelled force leaves (an addition to the paper's PD).
     pub ki: [f64; 2],
-    /// Largest integral correction of q̈*, rad/s² (anti-windup).
+    /// Largest integral correction of q̈*, rad/s² (anti-windup). The integral
+    /// carries the weight a wrong mass leaves over, `(m/m̂ − 1)·g` along the link's
+    /// tangent, `/l` in q̈, so 8 rad/s² on the 1 m tether holds a vehicle of at
+    /// least 1.8× its believed mass (3, the earlier default, saturated when the
+    /// belief was 0.60–0.63× the true mass and the landing aborted on its tracking
+    /// error: 20 of 500 landings at Monte Carlo level 2, mass ±40 %).
     pub integral_limit: f64,
 }
 
@@ -41,7 +46,7 @@ impl Default for OuterGains {
             radial_kp: 16.0,
             radial_kd: 8.0,
             ki: [8.0, 8.0],
-            integral_limit: 3.0,
+            integral_limit: 8.0,
         }
     }
 }
