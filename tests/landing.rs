@@ -287,3 +287,17 @@ fn a_vehicle_much_heavier_than_believed_lands_because_the_integral_can_carry_its
         Some("tracking error too large")
     );
 }
+
+#[test]
+fn a_taut_start_re_anchors_the_link_so_a_radial_anchor_error_is_not_a_slack_tether() {
+    // The believed anchor 6 cm downhill of the true one: the vehicle, hovering on the
+    // taut cable, is 6 cm short of the believed sphere at the start. Without the
+    // re-anchor the slack detector (5 cm) and the radial hold act on that and the
+    // landing aborts; with it the link is measured from where the cable is.
+    let off = "model_error.anchor_offset_m=[0.06,0.0,0.0]";
+    let r = land(&[off]);
+    assert_landed_within_bounds(&r, "anchor 6 cm off along x", 0.5);
+    let without = land(&[off, "controller.taut_reanchor_max_m=0"]);
+    assert!(!without.landed, "{without:#?}");
+    assert_eq!(without.abort_reason.as_deref(), Some("tether went slack"));
+}

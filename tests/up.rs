@@ -306,15 +306,16 @@ fn counted(measure: bool, f: impl FnOnce()) -> (u64, u64) {
 }
 
 /// Model errors that move the touchdown by about 3 cm in `incline sim`, with the
-/// geometry survey and the creep's lateral re-target off (they would fit or steer the
-/// anchor error away: this test compares up with sim under errors that matter, not
-/// the corrections).
-const MODEL_ERRORS: [&str; 5] = [
+/// geometry survey, the creep's lateral re-target and the taut re-anchor off (they
+/// would fit or steer the anchor error away: this test compares up with sim under
+/// errors that matter, not the corrections).
+const MODEL_ERRORS: [&str; 6] = [
     "model_error.anchor_offset_m=[0.0,0.03,0.0]",
     "model_error.mass_scale=1.1",
     "model_error.cable_offset_body_m=[0.0,0.0,0.02]",
     "controller.survey_amplitude_deg=0",
     "controller.lateral_retarget_gain=0",
+    "controller.taut_reanchor_max_m=0",
 ];
 
 #[test]

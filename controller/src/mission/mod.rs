@@ -257,6 +257,8 @@ pub struct Controller {
     /// The last [`Controller::link`]: (position, velocity, anchor) and its link.
     link_memo: std::cell::Cell<Option<LinkMemo>>,
     rejected_nonfinite: u64,
+    /// How far the taut re-anchor moved the believed anchor, m.
+    taut_reanchor_m: f64,
     abort_reason: Option<&'static str>,
     /// The operator asked for the abort ([`Controller::request_abort`]).
     abort_requested: bool,
@@ -374,6 +376,7 @@ impl Controller {
             rate_cache: RateCache::default(),
             link_memo: std::cell::Cell::new(None),
             rejected_nonfinite: 0,
+            taut_reanchor_m: 0.0,
             abort_reason: None,
             abort_requested: false,
             spin_down: None,
@@ -734,6 +737,27 @@ impl Controller {
         (s.pos_world_m - self.model.anchor_world_m).norm()
     }
 
+    /// On a link known to be taut: moves the believed anchor along the link so the
+    /// vehicle is the cable's length from it (at most `taut_reanchor_max_m`). The
+    /// radial part of an anchor (or attachment) error is what the slack detector and
+    /// the radial hold see; the tangential part the survey fits later.
+    fn reanchor_on_taut_link(&mut self, s: &VehicleState) {
+        let max = self.params.taut_reanchor_max_m;
+        let d = s.pos_world_m - self.model.anchor_world_m;
+        let r = d.norm();
+        if max <= 0.0 || r < 1e-6 {
+            return;
+        }
+        let shift = ((r - self.model.length_m).clamp(-max, max)) * d / r;
+        self.taut_reanchor_m = shift.norm();
+        self.set_anchor_belief(self.model.anchor_world_m + shift);
+    }
+
+    /// How far [`Self::reanchor_on_taut_link`] moved the believed anchor, m.
+    pub fn taut_reanchor_m(&self) -> f64 {
+        self.taut_reanchor_m
+    }
+
     /// A free-flight line from the current position to `target`.
     fn fly_to(&mut self, s: &VehicleState, target: Vector3<f64>, speed_mps: f64) {
         self.path =
@@ -962,6 +986,8 @@ impl Controller {
                 if taut {
                     let since = *self.taut_since_s.get_or_insert(t);
                     if t - since >= p.taut_hold_s {
+                        self.reanchor_on_taut_link(s);
+                        let p = &self.params;
                         let (y, d) = (self.y_hover, p.tether_transition_s);
                         // The spline starts from the flat output at t0 (Sec. V-C).
                         self.spline = Spline::hold(self.measured_output(s));
@@ -1236,6 +1262,10 @@ impl Controller {
         }
         if !self.started {
             self.started = true;
+            // The landing starts from a tethered hover: the link is taut.
+            if self.scenario == Scenario::Landing && self.tethered_flight() {
+                self.reanchor_on_taut_link(s);
+            }
             self.phase_start_s = s.t_s;
             self.spline_start_s = s.t_s;
             if self.phase == Phase::Approach {

@@ -162,6 +162,12 @@ pub struct ControllerParams {
     /// Tethered phases abort when |p − p_A| < l − this (tether slack), m. The
     /// believed anchor p_A is off by its placement error: keep this above it.
     pub slack_abort_m: f64,
+    /// Taut re-anchor: when the tethered flight begins on a taut link (the landing
+    /// scenario's start, the stretch's end in the full maneuver) the vehicle is at
+    /// the cable's length from the true anchor, so the believed anchor moves along
+    /// the link until |p − p_A| = l, by at most this much (0: off), m (0..=0.5). The
+    /// slack detector and the radial hold then measure from where the cable is.
+    pub taut_reanchor_max_m: f64,
     /// In the full scenario, motors stay off this long before the takeoff, s.
     pub full_motors_off_s: f64,
     /// After the landing spline the reference creeps on into the slope at this
@@ -296,6 +302,7 @@ impl Default for ControllerParams {
             taut_hold_s: 0.05,
             tether_transition_s: 3.0,
             slack_abort_m: 0.05,
+            taut_reanchor_max_m: 0.1,
             full_motors_off_s: 3.5,
             creep_speed_mps: 0.02,
             creep_max_m: 0.06,
@@ -444,6 +451,7 @@ impl ControllerParams {
         check_range("taut_hold_s", self.taut_hold_s, 0.0, 2.0)?;
         check_range("tether_transition_s", self.tether_transition_s, 0.5, 60.0)?;
         check_range("slack_abort_m", self.slack_abort_m, 0.005, 1.0)?;
+        check_range("taut_reanchor_max_m", self.taut_reanchor_max_m, 0.0, 0.5)?;
         check_range("full_motors_off_s", self.full_motors_off_s, 0.0, 600.0)?;
         check_range("creep_speed_mps", self.creep_speed_mps, 1e-4, 0.2)?;
         check_range("creep_max_m", self.creep_max_m, 1e-3, 0.5)?;
