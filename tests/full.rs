@@ -245,9 +245,10 @@ fn a_takeoff_lifts_off_without_sliding_whatever_the_mass_slope_and_cable_belief(
     // Each error alone, at the montecarlo's level-1 extremes and beyond: the spin-up
     // that holds the resting attitude and lifts off when it sees the liftoff slides
     // less than 2 mm on all. The paper's spin-up (time-based, at the believed
-    // touchdown attitude and thrust) slides at least 0.5 mm more on each: 2.7-16.9 mm
-    // on seed 1 (the cable offset's 2.0-2.7 mm over seeds 1-8 is the closest case),
-    // so the errors matter.
+    // touchdown attitude and thrust) slides at least 0.5 mm more on the mass and tilt
+    // errors, so those matter. Not on the 1 cm cable offset since the attitude loop's
+    // k_R 400, k_ω 55: 0.6-1.3 mm over seeds 1-8 either way (2.0-2.7 mm for the
+    // paper's at k_R 225, k_ω 30); both are held to the bounds there.
     let b = SuccessBounds::nominal_times(2.0).safe_only();
     for error in [
         "model_error.mass_scale=0.8",
@@ -263,10 +264,17 @@ fn a_takeoff_lifts_off_without_sliding_whatever_the_mass_slope_and_cable_belief(
             k.slide_before_liftoff_m < 2e-3 && k.tilt_before_liftoff_deg < 2.0,
             "{error}: {k:?}"
         );
-        assert!(
-            kp.slide_before_liftoff_m > k.slide_before_liftoff_m + 0.5e-3,
-            "{error}: paper's spin-up {kp:?} vs {k:?}"
-        );
+        if error.starts_with("model_error.cable_offset_body_m") {
+            assert!(
+                kp.slide_before_liftoff_m < 2e-3 && kp.tilt_before_liftoff_deg < 2.0,
+                "{error}: paper's spin-up {kp:?}"
+            );
+        } else {
+            assert!(
+                kp.slide_before_liftoff_m > k.slide_before_liftoff_m + 0.5e-3,
+                "{error}: paper's spin-up {kp:?} vs {k:?}"
+            );
+        }
         assert_eq!(verdict(&r, &b), Verdict::Ok, "{error}: {k:?}");
         assert_eq!(r.controller_rejected_nonfinite, 0, "{error}");
     }

@@ -301,3 +301,23 @@ fn a_taut_start_re_anchors_the_link_so_a_radial_anchor_error_is_not_a_slack_teth
     assert!(!without.landed, "{without:#?}");
     assert_eq!(without.abort_reason.as_deref(), Some("tether went slack"));
 }
+
+#[test]
+fn a_vehicle_with_much_more_inertia_than_believed_lands_because_the_attitude_loop_stays_damped() {
+    // Believed inertia 0.4× the true one scales the attitude gains by 0.4: bandwidth
+    // and damping ratio by √0.4. The earlier gains (15 rad/s, ζ = 1) then ring (3.3°
+    // and 25 mm at touchdown); the default (20 rad/s, ζ ≈ 1.4) stays near critical.
+    let light = "model_error.inertia_scale=0.4";
+    let r = land(&[light]);
+    assert_landed_within_bounds(&r, "believed inertia ×0.4", 0.5);
+    let ringing = land(&[
+        light,
+        "controller.attitude.kr=[225.0,225.0,64.0]",
+        "controller.attitude.kw=[30.0,30.0,16.0]",
+    ]);
+    let t = ringing.touchdown.as_ref().expect("touchdown");
+    assert!(
+        t.attitude_error_deg > 1.0 || t.position_error_m > 0.01,
+        "{t:?}"
+    );
+}

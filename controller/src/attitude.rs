@@ -18,10 +18,14 @@ pub struct AttitudeGains {
 
 impl Default for AttitudeGains {
     fn default() -> Self {
-        // ≈ 15 rad/s, critically damped on roll/pitch: 4× the outer loop.
+        // 20 rad/s on roll/pitch (5× the outer loop), ζ ≈ 1.4. A believed inertia Ĵ
+        // scales both gains by Ĵ/J, the bandwidth by √(Ĵ/J) and ζ by √(Ĵ/J): at
+        // Ĵ = 0.4 J the earlier 15 rad/s, ζ = 1 (k_R 225, k_ω 30) rang at ζ 0.63 into
+        // level-2 Monte Carlo touchdowns at 0.1–0.7 m/s; here ζ stays ≈ 0.87. k_ω/k_R,
+        // the attitude offset a rate-bias error leaves, stays as before (0.14 s).
         Self {
-            kr: [225.0, 225.0, 64.0],
-            kw: [30.0, 30.0, 16.0],
+            kr: [400.0, 400.0, 64.0],
+            kw: [55.0, 55.0, 16.0],
         }
     }
 }
