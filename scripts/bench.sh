@@ -100,7 +100,7 @@ if shm and wire:
 PY
 echo "-- timing benchmark (incline bench --duration 20): loops against the timer baseline of the same run"
 # The only asserted part: the bench exits non-zero on gross failure alone (a loop
-# below 95% of its rate or without samples, a process died), never on percentiles.
+# below 80% of its rate or without samples, a process died), never on percentiles.
 status=0
 timeout 120 "$bin" bench --duration 20 --report "$out/bench.json" || status=$?
 rm -rf "$out"

@@ -13,7 +13,7 @@
 //! Output: a table per loop (rate, wake-up lateness and compute p50/p99/p99.9/max,
 //! deadline misses, ratios to the baseline) and per hop, the end-to-end sensor-to-motor
 //! latency, a JSON report ([`BenchReport`]) and the launcher's HdrHistogram interval
-//! logs. Exit code: non-zero only on gross failure (a loop below 95% of its nominal
+//! logs. Exit code: non-zero only on gross failure (a loop below 80% of its nominal
 //! rate or without samples, a process died, the run failed), never on percentiles.
 
 use std::collections::BTreeMap;
@@ -43,8 +43,10 @@ use incline_controller::Scenario;
 
 /// Default mission time of a benchmark, s.
 pub const DEFAULT_DURATION_S: f64 = 20.0;
-/// A loop below this fraction of its nominal rate is a gross failure.
-pub const MIN_RATE_FRACTION: f64 = 0.95;
+/// A loop below this fraction of its nominal rate is a gross failure: it stopped
+/// keeping time. A loaded machine alone takes a few per cent (a CI run's sim kept
+/// 963.7 of its 1000 Hz with 1431 late ticks); the tests' gross bound is 0.8 too.
+pub const MIN_RATE_FRACTION: f64 = 0.8;
 /// The hover lasts this much longer than the benchmark.
 const HOVER_MARGIN_S: f64 = 30.0;
 /// `controller.hover_before_s` upper bound (its validation range).
