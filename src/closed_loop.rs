@@ -257,6 +257,14 @@ pub fn run(
     report.phases = outcome.phases;
     crate::report::name_failed_phases(&mut report.phases, ctl.abort_reason());
     report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
+    report.swing = ctl.swing_summary().map(|s| crate::report::Swing {
+        pulses: s.pulses,
+        first_amplitude_m: s
+            .first_amplitude_m
+            .is_finite()
+            .then_some(s.first_amplitude_m),
+        last_amplitude_m: s.last_amplitude_m.is_finite().then_some(s.last_amplitude_m),
+    });
     report.geometry = ctl.geometry_estimate().map(|g| crate::report::Geometry {
         anchor_error_m: (g.anchor_world_m - truth.anchor_world_m).norm(),
         prior_anchor_error_m: (g.prior_anchor_world_m - truth.anchor_world_m).norm(),

@@ -495,6 +495,15 @@ fn print_report(r: &Report) {
             g.true_tilt_deg
         );
     }
+    if let Some(s) = &r.swing {
+        let mm = |a: Option<f64>| a.map_or("-".to_string(), |a| format!("{:.2} mm", a * 1e3));
+        println!(
+            "  swing on the feet: {} (first fit), {} pulse(s), {} left at the cut",
+            mm(s.first_amplitude_m),
+            s.pulses,
+            mm(s.last_amplitude_m)
+        );
+    }
     if let Some(a) = &r.abort_reason {
         println!("  aborted: {a}");
     }

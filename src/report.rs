@@ -182,6 +182,16 @@ impl Analysis {
     }
 }
 
+/// What the settle's swing damping found and did: the free swing on the feet that
+/// its first fit found, the pulses it gave, and what its last fit left to the cut.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct Swing {
+    pub pulses: u32,
+    /// Amplitude of the first and of the last fit, m (null: no fit finished).
+    pub first_amplitude_m: Option<f64>,
+    pub last_amplitude_m: Option<f64>,
+}
+
 /// What the controller's geometry survey estimated (docs/design.md §4), against the truth.
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct Geometry {
@@ -215,6 +225,9 @@ pub struct Report {
     pub controller_rejected_nonfinite: u64,
     /// The geometry survey's estimates (None when it did not fly).
     pub geometry: Option<Geometry>,
+    /// The settle's swing damping (docs/design.md §4; None when it did not run).
+    #[serde(default)]
+    pub swing: Option<Swing>,
     pub abort_reason: Option<String>,
     /// FNV-1a digest of the plant state at every control step (determinism check).
     pub trajectory_digest: String,

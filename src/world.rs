@@ -195,6 +195,7 @@ pub fn max_mission_time_s(cfg: &Config, scenario: Scenario) -> f64 {
     let landing_budget = cfg.controller.hover_s()
         + cfg.landing.duration_s
         + cfg.controller.settle_timeout_s
+        + cfg.controller.swing_budget_s()
         + cfg.sim.observe_after_motors_off_s
         + cfg.controller.abort_duration_s
         + 2.0;

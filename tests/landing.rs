@@ -88,17 +88,39 @@ fn lands_without_friction_because_the_tether_holds_it() {
 
 #[test]
 fn lands_without_friction_with_the_estimator_in_the_loop() {
-    // With the estimate in the loop the vehicle touches down within ~1 mm of d̃ and
-    // the frictionless slope lets it swing about d̃ afterwards: bounded, never lifted.
-    for seed in 1..=4 {
-        let r = land(&["slope.friction=0.0", &format!("sim.seed={seed}")]);
-        assert!(r.landed, "seed {seed}");
-        let t = r.touchdown.as_ref().unwrap();
-        assert!(t.position_error_m < 0.01 && t.attitude_error_deg < 1.0 && t.speed_mps < 0.05);
-        let a = r.after_motors_off.as_ref().unwrap();
-        assert!(!a.lifted && a.slide_m < 5e-3, "seed {seed}: {a:?}");
-        assert_eq!(r.controller_rejected_nonfinite, 0, "seed {seed}");
+    // Issue 16: with the estimate in the loop the creep meets the surface with a few
+    // mm/s of lateral velocity, and a frictionless slope lets the vehicle swing about
+    // d̃ on its feet; the settle's swing damping fits that swing and takes it out
+    // before the cut, so every run meets issue 2's bounds (moved < 1 mm in 3 s).
+    let mut worst_undamped: f64 = 0.0;
+    for (tilt, azimuth) in [(30.0, 0.0), (50.0, 120.0)] {
+        for seed in 1..=7 {
+            let what = format!("μ = 0, {tilt}°/{azimuth}°, seed {seed}");
+            let slope = [
+                "slope.friction=0.0".to_string(),
+                format!("slope.tilt_deg={tilt}"),
+                format!("slope.azimuth_deg={azimuth}"),
+                format!("sim.seed={seed}"),
+            ];
+            let sets: Vec<&str> = slope.iter().map(String::as_str).collect();
+            let r = land(&sets);
+            assert_landed_within_bounds(&r, &what, 0.5);
+            let off: Vec<&str> = sets
+                .iter()
+                .copied()
+                .chain(["controller.swing_damping=false"])
+                .collect();
+            let r = land(&off);
+            let a = r.after_motors_off.as_ref().expect("motors were cut");
+            assert!(!a.lifted, "{what}, undamped: lifted");
+            worst_undamped = worst_undamped.max(a.slide_m);
+        }
     }
+    // Without the damping the same runs swing by millimetres.
+    assert!(
+        worst_undamped > 2e-3,
+        "undamped runs moved at most {worst_undamped} m"
+    );
 }
 
 #[test]

@@ -184,6 +184,8 @@ pub struct McRun {
     pub hover_error_m: Option<f64>,
     pub min_tension_n: f64,
     pub abort_reason: Option<String>,
+    /// Pulses the settle's swing damping gave (None: it did not run).
+    pub swing_pulses: Option<u32>,
 }
 
 /// Percentiles of a touchdown figure over the runs that touched down.
@@ -426,6 +428,7 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                             .map(|k| k.final_position_error_m),
                         min_tension_n: r.min_tension_n,
                         abort_reason: r.abort_reason.clone(),
+                        swing_pulses: r.swing.as_ref().map(|s| s.pulses),
                     },
                     Err(e) => McRun {
                         index: i,
@@ -445,6 +448,7 @@ pub fn campaign(base: &Config, opts: &McOptions, progress: &(dyn Fn() + Sync)) -
                         hover_error_m: None,
                         min_tension_n: 0.0,
                         abort_reason: Some(e.to_string()),
+                        swing_pulses: None,
                     },
                 };
                 results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(out);

@@ -15,6 +15,7 @@
 mod io;
 mod params;
 mod phase;
+mod swing;
 
 pub use io::{ControlOutput, VehicleState};
 pub use params::{ControllerParams, LandingParams, TakeoffSurvey, TetherFeedback, SURVEY_LEGS};
@@ -35,6 +36,8 @@ use crate::tethered::{
 };
 use incline_runtime::model::{theta_a, SlopeParams, TetherParams, VehicleParams, GRAVITY_MPS2};
 use nalgebra::{Matrix3, Vector2, Vector3, Vector4};
+pub use swing::SwingSummary;
+use swing::{SwingCommand, SwingDamper, SwingSettings};
 
 /// Why the controller cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -224,6 +227,12 @@ pub struct Controller {
     /// and since when the vehicle is at rest on the surface.
     contact_at: Option<(f64, f64)>,
     rest_since_s: Option<f64>,
+    /// Swing damping on the feet (μ = 0; [`swing`]) and the resting attitude its
+    /// pulses tip from.
+    swing: Option<SwingDamper>,
+    swing_rest_attitude: Matrix3<f64>,
+    /// The last step the damper was still working, mission time.
+    swing_end_s: f64,
     /// Lateral re-target of the creep (see [`Controller::lateral_retarget_rad`]): δ shift, rad.
     delta_shift_rad: f64,
     /// Low-passed commanded thrust of the tethered flight (the measured hover
@@ -352,6 +361,9 @@ impl Controller {
             contact_since_s: None,
             contact_at: None,
             rest_since_s: None,
+            swing: None,
+            swing_rest_attitude: Matrix3::identity(),
+            swing_end_s: f64::NEG_INFINITY,
             delta_shift_rad: 0.0,
             thrust_lp_n: None,
             path: PositionSpline {
@@ -545,6 +557,10 @@ impl Controller {
     /// The thrust the controller aims at during touchdown, N (below the Cond.5 bound).
     pub fn touchdown_thrust_n(&self) -> f64 {
         self.land_thrust_n
+    }
+    /// What the last settle's swing damping did (`None`: it did not run).
+    pub fn swing_summary(&self) -> Option<SwingSummary> {
+        self.swing.map(|d| d.summary())
     }
     pub fn rejected_nonfinite(&self) -> u64 {
         self.rejected_nonfinite
@@ -1042,14 +1058,20 @@ impl Controller {
                 let (t0, _) = self.contact_at.unwrap_or((t, 0.0));
                 let at_rest = s.vel_world_mps.norm() < p.settle_max_speed_mps
                     && s.rate_body_radps.norm() < p.settle_max_rate_dps.to_radians();
-                if t - t0 >= p.settle_ramp_s && at_rest {
+                let swinging = self.swing.is_some_and(|d| !d.done());
+                if swinging {
+                    self.swing_end_s = t;
+                }
+                // The rest may take its timeout after the swing damping, too.
+                let rest_from = (t0 + p.settle_ramp_s).max(self.swing_end_s);
+                if t - t0 >= p.settle_ramp_s && at_rest && !swinging {
                     let since = *self.rest_since_s.get_or_insert(t);
                     if t - since >= p.settle_s {
                         self.enter(Phase::MotorsOff, t);
                     }
                 } else {
                     self.rest_since_s = None;
-                    if t - t0 >= p.settle_ramp_s + p.settle_rest_timeout_s {
+                    if !swinging && t - rest_from >= p.settle_rest_timeout_s {
                         self.abort(s, "no rest on the surface after touchdown");
                     }
                 }
@@ -1068,6 +1090,7 @@ impl Controller {
                         let measured = self.thrust_lp_n.unwrap_or(self.land_thrust_n);
                         self.contact_at = Some((t, measured));
                         self.rest_since_s = None;
+                        self.swing = self.swing_damper(s, t, measured);
                     }
                 } else {
                     self.contact_since_s = None;
@@ -1463,6 +1486,49 @@ impl Controller {
             _ => {
                 let link = *link_once.get_or_insert_with(|| self.link(s));
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
+                    Some(sp)
+                        if self.phase == Phase::Settle
+                            && self.settle_capped(s.t_s)
+                            && self.swing.is_some_and(|d| !d.done()) =>
+                    {
+                        let cmd = self.swing_step(s, dt);
+                        let rest = self.swing_rest_attitude;
+                        match cmd {
+                            SwingCommand::Rest => self.actuate(
+                                s,
+                                sp.thrust_n.min(self.settle_cap_n(s.t_s)),
+                                &s.world_from_body,
+                                &Vector3::zeros(),
+                                sp.nominal_tension_n,
+                                reference,
+                            ),
+                            SwingCommand::Tilt {
+                                angle_rad,
+                                thrust_n,
+                            } => {
+                                let axis =
+                                    nalgebra::Unit::new_normalize(self.analysis.frames.x_s());
+                                let tilt = nalgebra::Rotation3::from_axis_angle(&axis, angle_rad);
+                                let att = tilt.matrix() * rest;
+                                self.actuate(
+                                    s,
+                                    thrust_n,
+                                    &att,
+                                    &Vector3::zeros(),
+                                    sp.nominal_tension_n,
+                                    reference,
+                                )
+                            }
+                            SwingCommand::Return { thrust_n } => self.actuate(
+                                s,
+                                thrust_n,
+                                &rest,
+                                &Vector3::zeros(),
+                                sp.nominal_tension_n,
+                                reference,
+                            ),
+                        }
+                    }
                     Some(sp) if self.phase == Phase::Settle && self.settle_capped(s.t_s) => {
                         // In contact: thrust below the Cond.5 bound, and the attitude
                         // loop only damps, so the lander settles onto all its feet on
@@ -1538,6 +1604,59 @@ impl Controller {
             nominal_tension_n,
             reference,
         }
+    }
+
+    /// The swing damper of a settle that began at `t_s` on the thrust `measured_n`
+    /// of the flight before contact (`None`: off).
+    fn swing_damper(&self, s: &VehicleState, t_s: f64, measured_n: f64) -> Option<SwingDamper> {
+        let p = &self.params;
+        if !p.swing_damping {
+            return None;
+        }
+        // The pendulum on the surface: ω² = g sin(tilt) / L, L the in-plane distance
+        // from the vehicle to the anchor.
+        let n = self.analysis.frames.z_s();
+        let in_plane = |v: Vector3<f64>| v - n * n.dot(&v);
+        let g_plane = in_plane(Vector3::new(0.0, 0.0, -GRAVITY_MPS2)).norm();
+        let l_plane = in_plane(self.model.anchor_world_m - s.pos_world_m).norm();
+        if g_plane < 0.1 || l_plane < 0.1 {
+            return None;
+        }
+        Some(SwingDamper::new(
+            SwingSettings {
+                omega_radps: (g_plane / l_plane).sqrt(),
+                observe_s: p.swing_observe_s,
+                tolerance_m: p.swing_tolerance_m,
+                tilt_rad: p.swing_tilt_deg.to_radians(),
+                max_pulses: p.swing_max_pulses,
+                thrust_n: 0.9 * measured_n,
+                mass_kg: self.model.mass_kg,
+            },
+            // The first fit begins once the ramp has turned the vehicle onto its feet.
+            t_s + p.settle_ramp_s,
+        ))
+    }
+
+    /// One step of the swing damper: the lateral position along y_S and the tilt
+    /// about x_S against the resting attitude (kept while the damper rests).
+    fn swing_step(&mut self, s: &VehicleState, dt: f64) -> SwingCommand {
+        let frames = &self.analysis.frames;
+        let y = frames.y_s().dot(&s.pos_world_m);
+        let z_rest = self.swing_rest_attitude.column(2).into_owned();
+        let z_now = s.world_from_body.column(2).into_owned();
+        let tilt = z_rest
+            .cross(&z_now)
+            .dot(&frames.x_s())
+            .clamp(-1.0, 1.0)
+            .asin();
+        let Some(d) = self.swing.as_mut() else {
+            return SwingCommand::Rest;
+        };
+        let cmd = d.step(s.t_s, y, tilt, dt);
+        if cmd == SwingCommand::Rest {
+            self.swing_rest_attitude = s.world_from_body;
+        }
+        cmd
     }
 
     fn stopped(&self, tau: Vector3<f64>) -> ControlOutput {

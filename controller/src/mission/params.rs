@@ -112,6 +112,18 @@ pub struct ControllerParams {
     /// The creep re-targets δ by this fraction of the lateral anchor error the
     /// landing's δ integral implies (docs/design.md §4, μ = 0; 0: off), (0..=1).
     pub lateral_retarget_gain: f64,
+    /// Swing damping on the feet (docs/design.md §4, μ = 0): the settle fits the
+    /// free lateral swing and, where it exceeds `swing_tolerance_m`, tips the vehicle
+    /// at the swing's centre crossing to take it out before the cut. `false`: off.
+    pub swing_damping: bool,
+    /// Length of each fit of the swing, s (0.2..=10).
+    pub swing_observe_s: f64,
+    /// Swing amplitude left to the cut, m (1e-5..=0.01).
+    pub swing_tolerance_m: f64,
+    /// Tilt of the tipping pulse about the downhill axis, degrees (0.1..=10).
+    pub swing_tilt_deg: f64,
+    /// Pulses at most; then the cut comes as without damping (0..=20).
+    pub swing_max_pulses: u32,
     /// Rotor range kept free for attitude control in the feasibility check (0..0.5).
     pub torque_margin: f64,
     /// Tracking error of φ or δ that aborts the landing, degrees.
@@ -216,6 +228,16 @@ pub const SURVEY_LEGS: [(f64, f64); 5] =
     [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (0.0, 0.0)];
 
 impl ControllerParams {
+    /// The longest the swing damping can add to a settle, s (0 when off): each
+    /// pulse waits at most half a swing period (below 2 s) after its fit.
+    pub fn swing_budget_s(&self) -> f64 {
+        if self.swing_damping {
+            f64::from(self.swing_max_pulses + 1) * (self.swing_observe_s + 2.5)
+        } else {
+            0.0
+        }
+    }
+
     /// Duration of the geometry survey, s (0 when it is off).
     pub fn survey_s(&self) -> f64 {
         if self.survey_amplitude_deg > 0.0 {
@@ -282,6 +304,11 @@ impl Default for ControllerParams {
             settle_max_rate_dps: 2.0,
             settle_rest_timeout_s: 3.0,
             lateral_retarget_gain: 1.0,
+            swing_damping: true,
+            swing_observe_s: 1.8,
+            swing_tolerance_m: 2.5e-4,
+            swing_tilt_deg: 4.0,
+            swing_max_pulses: 4,
             torque_margin: 0.1,
             abort_error_deg: 10.0,
             abort_duration_s: 6.0,
@@ -397,6 +424,15 @@ impl ControllerParams {
             self.lateral_retarget_gain,
             0.0,
             1.0,
+        )?;
+        check_range("swing_observe_s", self.swing_observe_s, 0.2, 10.0)?;
+        check_range("swing_tolerance_m", self.swing_tolerance_m, 1e-5, 0.01)?;
+        check_range("swing_tilt_deg", self.swing_tilt_deg, 0.1, 10.0)?;
+        check_range(
+            "swing_max_pulses",
+            f64::from(self.swing_max_pulses),
+            0.0,
+            20.0,
         )?;
         check_range("torque_margin", self.torque_margin, 0.0, 0.5)?;
         check_range("abort_error_deg", self.abort_error_deg, 0.1, 90.0)?;
