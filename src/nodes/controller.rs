@@ -630,7 +630,7 @@ impl ControllerNode {
 
     /// The summary's counters, without allocating (also published every 100 ms to the
     /// crash-surviving page, `Lifecycle::counters`).
-    pub fn counter_list(&self) -> [(&'static str, u64); 22] {
+    pub fn counter_list(&self) -> [(&'static str, u64); 23] {
         let c = self.logic.counters();
         [
             ("stale_ticks", c.stale_ticks),
@@ -661,6 +661,14 @@ impl ControllerNode {
             ("hold_commands_published", c.hold_ticks),
             ("operator_aborts", self.operator_aborts),
             ("loop_stalls", self.loop_stalls),
+            // The settle's swing damping (docs/design.md §4): pulses given so far.
+            (
+                "swing_pulses",
+                self.logic
+                    .controller()
+                    .swing_summary()
+                    .map_or(0, |w| u64::from(w.pulses)),
+            ),
         ]
     }
 }
