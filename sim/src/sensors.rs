@@ -8,15 +8,16 @@
 //! estimator (over shared memory / MAVLink in `incline up`, directly in `incline sim`).
 //!
 //! Pure library: no clock, no IO, no allocation per step; deterministic for a seed
-//! (ChaCha8, one stream for the mocap and one for the IMU, so changing the mocap
-//! settings does not change the IMU noise).
+//! (Xoshiro256++, one stream for the mocap and one for the IMU, 2^128 draws apart,
+//! so changing the mocap settings does not change the IMU noise).
 
 use incline_runtime::model::GRAVITY_MPS2;
 use incline_runtime::msg::{Header, ImuSample, MocapPose};
 use nalgebra::{UnitQuaternion, Vector3};
+use rand::distr::Distribution;
 use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
 /// Frames that can be in flight (captured, not yet released) at once.
@@ -267,8 +268,8 @@ impl MocapQueue {
 #[derive(Clone, Debug)]
 pub struct Sensors {
     params: SensorParams,
-    mocap_rng: ChaCha8Rng,
-    imu_rng: ChaCha8Rng,
+    mocap_rng: Xoshiro256PlusPlus,
+    imu_rng: Xoshiro256PlusPlus,
     mocap_period_ns: f64,
     mocap_latency_ns: u64,
     next_mocap_index: u64,
@@ -307,15 +308,21 @@ fn next_due_after(index: u64, period_ns: f64, t_ns: u64) -> (u64, u64) {
     }
 }
 
-fn normal3(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-    Vector3::new(
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-    )
+/// `N` standard normal draws (rand_distr's ziggurat) in one loop: a draw inlined once
+/// instead of a call per draw.
+fn normals<const N: usize>(rng: &mut Xoshiro256PlusPlus) -> [f64; N] {
+    let mut out = [0.0; N];
+    for x in &mut out {
+        *x = StandardNormal.sample(rng);
+    }
+    out
 }
 
-fn unit3(rng: &mut ChaCha8Rng) -> Vector3<f64> {
+fn normal3(rng: &mut Xoshiro256PlusPlus) -> Vector3<f64> {
+    Vector3::from(normals::<3>(rng))
+}
+
+fn unit3(rng: &mut Xoshiro256PlusPlus) -> Vector3<f64> {
     loop {
         let v = normal3(rng);
         let n = v.norm();
@@ -334,10 +341,11 @@ impl Sensors {
         if let Err(e) = params.validate() {
             panic!("{e}");
         }
-        let mut mocap_rng = ChaCha8Rng::seed_from_u64(seed);
-        mocap_rng.set_stream(1);
-        let mut imu_rng = ChaCha8Rng::seed_from_u64(seed);
-        imu_rng.set_stream(2);
+        // Two streams of one seed: the IMU's starts 2^128 draws after the mocap's
+        // (`jump`), so they never overlap.
+        let mocap_rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut imu_rng = mocap_rng.clone();
+        imu_rng.jump();
         let ratio = (params.imu_sample_rate_hz / params.imu_output_rate_hz).round() as u32;
         Self {
             params: params.clone(),
@@ -478,21 +486,21 @@ impl Sensors {
             None => 0.0,
         };
         self.last_imu_sample_ns = Some(t_ns);
-        let walk_g = normal3(&mut self.imu_rng);
-        let walk_a = normal3(&mut self.imu_rng);
-        self.gyro_bias_body_radps +=
-            walk_g * (self.params.gyro_bias_walk_radps2_rthz * dt_s.sqrt());
-        self.accel_bias_body_mps2 += walk_a * (self.params.accel_bias_walk_mps3_rthz * dt_s.sqrt());
+        // The draws in stream order: gyro walk, accel walk, gyro noise, accel noise.
+        let n = normals::<12>(&mut self.imu_rng);
+        let v3 = |k: usize| Vector3::new(n[k], n[k + 1], n[k + 2]);
+        let root_dt = dt_s.sqrt();
+        self.gyro_bias_body_radps += v3(0) * (self.params.gyro_bias_walk_radps2_rthz * root_dt);
+        self.accel_bias_body_mps2 += v3(3) * (self.params.accel_bias_walk_mps3_rthz * root_dt);
 
-        let gyro = truth.rate_body_radps
-            + self.gyro_bias_body_radps
-            + normal3(&mut self.imu_rng) * self.gyro_sigma_radps;
+        let gyro =
+            truth.rate_body_radps + self.gyro_bias_body_radps + v3(6) * self.gyro_sigma_radps;
         let specific_force_world = truth.accel_world_mps2 + Vector3::z() * GRAVITY_MPS2;
         let accel = truth
             .world_from_body
             .inverse_transform_vector(&specific_force_world)
             + self.accel_bias_body_mps2
-            + normal3(&mut self.imu_rng) * self.accel_sigma_mps2;
+            + v3(9) * self.accel_sigma_mps2;
         self.gyro_sum += gyro;
         self.accel_sum += accel;
         self.imu_count += 1;
