@@ -58,9 +58,11 @@ pub fn exp_rotation(v: &Vector3<f64>) -> UnitQuaternion<f64> {
     if theta2 < 1e-4 {
         let x2 = 0.25 * theta2;
         // cos x = 1 − x²/2 + x⁴/24 − x⁶/720.
-        let c = 1.0 - 0.5 * x2 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0));
+        // (The divisions by the constants as products with their reciprocals.)
+        let c = 1.0 - 0.5 * x2 * (1.0 - x2 * (1.0 / 12.0) * (1.0 - x2 * (1.0 / 30.0)));
         // sin x / x = 1 − x²/6 + x⁴/120 − x⁶/5040; the vector part is (sin x / x) · v/2.
-        let s = 0.5 * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0)));
+        let s =
+            0.5 * (1.0 - x2 * (1.0 / 6.0) * (1.0 - x2 * (1.0 / 20.0) * (1.0 - x2 * (1.0 / 42.0))));
         UnitQuaternion::new_unchecked(Quaternion::new(c, s * v.x, s * v.y, s * v.z))
     } else {
         UnitQuaternion::from_scaled_axis(*v)
@@ -176,6 +178,8 @@ pub struct Plant {
     /// Diagonals of the (diagonal) inertia and of its inverse.
     inertia_diag: Vector3<f64>,
     inertia_inv_diag: Vector3<f64>,
+    /// 1 / m, 1/kg.
+    inv_mass: f64,
     rotors_body_m: [Vector3<f64>; 4],
     /// Torque about the body origin per newton of each rotor's thrust:
     /// `[−y_i, x_i, spin_i · drag_ratio]`.
@@ -214,6 +218,7 @@ impl Plant {
                 .try_inverse()
                 .unwrap_or_else(Matrix3::identity)
                 .diagonal(),
+            inv_mass: 1.0 / params.vehicle.mass_kg,
             rotor_torque_per_n: std::array::from_fn(|i| {
                 let r = &rotors_body_m[i];
                 Vector3::new(-r.y, r.x, VehicleParams::ROTOR_SPIN[i] * drag)
@@ -365,7 +370,7 @@ impl Plant {
             let rel = att - self.p.anchor_world_m;
             let dist = rel.norm();
             if dist > self.p.tether.length_m && dist > 1e-9 {
-                let d = rel / dist;
+                let d = rel * (1.0 / dist);
                 let att_vel = if at_origin {
                     state.vel_world_mps
                 } else {
@@ -451,7 +456,7 @@ impl Plant {
             }
         }
 
-        let accel = force / v.mass_kg;
+        let accel = force * self.inv_mass;
         // The inertia is diagonal (VehicleParams::inertia_kgm2): component products.
         let ang_accel = self
             .inertia_inv_diag
