@@ -77,7 +77,7 @@ struct StepClock {
 }
 
 impl StepClock {
-    /// Steps below this (2.5e4 s at 0.25 ms) take the integer product.
+    /// Steps below this (5e4 s at 0.5 ms) take the integer product.
     const INTEGER_STEPS: u64 = 100_000_000;
 
     fn new(dt_s: f64) -> Self {

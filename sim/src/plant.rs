@@ -14,7 +14,11 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PhysicsParams {
-    /// Physics step, s (1e-5..=1e-3).
+    /// Physics step, s (1e-5..=1e-3). The default 5e-4 (2 kHz) resolves the stiffest
+    /// mode, the four feet's normal and friction springs against roll or pitch
+    /// (k a² + k h² over J: ≈ 620 rad/s, damping ≈ 1160 1/s), with ω dt ≈ 0.31 and
+    /// c dt ≈ 0.58 (semi-implicit Euler is stable below 2); the tether (224 rad/s) and
+    /// the feet against translation (283 rad/s) are slower.
     pub dt_s: f64,
     /// Tether axial stiffness, N/m (> 0). 5e4 stretches 0.1 mm under 5 N.
     pub tether_stiffness_npm: f64,
@@ -87,7 +91,7 @@ fn hamilton(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> UnitQuaternion<
 impl Default for PhysicsParams {
     fn default() -> Self {
         Self {
-            dt_s: 2.5e-4,
+            dt_s: 5e-4,
             tether_stiffness_npm: 5.0e4,
             tether_damping_nspm: 150.0,
             contact_stiffness_npm: 2.0e4,

@@ -39,7 +39,7 @@ struct Active {
 }
 
 /// Command switches kept inside one physics step (more arriving in one step replace
-/// the last one: a 4 kHz step sees at most one 500 Hz command in normal operation).
+/// the last one: a 2 kHz step sees at most one 500 Hz command in normal operation).
 const MAX_SWITCHES: usize = 3;
 
 /// Failsafe counters of the command paths.

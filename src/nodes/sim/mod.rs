@@ -1,5 +1,5 @@
 //! `incline-sim`: the plant in real time (docs/design.md §5).
-//! - physics in steps of `sim.physics.dt_s` (4 kHz), caught up at each 1 ms tick of a
+//! - physics in steps of `sim.physics.dt_s` (2 kHz), caught up at each 1 ms tick of a
 //!   `PeriodicLoop`; `t_mono = start + t_sim`, so sensor messages carry the
 //!   monotonic instant they represent;
 //! - the first `sim.estimator_warmup_s` hold the vehicle still, then the mission;
