@@ -237,6 +237,7 @@ impl Transition {
 
     /// Φ ← Φ_k Φ with one step's `Φ_k`: `Φ_pv = I dt`, `Φ_vθ = −R_mid [f]× dt`,
     /// `Φ_va = −R_mid dt`, `Φ_θθ = Exp(ω dt)ᵀ`, `Φ_θg = −I dt`.
+    #[inline(never)]
     fn step(&mut self, t: &StepTerms, dt_s: f64) {
         // The p row takes the old v row.
         for (p, v) in self.p.iter_mut().zip(&self.v) {
@@ -302,6 +303,7 @@ impl Transition {
     /// in those 9 rows (each a combination of ≤ 10 rows of P), and `A Φᵀ` from A only
     /// in those 9 columns: the bias blocks stay, the cross blocks are A's, and of the
     /// 9×9 block only the upper triangle is computed (`A_r · Φ_c`), then mirrored.
+    #[inline(never)]
     pub fn propagate_cov(&self, cov: &mut Mat15, q: &ProcessNoise) {
         let p: &mut [f64; 225] = cov
             .as_mut_slice()
@@ -310,22 +312,33 @@ impl Transition {
         // A = Φ P, rows 0..9 (P symmetric: its contiguous columns are its rows).
         let mut a = [[0.0; 15]; 9];
         for i in 0..3 {
-            let (mut pr, mut vr, mut tr) = (*col(p, IP + i), *col(p, IV + i), [0.0; 15]);
+            let mut pr = *col(p, IP + i);
             axpy(&mut pr, self.dt_s, col(p, IV + i));
+            let pi = &self.p[i];
             for k in 0..3 {
-                let (r_th, r_bg, r_ba) = (col(p, ITH + k), col(p, IBG + k), col(p, IBA + k));
-                let (pi, vi, ti) = (&self.p[i], &self.v[i], &self.th[i]);
-                axpy(&mut pr, pi[k], r_th);
-                axpy(&mut pr, pi[3 + k], r_bg);
-                axpy(&mut pr, pi[6 + k], r_ba);
-                axpy(&mut vr, vi[k], r_th);
-                axpy(&mut vr, vi[3 + k], r_bg);
-                axpy(&mut vr, vi[6 + k], r_ba);
-                axpy(&mut tr, ti[k], r_th);
-                axpy(&mut tr, ti[3 + k], r_bg);
+                axpy(&mut pr, pi[k], col(p, ITH + k));
+                axpy(&mut pr, pi[3 + k], col(p, IBG + k));
+                axpy(&mut pr, pi[6 + k], col(p, IBA + k));
             }
             a[IP + i] = pr;
+        }
+        for i in 0..3 {
+            let mut vr = *col(p, IV + i);
+            let vi = &self.v[i];
+            for k in 0..3 {
+                axpy(&mut vr, vi[k], col(p, ITH + k));
+                axpy(&mut vr, vi[3 + k], col(p, IBG + k));
+                axpy(&mut vr, vi[6 + k], col(p, IBA + k));
+            }
             a[IV + i] = vr;
+        }
+        for i in 0..3 {
+            let mut tr = [0.0; 15];
+            let ti = &self.th[i];
+            for k in 0..3 {
+                axpy(&mut tr, ti[k], col(p, ITH + k));
+                axpy(&mut tr, ti[3 + k], col(p, IBG + k));
+            }
             a[ITH + i] = tr;
         }
         // Cross blocks (rows 0..9, bias columns): A's; mirrored.
