@@ -243,11 +243,12 @@ pub fn fast_atan2(y: f64, x: f64) -> f64 {
     let c = (shifted - SHIFT) * 0.125;
     let u = (t - c) / (1.0 + t * c);
     let u2 = u * u;
-    let series = u + u
-        * u2
-        * (-1.0 / 3.0
-            + u2 * (1.0 / 5.0
-                + u2 * (-1.0 / 7.0 + u2 * (1.0 / 9.0 + u2 * (-1.0 / 11.0 + u2 * (1.0 / 13.0))))));
+    // The tail in Estrin's form (pairs of terms, then by u⁴ and u⁸): the same terms,
+    // a dependency chain of 3 products instead of 6.
+    let u4 = u2 * u2;
+    let tail = (-1.0 / 3.0 + u2 * (1.0 / 5.0))
+        + u4 * ((-1.0 / 7.0 + u2 * (1.0 / 9.0)) + u4 * (-1.0 / 11.0 + u2 * (1.0 / 13.0)));
+    let series = u + u * u2 * tail;
     // atan t = hi + lo: the table's rounding error never cancels against the series.
     let (hi, lo) = (ATAN_EIGHTHS[k], ATAN_EIGHTHS_LO[k] + series);
     // The octant: t's angle r, π/2 − r, π/2 + r or π − r, the small parts added last.
