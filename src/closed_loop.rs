@@ -172,7 +172,8 @@ pub fn run(
         if use_estimator {
             estimator.on_motor_speeds(&out.rotor_speed_radps);
             if tethered_flight(out.phase) && plant.forces().contacts == 0 {
-                errors.add(&est, &truth_now, plant.forces().tension_n);
+                // `state` is the estimate's state at `t` (the controller's input).
+                errors.add_state(&est, &state, &truth_now, plant.forces().tension_n);
             }
         }
         let (mocap, imu) = (period_mocap.take(), period_imu.take());

@@ -307,7 +307,23 @@ pub struct ErrorSums {
 
 impl ErrorSums {
     pub fn add(&mut self, e: &StateEstimate, truth: &VehicleState, true_tension_n: f64) {
-        let est = crate::world::estimate_state(e, truth.t_s);
+        self.add_state(
+            e,
+            &crate::world::estimate_state(e, truth.t_s),
+            truth,
+            true_tension_n,
+        );
+    }
+
+    /// [`ErrorSums::add`] with `est` = `estimate_state(e, truth.t_s)` already at hand
+    /// (the closed loop's controller input).
+    pub fn add_state(
+        &mut self,
+        e: &StateEstimate,
+        est: &VehicleState,
+        truth: &VehicleState,
+        true_tension_n: f64,
+    ) {
         self.n += 1;
         self.pos += (est.pos_world_m - truth.pos_world_m).norm_squared();
         self.vel += (est.vel_world_mps - truth.vel_world_mps).norm_squared();
