@@ -77,7 +77,7 @@ struct StepClock {
 }
 
 impl StepClock {
-    /// Steps below this (2.5e4 s at 0.25 ms) take the integer product.
+    /// Steps below this (5e4 s at 0.5 ms) take the integer product.
     const INTEGER_STEPS: u64 = 100_000_000;
 
     fn new(dt_s: f64) -> Self {
@@ -172,7 +172,8 @@ pub fn run(
         if use_estimator {
             estimator.on_motor_speeds(&out.rotor_speed_radps);
             if tethered_flight(out.phase) && plant.forces().contacts == 0 {
-                errors.add(&est, &truth_now, plant.forces().tension_n);
+                // `state` is the estimate's state at `t` (the controller's input).
+                errors.add_state(&est, &state, &truth_now, plant.forces().tension_n);
             }
         }
         let (mocap, imu) = (period_mocap.take(), period_imu.take());
