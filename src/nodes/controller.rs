@@ -630,8 +630,16 @@ impl ControllerNode {
 
     /// The summary's counters, without allocating (also published every 100 ms to the
     /// crash-surviving page, `Lifecycle::counters`).
-    pub fn counter_list(&self) -> [(&'static str, u64); 23] {
+    pub fn counter_list(&self) -> [(&'static str, u64); 25] {
         let c = self.logic.counters();
+        let swing = self.logic.controller().swing_summary();
+        let micrometres = |m: f64| {
+            if m.is_finite() {
+                (m * 1e6).round() as u64
+            } else {
+                0
+            }
+        };
         [
             ("stale_ticks", c.stale_ticks),
             ("stale_episodes", c.stale_episodes),
@@ -661,13 +669,16 @@ impl ControllerNode {
             ("hold_commands_published", c.hold_ticks),
             ("operator_aborts", self.operator_aborts),
             ("loop_stalls", self.loop_stalls),
-            // The settle's swing damping (docs/design.md §4): pulses given so far.
+            // The settle's swing damping (docs/design.md §4): pulses given so far, and
+            // the swing amplitude its first and last fits found, µm (0: no fit yet).
+            ("swing_pulses", swing.map_or(0, |w| u64::from(w.pulses))),
             (
-                "swing_pulses",
-                self.logic
-                    .controller()
-                    .swing_summary()
-                    .map_or(0, |w| u64::from(w.pulses)),
+                "swing_first_amplitude_um",
+                swing.map_or(0, |w| micrometres(w.first_amplitude_m)),
+            ),
+            (
+                "swing_last_amplitude_um",
+                swing.map_or(0, |w| micrometres(w.last_amplitude_m)),
             ),
         ]
     }
