@@ -10,7 +10,7 @@
 //! controlled flight: the damper fits y(τ) = c + a cos ωτ + b sin ωτ to the estimated
 //! lateral position over `observe_s` (a linear least-squares fit, O(1) per step). If
 //! the amplitude exceeds the tolerance it waits for the next centre crossing, where
-//! the swing is all velocity, and there tips the vehicle onto two feet about the
+//! the swing is all velocity, and there tips the vehicle off some of its feet about the
 //! downhill axis so the tilted thrust gives the opposite impulse. The impulse is
 //! measured while tipped (∫ f/m sin θ dt, θ the estimated tilt against the resting
 //! attitude) and the tilt taken back at a share of the velocity change that each
