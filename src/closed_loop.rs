@@ -260,11 +260,8 @@ pub fn run(
     report.controller_rejected_nonfinite = ctl.rejected_nonfinite();
     report.swing = ctl.swing_summary().map(|s| crate::report::Swing {
         pulses: s.pulses,
-        first_amplitude_m: s
-            .first_amplitude_m
-            .is_finite()
-            .then_some(s.first_amplitude_m),
-        last_amplitude_m: s.last_amplitude_m.is_finite().then_some(s.last_amplitude_m),
+        first_amplitude_m: s.first_amplitude_m,
+        last_amplitude_m: s.last_amplitude_m,
     });
     report.geometry = ctl.geometry_estimate().map(|g| crate::report::Geometry {
         anchor_error_m: (g.anchor_world_m - truth.anchor_world_m).norm(),

@@ -633,13 +633,7 @@ impl ControllerNode {
     pub fn counter_list(&self) -> [(&'static str, u64); 25] {
         let c = self.logic.counters();
         let swing = self.logic.controller().swing_summary();
-        let micrometres = |m: f64| {
-            if m.is_finite() {
-                (m * 1e6).round() as u64
-            } else {
-                0
-            }
-        };
+        let micrometres = |m: Option<f64>| m.map_or(0, |m| (m * 1e6).round() as u64);
         [
             ("stale_ticks", c.stale_ticks),
             ("stale_episodes", c.stale_episodes),
@@ -674,11 +668,11 @@ impl ControllerNode {
             ("swing_pulses", swing.map_or(0, |w| u64::from(w.pulses))),
             (
                 "swing_first_amplitude_um",
-                swing.map_or(0, |w| micrometres(w.first_amplitude_m)),
+                micrometres(swing.and_then(|w| w.first_amplitude_m)),
             ),
             (
                 "swing_last_amplitude_um",
-                swing.map_or(0, |w| micrometres(w.last_amplitude_m)),
+                micrometres(swing.and_then(|w| w.last_amplitude_m)),
             ),
         ]
     }

@@ -231,8 +231,6 @@ pub struct Controller {
     /// pulses tip from.
     swing: Option<SwingDamper>,
     swing_rest_attitude: Matrix3<f64>,
-    /// The last step the damper was still working, mission time.
-    swing_end_s: f64,
     /// Lateral re-target of the creep (see [`Controller::lateral_retarget_rad`]): δ shift, rad.
     delta_shift_rad: f64,
     /// Low-passed commanded thrust of the tethered flight (the measured hover
@@ -363,7 +361,6 @@ impl Controller {
             rest_since_s: None,
             swing: None,
             swing_rest_attitude: Matrix3::identity(),
-            swing_end_s: f64::NEG_INFINITY,
             delta_shift_rad: 0.0,
             thrust_lp_n: None,
             path: PositionSpline {
@@ -1058,12 +1055,10 @@ impl Controller {
                 let (t0, _) = self.contact_at.unwrap_or((t, 0.0));
                 let at_rest = s.vel_world_mps.norm() < p.settle_max_speed_mps
                     && s.rate_body_radps.norm() < p.settle_max_rate_dps.to_radians();
-                let swinging = self.swing.is_some_and(|d| !d.done());
-                if swinging {
-                    self.swing_end_s = t;
-                }
+                let swinging = self.swinging();
                 // The rest may take its timeout after the swing damping, too.
-                let rest_from = (t0 + p.settle_ramp_s).max(self.swing_end_s);
+                let damped_at = self.swing.and_then(|d| d.done_at_s());
+                let rest_from = (t0 + p.settle_ramp_s).max(damped_at.unwrap_or(f64::NEG_INFINITY));
                 if t - t0 >= p.settle_ramp_s && at_rest && !swinging {
                     let since = *self.rest_since_s.get_or_insert(t);
                     if t - since >= p.settle_s {
@@ -1486,22 +1481,21 @@ impl Controller {
             _ => {
                 let link = *link_once.get_or_insert_with(|| self.link(s));
                 match outer_loop(&self.model, &self.params.outer, &link, &reference) {
-                    Some(sp)
-                        if self.phase == Phase::Settle
-                            && self.settle_capped(s.t_s)
-                            && self.swing.is_some_and(|d| !d.done()) =>
-                    {
-                        let cmd = self.swing_step(s, dt);
+                    Some(sp) if self.phase == Phase::Settle && self.settle_capped(s.t_s) => {
+                        // In contact: thrust below the Cond.5 bound, and the attitude
+                        // loop only damps, so the lander settles onto all its feet on
+                        // the real surface instead of being held at the believed one;
+                        // the swing damper's pulses tip it from its resting attitude.
+                        let cmd = if self.swinging() {
+                            self.swing_step(s, dt)
+                        } else {
+                            SwingCommand::Rest
+                        };
                         let rest = self.swing_rest_attitude;
-                        match cmd {
-                            SwingCommand::Rest => self.actuate(
-                                s,
-                                sp.thrust_n.min(self.settle_cap_n(s.t_s)),
-                                &s.world_from_body,
-                                &Vector3::zeros(),
-                                sp.nominal_tension_n,
-                                reference,
-                            ),
+                        let (thrust_n, attitude) = match cmd {
+                            SwingCommand::Rest => {
+                                (sp.thrust_n.min(self.settle_cap_n(s.t_s)), s.world_from_body)
+                            }
                             SwingCommand::Tilt {
                                 angle_rad,
                                 thrust_n,
@@ -1509,34 +1503,14 @@ impl Controller {
                                 let axis =
                                     nalgebra::Unit::new_normalize(self.analysis.frames.x_s());
                                 let tilt = nalgebra::Rotation3::from_axis_angle(&axis, angle_rad);
-                                let att = tilt.matrix() * rest;
-                                self.actuate(
-                                    s,
-                                    thrust_n,
-                                    &att,
-                                    &Vector3::zeros(),
-                                    sp.nominal_tension_n,
-                                    reference,
-                                )
+                                (thrust_n, tilt.matrix() * rest)
                             }
-                            SwingCommand::Return { thrust_n } => self.actuate(
-                                s,
-                                thrust_n,
-                                &rest,
-                                &Vector3::zeros(),
-                                sp.nominal_tension_n,
-                                reference,
-                            ),
-                        }
-                    }
-                    Some(sp) if self.phase == Phase::Settle && self.settle_capped(s.t_s) => {
-                        // In contact: thrust below the Cond.5 bound, and the attitude
-                        // loop only damps, so the lander settles onto all its feet on
-                        // the real surface instead of being held at the believed one.
+                            SwingCommand::Return { thrust_n } => (thrust_n, rest),
+                        };
                         self.actuate(
                             s,
-                            sp.thrust_n.min(self.settle_cap_n(s.t_s)),
-                            &s.world_from_body,
+                            thrust_n,
+                            &attitude,
                             &Vector3::zeros(),
                             sp.nominal_tension_n,
                             reference,
@@ -1635,6 +1609,11 @@ impl Controller {
             // The first fit begins once the ramp has turned the vehicle onto its feet.
             t_s + p.settle_ramp_s,
         ))
+    }
+
+    /// The settle's swing damper is still at work (the cut waits for it).
+    fn swinging(&self) -> bool {
+        self.swing.is_some_and(|d| !d.done())
     }
 
     /// One step of the swing damper: the lateral position along y_S and the tilt

@@ -61,8 +61,30 @@ enum State {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SwingSummary {
     pub pulses: u32,
-    pub first_amplitude_m: f64,
-    pub last_amplitude_m: f64,
+    /// The swing amplitude the first and the last fit found, m (`None`: no fit yet).
+    pub first_amplitude_m: Option<f64>,
+    pub last_amplitude_m: Option<f64>,
+}
+
+/// One fit of the swing, y(t) = c + a cos ω(t − t₀) + b sin ω(t − t₀): its start
+/// t₀ and the swing's a, b (the centre c is not needed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Fit {
+    start_s: f64,
+    a: f64,
+    b: f64,
+}
+
+impl Fit {
+    fn amplitude_m(&self) -> f64 {
+        self.a.hypot(self.b)
+    }
+
+    /// ẏ at `t_s`, m/s.
+    fn velocity_mps(&self, omega: f64, t_s: f64) -> f64 {
+        let (sin, cos) = (omega * (t_s - self.start_s)).sin_cos();
+        omega * (self.b * cos - self.a * sin)
+    }
 }
 
 /// The settings the mission gives the damper.
@@ -100,8 +122,9 @@ impl Sums {
         self.n += 1.0;
     }
 
-    /// (c, a, b, rms residual), or `None` if the fit is singular.
-    fn solve(&self) -> Option<([f64; 3], f64)> {
+    /// The fit of a window that began at `start_s` and its rms residual, or `None`
+    /// if the fit is singular.
+    fn solve(&self, start_s: f64) -> Option<(Fit, f64)> {
         let m = nalgebra::Matrix3::from_fn(|i, j| self.m[i][j]);
         let r = nalgebra::Vector3::from(self.r);
         let x = m.lu().solve(&r)?;
@@ -110,7 +133,12 @@ impl Sums {
         }
         // Σ(y − φᵀx)² = Σy² − 2 xᵀr + xᵀ M x.
         let sse = (self.yy - 2.0 * x.dot(&r) + x.dot(&(m * x))).max(0.0);
-        Some(([x[0], x[1], x[2]], (sse / self.n).sqrt()))
+        let fit = Fit {
+            start_s,
+            a: x[1],
+            b: x[2],
+        };
+        Some((fit, (sse / self.n).sqrt()))
     }
 }
 
@@ -122,16 +150,17 @@ pub struct SwingDamper {
     window_start_s: f64,
     sums: Sums,
     pulses: u32,
-    /// The first and the last fit's amplitude, m (NaN before the fit).
-    first_amplitude_m: f64,
-    last_amplitude_m: f64,
+    /// The first fit's amplitude, m.
+    first_amplitude_m: Option<f64>,
     /// The impulse measured while tipped per velocity change the pulse gave (the
     /// rest comes on the way back), learned from each pulse's fits before and after.
     tipped_per_dv: f64,
-    /// The last fit (window start, c, a, b) and the last pulse (its centre crossing,
-    /// the impulse measured while tipped), to learn `tipped_per_dv`.
-    last_fit: Option<(f64, [f64; 3])>,
+    /// The last fit and the last pulse (its centre crossing, the impulse measured
+    /// while tipped), to learn `tipped_per_dv`.
+    last_fit: Option<Fit>,
     last_pulse: Option<(f64, f64)>,
+    /// When the damping ended, mission time.
+    done_at_s: Option<f64>,
 }
 
 impl SwingDamper {
@@ -142,11 +171,11 @@ impl SwingDamper {
             window_start_s: t_s,
             sums: Sums::default(),
             pulses: 0,
-            first_amplitude_m: f64::NAN,
-            last_amplitude_m: f64::NAN,
+            first_amplitude_m: None,
             tipped_per_dv: 0.3,
             last_fit: None,
             last_pulse: None,
+            done_at_s: None,
         }
     }
 
@@ -155,13 +184,24 @@ impl SwingDamper {
         self.state == State::Done
     }
 
+    /// When the damping ended (`None`: still working), mission time.
+    pub fn done_at_s(&self) -> Option<f64> {
+        self.done_at_s
+    }
+
+    fn finish(&mut self, t_s: f64) -> SwingCommand {
+        self.state = State::Done;
+        self.done_at_s = Some(t_s);
+        SwingCommand::Rest
+    }
+
     /// What the damper did: pulses given, and the swing amplitude its first and last
     /// fits found, m.
     pub fn summary(&self) -> SwingSummary {
         SwingSummary {
             pulses: self.pulses,
             first_amplitude_m: self.first_amplitude_m,
-            last_amplitude_m: self.last_amplitude_m,
+            last_amplitude_m: self.last_fit.map(|f| f.amplitude_m()),
         }
     }
 
@@ -181,19 +221,14 @@ impl SwingDamper {
                 if tau < set.observe_s {
                     return SwingCommand::Rest;
                 }
-                let Some(([c0, a, b], rms)) = self.sums.solve() else {
-                    self.state = State::Done;
-                    return SwingCommand::Rest;
+                let Some((fit, rms)) = self.sums.solve(self.window_start_s) else {
+                    return self.finish(t_s);
                 };
+                let w = set.omega_radps;
                 // What the last pulse gave: the velocity of this fit against the one
                 // before, both at the pulse's centre crossing.
-                if let (Some((tw, x)), Some((tp, tipped))) = (self.last_fit, self.last_pulse) {
-                    let w = set.omega_radps;
-                    let v = |tw: f64, x: [f64; 3]| {
-                        let (s, c) = (w * (tp - tw)).sin_cos();
-                        w * (-x[1] * s + x[2] * c)
-                    };
-                    let actual = v(self.window_start_s, [c0, a, b]) - v(tw, x);
+                if let (Some(before), Some((tp, tipped))) = (self.last_fit, self.last_pulse) {
+                    let actual = fit.velocity_mps(w, tp) - before.velocity_mps(w, tp);
                     if actual * tipped > 0.0 && actual.abs() > 1e-4 {
                         // Half-way (geometric) to what this pulse showed: one fit's error
                         // does not swing the next pulse far.
@@ -201,24 +236,18 @@ impl SwingDamper {
                         self.tipped_per_dv = (self.tipped_per_dv * seen).sqrt();
                     }
                 }
-                self.last_fit = Some((self.window_start_s, [c0, a, b]));
+                self.last_fit = Some(fit);
                 self.last_pulse = None;
-                let amp = a.hypot(b);
-                self.last_amplitude_m = amp;
-                if self.first_amplitude_m.is_nan() {
-                    self.first_amplitude_m = amp;
-                }
+                let amp = fit.amplitude_m();
+                self.first_amplitude_m.get_or_insert(amp);
                 // The first pulse only for a swing the fit explains (a free pendulum, not
                 // the estimate's noise or a settling drift); later fits follow it.
                 let unexplained = self.pulses == 0 && amp < 3.0 * rms;
                 if amp < set.tolerance_m || unexplained || self.pulses >= set.max_pulses {
-                    self.state = State::Done;
-                    return SwingCommand::Rest;
+                    return self.finish(t_s);
                 }
-                // y − c = A cos(ωτ − ψ); centre crossings where ωτ − ψ = π/2 + kπ,
-                // with velocity −Aω sin(ωτ − ψ).
-                let psi = b.atan2(a);
-                let w = set.omega_radps;
+                // y − c = A cos(ωτ − ψ); centre crossings where ωτ − ψ = π/2 + kπ.
+                let psi = fit.b.atan2(fit.a);
                 let lead_s = 0.1;
                 let half = std::f64::consts::PI / w;
                 let mut tc = (psi + std::f64::consts::FRAC_PI_2) / w;
@@ -228,7 +257,7 @@ impl SwingDamper {
                 while tc - half >= tau + lead_s {
                     tc -= half;
                 }
-                let v = -amp * w * (w * tc - psi).sin();
+                let v = fit.velocity_mps(w, self.window_start_s + tc);
                 self.state = State::Wait {
                     start_s: self.window_start_s + tc - lead_s,
                     // A little short of the whole swing: an overshoot costs more
@@ -325,7 +354,7 @@ mod tests {
             assert!(t < 2.0);
         }
         assert_eq!(d.pulses, 0);
-        assert!(d.last_amplitude_m < 1e-4);
+        assert!(d.summary().last_amplitude_m.unwrap() < 1e-4);
     }
 
     #[test]
@@ -343,7 +372,7 @@ mod tests {
             t += 0.002;
             assert!(t < 4.0, "no pulse");
         };
-        assert!((d.last_amplitude_m - amp).abs() < 1e-5);
+        assert!((d.summary().last_amplitude_m.unwrap() - amp).abs() < 1e-5);
         // The pulse starts 0.1 s before the centre crossing, against the velocity there.
         let v_cross = -amp * w * (w * (t + 0.1) + 0.4).sin();
         assert!(
