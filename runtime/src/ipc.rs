@@ -459,20 +459,29 @@ pub fn sweep_dead_runs_in(base: &Path, tag: &str) -> Result<Vec<PathBuf>, IpcErr
     let mut removed = Vec::new();
     for run in private_dir::dead_runs_in(base, tag) {
         let iox = run.join(private_dir::IOX_SUBDIR);
-        if iox.is_dir() {
-            // Best effort: a node still alive (a child that outlived its launcher)
-            // keeps the directory.
-            // Only prefixes with node files under this root: an id segment in
-            // SHM_DIR alone could belong to a run under another root.
-            let mut alive = 0;
-            for prefix in node_prefixes_in(&iox) {
-                alive += cleanup_stale_in(&iox, &prefix).map_or(0, |r| r.alive);
-            }
-            if alive > 0 {
-                continue;
-            }
+        // Only prefixes with node files under this root: an id segment in SHM_DIR
+        // alone could belong to a run under another root.
+        let prefixes = if iox.is_dir() {
+            node_prefixes_in(&iox)
+        } else {
+            Vec::new()
+        };
+        // Best effort: a node still alive (a child that outlived its launcher) keeps
+        // the directory.
+        let mut alive = 0;
+        for prefix in &prefixes {
+            alive += cleanup_stale_in(&iox, prefix).map_or(0, |r| r.alive);
+        }
+        if alive > 0 {
+            continue;
         }
         if private_dir::remove_run_dir(&run).is_ok() {
+            // With the run's root gone no node of its prefixes is left, also when a
+            // dead node's files could not be removed one by one (a process killed
+            // while creating its node): their id segments go too.
+            for prefix in &prefixes {
+                let _ = remove_id_segments(prefix);
+            }
             removed.push(run);
         }
     }
@@ -800,6 +809,12 @@ pub fn remove_id_segment_if_unused_in(root: &Path, service_prefix: &str) -> Resu
     if nodes > 0 {
         return Ok(false);
     }
+    remove_id_segments(service_prefix)
+}
+
+/// Removes the prefix's id segments from [`SHM_DIR`], whatever nodes exist; returns
+/// whether it removed one.
+fn remove_id_segments(service_prefix: &str) -> Result<bool, IpcError> {
     let file_prefix = iox_file_prefix(service_prefix)?;
     let mut removed = false;
     if let Ok(entries) = std::fs::read_dir(SHM_DIR) {
